@@ -1,0 +1,3 @@
+from daif_mav.cli import main
+import sys
+sys.exit(main())

@@ -1,0 +1,377 @@
+"""The four controllers, one step interface.
+
+``step(t_s, y, t_act, target) -> command``:
+
+* ``t_s``: the instant the measurement ``y`` describes (its sample time, on the controller's clock);
+* ``t_act``: the instant the returned command will take effect (now + uplink delay);
+  ``t_act - t_s`` is the delay horizon (measurement age + command delay);
+* ``target(t)``: the target state ``[p, v]`` at any time (a path's ``state``).
+
+Each keeps what it computed in ``internals`` (belief, prior, prediction, errors, free energy)
+for the dashboard and the tests.
+
+* ``daif``  - D-AIF (eq. 10-16): the belief's prior is the eq. 10 prediction of the previous
+  belief; the control prior is the delay-feedback PI (eq. 13-14) on the error predicted at t_act;
+  the control belief descends eq. 15.
+* ``aifc``  - the paper's AIFC (eq. 4-7): target-biased belief, action on the sensory error (eq. 6).
+* ``pi``    - the same PI law on the raw (delayed) measured error.
+* ``smith`` - the same PI law on a Smith-predictor error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Callable
+
+import numpy as np
+
+from .free_energy import (BeliefFlow, FreeEnergyTerms, Precisions, aifc_free_energy,
+                          control_flow_step, daif_free_energy)
+from .models import AxisModel
+from .predictor import DelayPredictor
+
+Target = Callable[[float], np.ndarray]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains and precisions; the defaults are the paper's (section V)."""
+
+    k1: float = 200.0            # PI integral gain (eq. 13)
+    k2: float = 500.0            # PI proportional gain (eq. 13)
+    kappa_x: float = 100.0       # belief learning rate (kappa_mu)
+    kappa_a: float = 200.0       # control learning rate (D-AIF's kappa_a)
+    kappa_u: float = 200.0       # AIFC's action learning rate (eq. 5-6)
+    state_var: float = 1e-3      # Sigma_mu
+    obs_var: float = 1e-3        # Sigma_o
+    control_var: float = 1e-3    # Sigma_a
+    max_command: float | None = None  # clamp of the command's norm (m/s or m/s^2); None = none
+    closed_form: bool = False    # D-AIF/AIFC: belief by eq. 16 / eq. 7 instead of the flow
+    feedforward: bool = True     # velocity-input models: add the target's velocity
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or value is None:
+                continue
+            if not (isinstance(value, (int, float)) and math.isfinite(value)) or value < 0:
+                raise ValueError(f"{f.name} must be a finite number >= 0, got {value!r}")
+        for name in ("state_var", "obs_var", "control_var", "kappa_x", "kappa_a"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.max_command is not None and self.max_command <= 0:
+            raise ValueError(f"max_command must be > 0, got {self.max_command!r}")
+
+    def with_(self, **changes) -> "ControllerConfig":
+        return replace(self, **changes)
+
+
+class PILaw:
+    """The delay-feedback PI law (eq. 13-14) on an error state e = [e_p, e_v].
+
+    Eq. 13 reads a' = -k1 Phi - k2 Phi' with a the velocity-level command (its rate is the
+    paper's "term containing forward acceleration"). So:
+
+    * acceleration-input model: command = a' = -k1 e_p - k2 e_v (e_v = d e_p / dt);
+    * velocity-input model:     command = a  = v_ff - k2 e_p - k1 int e_p.
+
+    The command's norm is clamped to ``max_command``; the integral is frozen while clamped
+    (conditional-integration anti-windup). ``saturations`` counts clamped steps.
+    """
+
+    def __init__(self, n_axes: int, input_kind: str, k1: float, k2: float,
+                 max_command: float | None = None, feedforward: bool = True):
+        self.k, self.input_kind = n_axes, input_kind
+        self.k1, self.k2 = float(k1), float(k2)
+        self.max_command = max_command
+        self.feedforward = feedforward
+        self.integral = np.zeros(n_axes)
+        self.saturated = False
+        self.saturations = 0
+
+    def reset(self) -> None:
+        self.integral[:] = 0.0
+        self.saturated = False
+
+    def __call__(self, e: np.ndarray, target_state: np.ndarray, dt: float) -> np.ndarray:
+        k = self.k
+        if self.input_kind == "acceleration":
+            es = e.tolist()
+            k1, k2 = self.k1, self.k2
+            cmd = np.array([-k1 * p - k2 * v for p, v in zip(es[:k], es[k:])])
+            integrate = False
+        else:
+            e_p = e[:k]
+            integral = self.integral + e_p * dt
+            cmd = -self.k2 * e_p - self.k1 * integral
+            if self.feedforward:
+                cmd = cmd + target_state[k:]
+            integrate = True
+        self.saturated = False
+        if self.max_command is not None:
+            norm = math.sqrt(float(cmd @ cmd))
+            if norm > self.max_command:
+                cmd = cmd * (self.max_command / norm)
+                self.saturated = True
+                self.saturations += 1
+        if integrate and not self.saturated:
+            self.integral = integral
+        return cmd
+
+
+class Internals:
+    """What a controller computed at its last step (read-only for the caller)."""
+
+    __slots__ = ("t_s", "t_act", "y", "belief", "prior", "predicted", "target", "error",
+                 "a_bar", "command", "saturated", "_fe", "_C")
+
+    def __init__(self):
+        for name in self.__slots__:
+            setattr(self, name, None)
+
+    @property
+    def free_energy(self) -> FreeEnergyTerms | None:
+        """The VFE and its terms at the last step (None for the classical controllers)."""
+        fe = self._fe
+        return fe() if callable(fe) else fe
+
+    @property
+    def eps_obs(self) -> np.ndarray | None:
+        """Sensory prediction error y - C x."""
+        return None if self.belief is None else self.y - self._C @ self.belief
+
+    def as_dict(self) -> dict:
+        out = {name: getattr(self, name) for name in self.__slots__ if not name.startswith("_")}
+        fe = self.free_energy
+        out["free_energy"] = None if fe is None else fe.total
+        return out
+
+
+class Controller:
+    """Base: validation, time bookkeeping and the shared PI law."""
+
+    name = "base"
+
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None):
+        if not isinstance(model, AxisModel):
+            raise ValueError("model must be an AxisModel (per-axis [position, velocity] state)")
+        self.model = model
+        self.config = config or ControllerConfig()
+        self.law = PILaw(model.n_axes, model.input_kind, self._k1(), self._k2(),
+                         self.config.max_command, self.config.feedforward)
+        self.internals = Internals()
+        self.internals._C = model.C
+        self._C_pinv = np.linalg.pinv(model.C)
+        self.reset()
+
+    def _k1(self) -> float:
+        return self.config.k1
+
+    def _k2(self) -> float:
+        return self.config.k2
+
+    def reset(self) -> None:
+        """Forget the past: the next step starts afresh from its measurement."""
+        self.t_prev: float | None = None
+        self.law.reset()
+
+    def _check(self, t_s: float, y: np.ndarray, t_act: float) -> np.ndarray:
+        y = np.asarray(y, dtype=float)
+        if y.shape != (self.model.p,):
+            raise ValueError(f"measurement must have {self.model.p} entries, got shape {y.shape}")
+        if not math.isfinite(float(y @ y)):  # one dot product catches NaN and Inf
+            raise ValueError("measurement contains NaN or Inf")
+        if not math.isfinite(t_s):
+            raise ValueError(f"t_s must be finite, got {t_s}")
+        if not t_act >= t_s:
+            raise ValueError(f"t_act must be >= t_s (horizon >= 0), got t_s={t_s}, t_act={t_act}")
+        if self.t_prev is not None and t_s < self.t_prev:
+            raise ValueError(f"sample time went backwards ({t_s} < {self.t_prev}): reset() first")
+        return y
+
+    def _record(self, t_s, y, t_act, belief, prior, predicted, target, error, cmd, fe) -> None:
+        it = self.internals
+        it.t_s, it.t_act, it.y, it.belief, it.prior = t_s, t_act, y, belief, prior
+        it.predicted, it.target, it.error, it.command = predicted, target, error, cmd
+        it.saturated = self.law.saturated
+        it._fe = fe
+
+    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
+        raise NotImplementedError
+
+
+class DAIFController(Controller):
+    """D-AIF (eq. 10-16)."""
+
+    name = "daif"
+
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 2.0):
+        super().__init__(model, config)
+        cfg = self.config
+        self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
+                                              cfg.obs_var, cfg.control_var)
+        self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
+        rate = cfg.kappa_a * self.prec.control
+        self.control_rate = float(rate[0]) if np.all(rate == rate[0]) else rate
+        self.predictor = DelayPredictor(model, keep_s)
+
+    def reset(self) -> None:
+        super().reset()
+        self.belief = None
+        self.u = None
+        if hasattr(self, "predictor"):
+            self.predictor.clear()
+
+    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
+        y = self._check(t_s, y, t_act)
+        pred, model = self.predictor, self.model
+        if self.t_prev is None:
+            if pred.start > t_s:
+                pred.reset(t_s)
+            x, dt = self._C_pinv @ y, 0.0
+            z_s = pred.shadow(t_s)
+            mu_hat = x
+        else:
+            # eq. 10 from the previous belief: e^{A dt} (x - z(t_prev)) + z(t_s), the prior
+            dt = t_s - self.t_prev
+            z_s = pred.shadow(t_s)
+            mu_hat = model.shift(self.belief, self._z_prev, z_s, dt)
+            x = self.belief
+        if self.config.closed_form:
+            x = self.flow.optimum(mu_hat, y)                             # eq. 16
+        else:
+            x = self.flow.step(x, mu_hat, y, dt)                         # eq. 15, exact step
+        z_act = pred.shadow(t_act)
+        x_pred = model.shift(x, z_s, z_act, t_act - t_s)                 # eq. 10 over the horizon
+        x_tgt = target(t_act)
+        phi = x_pred - x_tgt                                             # eq. 12's Phi
+        a_bar = self.law(phi, x_tgt, dt)                                 # eq. 13-14
+        if self.u is None:
+            u = a_bar
+        else:
+            u = control_flow_step(self.u, a_bar, self.control_rate, dt)  # eq. 15
+        pred.push(t_act, u, z_act)
+        pred.forget_before(t_s)
+        self.belief, self.u, self.t_prev, self._z_prev = x, u, t_s, z_s
+        C, prec = model.C, self.prec
+        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, phi, u,
+                     lambda: daif_free_energy(x, mu_hat, y, C, u, a_bar, prec))
+        self.internals.a_bar = a_bar
+        return u
+
+
+class AIFController(Controller):
+    """The paper's AIFC (eq. 4-7): belief prior = the target (eq. 7), action by eq. 6.
+
+    Eq. 6 is u' = -kappa_p [Pi eps_p + Pi eps_p'] on the sensory errors; we take kappa_p =
+    ``kappa_u`` with the precisions normalised (equal precisions weigh 1), i.e. the PI law with
+    k1 = k2 = kappa_u applied to eps_o = y - C x.
+    """
+
+    name = "aifc"
+
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None):
+        super().__init__(model, config)
+        cfg = self.config
+        self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
+                                              cfg.obs_var, cfg.control_var)
+        self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
+
+    def _k1(self) -> float:
+        return self.config.kappa_u
+
+    def _k2(self) -> float:
+        return self.config.kappa_u
+
+    def reset(self) -> None:
+        super().reset()
+        self.belief = None
+
+    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
+        y = self._check(t_s, y, t_act)
+        x_tgt = target(t_s)
+        if self.t_prev is None:
+            x, dt = self._C_pinv @ y, 0.0
+        else:
+            x, dt = self.belief, t_s - self.t_prev
+        if self.config.closed_form or dt == 0.0:
+            x = self.flow.optimum(x_tgt, y)                              # eq. 7
+        else:
+            x = self.flow.step(x, x_tgt, y, dt)                          # eq. 4, exact step
+        eps_o = self._C_pinv @ (y - self.model.C @ x)
+        cmd = self.law(eps_o, x_tgt, dt)                                 # eq. 6
+        self.belief, self.t_prev = x, t_s
+        C, prec = self.model.C, self.prec
+        self._record(t_s, y, t_act, x, x_tgt, x, x_tgt, eps_o, cmd,
+                     lambda: aifc_free_energy(x, x_tgt, y, C, prec))
+        return cmd
+
+
+class PIController(Controller):
+    """The PI law on the raw measured error y - target(t_s): no prediction at all."""
+
+    name = "pi"
+
+    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
+        y = self._check(t_s, y, t_act)
+        x = self._C_pinv @ y
+        x_tgt = target(t_s)
+        dt = 0.0 if self.t_prev is None else t_s - self.t_prev
+        err = x - x_tgt
+        cmd = self.law(err, x_tgt, dt)
+        self.t_prev = t_s
+        self._record(t_s, y, t_act, None, None, x, x_tgt, err, cmd, None)
+        return cmd
+
+
+class SmithController(Controller):
+    """The PI law on a Smith-predictor error: y + z(t_act) - z(t_s) - target(t_act).
+
+    z is the nominal model driven by the commands alone (the predictor's shadow model): the
+    classic Smith structure adds the model's own motion over the horizon to the measurement.
+    """
+
+    name = "smith"
+
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 2.0):
+        self.predictor = DelayPredictor(model, keep_s)
+        super().__init__(model, config)
+
+    def reset(self) -> None:
+        super().reset()
+        self.predictor.clear()
+
+    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
+        y = self._check(t_s, y, t_act)
+        pred = self.predictor
+        if self.t_prev is None and pred.start > t_s:
+            pred.reset(t_s)
+        dt = 0.0 if self.t_prev is None else t_s - self.t_prev
+        x = self._C_pinv @ y
+        x_pred = x + pred.shadow(t_act) - pred.shadow(t_s)
+        x_tgt = target(t_act)
+        err = x_pred - x_tgt
+        cmd = self.law(err, x_tgt, dt)
+        pred.push(t_act, cmd)
+        pred.forget_before(t_s)
+        self.t_prev = t_s
+        self._record(t_s, y, t_act, None, None, x_pred, x_tgt, err, cmd, None)
+        return cmd
+
+
+CONTROLLERS: dict[str, type[Controller]] = {
+    "daif": DAIFController,
+    "aifc": AIFController,
+    "pi": PIController,
+    "smith": SmithController,
+}
+
+
+def make_controller(name: str, model: AxisModel, config: ControllerConfig | None = None) -> Controller:
+    """A controller by name: one of ``daif``, ``aifc``, ``pi``, ``smith``."""
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}") from None
+    return cls(model, config)

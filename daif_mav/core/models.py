@@ -1,0 +1,192 @@
+"""Continuous LTI models (A, B, C), their exact zero-order-hold discretisation and the paper's
+phi1/phi2 terms.
+
+State layout of the per-axis models used everywhere in daif-mav: ``[p_1..p_k, v_1..v_k]``
+(positions of the k axes, then their velocities; NED order when k = 3).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import expm
+
+
+def as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
+    """Validate a finite 2-D float matrix; ``None`` in ``shape`` accepts any size."""
+    arr = np.array(value, dtype=float)
+    if arr.ndim == 1 and shape[1] == 1:
+        arr = arr.reshape(-1, 1)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D matrix, got shape {arr.shape}")
+    for got, want, what in zip(arr.shape, shape, ("rows", "columns")):
+        if want is not None and got != want:
+            raise ValueError(f"{name} must have {want} {what}, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or Inf")
+    return arr
+
+
+def check_finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return value
+
+
+def check_dt(name: str, dt: float) -> float:
+    dt = check_finite(name, dt)
+    if dt < 0.0:
+        raise ValueError(f"{name} must be >= 0, got {dt}")
+    return dt
+
+
+class LTIModel:
+    """x' = A x + B u, y = C x (paper eq. 2-3 with A^ = A, B^ = B, C^ = C).
+
+    ``propagate`` advances the state exactly under a zero-order-hold input:
+    x(t + dt) = phi1(dt) x + phi1(dt) phi2(dt) u, the one-piece case of eq. 10's Gamma sum.
+    """
+
+    def __init__(self, A, B, C=None):
+        A = as_matrix("A", A, (None, None))
+        if A.shape[0] != A.shape[1]:
+            raise ValueError(f"A must be square, got shape {A.shape}")
+        n = A.shape[0]
+        B = as_matrix("B", B, (n, None))
+        C = np.eye(n) if C is None else as_matrix("C", C, (None, n))
+        self.A, self.B, self.C = A, B, C
+        self.n, self.m, self.p = n, B.shape[1], C.shape[0]
+
+    # -- exact discretisation --------------------------------------------------------------
+    def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Exact ZOH (Ad, Bd) = (e^{A dt}, int_0^dt e^{A s} ds B), from one block expm."""
+        dt = check_dt("dt", dt)
+        n, m = self.n, self.m
+        block = np.zeros((n + m, n + m))
+        block[:n, :n] = self.A
+        block[:n, n:] = self.B
+        e = expm(block * dt)
+        return e[:n, :n], e[:n, n:]
+
+    def phi1(self, zeta: float) -> np.ndarray:
+        """phi1(zeta) = e^{A zeta} (paper, after eq. 10)."""
+        return expm(self.A * check_finite("zeta", zeta))
+
+    def phi2(self, zeta: float) -> np.ndarray:
+        """phi2(zeta) = int_0^zeta e^{-A s} ds B (paper, after eq. 10)."""
+        zeta = check_finite("zeta", zeta)
+        n, m = self.n, self.m
+        block = np.zeros((n + m, n + m))
+        block[:n, :n] = -self.A
+        block[:n, n:] = self.B
+        return expm(block * zeta)[:n, n:]
+
+    def propagate(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """x(t + dt) under constant input u (exact)."""
+        Ad, Bd = self.discretize(dt)
+        return Ad @ x + Bd @ u
+
+    def free(self, x: np.ndarray, dt: float) -> np.ndarray:
+        """x(t + dt) with zero input: e^{A dt} x."""
+        return self.phi1(dt) @ x
+
+    def shift(self, x: np.ndarray, z0: np.ndarray, z1: np.ndarray, dt: float) -> np.ndarray:
+        """e^{A dt} (x - z0) + z1: eq. 10 written with the predictor's shadow model."""
+        return self.free(x - z0, dt) + z1
+
+
+class AxisModel(LTIModel):
+    """k independent axes, each p' = v, v' = -lam v + b u (closed-form exponentials).
+
+    * ``lag_s = 0``: double integrator, the input is an acceleration (lam = 0, b = 1);
+    * ``lag_s = T > 0``: first-order velocity loop, the input is a velocity command
+      (v' = (u - v) / T, i.e. lam = b = 1 / T).
+
+    ``measure`` selects what y holds: ``"pv"`` (position and velocity, as LOCAL_POSITION_NED) or
+    ``"p"`` (position only).
+    """
+
+    def __init__(self, n_axes: int = 2, lag_s: float = 0.0, measure: str = "pv"):
+        if int(n_axes) != n_axes or n_axes < 1:
+            raise ValueError(f"n_axes must be a positive integer, got {n_axes}")
+        lag_s = check_dt("lag_s", lag_s)
+        if measure not in ("pv", "p"):
+            raise ValueError(f"measure must be 'pv' or 'p', got {measure!r}")
+        k = int(n_axes)
+        self.n_axes, self.lag_s, self.measure = k, lag_s, measure
+        self.lam = 0.0 if lag_s == 0.0 else 1.0 / lag_s
+        self.b = 1.0 if lag_s == 0.0 else self.lam
+        self.input_kind = "acceleration" if lag_s == 0.0 else "velocity"
+        eye, zero = np.eye(k), np.zeros((k, k))
+        A = np.block([[zero, eye], [zero, -self.lam * eye]])
+        B = np.vstack([zero, self.b * eye])
+        C = np.eye(2 * k) if measure == "pv" else np.hstack([eye, zero])
+        super().__init__(A, B, C)
+
+    def _gains(self, dt: float) -> tuple[float, float, float]:
+        """(e^{-lam dt}, g1, g2) with g1 = int_0^dt e^{-lam s} ds, g2 = int_0^dt g1(s) ds."""
+        lam = self.lam
+        x = lam * dt
+        if x < 1e-2:  # series: no cancellation for small lam*dt (exact when lam = 0)
+            g1 = dt * (1.0 - x / 2.0 + x * x / 6.0 - x**3 / 24.0 + x**4 / 120.0)
+            g2 = dt * dt * (0.5 - x / 6.0 + x * x / 24.0 - x**3 / 120.0 + x**4 / 720.0)
+            return math.exp(-x), g1, g2
+        e = math.exp(-x)
+        g1 = -math.expm1(-x) / lam
+        return e, g1, (dt - g1) / lam
+
+    def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        dt = check_dt("dt", dt)
+        e, g1, g2 = self._gains(dt)
+        k = self.n_axes
+        eye, zero = np.eye(k), np.zeros((k, k))
+        Ad = np.block([[eye, g1 * eye], [zero, e * eye]])
+        Bd = np.vstack([self.b * g2 * eye, self.b * g1 * eye])
+        return Ad, Bd
+
+    # The closed forms below work on Python floats: for the 4-6 numbers of a vehicle state
+    # that is several times faster than numpy's per-call overhead (the controller hot path).
+    def propagate(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        e, g1, g2 = self._gains(dt)
+        k = self.n_axes
+        xs = x.tolist()
+        b = self.b
+        bus = [b * ui for ui in u.tolist()]
+        vs = xs[k:]
+        return np.array([p + g1 * v + g2 * bu for p, v, bu in zip(xs[:k], vs, bus)]
+                        + [e * v + g1 * bu for v, bu in zip(vs, bus)])
+
+    def free(self, x: np.ndarray, dt: float) -> np.ndarray:
+        e, g1, _ = self._gains(dt)
+        k = self.n_axes
+        xs = x.tolist()
+        vs = xs[k:]
+        return np.array([p + g1 * v for p, v in zip(xs[:k], vs)] + [e * v for v in vs])
+
+    def shift(self, x: np.ndarray, z0: np.ndarray, z1: np.ndarray, dt: float) -> np.ndarray:
+        """e^{A dt} (x - z0) + z1: eq. 10 written with the predictor's shadow model."""
+        e, g1, _ = self._gains(dt)
+        k = self.n_axes
+        d = [a - b for a, b in zip(x.tolist(), z0.tolist())]
+        z = z1.tolist()
+        dv = d[k:]
+        return np.array([p + g1 * v + zi for p, v, zi in zip(d[:k], dv, z[:k])]
+                        + [e * v + zi for v, zi in zip(dv, z[k:])])
+
+    def state_from_measurement(self, y: np.ndarray) -> np.ndarray:
+        """A full state with the measured parts of y and zeros elsewhere (C^T y for selections)."""
+        return self.C.T @ y
+
+
+def double_integrator(n_axes: int = 2, measure: str = "pv") -> AxisModel:
+    """Acceleration-commanded point mass: the nominal model of the paper's UAV (eq. 18)."""
+    return AxisModel(n_axes, 0.0, measure)
+
+
+def first_order_velocity(n_axes: int = 2, lag_s: float = 0.4, measure: str = "pv") -> AxisModel:
+    """Velocity-commanded vehicle whose velocity loop is a first-order lag of ``lag_s``."""
+    if lag_s <= 0:
+        raise ValueError(f"lag_s must be > 0 for a first-order velocity loop, got {lag_s}")
+    return AxisModel(n_axes, lag_s, measure)

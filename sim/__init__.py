@@ -1,0 +1,1 @@
+"""Plants, the offline closed-loop simulator, the paper's experiment and the SITL MAVLink emulator."""
