@@ -1,0 +1,56 @@
+"""The MAVLink link layer shared by the SITL emulator and the companion daemon.
+
+API summary
+-----------
+``parse_connection(s) -> ConnectionSpec(kind, host, port, baud)``
+    pymavlink ``udpout:H:P``, ``udpin:H:P`` (``udp:`` = udpin), ``tcpin:H:P``, ``tcp:H:P``
+    (client), ``serial:/dev/ttyUSB0:921600``; MAVSDK ``udp://[H]:P`` (listens, as MAVSDK),
+    ``udpin://``, ``udpout://``, ``tcp://`` (client), ``tcpout://``, ``tcpin://``,
+    ``serial:///dev/ttyUSB0:57600``. ``kind`` is one of udpin, udpout, tcpin, tcpout, serial.
+    Bad strings raise ``ValueError`` (one line).
+
+``await open_endpoint(spec_or_str, source_system=255, source_component=190, on_message=None,
+queue_size=10000, tlog=None) -> MavEndpoint``
+    Real sockets on the running asyncio loop, pymavlink ``ardupilotmega`` (MAVLink 2) codec.
+    udpin: binds, replies to the last peer; udpout: sends to host:port and receives on the same
+    socket; tcpin: server (sends to every client); tcpout: client, reconnects every 1 s;
+    serial: needs pyserial. Port 0 works: ``ep.local_address`` is the bound (host, port).
+
+``MavEndpoint``
+    ``send(msg) -> bool``; ``encode(msg) -> bytes`` + ``send_bytes(frame) -> bool`` (to put a
+    delay in between); ``await recv(timeout_s)``, ``await recv_match(pred, timeout_s)``,
+    ``async for rx in ep`` -> ``Received(msg, rx_ns, source)`` where ``rx_ns`` is
+    ``time.monotonic_ns()`` at datagram/bytes arrival; or ``on_message(Received)`` callback
+    (no queue). ``mav`` (the bare pymavlink ``MAVLink`` encoder: ids, seq, signing),
+    ``counters`` (Counter: rx_chunks, rx_bytes, rx_messages, tx_messages, tx_no_peer,
+    tx_errors, malformed.<bad_prefix|bad_crc|bad_length|truncated|unknown_id|bad_signature|
+    bad_flags|decode_error|parse_error>), ``peer_address``, ``local_address``, ``connected``
+    (asyncio.Event), ``setup_signing(key32, link_id=, sign_outgoing=, timestamp=,
+    allow_unsigned=)`` (MAVLink 2 signing hook via pymavlink), ``await close()``.
+    Malformed input is counted and skipped, never raised.
+
+``TlogWriter(path, flush_interval_s=0.5)``: ``write(frame_or_msg, unix_usec=None)``,
+``flush()``, ``close()``; records ``struct.pack('>Q', unix_usec) + frame``. Pass ``tlog=`` to
+``open_endpoint`` to log both directions.
+
+TIMESYNC: ``timesync_request(local_ns)`` (tc1=0), ``timesync_reply(request, own_clock_ns)``,
+``is_timesync_request(msg)``, ``timesync_sample(reply, now_ns) -> TimesyncSample(rtt_ns,
+offset_ns, local_ns)``, ``TimesyncEstimator(window)`` (``add``, ``best``, ``offset_ns``,
+``rtt_ns``, ``to_remote_ns``). offset = remote - local = (2 tc1 - ts1 - now) / 2.
+
+``mavlink``: the pymavlink dialect module (message classes, MAV_* constants).
+"""
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from .connection import ConnectionSpec, parse_connection
+from .endpoint import FrameParser, MavEndpoint, Received, open_endpoint
+from .timesync import (TimesyncEstimator, TimesyncSample, is_timesync_request, timesync_reply,
+                       timesync_request, timesync_sample)
+from .tlog import TlogWriter
+
+__all__ = [
+    "mavlink", "ConnectionSpec", "parse_connection", "MavEndpoint", "Received", "FrameParser",
+    "open_endpoint", "TlogWriter", "TimesyncEstimator", "TimesyncSample", "is_timesync_request",
+    "timesync_reply", "timesync_request", "timesync_sample",
+]

@@ -1,0 +1,397 @@
+"""An asyncio MAVLink 2 endpoint over UDP, TCP or serial, on a bare pymavlink parser/encoder."""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import socket
+import time
+from typing import Callable, NamedTuple
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from .connection import ConnectionSpec, parse_connection
+from .tlog import TlogWriter
+
+_SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z, MAVLink signing timestamps start here
+
+
+class Received(NamedTuple):
+    """A parsed message, ``rx_ns`` = ``time.monotonic_ns()`` when its bytes arrived."""
+
+    msg: mavlink.MAVLink_message
+    rx_ns: int
+    source: tuple | None  # peer address (host, port) it came from, None for serial
+
+
+def _bad_data_reason(reason: str) -> str:
+    r = reason.lower()
+    for key, name in (("crc", "bad_crc"), ("prefix", "bad_prefix"), ("length", "bad_length"),
+                      ("signature", "bad_signature"), ("incompat", "bad_flags")):
+        if key in r:
+            return name
+    return "decode_error"
+
+
+class FrameParser:
+    """Bytes in, messages out; never raises. Malformed input is counted in ``counters`` as
+    ``malformed.<reason>`` (bad_prefix, bad_crc, bad_length, bad_signature, bad_flags,
+    truncated, unknown_id, decode_error, parse_error).
+
+    ``datagram=True``: each ``feed`` is a whole datagram; bytes left over are a truncated frame
+    and are dropped (so they cannot swallow the next datagram). Otherwise a byte stream.
+    """
+
+    def __init__(self, signing: mavlink.MAVLinkSigning, counters: collections.Counter,
+                 datagram: bool):
+        self.mav = mavlink.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.mav.signing = signing  # shared with the endpoint's encoder
+        self.counters = counters
+        self.datagram = datagram
+
+    def _reset(self) -> None:
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+    def feed(self, data: bytes) -> list:
+        counters = self.counters
+        out = []
+        try:
+            msgs = self.mav.parse_buffer(data) or ()
+        except Exception:  # pymavlink raises a few non-MAVError exceptions on odd input
+            counters["malformed.parse_error"] += 1
+            self._reset()
+            return out
+        for m in msgs:
+            mid = m.get_msgId()
+            if mid == mavlink.MAVLINK_MSG_ID_BAD_DATA:
+                counters["malformed." + _bad_data_reason(m.reason)] += 1
+            elif mid == mavlink.MAVLINK_MSG_ID_UNKNOWN:
+                counters["malformed.unknown_id"] += 1
+            else:
+                out.append(m)
+        if self.datagram and self.mav.buf_len() > 0:
+            counters["malformed.truncated"] += 1
+            self._reset()
+        return out
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, ep: "MavEndpoint"):
+        self.ep = ep
+
+    def datagram_received(self, data, addr):
+        self.ep._on_bytes(time.monotonic_ns(), data, addr, self.ep._udp_parser)
+
+    def error_received(self, exc):
+        self.ep.counters["tx_errors"] += 1
+
+
+class _Tcp(asyncio.Protocol):
+    def __init__(self, ep: "MavEndpoint"):
+        self.ep = ep
+        self.transport = None
+        self.parser = FrameParser(ep.mav.signing, ep.counters, datagram=False)
+        self.addr = None
+
+    def connection_made(self, transport):
+        self.transport = transport
+        self.addr = transport.get_extra_info("peername")
+        self.ep._tcp_up(self)
+
+    def data_received(self, data):
+        self.ep._on_bytes(time.monotonic_ns(), data, self.addr, self.parser)
+
+    def connection_lost(self, exc):
+        self.ep._tcp_down(self)
+
+
+class MavEndpoint:
+    """One MAVLink link. Create with :func:`open_endpoint`.
+
+    Receiving: pass ``on_message(Received)`` (called on the event loop as bytes arrive) or
+    iterate / ``await recv()`` (a bounded queue; the oldest is dropped when full, counted as
+    ``rx_queue_overflow``). Sending: ``send(msg)``; or ``encode(msg)`` now and
+    ``send_bytes(frame)`` later (a link model in between). Nothing blocks the loop.
+
+    ``mav`` is the encoder (source ids, sequence, signing): build messages with its
+    ``*_encode`` methods or the ``mavlink.MAVLink_*_message`` classes.
+    """
+
+    def __init__(self, spec: ConnectionSpec, *, source_system: int = 255,
+                 source_component: int = 190, on_message: Callable[[Received], None] | None = None,
+                 queue_size: int = 10000, tlog: TlogWriter | str | None = None):
+        self.spec = spec
+        self.mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        self.counters: collections.Counter = collections.Counter()
+        self.on_message = on_message
+        self._queue: asyncio.Queue | None = None if on_message else asyncio.Queue(queue_size)
+        self.tlog = TlogWriter(tlog) if isinstance(tlog, str) else tlog
+        self._udp_parser = FrameParser(self.mav.signing, self.counters, datagram=True)
+        self._transport = None  # UDP transport
+        self._tcp: list[_Tcp] = []
+        self._server: asyncio.base_events.Server | None = None
+        self._reconnect_task: asyncio.Task | None = None
+        self._serial = None
+        self._serial_parser: FrameParser | None = None
+        self._target: tuple | None = None  # where UDP datagrams go
+        self.peer_address: tuple | None = None  # last address heard from
+        self.local_address: tuple | None = None  # bound (host, port)
+        self.connected = asyncio.Event()
+        self._closed = False
+
+    # -- opening ---------------------------------------------------------------------------
+    async def _open(self) -> None:
+        loop = asyncio.get_running_loop()
+        spec = self.spec
+        if spec.kind == "udpin":
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Udp(self), local_addr=(spec.host, spec.port), family=_family(spec.host))
+        elif spec.kind == "udpout":
+            infos = await loop.getaddrinfo(spec.host, spec.port, type=socket.SOCK_DGRAM)
+            if not infos:
+                raise OSError(f"cannot resolve {spec.host}")
+            family, _, _, _, addr = infos[0]
+            bind = "::" if family == socket.AF_INET6 else "0.0.0.0"
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Udp(self), local_addr=(bind, 0), family=family)
+            self._target = addr[:2]
+            self.connected.set()
+        elif spec.kind == "tcpin":
+            self._server = await loop.create_server(lambda: _Tcp(self), spec.host, spec.port,
+                                                    reuse_address=True)
+            self.local_address = self._server.sockets[0].getsockname()[:2]
+            return
+        elif spec.kind == "tcpout":
+            await self._connect_tcp()
+            self._reconnect_task = loop.create_task(self._keep_tcp_connected())
+        elif spec.kind == "serial":
+            self._open_serial(loop)
+            self.local_address = (spec.host, 0)
+            self.connected.set()
+            return
+        else:
+            raise ValueError(f"unknown connection kind {spec.kind!r}")
+        if self._transport is not None:
+            self.local_address = self._transport.get_extra_info("sockname")[:2]
+
+    async def _connect_tcp(self) -> bool:
+        loop = asyncio.get_running_loop()
+        try:
+            transport, proto = await loop.create_connection(lambda: _Tcp(self), self.spec.host,
+                                                            self.spec.port)
+        except OSError:
+            self.counters["tcp_connect_failures"] += 1
+            return False
+        self.local_address = transport.get_extra_info("sockname")[:2]
+        return True
+
+    async def _keep_tcp_connected(self, retry_s: float = 1.0) -> None:
+        while not self._closed:
+            if not self._tcp:
+                await self._connect_tcp()
+            await asyncio.sleep(retry_s)
+
+    def _open_serial(self, loop) -> None:
+        try:
+            import serial  # pyserial, optional
+        except ImportError:
+            raise ValueError("serial connections need pyserial (pip install pyserial)") from None
+        self._serial = serial.Serial(self.spec.host, self.spec.baud, timeout=0, write_timeout=0)
+        self._serial_parser = FrameParser(self.mav.signing, self.counters, datagram=False)
+
+        def readable():
+            try:
+                data = self._serial.read(4096)
+            except Exception:
+                self.counters["rx_errors"] += 1
+                return
+            if data:
+                self._on_bytes(time.monotonic_ns(), data, None, self._serial_parser)
+
+        loop.add_reader(self._serial.fileno(), readable)
+
+    # -- TCP bookkeeping ---------------------------------------------------------------------
+    def _tcp_up(self, conn: _Tcp) -> None:
+        self._tcp.append(conn)
+        self.peer_address = conn.addr
+        self.connected.set()
+
+    def _tcp_down(self, conn: _Tcp) -> None:
+        if conn in self._tcp:
+            self._tcp.remove(conn)
+        if not self._tcp:
+            self.connected.clear()
+
+    # -- receiving -------------------------------------------------------------------------
+    def _on_bytes(self, rx_ns: int, data: bytes, addr, parser: FrameParser) -> None:
+        c = self.counters
+        c["rx_chunks"] += 1
+        c["rx_bytes"] += len(data)
+        if addr is not None and self.spec.kind == "udpin":
+            if self.peer_address != addr:
+                self.peer_address = addr
+            self.connected.set()
+        elif addr is not None and self.spec.kind == "udpout":
+            self.peer_address = addr
+        msgs = parser.feed(data)
+        tlog = self.tlog
+        for m in msgs:
+            c["rx_messages"] += 1
+            if tlog is not None:
+                tlog.write(m.get_msgbuf())
+            rx = Received(m, rx_ns, addr)
+            if self.on_message is not None:
+                try:
+                    self.on_message(rx)
+                except Exception:
+                    c["rx_callback_errors"] += 1
+            else:
+                q = self._queue
+                if q.full():
+                    q.get_nowait()
+                    c["rx_queue_overflow"] += 1
+                q.put_nowait(rx)
+
+    async def recv(self, timeout_s: float | None = None) -> Received:
+        """The next received message (raises ``asyncio.TimeoutError`` after ``timeout_s``)."""
+        if self._queue is None:
+            raise RuntimeError("this endpoint delivers messages to on_message")
+        if timeout_s is None:
+            return await self._queue.get()
+        return await asyncio.wait_for(self._queue.get(), timeout_s)
+
+    async def recv_match(self, predicate: Callable[[mavlink.MAVLink_message], bool],
+                         timeout_s: float) -> Received:
+        """The next message satisfying ``predicate`` (others are discarded)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while True:
+            rx = await self.recv(max(0.0, deadline - loop.time()))
+            if predicate(rx.msg):
+                return rx
+
+    def __aiter__(self):
+        return self
+
+    async def __anext__(self) -> Received:
+        if self._closed and (self._queue is None or self._queue.empty()):
+            raise StopAsyncIteration
+        return await self.recv()
+
+    # -- sending ---------------------------------------------------------------------------
+    def encode(self, msg: mavlink.MAVLink_message) -> bytes:
+        """Pack ``msg`` with our ids, next sequence number and (if enabled) a signature."""
+        mav = self.mav
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        return bytes(buf)
+
+    def send(self, msg: mavlink.MAVLink_message) -> bool:
+        """Encode and transmit now; False if there is nowhere to send yet (counted)."""
+        return self.send_bytes(self.encode(msg))
+
+    def send_bytes(self, frame: bytes) -> bool:
+        """Transmit an encoded frame; False if there is no peer yet or the link is closed."""
+        c = self.counters
+        if self._closed:
+            c["tx_closed"] += 1
+            return False
+        try:
+            if self._transport is not None:
+                target = self._target or self.peer_address
+                if target is None:
+                    c["tx_no_peer"] += 1
+                    return False
+                self._transport.sendto(frame, target)
+            elif self._tcp:
+                for conn in self._tcp:
+                    conn.transport.write(frame)
+            elif self._serial is not None:
+                self._serial.write(frame)
+            else:
+                c["tx_no_peer"] += 1
+                return False
+        except OSError:
+            c["tx_errors"] += 1
+            return False
+        c["tx_messages"] += 1
+        c["tx_bytes"] += len(frame)
+        if self.tlog is not None:
+            self.tlog.write(frame)
+        return True
+
+    # -- signing hook ----------------------------------------------------------------------
+    def setup_signing(self, secret_key: bytes, *, link_id: int = 0, sign_outgoing: bool = True,
+                      timestamp: int | None = None,
+                      allow_unsigned: Callable[[mavlink.MAVLink, int], bool] | None = None) -> None:
+        """Enable MAVLink 2 signing (32-byte key). ``timestamp`` is in 10 us units since 2015
+        (default: now); ``allow_unsigned(mav, msg_id)`` may accept unsigned frames. Rejected
+        frames are counted as ``malformed.bad_signature``."""
+        if len(secret_key) != 32:
+            raise ValueError(f"a MAVLink signing key has 32 bytes, got {len(secret_key)}")
+        s = self.mav.signing  # the parsers share this object
+        s.secret_key = bytes(secret_key)
+        s.link_id = int(link_id)
+        s.sign_outgoing = bool(sign_outgoing)
+        s.allow_unsigned_callback = allow_unsigned
+        if timestamp is None:
+            timestamp = int((time.time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
+        s.timestamp = max(s.timestamp, int(timestamp))
+
+    # -- closing ---------------------------------------------------------------------------
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._reconnect_task is not None:
+            self._reconnect_task.cancel()
+            try:
+                await self._reconnect_task
+            except (asyncio.CancelledError, Exception):
+                pass
+        if self._transport is not None:
+            self._transport.close()
+        for conn in list(self._tcp):
+            conn.transport.close()
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+        if self._serial is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._serial.fileno())
+            finally:
+                self._serial.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    async def __aenter__(self) -> "MavEndpoint":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+
+def _family(host: str) -> int:
+    return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
+async def open_endpoint(spec: ConnectionSpec | str, *, source_system: int = 255,
+                        source_component: int = 190,
+                        on_message: Callable[[Received], None] | None = None,
+                        queue_size: int = 10000,
+                        tlog: TlogWriter | str | None = None) -> MavEndpoint:
+    """Open a :class:`MavEndpoint` for a spec or connection string (port 0 binds a free port;
+    read it from ``.local_address``). Raises ``ValueError`` for a bad string, ``OSError`` if the
+    socket cannot be opened. A TCP client that cannot connect yet keeps retrying every second.
+    """
+    if isinstance(spec, str):
+        spec = parse_connection(spec)
+    ep = MavEndpoint(spec, source_system=source_system, source_component=source_component,
+                     on_message=on_message, queue_size=queue_size, tlog=tlog)
+    await ep._open()
+    return ep
