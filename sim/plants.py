@@ -49,9 +49,9 @@ class InputDelayLine:
         while True:
             nxt = times[i + 1] if i + 1 < len(times) else np.inf
             end = min(nxt, t1)
-            if end > t:
+            if end - t > 1e-12:  # slivers from float rounding of activation times are dropped
                 yield end - t, values[i]
-                t = end
+            t = max(t, end)
             if nxt >= t1:
                 return
             i += 1
@@ -105,6 +105,8 @@ class Plant:
                 raise ValueError(f"disturbance accel must have {k} entries, got {d.accel}")
         self.rng = rng if rng is not None else np.random.default_rng(seed)
         self._inputs = InputDelayLine(np.zeros(k), self.t)
+        self._noise_block = np.zeros((0, k))
+        self._noise_i = 0
         self.last_input = np.zeros(k)
 
     @property
@@ -120,20 +122,30 @@ class Plant:
         k = self.n_axes
         acc = np.zeros(k)
         for d in self.disturbances:
-            a = d.at(t)
-            if a is not None:
-                acc += a
+            if d.start_s <= t < d.end_s:
+                acc += d.accel
         if self.yaw_accel and k >= 2:
             rate = self.yaw_accel * t
-            v = self.state[k:]
-            acc[0] += -rate * v[1]
-            acc[1] += rate * v[0]
+            vx, vy = self.state[k], self.state[k + 1]
+            acc[0] -= rate * vy
+            acc[1] += rate * vx
         return acc
 
     def command(self, u: np.ndarray, t: float | None = None) -> None:
         """Accept an input at time t (default now); it acts after the plant's dead time."""
         t = self.t if t is None else t
         self._inputs.push(t + self.dead_time_s, u)
+
+    def _noise(self, dt: float) -> np.ndarray | None:
+        """A zero-order-hold sample of the white acceleration noise for a step of dt."""
+        if self.process_noise <= 0.0:
+            return None
+        if self._noise_i >= len(self._noise_block):  # draw in blocks: one generator call per 1024 steps
+            self._noise_block = self.rng.standard_normal((1024, self.n_axes))
+            self._noise_i = 0
+        w = self._noise_block[self._noise_i]
+        self._noise_i += 1
+        return w * np.sqrt(self.process_noise / dt)
 
     def step(self, dt: float, u: np.ndarray | None = None) -> np.ndarray:
         """Advance dt seconds. ``u`` (if given) is accepted now, as ``command(u)`` would."""
@@ -143,14 +155,12 @@ class Plant:
         if dt == 0.0:
             return self.state
         model = self.model
-        noise = None
-        if self.process_noise > 0.0:
-            noise = self.rng.normal(0.0, np.sqrt(self.process_noise / dt), self.n_axes)
+        noise = self._noise(dt)
         t0 = self.t
         for piece, u_act in self._inputs.pieces(t0, t0 + dt):
             acc = self.external_accel(self.t)
             if noise is not None:
-                acc = acc + noise
+                acc += noise
             # an acceleration d on v' = -lam v + b u is the input u + d / b
             self.state = model.propagate(self.state, u_act + acc / model.b, piece)
             self.last_input = u_act

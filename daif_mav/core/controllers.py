@@ -360,11 +360,14 @@ class SmithController(Controller):
         return cmd
 
 
+from .daif_plus import DAIFPlusController  # noqa: E402 (it subclasses DAIFController)
+
 CONTROLLERS: dict[str, type[Controller]] = {
     "daif": DAIFController,
     "aifc": AIFController,
     "pi": PIController,
     "smith": SmithController,
+    "daif+": DAIFPlusController,
 }
 
 

@@ -1,0 +1,222 @@
+"""``daif+``: D-AIF whose generative model carries a slowly varying input disturbance as a hidden
+cause (DEM-style unknown input), inferred by the same free-energy descent and fed to the eq. 10
+predictor, and optionally with bounded, online-learned precisions.
+
+Generative model (per step of length dt, k axes, state x = [p, v], disturbance d in m/s^2)::
+
+    x_t ~ N(mu0 + G(dt) d, Pi_mu^-1)      mu0 = eq. 10 one-step prediction of the last belief
+    d_t ~ N(d_{t-1}, Pi_d^-1)             random walk, Pi_d = 1 / (disturbance_rw * dt)
+    y_t ~ N(C x_t, Pi_o^-1)
+
+G(h) = [g2(h) I; g1(h) I] is the response of the model's p' = v, v' = -lam v + b u to a constant
+acceleration over h (the gains of the exact propagation). The VFE (eq. 15 plus the hidden cause)
+
+    F = 1/2 |x - mu0 - G d|^2_Pi_mu + 1/2 |y - C x|^2_Pi_o + 1/2 |d - d_prev|^2_Pi_d
+        + 1/2 |u - a_bar|^2_Pi_a + const
+
+is quadratic in z = [x, d]: F = 1/2 z^T H z - r^T z, so its gradient flow z' = -K (H z - r),
+K = diag(kappa_x, kappa_d), is stepped exactly (z+ = z* + e^{-K H dt} (z - z*), z* = H^-1 r, the
+joint version of eq. 16). The prediction over the horizon h = t_act - t_s adds the disturbance's
+effect in closed form: x_pred = e^{A h} (x - z(t_s)) + z(t_act) + G(h) d (eq. 10 with the hidden
+cause), which removes the ~ d * h bias that pure prediction has under a sustained disturbance.
+With ``disturbance_feedforward`` the control prior also cancels the inferred disturbance:
+a_bar = PI(Phi) - d / b (eq. 13-14 plus the hidden cause's input).
+
+Adaptive precisions (``adapt_precision``): Pi_o and Pi_mu are re-estimated online as inverse
+exponentially weighted variances of their prediction errors, clipped to
+[configured / precision_bound, configured * precision_bound].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from .controllers import ControllerConfig, DAIFController, Internals, Target
+from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term
+from .models import AxisModel
+
+
+@dataclass(frozen=True)
+class DAIFPlusConfig(ControllerConfig):
+    """ControllerConfig plus the hidden cause's parameters (units in the names)."""
+
+    disturbance_rw: float = 4.0e4         # random-walk density of d, (m/s^2)^2 per s
+    kappa_d: float = 1.0e7                # d's learning rate (converges within a 1 ms step)
+    disturbance_feedforward: bool = True  # control prior cancels the inferred disturbance
+    max_disturbance: float | None = None  # clamp of |d| per axis (m/s^2); None = none
+    adapt_precision: bool = False         # learn Pi_o, Pi_mu online (bounded)
+    adapt_time_s: float = 1.0             # EWMA time constant of the variance estimates
+    precision_bound: float = 10.0         # learned precisions stay within [P/b, P*b]
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name in ("disturbance_rw", "kappa_d", "adapt_time_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not self.precision_bound >= 1.0:
+            raise ValueError(f"precision_bound must be >= 1, got {self.precision_bound!r}")
+
+
+def accel_gains(model: AxisModel, h: float) -> tuple[float, float]:
+    """(g2, g1): position and velocity response of the model to a unit acceleration over h."""
+    _, g1, g2 = model._gains(h)
+    return g2, g1
+
+
+class PlusInternals(Internals):
+    """Internals plus the inferred disturbance (m/s^2 per axis) and the precisions in use."""
+
+    __slots__ = ("disturbance", "pi_obs", "pi_state")
+
+    def as_dict(self) -> dict:
+        out = {name: getattr(self, name) for name in Internals.__slots__ if not name.startswith("_")}
+        for name in PlusInternals.__slots__:
+            out[name] = getattr(self, name)
+        fe = self.free_energy
+        out["free_energy"] = None if fe is None else fe.total
+        return out
+
+
+class DAIFPlusController(DAIFController):
+    """D-AIF with the input disturbance as a hidden cause (see the module docstring)."""
+
+    name = "daif+"
+
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 2.0):
+        if config is None:
+            config = DAIFPlusConfig()
+        elif not isinstance(config, DAIFPlusConfig):
+            config = DAIFPlusConfig(**{f: getattr(config, f) for f in config.__dataclass_fields__})
+        super().__init__(model, config, keep_s)
+        it = PlusInternals()
+        it._C = model.C
+        self.internals = it
+        self._cache_dt: float | None = None
+        self._cache_h: tuple[float, np.ndarray] | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        super().reset()
+        k = self.model.n_axes
+        self.d = np.zeros(k)
+        if hasattr(self, "prec"):
+            self.pi_state = self.prec.state.copy()
+            self.pi_obs = self.prec.obs.copy()
+            self._var_state = 1.0 / self.pi_state
+            self._var_obs = 1.0 / self.pi_obs
+        self._cache_dt = None
+
+    # -- the joint quadratic F(x, d) = 1/2 z^T H z - r^T z ------------------------------------
+    def _G(self, h: float) -> np.ndarray:
+        k = self.model.n_axes
+        g2, g1 = accel_gains(self.model, h)
+        return np.vstack([g2 * np.eye(k), g1 * np.eye(k)])
+
+    def _hessian(self, dt: float, pi_state: np.ndarray, pi_obs: np.ndarray):
+        """(G, H, H^-1, e^{-K H dt}, Pi_d) for a step dt and the given precisions."""
+        n, k, C = self.model.n, self.model.n_axes, self.model.C
+        cfg = self.config
+        G = self._G(dt)
+        pi_d = 1.0 / (cfg.disturbance_rw * dt)
+        H = np.zeros((n + k, n + k))
+        H[:n, :n] = np.diag(pi_state) + (C.T * pi_obs) @ C
+        H[:n, n:] = -(pi_state[:, None] * G)
+        H[n:, :n] = H[:n, n:].T
+        H[n:, n:] = G.T @ (pi_state[:, None] * G) + pi_d * np.eye(k)
+        H_inv = np.linalg.inv(H)
+        K = np.concatenate([np.full(n, cfg.kappa_x), np.full(k, cfg.kappa_d)])
+        E = None if cfg.closed_form else expm(-(K[:, None] * H) * dt)
+        if E is not None and np.max(np.abs(E)) < 1e-15:
+            E = None  # converged within the step: the flow lands on z*
+        return G, H, H_inv, E, pi_d
+
+    def _step_matrices(self, dt: float):
+        if self.config.adapt_precision:
+            return self._hessian(dt, self.pi_state, self.pi_obs)
+        if self._cache_dt != dt:
+            self._cache = self._hessian(dt, self.pi_state, self.pi_obs)
+            self._cache_dt = dt
+        return self._cache
+
+    def _horizon_G(self, h: float) -> np.ndarray:
+        if self._cache_h is None or self._cache_h[0] != h:
+            self._cache_h = (h, self._G(h))
+        return self._cache_h[1]
+
+    def _adapt(self, eps_state: np.ndarray, eps_obs: np.ndarray, dt: float) -> None:
+        """EWMA variances of the prediction errors -> bounded precisions."""
+        cfg = self.config
+        w = 1.0 - math.exp(-dt / cfg.adapt_time_s)
+        self._var_state += w * (eps_state * eps_state - self._var_state)
+        self._var_obs += w * (eps_obs * eps_obs - self._var_obs)
+        b = cfg.precision_bound
+        self.pi_state = np.clip(1.0 / np.maximum(self._var_state, 1e-300),
+                                self.prec.state / b, self.prec.state * b)
+        self.pi_obs = np.clip(1.0 / np.maximum(self._var_obs, 1e-300),
+                              self.prec.obs / b, self.prec.obs * b)
+
+    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
+        y = self._check(t_s, y, t_act)
+        pred, model, cfg = self.predictor, self.model, self.config
+        n, C = model.n, model.C
+        d_prev = self.d
+        if self.t_prev is None:
+            if pred.start > t_s:
+                pred.reset(t_s)
+            x, dt = self._C_pinv @ y, 0.0
+            z_s = pred.shadow(t_s)
+            mu_hat = x
+            d = d_prev
+            pi_d = None
+        else:
+            dt = t_s - self.t_prev
+            z_s = pred.shadow(t_s)
+            mu0 = model.shift(self.belief, self._z_prev, z_s, dt)          # eq. 10, one step
+            if dt > 0.0:
+                G, H, H_inv, E, pi_d = self._step_matrices(dt)
+                ps, po = self.pi_state, self.pi_obs
+                r = np.concatenate([ps * mu0 + C.T @ (po * y), -G.T @ (ps * mu0) + pi_d * d_prev])
+                z_star = H_inv @ r                                          # joint eq. 16
+                if E is None:
+                    z = z_star
+                else:                                                       # exact flow step
+                    z = z_star + E @ (np.concatenate([self.belief, d_prev]) - z_star)
+                x, d = z[:n], z[n:]
+                if cfg.max_disturbance is not None:
+                    d = np.clip(d, -cfg.max_disturbance, cfg.max_disturbance)
+                mu_hat = mu0 + G @ d
+            else:
+                x, d, mu_hat, pi_d = self.belief, d_prev, mu0, None
+        if cfg.adapt_precision and dt > 0.0:
+            self._adapt(x - mu_hat, y - C @ x, dt)
+        h = t_act - t_s
+        z_act = pred.shadow(t_act)
+        x_pred = model.shift(x, z_s, z_act, h) + self._horizon_G(h) @ d     # eq. 10 + hidden cause
+        x_tgt = target(t_act)
+        phi = x_pred - x_tgt                                                # eq. 12's Phi
+        a_bar = self.law(phi, x_tgt, dt)                                    # eq. 13-14
+        if cfg.disturbance_feedforward:
+            a_bar = a_bar - d / model.b
+        if self.u is None:
+            u = a_bar
+        else:
+            u = control_flow_step(self.u, a_bar, self.control_rate, dt)     # eq. 15
+        pred.push(t_act, u, z_act)
+        pred.forget_before(t_s)
+        self.belief, self.u, self.t_prev, self._z_prev, self.d = x, u, t_s, z_s, d
+        ps, po, pa = self.pi_state, self.pi_obs, self.prec.control
+
+        def fe() -> FreeEnergyTerms:
+            state = gaussian_term(x - mu_hat, ps)
+            if pi_d is not None:
+                state += gaussian_term(d - d_prev, np.full(d.size, pi_d))
+            return FreeEnergyTerms(state, gaussian_term(y - C @ x, po), gaussian_term(u - a_bar, pa))
+
+        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, phi, u, fe)
+        it = self.internals
+        it.a_bar, it.disturbance, it.pi_obs, it.pi_state = a_bar, d, po, ps
+        return u
