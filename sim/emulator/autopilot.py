@@ -1,0 +1,614 @@
+"""The emulated autopilot: modes, commands, setpoints, parameters, TIMESYNC and telemetry.
+
+It sees the uplink's messages at their delivery time (``handle(msg, t)``), runs its main loop
+on ``tick(t)`` and hands every message it emits to ``send(msg, t)`` (the downlink). All times are
+simulated seconds since boot; every MAVLink timestamp it writes comes from that clock.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from daif_mav.link import mavlink as mav
+from daif_mav.link.timesync import is_timesync_request, timesync_reply, timesync_request
+
+from . import flavours as fl
+from .vehicle import Target, Vehicle
+
+FORCE_ARM_MAGIC = 21196
+TIMESYNC_PERIOD_S = 10.0
+DUPLICATE_WINDOW_S = 1.5
+SETPOINT_STREAM_MAX_AGE_S = 0.5  # PX4 wants > 2 Hz before OFFBOARD
+EARTH_RADIUS_M = 6378137.0
+
+# type_mask bits of SET_POSITION_TARGET_LOCAL_NED
+_POS_BITS, _VEL_BITS, _ACC_BITS = (1, 2, 4), (8, 16, 32), (64, 128, 256)
+_FORCE_BIT, _YAW_BIT, _YAW_RATE_BIT = 512, 1024, 2048
+
+_SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | mav.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+            | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+            | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_AHRS)
+
+
+@dataclass
+class Home:
+    """Home / local origin: WGS84 degrees, altitude AMSL (m). PX4 SITL's default."""
+
+    lat_deg: float = 47.397742
+    lon_deg: float = 8.545594
+    alt_m: float = 488.0
+
+    def to_global(self, n: float, e: float, d: float) -> tuple[float, float, float]:
+        """Flat-earth NED offset -> (lat, lon, alt AMSL)."""
+        lat = self.lat_deg + math.degrees(n / EARTH_RADIUS_M)
+        lon = self.lon_deg + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
+        return lat, lon, self.alt_m - d
+
+
+class Autopilot:
+    """PX4- or ArduPilot-flavoured autopilot logic around a :class:`Vehicle`.
+
+    Args:
+        flavour: :data:`flavours.PX4` or :data:`flavours.ARDUPILOT`.
+        vehicle: the true aircraft.
+        send: ``send(msg, t)`` puts a message on the downlink at simulated time t.
+        sysid, compid: our MAVLink ids.
+        position_rate_hz: LOCAL_POSITION_NED rate from boot (None: the flavour's default).
+        arm_delay_s: arming is refused until this simulated time (None: flavour default).
+        setpoint_timeout_s: PX4 COM_OF_LOSS_T / ArduPilot GUID_TIMEOUT (None: default).
+        home: the local origin. unix_boot_s: simulated unix time at boot (SYSTEM_TIME).
+        sensor_noise: (position m, velocity m/s) std of the telemetry noise; rng its source.
+        counters: a Counter to count into.
+    """
+
+    def __init__(self, flavour: fl.Flavour, vehicle: Vehicle, send: Callable, *, sysid: int = 1,
+                 compid: int = 1, position_rate_hz: float | None = None,
+                 arm_delay_s: float | None = None, setpoint_timeout_s: float | None = None,
+                 home: Home | None = None, unix_boot_s: float = 1.7e9,
+                 sensor_noise: tuple[float, float] = (0.0, 0.0),
+                 rng: np.random.Generator | None = None,
+                 counters: collections.Counter | None = None, loop_rate_hz: float = 250.0):
+        self.flavour = flavour
+        self.vehicle = vehicle
+        self._send = send
+        self.sysid, self.compid = sysid, compid
+        self.arm_delay_s = flavour.arm_delay_s if arm_delay_s is None else float(arm_delay_s)
+        self.setpoint_timeout_s = (flavour.setpoint_timeout_s if setpoint_timeout_s is None
+                                   else float(setpoint_timeout_s))
+        self.home = home or Home()
+        self.unix_boot_s = unix_boot_s
+        self.sensor_noise = sensor_noise
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.counters = counters if counters is not None else collections.Counter()
+        self.loop_rate_hz = loop_rate_hz
+        self.t = 0.0
+        self.armed = False
+        self.mode = flavour.mode(flavour.boot_mode)
+        self.last_setpoint_t = -math.inf  # delivery time of the last valid setpoint
+        self.setpoint_active_kind = None  # "position" / "velocity" / "accel" of the target
+        self._pending: collections.deque = collections.deque()  # (t_active, Target)
+        self._stored_setpoint: Target | None = None  # PX4: latest setpoint, for OFFBOARD entry
+        self._takeoff_alt_m: float | None = None
+        self._rtl_phase = None
+        self._ack_cache: dict = {}
+        self._timesync_sent: dict = {}
+        self.last_timesync_rtt_s: float | None = None
+        self._next_timesync_t = 1.0
+        rate = flavour.position_rate_hz if position_rate_hz is None else float(position_rate_hz)
+        self.default_rates = dict(flavour.default_streams)
+        self.default_rates[fl.LOCAL_POSITION_NED] = rate
+        self.streams: dict[int, list] = {}  # msg id -> [interval_s, next_due_t]
+        for mid, hz in self.default_rates.items():
+            self.set_rate(mid, hz)
+        self._generators = {
+            fl.HEARTBEAT: self.heartbeat, fl.SYS_STATUS: self.sys_status,
+            fl.SYSTEM_TIME: self.system_time, fl.ATTITUDE: self.attitude,
+            fl.LOCAL_POSITION_NED: self.local_position, fl.GLOBAL_POSITION_INT: self.global_position,
+            fl.HOME_POSITION: self.home_position, fl.EXTENDED_SYS_STATE: self.extended_sys_state,
+        }
+        self._params = self._param_table()
+
+    # -- helpers -------------------------------------------------------------------------------
+    def send(self, msg) -> None:
+        self._send(msg, self.t)
+
+    def statustext(self, text: str, severity: int = mav.MAV_SEVERITY_WARNING) -> None:
+        self.send(mav.MAVLink_statustext_message(severity, text.encode()[:50]))
+
+    @property
+    def boot_ms(self) -> int:
+        return int(round(self.t * 1000.0)) & 0xFFFFFFFF
+
+    @property
+    def in_air(self) -> bool:
+        return not self.vehicle.on_ground
+
+    def set_rate(self, mid: int, hz: float) -> None:
+        """Stream ``mid`` at ``hz`` (<= 0 stops it); capped at the main-loop rate."""
+        if hz <= 0:
+            self.streams.pop(mid, None)
+            return
+        interval = 1.0 / min(hz, self.loop_rate_hz)
+        self.streams[mid] = [interval, self.t]
+
+    def _set_mode(self, mode: fl.Mode, reason: str | None = None) -> None:
+        if mode.name == self.mode.name and mode.behaviour != fl.TAKEOFF:
+            return
+        self.mode = mode
+        self.counters[f"mode.{mode.name}"] += 1
+        v = self.vehicle
+        if mode.behaviour in (fl.HOLD, fl.IDLE):
+            v.hold_here()
+        elif mode.behaviour == fl.LAND:
+            p = v.position
+            v.target = Target(pos=np.array([p[0], p[1], np.nan]), vel=np.array([np.nan, np.nan,
+                              v.params.land_speed_m_s]), yaw=v.yaw,
+                              climb_limit_m_s=v.params.land_speed_m_s)
+        elif mode.behaviour == fl.RTL:
+            self._rtl_phase = "return"
+        elif mode.behaviour == fl.SETPOINTS:
+            self._pending.clear()
+            if self._stored_setpoint is not None and self.flavour.name == "px4":
+                v.target = self._stored_setpoint
+            else:
+                v.hold_here()
+        if reason:
+            self.statustext(reason)
+
+    # -- main loop -----------------------------------------------------------------------------
+    def tick(self, t: float) -> None:
+        """Run the autopilot's loop at simulated time t: physics, failsafes, telemetry."""
+        self.t = t
+        v = self.vehicle
+        while self._pending and self._pending[0][0] <= t:
+            _, target = self._pending.popleft()
+            if self.mode.behaviour == fl.SETPOINTS:
+                v.target = target
+                self.counters["setpoints_applied"] += 1
+        v.step(t, self.armed)
+        self._supervise(t)
+        for mid, st in self.streams.items():
+            if st[1] <= t + 1e-9:
+                st[1] += st[0]
+                if st[1] <= t:  # fell behind (rate change): no burst
+                    st[1] = t + st[0]
+                gen = self._generators.get(mid)
+                if gen is not None:
+                    self.send(gen())
+        if t >= self._next_timesync_t:
+            self._next_timesync_t = t + TIMESYNC_PERIOD_S
+            ns = int(t * 1e9)
+            self._timesync_sent[ns] = t
+            self.send(timesync_request(ns))
+
+    def _supervise(self, t: float) -> None:
+        v, f, b = self.vehicle, self.flavour, self.mode.behaviour
+        age = t - self.last_setpoint_t
+        if b == fl.SETPOINTS and self.armed and v.target is not None:
+            if f.name == "px4" and age > self.setpoint_timeout_s:
+                self.counters["failsafe.offboard_loss"] += 1
+                self._set_mode(f.mode(f.hold_mode), "Failsafe: offboard signal lost, Hold")
+            elif (f.name == "ardupilot" and age > self.setpoint_timeout_s
+                  and self.setpoint_active_kind in ("velocity", "accel")):
+                self.counters["setpoint_timeouts"] += 1  # GUID_TIMEOUT: stop
+                self.setpoint_active_kind = None
+                v.hold_here()
+        if b == fl.TAKEOFF or (self._takeoff_alt_m is not None and b == fl.SETPOINTS):
+            if self._takeoff_alt_m is not None and v.position[2] <= -self._takeoff_alt_m + 0.1:
+                alt, self._takeoff_alt_m = self._takeoff_alt_m, None
+                if f.takeoff_mode is not None and b == fl.TAKEOFF:
+                    self._set_mode(f.mode(f.hold_mode))  # PX4: Hold at the takeoff altitude
+                    v.target.pos[2] = -alt
+        if b == fl.RTL and self._rtl_phase == "return":
+            p = v.position
+            v.target = Target(pos=np.array([0.0, 0.0, min(p[2], -2.0) if self.in_air else 0.0]),
+                              yaw=v.yaw)
+            self._rtl_phase = "returning"
+        if b == fl.RTL and self._rtl_phase == "returning" and math.hypot(*v.position[:2]) < 0.3:
+            self._rtl_phase = None
+            self._set_mode(f.mode(f.land_mode))
+        if v.on_ground and self.armed and b == fl.LAND and v.touchdown_t is not None:
+            if t - v.touchdown_t >= v.params.disarm_after_land_s:
+                self._disarm("Disarmed after landing")
+
+    def _disarm(self, reason: str | None = None) -> None:
+        self.armed = False
+        self.counters["disarms"] += 1
+        self.vehicle.hold_here()
+        if reason:
+            self.statustext(reason, mav.MAV_SEVERITY_INFO)
+
+    # -- incoming ------------------------------------------------------------------------------
+    def handle(self, msg, t: float) -> None:
+        """A message delivered by the uplink at simulated time t."""
+        self.t = max(self.t, t)
+        c = self.counters
+        mtype = msg.get_type()
+        c["handled"] += 1
+        if mtype == "SET_POSITION_TARGET_LOCAL_NED":
+            self._setpoint(msg, t)
+        elif mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            self._command(msg, t)
+        elif mtype == "TIMESYNC":
+            self._timesync(msg, t)
+        elif mtype == "PARAM_REQUEST_LIST":
+            if self._for_us(msg):
+                for i in range(len(self._params)):
+                    self.send(self._param_value(i))
+        elif mtype == "PARAM_REQUEST_READ":
+            if self._for_us(msg):
+                self._param_read(msg)
+        elif mtype == "PARAM_SET":
+            if self._for_us(msg):
+                self._param_set(msg)
+        elif mtype == "PING":
+            if msg.target_system == 0:
+                self.send(mav.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                                   msg.get_srcComponent()))
+        elif mtype == "HEARTBEAT":
+            c["gcs_heartbeats"] += 1
+        else:
+            c[f"ignored.{mtype}"] += 1
+
+    def _for_us(self, msg) -> bool:
+        ok = (msg.target_system in (0, self.sysid)
+              and getattr(msg, "target_component", 0) in (0, self.compid))
+        if not ok:
+            self.counters["ignored.not_for_us"] += 1
+        return ok
+
+    def _timesync(self, msg, t: float) -> None:
+        if is_timesync_request(msg):
+            self.counters["timesync_answered"] += 1
+            self.send(timesync_reply(msg, int(t * 1e9)))
+        elif msg.ts1 in self._timesync_sent:
+            sent = self._timesync_sent.pop(msg.ts1)
+            self.last_timesync_rtt_s = t - sent
+            self.counters["timesync_replies"] += 1
+        else:
+            self.counters["ignored.timesync_reply_unknown"] += 1
+
+    # -- setpoints -----------------------------------------------------------------------------
+    def _setpoint(self, msg, t: float) -> None:
+        c = self.counters
+        c["setpoints_received"] += 1
+        if not self._for_us(msg):
+            return
+        f, v = self.flavour, self.vehicle
+        mask, frame = int(msg.type_mask), int(msg.coordinate_frame)
+        if f.name == "ardupilot" and self.mode.name != f.setpoint_mode:
+            c["ignored.setpoint_wrong_mode"] += 1  # silently ignored outside GUIDED
+            return
+        if frame not in f.setpoint_frames:
+            c["ignored.setpoint_bad_frame"] += 1
+            if f.name == "ardupilot":
+                v.hold_here()  # ArduPilot stops and holds
+            return
+        if mask & _FORCE_BIT:
+            c["ignored.setpoint_force"] += 1
+            return
+        raw = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz)
+        bits = _POS_BITS + _VEL_BITS + _ACC_BITS
+        vals = [float(val) if not mask & bit else math.nan for val, bit in zip(raw, bits)]
+        used = [not mask & bit for bit in bits]
+        if any(u and not math.isfinite(val) for u, val in zip(used, vals)):
+            c["ignored.setpoint_nonfinite"] += 1
+            return
+        if not any(used):
+            c["ignored.setpoint_empty"] += 1
+            return
+        pos, vel, acc = np.array(vals[0:3]), np.array(vals[3:6]), np.array(vals[6:9])
+        p = v.position
+        if frame in (mav.MAV_FRAME_BODY_NED, mav.MAV_FRAME_BODY_OFFSET_NED):
+            for arr in (pos, vel, acc):
+                if np.isfinite(arr[:2]).all():
+                    arr[0], arr[1] = v.body_to_ned(arr[0], arr[1])
+                elif np.isfinite(arr[:2]).any():
+                    arr[:2] = np.nan  # a body-frame half vector cannot be rotated
+        if frame != mav.MAV_FRAME_LOCAL_NED:  # offset frames: relative to where we are
+            pos = pos + p
+        yaw = float(msg.yaw) if not mask & _YAW_BIT else None
+        yaw_rate = float(msg.yaw_rate) if not mask & _YAW_RATE_BIT else None
+        if (yaw is not None and not math.isfinite(yaw)) or (
+                yaw_rate is not None and not math.isfinite(yaw_rate)):
+            c["ignored.setpoint_nonfinite_yaw"] += 1
+            yaw = yaw if yaw is not None and math.isfinite(yaw) else None
+            yaw_rate = yaw_rate if yaw_rate is not None and math.isfinite(yaw_rate) else None
+        target = Target(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate)
+        self.last_setpoint_t = t
+        self.setpoint_active_kind = ("position" if np.isfinite(pos).any() else
+                                     "velocity" if np.isfinite(vel).any() else "accel")
+        c["setpoints_valid"] += 1
+        self._stored_setpoint = target
+        if self.mode.behaviour == fl.SETPOINTS:
+            self._takeoff_alt_m = None
+            self._pending.append((t + v.params.dead_time_s, target))
+        else:
+            c["ignored.setpoint_wrong_mode"] += 1
+
+    def setpoint_stream_ok(self, t: float) -> bool:
+        return t - self.last_setpoint_t <= SETPOINT_STREAM_MAX_AGE_S
+
+    # -- commands ------------------------------------------------------------------------------
+    def _command(self, msg, t: float) -> None:
+        c = self.counters
+        if not self._for_us(msg):
+            return
+        c["commands"] += 1
+        if msg.get_type() == "COMMAND_INT":
+            params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        else:
+            params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                      msg.param7)
+        key = (msg.get_srcSystem(), msg.get_srcComponent(), msg.command,
+               tuple(repr(p) for p in params))
+        cached = self._ack_cache.get(key)
+        if cached is not None and t - cached[1] <= DUPLICATE_WINDOW_S:
+            c["commands_duplicate"] += 1  # a retry: answer again, do not act twice
+            self._ack(msg, cached[0])
+            return
+        after: list = []
+        try:
+            result = self._execute(msg.command, params, t, after)
+        except (ValueError, OverflowError):
+            c["commands_bad_params"] += 1
+            result = mav.MAV_RESULT_DENIED
+        self._ack_cache = {k: v for k, v in self._ack_cache.items()
+                           if t - v[1] <= DUPLICATE_WINDOW_S}
+        self._ack_cache[key] = (result, t)
+        self._ack(msg, result)
+        for m in after:  # e.g. the message a REQUEST_MESSAGE asked for, after its ACK
+            self.send(m)
+
+    def _ack(self, msg, result: int) -> None:
+        self.send(mav.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                  msg.get_srcComponent()))
+
+    def _execute(self, cmd: int, p: tuple, t: float, after: list) -> int:
+        f, v, c = self.flavour, self.vehicle, self.counters
+        R = mav
+        if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = int(p[1]) == FORCE_ARM_MAGIC
+            if p[0] >= 0.5:
+                if self.armed:
+                    return R.MAV_RESULT_ACCEPTED
+                if t < self.arm_delay_s and not force:
+                    c["arm_refused"] += 1
+                    self.statustext(f.arm_refusal_text, R.MAV_SEVERITY_CRITICAL)
+                    return f.refuse_result
+                if (f.name == "px4" and self.mode.behaviour == fl.SETPOINTS
+                        and not self.setpoint_stream_ok(t) and not force):
+                    c["arm_refused"] += 1
+                    self.statustext("Arming denied: offboard signal lost")
+                    return f.refuse_result
+                self.armed = True
+                c["arms"] += 1
+                v.hold_here()
+                v.touchdown_t = None
+                return R.MAV_RESULT_ACCEPTED
+            if not self.armed:
+                return R.MAV_RESULT_ACCEPTED
+            if self.in_air and not force:
+                self.statustext("Disarming denied: not landed")
+                return f.refuse_result
+            self._disarm()
+            return R.MAV_RESULT_ACCEPTED
+        if cmd == R.MAV_CMD_DO_SET_MODE:
+            mode = f.decode_set_mode(p[0], p[1], p[2])
+            if mode is None:
+                c["mode_unknown"] += 1
+                return R.MAV_RESULT_DENIED if f.name == "px4" else R.MAV_RESULT_UNSUPPORTED
+            if mode.behaviour == fl.SETPOINTS and f.name == "px4" and not self.setpoint_stream_ok(t):
+                c["offboard_refused"] += 1
+                self.statustext("Switching to Offboard is currently not available")
+                return f.refuse_result
+            if mode.behaviour == fl.TAKEOFF:
+                return self._takeoff(math.nan, after)
+            self._set_mode(mode)
+            return R.MAV_RESULT_ACCEPTED
+        if cmd == R.MAV_CMD_NAV_TAKEOFF:
+            return self._takeoff(p[6], after)
+        if cmd == R.MAV_CMD_NAV_LAND:
+            self._set_mode(f.mode(f.land_mode))
+            return R.MAV_RESULT_ACCEPTED
+        if cmd == R.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            if not self.armed:
+                return f.refuse_result
+            self._set_mode(f.mode(f.rtl_mode))
+            return R.MAV_RESULT_ACCEPTED
+        if cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid, interval_us = int(p[0]), float(p[1])
+            if mid not in self._generators:
+                return R.MAV_RESULT_DENIED
+            if interval_us == 0:
+                self.set_rate(mid, self.default_rates.get(mid, 0.0))
+            elif interval_us < 0:
+                self.set_rate(mid, 0.0)
+            else:
+                self.set_rate(mid, 1e6 / interval_us)
+            return R.MAV_RESULT_ACCEPTED
+        if cmd in (R.MAV_CMD_REQUEST_MESSAGE, R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                   R.MAV_CMD_GET_HOME_POSITION):
+            mid = {R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: 148,
+                   R.MAV_CMD_GET_HOME_POSITION: fl.HOME_POSITION}.get(cmd, None)
+            mid = int(p[0]) if mid is None else mid
+            if mid == 148:
+                after.append(self.autopilot_version())
+            elif mid in self._generators:
+                after.append(self._generators[mid]())
+            else:
+                return R.MAV_RESULT_DENIED
+            return R.MAV_RESULT_ACCEPTED
+        c[f"commands_unsupported.{cmd}"] += 1
+        return R.MAV_RESULT_UNSUPPORTED
+
+    def _takeoff(self, alt_param: float, after: list) -> int:
+        f, v, R = self.flavour, self.vehicle, mav
+        if not self.armed:
+            self.statustext("Takeoff denied: disarmed")
+            return f.refuse_result
+        if f.name == "ardupilot":
+            if self.mode.name != f.setpoint_mode:
+                return R.MAV_RESULT_FAILED  # Copter takes off only in GUIDED
+            if self.in_air:
+                return R.MAV_RESULT_FAILED
+            alt = alt_param if math.isfinite(alt_param) and alt_param > 0 else v.params.takeoff_alt_m
+        else:
+            rel = alt_param - self.home.alt_m if math.isfinite(alt_param) else math.nan
+            alt = rel if math.isfinite(rel) and rel > 0 else v.params.takeoff_alt_m
+            self._set_mode(f.mode(f.takeoff_mode))
+        p = v.position
+        self._takeoff_alt_m = alt
+        v.target = Target(pos=np.array([p[0], p[1], -alt]), yaw=v.yaw,
+                          climb_limit_m_s=v.params.takeoff_speed_m_s)
+        return R.MAV_RESULT_ACCEPTED
+
+    # -- parameters ----------------------------------------------------------------------------
+    def _param_table(self) -> list:
+        """(name, getter, setter or None, MAV_PARAM_TYPE) of the small parameter set."""
+        v, R = self.vehicle.params, mav
+        real, i32 = R.MAV_PARAM_TYPE_REAL32, R.MAV_PARAM_TYPE_INT32
+
+        def attr(obj, name, scale=1.0):
+            return (lambda: getattr(obj, name) * scale,
+                    lambda x: setattr(obj, name, float(x) / scale))
+
+        if self.flavour.name == "px4":
+            return [
+                ("COM_OF_LOSS_T", *attr(self, "setpoint_timeout_s"), real),
+                ("MIS_TAKEOFF_ALT", *attr(v, "takeoff_alt_m"), real),
+                ("MPC_XY_VEL_MAX", *attr(v, "max_speed_xy_m_s"), real),
+                ("MPC_LAND_SPEED", *attr(v, "land_speed_m_s"), real),
+                ("MAV_SYS_ID", lambda: self.sysid, None, i32),
+            ]
+        return [
+            ("GUID_TIMEOUT", *attr(self, "setpoint_timeout_s"), real),
+            ("WPNAV_SPEED", *attr(v, "max_speed_xy_m_s", 100.0), real),
+            ("LAND_SPEED", *attr(v, "land_speed_m_s", 100.0), real),
+            ("PILOT_SPEED_UP", *attr(v, "max_speed_up_m_s", 100.0), real),
+            ("SYSID_THISMAV", lambda: self.sysid, None, i32),
+        ]
+
+    def _param_value(self, i: int):
+        name, get, _, ptype = self._params[i]
+        value = get()
+        if ptype == mav.MAV_PARAM_TYPE_INT32 and self.flavour.name == "px4":
+            # PX4 sends integers bytewise in the float field
+            value = float(np.array([int(value)], dtype=np.int32).view(np.float32)[0])
+        return mav.MAVLink_param_value_message(name.encode(), float(value), ptype,
+                                               len(self._params), i)
+
+    def _param_read(self, msg) -> None:
+        idx = int(msg.param_index)
+        if idx < 0:
+            name = msg.param_id.decode(errors="replace") if isinstance(msg.param_id, bytes) \
+                else str(msg.param_id)
+            idx = next((i for i, p in enumerate(self._params) if p[0] == name), -1)
+        if 0 <= idx < len(self._params):
+            self.send(self._param_value(idx))
+        else:
+            self.counters["ignored.param_unknown"] += 1
+
+    def _param_set(self, msg) -> None:
+        name = msg.param_id.decode(errors="replace") if isinstance(msg.param_id, bytes) \
+            else str(msg.param_id)
+        for i, (pname, _, setter, _) in enumerate(self._params):
+            if pname == name:
+                if setter is not None and math.isfinite(msg.param_value) and msg.param_value >= 0:
+                    setter(msg.param_value)
+                self.send(self._param_value(i))
+                return
+        self.counters["ignored.param_unknown"] += 1
+
+    # -- telemetry -----------------------------------------------------------------------------
+    def heartbeat(self):
+        f, R = self.flavour, mav
+        base = R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | R.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.mode.behaviour != fl.IDLE:
+            base |= R.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.armed:
+            base |= R.MAV_MODE_FLAG_SAFETY_ARMED
+        state = R.MAV_STATE_ACTIVE if self.armed else R.MAV_STATE_STANDBY
+        return R.MAVLink_heartbeat_message(R.MAV_TYPE_QUADROTOR, f.autopilot_type, base,
+                                           self.mode.custom_mode, state, 3)
+
+    def sys_status(self):
+        health = _SENSORS
+        if self.t >= self.arm_delay_s:
+            health |= mav.MAV_SYS_STATUS_PREARM_CHECK  # in health only, as PX4 does
+        return mav.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 200, 16200, 500, 90,
+                                              0, 0, 0, 0, 0, 0)
+
+    def system_time(self):
+        return mav.MAVLink_system_time_message(int((self.unix_boot_s + self.t) * 1e6),
+                                               self.boot_ms)
+
+    def attitude(self):
+        v = self.vehicle
+        roll, pitch = v.attitude()
+        return mav.MAVLink_attitude_message(self.boot_ms, roll, pitch, v.yaw, 0.0, 0.0, v.yaw_rate)
+
+    def _measured(self):
+        p, vel = self.vehicle.position, self.vehicle.velocity
+        sp, sv = self.sensor_noise
+        if sp > 0:
+            p = p + self.rng.normal(0.0, sp, 3)
+        if sv > 0:
+            vel = vel + self.rng.normal(0.0, sv, 3)
+        return p, vel
+
+    def local_position(self):
+        p, v = self._measured()
+        return mav.MAVLink_local_position_ned_message(self.boot_ms, p[0], p[1], p[2], v[0], v[1],
+                                                      v[2])
+
+    def global_position(self):
+        p, v = self._measured()
+        lat, lon, alt = self.home.to_global(p[0], p[1], p[2])
+        hdg = int(round(math.degrees(self.vehicle.yaw) * 100)) % 36000
+
+        def cm(x):
+            return int(max(-32767, min(32767, round(x * 100))))
+
+        return mav.MAVLink_global_position_int_message(
+            self.boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+            int(round(-p[2] * 1000)), cm(v[0]), cm(v[1]), cm(v[2]), hdg)
+
+    def home_position(self):
+        h = self.home
+        return mav.MAVLink_home_position_message(
+            int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), int(round(h.alt_m * 1000)),
+            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.t * 1e6))
+
+    def landed_state(self) -> int:
+        R, b = mav, self.mode.behaviour
+        if self.vehicle.on_ground:
+            return R.MAV_LANDED_STATE_ON_GROUND
+        if b == fl.TAKEOFF or self._takeoff_alt_m is not None:
+            return R.MAV_LANDED_STATE_TAKEOFF
+        if b == fl.LAND:
+            return R.MAV_LANDED_STATE_LANDING
+        return R.MAV_LANDED_STATE_IN_AIR
+
+    def extended_sys_state(self):
+        return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_MC, self.landed_state())
+
+    def autopilot_version(self):
+        R = mav
+        caps = (R.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | R.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | R.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | R.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | R.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
+        major, minor, patch = self.flavour.version
+        sw = (major << 24) | (minor << 16) | (patch << 8) | 255  # FIRMWARE_VERSION_TYPE_OFFICIAL
+        return R.MAVLink_autopilot_version_message(caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                   0, 0, 0xDA1F0000 + self.sysid, [0] * 18)

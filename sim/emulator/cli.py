@@ -1,0 +1,200 @@
+"""``daif-mav sim``: run the SITL MAVLink plant emulator until Ctrl-C or ``--duration``."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import signal
+import sys
+
+from daif_mav.link import parse_connection
+from sim.plants import Disturbance
+
+from .autopilot import Home
+from .emulator import Emulator, EmulatorConfig
+from .linkmodel import LinkParams
+from .vehicle import PLANT_KINDS
+
+
+def _usage_error(msg: str) -> Exception:
+    try:
+        from daif_mav.cli import UsageError
+    except ImportError:  # pragma: no cover - cli.py always exists in this package
+        return ValueError(msg)
+    return UsageError(msg)
+
+
+def _num(opt: str, value, lo: float | None = None, hi: float | None = None,
+         lo_open: bool = False) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise _usage_error(f"{opt} must be a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise _usage_error(f"{opt} must be finite, got {value!r}")
+    if lo is not None and (x < lo or (lo_open and x == lo)):
+        if hi is not None:
+            raise _usage_error(f"{opt} must be between {lo:g} and {hi:g}, got {value}")
+        raise _usage_error(f"{opt} must be {'>' if lo_open else '>='} {lo:g}, got {value}")
+    if hi is not None and x > hi:
+        raise _usage_error(f"{opt} must be between {lo:g} and {hi:g}, got {value}")
+    return x
+
+
+def _vector(opt: str, text: str, n_min: int, n_max: int) -> list[float]:
+    parts = [p for p in text.split(",")]
+    if not n_min <= len(parts) <= n_max:
+        raise _usage_error(f"{opt} needs {n_min}{'' if n_min == n_max else f'..{n_max}'} "
+                           f"comma-separated numbers, got {text!r}")
+    return [_num(opt, p) for p in parts]
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sim", help="SITL MAVLink plant emulator (PX4 or ArduPilot flavour) with a laggy link",
+        description=__doc__ + " All times are simulated seconds.")
+    a = p.add_argument
+    a("--connect", default="udpout:127.0.0.1:14540",
+      help="where to talk MAVLink: udpout:HOST:PORT (default, like PX4 SITL's offboard link), "
+           "udpin:HOST:PORT, tcpin:HOST:PORT, tcp:HOST:PORT, udp://:PORT, udpout://HOST:PORT, ...")
+    a("--autopilot", default="px4", help="flavour to imitate: px4 (default) or ardupilot")
+    a("--sysid", default="1", help="MAVLink system id (1..255, default 1); component id is 1")
+    a("--latency", default=None, help="one-way latency both ways, s (default 0)")
+    a("--latency-up", default=None, help="client->autopilot latency, s (overrides --latency)")
+    a("--latency-down", default=None, help="autopilot->client latency, s (overrides --latency)")
+    a("--jitter", default="0", help="uniform +-jitter around the latency, s (may reorder)")
+    a("--loss", default="0", help="loss probability per message, each direction (0..1)")
+    a("--loss-up", default=None, help="uplink loss (overrides --loss)")
+    a("--loss-down", default=None, help="downlink loss (overrides --loss)")
+    a("--rate", default=None,
+      help="LOCAL_POSITION_NED rate, Hz (default: px4 30; ardupilot 0 = until asked)")
+    a("--plant", default="double-integrator",
+      help=f"body physics: {', '.join(PLANT_KINDS)} (default double-integrator)")
+    a("--wind", default=None, help="constant disturbance acceleration AN,AE[,AD] m/s^2")
+    a("--disturbance", action="append", default=[],
+      help="START:END:AN,AE,AD acceleration window (repeatable)")
+    a("--noise", default="0", help="process noise q of the body, m^2/s^3 (default 0)")
+    a("--sensor-noise", default="0", help="telemetry noise std POS_M[,VEL_M_S] (default 0)")
+    a("--seed", default="0", help="seed of link and noise randomness (default 0)")
+    a("--speedup", default="1", help="simulated time runs K times wall time (default 1)")
+    a("--arm-delay", default=None,
+      help="arming refused until this time after boot, s (default px4 0, ardupilot 2)")
+    a("--setpoint-timeout", default=None,
+      help="px4 COM_OF_LOSS_T (default 1) / ardupilot GUID_TIMEOUT (default 3), s")
+    a("--home", default=None, help="home LAT,LON,ALT_AMSL (default PX4 SITL's Zurich home)")
+    a("--duration", default=None, help="stop after this simulated time, s (default: Ctrl-C)")
+    a("--truth", default=None, help="write the true state to this CSV file")
+    a("--truth-rate", default="50", help="ground-truth CSV rate, Hz (default 50)")
+    a("--tlog", default=None, help="record the link (both directions) to this .tlog")
+    a("--quiet", action="store_true", help="no start and summary lines on stderr")
+    p.set_defaults(func=run)
+
+
+def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
+    """Validate every option (one-line errors naming it) and build the config."""
+    try:
+        parse_connection(args.connect)
+    except ValueError as exc:
+        raise _usage_error(f"--connect: {exc}") from None
+    if args.autopilot not in ("px4", "ardupilot"):
+        raise _usage_error(f"--autopilot must be px4 or ardupilot, got {args.autopilot!r}")
+    sysid = _num("--sysid", args.sysid, 1, 255)
+    if sysid != int(sysid):
+        raise _usage_error(f"--sysid must be an integer, got {args.sysid}")
+    lat = _num("--latency", args.latency, 0, 60) if args.latency is not None else 0.0
+    up = _num("--latency-up", args.latency_up, 0, 60) if args.latency_up is not None else lat
+    down = _num("--latency-down", args.latency_down, 0, 60) if args.latency_down is not None else lat
+    loss = _num("--loss", args.loss, 0, 1)
+    link = LinkParams(
+        latency_up_s=up, latency_down_s=down, jitter_s=_num("--jitter", args.jitter, 0, 60),
+        loss_up=_num("--loss-up", args.loss_up, 0, 1) if args.loss_up is not None else loss,
+        loss_down=_num("--loss-down", args.loss_down, 0, 1) if args.loss_down is not None else loss)
+    if args.plant not in PLANT_KINDS:
+        raise _usage_error(f"--plant must be one of {', '.join(PLANT_KINDS)}, got {args.plant!r}")
+    disturbances = []
+    if args.wind:
+        w = _vector("--wind", args.wind, 2, 3) + [0.0]
+        disturbances.append(Disturbance(0.0, math.inf, tuple(w[:3])))
+    for text in args.disturbance:
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise _usage_error(f"--disturbance needs START:END:AN,AE,AD, got {text!r}")
+        start, end = _num("--disturbance", parts[0], 0), _num("--disturbance", parts[1], 0)
+        if end <= start:
+            raise _usage_error(f"--disturbance END must be after START, got {text!r}")
+        disturbances.append(Disturbance(start, end, tuple(_vector("--disturbance", parts[2], 3, 3))))
+    sensor = _vector("--sensor-noise", args.sensor_noise, 1, 2) + [0.0]
+    if min(sensor) < 0:
+        raise _usage_error(f"--sensor-noise must be >= 0, got {args.sensor_noise!r}")
+    seed = _num("--seed", args.seed, 0)
+    if seed != int(seed):
+        raise _usage_error(f"--seed must be a non-negative integer, got {args.seed}")
+    home = Home()
+    if args.home:
+        la, lo, al = _vector("--home", args.home, 3, 3)
+        if not (-90 <= la <= 90 and -180 <= lo <= 180):
+            raise _usage_error(f"--home latitude/longitude out of range, got {args.home!r}")
+        home = Home(la, lo, al)
+    duration = _num("--duration", args.duration, 0, lo_open=True) if args.duration else None
+    cfg = EmulatorConfig(
+        connect=args.connect, autopilot=args.autopilot, sysid=int(sysid),
+        speedup=_num("--speedup", args.speedup, 0, 1000, lo_open=True),
+        link=link, plant=args.plant, process_noise=_num("--noise", args.noise, 0),
+        sensor_noise=(sensor[0], sensor[1]), disturbances=disturbances, seed=int(seed), home=home,
+        position_rate_hz=_num("--rate", args.rate, 0, 1000) if args.rate is not None else None,
+        arm_delay_s=_num("--arm-delay", args.arm_delay, 0) if args.arm_delay is not None else None,
+        setpoint_timeout_s=(_num("--setpoint-timeout", args.setpoint_timeout, 0, lo_open=True)
+                            if args.setpoint_timeout is not None else None),
+        truth_path=args.truth, truth_rate_hz=_num("--truth-rate", args.truth_rate, 0, 1000,
+                                                  lo_open=True),
+        tlog_path=args.tlog)
+    return cfg, duration
+
+
+async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool) -> None:
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):  # not the main thread / platform
+            pass
+    emu = Emulator(cfg)
+    await emu.start()
+    if not quiet:
+        L = cfg.link
+        print(f"daif-mav sim: {cfg.autopilot} sysid {cfg.sysid} on {cfg.connect} "
+              f"(bound {emu.local_address[0]}:{emu.local_address[1]}), latency up "
+              f"{L.latency_up_s:g} s down {L.latency_down_s:g} s, jitter {L.jitter_s:g} s, loss "
+              f"{L.loss_up:g}/{L.loss_down:g}, speedup {cfg.speedup:g}", file=sys.stderr, flush=True)
+    try:
+        waits = [asyncio.ensure_future(stop.wait())]
+        if duration is not None:
+            waits.append(asyncio.ensure_future(
+                emu.wait_for(lambda e: e.now() >= duration, timeout_s=None)))
+        done, pending = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        for p in pending:
+            p.cancel()
+    finally:
+        await emu.stop()
+    if not quiet:
+        c = emu.counters()
+        keys = ("received", "malformed", "link.up.dropped", "link.up.delivered",
+                "link.down.dropped", "link.down.delivered", "setpoints_applied")
+        summary = {k: c.get(k, 0) for k in keys}
+        summary.update({k: v for k, v in c.items() if k.startswith(("malformed.", "ignored."))})
+        print(f"daif-mav sim: stopped at t={emu.now():.1f} s {json.dumps(summary)}",
+              file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg, duration = config_from_args(args)
+    try:
+        asyncio.run(_run(cfg, duration, args.quiet))
+    except KeyboardInterrupt:
+        pass
+    except OSError as exc:
+        raise _usage_error(f"--connect {args.connect}: {exc.strerror or exc}") from None
+    return 0
