@@ -39,6 +39,14 @@ _SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACC
             | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_AHRS)
 
 
+def _int(x, default: int = 0) -> int:
+    """int(x) for a finite command parameter; MAVSDK sends NaN for unused ones."""
+    try:
+        return int(x) if math.isfinite(x) else default
+    except (TypeError, ValueError, OverflowError):
+        return default
+
+
 @dataclass
 class Home:
     """Home / local origin: WGS84 degrees, altitude AMSL (m). PX4 SITL's default."""
@@ -377,8 +385,8 @@ class Autopilot:
         f, v, c = self.flavour, self.vehicle, self.counters
         R = mav
         if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = int(p[1]) == FORCE_ARM_MAGIC
-            if p[0] >= 0.5:
+            force = _int(p[1]) == FORCE_ARM_MAGIC
+            if _int(p[0]) == 1:
                 if self.armed:
                     return R.MAV_RESULT_ACCEPTED
                 if t < self.arm_delay_s and not force:
@@ -426,8 +434,8 @@ class Autopilot:
             self._set_mode(f.mode(f.rtl_mode))
             return R.MAV_RESULT_ACCEPTED
         if cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid, interval_us = int(p[0]), float(p[1])
-            if mid not in self._generators:
+            mid, interval_us = _int(p[0], -1), float(p[1])
+            if mid not in self._generators or not math.isfinite(interval_us):
                 return R.MAV_RESULT_DENIED
             if interval_us == 0:
                 self.set_rate(mid, self.default_rates.get(mid, 0.0))
@@ -440,7 +448,7 @@ class Autopilot:
                    R.MAV_CMD_GET_HOME_POSITION):
             mid = {R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: 148,
                    R.MAV_CMD_GET_HOME_POSITION: fl.HOME_POSITION}.get(cmd, None)
-            mid = int(p[0]) if mid is None else mid
+            mid = _int(p[0], -1) if mid is None else mid
             if mid == 148:
                 after.append(self.autopilot_version())
             elif mid in self._generators:

@@ -62,14 +62,17 @@ class Flavour:
 
     def decode_set_mode(self, param1: float, param2: float, param3: float) -> Mode | None:
         """The mode a MAV_CMD_DO_SET_MODE asks for (None: not one we have)."""
-        if not int(param1) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        def as_int(x):
+            return int(x) if x == x and abs(x) < 2**31 else 0  # NaN (unused) -> 0
+
+        if not as_int(param1) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return None
         if self.name == "px4":
-            main, sub = int(param2), int(param3)
+            main, sub = as_int(param2), as_int(param3)
             if main != 4:
                 sub = 0  # only AUTO has sub modes
             return self.mode_from_custom(px4_custom_mode(main, sub))
-        return self.mode_from_custom(int(param2))
+        return self.mode_from_custom(as_int(param2))
 
 
 PX4 = Flavour(

@@ -1,0 +1,106 @@
+"""A real MAVSDK v4 client flies `daif-mav sim` (a subprocess) on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
+from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def poll(fn, pred, timeout_s: float, every_s: float = 0.05):
+    """Call the async ``fn`` until ``pred(value)``; return the value (bounded wait)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = await fn()
+        if pred(value):
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s; last value {value}")
+        await asyncio.sleep(every_s)
+
+
+def read_truth(path):
+    with open(path) as f:
+        return [row for row in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("latency_s", [0.0, 0.15])
+async def test_mavsdk_offboard_velocity_flight(tmp_path, latency_s):
+    port = free_udp_port()
+    truth = tmp_path / "truth.csv"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "daif_mav", "sim", "--connect", f"udpout:127.0.0.1:{port}",
+         "--latency", str(latency_s), "--truth", str(truth), "--quiet", "--duration", "50"],
+        cwd=os.path.dirname(os.path.dirname(__file__)))
+    try:
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        async with Mavsdk(cfg) as mavsdk:
+            await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+            system = await mavsdk.first_autopilot(timeout_s=10.0)
+            assert system is not None, "MAVSDK found no autopilot"
+            tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+            pv = await poll(tel.position_velocity_ned, lambda v: v.position.north_m == v.position.north_m, 5)
+            assert abs(pv.position.north_m) < 0.01 and abs(pv.velocity.north_m_s) < 0.01
+            await poll(tel.flight_mode, lambda m: m == FlightMode.HOLD, 5)
+
+            await act.arm()
+            await act.takeoff()
+            await poll(tel.position_velocity_ned, lambda v: v.position.down_m < -2.2, 15)
+            await poll(tel.flight_mode, lambda m: m == FlightMode.HOLD, 5)  # takeoff done
+
+            await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            await off.start()
+            start = await tel.position_velocity_ned()
+            t0 = time.monotonic()
+            await off.set_velocity_ned(VelocityNedYaw(2.0, -1.0, 0.0, 0.0))
+            await poll(tel.flight_mode, lambda m: m == FlightMode.OFFBOARD, 3)
+            await asyncio.sleep(max(0.0, 3.0 - (time.monotonic() - t0)))
+            end = await tel.position_velocity_ned()
+            dn = end.position.north_m - start.position.north_m
+            de = end.position.east_m - start.position.east_m
+            # 3 s at (2, -1) m/s, less what the link (2 x latency) and the loop (0.05 s dead
+            # time + 0.25 s lag) eat: the expected seen displacement is v * (3 - 2L - 0.3)
+            lost_s = 2 * latency_s + 0.3
+            assert dn == pytest.approx(2.0 * (3.0 - lost_s), abs=0.5)
+            assert de == pytest.approx(-1.0 * (3.0 - lost_s), abs=0.3)
+            assert end.velocity.north_m_s == pytest.approx(2.0, abs=0.15)
+            assert end.velocity.east_m_s == pytest.approx(-1.0, abs=0.15)
+            assert abs(end.position.down_m - start.position.down_m) < 0.2
+
+            await off.stop()  # MAVSDK switches to Hold
+            await poll(tel.flight_mode, lambda m: m == FlightMode.HOLD, 5)
+            await poll(tel.position_velocity_ned,
+                       lambda v: abs(v.velocity.north_m_s) < 0.2 and abs(v.velocity.east_m_s) < 0.2,
+                       6)
+            assert await tel.armed()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(10)
+    assert rc == 0
+    rows = read_truth(truth)
+    assert rows[-1]["mode"] == "HOLD" and rows[-1]["armed"] == "1"
+    offboard = [r for r in rows if r["mode"] == "OFFBOARD"]
+    assert offboard, "the truth never saw OFFBOARD"
+    vmax = max(float(r["vx_m_s"]) for r in offboard)
+    assert vmax == pytest.approx(2.0, abs=0.1)
+    last = rows[-1]
+    assert abs(float(last["vx_m_s"])) < 0.2 and abs(float(last["vy_m_s"])) < 0.2
