@@ -45,8 +45,10 @@ SETPOINT = "map/setpoint"
 EVENTS = "events"
 COMMAND = "command"
 COMMAND_COLORS = [(230, 80, 60), (40, 170, 90), (60, 130, 230)]
-# arrow length per unit of setpoint: velocity 1 s (the metres flown in 1 s), acceleration 0.5 s^2
-ARROW_SCALE = {"velocity": 1.0, "acceleration": 0.5, "position": 1.0}
+# setpoint arrow length per unit of command: velocity 1 s (the metres flown in 1 s),
+# acceleration 0.2 s^2; arrows longer than ARROW_MAX_M are shortened to it (direction kept)
+ARROW_SCALE = {"velocity": 1.0, "acceleration": 0.2}
+ARROW_MAX_M = 3.0
 
 
 @dataclass
@@ -63,6 +65,7 @@ class StepColumns:
     predicted: np.ndarray | None = None
     truth: np.ndarray | None = None
     scalars: dict = field(default_factory=dict)   # key of SCALARS -> (N,)
+    arrow_origin: np.ndarray | None = None        # setpoint arrow origin; None: predicted/measured
 
 
 def records_to_columns(records) -> StepColumns:
@@ -116,16 +119,17 @@ class Layout:
         return np.column_stack((p[:, 0], -p[:, 1]))
 
     # --- static -------------------------------------------------------------------------
-    def log_styles(self, rec, label: str = "") -> None:
-        """Names and colours of every series and map layer (static); ``label`` prefixes the
-        series names, to tell runs apart in overlays."""
+    def log_styles(self, rec, label: str = "", color=None) -> None:
+        """Names and colours of every series and map layer (static). For overlays of several
+        runs, ``label`` prefixes the series names and ``color`` (RGB) colours the run's scalar
+        series and its true track."""
         lead = f"{label} " if label else ""
-        for path, name, color in SCALARS.values():
-            rx.style_series(rec, self.path(path), lead + name, color)
-        for axis, path, color in zip(self.axes, self.command_paths(), COMMAND_COLORS):
-            rx.style_series(rec, path, f"{lead}command {axis}", color)
-        for path, color, radius in STATES.values():
-            rx.style_points(rec, self.path(path), color, radius)
+        for path, name, default in SCALARS.values():
+            rx.style_series(rec, self.path(path), lead + name, color or default)
+        for axis, path, default in zip(self.axes, self.command_paths(), COMMAND_COLORS):
+            rx.style_series(rec, path, f"{lead}command {axis}", default)
+        for key, (path, default, radius) in STATES.items():
+            rx.style_points(rec, self.path(path), color if color and key == "truth" else default, radius)
         rx.style_arrows(rec, self.path(SETPOINT), (240, 170, 40), 0.03)
 
     def log_target_path(self, rec, points) -> None:
@@ -178,6 +182,8 @@ class Layout:
             v = self.map_xy(sp[ok]) - o
         else:
             v = self.map_xy(sp[ok]) * ARROW_SCALE.get(kind, 1.0)
+            norm = np.linalg.norm(v, axis=1, keepdims=True)
+            v = np.where(norm > ARROW_MAX_M, v * (ARROW_MAX_M / np.maximum(norm, 1e-12)), v)
         rx.send_arrows(rec, self.path(SETPOINT), t_s[ok], o, v)
 
     def write_steps(self, rec, cols: StepColumns) -> None:
@@ -187,8 +193,8 @@ class Layout:
             self.write_state(rec, key, t, getattr(cols, key))
         for key, values in cols.scalars.items():
             self.write_scalar(rec, key, t, values)
-        origin = cols.measured
-        if cols.predicted is not None and cols.measured is not None:
+        origin = cols.measured if cols.arrow_origin is None else cols.arrow_origin
+        if cols.arrow_origin is None and cols.predicted is not None and cols.measured is not None:
             origin = np.where(np.isfinite(cols.predicted[:, :2]).all(axis=1, keepdims=True),
                               cols.predicted[:, :2], cols.measured[:, :2])
         self.write_setpoints(rec, t, cols.setpoint, cols.setpoint_kind, origin)

@@ -109,7 +109,7 @@ def style_series(rec, path: str, name: str, color=None) -> None:
     rec.log(path, rr.SeriesLines(names=name, colors=None if color is None else [color]), static=True)
 
 
-def style_points(rec, path: str, color, radius: float, label: str | None = None) -> None:
+def style_points(rec, path: str, color, radius: float) -> None:
     rec.log(path, rr.Points2D.from_fields(colors=[color], radii=[radius]), static=True)
 
 

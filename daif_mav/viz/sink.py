@@ -26,7 +26,7 @@ from daif_mav.records import Event, StepRecord
 
 from . import rerun_api as rx
 from .blueprint import dashboard_blueprint
-from .dashboard import Layout, records_to_columns
+from .dashboard import Layout, StepColumns, records_to_columns
 
 VIEWERS = (None, "spawn", "serve")
 DEFAULT_SPAWN_PORT = 9876
@@ -116,6 +116,11 @@ class RerunSink:
         if not self._closed:
             self._queue.append(event)
 
+    def log_columns(self, columns: StepColumns) -> None:
+        """Many steps at once, as columns (replay, offline runs)."""
+        if not self._closed:
+            self._queue.append(columns)
+
     def log_path(self, points) -> None:
         """The target path (N >= 2 points of [n, e(, d)] or [x, y]), drawn on the map."""
         if not self._closed:
@@ -169,6 +174,11 @@ class RerunSink:
                 steps.append(item)
             elif isinstance(item, Event):
                 events.append(item)
+            elif isinstance(item, StepColumns):
+                self._send_batch(steps, events)  # keep order
+                steps, events = [], []
+                if self._send(lambda: self.layout.write_steps(self._rec, item)):
+                    self.steps_sent += len(item.t_s)
             elif isinstance(item, _Path):
                 self._send(lambda: self.layout.log_target_path(self._rec, item.points))
             elif isinstance(item, _Flush):
