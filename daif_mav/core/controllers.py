@@ -206,7 +206,7 @@ class DAIFController(Controller):
 
     name = "daif"
 
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 2.0):
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1):
         super().__init__(model, config)
         cfg = self.config
         self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
@@ -334,7 +334,7 @@ class SmithController(Controller):
 
     name = "smith"
 
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 2.0):
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1):
         self.predictor = DelayPredictor(model, keep_s)
         super().__init__(model, config)
 

@@ -36,7 +36,7 @@ class DelayPredictor:
         keep_s: how much command history before the newest prediction start to keep.
     """
 
-    def __init__(self, model: LTIModel, keep_s: float = 2.0):
+    def __init__(self, model: LTIModel, keep_s: float = 0.1):
         self.model = model
         self.keep_s = float(keep_s)
         self._times: list[float] = []
