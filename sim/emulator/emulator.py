@@ -26,7 +26,7 @@ from daif_mav.link import Received, open_endpoint, parse_connection
 
 from . import flavours as fl
 from .autopilot import Autopilot, Home
-from .linkmodel import LinkDirection, LinkParams, SimClock
+from .linkmodel import TIMER_LEAD_S, LinkDirection, LinkParams, SimClock
 from .vehicle import PLANT_KINDS, Vehicle, VehicleParams
 
 
@@ -209,7 +209,7 @@ class Emulator:
     def _on_tick(self) -> None:
         if not self._running:
             return
-        now = self.clock.now() + 1e-6
+        now = self.clock.now() + TIMER_LEAD_S * self.clock.speedup
         n = 0
         ap = self.autopilot
         while self._tick_index * self._dt <= now and n < 1000:
@@ -224,8 +224,8 @@ class Emulator:
         if self._waiters:
             self._check_waiters()
         loop = asyncio.get_running_loop()
-        self._tick_handle = loop.call_at(self.clock.to_mono_s(self._tick_index * self._dt),
-                                         self._on_tick)
+        self._tick_handle = loop.call_at(
+            self.clock.to_mono_s(self._tick_index * self._dt) - TIMER_LEAD_S, self._on_tick)
 
     def _write_truth(self, t: float) -> None:
         tr = self.truth()

@@ -14,6 +14,11 @@ from typing import Callable
 import numpy as np
 
 
+#: Timers are set this much (wall s) before an item is due: epoll wakes up to 1 ms late (it
+#: rounds timeouts up to whole ms), so this centres the delivery error on zero (+-0.5 ms).
+TIMER_LEAD_S = 0.0005
+
+
 class SimClock:
     """Simulated seconds since boot, running ``speedup`` times as fast as the monotonic clock
     (the clock of ``asyncio`` loop.time() and of ``Received.rx_ns``)."""
@@ -64,7 +69,7 @@ class LinkDirection:
     ``offer(item, t_send)`` (simulated time of sending) draws the loss and the delay and
     schedules delivery at ``t_send + delay`` on the event loop (one timer for the earliest item
     of a heap; ties keep sending order, so order is kept unless jitter reorders). Delivery times
-    are the nominal ones even if the loop wakes up a little late.
+    are the nominal ones even if the loop wakes up a little late or early (|error| ~ 0.5 ms).
     """
 
     def __init__(self, name: str, latency_s: float, jitter_s: float, loss: float,
@@ -101,11 +106,11 @@ class LinkDirection:
         if self._timer is not None:
             self._timer.cancel()
         self._timer_t = t
-        self._timer = self._loop.call_at(self.clock.to_mono_s(t), self._fire)
+        self._timer = self._loop.call_at(self.clock.to_mono_s(t) - TIMER_LEAD_S, self._fire)
 
     def _fire(self) -> None:
         self._timer = None
-        due = max(self._timer_t or 0.0, self.clock.now())
+        due = max(self._timer_t or 0.0, self.clock.now() + TIMER_LEAD_S * self.clock.speedup)
         self._timer_t = None
         heap = self._heap
         while heap and heap[0][0] <= due and not self._closed:
