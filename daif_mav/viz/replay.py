@@ -195,7 +195,7 @@ def _target_path(spec):
 def run(args) -> int:
     from daif_mav.cli import UsageError
 
-    from .sink import wait_forever
+    from .sink import sigterm_as_interrupt
     for name in ("web_port", "grpc_port"):
         port = getattr(args, name)
         if not 0 < port < 65536:
@@ -203,6 +203,13 @@ def run(args) -> int:
     from .rerun_api import display_available
     if args.rrd is None and (args.viewer is None or (args.viewer == "spawn" and not display_available())):
         args.rrd = str(Path(args.tlog).with_suffix(".rrd"))
+    with sigterm_as_interrupt():
+        _replay_and_serve(args)
+    return 0
+
+
+def _replay_and_serve(args) -> None:
+    from .sink import wait_forever
     sink, track = replay(args.tlog, args.rrd, args.viewer, args.path, args.web_port, args.grpc_port)
     try:
         print(f"replayed {len(track.boot_s)} positions and {len(track.sp_stamp_s)} setpoints "
@@ -211,7 +218,6 @@ def run(args) -> int:
             wait_forever("serving the web viewer")
     finally:
         sink.close()
-    return 0
 
 
 def register(sub) -> None:

@@ -13,6 +13,8 @@ Records are kept by reference until sent: do not mutate a record's arrays after 
 from __future__ import annotations
 
 import atexit
+import contextlib
+import signal
 import socket
 import sys
 import threading
@@ -66,12 +68,13 @@ class RerunSink:
                  recording_id: str | None = None, prefix: str = "", frame: str = "ned",
                  web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT,
                  spawn_port: int = DEFAULT_SPAWN_PORT, batch_interval_s: float = 0.05,
-                 blueprint=None, out=sys.stderr):
+                 blueprint=None, out=None):
         if viewer not in VIEWERS:
             raise ValueError(f"viewer must be 'spawn', 'serve' or None, got {viewer!r}")
         if not batch_interval_s > 0:
             raise ValueError(f"batch_interval_s must be > 0, got {batch_interval_s}")
         self.layout = Layout(prefix, frame)
+        out = out or sys.stderr
         self.batch_interval_s = float(batch_interval_s)
         self.url: str | None = None
         self.viewer = viewer
@@ -231,19 +234,27 @@ def add_viewer_args(parser, rrd_help: str = "save the recording to this .rrd fil
                         help="gRPC data port for --viewer serve (default %(default)s)")
 
 
-def wait_forever(what: str = "serving", out=sys.stderr) -> None:
-    """Block until Ctrl-C or SIGTERM (keeps a served viewer up)."""
-    import signal
-
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM raises KeyboardInterrupt (so ``finally`` blocks flush)."""
     def _term(*_):
         raise KeyboardInterrupt
+    try:
+        old = signal.signal(signal.SIGTERM, _term)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
-    old = signal.signal(signal.SIGTERM, _term)
-    print(f"{what}; Ctrl-C to stop", file=out, flush=True)
+
+def wait_forever(what: str = "serving", out=None) -> None:
+    """Block until Ctrl-C (or SIGTERM inside ``sigterm_as_interrupt``), keeping a viewer up."""
+    print(f"{what}; Ctrl-C to stop", file=out or sys.stderr, flush=True)
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
         pass
-    finally:
-        signal.signal(signal.SIGTERM, old)
