@@ -68,6 +68,8 @@ def _path_states(path, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if path._line is not None:
         start, v = path._line
         ahead = s > 0.0
+        if ahead.all():
+            return start + v * (times - path.t0_s)[:, None], np.broadcast_to(v, pos.shape)
         pos[:] = path.points[0]
         pos[ahead] = start + v * (times[ahead] - path.t0_s)[:, None]
         vel[ahead] = v
@@ -263,6 +265,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
         fe_const_o = -float(np.sum(np.log(pi_o))) + p * LOG_2PI
         fe_const_a = -float(np.sum(np.log(pi_a))) + k * LOG_2PI
         ps0, po0, pa0 = float(pi_s[0]), float(pi_o[0]), float(pi_a[0])
+        fe_const = fe_const_s + fe_const_o + (fe_const_a if name != "aifc" else 0.0)
     if name in ("daif", "daif+"):
         rate = ctrl.control_rate
         if not isinstance(rate, float):
@@ -284,6 +287,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
             eb = Em[np.ix_(idx[0], idx[0])]
             Eb = [[float(eb[a, b]) for b in range(3)] for a in range(3)]
         Gg2, Gg1 = float(Gm[0, 0]), float(Gm[k, 0])
+        fe_const_d = -k * math.log(pi_d) + k * LOG_2PI
         dpl = np.zeros((B, k))
         d_ff = cfg.disturbance_feedforward
         d_max = cfg.max_disturbance
@@ -292,16 +296,33 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
     # -- metrics accumulators ----------------------------------------------------------------
     alive = np.ones(B, dtype=bool)
     diverged_at = np.full(B, np.nan)
-    sum_d2 = np.zeros(B); sum_a2 = np.zeros(B); n_set = np.zeros(B, dtype=np.int64)
+    acc_d2 = np.zeros(B); acc_a2 = np.zeros(B); n_set = 0
     max_d = np.full(B, -np.inf); peak = np.full(B, -np.inf); any_win = np.zeros(B, dtype=bool)
-    sum_spe2 = np.zeros(B); sum_fe = np.zeros(B)
-    energy = np.zeros(B)
+    acc_spe2 = np.zeros((B, k)); acc_fe = np.zeros((B, k)); fe_konst = 0.0
+    acc_e = np.zeros((B, k))
+    record = spe2 = fe_c = None
+    fe_k = 0.0
+    line = None
+    if path._line is not None:  # endless straight line: D(t) = d x (p - a), the paper's formula
+        a0 = path.points[0, :2]
+        seg = path.points[1, :2] - a0
+        dd = seg / float(np.hypot(*seg))
+        la0, la1, ld0, ld1 = float(a0[0]), float(a0[1]), float(dd[0]), float(dd[1])
+        line = True
+
+    def accumulators() -> dict:
+        return {"d2": acc_d2.copy(), "a2": acc_a2.copy(), "n": np.full(B, n_set), "max": max_d.copy(),
+                "peak": peak.copy(), "win": any_win.copy(), "spe2": acc_spe2.sum(axis=1),
+                "fe": acc_fe.sum(axis=1) + fe_konst, "e": acc_e.sum(axis=1) * dt}
+
+    frozen = {key_: np.zeros(B, dtype=arr.dtype) for key_, arr in accumulators().items()}
     limit0 = sc0.diverge_m
     speed = path.speed_mps
 
     with np.errstate(all="ignore"):
         for i in range(n_steps):
             t = i * dt
+            record = i % every == 0 and t >= sc0.settle_s
             obs, proc = noise.at(i)
             yp = pp + obs[:, :k]
             yv = pv + obs[:, k:]
@@ -379,14 +400,14 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                     u = a_bar
                 else:
                     u = a_bar + c_decay * (u_prev - a_bar)
-                spe2 = np.sum((yp - xp) ** 2, axis=1) + np.sum((yv - xv) ** 2, axis=1)
-                fe = 0.5 * (ps0 * (np.sum((xp - mup) ** 2, axis=1) + np.sum((xv - muv) ** 2, axis=1))
-                            + fe_const_s)
-                if name == "daif+" and i > 0:
-                    fe = fe + 0.5 * (pi_d * np.sum((d - dpl) ** 2, axis=1)
-                                     - k * math.log(pi_d) + k * LOG_2PI)
-                fe = fe + 0.5 * (po0 * spe2 + fe_const_o)
-                fe = fe + 0.5 * (pa0 * np.sum((u - a_bar) ** 2, axis=1) + fe_const_a)
+                if record:  # per-component squares; reduced at the end
+                    spe2 = (yp - xp) ** 2 + (yv - xv) ** 2
+                    fe_c = ps0 * ((xp - mup) ** 2 + (xv - muv) ** 2) + po0 * spe2 + pa0 * (u - a_bar) ** 2
+                    if name == "daif+" and i > 0:
+                        fe_c += pi_d * (d - dpl) ** 2
+                        fe_k = fe_const + fe_const_d
+                    else:
+                        fe_k = fe_const
                 bp, bv, u_prev, zsp_prev, zsv_prev = xp, xv, u, zsp, zsv
                 if name == "daif+":
                     dpl = d
@@ -405,9 +426,10 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                         xp, xv = xsp + decay * (bp - xsp), xsv + decay * (bv - xsv)
                 eop, eov = yp - xp, yv - xv
                 u = law(eop, eov, tv, 0.0 if i == 0 else dt, alive)   # eq. 6
-                spe2 = np.sum(eop ** 2, axis=1) + np.sum(eov ** 2, axis=1)
-                fe = (0.5 * (ps0 * (np.sum((xp - tp) ** 2, axis=1) + np.sum((xv - tv) ** 2, axis=1))
-                             + fe_const_s) + 0.5 * (po0 * spe2 + fe_const_o))
+                if record:
+                    spe2 = eop ** 2 + eov ** 2
+                    fe_c = ps0 * ((xp - tp) ** 2 + (xv - tv) ** 2) + po0 * spe2
+                    fe_k = fe_const
                 bp, bv = xp, xv
             elif name == "pi":
                 tgt = path.state(t)
@@ -418,30 +440,33 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                 u = law(xpp - tgt_p, xpv - tgt_v, tgt_v, 0.0 if i == 0 else dt, alive)
             U[slot] = u
 
-            # ---- metrics of the record at t (state before the step) ----
+            # ---- metrics of the record at t (state before the step); dead runs are frozen
+            # by the snapshot taken when they diverged ----
             if i % every == 0:
-                if t >= sc0.settle_s:
-                    D = path.cross_track(pp)
+                settled = t >= sc0.settle_s
+                inwin = (t >= win0) & (t <= win1)
+                if settled or inwin.any():
+                    if line is not None:
+                        D = ld0 * (pp[:, 1] - la1) - ld1 * (pp[:, 0] - la0)
+                    else:
+                        D = path.cross_track(pp)
                     aD = np.abs(D)
-                    upd = alive
-                    sum_d2 += np.where(upd, D * D, 0.0)
-                    n_set += upd
-                    max_d = np.where(upd, np.maximum(max_d, aD), max_d)
+                if settled:
+                    acc_d2 += D * D
+                    n_set += 1
+                    np.maximum(max_d, aD, out=max_d)
                     s_al = (t - path.t0_s) * speed
                     si = path._segment(min(max(s_al, 0.0), path.length_m))
                     tgt_now = path.state(t)[:k]
                     d2 = path._tangents[si][:2]
                     nd = float(np.linalg.norm(d2))
-                    rel = pp[:, :2] - tgt_now[:2]
-                    al = (rel @ d2) / nd if nd > 0 else np.zeros(B)
-                    sum_a2 += np.where(upd, al * al, 0.0)
+                    if nd > 0:
+                        al = ((pp[:, 0] - tgt_now[0]) * d2[0] + (pp[:, 1] - tgt_now[1]) * d2[1]) / nd
+                        acc_a2 += al * al
                     if has_belief:
-                        sum_spe2 += np.where(upd, spe2, 0.0)
-                        sum_fe += np.where(upd, fe, 0.0)
-                    inwin = upd & (t >= win0) & (t <= win1)
-                else:
-                    inwin = alive & (t >= win0) & (t <= win1)
-                    aD = np.abs(path.cross_track(pp)) if inwin.any() else None
+                        acc_spe2 += spe2
+                        acc_fe += fe_c
+                        fe_konst += fe_k
                 if inwin.any():
                     peak = np.where(inwin, np.maximum(peak, aD), peak)
                     any_win |= inwin
@@ -463,7 +488,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                 acc = external(t, pv)
                 w_ = pb * ua if acc is None and proc is None else pb * (ua + _acc_sum(acc, proc) / pb)
                 pp, pv = pp + Pg1 * pv + Pg2 * w_, Pe * pv + Pg1 * w_
-            energy += np.where(alive, np.sum(u * u, axis=1) * dt, 0.0)
+            acc_e += u * u
             if i % 50 == 0:
                 lim = limit0 + speed * t
                 ok = (np.all(np.isfinite(pp), axis=1) & np.all(np.isfinite(pv), axis=1)
@@ -473,13 +498,23 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                 if newly.any():
                     diverged_at[newly] = t
                     alive &= ok
+                    snap = accumulators()
+                    for key_, arr in snap.items():
+                        frozen[key_][newly] = arr[newly]
                     if not alive.any():
                         break
 
     # -- metrics dicts like simulate() -------------------------------------------------------
+    fin = accumulators()
+    dead = ~alive
+    for key_ in fin:
+        fin[key_][dead] = frozen[key_][dead]
+    sum_d2, sum_a2, n_run, max_d = fin["d2"], fin["a2"], fin["n"], fin["max"]
+    peak, any_win, sum_spe2, energy = fin["peak"], fin["win"], fin["spe2"], fin["e"]
+    sum_fe = 0.5 * fin["fe"]
     out = []
     for r, sc in enumerate(scs):
-        cnt = int(n_set[r])
+        cnt = int(n_run[r])
         rms = math.sqrt(sum_d2[r] / cnt) if cnt else float("nan")
         mx = float(max_d[r]) if cnt else float("nan")
         div = bool(np.isfinite(diverged_at[r]))

@@ -17,7 +17,7 @@ import numpy as np
 
 from .closed_loop import RunResult, Scenario, simulate
 
-PAPER_CONTROLLERS = ["daif", "aifc", "pi", "smith"]
+PAPER_CONTROLLERS = ["daif", "aifc", "pi", "smith", "daif+"]
 PAPER_DELAYS = [0.1, 0.2, 0.3, 0.4, 0.5]
 LABELS = {"daif": "D-AIFC", "aifc": "AIFC", "pi": "PI (raw delayed error)",
           "smith": "Smith-predictor PI", "daif+": "D-AIFC+ (disturbance inferred)"}

@@ -44,7 +44,7 @@ from .models import AxisModel
 class DAIFPlusConfig(ControllerConfig):
     """ControllerConfig plus the hidden cause's parameters (units in the names)."""
 
-    disturbance_rw: float = 4.0e4         # random-walk density of d, (m/s^2)^2 per s
+    disturbance_rw: float = 4.0e3         # random-walk density of d, (m/s^2)^2 per s
     kappa_d: float = 1.0e7                # d's learning rate (converges within a 1 ms step)
     disturbance_feedforward: bool = True  # control prior cancels the inferred disturbance
     max_disturbance: float | None = None  # clamp of |d| per axis (m/s^2); None = none
@@ -137,13 +137,14 @@ class DAIFPlusController(DAIFController):
     def _step_matrices(self, dt: float):
         if self.config.adapt_precision:
             return self._hessian(dt, self.pi_state, self.pi_obs)
-        if self._cache_dt != dt:
+        # steps of "the same" dt differ in the last bits (t_s - t_prev): 1e-9 relative is equal
+        if self._cache_dt is None or abs(dt - self._cache_dt) > 1e-9 * self._cache_dt:
             self._cache = self._hessian(dt, self.pi_state, self.pi_obs)
             self._cache_dt = dt
         return self._cache
 
     def _horizon_G(self, h: float) -> np.ndarray:
-        if self._cache_h is None or self._cache_h[0] != h:
+        if self._cache_h is None or abs(self._cache_h[0] - h) > 1e-12 * max(h, 1e-3):
             self._cache_h = (h, self._G(h))
         return self._cache_h[1]
 
