@@ -104,7 +104,7 @@ class Autopilot:
         self.last_setpoint_t = -math.inf  # delivery time of the last valid setpoint
         self.setpoint_active_kind = None  # "position" / "velocity" / "accel" of the target
         self._pending: collections.deque = collections.deque()  # (t_active, Target)
-        self._stored_setpoint: Target | None = None  # PX4: latest setpoint, for OFFBOARD entry
+        self._stored_setpoint = None  # PX4: (t, Target) of the latest setpoint, for OFFBOARD entry
         self._takeoff_alt_m: float | None = None
         self._rtl_phase = None
         self._ack_cache: dict = {}
@@ -165,10 +165,10 @@ class Autopilot:
             self._rtl_phase = "return"
         elif mode.behaviour == fl.SETPOINTS:
             self._pending.clear()
+            v.hold_here()
             if self._stored_setpoint is not None and self.flavour.name == "px4":
-                v.target = self._stored_setpoint
-            else:
-                v.hold_here()
+                t_rx, target = self._stored_setpoint  # the streamed setpoint, after dead time
+                self._pending.append((t_rx + v.params.dead_time_s, target))
         if reason:
             self.statustext(reason)
 
@@ -336,7 +336,7 @@ class Autopilot:
         self.setpoint_active_kind = ("position" if np.isfinite(pos).any() else
                                      "velocity" if np.isfinite(vel).any() else "accel")
         c["setpoints_valid"] += 1
-        self._stored_setpoint = target
+        self._stored_setpoint = (t, target)
         if self.mode.behaviour == fl.SETPOINTS:
             self._takeoff_alt_m = None
             self._pending.append((t + v.params.dead_time_s, target))
