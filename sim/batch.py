@@ -319,6 +319,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
     limit0 = sc0.diverge_m
     speed = path.speed_mps
 
+    t_plant = 0.0
+    true_delay = np.array([sc.delay_s for sc in scs])
     with np.errstate(all="ignore"):
         for i in range(n_steps):
             t = i * dt
@@ -472,22 +474,26 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                     any_win |= inwin
 
             # ---- plant: commands act after the true delay ----
+            # the plant's clock is a running sum of dt, as in Plant.step (disturbance onsets
+            # and the yaw rate are evaluated on it)
             if frac_true:
                 ua = U[(i - N_true - 1) % L, rows]       # first piece: the older command
                 ub = U[(i - N_true) % L, rows]
                 e1_, g11, g21 = P1
                 e2_, g12, g22 = P2
-                acc = external(t, pv)
+                acc = external(t_plant, pv)
                 w_ = pb * ua if acc is None and proc is None else pb * (ua + _acc_sum(acc, proc) / pb)
                 pp, pv = pp + g11 * pv + g21 * w_, e1_ * pv + g11 * w_
-                acc = _external_at(external, t, f_true, dt, pv)
+                # the second piece starts at the command's activation instant t_j + delay
+                acc = _external_at(external, (i - N_true) * dt + true_delay, f_true, pv, t_plant)
                 w_ = pb * ub if acc is None and proc is None else pb * (ub + _acc_sum(acc, proc) / pb)
                 pp, pv = pp + g12 * pv + g22 * w_, e2_ * pv + g12 * w_
             else:
                 ua = U[(i - N_true) % L, rows]
-                acc = external(t, pv)
+                acc = external(t_plant, pv)
                 w_ = pb * ua if acc is None and proc is None else pb * (ua + _acc_sum(acc, proc) / pb)
                 pp, pv = pp + Pg1 * pv + Pg2 * w_, Pe * pv + Pg1 * w_
+            t_plant = t_plant + dt
             acc_e += u * u
             if i % 50 == 0:
                 lim = limit0 + speed * t
@@ -550,10 +556,10 @@ def _acc_sum(acc, proc):
     return acc + proc
 
 
-def _external_at(external, t: float, f_true: np.ndarray, dt: float, v: np.ndarray):
-    """External acceleration at the start of the second piece, t + f dt (per run)."""
-    # disturbance windows and the yaw rate are evaluated per distinct piece-start time
-    starts = t + f_true * dt
+def _external_at(external, t_act: np.ndarray, f_true: np.ndarray, v: np.ndarray, t_plant: float):
+    """External acceleration at the start of each run's second piece: its activation instant
+    (runs with a whole-step delay have an empty first piece: their plant clock)."""
+    starts = np.where(f_true > 0, t_act, t_plant)
     uniq = np.unique(starts)
     if len(uniq) == 1:
         return external(float(uniq[0]), v)

@@ -171,7 +171,7 @@ class Progress:
 
 def run_sweep(spec: SweepSpec, workers: int | None = None, dask_address: str | None = None,
               batch_size: int | None = None, progress: Callable[[int], None] | None = None,
-              dask_client=None) -> list[dict]:
+              dask_client=None, dask_timeout_s: float = 10.0) -> list[dict]:
     """Run every cell of the grid; rows sorted by run index.
 
     ``workers``: local processes (default: all cores; 1 runs in this process).
@@ -193,7 +193,7 @@ def run_sweep(spec: SweepSpec, workers: int | None = None, dask_address: str | N
         own = client is None
         if own:
             try:
-                client = Client(dask_address, timeout=10)
+                client = Client(dask_address, timeout=dask_timeout_s)
             except (OSError, TimeoutError) as exc:
                 raise SweepError(f"cannot reach the Dask scheduler at {dask_address}: {exc}") from None
         try:
@@ -256,7 +256,6 @@ def plot_summary(rows: Sequence[dict], spec: SweepSpec, out: Path) -> list[Path]
     dists = list(spec.disturbance)
     metrics = [("rms_cross_track_m", "RMS cross-track error (m)"),
                ("disturbance_peak_m", "peak |D| during + 5 s after the disturbance (m)")]
-    metrics = [m for m in metrics if any(r[m[0]] is not None for r in rows)]
     fig, axes = plt.subplots(len(metrics), len(dists), figsize=(4.6 * len(dists), 3.6 * len(metrics)),
                              squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -281,11 +280,13 @@ def plot_summary(rows: Sequence[dict], spec: SweepSpec, out: Path) -> list[Path]
                 for d in div:
                     ax.annotate("diverged", (d, 0.02), xycoords=("data", "axes fraction"),
                                 color=colour, rotation=90, fontsize=7, ha="center")
+            if not ax.lines:
+                ax.text(0.5, 0.5, "no finite values", transform=ax.transAxes, ha="center", color="grey")
             ax.set_xlabel("true input delay (s)")
             ax.set_ylabel(label, fontsize=8)
             ax.set_title(f"disturbance x{s:g}, mismatch {m0:+.0%}", fontsize=9)
             ax.grid(alpha=0.3)
-            if row_i == 0 and col == 0:
+            if row_i == 0 and col == 0 and ax.lines:
                 ax.legend(fontsize=8)
     fig.suptitle(f"{len(spec.seeds)} seeds per point: median and 10-90 % band")
     fig.tight_layout()
