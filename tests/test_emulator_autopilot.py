@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import math
 import os
+import socket
 import time
 
 import numpy as np
@@ -376,3 +377,37 @@ async def test_tcp_server_connection_and_plants():
         finally:
             await cli.close()
             await emu.stop()
+
+
+async def test_plain_pymavlink_mavutil_client():
+    """pymavlink's own mavutil connection (as MAVProxy uses) talks to the emulator."""
+    from pymavlink import mavutil
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}",
+                                  link=LinkParams(latency_up_s=0.05, latency_down_s=0.05)))
+    await emu.start()
+    try:
+        def session():
+            hb = conn.wait_heartbeat(timeout=5)
+            assert hb is not None and hb.autopilot == mav.MAV_AUTOPILOT_PX4
+            t0 = time.monotonic_ns()
+            conn.mav.timesync_send(0, t0)
+            rep = conn.recv_match(type="TIMESYNC", blocking=True, timeout=3,
+                                  condition=f"TIMESYNC.ts1=={t0}")
+            rtt = (time.monotonic_ns() - t0) / 1e9
+            conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+            ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+            return rep, rtt, ack
+
+        rep, rtt, ack = await asyncio.to_thread(session)
+        assert rep is not None and rep.tc1 > 0
+        assert rtt == pytest.approx(0.1, abs=0.02)
+        assert ack is not None and ack.command == 400 and ack.result == 0
+        assert emu.truth().armed
+    finally:
+        await emu.stop()
+        conn.close()

@@ -196,6 +196,8 @@ class Autopilot:
             self._next_timesync_t = t + TIMESYNC_PERIOD_S
             ns = int(t * 1e9)
             self._timesync_sent[ns] = t
+            if len(self._timesync_sent) > 8:  # forget requests whose replies were lost
+                del self._timesync_sent[min(self._timesync_sent)]
             self.send(timesync_request(ns))
 
     def _supervise(self, t: float) -> None:

@@ -15,7 +15,7 @@ Loops, per tick (all in simulated time):
 Hold = position target at the current position, zero feed-forward. No integral action: a constant
 disturbance d leaves a position offset d * vel_lag_s / pos_gain_1_s in hold. Gravity is perfectly
 compensated; the ground is at z = 0 (down positive): on the ground the body does not move
-horizontally and lifts off only when the loops ask to climb.
+horizontally and lifts off only when the loops ask to climb; disarmed in the air it falls.
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ class Vehicle:
         self.target = Target.hold_at(self.position.copy(), self.yaw)
 
     # -- the loops -------------------------------------------------------------------------
-    def _references(self, armed: bool) -> tuple[np.ndarray, np.ndarray]:
+    def _references(self) -> tuple[np.ndarray, np.ndarray]:
         """(v_ref, a_cmd) for the current target; NaN in v_ref marks open-loop axes."""
         P = self.params
         tg = self.target
@@ -177,8 +177,6 @@ class Vehicle:
             up = down = tg.climb_limit_m_s
         v_ref[2] = min(max(v_ref[2], -up), down)
         a = np.where(open_loop, a_ff, (v_ref - v) / P.vel_lag_s + a_ff)
-        if not armed:
-            a[:] = 0.0
         return np.where(open_loop, np.nan, v_ref), a
 
     def _clip_accel(self, a: np.ndarray) -> np.ndarray:
@@ -194,9 +192,11 @@ class Vehicle:
         dt = t - self.t
         if dt <= 0:
             return
-        v_ref, a = self._references(armed)
+        v_ref, a = self._references()
         a = self._clip_accel(a)
-        if self.on_ground and (not armed or a[2] >= 0.0):
+        if not armed and not self.on_ground:
+            a[:] = (0.0, 0.0, GRAVITY_M_S2)  # disarmed in the air: it falls
+        elif self.on_ground and (not armed or a[2] >= 0.0):
             a[:] = 0.0  # resting on the ground
             self.plant.state[3:] = 0.0
         else:
@@ -205,8 +205,8 @@ class Vehicle:
         if self.plant_kind == "velocity-loop":
             lag = self.params.vel_lag_s
             v = self.velocity
-            u = np.where(np.isnan(v_ref), v + a * lag, v_ref)
-            if not armed or self.on_ground:
+            u = np.where(np.isnan(v_ref) | (not armed), v + a * lag, v_ref)
+            if self.on_ground:
                 u = np.zeros(3)
         else:
             u = a
