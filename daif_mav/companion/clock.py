@@ -1,0 +1,91 @@
+"""The autopilot's clock seen from the companion, and the link delay, from TIMESYNC.
+
+A TIMESYNC round trip gives (local send ns, remote ns, local receive ns). Over a window of
+recent round trips we fit the remote clock as ``remote = rate * local + offset`` (``rate`` is 1
+on real hardware and K when the emulator runs K times faster than wall time), and take the
+one-way delay as half the median round trip, in remote seconds (a link's asymmetry cannot be
+observed). The median follows a delay change within half a window and is unbiased under
+symmetric jitter, where the minimum would under-estimate it.
+"""
+
+from __future__ import annotations
+
+import collections
+import statistics
+
+
+class RemoteClock:
+    """Maps local monotonic time to the autopilot's boot clock and estimates the link delay.
+
+    Args:
+        window_s: local seconds of round trips kept (older ones are dropped).
+        max_samples: cap on kept round trips.
+    """
+
+    def __init__(self, window_s: float = 2.0, max_samples: int = 64):
+        self.window_s = window_s
+        self._samples: collections.deque = collections.deque(maxlen=max_samples)
+        self.rate = 1.0
+        self._local_ref_ns = 0
+        self._remote_ref_ns = 0.0
+        self.rtt_s: float | None = None
+        self.resets = 0
+
+    @property
+    def synced(self) -> bool:
+        """Enough round trips, over long enough, for the clock rate and the delay."""
+        s = self._samples
+        return len(s) >= 6 and s[-1][0] - s[0][0] > 500_000_000
+
+    def reset(self) -> None:
+        """Forget everything (the autopilot rebooted: its clock restarted)."""
+        self._samples.clear()
+        self.rate, self.rtt_s = 1.0, None
+        self.resets += 1
+
+    def add(self, ts1_ns: int, tc1_ns: int, now_ns: int) -> bool:
+        """One round trip: our request stamped ts1 (local), the remote clock tc1, received now.
+
+        Returns False (and keeps nothing) for an impossible sample (negative round trip)."""
+        rtt = now_ns - ts1_ns
+        if rtt < 0 or tc1_ns <= 0:
+            return False
+        if self._samples and tc1_ns < self._samples[-1][1] - 1_000_000_000:
+            self.reset()  # the remote clock jumped back by more than 1 s: a reboot
+        mid = ts1_ns + rtt // 2
+        self._samples.append((mid, tc1_ns, rtt))
+        horizon = now_ns - int(self.window_s * 1e9)
+        while len(self._samples) > 3 and self._samples[0][0] < horizon:
+            self._samples.popleft()
+        self._fit()
+        return True
+
+    def _fit(self) -> None:
+        s = self._samples
+        n = len(s)
+        mids = [m for m, _, _ in s]
+        remotes = [r for _, r, _ in s]
+        if n >= 4 and mids[-1] - mids[0] > 200_000_000:
+            # least squares slope of remote vs local (rate), anchored at the means
+            lm = sum(mids) / n
+            rm = sum(remotes) / n
+            sxx = sum((m - lm) ** 2 for m in mids)
+            sxy = sum((m - lm) * (r - rm) for m, r in zip(mids, remotes))
+            if sxx > 0:
+                rate = sxy / sxx
+                if 0.01 < rate < 1000:
+                    self.rate = rate
+        # offset: the median of the samples' offsets at the fitted rate (robust to one bad trip)
+        anchor = mids[-1]
+        self._local_ref_ns = anchor
+        self._remote_ref_ns = statistics.median(r - self.rate * (m - anchor) for m, r, _ in s)
+        self.rtt_s = statistics.median(rtt for _, _, rtt in s) / 1e9
+
+    def to_remote_s(self, local_ns: int) -> float:
+        """A local monotonic reading as autopilot boot time (s)."""
+        return (self._remote_ref_ns + self.rate * (local_ns - self._local_ref_ns)) / 1e9
+
+    @property
+    def one_way_s(self) -> float | None:
+        """One-way link delay in autopilot seconds (half the median round trip)."""
+        return None if self.rtt_s is None else self.rate * self.rtt_s / 2.0

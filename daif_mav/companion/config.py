@@ -1,0 +1,190 @@
+"""The companion's options: command line, TOML config file (same keys, underscores or dashes),
+validation with one-line messages naming the option."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from daif_mav.core import CONTROLLERS, WaypointPath, line_path, paper_line
+from daif_mav.link import parse_connection
+
+SETPOINTS = ("velocity", "acceleration")
+AUTOPILOTS = ("auto", "px4", "ardupilot")
+
+
+class ConfigError(ValueError):
+    """A user mistake in an option or the config file."""
+
+
+@dataclass
+class CompanionConfig:
+    connect: str = "udpin://0.0.0.0:14540"
+    controller: str = "daif"
+    setpoint: str = "velocity"
+    path: str = "paper"
+    altitude: float = 5.0
+    speed: float = 1.0
+    delay: str = "auto"
+    arm: bool = False
+    duration: float | None = None
+    rrd: str | None = None
+    viewer: str | None = None
+    tlog: str | None = None
+    metrics: str | None = None
+    sysid: int = 245
+    target_sysid: int | None = None
+    target_compid: int = 1
+    autopilot: str = "auto"
+    max_speed: float = 5.0
+    max_accel: float = 2.5
+    rate: float = 50.0
+    telemetry_timeout: float = 0.5
+    arm_timeout: float = 90.0
+    connect_timeout: float = 30.0
+    settle: float = 5.0
+    k1: float | None = None
+    k2: float | None = None
+    model_lag: float | None = None
+    model_dead_time: float | None = None
+    quiet: bool = False
+
+    # -- derived ---------------------------------------------------------------------------
+    @property
+    def fixed_delay_s(self) -> float | None:
+        return None if self.delay == "auto" else float(self.delay)
+
+    def make_path(self) -> WaypointPath:
+        return build_path(self.path, self.speed)
+
+    def validate(self) -> "CompanionConfig":
+        try:
+            parse_connection(self.connect)
+        except ValueError as exc:
+            raise ConfigError(f"--connect: {exc}") from None
+        names = list(CONTROLLERS) + ["onboard"]
+        if self.controller not in names:
+            raise ConfigError(f"--controller must be one of {', '.join(names)}, got {self.controller!r}")
+        if self.setpoint not in SETPOINTS:
+            raise ConfigError(f"--setpoint must be velocity or acceleration, got {self.setpoint!r}")
+        if self.autopilot not in AUTOPILOTS:
+            raise ConfigError(f"--autopilot must be auto, px4 or ardupilot, got {self.autopilot!r}")
+        if self.delay != "auto":
+            try:
+                d = float(self.delay)
+            except ValueError:
+                raise ConfigError(f"--delay must be 'auto' or seconds, got {self.delay!r}") from None
+            if not (math.isfinite(d) and 0 <= d < 10):
+                raise ConfigError(f"--delay must be between 0 and 10 s, got {self.delay!r}")
+        positive = ("speed", "max_speed", "max_accel", "rate", "telemetry_timeout", "arm_timeout",
+                    "connect_timeout")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"--{name.replace('_', '-')} must be a positive number, got {v!r}")
+        for name in ("altitude", "settle", "duration", "k1", "k2", "model_lag", "model_dead_time"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"--{name.replace('_', '-')} must be a number >= 0, got {v!r}")
+        if self.rate > 1000:
+            raise ConfigError(f"--rate must be <= 1000 Hz, got {self.rate}")
+        for name in ("sysid", "target_sysid"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int) and 1 <= v <= 255):
+                raise ConfigError(f"--{name.replace('_', '-')} must be between 1 and 255, got {v!r}")
+        if self.viewer not in (None, "spawn", "serve"):
+            raise ConfigError(f"--viewer must be spawn or serve, got {self.viewer!r}")
+        try:
+            self.make_path()
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"--path: {exc}") from None
+        return self
+
+
+def build_path(spec: str, speed_mps: float) -> WaypointPath:
+    """``paper`` | ``line:N0,E0,N1,E1`` (endless line through two points) | a waypoint file."""
+    if spec == "paper":
+        return paper_line(speed_mps)
+    if spec.startswith("line:"):
+        try:
+            n0, e0, n1, e1 = (float(v) for v in spec[5:].split(","))
+        except ValueError:
+            raise ValueError(f"expected line:N0,E0,N1,E1 in metres, got {spec!r}") from None
+        return line_path((n0, e0), (n1 - n0, e1 - e0), speed_mps)
+    path = Path(spec)
+    if not path.is_file():
+        raise ValueError(f"{spec!r} is not 'paper', 'line:N0,E0,N1,E1' or a waypoint file")
+    return WaypointPath.from_file(path, speed_mps)
+
+
+HELP = {
+    "connect": "MAVLink connection: udpin://0.0.0.0:14540, udp://:14540, udpout:HOST:PORT, tcp://HOST:PORT, serial:/dev/ttyUSB0:921600",
+    "controller": "daif (default), aifc, pi, smith, or onboard (the autopilot tracks streamed target position+velocity)",
+    "setpoint": "send velocity (default) or acceleration setpoints",
+    "path": "'paper' (the paper's line, default), 'line:N0,E0,N1,E1', or a waypoint file (lines 'north,east[,down]' in m)",
+    "altitude": "flight altitude above home in m (default 5)",
+    "speed": "speed of the target point along the path in m/s (default 1)",
+    "delay": "predictor horizon: 'auto' (measured with TIMESYNC + telemetry timestamps, default) or a fixed total delay in s",
+    "arm": "arm, take off and switch to OFFBOARD/GUIDED itself (default: wait for the operator to)",
+    "duration": "stop tracking after this many seconds of flight time (default: until Ctrl-C)",
+    "rrd": "record the rerun dashboard to this .rrd file",
+    "viewer": "rerun viewer: 'spawn' (native window, where a display exists) or 'serve' (web viewer on localhost)",
+    "tlog": "write every MAVLink message both ways to this .tlog file",
+    "metrics": "write the flight's metrics to this JSON file at the end",
+    "sysid": "this companion's MAVLink system id (default 245)",
+    "target_sysid": "autopilot system id to fly (default: the first autopilot heard)",
+    "target_compid": "autopilot component id (default 1)",
+    "autopilot": "auto (from its HEARTBEAT, default), px4 or ardupilot",
+    "max_speed": "clamp of every velocity command, m/s (default 5)",
+    "max_accel": "clamp of every acceleration command, m/s^2 (default 2.5)",
+    "rate": "LOCAL_POSITION_NED rate to ask for, Hz (default 50)",
+    "telemetry_timeout": "no telemetry for this long (s) -> stop commanding motion (default 0.5)",
+    "arm_timeout": "how long to keep asking the autopilot to arm, s (default 90)",
+    "connect_timeout": "how long to wait for the autopilot's HEARTBEAT and telemetry, s (default 30)",
+    "settle": "metrics ignore the first seconds of tracking (default 5)",
+    "k1": "override the PI integral gain of the setpoint profile",
+    "k2": "override the PI proportional gain of the setpoint profile",
+    "model_lag": "override the modelled velocity-loop lag, s",
+    "model_dead_time": "override the modelled autopilot dead time, s",
+    "quiet": "no live status line",
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """One option per CompanionConfig field; defaults are None so a config file can fill them."""
+    p.add_argument("--config", help="TOML file whose keys match these options (command line wins)")
+    for f in fields(CompanionConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            p.add_argument(flag, action="store_true", default=None, help=HELP[f.name])
+        else:
+            kind = {"int": int, "int | None": int, "float": float, "float | None": float}.get(str(f.type), str)
+            p.add_argument(flag, type=kind, default=None, metavar=f.name.upper(), help=HELP[f.name])
+
+
+def from_args(args: argparse.Namespace) -> CompanionConfig:
+    """Defaults < config file < command line."""
+    values = {}
+    names = {f.name: f for f in fields(CompanionConfig)}
+    if getattr(args, "config", None):
+        try:
+            data = tomllib.loads(Path(args.config).read_text())
+        except OSError as exc:
+            raise ConfigError(f"--config {args.config}: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"--config {args.config}: not valid TOML ({exc})") from None
+        for key, value in data.items():
+            name = key.replace("-", "_")
+            if name not in names:
+                raise ConfigError(f"--config {args.config}: unknown key {key!r}")
+            values[name] = value
+    for name in names:
+        v = getattr(args, name, None)
+        if v is not None:
+            values[name] = v
+    if "delay" in values:
+        values["delay"] = str(values["delay"])
+    return CompanionConfig(**values).validate()

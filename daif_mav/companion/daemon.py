@@ -1,0 +1,508 @@
+"""The companion daemon: asyncio tasks around one MAVLink endpoint.
+
+* reader     - every message from the link: HEARTBEAT (autopilot, mode, armed), position
+               telemetry (validated, handed to the controller), TIMESYNC, COMMAND_ACK, STATUSTEXT;
+* controller - one control step per fresh telemetry sample, setpoint sent at once;
+* heartbeat  - our HEARTBEAT at 1 Hz and TIMESYNC requests at 10 Hz (the delay measurement);
+* health     - telemetry freshness (stop commanding motion when it stops, resume when it comes
+               back), setpoint streaming while not tracking (PX4 wants it before OFFBOARD), the
+               live status line;
+* sequence   - connect, ask for telemetry, arm / take off / switch mode (``--arm``) or wait for
+               the operator, track for ``--duration``, then hold.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+
+from daif_mav.link import TlogWriter, mavlink as mav, open_endpoint, timesync_reply
+from daif_mav.link import modes
+from daif_mav.records import Event
+
+from .clock import RemoteClock
+from .config import CompanionConfig
+from .flight import (MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PROFILES, FlightLoop,
+                     FlightMetrics, validate_sample)
+
+WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, DONE = (
+    "waiting", "preparing", "taking off", "tracking", "holding", "done")
+
+
+class CompanionError(Exception):
+    """The flight cannot go on (no autopilot, arming refused for too long...): one-line reason."""
+
+
+class Companion:
+    """Runs one flight. ``await run()`` returns when tracking ends or ``stop()`` is called.
+
+    Args:
+        config: validated options.
+        sink: optional dashboard sink (``log_step``, ``log_event``, ``log_path``, ``close``).
+        truth: optional callable returning the emulator's ground truth (``.position``,
+            ``.velocity``) for the dashboard; never used for control.
+        configured_delay_s: the emulator's configured up + down latency, for the dashboard.
+    """
+
+    def __init__(self, config: CompanionConfig, sink=None, truth=None,
+                 configured_delay_s: float | None = None, out=None):
+        self.cfg = config
+        self.sink = sink
+        self.truth = truth
+        self.configured_delay_s = configured_delay_s
+        self.out = out or sys.stderr
+        self.counters: Counter = Counter()
+        self.metrics = FlightMetrics(config.settle)
+        self.clock = RemoteClock()
+        self.phase = WAITING
+        self.flavour: str | None = None if config.autopilot == "auto" else config.autopilot
+        self.target_sysid = config.target_sysid
+        self.mode = "?"
+        self.armed = False
+        self.flight: FlightLoop | None = None
+        self.ep = None
+        self.tlog: TlogWriter | None = None
+        self._stop = asyncio.Event()
+        self._heartbeat_seen = asyncio.Event()
+        self._new_sample = asyncio.Event()
+        self._sample = None            # (t_s, pos, vel, rx_ns)
+        self._last_t_s: float | None = None
+        self._last_rx_ns = 0
+        self._position = None          # last accepted (pos, vel)
+        self._acks: dict[int, asyncio.Future] = {}
+        self._statustext: list[str] = []
+        self._t_track0: float | None = None
+        self._home_amsl_m: float | None = None
+        self._failsafe = False
+        self._status_ns = 0
+        self._tasks: list[asyncio.Task] = []
+        self.exit_reason = ""
+
+    # -- public ----------------------------------------------------------------------------
+    def stop(self, reason: str = "stop requested") -> None:
+        if not self._stop.is_set():
+            self.exit_reason = reason
+            self._stop.set()
+
+    async def run(self) -> dict:
+        """Fly; returns the metrics document (also written to ``--metrics``)."""
+        cfg = self.cfg
+        if cfg.tlog:
+            self.tlog = TlogWriter(cfg.tlog)
+        self.ep = await open_endpoint(cfg.connect, source_system=cfg.sysid,
+                                      source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog)
+        self._tasks = [asyncio.create_task(coro, name=name) for name, coro in (
+            ("reader", self._reader()), ("controller", self._controller()),
+            ("heartbeat", self._heartbeat()), ("health", self._health()))]
+        sequence = asyncio.create_task(self._sequence(), name="sequence")
+        stop = asyncio.create_task(self._stop.wait())
+        try:
+            done, _ = await asyncio.wait({sequence, stop, *self._tasks}, return_when=asyncio.FIRST_COMPLETED)
+            for task in done:
+                if task is not stop and task.exception() is not None:
+                    raise task.exception()
+                if task is not stop and task is not sequence:
+                    raise RuntimeError(f"the {task.get_name()} task ended unexpectedly")
+        finally:
+            sequence.cancel()
+            stop.cancel()
+            await self._shutdown()
+        return self.metrics.document(cfg.controller)
+
+    # -- logging ---------------------------------------------------------------------------
+    def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
+        if sys.stderr.isatty() and not self.cfg.quiet:
+            self.out.write("\r\033[K")
+        self.out.write(f"[companion] {text}\n")
+        self.out.flush()
+        if self.sink is not None:
+            t = self._last_t_s if self._last_t_s is not None else 0.0
+            self.sink.log_event(Event(t, kind, text, level))
+
+    # -- MAVLink helpers -------------------------------------------------------------------
+    def _send(self, msg) -> None:
+        self.ep.send(msg)
+
+    def _remote_ms(self) -> int:
+        return max(0, int(self.clock.to_remote_s(time.monotonic_ns()) * 1000)) & 0xFFFFFFFF
+
+    def _send_setpoint(self, mask: int, values: np.ndarray) -> None:
+        x = y = z = vx = vy = vz = ax = ay = az = 0.0
+        if mask == MASK_VELOCITY:
+            vx, vy, vz = (float(v) for v in values)
+        elif mask == MASK_ACCELERATION:
+            ax, ay, az = (float(v) for v in values)
+        else:  # position + velocity
+            x, y, z, vx, vy, vz = (float(v) for v in values)
+        self._send(mav.MAVLink_set_position_target_local_ned_message(
+            self._remote_ms(), self.target_sysid or 1, self.cfg.target_compid,
+            mav.MAV_FRAME_LOCAL_NED, mask, x, y, z, vx, vy, vz, ax, ay, az, 0.0, 0.0))
+        self.metrics.setpoints += 1
+
+    def _send_stop(self) -> None:
+        self._send_setpoint(MASK_VELOCITY, np.zeros(3))
+
+    async def command(self, command: int, *params: float, retries: int = 3) -> int | None:
+        """COMMAND_LONG with retries; the COMMAND_ACK result (None: no answer)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        rtt = self.clock.rtt_s or 0.0
+        timeout = max(0.5, 3.0 * rtt / max(self.clock.rate, 1e-3))
+        for attempt in range(retries + 1):
+            fut = asyncio.get_running_loop().create_future()
+            self._acks[command] = fut
+            self._send(mav.MAVLink_command_long_message(
+                self.target_sysid or 1, self.cfg.target_compid, command, attempt, *p))
+            try:
+                return await asyncio.wait_for(fut, timeout)
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                self._acks.pop(command, None)
+        return None
+
+    async def set_mode(self, name: str) -> bool:
+        result = await self.command(mav.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(self.flavour, name))
+        ok = result == mav.MAV_RESULT_ACCEPTED
+        if not ok:
+            self.say(f"mode {name} refused (result {result})", "mode", "WARN")
+        return ok
+
+    # -- tasks -----------------------------------------------------------------------------
+    async def _reader(self) -> None:
+        async for rx in self.ep:
+            msg = rx.msg
+            mid = msg.get_msgId()
+            src = msg.get_srcSystem()
+            if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                self._on_heartbeat(msg)
+                continue
+            if self.target_sysid is None or src != self.target_sysid:
+                self.counters["ignored_other_system"] += 1
+                continue
+            if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                self._on_position(msg, rx.rx_ns)
+            elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
+                if msg.tc1 == 0:  # the autopilot's own request: answer it
+                    self._send(timesync_reply(msg, time.monotonic_ns()))
+                elif self.clock.add(msg.ts1, msg.tc1, rx.rx_ns) and self.clock.resets:
+                    self.counters["clock_resets"] = self.clock.resets
+            elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+                self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+            elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+                fut = self._acks.get(msg.command)
+                if fut is not None and not fut.done():
+                    fut.set_result(msg.result)
+            elif mid == mav.MAVLINK_MSG_ID_STATUSTEXT:
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                text = text.rstrip("\x00")
+                self._statustext.append(text)
+                self.say(f"autopilot: {text}", "info", "WARN" if msg.severity <= 4 else "INFO")
+
+    def _on_heartbeat(self, msg) -> None:
+        if msg.autopilot == mav.MAV_AUTOPILOT_INVALID or msg.type == mav.MAV_TYPE_GCS:
+            return
+        src = msg.get_srcSystem()
+        if self.target_sysid is None:
+            if msg.get_srcComponent() != self.cfg.target_compid:
+                return
+            self.target_sysid = src
+        if src != self.target_sysid:
+            self.counters["ignored_other_system"] += 1
+            return
+        if self.flavour is None:
+            self.flavour = modes.flavour_of(msg.autopilot) or "px4"
+        mode = modes.mode_name(self.flavour, msg.custom_mode) if msg.base_mode & 1 else "?"
+        armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        if mode != self.mode:
+            if self._heartbeat_seen.is_set():
+                self.say(f"mode {self.mode} -> {mode}", "mode")
+            self.mode = mode
+        if armed != self.armed:
+            self.say("armed" if armed else "disarmed", "arm")
+            self.armed = armed
+        self._heartbeat_seen.set()
+
+    def _on_position(self, msg, rx_ns: int) -> None:
+        self.metrics.received += 1
+        pos = (msg.x, msg.y, msg.z)
+        vel = (msg.vx, msg.vy, msg.vz)
+        t_s = msg.time_boot_ms / 1000.0
+        why = validate_sample(pos, vel)
+        if why is None and self._last_t_s is not None and t_s <= self._last_t_s:
+            if t_s < self._last_t_s - 1.0:  # the clock restarted: the autopilot rebooted
+                self.say(f"telemetry time jumped back {self._last_t_s - t_s:.1f} s (autopilot reboot?): resetting",
+                         "reject", "WARN")
+                self.clock.reset()
+                if self.flight is not None:
+                    self.flight.reset()
+            else:
+                why = "out of order or repeated timestamp"
+        if why is not None:
+            self.metrics.rejected += 1
+            self.counters[f"rejected: {why}"] += 1
+            if self.counters[f"rejected: {why}"] in (1, 10, 100, 1000):
+                self.say(f"telemetry rejected ({why}), {self.metrics.rejected} so far", "reject", "WARN")
+            return
+        self._last_t_s = t_s
+        self._last_rx_ns = rx_ns
+        self._position = (np.array(pos), np.array(vel))
+        self._sample = (t_s, self._position[0], self._position[1], rx_ns)
+        self._new_sample.set()
+
+    async def _controller(self) -> None:
+        cfg = self.cfg
+        while True:
+            await self._new_sample.wait()
+            self._new_sample.clear()
+            if self.phase != TRACKING or self._failsafe or self._sample is None:
+                continue
+            t_s, pos, vel, rx_ns = self._sample
+            fl = self.flight
+            if cfg.fixed_delay_s is not None:
+                horizon = cfg.fixed_delay_s
+                age = None
+            else:
+                now_remote = self.clock.to_remote_s(time.monotonic_ns())
+                age = max(0.0, now_remote - t_s)
+                horizon = age + (self.clock.one_way_s or 0.0)
+            t_act = t_s + horizon + fl.profile.dead_time_s
+            try:
+                cmd, rec = fl.step(t_s, pos, vel, t_act)
+            except ValueError as exc:  # a sample the controller cannot use: drop, restart it
+                self.metrics.rejected += 1
+                self.counters[f"controller: {exc}"] += 1
+                fl.reset()
+                continue
+            mask = {"velocity": MASK_VELOCITY, "acceleration": MASK_ACCELERATION}.get(fl.kind, MASK_POS_VEL)
+            self._send_setpoint(mask, cmd)
+            latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
+            rec.loop_latency_ms = latency_ms
+            rec.telemetry_age_s = age
+            rec.configured_delay_s = self.configured_delay_s
+            t_track = t_s - self._t_track0
+            if t_track >= cfg.settle:
+                self.metrics.latency_ms.append(latency_ms)
+            if self.truth is not None:
+                tr = self.truth()
+                rec.truth = np.concatenate((tr.position, tr.velocity))
+            self.metrics.add(rec, t_track)
+            if self.sink is not None:
+                self.sink.log_step(rec)
+            if cfg.duration is not None and t_track >= cfg.duration:
+                self.stop(f"flew {cfg.duration:g} s")
+
+    async def _heartbeat(self) -> None:
+        n = 0
+        while True:
+            if n % 10 == 0:
+                self._send(mav.MAVLink_heartbeat_message(
+                    mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3))
+            if self.target_sysid is not None:
+                self._send(mav.MAVLink_timesync_message(0, time.monotonic_ns()))
+            n += 1
+            await asyncio.sleep(0.1)
+
+    async def _health(self) -> None:
+        cfg = self.cfg
+        while True:
+            await asyncio.sleep(0.05)
+            now = time.monotonic_ns()
+            stale = self._last_rx_ns == 0 or (now - self._last_rx_ns) / 1e9 > cfg.telemetry_timeout
+            if self.phase == TRACKING:
+                if stale and not self._failsafe:
+                    self._failsafe = True
+                    self.say(f"no telemetry for {cfg.telemetry_timeout:g} s: stopping motion (zero velocity)",
+                             "failsafe", "WARN")
+                if self._failsafe:
+                    if not stale:
+                        self._failsafe = False
+                        self.flight.reset()
+                        self.say("telemetry back: resuming tracking", "failsafe")
+                    else:
+                        self._send_stop()
+            elif self.phase in (PREPARING, HOLDING) and self.flavour == "px4":
+                self._send_stop()  # PX4 enters (and stays in) OFFBOARD only while setpoints stream
+            if sys.stderr.isatty() and not cfg.quiet and now - self._status_ns > 250_000_000:
+                self._status_ns = now
+                self._status_line()
+
+    def _status_line(self) -> None:
+        m = self.metrics
+        pos = self._position[0] if self._position is not None else None
+        where = f"N {pos[0]:6.1f} E {pos[1]:6.1f} alt {-pos[2]:5.1f}" if pos is not None else "no telemetry"
+        err = f"xtrack {m.cross[-1]:+6.2f} m" if m.cross else "xtrack   -   "
+        delay = m.delay_estimate_s
+        d = f"delay {delay * 1000:5.0f} ms" if delay is not None else "delay   -   "
+        rate = f"{m.received} rx"
+        self.out.write(f"\r\033[K{self.phase:<10} {self.mode:<9} {where}  {err}  {d}  {rate}")
+        self.out.flush()
+
+    # -- the flight ------------------------------------------------------------------------
+    async def _wait(self, predicate, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise CompanionError(f"timed out after {timeout_s:g} s waiting for {what}")
+            await asyncio.sleep(0.02)
+
+    def _profile(self):
+        prof = PROFILES[(self.flavour, self.cfg.setpoint)]
+        changes = {}
+        if self.cfg.model_lag is not None:
+            changes["lag_s"] = self.cfg.model_lag
+        if self.cfg.model_dead_time is not None:
+            changes["dead_time_s"] = self.cfg.model_dead_time
+        for name in ("k1", "k2"):
+            if getattr(self.cfg, name) is not None:
+                changes[name] = getattr(self.cfg, name)
+        if changes:
+            from dataclasses import replace
+            prof = replace(prof, **changes)
+        return prof
+
+    async def _sequence(self) -> None:
+        cfg = self.cfg
+        self.say(f"waiting for an autopilot on {cfg.connect}")
+        try:
+            await asyncio.wait_for(self._heartbeat_seen.wait(), cfg.connect_timeout)
+        except asyncio.TimeoutError:
+            raise CompanionError(f"no autopilot HEARTBEAT on {cfg.connect} within {cfg.connect_timeout:g} s") from None
+        self.say(f"autopilot: system {self.target_sysid}, {self.flavour}, mode {self.mode}")
+        self.phase = PREPARING
+        interval_us = 1e6 / cfg.rate
+        await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us)
+        await self._wait(lambda: self._position is not None, cfg.connect_timeout, "LOCAL_POSITION_NED telemetry")
+        if cfg.fixed_delay_s is None:
+            await self._wait(lambda: self.clock.synced, cfg.connect_timeout, "TIMESYNC replies")
+            self.say(f"link delay ~{self.clock.one_way_s * 1000:.0f} ms each way (clock rate x{self.clock.rate:.2f})", "delay")
+        profile = self._profile()
+        self.flight = FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude,
+                                 cfg.max_speed, cfg.max_accel)
+        if self.sink is not None:
+            self.sink.log_path(self._path_points())
+        want = modes.SETPOINT_MODE[self.flavour]
+        if cfg.arm:
+            await self._arm_and_take_off(want)
+        else:
+            self.say(f"waiting for the operator: arm, take off, switch to {want}")
+            await self._wait(lambda: self.armed and self.mode == want, 24 * 3600.0, f"{want} and armed")
+        self._t_track0 = self._last_t_s
+        self.flight.begin(self._t_track0)
+        self.phase = TRACKING
+        self.say(f"tracking with {cfg.controller} ({profile.setpoint} setpoints)", "mode")
+        await self._stop.wait()
+
+    async def _arm_and_take_off(self, want: str) -> None:
+        cfg = self.cfg
+        if self.flavour == "ardupilot":
+            await self.set_mode("GUIDED")
+        deadline = time.monotonic() + cfg.arm_timeout
+        shown = 0
+        while True:
+            result = await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            if result == mav.MAV_RESULT_ACCEPTED:
+                await self._wait(lambda: self.armed, 5.0 + 5 * (self.clock.rtt_s or 0), "the armed HEARTBEAT")
+                break
+            reason = self._statustext[-1] if len(self._statustext) > shown else f"result {result}"
+            shown = len(self._statustext)
+            if time.monotonic() > deadline:
+                raise CompanionError(f"arming refused for {cfg.arm_timeout:g} s (last: {reason})")
+            self.say(f"arming refused ({reason}); retrying", "arm", "WARN")
+            await asyncio.sleep(1.0)
+        self.phase = TAKING_OFF
+        # ArduPilot takes a relative altitude; PX4 an AMSL one (NaN: its MIS_TAKEOFF_ALT)
+        alt = cfg.altitude
+        if self.flavour == "px4":
+            alt = self._home_amsl_m + cfg.altitude if self._home_amsl_m is not None else math.nan
+        result = await self.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
+        if result != mav.MAV_RESULT_ACCEPTED:
+            raise CompanionError(f"takeoff refused (result {result})")
+        self.say(f"taking off to {cfg.altitude:g} m")
+        await self._wait(lambda: self.mode == "TAKEOFF" or -self._position[0][2] > 0.3, 10.0, "the takeoff")
+        # done when at altitude, or when PX4 leaves its TAKEOFF mode (at its own default altitude;
+        # the controller then climbs the rest)
+        await self._wait(lambda: -self._position[0][2] >= 0.9 * cfg.altitude
+                         or (self.flavour == "px4" and self.mode != "TAKEOFF" and -self._position[0][2] > 1.0),
+                         120.0, "the takeoff altitude")
+        if self.flavour == "px4":
+            self.phase = PREPARING  # stream setpoints first: PX4 refuses OFFBOARD otherwise
+            await asyncio.sleep(0.3)
+            if not await self.set_mode(want):
+                raise CompanionError(f"the autopilot refused {want}")
+        await self._wait(lambda: self.mode == want, 10.0, f"mode {want} in HEARTBEAT")
+
+    def _path_points(self) -> np.ndarray:
+        path = self.flight.path
+        if path.extend:
+            s = path.state(0.0)[: path.n_axes]
+            e = path.state(max(60.0, self.cfg.duration or 60.0))[: path.n_axes]
+            return np.array([s, e])[:, :2]
+        return path.points[:, :2]
+
+    async def _shutdown(self) -> None:
+        """Hold, flush, close: runs on every exit path (end, Ctrl-C, SIGTERM, error)."""
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        was_flying = self.phase in (TRACKING, TAKING_OFF, HOLDING)
+        self.phase = DONE
+        if self.ep is not None and self.flavour is not None and was_flying:
+            self._send_stop()
+            try:  # best effort: a hold mode so the autopilot does not run its own failsafe
+                result = await asyncio.wait_for(self._hold_once(), 1.5)
+                self.say(f"sent hold ({modes.HOLD_MODE[self.flavour]}): {'accepted' if result else 'no answer'}", "mode")
+            except (asyncio.TimeoutError, Exception):
+                self.say("sent hold (no answer)", "mode", "WARN")
+        if sys.stderr.isatty() and not self.cfg.quiet:
+            self.out.write("\n")
+        doc = self.metrics.document(self.cfg.controller)
+        if self.cfg.metrics:
+            with open(self.cfg.metrics, "w") as fh:
+                json.dump(doc, fh, indent=2)
+        if self.sink is not None:
+            self.sink.close()
+        if self.ep is not None:
+            await self.ep.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    async def _hold_once(self) -> bool:
+        fut = asyncio.get_running_loop().create_future()
+        self._acks[mav.MAV_CMD_DO_SET_MODE] = fut
+        self._send(mav.MAVLink_command_long_message(
+            self.target_sysid or 1, self.cfg.target_compid, mav.MAV_CMD_DO_SET_MODE, 0,
+            *modes.set_mode_params(self.flavour, modes.HOLD_MODE[self.flavour]), 0, 0, 0, 0))
+        # the reader task is stopped: read the ack ourselves
+        while True:
+            rx = await self.ep.recv(1.0)
+            if rx is None:
+                return False
+            m = rx.msg
+            if m.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_ACK and m.command == mav.MAV_CMD_DO_SET_MODE:
+                return m.result == mav.MAV_RESULT_ACCEPTED
+
+
+def summary_table(docs: list[dict]) -> str:
+    """A plain table of metrics documents, one column per run."""
+    keys = ["controller", "duration_s", "delay_estimate_s", "rms_cross_track_m", "max_cross_track_m",
+            "rms_along_track_m", "rms_spe", "mean_free_energy", "telemetry_received",
+            "telemetry_rejected", "setpoints_sent", "loop_latency_ms_p50", "loop_latency_ms_p99"]
+
+    def fmt(v):
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.4g}" if abs(v) < 1e5 else f"{v:.3e}"
+        return str(v)
+
+    width = max(12, *(len(fmt(d.get("controller"))) for d in docs)) + 2
+    lines = []
+    for k in keys:
+        lines.append(f"{k:<22}" + "".join(f"{fmt(d.get(k)):>{width}}" for d in docs))
+    return "\n".join(lines)

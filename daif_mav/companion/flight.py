@@ -1,0 +1,192 @@
+"""One control step of the companion, free of I/O: telemetry sample in, setpoint out.
+
+The aircraft model behind each setpoint type and autopilot (``Profile``), the 3-D target built
+from a horizontal path and an altitude, and the flight metrics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from daif_mav.core import AxisModel, ControllerConfig, WaypointPath, make_controller
+from daif_mav.records import StepRecord
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How the companion models the aircraft behind a setpoint type.
+
+    * velocity setpoints: the autopilot's velocity loop is a ``dead_time_s`` delay plus a
+      first-order lag ``lag_s`` (the model's input is the velocity setpoint);
+    * acceleration setpoints: a double integrator behind ``dead_time_s``.
+
+    The dead time is added to the predictor's horizon (it is a delay like the link's); the lag
+    is in the model, so it is predicted, not waited for. Gains: ``k2`` proportional, ``k1``
+    integral (velocity: PI on position error, eq. 13 read at velocity level; acceleration: the
+    same law differentiated, a PD on the predicted position and velocity errors).
+    """
+
+    setpoint: str
+    lag_s: float
+    dead_time_s: float
+    k1: float
+    k2: float
+    kappa_u: float
+
+    def model(self) -> AxisModel:
+        return AxisModel(3, self.lag_s if self.setpoint == "velocity" else 0.0)
+
+
+# Defaults per (autopilot, setpoint). ArduPilot: measured in SITL (AUTOPILOTS.md): 0.28 s dead
+# time, 0.4 s lag. PX4: the emulator's PX4 flavour (0.05 s, 0.25 s). Gains chosen on the
+# offline simulator (README "Flying it"): stable with margin up to 1 s of total delay.
+PROFILES = {
+    ("px4", "velocity"): Profile("velocity", 0.25, 0.05, k1=0.4, k2=1.5, kappa_u=1.5),
+    ("ardupilot", "velocity"): Profile("velocity", 0.40, 0.28, k1=0.3, k2=1.2, kappa_u=1.2),
+    ("px4", "acceleration"): Profile("acceleration", 0.0, 0.05, k1=1.0, k2=1.8, kappa_u=1.0),
+    ("ardupilot", "acceleration"): Profile("acceleration", 0.0, 0.28, k1=0.8, k2=1.6, kappa_u=0.8),
+}
+
+# SET_POSITION_TARGET_LOCAL_NED type masks (bits set = ignored)
+MASK_VELOCITY = 0x0DC7      # vx, vy, vz
+MASK_ACCELERATION = 0x0C3F  # afx, afy, afz
+MASK_POS_VEL = 0x0DC0       # x, y, z + vx, vy, vz (the "onboard" yardstick)
+
+MAX_ABS_POSITION_M = 10_000.0
+MAX_ABS_VELOCITY_M_S = 100.0
+
+
+class Target3D:
+    """The target state [n, e, d, vn, ve, vd] from a horizontal path flown at an altitude."""
+
+    def __init__(self, path: WaypointPath, altitude_m: float, t0_s: float = 0.0):
+        self.path = path
+        self.altitude_m = altitude_m
+        self.t0_s = t0_s
+
+    def __call__(self, t: float) -> np.ndarray:
+        s = self.path.state(t - self.t0_s)
+        k = self.path.n_axes
+        if k == 3:
+            return s
+        return np.array([s[0], s[1], -self.altitude_m, s[2], s[3], 0.0])
+
+
+def validate_sample(pos, vel) -> str | None:
+    """Why a LOCAL_POSITION_NED sample must be rejected (None when it is fine)."""
+    for v in (*pos, *vel):
+        if not math.isfinite(v):
+            return "non-finite value"
+    if max(abs(v) for v in pos) > MAX_ABS_POSITION_M:
+        return "position out of range"
+    if max(abs(v) for v in vel) > MAX_ABS_VELOCITY_M_S:
+        return "velocity out of range"
+    return None
+
+
+class FlightMetrics:
+    """Accumulates what `--metrics` reports, from ``settle_s`` after tracking starts."""
+
+    def __init__(self, settle_s: float):
+        self.settle_s = settle_s
+        self.cross, self.along, self.spe, self.fe, self.latency_ms = [], [], [], [], []
+        self.received = self.rejected = self.setpoints = 0
+        self.saturations = 0
+        self.t_first = self.t_last = None
+        self.delay_estimate_s = None
+
+    def add(self, rec: StepRecord, t_track: float) -> None:
+        if self.t_first is None:
+            self.t_first = rec.t_flight_s
+        self.t_last = rec.t_flight_s
+        self.delay_estimate_s = rec.delay_estimate_s
+        self.saturations += int(rec.saturated)
+        if t_track < self.settle_s:
+            return
+        self.cross.append(rec.cross_track_m)
+        self.along.append(rec.along_track_m)
+        if rec.spe is not None:
+            self.spe.append(rec.spe)
+        if rec.free_energy is not None:
+            self.fe.append(rec.free_energy)
+
+    def document(self, controller: str) -> dict:
+        def rms(v):
+            return float(np.sqrt(np.mean(np.square(v)))) if v else None
+
+        lat = np.array(self.latency_ms) if self.latency_ms else None
+        return {
+            "controller": controller,
+            "duration_s": (self.t_last - self.t_first) if self.t_first is not None else 0.0,
+            "delay_estimate_s": self.delay_estimate_s,
+            "rms_cross_track_m": rms(self.cross),
+            "max_cross_track_m": float(np.max(np.abs(self.cross))) if self.cross else None,
+            "rms_along_track_m": rms(self.along),
+            "rms_spe": rms(self.spe),
+            "mean_free_energy": float(np.mean(self.fe)) if self.fe else None,
+            "telemetry_received": self.received,
+            "telemetry_rejected": self.rejected,
+            "setpoints_sent": self.setpoints,
+            "saturations": self.saturations,
+            "loop_latency_ms_p50": float(np.percentile(lat, 50)) if lat is not None else None,
+            "loop_latency_ms_p99": float(np.percentile(lat, 99)) if lat is not None else None,
+        }
+
+
+class FlightLoop:
+    """Controller + target + limits: ``step`` maps one telemetry sample to one setpoint.
+
+    Times are autopilot seconds (the samples' own time_boot_ms), so the loop is right whatever
+    the autopilot's clock rate (an emulator running faster than real time included).
+    """
+
+    def __init__(self, controller: str, profile: Profile, path: WaypointPath, altitude_m: float,
+                 max_speed_m_s: float, max_accel_m_s2: float, config: ControllerConfig | None = None):
+        self.name = controller
+        self.profile = profile
+        self.kind = profile.setpoint if controller != "onboard" else "position"
+        limit = max_speed_m_s if profile.setpoint == "velocity" else max_accel_m_s2
+        config = config or ControllerConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u)
+        self.config = replace(config, max_command=limit)
+        self.model = profile.model()
+        self.ctrl = None if controller == "onboard" else make_controller(controller, self.model, self.config)
+        self.target = Target3D(path, altitude_m)
+        self.path = path
+        self.max_speed_m_s = max_speed_m_s
+
+    def begin(self, t0_s: float) -> None:
+        """Tracking starts now: the target point leaves the path's start."""
+        self.target.t0_s = t0_s
+        self.reset()
+
+    def reset(self) -> None:
+        if self.ctrl is not None:
+            self.ctrl.reset()
+
+    def step(self, t_s: float, pos, vel, t_act: float) -> tuple[np.ndarray, StepRecord]:
+        """``t_s``: sample time; ``t_act``: when the setpoint will act (incl. dead time)."""
+        y = np.concatenate((pos, vel))
+        rel_t = t_s - self.target.t0_s
+        cross = self.path.cross_track(y[:2])
+        along = self.path.along_track(y[:2], rel_t)
+        if self.ctrl is None:  # the autopilot's own controller tracks the target point
+            tgt = self.target(t_s)
+            return tgt, StepRecord(t_s, self.name, y, tgt, tgt[:3], "position", cross, along)
+        cmd = self.ctrl.step(t_s, y, t_act, self.target)
+        it = self.ctrl.internals
+        rec = StepRecord(t_s, self.name, y, it.target, cmd, self.kind, cross, along,
+                         belief=it.belief, predicted=it.predicted, saturated=bool(it.saturated),
+                         delay_estimate_s=t_act - t_s)
+        fe = it.free_energy
+        if fe is not None:
+            rec.free_energy = fe.total
+            rec.free_energy_state, rec.free_energy_sensory, rec.free_energy_control = fe.state, fe.sensory, fe.control
+            rec.spe = float(np.linalg.norm(y - self.model.C @ it.belief))
+        return cmd, rec
+
+    def stop_setpoint(self) -> tuple[int, np.ndarray]:
+        """(type_mask, values) of the setpoint that stops motion: zero velocity."""
+        return MASK_VELOCITY, np.zeros(3)
