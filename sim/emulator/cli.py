@@ -54,7 +54,14 @@ def _vector(opt: str, text: str, n_min: int, n_max: int) -> list[float]:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "sim", help="SITL MAVLink plant emulator (PX4 or ArduPilot flavour) with a laggy link",
-        description=__doc__ + " All times are simulated seconds.")
+        description="Run the SITL MAVLink plant emulator until Ctrl-C or --duration. All times "
+                    "(latencies, delays, durations, MAVLink stamps) are simulated seconds.",
+        epilog="Plants: double-integrator = the autopilot's loops drive a point mass (with "
+               "acceleration limits); paper-uav = the same plus the paper's yaw-rate coupling of "
+               "the horizontal axes; velocity-loop = the offline first-order velocity plant fed "
+               "the velocity reference directly (linear, no acceleration limit). Dynamics per "
+               "flavour: px4 0.05 s dead time + 0.25 s velocity lag, 5 m/s^2; ardupilot 0.28 s + "
+               "0.4 s, 2.5 m/s^2 (sim.emulator.vehicle.VehicleParams).")
     a = p.add_argument
     a("--connect", default="udpout:127.0.0.1:14540",
       help="where to talk MAVLink: udpout:HOST:PORT (default, like PX4 SITL's offboard link), "
