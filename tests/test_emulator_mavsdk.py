@@ -13,7 +13,7 @@ import time
 
 import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
@@ -61,6 +61,8 @@ async def test_mavsdk_offboard_velocity_flight(tmp_path, latency_s):
             pv = await poll(tel.position_velocity_ned, lambda v: v.position.north_m == v.position.north_m, 5)
             assert abs(pv.position.north_m) < 0.01 and abs(pv.velocity.north_m_s) < 0.01
             await poll(tel.flight_mode, lambda m: m == FlightMode.HOLD, 5)
+            health = await poll(tel.health, lambda h: h.is_armable, 5)  # SYS_STATUS bits
+            assert health.is_local_position_ok and health.is_gyrometer_calibration_ok
 
             await act.arm()
             await act.takeoff()
@@ -104,3 +106,51 @@ async def test_mavsdk_offboard_velocity_flight(tmp_path, latency_s):
     assert vmax == pytest.approx(2.0, abs=0.1)
     last = rows[-1]
     assert abs(float(last["vx_m_s"])) < 0.2 and abs(float(last["vy_m_s"])) < 0.2
+
+
+async def test_mavsdk_ardupilot_flavour_guided_flight():
+    """ArduPilot flavour, in process: arming refused until the arm delay, GUIDED takeoff,
+    MAVSDK offboard (= GUIDED velocity), stop -> BRAKE; telemetry only once asked for."""
+    from sim.emulator import Emulator, EmulatorConfig
+
+    port = free_udp_port()
+    emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}", autopilot="ardupilot",
+                                  arm_delay_s=4.0, speedup=2.0))  # MAVSDK copes with 2x
+    await emu.start()
+    try:
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        async with Mavsdk(cfg) as mavsdk:
+            await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+            system = await mavsdk.first_autopilot(timeout_s=10.0)
+            assert system is not None
+            tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+            await tel.set_rate_position_velocity_ned(20.0)  # SET_MESSAGE_INTERVAL
+            await poll(tel.position_velocity_ned, lambda v: v.position.down_m == 0.0, 5)
+            assert emu.now() < 4.0
+            with pytest.raises(ActionError):
+                await act.arm()
+            assert emu.counters()["arm_refused"] >= 1
+
+            async def try_arm():
+                try:
+                    await act.arm()
+                    return True
+                except ActionError:
+                    return False
+
+            await poll(try_arm, bool, 8, every_s=0.5)
+            assert emu.now() >= 4.0
+            await act.set_takeoff_altitude(3.0)
+            await act.takeoff()
+            await emu.wait_for(lambda e: e.truth().position[2] < -2.9, 10)
+            await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            await off.start()
+            await off.set_velocity_ned(VelocityNedYaw(0.0, 1.5, 0.0, 90.0))
+            await emu.wait_for(lambda e: e.truth().velocity[1] > 1.45, 6)
+            tr = emu.truth()
+            assert tr.mode == "GUIDED" and abs(tr.velocity[0]) < 0.05
+            await off.stop()
+            await emu.wait_for(lambda e: e.truth().mode == "BRAKE", 5)
+            await emu.wait_for(lambda e: abs(e.truth().velocity[1]) < 0.1, 6)
+    finally:
+        await emu.stop()
