@@ -2,7 +2,8 @@
 close, rerun called only from the worker thread, no window without a display."""
 
 import re
-import threading
+import socket
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -92,40 +93,64 @@ def test_close_right_after_a_burst_loses_nothing(tmp_path):
     assert rx.read_rrd(rrd)["entities"]["/errors/cross_track_m"]["rows"] == n
 
 
-def test_rerun_is_called_only_from_the_worker_thread(tmp_path, monkeypatch):
-    callers = []
-    for name in ("send_scalars", "send_points", "send_arrows", "send_text", "log_line_strip"):
-        real = getattr(rx, name)
-
-        def spy(*a, _real=real, **k):
-            callers.append(threading.current_thread().name)
-            return _real(*a, **k)
-        monkeypatch.setattr(rx, name, spy)
-    sink = RerunSink("test", rrd_path=tmp_path / "t.rrd", batch_interval_s=10.0)
+def test_no_rerun_call_in_the_callers_process(tmp_path, monkeypatch):
+    """All rerun work happens in the writer process: with every rerun entry point of this
+    process broken, the recording is still complete."""
+    def boom(*a, **k):
+        raise AssertionError("rerun called in the caller's process")
+    for name in ("open_stream", "send_scalars", "send_points", "send_arrows", "send_text",
+                 "log_line_strip", "style_series", "style_points", "flush", "close"):
+        monkeypatch.setattr(rx, name, boom)
+    monkeypatch.setattr(rx.rr.RecordingStream, "send_columns", boom)
+    monkeypatch.setattr(rx.rr.RecordingStream, "log", boom)
+    rrd = tmp_path / "t.rrd"
+    sink = RerunSink("test", rrd_path=rrd, batch_interval_s=10.0)
     sink.log_path([[0, 0], [1, 1]])
     for i in range(20):
         sink.log_step(full_record(i))
     sink.log_event(Event(0.1, "arm", "armed"))
-    assert callers == []  # enqueue only: nothing sent on the caller's thread
+    assert sink.steps_sent == 0  # enqueued only: nothing sent yet (next batch in 10 s)
     assert sink.flush(10.0)
+    assert sink.steps_sent == 20 and sink.events_sent == 1
     sink.close()
-    assert callers and set(callers) == {"rerun-sink"}
+    monkeypatch.undo()
+    ents = rx.read_rrd(rrd)["entities"]
+    assert ents["/map/measured"]["rows"] == 20 and ents["/events"]["rows"] == 1
+
+
+def test_log_calls_are_cheap_and_never_block(tmp_path):
+    """Enqueueing is O(1) and does not wait for rerun, even while the writer is busy."""
+    import time
+    with RerunSink("test", rrd_path=tmp_path / "c.rrd") as sink:
+        rec = full_record(1)
+        costs = []
+        for _ in range(5000):
+            t0 = time.perf_counter()
+            sink.log_step(rec)
+            costs.append(time.perf_counter() - t0)
+    assert np.percentile(costs, 99) < 100e-6  # measured ~2 us; 100 us is a loud margin
+    assert sink.steps_sent == 5000
 
 
 def test_spawn_without_display_says_so_and_opens_nothing(tmp_path, monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(rx.sys, "platform", "linux")
-
-    def no_spawn(*a, **k):
-        raise AssertionError("tried to spawn a viewer without a display")
-    monkeypatch.setattr(rx.rr, "spawn", no_spawn)
+    monkeypatch.setattr(sys, "platform", "linux")
     rrd = tmp_path / "s.rrd"
     with RerunSink("test", rrd_path=rrd, viewer="spawn") as sink:
         sink.log_step(full_record(0))
-    assert sink.viewer is None
+    assert sink.viewer is None and sink.config["spawn_port"] is None  # the writer is told no spawn
     assert "no display" in capsys.readouterr().err
     assert rx.read_rrd(rrd)["entities"]["/map/measured"]["rows"] == 1
+
+
+def test_writer_that_cannot_start_is_reported(tmp_path):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(RuntimeError, match="writer did not start"):
+            RerunSink("test", viewer="serve", grpc_port=port, web_port=port)
 
 
 def test_bad_options_are_rejected():

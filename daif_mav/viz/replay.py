@@ -200,7 +200,7 @@ def run(args) -> int:
         port = getattr(args, name)
         if not 0 < port < 65536:
             raise UsageError(f"--{name.replace('_', '-')} must be a TCP port (1-65535), got {port}")
-    from .rerun_api import display_available
+    from .sink import display_available
     if args.rrd is None and (args.viewer is None or (args.viewer == "spawn" and not display_available())):
         args.rrd = str(Path(args.tlog).with_suffix(".rrd"))
     with sigterm_as_interrupt():

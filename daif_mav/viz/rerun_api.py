@@ -4,8 +4,6 @@ one file. The rest of ``daif_mav.viz`` speaks numpy arrays and plain strings.
 
 from __future__ import annotations
 
-import os
-import sys
 from collections import defaultdict
 
 import numpy as np
@@ -48,13 +46,6 @@ def serve_web_viewer(web_port: int, grpc_port: int) -> str:
     """Serve the web viewer on localhost, connected to our gRPC server; returns its URL."""
     rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url(grpc_port))
     return f"http://127.0.0.1:{web_port}/?url={grpc_url(grpc_port)}"
-
-
-def display_available() -> bool:
-    """Whether a native viewer window can open here."""
-    if sys.platform in ("darwin", "win32"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def flush(rec, timeout_s: float = 10.0) -> None:

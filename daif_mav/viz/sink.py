@@ -1,21 +1,39 @@
-"""The live dashboard sink: the control loop enqueues, a worker thread talks to rerun.
+"""The live dashboard sink: the control loop enqueues, a writer process talks to rerun.
 
-``log_step``/``log_event``/``log_path`` only append to a deque (O(1), no rerun call, no lock on
-the caller's side); a daemon worker wakes every ``batch_interval_s``, turns what has arrived
-into columns and sends them (``send_columns``, one call per entity per batch). ``flush()``
-waits until everything enqueued so far has been handed to rerun; ``close()`` flushes, then
-closes the sinks (the .rrd gets its footer). ``close`` also runs at interpreter exit, so a
-normal exit, Ctrl-C (KeyboardInterrupt) and a SIGTERM turned into SystemExit lose nothing.
+Threading model:
 
-Records are kept by reference until sent: do not mutate a record's arrays after logging it.
+* caller (the control task): ``log_step``/``log_event``/``log_path`` append to a deque: O(1),
+  ~2 us, no lock, no rerun call, never blocks;
+* a daemon thread in the caller's process wakes every ``batch_interval_s``, turns what arrived
+  into columns and pickles them down a pipe (its Python work is ~0.1 ms per batch, so it
+  holds the GIL, which the control task needs, only briefly);
+* a child process (``python -m daif_mav.viz._writer``, nice 10) does all rerun work:
+  ``send_columns`` per entity per batch, the .rrd file, the gRPC/web viewer server. rerun's own
+  Python layer costs ~0.2 ms per call, ~5 ms per batch; in a thread it would hold the GIL that
+  long and delay control steps (measured: p99 x1.5-2 at 100 Hz with 50 ms batches).
+
+The default batch of 0.2 s keeps the writer's CPU low (~3% of a core at 100 Hz); the live
+viewer lags by about that much.
+
+``flush()`` waits until everything enqueued so far is in rerun; ``close()`` flushes, ends the
+writer (the .rrd gets its footer, a served viewer stops) and also runs at interpreter exit; Ctrl-C
+and SIGTERM reach only the caller (the writer ignores them) so the caller's ``close`` decides; if
+the caller dies the closed pipe makes the writer flush and exit. Nothing enqueued is dropped.
+
+Records are kept by reference until the thread converts them (within one batch interval): do not
+mutate a record's arrays after logging it.
 """
 
 from __future__ import annotations
 
 import atexit
 import contextlib
+import itertools
+import json
+import pickle
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -26,20 +44,20 @@ import numpy as np
 
 from daif_mav.records import Event, StepRecord
 
-from . import rerun_api as rx
-from .blueprint import dashboard_blueprint
 from .dashboard import Layout, StepColumns, records_to_columns
 
 VIEWERS = (None, "spawn", "serve")
 DEFAULT_SPAWN_PORT = 9876
 DEFAULT_GRPC_PORT = 9877
 DEFAULT_WEB_PORT = 9090
+START_TIMEOUT_S = 60.0
 
 
 class _Flush:
-    """A marker in the queue: set once everything before it has been sent."""
+    """A marker in the queue: set once everything before it is in rerun."""
 
-    def __init__(self):
+    def __init__(self, n: int):
+        self.n = n
         self.done = threading.Event()
 
 
@@ -55,49 +73,72 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def display_available() -> bool:
+    """Whether a native viewer window can open here."""
+    import os
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 class RerunSink:
     """Stream StepRecords and Events to rerun without slowing the caller.
 
     ``rrd_path``: save to this file; ``viewer``: None, ``"spawn"`` (native viewer, only where a
-    display exists; otherwise says so and skips it) or ``"serve"`` (web viewer on localhost,
-    its URL printed and kept in ``self.url``). All combine. ``prefix``: entity path prefix;
-    ``frame``: "ned" (flights) or "xy" (planar runs). ``out``: where notices are printed.
+    display exists; otherwise says so and skips it) or ``"serve"`` (web viewer on 127.0.0.1:
+    ``web_port``, data on ``grpc_port``; its URL printed and kept in ``self.url``). All combine.
+    ``prefix``: entity path prefix; ``frame``: "ned" (flights) or "xy" (planar runs); ``out``:
+    where notices go (default stderr). Raises RuntimeError if the writer cannot start (e.g. a
+    port in use).
     """
 
     def __init__(self, app_id: str = "daif-mav", rrd_path=None, viewer: str | None = None, *,
                  recording_id: str | None = None, prefix: str = "", frame: str = "ned",
                  web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT,
-                 spawn_port: int = DEFAULT_SPAWN_PORT, batch_interval_s: float = 0.05,
-                 blueprint=None, out=None):
+                 spawn_port: int = DEFAULT_SPAWN_PORT, batch_interval_s: float = 0.2, out=None):
         if viewer not in VIEWERS:
             raise ValueError(f"viewer must be 'spawn', 'serve' or None, got {viewer!r}")
         if not batch_interval_s > 0:
             raise ValueError(f"batch_interval_s must be > 0, got {batch_interval_s}")
-        self.layout = Layout(prefix, frame)
+        self.layout = Layout(prefix, frame)  # validates prefix/frame
         out = out or sys.stderr
         self.batch_interval_s = float(batch_interval_s)
-        self.url: str | None = None
         self.viewer = viewer
-        if viewer == "spawn" and not rx.display_available():
+        if viewer == "spawn" and not display_available():
             print("rerun: no display (DISPLAY/WAYLAND_DISPLAY unset): not opening the native viewer; "
                   "use --viewer serve or --rrd", file=out)
             self.viewer = None
-        bp = blueprint if blueprint is not None else dashboard_blueprint(prefix, frame)
-        self._rec = rx.open_stream(
-            app_id, recording_id=recording_id or str(uuid.uuid4()), rrd_path=rrd_path,
-            spawn_port=spawn_port if self.viewer == "spawn" else None,
-            serve_grpc_port=grpc_port if self.viewer == "serve" else None, blueprint=bp)
-        if self.viewer == "serve":
-            self.url = rx.serve_web_viewer(web_port, grpc_port)
+        self.config = {"app_id": app_id, "recording_id": recording_id or str(uuid.uuid4()),
+                       "rrd_path": None if rrd_path is None else str(rrd_path),
+                       "spawn_port": spawn_port if self.viewer == "spawn" else None,
+                       "grpc_port": grpc_port if self.viewer == "serve" else None,
+                       "web_port": web_port, "prefix": prefix, "frame": frame}
+        self.steps_sent = 0    # rows in rerun, as of the last flush
+        self.events_sent = 0
+        self.errors = 0
+        self.last_error: str | None = None
+        self._broken = False
+        self._closed = True    # until started
+        self._proc = subprocess.Popen([sys.executable, "-m", "daif_mav.viz._writer"],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self._pipe = self._proc.stdin
+        self._send(self.config)
+        hello = self._read_answer(START_TIMEOUT_S)
+        if not hello or not hello.get("ready"):
+            self._proc.kill()
+            self._proc.wait(5)
+            why = hello.get("fatal") if hello else "no answer"
+            raise RuntimeError(f"rerun sink: the writer did not start ({why})")
+        self.url: str | None = hello.get("url")
+        if self.url:
             print(f"rerun web viewer: {self.url}", file=out, flush=True)
-        self.layout.log_styles(self._rec)
         self._queue: deque = deque()
         self._wake = threading.Event()
         self._closed = False
-        self.steps_sent = 0
-        self.events_sent = 0
-        self.errors = 0
-        self.last_error: BaseException | None = None
+        self._markers: dict[int, _Flush] = {}
+        self._ids = itertools.count(1)
+        self._reader = threading.Thread(target=self._read_answers, name="rerun-sink-answers", daemon=True)
+        self._reader.start()
         self._worker = threading.Thread(target=self._run, name="rerun-sink", daemon=True)
         self._worker.start()
         atexit.register(self.close)
@@ -130,26 +171,31 @@ class RerunSink:
             self._queue.append(_Path(points))
 
     def flush(self, timeout_s: float = 10.0) -> bool:
-        """Wait (bounded) until everything logged so far is handed to rerun; True if it was."""
-        if self._closed or not self._worker.is_alive():
+        """Wait (bounded) until everything logged so far is in rerun; True if it is."""
+        if self._closed or self._broken:
             return False
-        marker = _Flush()
+        marker = _Flush(next(self._ids))
+        self._markers[marker.n] = marker
         self._queue.append(marker)
         self._wake.set()
-        return marker.done.wait(timeout_s)
+        return marker.done.wait(timeout_s) and not self._broken
 
     def close(self, timeout_s: float = 30.0) -> None:
-        """Send everything, then close the sinks (idempotent). A served web viewer stops."""
+        """Send everything, then end the writer (idempotent). A served web viewer stops."""
         if self._closed:
             return
         self.flush(timeout_s)
         self._closed = True
         self._wake.set()
         self._worker.join(timeout_s)
+        with contextlib.suppress(OSError):
+            self._pipe.close()
         try:
-            rx.close(self._rec)
-        except Exception as exc:  # never let closing raise at exit
-            self._error(exc)
+            self._proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(5)
+        self._reader.join(5)
         atexit.unregister(self.close)
 
     def __enter__(self) -> "RerunSink":
@@ -158,7 +204,7 @@ class RerunSink:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # --- the worker -------------------------------------------------------------------------
+    # --- the thread -------------------------------------------------------------------------
     def _run(self) -> None:
         while True:
             self._wake.wait(self.batch_interval_s)
@@ -169,7 +215,7 @@ class RerunSink:
                 return
 
     def _drain(self) -> None:
-        steps, events, markers = [], [], []
+        steps, events = [], []
         q = self._queue
         while q:
             item = q.popleft()
@@ -177,49 +223,68 @@ class RerunSink:
                 steps.append(item)
             elif isinstance(item, Event):
                 events.append(item)
-            elif isinstance(item, StepColumns):
-                self._send_batch(steps, events)  # keep order
+            else:  # keep the order around anything else
+                self._send_batch(steps, events)
                 steps, events = [], []
-                if self._send(lambda: self.layout.write_steps(self._rec, item)):
-                    self.steps_sent += len(item.t_s)
-            elif isinstance(item, _Path):
-                self._send(lambda: self.layout.log_target_path(self._rec, item.points))
-            elif isinstance(item, _Flush):
-                markers.append(item)
-                self._send_batch(steps, events)  # keep order around the marker
-                steps, events = [], []
+                if isinstance(item, StepColumns):
+                    self._send(("steps", item))
+                elif isinstance(item, _Path):
+                    self._send(("path", item.points))
+                elif isinstance(item, _Flush):
+                    self._send(("flush", item.n))
         self._send_batch(steps, events)
-        if markers:
-            self._send(lambda: rx.flush(self._rec))
-            for m in markers:
-                m.done.set()
 
     def _send_batch(self, steps, events) -> None:
         if steps:
-            # one batch per setpoint kind (a batch normally has one)
-            for kind in dict.fromkeys(r.setpoint_kind for r in steps):
-                part = [r for r in steps if r.setpoint_kind == kind]
-                if self._send(lambda: self.layout.write_steps(self._rec, records_to_columns(part))):
-                    self.steps_sent += len(part)
+            for kind in dict.fromkeys(r.setpoint_kind for r in steps):  # normally one kind
+                self._send(("steps", records_to_columns([r for r in steps if r.setpoint_kind == kind])))
         if events:
-            if self._send(lambda: self.layout.write_events(
-                    self._rec, [e.t_flight_s for e in events], [f"[{e.kind}] {e.text}" for e in events],
-                    [e.level for e in events])):
-                self.events_sent += len(events)
+            self._send(("events", [e.t_flight_s for e in events], [f"[{e.kind}] {e.text}" for e in events],
+                        [e.level for e in events]))
 
-    def _send(self, fn) -> bool:
+    def _send(self, obj) -> None:
+        if self._broken:
+            return
         try:
-            fn()
-            return True
-        except Exception as exc:  # a logging failure must never stop the worker
-            self._error(exc)
-            return False
+            pickle.dump(obj, self._pipe, protocol=pickle.HIGHEST_PROTOCOL)
+            self._pipe.flush()
+        except (OSError, ValueError) as exc:  # the writer died: say so once, keep the caller going
+            self._broken = True
+            self._error(f"writer gone: {exc}")
+            for m in self._markers.values():
+                m.done.set()
 
-    def _error(self, exc: BaseException) -> None:
+    # --- answers from the writer ------------------------------------------------------------
+    def _read_answer(self, timeout_s: float) -> dict | None:
+        box: list = []
+        t = threading.Thread(target=lambda: box.append(self._proc.stdout.readline()), daemon=True)
+        t.start()
+        t.join(timeout_s)
+        if not box or not box[0]:
+            return None
+        return json.loads(box[0])
+
+    def _read_answers(self) -> None:
+        for line in self._proc.stdout:
+            msg = json.loads(line)
+            if "flushed" in msg:
+                self.steps_sent, self.events_sent = msg["steps"], msg["events"]
+                if msg["errors"] > self.errors:
+                    self.errors, self.last_error = msg["errors"], msg["last_error"]
+                marker = self._markers.pop(msg["flushed"], None)
+                if marker:
+                    marker.done.set()
+        if not self._closed:  # the writer ended by itself
+            self._broken = True
+            self._error(f"writer exited ({self._proc.poll()})")
+            for m in self._markers.values():
+                m.done.set()
+
+    def _error(self, text: str) -> None:
         self.errors += 1
         if self.last_error is None:
-            print(f"rerun sink: {type(exc).__name__}: {exc}", file=sys.stderr)
-        self.last_error = exc
+            print(f"rerun sink: {text}", file=sys.stderr)
+        self.last_error = text
 
 
 def add_viewer_args(parser, rrd_help: str = "save the recording to this .rrd file") -> None:
