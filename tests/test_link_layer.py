@@ -213,3 +213,25 @@ def test_timesync_rules():
     est.add(rep, 1800)
     assert est.rtt_ns == 800 and est.offset_ns == off
     assert est.to_remote_ns(10) == 10 + off
+
+
+async def test_async_iteration_ends_on_close():
+    a, b = await _pair()
+    got = []
+
+    async def reader():
+        async for rx in a:
+            got.append(rx.msg.get_type())
+
+    task = asyncio.ensure_future(reader())
+    b.send(_hb(b.mav))
+    b.send(b.mav.timesync_encode(0, 1))
+    async def two():
+        while len(got) < 2:
+            await asyncio.sleep(0.01)
+
+    await asyncio.wait_for(two(), 2)
+    await a.close()
+    await asyncio.wait_for(task, 2)
+    await b.close()
+    assert got == ["HEARTBEAT", "TIMESYNC"]

@@ -278,9 +278,14 @@ class MavEndpoint:
         return self
 
     async def __anext__(self) -> Received:
-        if self._closed and (self._queue is None or self._queue.empty()):
-            raise StopAsyncIteration
-        return await self.recv()
+        """Ends (StopAsyncIteration) once the endpoint is closed and the queue drained."""
+        while True:
+            if self._closed and (self._queue is None or self._queue.empty()):
+                raise StopAsyncIteration
+            try:
+                return await self.recv(0.2)
+            except asyncio.TimeoutError:
+                continue
 
     # -- sending ---------------------------------------------------------------------------
     def encode(self, msg: mavlink.MAVLink_message) -> bytes:
