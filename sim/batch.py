@@ -194,6 +194,22 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
     N_ass = np.array([s[0] for s in ass_split])
     f_ass = np.array([s[1] for s in ass_split])
     L = int(max(N_true.max(), N_ass.max())) + 3
+    infer = name == "daif+" and getattr(cfg, "infer_delay", False)
+    if infer:  # DelayBank's hypotheses: lags 0..M_r - 1 per run (the caller's delay is the prior)
+        M_r = np.array([max(2, int(math.ceil((cfg.delay_max_s if cfg.delay_max_s is not None
+                                                 else max(2.5 * a, 0.05)) / dt)) + 1) for a in assumed])
+        M = int(M_r.max())
+        L = max(L, M + 3)
+        lags = np.arange(M)
+        lag_pen = np.where((lags[:, None] < M_r[None, :]) & (lags[:, None] >= 1), 0.0, np.inf)  # (M, B)
+        lag = np.minimum(np.maximum(np.round(np.array(assumed) / dt), 1), M_r - 1).astype(np.int64)
+        S_bank = np.zeros((M, B))
+        lam_bank = math.exp(-dt / cfg.delay_score_time_s)
+        warm = int(math.ceil(cfg.delay_warmup_s / dt))
+        keep_bank = 1.0 - cfg.delay_switch_margin
+        tabs = [model._gains(m * dt) for m in range(M)]
+        tab_e = np.array([g[0] for g in tabs]); tab_g1 = np.array([g[1] for g in tabs])
+        tab_g2 = np.array([g[2] for g in tabs])
     frac_true = bool(np.any(f_true > 0))
     # plant gains: whole step; first piece f dt and rest (1 - f) dt for fractional delays
     Pe, Pg1, Pg2 = pm._gains(dt)
@@ -337,13 +353,31 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                     zp_last, zv_last = Zp[jp], Zv[jp]
                     Zp[slot] = zp_last + Mg1 * zv_last + Mg2 * up
                     Zv[slot] = Me * zv_last + Mg1 * up
-                # z(t_s): the shadow after command j = i - j_off, advanced (1 - fa) dt
-                js = (i - j_off) % L
-                zj_p, zj_v, uj = Zp[js, rows], Zv[js, rows], U[js, rows] * mb
-                zsp = zj_p + Zg1 * zj_v + Zg2 * uj
-                zsv = Ze * zj_v + Zg1 * uj
+                if infer and i > 0:
+                    # DelayBank: score each lag's one-step velocity prediction, keep the best
+                    lagged = U[(i - 1 - lags) % L]                       # (M, B, k)
+                    pred_b = Me * yv_prev + Mg1 * (mb * lagged + dpl)
+                    eps_b = yv - pred_b
+                    S_bank = lam_bank * S_bank + (1.0 - lam_bank) * np.sum(eps_b * eps_b * po0, axis=-1)
+                    if i >= warm:
+                        best = np.argmin(S_bank + lag_pen, axis=0)
+                        lag = np.where(S_bank[best, rows] < keep_bank * S_bank[lag, rows], best, lag)
+                    js, jq = i - lag, i - 1 - lag
+                    zsp = np.where((js >= 0)[:, None], Zp[js % L, rows], 0.0)
+                    zsv = np.where((js >= 0)[:, None], Zv[js % L, rows], 0.0)
+                    zpp = np.where((jq >= 0)[:, None], Zp[jq % L, rows], 0.0)
+                    zpv = np.where((jq >= 0)[:, None], Zv[jq % L, rows], 0.0)
+                    He, Hg1, Hg2 = tab_e[lag][:, None], tab_g1[lag][:, None], tab_g2[lag][:, None]
+                    tgt_p, tgt_v = _path_states(path, t + lag * dt)
+                else:
+                    # z(t_s): the shadow after command j = i - j_off, advanced (1 - fa) dt
+                    js = (i - j_off) % L
+                    zj_p, zj_v, uj = Zp[js, rows], Zv[js, rows], U[js, rows] * mb
+                    zsp = zj_p + Zg1 * zj_v + Zg2 * uj
+                    zsv = Ze * zj_v + Zg1 * uj
+                    zpp, zpv = zsp_prev, zsv_prev
+                    tgt_p, tgt_v = _path_states(path, t + A_col)
                 zap, zav = Zp[slot], Zv[slot]
-                tgt_p, tgt_v = _path_states(path, t + A_col)
             if name in ("daif", "daif+"):
                 if i == 0:
                     xp, xv = yp.copy(), yv.copy()
@@ -352,7 +386,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                     step_dt = 0.0
                 else:
                     step_dt = dt
-                    dp_, dv_ = bp - zsp_prev, bv - zsv_prev   # eq. 10 from the last belief
+                    dp_, dv_ = bp - zpp, bv - zpv             # eq. 10 from the last belief
                     mup = dp_ + Mg1 * dv_ + zsp
                     muv = Me * dv_ + zsv
                     if name == "daif":
@@ -441,6 +475,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                 xpv = yv + zav - zsv
                 u = law(xpp - tgt_p, xpv - tgt_v, tgt_v, 0.0 if i == 0 else dt, alive)
             U[slot] = u
+            yv_prev = yv
 
             # ---- metrics of the record at t (state before the step); dead runs are frozen
             # by the snapshot taken when they diverged ----

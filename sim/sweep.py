@@ -27,6 +27,8 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 from .batch import SUPPORTED_CONTROLLERS, simulate_batch
+from daif_mav.core.daif_plus import DAIFPlusConfig
+
 from .closed_loop import PAPER_DISTURBANCE, Scenario
 from .plants import PLANTS, Disturbance
 
@@ -54,6 +56,7 @@ class SweepSpec:
     duration_s: float = 30.0
     dt_s: float = 1e-3
     plant: str = "paper-uav"
+    infer_delay: bool = False      # daif+ infers the delay (its assumed one is the prior)
 
     def __post_init__(self):
         if not self.controllers:
@@ -97,10 +100,14 @@ class SweepSpec:
         return out
 
     def scenario(self, run: dict) -> Scenario:
+        """The closed-loop scenario of one grid cell."""
         s = run["disturbance_scale"]
         dists = () if s == 0 else (Disturbance(PAPER_DISTURBANCE.start_s, PAPER_DISTURBANCE.end_s,
                                                tuple(a * s for a in PAPER_DISTURBANCE.accel)),)
-        return Scenario(controller=run["controller"], plant=self.plant, duration_s=self.duration_s,
+        extra = {}
+        if self.infer_delay and run["controller"] == "daif+":
+            extra["config"] = DAIFPlusConfig(infer_delay=True)
+        return Scenario(controller=run["controller"], plant=self.plant, duration_s=self.duration_s, **extra,
                         dt_s=self.dt_s, delay_s=run["delay_s"], assumed_delay_s=run["assumed_delay_s"],
                         disturbances=dists, seed=run["seed"])
 
@@ -370,7 +377,7 @@ def _seeds(value) -> tuple[int, ...]:
 
 
 _TOML_KEYS = {"controllers", "delays", "mismatch", "disturbance", "seeds", "duration_s", "dt_s",
-              "plant", "workers", "batch_size", "dask"}
+              "plant", "workers", "batch_size", "dask", "infer_delay"}
 
 
 def spec_from_args(args) -> tuple[SweepSpec, dict]:
@@ -414,6 +421,8 @@ def spec_from_args(args) -> tuple[SweepSpec, dict]:
     p = pick(args.plant, "plant", str)
     if p is not None:
         kw["plant"] = p
+    if args.infer_delay or conf.get("infer_delay"):
+        kw["infer_delay"] = True
     try:
         spec = SweepSpec(**kw)
     except TypeError as exc:
@@ -468,6 +477,8 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, help="run length in s (default 30)")
     p.add_argument("--dt", type=float, help="step in s (default 0.001)")
     p.add_argument("--plant", help=f"one of {', '.join(PLANTS)} (default paper-uav)")
+    p.add_argument("--infer-delay", action="store_true",
+                   help="daif+ infers the delay online (its assumed delay is only the prior)")
     p.add_argument("--workers", type=int, help="local processes (default: all cores)")
     p.add_argument("--batch-size", type=int, help="runs stepped together per task (default: auto, <= 256)")
     p.add_argument("--dask", metavar="ADDRESS", help="run on an existing Dask scheduler, e.g. tcp://host:8786")

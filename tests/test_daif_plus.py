@@ -134,13 +134,54 @@ def test_issue_targets_in_the_paper_scenario():
     """daif+ halves daif's disturbance peak at 0.1 and 0.5 s and is no worse without it."""
     delays = (0.1, 0.5)
     runs = {}
-    for name in ("daif", "daif+"):
+    for name in ("daif", "daif+"):  # one batch per controller: runs may differ in disturbances
+        cells = [(dist, d) for dist in (True, False) for d in delays]
+        scs = [Scenario(controller=name, delay_s=d, disturbances=(PAPER_DISTURBANCE,) if dist else ())
+               for dist, d in cells]
+        ms = simulate_batch(scs)
         for dist in (True, False):
-            scs = [Scenario(controller=name, delay_s=d, disturbances=(PAPER_DISTURBANCE,) if dist else ())
-                   for d in delays]
-            runs[name, dist] = simulate_batch(scs)
+            runs[name, dist] = [m for (c_dist, _), m in zip(cells, ms) if c_dist == dist]
     for j, d in enumerate(delays):
         plus, base = runs["daif+", True][j], runs["daif", True][j]
         assert not plus["diverged"] and not base["diverged"]
         assert plus["disturbance_peak_m"] <= 0.5 * base["disturbance_peak_m"], d
         assert runs["daif+", False][j]["rms_cross_track_m"] <= 1.05 * runs["daif", False][j]["rms_cross_track_m"]
+
+
+@pytest.mark.parametrize("assumed_s", [0.05, 0.2])
+def test_infers_the_delay_from_either_side(assumed_s):
+    """-50 % and +100 % wrong delay: the bank locks to the true 0.1 s and the loop stays bounded."""
+    from sim.closed_loop import simulate
+    cfg = DAIFPlusConfig(infer_delay=True)
+    sc = Scenario(controller="daif+", config=cfg, delay_s=0.1, assumed_delay_s=assumed_s, duration_s=4.0,
+                  settle_s=1.0, disturbances=())
+    m = simulate(sc).metrics
+    fixed = simulate(Scenario(controller="daif+", delay_s=0.1, assumed_delay_s=assumed_s, duration_s=4.0,
+                              settle_s=1.0, disturbances=())).metrics
+    assert fixed["diverged"]                      # without inference the paper's gains cannot take it
+    assert not m["diverged"] and m["max_cross_track_m"] < 1.0
+    ctrl = make_controller("daif+", AxisModel(2, 0.0), cfg)
+    plant = make_plant("double-integrator", 2, x0=[-1.0, 1.0, 0.0, 0.0], process_noise=1e-3, seed=4)
+    rng = np.random.default_rng(5)
+    target = line_path((0.0, 0.0), (1.0, 1.0)).state
+    lags = []
+    for i in range(1500):
+        t = i * 1e-3
+        u = ctrl.step(t, plant.state + rng.normal(0, 0.03, 4), t + assumed_s, target)
+        lags.append(ctrl.internals.horizon_s)
+        plant.command(u, t + 0.1)
+        plant.step(1e-3)
+    late = np.array(lags[-500:])
+    assert np.mean(np.abs(late - 0.1) < 1.5e-3) > 0.9
+
+
+def test_infer_delay_needs_a_uniform_step():
+    ctrl = make_controller("daif+", AxisModel(2, 0.0), DAIFPlusConfig(infer_delay=True))
+    target = line_path((0.0, 0.0), (1.0, 0.0)).state
+    y = np.zeros(4)
+    ctrl.step(0.0, y, 0.1, target)
+    ctrl.step(0.001, y, 0.101, target)
+    with pytest.raises(ValueError, match="uniform step"):
+        ctrl.step(0.004, y, 0.104, target)
+    with pytest.raises(ValueError, match="velocity"):
+        make_controller("daif+", AxisModel(2, 0.0, measure="p"), DAIFPlusConfig(infer_delay=True))

@@ -43,6 +43,19 @@ def test_batch_matches_scalar_simulate(name):
         assert all(m["diverged"] for m in got)  # the paper's gains without prediction: flagged
 
 
+def test_batch_matches_scalar_with_delay_inference():
+    from daif_mav.core.daif_plus import DAIFPlusConfig
+    cfg = DAIFPlusConfig(infer_delay=True)
+    scs = [Scenario(controller="daif+", config=cfg, delay_s=d, assumed_delay_s=a, seed=s, **SHORT)
+           for d, a, s in [(0.1, 0.2, 0), (0.15, 0.075, 1)]]
+    for sc, b in zip(scs, simulate_batch(scs)):
+        ref = simulate(sc).metrics
+        assert not ref["diverged"]
+        for key, want in ref.items():
+            if key not in ("rms_spe", "mean_free_energy"):
+                assert close(b[key], want, 1e-9), (sc.delay_s, key, b[key], want)
+
+
 def test_batch_daif_plus_reports_spe_and_free_energy():
     m = simulate_batch([Scenario(controller="daif+", **SHORT)])[0]
     assert 0 < m["rms_spe"] < 0.2 and math.isfinite(m["mean_free_energy"])

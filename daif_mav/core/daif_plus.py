@@ -51,10 +51,15 @@ class DAIFPlusConfig(ControllerConfig):
     adapt_precision: bool = False         # learn Pi_o, Pi_mu online (bounded)
     adapt_time_s: float = 1.0             # EWMA time constant of the variance estimates
     precision_bound: float = 10.0         # learned precisions stay within [P/b, P*b]
+    infer_delay: bool = False             # infer the command delay (the caller's is the prior)
+    delay_max_s: float | None = None      # largest delay hypothesis; None: 2.5 x the first horizon
+    delay_score_time_s: float = 0.05      # memory of the hypotheses' prediction-error scores
+    delay_warmup_s: float = 0.1           # use the caller's delay until then
+    delay_switch_margin: float = 0.05     # switch lag only if its score is this much lower
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("disturbance_rw", "kappa_d", "adapt_time_s"):
+        for name in ("disturbance_rw", "kappa_d", "adapt_time_s", "delay_score_time_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if not self.precision_bound >= 1.0:
@@ -70,7 +75,7 @@ def accel_gains(model: AxisModel, h: float) -> tuple[float, float]:
 class PlusInternals(Internals):
     """Internals plus the inferred disturbance (m/s^2 per axis) and the precisions in use."""
 
-    __slots__ = ("disturbance", "pi_obs", "pi_state")
+    __slots__ = ("disturbance", "pi_obs", "pi_state", "horizon_s")
 
     def as_dict(self) -> dict:
         out = {name: getattr(self, name) for name in Internals.__slots__ if not name.startswith("_")}
@@ -97,6 +102,8 @@ class DAIFPlusController(DAIFController):
         self.internals = it
         self._cache_dt: float | None = None
         self._cache_h: tuple[float, np.ndarray] | None = None
+        if self.config.infer_delay and model.measure != "pv":
+            raise ValueError("infer_delay needs velocity measurements (measure='pv')")
         self.reset()
 
     def reset(self) -> None:
@@ -109,6 +116,8 @@ class DAIFPlusController(DAIFController):
             self._var_state = 1.0 / self.pi_state
             self._var_obs = 1.0 / self.pi_obs
         self._cache_dt = None
+        self.bank: DelayBank | None = None
+        self._u0 = None
 
     # -- the joint quadratic F(x, d) = 1/2 z^T H z - r^T z ------------------------------------
     def _G(self, h: float) -> np.ndarray:
@@ -165,18 +174,34 @@ class DAIFPlusController(DAIFController):
         pred, model, cfg = self.predictor, self.model, self.config
         n, C = model.n, model.C
         d_prev = self.d
+        infer = cfg.infer_delay
+        h = t_act - t_s
         if self.t_prev is None:
-            if pred.start > t_s:
-                pred.reset(t_s)
+            if infer:
+                z_s = np.zeros(n)
+                self._h0 = h
+            else:
+                if pred.start > t_s:
+                    pred.reset(t_s)
+                z_s = pred.shadow(t_s)
             x, dt = self._C_pinv @ y, 0.0
-            z_s = pred.shadow(t_s)
             mu_hat = x
             d = d_prev
             pi_d = None
         else:
             dt = t_s - self.t_prev
-            z_s = pred.shadow(t_s)
-            mu0 = model.shift(self.belief, self._z_prev, z_s, dt)          # eq. 10, one step
+            if infer:  # delay hypotheses scored on this measurement, then the shadow under the best
+                bank = self.bank
+                if bank is None:
+                    bank = self.bank = DelayBank(model, self.prec.obs[model.n_axes:], dt, self._h0, cfg)
+                    bank.U[0] = self._u0
+                bank.advance(dt, y, self._y_prev, d_prev)
+                z_s, z_prev = bank.z_s, bank.z_prev
+                h = bank.horizon_s
+            else:
+                z_s = pred.shadow(t_s)
+                z_prev = self._z_prev
+            mu0 = model.shift(self.belief, z_prev, z_s, dt)                # eq. 10, one step
             if dt > 0.0:
                 G, H, H_inv, E, pi_d = self._step_matrices(dt)
                 ps, po = self.pi_state, self.pi_obs
@@ -194,8 +219,11 @@ class DAIFPlusController(DAIFController):
                 x, d, mu_hat, pi_d = self.belief, d_prev, mu0, None
         if cfg.adapt_precision and dt > 0.0:
             self._adapt(x - mu_hat, y - C @ x, dt)
-        h = t_act - t_s
-        z_act = pred.shadow(t_act)
+        if infer:
+            t_act = t_s + h
+            z_act = self.bank.z_act if self.bank is not None else np.zeros(n)
+        else:
+            z_act = pred.shadow(t_act)
         x_pred = model.shift(x, z_s, z_act, h) + self._horizon_G(h) @ d     # eq. 10 + hidden cause
         x_tgt = target(t_act)
         phi = x_pred - x_tgt                                                # eq. 12's Phi
@@ -206,9 +234,16 @@ class DAIFPlusController(DAIFController):
             u = a_bar
         else:
             u = control_flow_step(self.u, a_bar, self.control_rate, dt)     # eq. 15
-        pred.push(t_act, u, z_act)
-        pred.forget_before(t_s)
+        if infer:
+            if self.bank is None:
+                self._u0 = u.copy()
+            else:
+                self.bank.push(u)
+        else:
+            pred.push(t_act, u, z_act)
+            pred.forget_before(t_s)
         self.belief, self.u, self.t_prev, self._z_prev, self.d = x, u, t_s, z_s, d
+        self._y_prev = y
         ps, po, pa = self.pi_state, self.pi_obs, self.prec.control
 
         def fe() -> FreeEnergyTerms:
@@ -220,4 +255,68 @@ class DAIFPlusController(DAIFController):
         self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, phi, u, fe)
         it = self.internals
         it.a_bar, it.disturbance, it.pi_obs, it.pi_state = a_bar, d, po, ps
+        it.horizon_s = h
         return u
+
+
+class DelayBank:
+    """Inference of the command delay by free-energy model selection over whole-step lags.
+
+    Hypothesis m says the command issued m steps ago acts now. Each hypothesis' one-step
+    velocity prediction from the last measurement, e^{-lam dt} y_v + g1 (b u_{i-1-m} + d), is
+    scored by its precision-weighted squared sensory error (its free energy up to constants),
+    averaged with memory ``delay_score_time_s``; the lowest score is the delay (after
+    ``delay_warmup_s``). The command noise the loop always carries is the excitation that tells
+    the lags apart. The base is the measurement, not the belief, and m >= 1: a command computed
+    from the noise the base carries would otherwise "explain" it (the closed-loop bias that made
+    lag 0 win one step in eight with a belief base). The shadow
+    model of eq. 10 is kept as the sequence z_j at the commands' activations (it does not depend
+    on the delay), so changing the hypothesis needs no rebuild. Needs a uniform step.
+    """
+
+    def __init__(self, model: AxisModel, pi_obs_v: np.ndarray, dt: float, h0: float, cfg: DAIFPlusConfig):
+        self.model, self.dt = model, float(dt)
+        self.k, self.n = model.n_axes, model.n
+        lag_max = cfg.delay_max_s if cfg.delay_max_s is not None else max(2.5 * h0, 0.05)
+        self.M = max(2, int(math.ceil(lag_max / dt)) + 1)
+        self.L = self.M + 2
+        self.U = np.zeros((self.L, self.k))
+        self.Z = np.zeros((self.L, self.n))
+        self.S = np.zeros(self.M)
+        self.lags = np.arange(self.M)
+        self.pen = np.zeros(self.M)
+        self.pen[0] = np.inf
+        self.i = 0
+        self.lag = int(min(max(round(h0 / dt), 1), self.M - 1))
+        self.lam = math.exp(-dt / cfg.delay_score_time_s)
+        self.keep = 1.0 - cfg.delay_switch_margin
+        self.warmup_steps = int(math.ceil(cfg.delay_warmup_s / dt))
+        self.pi_v = pi_obs_v
+        self.e, self.g1, _ = model._gains(dt)
+        self.z_s = self.z_prev = self.z_act = np.zeros(self.n)
+
+    @property
+    def horizon_s(self) -> float:
+        return self.lag * self.dt
+
+    def _z(self, j: int) -> np.ndarray:
+        return self.Z[j % self.L] if j >= 0 else np.zeros(self.n)
+
+    def advance(self, dt: float, y: np.ndarray, y_prev: np.ndarray, d: np.ndarray) -> None:
+        if abs(dt - self.dt) > 1e-6 + 1e-3 * self.dt:
+            raise ValueError(f"infer_delay needs a uniform step: got {dt} s after {self.dt} s")
+        i = self.i = self.i + 1
+        L, k, b = self.L, self.k, self.model.b
+        self.Z[i % L] = self.model.propagate(self.Z[(i - 1) % L], self.U[(i - 1) % L], self.dt)
+        lagged = self.U[(i - 1 - self.lags) % L]                      # (M, k)
+        pred_v = self.e * y_prev[k:] + self.g1 * (b * lagged + d)
+        eps = y[k:] - pred_v
+        self.S = self.lam * self.S + (1.0 - self.lam) * np.sum(eps * eps * self.pi_v, axis=1)
+        if i >= self.warmup_steps:
+            best = int(np.argmin(self.S + self.pen))
+            if self.S[best] < self.keep * self.S[self.lag]:  # hysteresis against brief flips
+                self.lag = best
+        self.z_s, self.z_prev, self.z_act = self._z(i - self.lag), self._z(i - 1 - self.lag), self.Z[i % L]
+
+    def push(self, u: np.ndarray) -> None:
+        self.U[self.i % self.L] = u
