@@ -257,7 +257,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
     # -- state ------------------------------------------------------------------------------
     pp = np.tile(np.asarray(sc0.start, dtype=float), (B, 1))   # plant position
     pv = np.zeros((B, k))                                      # plant velocity
-    U = np.zeros((L, B, k))                                    # commands, ring buffer by step
+    U2 = np.zeros((2 * L, B, k))                               # commands, ring buffer by step,
+    U = U2[:L]                                                 # twice (contiguous lag windows)
     Zp = np.zeros((L, B, k))                                   # shadow at each activation
     Zv = np.zeros((L, B, k))
     proc_sd = math.sqrt(sc0.process_noise / dt) if sc0.process_noise > 0.0 else None
@@ -355,10 +356,16 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                     Zv[slot] = Me * zv_last + Mg1 * up
                 if infer and i > 0:
                     # DelayBank: score each lag's one-step velocity prediction, keep the best
-                    lagged = U[(i - 1 - lags) % L]                       # (M, B, k)
-                    pred_b = Me * yv_prev + Mg1 * (mb * lagged + dpl)
-                    eps_b = yv - pred_b
-                    S_bank = lam_bank * S_bank + (1.0 - lam_bank) * np.sum(eps_b * eps_b * po0, axis=-1)
+                    q = (i - 1) % L + L                                   # U[i-1-m], m = 0..M-1,
+                    lagged = U2[q - M + 1:q + 1][::-1]                    # as a view (M, B, k)
+                    base = yv - Me * yv_prev - Mg1 * dpl
+                    eps_b = np.multiply(lagged, -(Mg1 * mb))
+                    eps_b += base
+                    np.square(eps_b, out=eps_b)
+                    eps_b *= po0
+                    ssum = eps_b.sum(axis=-1)
+                    S_bank *= lam_bank
+                    S_bank += (1.0 - lam_bank) * ssum
                     if i >= warm:
                         best = np.argmin(S_bank + lag_pen, axis=0)
                         lag = np.where(S_bank[best, rows] < keep_bank * S_bank[lag, rows], best, lag)
@@ -475,6 +482,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                 xpv = yv + zav - zsv
                 u = law(xpp - tgt_p, xpv - tgt_v, tgt_v, 0.0 if i == 0 else dt, alive)
             U[slot] = u
+            if infer:
+                U2[slot + L] = u
             yv_prev = yv
 
             # ---- metrics of the record at t (state before the step); dead runs are frozen

@@ -284,17 +284,20 @@ def plot_summary(rows: Sequence[dict], spec: SweepSpec, out: Path) -> list[Path]
                 if xs:
                     ax.plot(xs, med, "o-", color=colour, label=c)
                     ax.fill_between(xs, lo, hi, color=colour, alpha=0.2)
-                for d in div:
-                    ax.annotate("diverged", (d, 0.02), xycoords=("data", "axes fraction"),
-                                color=colour, rotation=90, fontsize=7, ha="center")
-            if not ax.lines:
+                if div:  # x at the bottom: most seeds diverged at that delay
+                    lab = f"{c}: diverged" + ("" if len(div) < len(spec.delays_s) else " at every delay")
+                    ax.plot(div, [0.0] * len(div), "x", color=colour, ms=8, mew=2, clip_on=False,
+                            transform=ax.get_xaxis_transform(), label=lab if not xs or row_i == 0 else None)
+            if metric == "disturbance_peak_m" and s == 0:
+                ax.text(0.5, 0.5, "no disturbance", transform=ax.transAxes, ha="center", color="grey")
+            elif not any(len(line.get_xdata()) and line.get_linestyle() != "None" for line in ax.lines):
                 ax.text(0.5, 0.5, "no finite values", transform=ax.transAxes, ha="center", color="grey")
             ax.set_xlabel("true input delay (s)")
             ax.set_ylabel(label, fontsize=8)
             ax.set_title(f"disturbance x{s:g}, mismatch {m0:+.0%}", fontsize=9)
             ax.grid(alpha=0.3)
             if row_i == 0 and col == 0 and ax.lines:
-                ax.legend(fontsize=8)
+                ax.legend(fontsize=7)
     fig.suptitle(f"{len(spec.seeds)} seeds per point: median and 10-90 % band")
     fig.tight_layout()
     p = out / "error_vs_delay.png"
@@ -303,8 +306,9 @@ def plot_summary(rows: Sequence[dict], spec: SweepSpec, out: Path) -> list[Path]
     paths.append(p)
 
     s = max(dists)
-    fig, axes = plt.subplots(1, len(spec.controllers), figsize=(4.2 * len(spec.controllers), 3.8),
-                             squeeze=False)
+    fig, axes = plt.subplots(1, len(spec.controllers), squeeze=False, sharey=True, layout="constrained",
+                             figsize=(1.2 + 0.75 * len(spec.delays_s) * len(spec.controllers) + 1.5,
+                                      1.6 + 0.42 * len(spec.mismatch)))
     vals = [r["rms_cross_track_m"] for r in rows if not r["diverged"] and r["rms_cross_track_m"]]
     vmin, vmax = (min(vals), max(vals)) if vals else (1e-3, 1.0)
     from matplotlib.colors import LogNorm
@@ -333,9 +337,11 @@ def plot_summary(rows: Sequence[dict], spec: SweepSpec, out: Path) -> list[Path]
         ax.set_xticks(range(len(spec.delays_s)), [f"{d:g}" for d in spec.delays_s])
         ax.set_yticks(range(len(spec.mismatch)), [f"{m:+.0%}" for m in spec.mismatch])
         ax.set_xlabel("true input delay (s)")
-        ax.set_ylabel("assumed-delay mismatch")
+        if ci == 0:
+            ax.set_ylabel("assumed-delay mismatch")
         ax.set_title(c)
-    fig.colorbar(im, ax=axes[0].tolist(), label="median RMS cross-track (m); red = diverged")
+    fig.colorbar(im, ax=axes[0].tolist(), label="median RMS cross-track (m)\nred: most seeds diverged",
+                 fraction=0.04, pad=0.02)
     fig.suptitle(f"delay x mismatch, disturbance x{s:g}", fontsize=10)
     p = out / "mismatch_heatmap.png"
     fig.savefig(p, dpi=110)

@@ -22,9 +22,17 @@ cause), which removes the ~ d * h bias that pure prediction has under a sustaine
 With ``disturbance_feedforward`` the control prior also cancels the inferred disturbance:
 a_bar = PI(Phi) - d / b (eq. 13-14 plus the hidden cause's input).
 
-Adaptive precisions (``adapt_precision``): Pi_o and Pi_mu are re-estimated online as inverse
+Adaptive precisions (``adapt_precision``, off): Pi_o and Pi_mu are re-estimated online as inverse
 exponentially weighted variances of their prediction errors, clipped to
-[configured / precision_bound, configured * precision_bound].
+[configured / precision_bound, configured * precision_bound]. Measured in the paper scenario it
+lowers the disturbance peak by ~20 % but multiplies the control energy by 2-5; a larger fixed
+``disturbance_rw`` buys more peak reduction for less energy, so it stays off.
+
+Delay inference (``infer_delay``, off; needs a uniform step): :class:`DelayBank` scores every
+whole-step delay hypothesis by its sensory prediction error (free-energy model selection) and
+the predictor uses the best one; the caller's delay is only the prior and the warm-up value.
+With the paper's gains (k2 = 500: a ~500 rad/s velocity loop) a fixed assumed delay more than
+~2 ms off the true one diverges; with inference daif+ stays bounded from -50 % to +100 %.
 """
 
 from __future__ import annotations
@@ -309,8 +317,8 @@ class DelayBank:
         L, k, b = self.L, self.k, self.model.b
         self.Z[i % L] = self.model.propagate(self.Z[(i - 1) % L], self.U[(i - 1) % L], self.dt)
         lagged = self.U[(i - 1 - self.lags) % L]                      # (M, k)
-        pred_v = self.e * y_prev[k:] + self.g1 * (b * lagged + d)
-        eps = y[k:] - pred_v
+        base = y[k:] - self.e * y_prev[k:] - self.g1 * d               # the m-independent part
+        eps = base - (self.g1 * b) * lagged
         self.S = self.lam * self.S + (1.0 - self.lam) * np.sum(eps * eps * self.pi_v, axis=1)
         if i >= self.warmup_steps:
             best = int(np.argmin(self.S + self.pen))
