@@ -141,9 +141,10 @@ def batches(spec: SweepSpec, batch_size: int) -> list[list[dict]]:
 
 
 def default_batch_size(spec: SweepSpec, workers: int) -> int:
-    """Enough batches to keep every worker busy, at most 256 runs each (numpy's sweet spot)."""
+    """About one batch per worker, at most 256 runs each (numpy's per-call overhead is paid once
+    per step for the whole batch; beyond ~256 runs the gain flattens and progress gets coarse)."""
     per_ctrl = spec.n_runs // len(spec.controllers)
-    want = max(1, math.ceil(spec.n_runs / max(1, 2 * workers)))
+    want = max(1, math.ceil(spec.n_runs / max(1, workers)))
     return max(1, min(256, want, per_ctrl))
 
 
