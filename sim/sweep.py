@@ -135,6 +135,9 @@ def batches(spec: SweepSpec, batch_size: int) -> list[list[dict]]:
         by_ctrl.setdefault(r["controller"], []).append(r)
     out = []
     for runs in by_ctrl.values():
+        # similar assumed delays share a batch (daif+'s delay bank is sized by the largest);
+        # a run's numbers do not depend on its batch, so this only changes the speed
+        runs = sorted(runs, key=lambda r: (r["assumed_delay_s"], r["run"]))
         for i in range(0, len(runs), batch_size):
             out.append(runs[i:i + batch_size])
     return out
