@@ -96,8 +96,12 @@ async def test_mavsdk_offboard_velocity_flight(tmp_path, latency_s):
             assert await tel.armed()
     finally:
         proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(10)
-    assert rc == 0
+        try:
+            rc = proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+    assert rc == 0  # SIGTERM: a clean stop
     rows = read_truth(truth)
     assert rows[-1]["mode"] == "HOLD" and rows[-1]["armed"] == "1"
     offboard = [r for r in rows if r["mode"] == "OFFBOARD"]

@@ -39,6 +39,7 @@ offset_ns, local_ns)``, ``TimesyncEstimator(window)`` (``add``, ``best``, ``offs
 ``rtt_ns``, ``to_remote_ns``). offset = remote - local = (2 tc1 - ts1 - now) / 2.
 
 ``mavlink``: the pymavlink dialect module (message classes, MAV_* constants).
+``daif_mav.link.modes``: PX4 / ArduPilot Copter flight-mode encodings (companion side).
 """
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
