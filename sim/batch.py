@@ -204,7 +204,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
         lag_pen = np.where((lags[:, None] < M_r[None, :]) & (lags[:, None] >= 1), 0.0, np.inf)  # (M, B)
         lag = np.minimum(np.maximum(np.round(np.array(assumed) / dt), 1), M_r - 1).astype(np.int64)
         S_bank = np.zeros((M, B))
-        lam_bank = math.exp(-dt / cfg.delay_score_time_s)
+        every_bank = max(1, int(cfg.delay_score_every))
+        lam_bank = math.exp(-every_bank * dt / cfg.delay_score_time_s)
         warm = int(math.ceil(cfg.delay_warmup_s / dt))
         keep_bank = 1.0 - cfg.delay_switch_margin
         tabs = [model._gains(m * dt) for m in range(M)]
@@ -355,18 +356,20 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                     Zp[slot] = zp_last + Mg1 * zv_last + Mg2 * up
                     Zv[slot] = Me * zv_last + Mg1 * up
                 if infer and i > 0:
-                    # DelayBank: score each lag's one-step velocity prediction, keep the best
-                    q = (i - 1) % L + L                                   # U[i-1-m], m = 0..M-1,
-                    lagged = U2[q - M + 1:q + 1][::-1]                    # as a view (M, B, k)
-                    base = yv - Me * yv_prev - Mg1 * dpl
-                    eps_b = np.multiply(lagged, -(Mg1 * mb))
-                    eps_b += base
-                    np.square(eps_b, out=eps_b)
-                    eps_b *= po0
-                    ssum = eps_b.sum(axis=-1)
-                    S_bank *= lam_bank
-                    S_bank += (1.0 - lam_bank) * ssum
-                    if i >= warm:
+                    scored = i % every_bank == 0
+                    if scored:
+                        # DelayBank: score each lag's one-step velocity prediction
+                        q = (i - 1) % L + L                               # U[i-1-m], m = 0..M-1,
+                        lagged = U2[q - M + 1:q + 1][::-1]                # as a view (M, B, k)
+                        base = yv - Me * yv_prev - Mg1 * dpl
+                        eps_b = np.multiply(lagged, -(Mg1 * mb))
+                        eps_b += base
+                        np.square(eps_b, out=eps_b)
+                        eps_b *= po0
+                        ssum = eps_b.sum(axis=-1)
+                        S_bank *= lam_bank
+                        S_bank += (1.0 - lam_bank) * ssum
+                    if i >= warm and scored:
                         best = np.argmin(S_bank + lag_pen, axis=0)
                         lag = np.where(S_bank[best, rows] < keep_bank * S_bank[lag, rows], best, lag)
                     js, jq = i - lag, i - 1 - lag

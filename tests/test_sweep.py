@@ -45,15 +45,18 @@ def test_batch_matches_scalar_simulate(name):
 
 def test_batch_matches_scalar_with_delay_inference():
     from daif_mav.core.daif_plus import DAIFPlusConfig
-    cfg = DAIFPlusConfig(infer_delay=True)
-    scs = [Scenario(controller="daif+", config=cfg, delay_s=d, assumed_delay_s=a, seed=s, **SHORT)
-           for d, a, s in [(0.1, 0.2, 0), (0.15, 0.075, 1)]]
-    for sc, b in zip(scs, simulate_batch(scs)):
-        ref = simulate(sc).metrics
-        assert not ref["diverged"]
-        for key, want in ref.items():
-            if key not in ("rms_spe", "mean_free_energy"):
-                assert close(b[key], want, 1e-9), (sc.delay_s, key, b[key], want)
+    full = DAIFPlusConfig(infer_delay=True)
+    decimated = DAIFPlusConfig(infer_delay=True, delay_score_every=3)   # another config: own batch
+    batches = [[Scenario(controller="daif+", config=full, delay_s=0.1, assumed_delay_s=0.2, seed=0, **SHORT),
+                Scenario(controller="daif+", config=full, delay_s=0.15, assumed_delay_s=0.075, seed=1, **SHORT)],
+               [Scenario(controller="daif+", config=decimated, delay_s=0.2, assumed_delay_s=0.3, seed=2, **SHORT)]]
+    for group in batches:
+        for sc, b in zip(group, simulate_batch(group)):
+            ref = simulate(sc).metrics
+            assert not ref["diverged"]
+            for key, want in ref.items():
+                if key not in ("rms_spe", "mean_free_energy"):
+                    assert close(b[key], want, 1e-9), (sc.delay_s, key, b[key], want)
 
 
 def test_batch_daif_plus_reports_spe_and_free_energy():

@@ -64,6 +64,7 @@ class DAIFPlusConfig(ControllerConfig):
     delay_score_time_s: float = 0.05      # memory of the hypotheses' prediction-error scores
     delay_warmup_s: float = 0.1           # use the caller's delay until then
     delay_switch_margin: float = 0.05     # switch lag only if its score is this much lower
+    delay_score_every: int = 1            # score the hypotheses every n-th step (cost / n)
 
     def __post_init__(self):
         super().__post_init__()
@@ -296,7 +297,8 @@ class DelayBank:
         self.pen[0] = np.inf
         self.i = 0
         self.lag = int(min(max(round(h0 / dt), 1), self.M - 1))
-        self.lam = math.exp(-dt / cfg.delay_score_time_s)
+        self.every = max(1, int(cfg.delay_score_every))
+        self.lam = math.exp(-self.every * dt / cfg.delay_score_time_s)
         self.keep = 1.0 - cfg.delay_switch_margin
         self.warmup_steps = int(math.ceil(cfg.delay_warmup_s / dt))
         self.pi_v = pi_obs_v
@@ -316,11 +318,12 @@ class DelayBank:
         i = self.i = self.i + 1
         L, k, b = self.L, self.k, self.model.b
         self.Z[i % L] = self.model.propagate(self.Z[(i - 1) % L], self.U[(i - 1) % L], self.dt)
-        lagged = self.U[(i - 1 - self.lags) % L]                      # (M, k)
-        base = y[k:] - self.e * y_prev[k:] - self.g1 * d               # the m-independent part
-        eps = base - (self.g1 * b) * lagged
-        self.S = self.lam * self.S + (1.0 - self.lam) * np.sum(eps * eps * self.pi_v, axis=1)
-        if i >= self.warmup_steps:
+        if i % self.every == 0:
+            lagged = self.U[(i - 1 - self.lags) % L]                  # (M, k)
+            base = y[k:] - self.e * y_prev[k:] - self.g1 * d           # the m-independent part
+            eps = base - (self.g1 * b) * lagged
+            self.S = self.lam * self.S + (1.0 - self.lam) * np.sum(eps * eps * self.pi_v, axis=1)
+        if i >= self.warmup_steps and i % self.every == 0:
             best = int(np.argmin(self.S + self.pen))
             if self.S[best] < self.keep * self.S[self.lag]:  # hysteresis against brief flips
                 self.lag = best
