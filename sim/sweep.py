@@ -477,7 +477,7 @@ def register(subparsers) -> None:
         description=__doc__.split("\n\n")[0])
     p.add_argument("--config", metavar="FILE.toml",
                    help="grid in TOML (keys: controllers, delays, mismatch, disturbance, seeds, "
-                        "duration_s, dt_s, plant, workers, batch_size, dask); flags override it")
+                        "duration_s, dt_s, plant, infer_delay, workers, batch_size, dask); flags override it")
     p.add_argument("--controllers", help=f"comma-separated, from {','.join(SUPPORTED_CONTROLLERS)} "
                                          "(default daif,daif+)")
     p.add_argument("--delays", help="true input delays in s, comma-separated (default 0.1,0.3,0.5)")
