@@ -18,13 +18,11 @@ however it is split over processes or a Dask cluster.
 from __future__ import annotations
 
 import math
-from dataclasses import fields
 from typing import Sequence
 
 import numpy as np
 
 from daif_mav.core import ControllerConfig, make_controller
-from daif_mav.core.daif_plus import DAIFPlusController
 from daif_mav.core.models import AxisModel
 
 from .closed_loop import Scenario, _nan_to_none
@@ -309,7 +307,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
         dpl = np.zeros((B, k))
         d_ff = cfg.disturbance_feedforward
         d_max = cfg.max_disturbance
-    bp = bv = u_prev = zsp_prev = zsv_prev = None
+    bp = bv = u_prev = zsp_prev = zsv_prev = yv_prev = None
 
     # -- metrics accumulators ----------------------------------------------------------------
     alive = np.ones(B, dtype=bool)

@@ -22,9 +22,9 @@ import sys
 import time
 import tomllib
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Sequence
 
 from .batch import SUPPORTED_CONTROLLERS, simulate_batch
 from daif_mav.core.daif_plus import DAIFPlusConfig
