@@ -305,6 +305,16 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
         Gg2, Gg1 = float(Gm[0, 0]), float(Gm[k, 0])
         fe_const_d = -k * math.log(pi_d) + k * LOG_2PI
         dpl = np.zeros((B, k))
+        adapt_d = cfg.adapt_disturbance
+        if adapt_d:  # per-run Pi_d: the per-axis 3x3 joint optimum in closed form
+            if Em is not None or ctrl._hessian(dt, ctrl.pi_state, ctrl.pi_obs,
+                                                cfg.disturbance_rw_max_factor)[3] is not None:
+                raise ValueError("the batched daif+ needs a belief flow that converges within a step")
+            nominal_d = (4.0 / 3.0) * float(np.mean(1.0 / ctrl.pi_obs[k:]))
+            w_d = 1.0 - math.exp(-dt / cfg.disturbance_adapt_time_s)
+            ratio_d = np.ones(B)
+            A_d = ps0 + po0
+            den_d = ps0 * (Gg1 * Gg1 + Gg2 * Gg2) * po0 / A_d
         d_ff = cfg.disturbance_feedforward
         d_max = cfg.max_disturbance
     bp = bv = u_prev = zsp_prev = zsv_prev = yv_prev = None
@@ -315,6 +325,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
     acc_d2 = np.zeros(B); acc_a2 = np.zeros(B); n_set = 0
     max_d = np.full(B, -np.inf); peak = np.full(B, -np.inf); any_win = np.zeros(B, dtype=bool)
     acc_spe2 = np.zeros((B, k)); acc_fe = np.zeros((B, k)); fe_konst = 0.0
+    acc_fe_d = np.zeros(B)      # daif+ with adaptive Pi_d: the per-run -ln|Pi_d| terms
     acc_e = np.zeros((B, k))
     record = spe2 = fe_c = None
     fe_k = 0.0
@@ -329,7 +340,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
     def accumulators() -> dict:
         return {"d2": acc_d2.copy(), "a2": acc_a2.copy(), "n": np.full(B, n_set), "max": max_d.copy(),
                 "peak": peak.copy(), "win": any_win.copy(), "spe2": acc_spe2.sum(axis=1),
-                "fe": acc_fe.sum(axis=1) + fe_konst, "e": acc_e.sum(axis=1) * dt}
+                "fe": acc_fe.sum(axis=1) + fe_konst + acc_fe_d, "e": acc_e.sum(axis=1) * dt}
 
     frozen = {key_: np.zeros(B, dtype=arr.dtype) for key_, arr in accumulators().items()}
     limit0 = sc0.diverge_m
@@ -412,10 +423,22 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                         # joint (x, d) optimum per axis: r = [Pi_mu mu0 + Pi_o y; -G^T Pi_mu mu0 + Pi_d d]
                         r0 = ps0 * mup + po0 * yp
                         r1 = ps0 * muv + po0 * yv
-                        r2 = -(Gg2 * (ps0 * mup) + Gg1 * (ps0 * muv)) + pi_d * dpl
-                        zs0 = Hb[0][0] * r0 + Hb[0][1] * r1 + Hb[0][2] * r2
-                        zs1 = Hb[1][0] * r0 + Hb[1][1] * r1 + Hb[1][2] * r2
-                        zs2 = Hb[2][0] * r0 + Hb[2][1] * r1 + Hb[2][2] * r2
+                        if adapt_d:
+                            # adaptive Pi_d from the velocity innovation (DAIFPlusController._adapt_disturbance)
+                            nu = yv - muv - Gg1 * dpl
+                            ratio_d += w_d * (np.sum(nu * nu, axis=1) / (k * nominal_d) - ratio_d)
+                            fac = np.minimum(np.maximum(ratio_d, 1.0) ** cfg.disturbance_adapt_power,
+                                             cfg.disturbance_rw_max_factor)
+                            pid = (1.0 / (cfg.disturbance_rw * fac * dt))[:, None]
+                            r2 = -(Gg2 * (ps0 * mup) + Gg1 * (ps0 * muv)) + pid * dpl
+                            zs2 = (r2 + ps0 * (Gg2 * r0 + Gg1 * r1) / A_d) / (den_d + pid)
+                            zs0 = (r0 + ps0 * Gg2 * zs2) / A_d
+                            zs1 = (r1 + ps0 * Gg1 * zs2) / A_d
+                        else:
+                            r2 = -(Gg2 * (ps0 * mup) + Gg1 * (ps0 * muv)) + pi_d * dpl
+                            zs0 = Hb[0][0] * r0 + Hb[0][1] * r1 + Hb[0][2] * r2
+                            zs1 = Hb[1][0] * r0 + Hb[1][1] * r1 + Hb[1][2] * r2
+                            zs2 = Hb[2][0] * r0 + Hb[2][1] * r1 + Hb[2][2] * r2
                         if Eb is None:
                             xp, xv, d = zs0, zs1, zs2
                         else:
@@ -447,7 +470,11 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                 if record:  # per-component squares; reduced at the end
                     spe2 = (yp - xp) ** 2 + (yv - xv) ** 2
                     fe_c = ps0 * ((xp - mup) ** 2 + (xv - muv) ** 2) + po0 * spe2 + pa0 * (u - a_bar) ** 2
-                    if name == "daif+" and i > 0:
+                    if name == "daif+" and i > 0 and adapt_d:
+                        fe_c += pid * (d - dpl) ** 2
+                        fe_k = fe_const
+                        acc_fe_d += -k * np.log(pid[:, 0]) + k * LOG_2PI
+                    elif name == "daif+" and i > 0:
                         fe_c += pi_d * (d - dpl) ** 2
                         fe_k = fe_const + fe_const_d
                     else:

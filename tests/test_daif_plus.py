@@ -41,7 +41,9 @@ def test_registered_under_one_name():
 def test_infers_constant_disturbance_and_removes_prediction_bias(lag_s):
     delay, dt = 0.2, 1e-3
     n = int(round(delay / dt))
-    ctrl, states, preds = fly("daif+", delay, lag_s=lag_s)
+    # noise-free: the innovation never says "moving", so give the random walk room to converge fast
+    cfg = DAIFPlusConfig(disturbance_rw=4e4, adapt_disturbance=False)
+    ctrl, states, preds = fly("daif+", delay, lag_s=lag_s, config=cfg)
     assert np.allclose(ctrl.internals.disturbance, D_TRUE, rtol=0, atol=1e-3)
     # eq. 10 + hidden cause: the prediction made at t is the true state at t + delay
     err_plus = np.abs(preds[-2 * n:-n] - states[-n:]).max()
@@ -185,3 +187,29 @@ def test_infer_delay_needs_a_uniform_step():
         ctrl.step(0.004, y, 0.104, target)
     with pytest.raises(ValueError, match="velocity"):
         make_controller("daif+", AxisModel(2, 0.0, measure="p"), DAIFPlusConfig(infer_delay=True))
+
+
+def test_adaptive_disturbance_precision_inflates_only_while_d_moves():
+    """The random-walk variance of d rises when the disturbance starts and falls back after."""
+    cfg = DAIFPlusConfig()
+    assert cfg.adapt_disturbance
+    ctrl = make_controller("daif+", AxisModel(2, 0.0), cfg)
+    plant = make_plant("double-integrator", 2, x0=[0.0, 0.0, 0.0, 0.0], process_noise=1e-3, seed=2,
+                       disturbances=[Disturbance(1.0, 3.0, (-40.0, -50.0))])
+    rng = np.random.default_rng(3)
+    target = line_path((0.0, 0.0), (1.0, 0.0)).state
+    factor, dist = {}, {}
+    for i in range(4000):
+        t = i * 1e-3
+        u = ctrl.step(t, plant.state + rng.normal(0, np.sqrt(1e-3), 4), t + 0.1, target)
+        factor[i], dist[i] = ctrl.internals.rw_factor, ctrl.internals.disturbance
+        plant.command(u, t + 0.1)
+        plant.step(1e-3)
+    rest = max(factor[i] for i in range(500, 1000))
+    onset = max(factor[i] for i in range(1000, 1100))
+    assert rest < 3.0 and onset > 4 * rest and onset <= cfg.disturbance_rw_max_factor
+    assert max(factor[i] for i in range(3500, 4000)) < 3.0
+    d_true = np.array([-40.0, -50.0])
+    assert np.linalg.norm(dist[1150] - d_true) < 0.4 * np.linalg.norm(d_true)  # fast at the onset
+    assert np.linalg.norm(dist[2990] - d_true) < 0.05 * np.linalg.norm(d_true)
+    assert np.linalg.norm(dist[3999]) < 0.15 * np.linalg.norm(d_true)         # and back after

@@ -22,11 +22,19 @@ cause), which removes the ~ d * h bias that pure prediction has under a sustaine
 With ``disturbance_feedforward`` the control prior also cancels the inferred disturbance:
 a_bar = PI(Phi) - d / b (eq. 13-14 plus the hidden cause's input).
 
-Adaptive precisions (``adapt_precision``, off): Pi_o and Pi_mu are re-estimated online as inverse
-exponentially weighted variances of their prediction errors, clipped to
-[configured / precision_bound, configured * precision_bound]. Measured in the paper scenario it
-lowers the disturbance peak by ~20 % but multiplies the control energy by 2-5; a larger fixed
-``disturbance_rw`` buys more peak reduction for less energy, so it stays off.
+Adaptive precisions, two kinds:
+
+* ``adapt_disturbance`` (on): the hidden cause's precision Pi_d adapts. The velocity innovation
+  y_v - (mu0_v + g1 d) has ~4/3 of the sensory variance at rest; its EWMA ratio to that value,
+  raised to ``disturbance_adapt_power`` and bounded by ``disturbance_rw_max_factor``, inflates
+  the random-walk variance while the disturbance moves: fast inference at an onset, a smooth
+  estimate (little command noise) at rest. In the paper scenario it lowers the disturbance peak
+  by 15-20 %, the RMS error by 5-10 % and the control energy by 15-65 % against the best fixed
+  prior, so it is kept.
+* ``adapt_precision`` (off): Pi_o and Pi_mu are re-estimated as inverse EWMA variances of their
+  prediction errors, clipped to [configured / precision_bound, configured * precision_bound].
+  It lowers the disturbance peak by ~20 % but multiplies the control energy by 2-5 (a larger
+  fixed random-walk variance does better on both), so it stays off.
 
 Delay inference (``infer_delay``, off; needs a uniform step): :class:`DelayBank` scores every
 whole-step delay hypothesis by its sensory prediction error (free-energy model selection) and
@@ -52,7 +60,11 @@ from .models import AxisModel
 class DAIFPlusConfig(ControllerConfig):
     """ControllerConfig plus the hidden cause's parameters (units in the names)."""
 
-    disturbance_rw: float = 4.0e3         # random-walk density of d, (m/s^2)^2 per s
+    disturbance_rw: float = 1.0e3         # random-walk density of d, (m/s^2)^2 per s (at rest)
+    adapt_disturbance: bool = True        # inflate it while the innovations say d is moving
+    disturbance_adapt_time_s: float = 0.02  # memory of the innovation-variance ratio
+    disturbance_adapt_power: float = 2.0  # inflation = ratio ** power ...
+    disturbance_rw_max_factor: float = 100.0  # ... bounded by this
     kappa_d: float = 1.0e7                # d's learning rate (converges within a 1 ms step)
     disturbance_feedforward: bool = True  # control prior cancels the inferred disturbance
     max_disturbance: float | None = None  # clamp of |d| per axis (m/s^2); None = none
@@ -68,9 +80,12 @@ class DAIFPlusConfig(ControllerConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("disturbance_rw", "kappa_d", "adapt_time_s", "delay_score_time_s"):
+        for name in ("disturbance_rw", "kappa_d", "adapt_time_s", "delay_score_time_s",
+                     "disturbance_adapt_time_s", "disturbance_adapt_power"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not self.disturbance_rw_max_factor >= 1.0:
+            raise ValueError(f"disturbance_rw_max_factor must be >= 1, got {self.disturbance_rw_max_factor!r}")
         if not self.precision_bound >= 1.0:
             raise ValueError(f"precision_bound must be >= 1, got {self.precision_bound!r}")
 
@@ -84,7 +99,7 @@ def accel_gains(model: AxisModel, h: float) -> tuple[float, float]:
 class PlusInternals(Internals):
     """Internals plus the inferred disturbance (m/s^2 per axis) and the precisions in use."""
 
-    __slots__ = ("disturbance", "pi_obs", "pi_state", "horizon_s")
+    __slots__ = ("disturbance", "pi_obs", "pi_state", "horizon_s", "rw_factor")
 
     def as_dict(self) -> dict:
         out = {name: getattr(self, name) for name in Internals.__slots__ if not name.startswith("_")}
@@ -119,6 +134,8 @@ class DAIFPlusController(DAIFController):
         super().reset()
         k = self.model.n_axes
         self.d = np.zeros(k)
+        self.rw_ratio = 1.0      # EWMA of innovation variance / its nominal value
+        self.rw_factor = 1.0
         if hasattr(self, "prec"):
             self.pi_state = self.prec.state.copy()
             self.pi_obs = self.prec.obs.copy()
@@ -134,12 +151,12 @@ class DAIFPlusController(DAIFController):
         g2, g1 = accel_gains(self.model, h)
         return np.vstack([g2 * np.eye(k), g1 * np.eye(k)])
 
-    def _hessian(self, dt: float, pi_state: np.ndarray, pi_obs: np.ndarray):
+    def _hessian(self, dt: float, pi_state: np.ndarray, pi_obs: np.ndarray, rw_factor: float = 1.0):
         """(G, H, H^-1, e^{-K H dt}, Pi_d) for a step dt and the given precisions."""
         n, k, C = self.model.n, self.model.n_axes, self.model.C
         cfg = self.config
         G = self._G(dt)
-        pi_d = 1.0 / (cfg.disturbance_rw * dt)
+        pi_d = 1.0 / (cfg.disturbance_rw * rw_factor * dt)
         H = np.zeros((n + k, n + k))
         H[:n, :n] = np.diag(pi_state) + (C.T * pi_obs) @ C
         H[:n, n:] = -(pi_state[:, None] * G)
@@ -147,14 +164,19 @@ class DAIFPlusController(DAIFController):
         H[n:, n:] = G.T @ (pi_state[:, None] * G) + pi_d * np.eye(k)
         H_inv = np.linalg.inv(H)
         K = np.concatenate([np.full(n, cfg.kappa_x), np.full(k, cfg.kappa_d)])
-        E = None if cfg.closed_form else expm(-(K[:, None] * H) * dt)
-        if E is not None and np.max(np.abs(E)) < 1e-15:
-            E = None  # converged within the step: the flow lands on z*
+        E = None
+        if not cfg.closed_form:
+            # eigenvalues of K H = those of K^1/2 H K^1/2; all above 36 / dt: e^{-K H dt} < 1e-15
+            sk = np.sqrt(K)
+            if np.linalg.eigvalsh(sk[:, None] * H * sk[None, :]).min() * dt < 36.0:
+                E = expm(-(K[:, None] * H) * dt)
+                if np.max(np.abs(E)) < 1e-15:
+                    E = None  # converged within the step: the flow lands on z*
         return G, H, H_inv, E, pi_d
 
     def _step_matrices(self, dt: float):
-        if self.config.adapt_precision:
-            return self._hessian(dt, self.pi_state, self.pi_obs)
+        if self.config.adapt_precision or self.rw_factor != 1.0:
+            return self._hessian(dt, self.pi_state, self.pi_obs, self.rw_factor)
         # steps of "the same" dt differ in the last bits (t_s - t_prev): 1e-9 relative is equal
         if self._cache_dt is None or abs(dt - self._cache_dt) > 1e-9 * self._cache_dt:
             self._cache = self._hessian(dt, self.pi_state, self.pi_obs)
@@ -165,6 +187,20 @@ class DAIFPlusController(DAIFController):
         if self._cache_h is None or abs(self._cache_h[0] - h) > 1e-12 * max(h, 1e-3):
             self._cache_h = (h, self._G(h))
         return self._cache_h[1]
+
+    def _adapt_disturbance(self, y: np.ndarray, mu0: np.ndarray, d_prev: np.ndarray, dt: float) -> None:
+        """Adaptive precision of the hidden cause: the velocity innovation y_v - (mu0_v + g1 d)
+        has variance ~ 4/3 of the sensory one at rest (a 50/50 belief); while it runs higher the
+        disturbance is moving, so its random-walk variance is inflated by ratio**power (bounded):
+        fast inference when d jumps, a smooth estimate (little command noise) when it does not."""
+        cfg, k = self.config, self.model.n_axes
+        _, g1 = accel_gains(self.model, dt)
+        nu = y[k:] - mu0[k:] - g1 * d_prev
+        nominal = (4.0 / 3.0) * float(np.mean(1.0 / self.pi_obs[k:]))
+        w = 1.0 - math.exp(-dt / cfg.disturbance_adapt_time_s)
+        self.rw_ratio += w * (float(np.sum(nu * nu)) / (k * nominal) - self.rw_ratio)
+        self.rw_factor = min(max(self.rw_ratio, 1.0) ** cfg.disturbance_adapt_power,
+                             cfg.disturbance_rw_max_factor)
 
     def _adapt(self, eps_state: np.ndarray, eps_obs: np.ndarray, dt: float) -> None:
         """EWMA variances of the prediction errors -> bounded precisions."""
@@ -211,6 +247,8 @@ class DAIFPlusController(DAIFController):
                 z_s = pred.shadow(t_s)
                 z_prev = self._z_prev
             mu0 = model.shift(self.belief, z_prev, z_s, dt)                # eq. 10, one step
+            if dt > 0.0 and cfg.adapt_disturbance and model.measure == "pv":
+                self._adapt_disturbance(y, mu0, d_prev, dt)
             if dt > 0.0:
                 G, H, H_inv, E, pi_d = self._step_matrices(dt)
                 ps, po = self.pi_state, self.pi_obs
@@ -265,6 +303,7 @@ class DAIFPlusController(DAIFController):
         it = self.internals
         it.a_bar, it.disturbance, it.pi_obs, it.pi_state = a_bar, d, po, ps
         it.horizon_s = h
+        it.rw_factor = self.rw_factor
         return u
 
 
