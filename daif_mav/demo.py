@@ -18,11 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from daif_mav.cli import UsageError
-from daif_mav.companion import Companion, CompanionConfig, ConfigError, summary_table
-from daif_mav.companion.cli import fly
+from daif_mav.companion import CompanionConfig, ConfigError, summary_table
+from daif_mav.sitl import fly_sitl
 from daif_mav.core import CONTROLLERS
+from sim.plants import Disturbance
 
 COMPARE = ["daif", "aifc", "pi", "smith", "onboard"]
+# a side gust across the paper's line (NED acceleration, m/s^2), ~15 s into the tracking
+GUST = Disturbance(25.0, 27.0, (-1.0, 1.0, 0.0))
 
 
 class TraceSink:
@@ -56,47 +59,30 @@ class TraceSink:
 
 
 async def fly_one(controller: str, args, out: Path, tag: str) -> tuple[dict, TraceSink]:
-    from sim.emulator.emulator import Emulator, EmulatorConfig
+    from sim.emulator.emulator import EmulatorConfig
     from sim.emulator.linkmodel import LinkParams
 
-    rrd = out / f"flight{tag}.rrd"
     inner = None
     try:
         from daif_mav.viz import RerunSink
-        inner = RerunSink(app_id=f"daif-mav-demo-{controller}", rrd_path=str(rrd), viewer=args.viewer)
+        inner = RerunSink(app_id=f"daif-mav-demo-{controller}", rrd_path=str(out / f"flight{tag}.rrd"),
+                          viewer=args.viewer)
     except ImportError:
         pass
     sink = TraceSink(inner)
     try:
-        cfg = CompanionConfig(connect="udpin://127.0.0.1:0", controller=controller,
-                              setpoint=args.setpoint, arm=True, duration=args.duration,
-                              tlog=str(out / f"flight{tag}.tlog"), quiet=args.quiet,
-                              autopilot=args.autopilot).validate()
+        cfg = CompanionConfig(controller=controller, setpoint=args.setpoint, arm=True,
+                              duration=args.duration, tlog=str(out / f"flight{tag}.tlog"),
+                              quiet=args.quiet, autopilot=args.autopilot).validate()
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
-    latency = args.latency
-    emulator_holder = {}
-    companion = Companion(cfg, sink=sink, configured_delay_s=2 * latency,
-                          truth=lambda: emulator_holder["emu"].truth())
-    task = asyncio.create_task(fly(companion))
-    while companion.ep is None:  # the companion binds a free port first
-        if task.done():
-            return task.result(), sink
-        await asyncio.sleep(0.01)
-    port = companion.ep.local_address[1]
-    emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}", autopilot=args.autopilot,
-                                  speedup=args.speedup, seed=args.seed,
-                                  link=LinkParams(latency_up_s=latency, latency_down_s=latency),
-                                  sensor_noise=(0.02, 0.02), arm_delay_s=1.0))
-    emulator_holder["emu"] = emu
-    await emu.start()
-    try:
-        doc = await task
-    finally:
-        await emu.stop()
-    doc["configured_latency_s"] = latency
-    doc["autopilot"] = args.autopilot
-    doc["setpoint"] = args.setpoint
+    emu_cfg = EmulatorConfig(autopilot=args.autopilot, speedup=args.speedup, seed=args.seed,
+                             link=LinkParams(latency_up_s=args.latency, latency_down_s=args.latency),
+                             sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
+                             disturbances=[GUST] if args.gust else [])
+    flight = await fly_sitl(cfg, emu_cfg, sink)
+    doc = flight.metrics
+    doc.update(configured_latency_s=args.latency, autopilot=args.autopilot, setpoint=args.setpoint)
     return doc, sink
 
 
@@ -178,5 +164,7 @@ def register(sub) -> None:
     p.add_argument("--autopilot", default="px4", help="emulated autopilot flavour: px4 (default) or ardupilot")
     p.add_argument("--viewer", default=None, help="rerun viewer: spawn or serve")
     p.add_argument("--seed", type=int, default=0, help="noise seed of the emulator (default 0)")
+    p.add_argument("--no-gust", dest="gust", action="store_false",
+                   help="no side gust (default: 1.4 m/s^2 across the path for 2 s, 25-27 s after boot)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.set_defaults(func=run)

@@ -18,7 +18,8 @@ class RemoteClock:
     """Maps local monotonic time to the autopilot's boot clock and estimates the link delay.
 
     Args:
-        window_s: local seconds of round trips kept (older ones are dropped).
+        window_s: autopilot seconds of round trips kept (older ones are dropped): the delay
+            estimate follows a change within half of it.
         max_samples: cap on kept round trips.
     """
 
@@ -35,7 +36,7 @@ class RemoteClock:
     def synced(self) -> bool:
         """Enough round trips, over long enough, for the clock rate and the delay."""
         s = self._samples
-        return len(s) >= 6 and s[-1][0] - s[0][0] > 500_000_000
+        return len(s) >= 6 and s[-1][0] - s[0][0] > 200_000_000
 
     def reset(self) -> None:
         """Forget everything (the autopilot rebooted: its clock restarted)."""
@@ -54,7 +55,7 @@ class RemoteClock:
             self.reset()  # the remote clock jumped back by more than 1 s: a reboot
         mid = ts1_ns + rtt // 2
         self._samples.append((mid, tc1_ns, rtt))
-        horizon = now_ns - int(self.window_s * 1e9)
+        horizon = now_ns - int(self.window_s / self.rate * 1e9)
         while len(self._samples) > 3 and self._samples[0][0] < horizon:
             self._samples.popleft()
         self._fit()

@@ -298,15 +298,17 @@ class Companion:
                 self.stop(f"flew {cfg.duration:g} s")
 
     async def _heartbeat(self) -> None:
-        n = 0
+        """HEARTBEAT at 1 Hz; TIMESYNC requests at 10 Hz of the autopilot's clock."""
+        next_hb = 0.0
         while True:
-            if n % 10 == 0:
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 1.0
                 self._send(mav.MAVLink_heartbeat_message(
                     mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3))
             if self.target_sysid is not None:
                 self._send(mav.MAVLink_timesync_message(0, time.monotonic_ns()))
-            n += 1
-            await asyncio.sleep(0.1)
+            await asyncio.sleep(0.1 / min(max(self.clock.rate, 1.0), 20.0))
 
     async def _health(self) -> None:
         cfg = self.cfg

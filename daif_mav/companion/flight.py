@@ -46,8 +46,8 @@ class Profile:
 PROFILES = {
     ("px4", "velocity"): Profile("velocity", 0.25, 0.05, k1=0.4, k2=1.5, kappa_u=1.5),
     ("ardupilot", "velocity"): Profile("velocity", 0.40, 0.28, k1=0.3, k2=1.2, kappa_u=1.2),
-    ("px4", "acceleration"): Profile("acceleration", 0.0, 0.05, k1=1.0, k2=1.8, kappa_u=1.0),
-    ("ardupilot", "acceleration"): Profile("acceleration", 0.0, 0.28, k1=0.8, k2=1.6, kappa_u=0.8),
+    ("px4", "acceleration"): Profile("acceleration", 0.0, 0.05, k1=4.0, k2=3.2, kappa_u=3.2),
+    ("ardupilot", "acceleration"): Profile("acceleration", 0.0, 0.28, k1=2.5, k2=2.5, kappa_u=2.5),
 }
 
 # SET_POSITION_TARGET_LOCAL_NED type masks (bits set = ignored)

@@ -278,14 +278,19 @@ class MavEndpoint:
         return self
 
     async def __anext__(self) -> Received:
-        """Ends (StopAsyncIteration) once the endpoint is closed and the queue drained."""
-        while True:
-            if self._closed and (self._queue is None or self._queue.empty()):
-                raise StopAsyncIteration
-            try:
-                return await self.recv(0.2)
-            except asyncio.TimeoutError:
-                continue
+        """Ends (StopAsyncIteration) once the endpoint is closed and the queue drained.
+
+        Waits on the queue itself (no polling timeout): cancelling the iterating task is then
+        always honoured, and ``close()`` wakes it with a sentinel.
+        """
+        if self._queue is None:
+            raise RuntimeError("this endpoint delivers messages to on_message")
+        if self._closed and self._queue.empty():
+            raise StopAsyncIteration
+        rx = await self._queue.get()
+        if rx is None:  # close()'s wake-up
+            raise StopAsyncIteration
+        return rx
 
     # -- sending ---------------------------------------------------------------------------
     def encode(self, msg: mavlink.MAVLink_message) -> bytes:
@@ -353,6 +358,11 @@ class MavEndpoint:
         if self._closed:
             return
         self._closed = True
+        if self._queue is not None:
+            try:
+                self._queue.put_nowait(None)  # wakes an `async for` over the endpoint
+            except asyncio.QueueFull:
+                pass
         if self._reconnect_task is not None:
             self._reconnect_task.cancel()
             try:
