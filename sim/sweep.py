@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from .batch import SUPPORTED_CONTROLLERS, simulate_batch
-from daif_mav.core.daif_plus import DAIFPlusConfig
+from daif_mav.core.daif_plus import infer_delay_config
 
 from .closed_loop import PAPER_DISTURBANCE, Scenario
 from .plants import PLANTS, Disturbance
@@ -106,7 +106,7 @@ class SweepSpec:
                                                tuple(a * s for a in PAPER_DISTURBANCE.accel)),)
         extra = {}
         if self.infer_delay and run["controller"] == "daif+":
-            extra["config"] = DAIFPlusConfig(infer_delay=True)
+            extra["config"] = infer_delay_config()
         return Scenario(controller=run["controller"], plant=self.plant, duration_s=self.duration_s, **extra,
                         dt_s=self.dt_s, delay_s=run["delay_s"], assumed_delay_s=run["assumed_delay_s"],
                         disturbances=dists, seed=run["seed"])

@@ -153,8 +153,9 @@ def test_issue_targets_in_the_paper_scenario():
 @pytest.mark.parametrize("assumed_s", [0.05, 0.2])
 def test_infers_the_delay_from_either_side(assumed_s):
     """-50 % and +100 % wrong delay: the bank locks to the true 0.1 s and the loop stays bounded."""
+    from daif_mav.core.daif_plus import infer_delay_config
     from sim.closed_loop import simulate
-    cfg = DAIFPlusConfig(infer_delay=True)
+    cfg = infer_delay_config()
     sc = Scenario(controller="daif+", config=cfg, delay_s=0.1, assumed_delay_s=assumed_s, duration_s=4.0,
                   settle_s=1.0, disturbances=())
     m = simulate(sc).metrics

@@ -44,9 +44,9 @@ def test_batch_matches_scalar_simulate(name):
 
 
 def test_batch_matches_scalar_with_delay_inference():
-    from daif_mav.core.daif_plus import DAIFPlusConfig
-    full = DAIFPlusConfig(infer_delay=True)
-    decimated = DAIFPlusConfig(infer_delay=True, delay_score_every=3)   # another config: own batch
+    from daif_mav.core.daif_plus import DAIFPlusConfig, infer_delay_config
+    full = infer_delay_config()
+    decimated = DAIFPlusConfig(infer_delay=True, delay_score_every=3)   # adaptive d; own batch
     batches = [[Scenario(controller="daif+", config=full, delay_s=0.1, assumed_delay_s=0.2, seed=0, **SHORT),
                 Scenario(controller="daif+", config=full, delay_s=0.15, assumed_delay_s=0.075, seed=1, **SHORT)],
                [Scenario(controller="daif+", config=decimated, delay_s=0.2, assumed_delay_s=0.3, seed=2, **SHORT)]]

@@ -36,6 +36,11 @@ def test_paper_rrd_records_every_run(tmp_path, capsys):
     assert ents["/runs/pi/delay_100ms/map/belief"]["rows"] == 0
 
 
+def test_run_prefix_is_a_plain_entity_path():
+    assert run_prefix("daif", 0.1) == "runs/daif/delay_100ms"
+    assert run_prefix("daif+", 0.25) == "runs/daif_plus/delay_250ms"
+
+
 def test_paper_run_values_and_shared_time_axis(tmp_path):
     results = [simulate(Scenario(controller=c, delay_s=0.2, duration_s=2.0, record_every=20))
                for c in ("daif", "aifc")]

@@ -36,7 +36,7 @@ class RemoteClock:
     def synced(self) -> bool:
         """Enough round trips, over long enough, for the clock rate and the delay."""
         s = self._samples
-        return len(s) >= 6 and s[-1][0] - s[0][0] > 200_000_000
+        return len(s) >= 6 and s[-1][0] - s[0][0] > 0.25 * self.window_s / self.rate * 1e9
 
     def reset(self) -> None:
         """Forget everything (the autopilot rebooted: its clock restarted)."""
@@ -66,7 +66,7 @@ class RemoteClock:
         n = len(s)
         mids = [m for m, _, _ in s]
         remotes = [r for _, r, _ in s]
-        if n >= 4 and mids[-1] - mids[0] > 200_000_000:
+        if n >= 4 and mids[-1] - mids[0] > 50_000_000:
             # least squares slope of remote vs local (rate), anchored at the means
             lm = sum(mids) / n
             rm = sum(remotes) / n

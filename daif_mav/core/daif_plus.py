@@ -90,6 +90,15 @@ class DAIFPlusConfig(ControllerConfig):
             raise ValueError(f"precision_bound must be >= 1, got {self.precision_bound!r}")
 
 
+def infer_delay_config(**changes) -> DAIFPlusConfig:
+    """daif+ that infers the delay. It keeps the fixed random-walk prior of d (4e3): with the
+    adaptive one, a change of d it has not yet explained is credited to whichever past commands
+    correlate with it, the delay bank locks onto a wrong lag after a disturbance ends and, at
+    k2 = 500, a wrong lag is an oscillation (measured: control energy up to 500 x at 0.4 s)."""
+    return DAIFPlusConfig(**{"infer_delay": True, "adapt_disturbance": False,
+                             "disturbance_rw": 4.0e3, **changes})
+
+
 def accel_gains(model: AxisModel, h: float) -> tuple[float, float]:
     """(g2, g1): position and velocity response of the model to a unit acceleration over h."""
     _, g1, g2 = model._gains(h)

@@ -10,6 +10,8 @@ track, cross-track error, SPE and free energy overlaid), then one full dashboard
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from . import rerun_api as rx
@@ -22,7 +24,10 @@ RUN_COLORS = {"daif": (60, 130, 230), "aifc": (230, 80, 60), "pi": (240, 170, 40
 
 
 def run_prefix(controller: str, delay_s: float) -> str:
-    return f"runs/{controller}/delay_{int(round(delay_s * 1000))}ms"
+    """``runs/<controller>/delay_<ms>ms``; a '+' in a name becomes ``_plus`` (rerun entity paths
+    and view queries reserve '+')."""
+    name = re.sub(r"[^A-Za-z0-9_-]", "_", controller.replace("+", "_plus"))
+    return f"runs/{name}/delay_{int(round(delay_s * 1000))}ms"
 
 
 def run_title(controller: str, delay_s: float) -> str:
