@@ -41,6 +41,7 @@ whole-step delay hypothesis by its sensory prediction error (free-energy model s
 the predictor uses the best one; the caller's delay is only the prior and the warm-up value.
 With the paper's gains (k2 = 500: a ~500 rad/s velocity loop) a fixed assumed delay more than
 ~2 ms off the true one diverges; with inference daif+ stays bounded from -50 % to +100 %.
+Use :func:`infer_delay_config` (it keeps d's fixed prior: see there why).
 """
 
 from __future__ import annotations
