@@ -144,6 +144,19 @@ def test_spawn_without_display_says_so_and_opens_nothing(tmp_path, monkeypatch, 
     assert rx.read_rrd(rrd)["entities"]["/map/measured"]["rows"] == 1
 
 
+def test_nowhere_to_record_says_so_and_does_nothing(monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    with RerunSink("test", viewer="spawn") as sink:
+        sink.log_step(full_record(0))
+        sink.log_event(Event(0.0, "info", "x"))
+        assert not sink.flush(1.0)
+    err = capsys.readouterr().err
+    assert "no display" in err and "not recorded" in err
+    assert not hasattr(sink, "_proc")
+
+
 def test_writer_that_cannot_start_is_reported(tmp_path):
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))

@@ -119,6 +119,10 @@ class RerunSink:
         self.last_error: str | None = None
         self._broken = False
         self._closed = True    # until started
+        self.url: str | None = None
+        if rrd_path is None and self.viewer is None:
+            print("rerun: no .rrd and no viewer: the dashboard is not recorded", file=out)
+            return  # every log_* call is then a no-op
         self._proc = subprocess.Popen([sys.executable, "-m", "daif_mav.viz._writer"],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         self._pipe = self._proc.stdin
@@ -129,7 +133,7 @@ class RerunSink:
             self._proc.wait(5)
             why = hello.get("fatal") if hello else "no answer"
             raise RuntimeError(f"rerun sink: the writer did not start ({why})")
-        self.url: str | None = hello.get("url")
+        self.url = hello.get("url")
         if self.url:
             print(f"rerun web viewer: {self.url}", file=out, flush=True)
         self._queue: deque = deque()
