@@ -6,11 +6,12 @@ from __future__ import annotations
 import argparse
 import math
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from daif_mav.core import CONTROLLERS, WaypointPath, line_path, paper_line
 from daif_mav.link import parse_connection
+from daif_mav.link.signing import load_signing_key
 
 SETPOINTS = ("velocity", "acceleration")
 AUTOPILOTS = ("auto", "px4", "ardupilot")
@@ -51,6 +52,7 @@ class CompanionConfig:
     model_lag: float | None = None
     model_dead_time: float | None = None
     quiet: bool = False
+    signing_key: str | None = field(default=None, repr=False)  # never shown: key material
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -95,6 +97,11 @@ class CompanionConfig:
             v = getattr(self, name)
             if v is not None and not (isinstance(v, int) and 1 <= v <= 255):
                 raise ConfigError(f"--{name.replace('_', '-')} must be between 1 and 255, got {v!r}")
+        if self.signing_key is not None:
+            try:
+                load_signing_key(self.signing_key)
+            except ValueError as exc:
+                raise ConfigError(f"--signing-key: {exc}") from None
         if self.viewer not in (None, "spawn", "serve"):
             raise ConfigError(f"--viewer must be spawn or serve, got {self.viewer!r}")
         try:
@@ -150,6 +157,7 @@ HELP = {
     "model_lag": "override the modelled velocity-loop lag, s",
     "model_dead_time": "override the modelled autopilot dead time, s",
     "quiet": "no live status line",
+    "signing_key": "MAVLink 2 signing: 64 hex digits or a key file with mode 0600; unsigned or replayed telemetry is ignored (counted)",
 }
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from daif_mav.link import TlogWriter, mavlink as mav, open_endpoint, timesync_reply
 from daif_mav.link import modes
+from daif_mav.link.signing import key_id, load_signing_key
 from daif_mav.records import Event
 
 from .clock import RemoteClock
@@ -97,6 +98,11 @@ class Companion:
             self.tlog = TlogWriter(cfg.tlog)
         self.ep = await open_endpoint(cfg.connect, source_system=cfg.sysid,
                                       source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog)
+        if cfg.signing_key:  # sign everything sent; unsigned / replayed input is dropped, counted
+            key = load_signing_key(cfg.signing_key)
+            self.ep.setup_signing(key, sign_outgoing=True)
+            self.say(f"MAVLink 2 signing on (key id {key_id(key)})")
+        self.ep.peer_system = cfg.target_sysid  # reply to our autopilot only (set on its HEARTBEAT)
         self._tasks = [asyncio.create_task(coro, name=name) for name, coro in (
             ("reader", self._reader()), ("controller", self._controller()),
             ("heartbeat", self._heartbeat()), ("health", self._health()))]
@@ -186,6 +192,9 @@ class Companion:
                 self.counters["ignored_other_system"] += 1
                 continue
             if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                if msg.get_srcComponent() != self.cfg.target_compid:
+                    self.counters["ignored_other_component"] += 1
+                    continue
                 self._on_position(msg, rx.rx_ns)
             elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
                 if msg.tc1 == 0:  # the autopilot's own request: answer it
@@ -212,8 +221,12 @@ class Companion:
             if msg.get_srcComponent() != self.cfg.target_compid:
                 return
             self.target_sysid = src
+            self.ep.peer_system = src
         if src != self.target_sysid:
             self.counters["ignored_other_system"] += 1
+            return
+        if msg.get_srcComponent() != self.cfg.target_compid:
+            self.counters["ignored_other_component"] += 1
             return
         if self.flavour is None:
             self.flavour = modes.flavour_of(msg.autopilot) or "px4"

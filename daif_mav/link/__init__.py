@@ -24,10 +24,16 @@ queue_size=10000, tlog=None) -> MavEndpoint``
     (no queue). ``mav`` (the bare pymavlink ``MAVLink`` encoder: ids, seq, signing),
     ``counters`` (Counter: rx_chunks, rx_bytes, rx_messages, tx_messages, tx_no_peer,
     tx_errors, malformed.<bad_prefix|bad_crc|bad_length|truncated|unknown_id|bad_signature|
-    bad_flags|decode_error|parse_error>), ``peer_address``, ``local_address``, ``connected``
+    bad_flags|decode_error|parse_error>, signing.<unsigned|bad_mac|replayed>), ``peer_address``
+    (last address a valid frame came from), ``peer_system`` (udpin: reply to that system's
+    address), ``local_address``, ``connected``
     (asyncio.Event), ``setup_signing(key32, link_id=, sign_outgoing=, timestamp=,
     allow_unsigned=)`` (MAVLink 2 signing hook via pymavlink), ``await close()``.
     Malformed input is counted and skipped, never raised.
+
+``daif_mav.link.signing``: ``load_signing_key(hex_or_0600_file) -> bytes`` (``SigningKeyError``,
+one line, never shows the key), ``key_id(key)``, ``SigningMAVLink`` (MAC checked before the
+replay timestamp: pymavlink 2.4.50 lets one forged frame poison a stream's timestamp).
 
 ``TlogWriter(path, flush_interval_s=0.5)``: ``write(frame_or_msg, unix_usec=None)``,
 ``flush()``, ``close()``; records ``struct.pack('>Q', unix_usec) + frame``. Pass ``tlog=`` to

@@ -11,6 +11,7 @@ from typing import Callable, NamedTuple
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .connection import ConnectionSpec, parse_connection
+from .signing import SigningMAVLink
 from .tlog import TlogWriter
 
 _SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z, MAVLink signing timestamps start here
@@ -36,7 +37,10 @@ def _bad_data_reason(reason: str) -> str:
 class FrameParser:
     """Bytes in, messages out; never raises. Malformed input is counted in ``counters`` as
     ``malformed.<reason>`` (bad_prefix, bad_crc, bad_length, bad_signature, bad_flags,
-    truncated, unknown_id, decode_error, parse_error).
+    truncated, unknown_id, decode_error, parse_error). With a signing key, every refused frame
+    is a ``malformed.bad_signature`` and also one of ``signing.unsigned``, ``signing.bad_mac``
+    (wrong key, forged, corrupted) or ``signing.replayed`` (timestamp not newer than the
+    stream's last one, or a new stream over 60 s behind our clock).
 
     ``datagram=True``: each ``feed`` is a whole datagram; bytes left over are a truncated frame
     and are dropped (so they cannot swallow the next datagram). Otherwise a byte stream.
@@ -44,7 +48,7 @@ class FrameParser:
 
     def __init__(self, signing: mavlink.MAVLinkSigning, counters: collections.Counter,
                  datagram: bool):
-        self.mav = mavlink.MAVLink(None)
+        self.mav = SigningMAVLink(None)
         self.mav.robust_parsing = True
         self.mav.signing = signing  # shared with the endpoint's encoder
         self.counters = counters
@@ -55,6 +59,7 @@ class FrameParser:
         mav.buf = bytearray()
         mav.buf_index = 0
         mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        mav.rejects.clear()
 
     def feed(self, data: bytes) -> list:
         counters = self.counters
@@ -65,14 +70,19 @@ class FrameParser:
             counters["malformed.parse_error"] += 1
             self._reset()
             return out
+        rejects = self.mav.rejects
         for m in msgs:
             mid = m.get_msgId()
             if mid == mavlink.MAVLINK_MSG_ID_BAD_DATA:
-                counters["malformed." + _bad_data_reason(m.reason)] += 1
+                reason = _bad_data_reason(m.reason)
+                counters["malformed." + reason] += 1
+                if reason == "bad_signature":
+                    counters["signing." + (rejects.pop(0) if rejects else "bad_mac")] += 1
             elif mid == mavlink.MAVLINK_MSG_ID_UNKNOWN:
                 counters["malformed.unknown_id"] += 1
             else:
                 out.append(m)
+        rejects.clear()
         if self.datagram and self.mav.buf_len() > 0:
             counters["malformed.truncated"] += 1
             self._reset()
@@ -112,6 +122,10 @@ class _Tcp(asyncio.Protocol):
 class MavEndpoint:
     """One MAVLink link. Create with :func:`open_endpoint`.
 
+    udpin replies to ``peer_address``, the last address a valid frame came from, or, once
+    ``peer_system`` is set, to the last address that system's frames came from (a second
+    vehicle on the port does not divert the stream).
+
     Receiving: pass ``on_message(Received)`` (called on the event loop as bytes arrive) or
     iterate / ``await recv()`` (a bounded queue; the oldest is dropped when full, counted as
     ``rx_queue_overflow``). Sending: ``send(msg)``; or ``encode(msg)`` now and
@@ -138,7 +152,9 @@ class MavEndpoint:
         self._serial = None
         self._serial_parser: FrameParser | None = None
         self._target: tuple | None = None  # where UDP datagrams go
-        self.peer_address: tuple | None = None  # last address heard from
+        self.peer_address: tuple | None = None  # last address a valid frame came from
+        self.peer_system: int | None = None  # udpin: send where this system's frames come from
+        self._system_peers: dict[int, tuple] = {}
         self.local_address: tuple | None = None  # bound (host, port)
         self.connected = asyncio.Event()
         self._closed = False
@@ -231,13 +247,16 @@ class MavEndpoint:
         c = self.counters
         c["rx_chunks"] += 1
         c["rx_bytes"] += len(data)
-        if addr is not None and self.spec.kind == "udpin":
-            if self.peer_address != addr:
-                self.peer_address = addr
-            self.connected.set()
-        elif addr is not None and self.spec.kind == "udpout":
-            self.peer_address = addr
         msgs = parser.feed(data)
+        # only a datagram with a valid (and, when signing, authentic) frame makes its sender the
+        # peer: garbage or a forged frame must not redirect what we send
+        if msgs and addr is not None and self.spec.kind in ("udpin", "udpout"):
+            self.peer_address = addr
+            if self.spec.kind == "udpin":
+                peers = self._system_peers
+                for m in msgs:
+                    peers[m.get_srcSystem()] = addr
+                self.connected.set()
         tlog = self.tlog
         for m in msgs:
             c["rx_messages"] += 1
@@ -313,7 +332,7 @@ class MavEndpoint:
             return False
         try:
             if self._transport is not None:
-                target = self._target or self.peer_address
+                target = self._target or self._system_peers.get(self.peer_system) or self.peer_address
                 if target is None:
                     c["tx_no_peer"] += 1
                     return False
@@ -341,7 +360,8 @@ class MavEndpoint:
                       allow_unsigned: Callable[[mavlink.MAVLink, int], bool] | None = None) -> None:
         """Enable MAVLink 2 signing (32-byte key). ``timestamp`` is in 10 us units since 2015
         (default: now); ``allow_unsigned(mav, msg_id)`` may accept unsigned frames. Rejected
-        frames are counted as ``malformed.bad_signature``."""
+        frames are counted as ``malformed.bad_signature`` and ``signing.<unsigned|bad_mac|
+        replayed>``. The key is kept only in the signing state (never logged)."""
         if len(secret_key) != 32:
             raise ValueError(f"a MAVLink signing key has 32 bytes, got {len(secret_key)}")
         s = self.mav.signing  # the parsers share this object

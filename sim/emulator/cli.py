@@ -10,6 +10,7 @@ import signal
 import sys
 
 from daif_mav.link import parse_connection
+from daif_mav.link.signing import load_signing_key
 from sim.plants import Disturbance
 
 from .autopilot import Home
@@ -95,6 +96,9 @@ def register(subparsers) -> None:
     a("--truth", default=None, help="write the true state to this CSV file")
     a("--truth-rate", default="50", help="ground-truth CSV rate, Hz (default 50)")
     a("--tlog", default=None, help="record the link (both directions) to this .tlog")
+    a("--signing-key", default=None, metavar="HEX|FILE",
+      help="MAVLink 2 signing: 64 hex digits or a key file with mode 0600; unsigned, wrongly "
+           "signed and replayed input is ignored (counted)")
     a("--quiet", action="store_true", help="no start and summary lines on stderr")
     p.set_defaults(func=run)
 
@@ -145,6 +149,11 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
             raise _usage_error(f"--home latitude/longitude out of range, got {args.home!r}")
         home = Home(la, lo, al)
     duration = _num("--duration", args.duration, 0, lo_open=True) if args.duration else None
+    if args.signing_key is not None:
+        try:
+            load_signing_key(args.signing_key)
+        except ValueError as exc:
+            raise _usage_error(f"--signing-key: {exc}") from None
     cfg = EmulatorConfig(
         connect=args.connect, autopilot=args.autopilot, sysid=int(sysid),
         speedup=_num("--speedup", args.speedup, 0, 1000, lo_open=True),
@@ -156,7 +165,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
                             if args.setpoint_timeout is not None else None),
         truth_path=args.truth, truth_rate_hz=_num("--truth-rate", args.truth_rate, 0, 1000,
                                                   lo_open=True),
-        tlog_path=args.tlog)
+        tlog_path=args.tlog, signing_key=args.signing_key)
     return cfg, duration
 
 
@@ -175,7 +184,8 @@ async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool) -> None
         print(f"daif-mav sim: {cfg.autopilot} sysid {cfg.sysid} on {cfg.connect} "
               f"(bound {emu.local_address[0]}:{emu.local_address[1]}), latency up "
               f"{L.latency_up_s:g} s down {L.latency_down_s:g} s, jitter {L.jitter_s:g} s, loss "
-              f"{L.loss_up:g}/{L.loss_down:g}, speedup {cfg.speedup:g}", file=sys.stderr, flush=True)
+              f"{L.loss_up:g}/{L.loss_down:g}, speedup {cfg.speedup:g}"
+              f"{', signed' if cfg.signing_key else ''}", file=sys.stderr, flush=True)
     try:
         waits = [asyncio.ensure_future(stop.wait())]
         if duration is not None:
@@ -191,7 +201,8 @@ async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool) -> None
         keys = ("received", "malformed", "link.up.dropped", "link.up.delivered",
                 "link.down.dropped", "link.down.delivered", "setpoints_applied")
         summary = {k: c.get(k, 0) for k in keys}
-        summary.update({k: v for k, v in c.items() if k.startswith(("malformed.", "ignored."))})
+        summary.update({k: v for k, v in c.items()
+                        if k.startswith(("malformed.", "ignored.", "signing."))})
         print(f"daif-mav sim: stopped at t={emu.now():.1f} s {json.dumps(summary)}",
               file=sys.stderr, flush=True)
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from daif_mav.link import Received, open_endpoint, parse_connection
+from daif_mav.link.signing import load_signing_key
 
 from . import flavours as fl
 from .autopilot import Autopilot, Home
@@ -41,6 +42,9 @@ class EmulatorConfig:
     ``process_noise``: q (m^2/s^3) of white acceleration noise on the body;
     ``sensor_noise``: (position m, velocity m/s) std added to position telemetry.
     ``truth_path``: CSV of the true state at ``truth_rate_hz`` (flushed each second and on stop).
+    ``signing_key``: MAVLink 2 signing (64 hex digits or a 0600 key file): everything sent is
+    signed, unsigned / wrongly signed / replayed input is dropped and counted
+    (``malformed.bad_signature``, ``signing.*``). Not shown in ``repr``.
     """
 
     connect: str = "udpout:127.0.0.1:14540"
@@ -63,9 +67,12 @@ class EmulatorConfig:
     truth_path: str | None = None
     truth_rate_hz: float = 50.0
     tlog_path: str | None = None
+    signing_key: str | None = field(default=None, repr=False)
 
     def validate(self) -> None:
         parse_connection(self.connect)
+        if self.signing_key is not None:
+            load_signing_key(self.signing_key)
         if self.autopilot not in fl.FLAVOURS:
             raise ValueError(f"autopilot must be one of {', '.join(fl.FLAVOURS)}, got {self.autopilot!r}")
         if not 1 <= int(self.sysid) <= 255:
@@ -116,6 +123,7 @@ class Emulator:
             setattr(config, k, v)
         config.validate()
         self.config = config
+        self._signing_key = load_signing_key(config.signing_key) if config.signing_key else None
         self.flavour = fl.FLAVOURS[config.autopilot]
         self.params = config.vehicle or VehicleParams.for_flavour(config.autopilot)
         rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(4)]
@@ -150,6 +158,8 @@ class Emulator:
         self.endpoint = await open_endpoint(cfg.connect, source_system=cfg.sysid,
                                             source_component=cfg.compid, on_message=self._on_rx,
                                             tlog=cfg.tlog_path)
+        if self._signing_key is not None:
+            self.endpoint.setup_signing(self._signing_key, sign_outgoing=True)
         if cfg.truth_path:
             self._truth_file = open(cfg.truth_path, "w", buffering=1 << 16)
             self._truth_file.write(",".join(TRUTH_COLUMNS) + "\n")
