@@ -99,7 +99,7 @@ def simulate(sc: Scenario) -> RunResult:
     n_rec = (n_steps + every - 1) // every
     obs_noise = rng.normal(0.0, math.sqrt(sc.obs_noise_var), (n_steps, model.p))
     target = sc.path.state
-    has_belief = sc.controller in ("daif", "aifc")
+    has_belief = hasattr(ctrl, "belief")  # the active-inference controllers (daif, aifc, daif+)
     rec = {name: np.full((n_rec, size), np.nan) for name, size in
            (("x", 2 * k), ("y", model.p), ("u", k), ("b", 2 * k), ("pred", 2 * k))}
     spe = np.full(n_rec, np.nan)

@@ -1,7 +1,9 @@
 """The companion daemon: asyncio tasks around one MAVLink endpoint.
 
-* reader     - every message from the link: HEARTBEAT (autopilot, mode, armed), position
-               telemetry (validated, handed to the controller), TIMESYNC, COMMAND_ACK, STATUSTEXT;
+* reader     - every message from the link, as the endpoint receives it (its datagram callback:
+               no queue between the socket and the controller): HEARTBEAT (autopilot, mode,
+               armed), position telemetry (validated, handed to the controller), TIMESYNC,
+               COMMAND_ACK, STATUSTEXT;
 * controller - one control step per fresh telemetry sample, setpoint sent at once;
 * heartbeat  - our HEARTBEAT at 1 Hz and TIMESYNC requests at 10 Hz (the delay measurement);
 * health     - telemetry freshness (stop commanding motion when it stops, resume when it comes
@@ -97,14 +99,15 @@ class Companion:
         if cfg.tlog:
             self.tlog = TlogWriter(cfg.tlog)
         self.ep = await open_endpoint(cfg.connect, source_system=cfg.sysid,
-                                      source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog)
+                                      source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
+                                      on_message=self._on_message)
         if cfg.signing_key:  # sign everything sent; unsigned / replayed input is dropped, counted
             key = load_signing_key(cfg.signing_key)
             self.ep.setup_signing(key, sign_outgoing=True)
             self.say(f"MAVLink 2 signing on (key id {key_id(key)})")
         self.ep.peer_system = cfg.target_sysid  # reply to our autopilot only (set on its HEARTBEAT)
         self._tasks = [asyncio.create_task(coro, name=name) for name, coro in (
-            ("reader", self._reader()), ("controller", self._controller()),
+            ("controller", self._controller()),
             ("heartbeat", self._heartbeat()), ("health", self._health()))]
         sequence = asyncio.create_task(self._sequence(), name="sequence")
         stop = asyncio.create_task(self._stop.wait())
@@ -180,38 +183,37 @@ class Companion:
         return ok
 
     # -- tasks -----------------------------------------------------------------------------
-    async def _reader(self) -> None:
-        async for rx in self.ep:
-            msg = rx.msg
-            mid = msg.get_msgId()
-            src = msg.get_srcSystem()
-            if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-                self._on_heartbeat(msg)
-                continue
-            if self.target_sysid is None or src != self.target_sysid:
-                self.counters["ignored_other_system"] += 1
-                continue
-            if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-                if msg.get_srcComponent() != self.cfg.target_compid:
-                    self.counters["ignored_other_component"] += 1
-                    continue
-                self._on_position(msg, rx.rx_ns)
-            elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
-                if msg.tc1 == 0:  # the autopilot's own request: answer it
-                    self._send(timesync_reply(msg, time.monotonic_ns()))
-                elif self.clock.add(msg.ts1, msg.tc1, rx.rx_ns) and self.clock.resets:
-                    self.counters["clock_resets"] = self.clock.resets
-            elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-                self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
-            elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
-                fut = self._acks.get(msg.command)
-                if fut is not None and not fut.done():
-                    fut.set_result(msg.result)
-            elif mid == mav.MAVLINK_MSG_ID_STATUSTEXT:
-                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-                text = text.rstrip("\x00")
-                self._statustext.append(text)
-                self.say(f"autopilot: {text}", "info", "WARN" if msg.severity <= 4 else "INFO")
+    def _on_message(self, rx) -> None:
+        """The reader: called by the endpoint for every message it decodes."""
+        msg = rx.msg
+        mid = msg.get_msgId()
+        if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            self._on_heartbeat(msg)
+            return
+        if self.target_sysid is None or msg.get_srcSystem() != self.target_sysid:
+            self.counters["ignored_other_system"] += 1
+            return
+        if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            if msg.get_srcComponent() != self.cfg.target_compid:
+                self.counters["ignored_other_component"] += 1
+                return
+            self._on_position(msg, rx.rx_ns)
+        elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
+            if msg.tc1 == 0:  # the autopilot's own request: answer it
+                self._send(timesync_reply(msg, time.monotonic_ns()))
+            elif self.clock.add(msg.ts1, msg.tc1, rx.rx_ns):
+                self.counters["clock_resets"] = self.clock.resets
+        elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+        elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+            fut = self._acks.get(msg.command)
+            if fut is not None and not fut.done():
+                fut.set_result(msg.result)
+        elif mid == mav.MAVLINK_MSG_ID_STATUSTEXT:
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            text = text.rstrip("\x00")
+            self._statustext.append(text)
+            self.say(f"autopilot: {text}", "info", "WARN" if msg.severity <= 4 else "INFO")
 
     def _on_heartbeat(self, msg) -> None:
         if msg.autopilot == mav.MAV_AUTOPILOT_INVALID or msg.type == mav.MAV_TYPE_GCS:
@@ -286,15 +288,15 @@ class Companion:
                 horizon = age + (self.clock.one_way_s or 0.0)
             t_act = t_s + horizon + fl.profile.dead_time_s
             try:
-                cmd, rec = fl.step(t_s, pos, vel, t_act)
+                cmd = fl.command(t_s, pos, vel, t_act)
             except ValueError as exc:  # a sample the controller cannot use: drop, restart it
                 self.metrics.rejected += 1
                 self.counters[f"controller: {exc}"] += 1
                 fl.reset()
                 continue
-            mask = {"velocity": MASK_VELOCITY, "acceleration": MASK_ACCELERATION}.get(fl.kind, MASK_POS_VEL)
-            self._send_setpoint(mask, cmd)
+            self._send_setpoint(self._mask, cmd)
             latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
+            rec = fl.record()  # bookkeeping after the setpoint is out
             rec.loop_latency_ms = latency_ms
             rec.telemetry_age_s = age
             rec.configured_delay_s = self.configured_delay_s
@@ -399,6 +401,8 @@ class Companion:
         profile = self._profile()
         self.flight = FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude,
                                  cfg.max_speed, cfg.max_accel)
+        self._mask = {"velocity": MASK_VELOCITY, "acceleration": MASK_ACCELERATION}.get(
+            self.flight.kind, MASK_POS_VEL)
         if self.sink is not None:
             self.sink.log_path(self._path_points())
         want = modes.SETPOINT_MODE[self.flavour]
@@ -470,9 +474,13 @@ class Companion:
         if self.ep is not None and self.flavour is not None and was_flying:
             self._send_stop()
             try:  # best effort: a hold mode so the autopilot does not run its own failsafe
-                result = await asyncio.wait_for(self._hold_once(), 1.5)
-                self.say(f"sent hold ({modes.HOLD_MODE[self.flavour]}): {'accepted' if result else 'no answer'}", "mode")
-            except (asyncio.TimeoutError, Exception):
+                result = await asyncio.wait_for(
+                    self.command(mav.MAV_CMD_DO_SET_MODE,
+                                 *modes.set_mode_params(self.flavour, modes.HOLD_MODE[self.flavour]),
+                                 retries=1), 2.0)
+                ok = result == mav.MAV_RESULT_ACCEPTED
+                self.say(f"sent hold ({modes.HOLD_MODE[self.flavour]}): {'accepted' if ok else f'result {result}'}", "mode")
+            except asyncio.TimeoutError:
                 self.say("sent hold (no answer)", "mode", "WARN")
         if sys.stderr.isatty() and not self.cfg.quiet:
             self.out.write("\n")
@@ -486,22 +494,6 @@ class Companion:
             await self.ep.close()
         if self.tlog is not None:
             self.tlog.close()
-
-    async def _hold_once(self) -> bool:
-        fut = asyncio.get_running_loop().create_future()
-        self._acks[mav.MAV_CMD_DO_SET_MODE] = fut
-        self._send(mav.MAVLink_command_long_message(
-            self.target_sysid or 1, self.cfg.target_compid, mav.MAV_CMD_DO_SET_MODE, 0,
-            *modes.set_mode_params(self.flavour, modes.HOLD_MODE[self.flavour]), 0, 0, 0, 0))
-        # the reader task is stopped: read the ack ourselves
-        while True:
-            rx = await self.ep.recv(1.0)
-            if rx is None:
-                return False
-            m = rx.msg
-            if m.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_ACK and m.command == mav.MAV_CMD_DO_SET_MODE:
-                return m.result == mav.MAV_RESULT_ACCEPTED
-
 
 def summary_table(docs: list[dict]) -> str:
     """A plain table of metrics documents, one column per run."""

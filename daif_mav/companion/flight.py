@@ -166,26 +166,34 @@ class FlightLoop:
         if self.ctrl is not None:
             self.ctrl.reset()
 
-    def step(self, t_s: float, pos, vel, t_act: float) -> tuple[np.ndarray, StepRecord]:
-        """``t_s``: sample time; ``t_act``: when the setpoint will act (incl. dead time)."""
-        y = np.concatenate((pos, vel))
-        rel_t = t_s - self.target.t0_s
-        cross = self.path.cross_track(y[:2])
-        along = self.path.along_track(y[:2], rel_t)
+    def command(self, t_s: float, pos, vel, t_act: float) -> np.ndarray:
+        """The setpoint for a sample taken at ``t_s`` that will act at ``t_act`` (incl. dead
+        time). Only the control step: the bookkeeping is in :meth:`record`, after sending."""
+        self._y = np.concatenate((pos, vel))
+        self._t_s = t_s
         if self.ctrl is None:  # the autopilot's own controller tracks the target point
-            tgt = self.target(t_s)
-            return tgt, StepRecord(t_s, self.name, y, tgt, tgt[:3], "position", cross, along)
-        cmd = self.ctrl.step(t_s, y, t_act, self.target)
+            self._cmd = self.target(t_s)
+        else:
+            self._cmd = self.ctrl.step(t_s, self._y, t_act, self.target)
+        return self._cmd
+
+    def record(self) -> StepRecord:
+        """What the last :meth:`command` saw and did, with its tracking errors."""
+        y, t_s, cmd = self._y, self._t_s, self._cmd
+        cross = self.path.cross_track(y[:2])
+        along = self.path.along_track(y[:2], t_s - self.target.t0_s)
+        if self.ctrl is None:
+            return StepRecord(t_s, self.name, y, cmd, cmd[:3], "position", cross, along)
         it = self.ctrl.internals
         rec = StepRecord(t_s, self.name, y, it.target, cmd, self.kind, cross, along,
                          belief=it.belief, predicted=it.predicted, saturated=bool(it.saturated),
-                         delay_estimate_s=t_act - t_s)
+                         delay_estimate_s=it.t_act - t_s)
         fe = it.free_energy
         if fe is not None:
             rec.free_energy = fe.total
             rec.free_energy_state, rec.free_energy_sensory, rec.free_energy_control = fe.state, fe.sensory, fe.control
             rec.spe = float(np.linalg.norm(y - self.model.C @ it.belief))
-        return cmd, rec
+        return rec
 
     def stop_setpoint(self) -> tuple[int, np.ndarray]:
         """(type_mask, values) of the setpoint that stops motion: zero velocity."""

@@ -1,0 +1,98 @@
+#!/usr/bin/env python3
+"""Benchmark of the companion: loop latency (telemetry datagram received -> its setpoint
+datagram sent) and CPU, at 100 Hz and 250 Hz telemetry, against `daif-mav sim` running in its
+own process (so the emulator's work is not charged to the companion).
+
+    python tools/bench_companion.py               # table + JSON line
+    python tools/bench_companion.py --json        # JSON only
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import time
+
+from daif_mav.companion import Companion, CompanionConfig
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def one_run(rate_hz: float, duration_s: float, controller: str, viz: str | None) -> dict:
+    port = free_udp_port()
+    sink = None
+    if viz:
+        from daif_mav.viz import RerunSink
+        sink = RerunSink(app_id="bench", rrd_path=viz)
+    cfg = CompanionConfig(connect=f"udpin://127.0.0.1:{port}", controller=controller, arm=True,
+                          duration=duration_s, rate=rate_hz, quiet=True, settle=2.0).validate()
+    companion = Companion(cfg, sink=sink, out=open(os.devnull, "w"))
+    emu = subprocess.Popen([sys.executable, "-m", "daif_mav", "sim", "--connect", f"udpout:127.0.0.1:{port}",
+                            "--latency", "0.05", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cpu = {}
+
+    async def meter():
+        while companion.phase != "tracking":
+            await asyncio.sleep(0.01)
+        cpu["t0"], cpu["c0"], cpu["n0"] = time.monotonic(), time.process_time(), companion.metrics.received
+        while companion.phase == "tracking":
+            cpu["t1"], cpu["c1"], cpu["n1"] = time.monotonic(), time.process_time(), companion.metrics.received
+            cpu["s1"] = companion.metrics.setpoints
+            await asyncio.sleep(0.05)
+
+    m = asyncio.create_task(meter())
+    try:
+        doc = await asyncio.wait_for(companion.run(), duration_s + 60)
+    finally:
+        m.cancel()
+        emu.terminate()
+        emu.wait(10)
+    wall = cpu["t1"] - cpu["t0"]
+    return {"rate_hz": rate_hz, "controller": controller, "dashboard": bool(viz),
+            "telemetry_hz": (cpu["n1"] - cpu["n0"]) / wall,
+            "cpu_percent_of_core": 100.0 * (cpu["c1"] - cpu["c0"]) / wall,
+            "loop_latency_ms_p50": doc["loop_latency_ms_p50"], "loop_latency_ms_p99": doc["loop_latency_ms_p99"],
+            "telemetry_received": doc["telemetry_received"], "setpoints_sent": doc["setpoints_sent"]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--duration", type=float, default=15.0, help="seconds of tracking per run")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per rate; medians are reported")
+    ap.add_argument("--rates", default="100,250")
+    ap.add_argument("--controller", default="daif")
+    ap.add_argument("--viz", action="store_true", help="also measure with the rerun dashboard on (side by side)")
+    args = ap.parse_args()
+    rows = []
+    for rate in (float(r) for r in args.rates.split(",")):
+        for viz in ([None, "/tmp/bench_companion.rrd"] if args.viz else [None]):
+            runs = [asyncio.run(one_run(rate, args.duration, args.controller, viz)) for _ in range(args.repeats)]
+            row = dict(runs[0])
+            for k in ("telemetry_hz", "cpu_percent_of_core", "loop_latency_ms_p50", "loop_latency_ms_p99"):
+                row[k] = statistics.median(r[k] for r in runs)
+            row["runs"] = runs
+            rows.append(row)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(f"{'rate':>5} {'dash':>5} {'rx Hz':>7} {'CPU %':>6} {'p50 ms':>7} {'p99 ms':>7}")
+    for r in rows:
+        print(f"{r['rate_hz']:>5.0f} {str(r['dashboard']):>5} {r['telemetry_hz']:>7.1f} {r['cpu_percent_of_core']:>6.1f} "
+              f"{r['loop_latency_ms_p50']:>7.3f} {r['loop_latency_ms_p99']:>7.3f}")
+    print(json.dumps([{k: v for k, v in r.items() if k != "runs"} for r in rows]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
