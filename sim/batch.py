@@ -148,9 +148,13 @@ def _gauss(eps: np.ndarray, prec: np.ndarray) -> np.ndarray:
     return 0.5 * (np.sum(eps * eps * prec, axis=1) - float(np.sum(np.log(prec))) + eps.shape[1] * LOG_2PI)
 
 
-def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> list[dict]:
+def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000,
+                   spe_series: list | None = None) -> list[dict]:
     """Run scenarios that differ only in delay, assumed delay, disturbances and seed; return the
-    metrics dict :func:`sim.closed_loop.simulate` would give for each."""
+    metrics dict :func:`sim.closed_loop.simulate` would give for each.
+
+    ``spe_series``, if a list, receives ``(t, |y - Cx| per run)`` at every recorded step after
+    the settling time (the active-inference controllers only): Fig. 10 without a scalar run."""
     scs = list(scenarios)
     if not scs:
         return []
@@ -541,6 +545,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000) -> li
                         acc_spe2 += spe2
                         acc_fe += fe_c
                         fe_konst += fe_k
+                        if spe_series is not None:
+                            spe_series.append((t, np.sqrt(spe2.sum(axis=1))))
                 if inwin.any():
                     peak = np.where(inwin, np.maximum(peak, aD), peak)
                     any_win |= inwin

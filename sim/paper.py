@@ -11,6 +11,7 @@ import json
 import multiprocessing
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,29 +34,82 @@ def paper_scenarios(controllers=None, delays=None, seed: int = 0, record_every: 
             for c in controllers for d in delays]
 
 
+@dataclass
+class PaperRuns:
+    """What the experiment produced: the metrics of every run, the full time series of the runs
+    the figures show (every controller at the first delay; all runs with ``full``), and
+    D-AIFC's SPE per delay for Fig. 10."""
+
+    metrics: list[dict]
+    results: list[RunResult]
+    spe_by_delay: dict
+
+
+def _task(task):
+    """One unit of parallel work: a batch of runs (metrics) or a scalar run (time series)."""
+    kind, payload = task
+    if kind == "scalar":
+        return kind, simulate(payload)
+    from .batch import simulate_batch
+    series: list = []
+    metrics = simulate_batch(payload, spe_series=series if payload[0].controller == "daif" else None)
+    return kind, (metrics, series)
+
+
 def run_paper(controllers=None, delays=None, seed: int = 0, jobs: int | None = None,
-              record_every: int = 10) -> list[RunResult]:
-    """Simulate every (controller, delay) pair, in parallel processes (``jobs``; default: all cores)."""
+              record_every: int = 10, full: bool = False) -> PaperRuns:
+    """Every (controller, delay) pair. Metrics come from the batched simulator (the runs of one
+    controller in lockstep, equal to the scalar one to 1e-9); the runs the figures plot (or all,
+    with ``full``) are simulated by the scalar simulator; in parallel processes (``jobs``)."""
+    from .batch import SUPPORTED_CONTROLLERS
+    controllers = list(controllers or PAPER_CONTROLLERS)
+    delays = list(delays or PAPER_DELAYS)
     scenarios = paper_scenarios(controllers, delays, seed, record_every)
+    tasks = []
+    for c in controllers:
+        group = [sc for sc in scenarios if sc.controller == c]
+        if full or c not in SUPPORTED_CONTROLLERS:
+            tasks += [("scalar", sc) for sc in group]
+        else:
+            tasks += [("batch", group), ("scalar", group[0])]
+    # longest first, so both processes stay busy to the end (diverging runs stop early)
+    weight = {"daif+": 3, "daif": 2, "smith": 1}
+    tasks.sort(key=lambda t: -weight.get((t[1][0] if t[0] == "batch" else t[1]).controller, 0))
     jobs = jobs or os.cpu_count() or 1
-    if jobs == 1 or len(scenarios) == 1:
-        return [simulate(sc) for sc in scenarios]
-    # longest runs first keeps both cores busy to the end (diverging runs stop early)
-    order = sorted(range(len(scenarios)), key=lambda i: scenarios[i].controller in ("aifc", "pi"))
-    with multiprocessing.get_context("fork").Pool(min(jobs, len(scenarios))) as pool:
-        done = pool.map(simulate, [scenarios[i] for i in order], chunksize=1)
-    results: list[RunResult | None] = [None] * len(scenarios)
-    for i, r in zip(order, done):
-        results[i] = r
-    return results  # type: ignore[return-value]
+    if jobs == 1:
+        done = [_task(t) for t in tasks]
+    else:
+        with multiprocessing.get_context("fork").Pool(min(jobs, len(tasks))) as pool:
+            done = pool.map(_task, tasks, chunksize=1)
+    by_key, results, spe = {}, [], {}
+    for kind, out in done:
+        if kind == "scalar":
+            results.append(out)
+            by_key.setdefault((out.scenario.controller, out.scenario.delay_s), out.metrics)
+            if out.scenario.controller == "daif":
+                spe[out.scenario.delay_s] = (out.t, out.spe)
+        else:
+            metrics, series = out
+            for m in metrics:
+                by_key[(m["controller"], m["delay_s"])] = m
+            if series:
+                t = np.array([ts for ts, _ in series])
+                values = np.array([v for _, v in series])
+                for j, m in enumerate(metrics):
+                    spe.setdefault(m["delay_s"], (t, values[:, j]))
+    order = {(sc.controller, sc.delay_s): i for i, sc in enumerate(scenarios)}
+    results.sort(key=lambda r: order[(r.scenario.controller, r.scenario.delay_s)])
+    metrics = [by_key[(sc.controller, sc.delay_s)] for sc in scenarios]
+    return PaperRuns(metrics, results, dict(sorted(spe.items())))
 
 
-def metrics_document(results: list[RunResult]) -> dict:
-    return {"runs": [{k: r.metrics.get(k) for k in METRIC_KEYS} for r in results],
-            "scenario": {"start": [-3.0, -3.0], "duration_s": 30.0, "dt_s": results[0].scenario.dt_s,
+def metrics_document(runs: PaperRuns) -> dict:
+    sc = runs.results[0].scenario
+    return {"runs": [{k: m.get(k) for k in METRIC_KEYS} for m in runs.metrics],
+            "scenario": {"start": [-3.0, -3.0], "duration_s": 30.0, "dt_s": sc.dt_s,
                          "disturbance": "(-40, -50) m/s^2 from 5 s to 7 s",
                          "gains": {"k1": 200, "k2": 500, "kappa_mu": 100, "kappa_u": 200},
-                         "noise_var": 1e-3, "seed": results[0].scenario.seed}}
+                         "noise_var": 1e-3, "seed": sc.seed}}
 
 
 def _label(r: RunResult) -> str:
@@ -65,12 +119,13 @@ def _label(r: RunResult) -> str:
     return text
 
 
-def write_figures(results: list[RunResult], out: Path, delay_s: float = 0.1) -> list[Path]:
+def write_figures(runs: PaperRuns, out: Path, delay_s: float = 0.1) -> list[Path]:
     """Figs. 5-10 of the paper (5-9 at ``delay_s``, 10: D-AIFC's SPE per delay), plus a summary."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    results = runs.results
     at = [r for r in results if abs(r.scenario.delay_s - delay_s) < 1e-9]
     paths = []
 
@@ -119,21 +174,26 @@ def write_figures(results: list[RunResult], out: Path, delay_s: float = 0.1) -> 
            lambda r: r.cross_track)
     series("fig9_free_energy.png", f"Fig. 9 - free energy (delay {delay_s} s)", "F (nats)",
            lambda r: r.free_energy if np.any(np.isfinite(r.free_energy)) else None, log=True)
-    daif = [r for r in results if r.scenario.controller == "daif"]
-    series("fig10_spe_per_delay.png", "Fig. 10 - D-AIFC sensory prediction error per delay", "|y - Cx|",
-           lambda r: r.spe, rs=daif, label=lambda r: f"delay {r.scenario.delay_s:.1f} s")
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for d, (t, spe) in runs.spe_by_delay.items():
+        ax.plot(t, spe, lw=1, label=f"delay {d:.1f} s")
+    ax.axvspan(5, 7, color="orange", alpha=0.15, label="disturbance")
+    ax.set(xlabel="t (s)", ylabel="|y - Cx|", title="Fig. 10 - D-AIFC sensory prediction error per delay")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save(fig, "fig10_spe_per_delay.png")
 
     # summary: RMS cross-track per controller and delay
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    controllers = list(dict.fromkeys(r.scenario.controller for r in results))
-    delays = sorted({r.scenario.delay_s for r in results})
+    controllers = list(dict.fromkeys(m["controller"] for m in runs.metrics))
+    delays = sorted({m["delay_s"] for m in runs.metrics})
     width = 0.8 / max(1, len(controllers))
     for j, c in enumerate(controllers):
         vals, marks = [], []
         for d in delays:
-            r = next(r for r in results if r.scenario.controller == c and r.scenario.delay_s == d)
-            vals.append(np.nan if r.metrics["diverged"] else r.metrics["rms_cross_track_m"])
-            marks.append(r.metrics["diverged"])
+            m = next(m for m in runs.metrics if m["controller"] == c and m["delay_s"] == d)
+            vals.append(np.nan if m["diverged"] else m["rms_cross_track_m"])
+            marks.append(m["diverged"])
         xs = np.arange(len(delays)) + j * width
         ax.bar(xs, vals, width, label=LABELS.get(c, c))
         for x, m in zip(xs, marks):
@@ -148,12 +208,10 @@ def write_figures(results: list[RunResult], out: Path, delay_s: float = 0.1) -> 
     return paths
 
 
-def print_table(results: list[RunResult]) -> None:
+def print_table(metrics: list[dict]) -> None:
     print(f"{'controller':<10} {'delay_s':>7} {'rms_D_m':>9} {'max_D_m':>9} {'peak_dist_m':>11} "
           f"{'rms_spe':>9} {'energy':>11}  diverged")
-    for r in results:
-        m = r.metrics
-
+    for m in metrics:
         def f(v, w=9, p=4):
             return f"{v:>{w}.{p}f}" if isinstance(v, float) else f"{'-':>{w}}"
         div = f"at {m['diverged_at_s']:.2f} s" if m["diverged"] else "no"
@@ -190,15 +248,15 @@ def run(args) -> int:
     except OSError as exc:
         raise UsageError(f"--out {out}: cannot create the folder ({exc.strerror})") from None
     t0 = time.perf_counter()
-    results = run_paper(controllers, delays, args.seed, args.jobs)
+    runs = run_paper(controllers, delays, args.seed, args.jobs, full=bool(args.rrd))
     t_sim = time.perf_counter() - t0
-    (out / "metrics.json").write_text(json.dumps(metrics_document(results), indent=2))
-    write_figures(results, out, delays[0])
+    (out / "metrics.json").write_text(json.dumps(metrics_document(runs), indent=2))
+    write_figures(runs, out, delays[0])
     if args.rrd:
         from daif_mav.viz.paper import record_paper_runs
-        record_paper_runs(results, args.rrd)
-    print_table(results)
-    print(f"\n{len(results)} runs simulated in {t_sim:.1f} s, total {time.perf_counter() - t0:.1f} s; "
+        record_paper_runs(runs.results, args.rrd)
+    print_table(runs.metrics)
+    print(f"\n{len(runs.metrics)} runs simulated in {t_sim:.1f} s, total {time.perf_counter() - t0:.1f} s; "
           f"figures and metrics.json in {out}/")
     return 0
 
