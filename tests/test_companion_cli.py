@@ -3,9 +3,7 @@
 import argparse
 import asyncio
 import json
-import os
 import signal
-import socket
 import subprocess
 import sys
 
@@ -15,6 +13,7 @@ from pymavlink import mavutil
 from daif_mav.companion.config import CompanionConfig, ConfigError, add_arguments, from_args
 from sim.emulator.emulator import Emulator, EmulatorConfig
 from sim.emulator.linkmodel import LinkParams
+from daif_mav.link import free_udp_port
 
 
 def run_cli(*args, timeout=30):
@@ -27,11 +26,6 @@ def parse(*argv):
     add_arguments(p)
     return from_args(p.parse_args(list(argv)))
 
-
-def free_udp_port():
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.parametrize("args, needle", [

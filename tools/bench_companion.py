@@ -13,19 +13,14 @@ import argparse
 import asyncio
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
 import time
 
 from daif_mav.companion import Companion, CompanionConfig
+from daif_mav.link import free_udp_port
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def one_run(rate_hz: float, duration_s: float, controller: str, viz: str | None) -> dict:

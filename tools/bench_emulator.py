@@ -20,7 +20,6 @@ import csv
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,11 +36,6 @@ from daif_mav.link import open_endpoint  # noqa: E402
 VEL_MASK = 0x09C7
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_s(pid: int) -> float:

@@ -50,14 +50,14 @@ offset_ns, local_ns)``, ``TimesyncEstimator(window)`` (``add``, ``best``, ``offs
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .connection import ConnectionSpec, parse_connection
+from .connection import ConnectionSpec, free_udp_port, parse_connection
 from .endpoint import FrameParser, MavEndpoint, Received, open_endpoint
 from .timesync import (TimesyncEstimator, TimesyncSample, is_timesync_request, timesync_reply,
                        timesync_request, timesync_sample)
 from .tlog import TlogWriter
 
 __all__ = [
-    "mavlink", "ConnectionSpec", "parse_connection", "MavEndpoint", "Received", "FrameParser",
+    "mavlink", "ConnectionSpec", "free_udp_port", "parse_connection", "MavEndpoint", "Received", "FrameParser",
     "open_endpoint", "TlogWriter", "TimesyncEstimator", "TimesyncSample", "is_timesync_request",
     "timesync_reply", "timesync_request", "timesync_sample",
 ]

@@ -120,3 +120,11 @@ def parse_connection(s: str) -> ConnectionSpec:
     if port == 0 and kind in ("udpout", "tcpout"):
         raise ValueError(f"destination port must not be 0 in connection string {s!r}")
     return ConnectionSpec(kind, host, port)
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port free on ``host`` right now (for tests and tools that start two processes)."""
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
