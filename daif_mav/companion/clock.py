@@ -6,6 +6,9 @@ on real hardware and K when the emulator runs K times faster than wall time), an
 one-way delay as half the median round trip, in remote seconds (a link's asymmetry cannot be
 observed). The median follows a delay change within half a window and is unbiased under
 symmetric jitter, where the minimum would under-estimate it.
+
+Only replies to requests we made count (``request`` registers each one; a reply is used once):
+a forged or replayed TIMESYNC would otherwise move the clock and the delay estimate.
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ class RemoteClock:
         self._remote_ref_ns = 0.0
         self.rtt_s: float | None = None
         self.resets = 0
+        self._pending: collections.OrderedDict = collections.OrderedDict()  # ts1 of requests
+        self.unmatched = 0  # replies to no request of ours (forged, replayed, duplicated)
 
     @property
     def synced(self) -> bool:
@@ -44,10 +49,22 @@ class RemoteClock:
         self.rate, self.rtt_s = 1.0, None
         self.resets += 1
 
+    def request(self, now_ns: int, keep: int = 256) -> int:
+        """Register a TIMESYNC request sent now; returns its ``ts1`` (the last ``keep`` count)."""
+        ts1 = int(now_ns)
+        self._pending[ts1] = None
+        while len(self._pending) > keep:
+            self._pending.popitem(last=False)
+        return ts1
+
     def add(self, ts1_ns: int, tc1_ns: int, now_ns: int) -> bool:
         """One round trip: our request stamped ts1 (local), the remote clock tc1, received now.
 
-        Returns False (and keeps nothing) for an impossible sample (negative round trip)."""
+        Returns False (and keeps nothing) for a reply to no pending request of ours, or an
+        impossible sample (negative round trip, remote clock <= 0)."""
+        if self._pending.pop(ts1_ns, 0) is not None:
+            self.unmatched += 1
+            return False
         rtt = now_ns - ts1_ns
         if rtt < 0 or tc1_ns <= 0:
             return False

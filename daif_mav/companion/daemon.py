@@ -322,7 +322,7 @@ class Companion:
                 self._send(mav.MAVLink_heartbeat_message(
                     mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3))
             if self.target_sysid is not None:
-                self._send(mav.MAVLink_timesync_message(0, time.monotonic_ns()))
+                self._send(mav.MAVLink_timesync_message(0, self.clock.request(time.monotonic_ns())))
             await asyncio.sleep(0.1 / min(max(self.clock.rate, 1.0), 20.0))
 
     async def _health(self) -> None:
