@@ -40,6 +40,7 @@ async def one_run(rate_hz: float, duration_s: float, controller: str, viz: str |
         while companion.phase != "tracking":
             await asyncio.sleep(0.01)
         cpu["t0"], cpu["c0"], cpu["n0"] = time.monotonic(), time.process_time(), companion.metrics.received
+        cpu["s0"] = companion.metrics.setpoints
         while companion.phase == "tracking":
             cpu["t1"], cpu["c1"], cpu["n1"] = time.monotonic(), time.process_time(), companion.metrics.received
             cpu["s1"] = companion.metrics.setpoints
@@ -55,6 +56,8 @@ async def one_run(rate_hz: float, duration_s: float, controller: str, viz: str |
     wall = cpu["t1"] - cpu["t0"]
     return {"rate_hz": rate_hz, "controller": controller, "dashboard": bool(viz),
             "telemetry_hz": (cpu["n1"] - cpu["n0"]) / wall,
+            # one setpoint per telemetry sample while tracking = the loop keeps up
+            "setpoints_per_sample": (cpu["s1"] - cpu["s0"]) / max(1, cpu["n1"] - cpu["n0"]),
             "cpu_percent_of_core": 100.0 * (cpu["c1"] - cpu["c0"]) / wall,
             "loop_latency_ms_p50": doc["loop_latency_ms_p50"], "loop_latency_ms_p99": doc["loop_latency_ms_p99"],
             "telemetry_received": doc["telemetry_received"], "setpoints_sent": doc["setpoints_sent"]}
@@ -74,16 +77,18 @@ def main() -> int:
         for viz in ([None, "/tmp/bench_companion.rrd"] if args.viz else [None]):
             runs = [asyncio.run(one_run(rate, args.duration, args.controller, viz)) for _ in range(args.repeats)]
             row = dict(runs[0])
-            for k in ("telemetry_hz", "cpu_percent_of_core", "loop_latency_ms_p50", "loop_latency_ms_p99"):
+            for k in ("telemetry_hz", "setpoints_per_sample", "cpu_percent_of_core", "loop_latency_ms_p50",
+                      "loop_latency_ms_p99"):
                 row[k] = statistics.median(r[k] for r in runs)
             row["runs"] = runs
             rows.append(row)
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    print(f"{'rate':>5} {'dash':>5} {'rx Hz':>7} {'CPU %':>6} {'p50 ms':>7} {'p99 ms':>7}")
+    print(f"{'rate':>5} {'dash':>5} {'rx Hz':>7} {'sp/rx':>6} {'CPU %':>6} {'p50 ms':>7} {'p99 ms':>7}")
     for r in rows:
-        print(f"{r['rate_hz']:>5.0f} {str(r['dashboard']):>5} {r['telemetry_hz']:>7.1f} {r['cpu_percent_of_core']:>6.1f} "
+        print(f"{r['rate_hz']:>5.0f} {str(r['dashboard']):>5} {r['telemetry_hz']:>7.1f} "
+              f"{r['setpoints_per_sample']:>6.3f} {r['cpu_percent_of_core']:>6.1f} "
               f"{r['loop_latency_ms_p50']:>7.3f} {r['loop_latency_ms_p99']:>7.3f}")
     print(json.dumps([{k: v for k, v in r.items() if k != "runs"} for r in rows]))
     return 0

@@ -460,7 +460,7 @@ class Companion:
         path = self.flight.path
         if path.extend:
             s = path.state(0.0)[: path.n_axes]
-            e = path.state(max(60.0, self.cfg.duration or 60.0))[: path.n_axes]
+            e = path.state(self.cfg.duration or 60.0)[: path.n_axes]
             return np.array([s, e])[:, :2]
         return path.points[:, :2]
 
