@@ -16,6 +16,8 @@ from __future__ import annotations
 import collections
 import statistics
 
+import numpy as np
+
 
 class RemoteClock:
     """Maps local monotonic time to the autopilot's boot clock and estimates the link delay.
@@ -34,6 +36,8 @@ class RemoteClock:
         self._remote_ref_ns = 0.0
         self.rtt_s: float | None = None
         self.resets = 0
+        self.rate_window_s = 30.0  # autopilot seconds over which the clock rate is fitted
+        self._long: collections.deque = collections.deque(maxlen=1024)  # (mid, remote) for the rate
         self._pending: collections.OrderedDict = collections.OrderedDict()  # ts1 of requests
         self.unmatched = 0  # replies to no request of ours (forged, replayed, duplicated)
 
@@ -46,6 +50,7 @@ class RemoteClock:
     def reset(self) -> None:
         """Forget everything (the autopilot rebooted: its clock restarted)."""
         self._samples.clear()
+        self._long.clear()
         self.rate, self.rtt_s = 1.0, None
         self.resets += 1
 
@@ -72,25 +77,28 @@ class RemoteClock:
             self.reset()  # the remote clock jumped back by more than 1 s: a reboot
         mid = ts1_ns + rtt // 2
         self._samples.append((mid, tc1_ns, rtt))
+        self._long.append((mid, tc1_ns))
         horizon = now_ns - int(self.window_s / self.rate * 1e9)
         while len(self._samples) > 3 and self._samples[0][0] < horizon:
             self._samples.popleft()
+        horizon = now_ns - int(self.rate_window_s / self.rate * 1e9)
+        while len(self._long) > 3 and self._long[0][0] < horizon:
+            self._long.popleft()
         self._fit()
         return True
 
     def _fit(self) -> None:
         s = self._samples
-        n = len(s)
         mids = [m for m, _, _ in s]
-        remotes = [r for _, r, _ in s]
-        if n >= 4 and mids[-1] - mids[0] > 50_000_000:
-            # least squares slope of remote vs local (rate), anchored at the means
-            lm = sum(mids) / n
-            rm = sum(remotes) / n
-            sxx = sum((m - lm) ** 2 for m in mids)
-            sxy = sum((m - lm) * (r - rm) for m, r in zip(mids, remotes))
+        if len(self._long) >= 4 and self._long[-1][0] - self._long[0][0] > 50_000_000:
+            # least-squares slope of remote vs local over the long window: the clock rate (a
+            # constant, so the long window averages the link's jitter away)
+            a = np.array(self._long, dtype=float)
+            lm, rm = a[:, 0].mean(), a[:, 1].mean()
+            dl = a[:, 0] - lm
+            sxx = float(dl @ dl)
             if sxx > 0:
-                rate = sxy / sxx
+                rate = float(dl @ (a[:, 1] - rm)) / sxx
                 if 0.01 < rate < 1000:
                     self.rate = rate
         # offset: the median of the samples' offsets at the fitted rate (robust to one bad trip)
