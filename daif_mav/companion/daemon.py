@@ -81,6 +81,7 @@ class Companion:
         self._acks: dict[int, asyncio.Future] = {}
         self._statustext: list[str] = []
         self._t_track0: float | None = None
+        self._reboot_candidates: list[float] = []  # samples on a new, earlier timeline
         self._home_amsl_m: float | None = None
         self._failsafe = False
         self._status_ns = 0
@@ -175,12 +176,22 @@ class Companion:
                 self._acks.pop(command, None)
         return None
 
+    async def command_until_accepted(self, command: int, *params: float, timeout_s: float = 10.0) -> int | None:
+        """Repeat a command until it is accepted or ``timeout_s`` passes: a lossy link drops
+        commands and acks, and PX4 denies OFFBOARD until it has seen setpoints streaming.
+        Returns the last result (None: never answered)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            result = await self.command(command, *params)
+            if result == mav.MAV_RESULT_ACCEPTED or time.monotonic() > deadline:
+                return result
+            await asyncio.sleep(0.2)
+
     async def set_mode(self, name: str) -> bool:
-        result = await self.command(mav.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(self.flavour, name))
-        ok = result == mav.MAV_RESULT_ACCEPTED
-        if not ok:
+        result = await self.command_until_accepted(mav.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(self.flavour, name))
+        if result != mav.MAV_RESULT_ACCEPTED:
             self.say(f"mode {name} refused (result {result})", "mode", "WARN")
-        return ok
+        return result == mav.MAV_RESULT_ACCEPTED
 
     # -- tasks -----------------------------------------------------------------------------
     def _on_message(self, rx) -> None:
@@ -250,14 +261,12 @@ class Companion:
         t_s = msg.time_boot_ms / 1000.0
         why = validate_sample(pos, vel)
         if why is None and self._last_t_s is not None and t_s <= self._last_t_s:
-            if t_s < self._last_t_s - 1.0:  # the clock restarted: the autopilot rebooted
-                self.say(f"telemetry time jumped back {self._last_t_s - t_s:.1f} s (autopilot reboot?): resetting",
-                         "reject", "WARN")
-                self.clock.reset()
-                if self.flight is not None:
-                    self.flight.reset()
+            if t_s < self._last_t_s - 1.0 and self._confirms_reboot(t_s):
+                self._rebooted(t_s)
             else:
                 why = "out of order or repeated timestamp"
+        elif why is None:
+            self._reboot_candidates.clear()  # the old timeline goes on: it was a stray frame
         if why is not None:
             self.metrics.rejected += 1
             self.counters[f"rejected: {why}"] += 1
@@ -269,6 +278,29 @@ class Companion:
         self._position = (np.array(pos), np.array(vel))
         self._sample = (t_s, self._position[0], self._position[1], rx_ns)
         self._new_sample.set()
+
+    def _confirms_reboot(self, t_s: float, needed: int = 3) -> bool:
+        """A jump back of over 1 s counts as a reboot once ``needed`` samples in a row move
+        forward on the new timeline: one stale or replayed frame does not reset the flight."""
+        c = self._reboot_candidates
+        if c and t_s <= c[-1]:
+            c.clear()
+        c.append(t_s)
+        return len(c) >= needed
+
+    def _rebooted(self, t_s: float) -> None:
+        """The autopilot's clock restarted: forget the clock fit and the controller's state,
+        and move the flight's time origin so that flight time (and --duration) carries on."""
+        jump = t_s - self._last_t_s
+        self._reboot_candidates.clear()
+        self.counters["reboots"] += 1
+        self.say(f"telemetry time jumped back {-jump:.1f} s (autopilot reboot?): resetting", "reject", "WARN")
+        self.clock.reset()
+        if self._t_track0 is not None:
+            self._t_track0 += jump
+        if self.flight is not None:
+            self.flight.target.t0_s += jump
+            self.flight.reset()
 
     async def _controller(self) -> None:
         cfg = self.cfg
@@ -439,7 +471,7 @@ class Companion:
         alt = cfg.altitude
         if self.flavour == "px4":
             alt = self._home_amsl_m + cfg.altitude if self._home_amsl_m is not None else math.nan
-        result = await self.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
+        result = await self.command_until_accepted(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
         if result != mav.MAV_RESULT_ACCEPTED:
             raise CompanionError(f"takeoff refused (result {result})")
         self.say(f"taking off to {cfg.altitude:g} m")

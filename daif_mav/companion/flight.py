@@ -99,9 +99,9 @@ class FlightMetrics:
         self.delay_estimate_s = None
 
     def add(self, rec: StepRecord, t_track: float) -> None:
-        if self.t_first is None:
-            self.t_first = rec.t_flight_s
-        self.t_last = rec.t_flight_s
+        if self.t_first is None:  # flight time, not the autopilot's clock (which a reboot restarts)
+            self.t_first = t_track
+        self.t_last = t_track
         self.delay_estimate_s = rec.delay_estimate_s
         self.saturations += int(rec.saturated)
         if t_track < self.settle_s:

@@ -1,0 +1,110 @@
+"""Outages with real processes: the emulator killed and restarted under a running companion,
+and the companion SIGKILLed under a running emulator."""
+
+import asyncio
+import io
+import sys
+
+import numpy as np
+from pymavlink import mavutil
+
+from daif_mav.companion import Companion, CompanionConfig
+from daif_mav.link import free_udp_port
+from hostile import spy_when_ready
+from sim.emulator.emulator import Emulator, EmulatorConfig
+
+SPEEDUP = 4.0
+
+
+async def _until(predicate, timeout_s: float, what: str, poll_s: float = 0.01) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not predicate():
+        assert loop.time() < deadline, f"timed out after {timeout_s} s waiting for {what}"
+        await asyncio.sleep(poll_s)
+
+
+async def _spawn(*args):
+    return await asyncio.create_subprocess_exec(sys.executable, "-m", "daif_mav", *args,
+                                                stdout=asyncio.subprocess.DEVNULL,
+                                                stderr=asyncio.subprocess.PIPE)
+
+
+async def _kill(proc):
+    if proc.returncode is None:
+        proc.kill()
+    await proc.wait()
+
+
+async def test_emulator_killed_and_restarted_the_companion_holds_and_carries_on():
+    port = free_udp_port()
+    sim_args = ("sim", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", str(SPEEDUP),
+                "--arm-delay", "1", "--latency", "0.05", "--quiet")
+    cfg = CompanionConfig(connect=f"udpin://127.0.0.1:{port}", arm=True, duration=300.0,
+                          quiet=True).validate()
+    out = io.StringIO()
+    comp = Companion(cfg, out=out)
+    task = asyncio.create_task(comp.run())
+    sim = await _spawn(*sim_args)
+    try:
+        spy = await asyncio.wait_for(spy_when_ready(comp), 30)
+        await _until(lambda: comp.phase == "tracking" and comp._last_t_s - comp._t_track0 > 5.0,
+                     30, "5 s of tracking")
+        await _kill(sim)                                          # SIGKILL
+        await _until(lambda: comp._failsafe, 5, "the companion's no-telemetry failsafe")
+        sent = comp.metrics.setpoints
+        await asyncio.sleep(0.3)
+        assert comp.metrics.setpoints > sent + 3                 # still streaming zero velocity
+        steps_in_outage = len(spy.steps)
+        sim = await _spawn(*sim_args)                            # a new boot, same port
+        await _until(lambda: comp.counters["reboots"] >= 1 and not comp._failsafe
+                     and len(spy.segments[-1]) > 30, 30, "tracking on the new boot")
+        await _until(lambda: comp.clock.synced, 10, "the clock fit on the new boot")
+        assert not task.done()                                    # the same companion, no restart
+        assert len(spy.steps) > steps_in_outage + 30
+        spy.check()
+        assert comp.clock.resets >= 1 and comp.target_sysid == 1
+        assert 0.03 < comp.clock.one_way_s < 0.07               # 50 ms each way, measured again
+        log = out.getvalue()
+        assert "no telemetry" in log and "reboot" in log and "telemetry back" in log, log
+        comp.stop("test over")
+        await asyncio.wait_for(task, 10)
+    finally:
+        if not task.done():
+            task.cancel()
+        await _kill(sim)
+
+
+async def test_companion_sigkilled_the_emulator_holds_and_the_tlog_is_readable(tmp_path):
+    port = free_udp_port()
+    tlog = tmp_path / "companion.tlog"
+    proc = await _spawn("companion", "--connect", f"udpin://127.0.0.1:{port}", "--arm",
+                        "--duration", "300", "--quiet", "--tlog", str(tlog))
+    emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}", speedup=SPEEDUP,
+                                  arm_delay_s=1.0))
+    await emu.start()
+    try:
+        await emu.wait_for(lambda e: e.truth().mode == "OFFBOARD", 40)
+        t_off = emu.now()
+        await emu.wait_for(lambda e: e.now() > t_off + 4.0, 10)
+        await _kill(proc)
+        t_kill = emu.now()
+        await emu.wait_for(lambda e: e.truth().mode != "OFFBOARD", 5)
+        t_failsafe = emu.now()
+        tr = emu.truth()
+        assert tr.mode == "HOLD" and tr.armed
+        assert emu.counters()["failsafe.offboard_loss"] >= 1
+        assert 0.9 <= t_failsafe - t_kill <= 1.2                # COM_OF_LOSS_T = 1 s
+        await emu.wait_for(lambda e: e.now() > t_failsafe + 3.0, 5)
+        tr = emu.truth()
+        assert tr.mode == "HOLD" and not tr.on_ground and -tr.position[2] > 4.0
+        assert np.linalg.norm(tr.velocity) < 0.3               # holding position
+    finally:
+        await _kill(proc)
+        await emu.stop()
+    log = mavutil.mavlink_connection(str(tlog))
+    types = {}
+    while (m := log.recv_msg()) is not None:
+        types[m.get_type()] = types.get(m.get_type(), 0) + 1
+    assert types.get("SET_POSITION_TARGET_LOCAL_NED", 0) > 50, types
+    assert types.get("LOCAL_POSITION_NED", 0) > 100 and types.get("HEARTBEAT", 0) > 3, types
