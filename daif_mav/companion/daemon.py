@@ -176,22 +176,12 @@ class Companion:
                 self._acks.pop(command, None)
         return None
 
-    async def command_until_accepted(self, command: int, *params: float, timeout_s: float = 10.0) -> int | None:
-        """Repeat a command until it is accepted or ``timeout_s`` passes: a lossy link drops
-        commands and acks, and PX4 denies OFFBOARD until it has seen setpoints streaming.
-        Returns the last result (None: never answered)."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            result = await self.command(command, *params)
-            if result == mav.MAV_RESULT_ACCEPTED or time.monotonic() > deadline:
-                return result
-            await asyncio.sleep(0.2)
-
     async def set_mode(self, name: str) -> bool:
-        result = await self.command_until_accepted(mav.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(self.flavour, name))
-        if result != mav.MAV_RESULT_ACCEPTED:
+        result = await self.command(mav.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(self.flavour, name))
+        ok = result == mav.MAV_RESULT_ACCEPTED
+        if not ok:
             self.say(f"mode {name} refused (result {result})", "mode", "WARN")
-        return result == mav.MAV_RESULT_ACCEPTED
+        return ok
 
     # -- tasks -----------------------------------------------------------------------------
     def _on_message(self, rx) -> None:
@@ -471,7 +461,7 @@ class Companion:
         alt = cfg.altitude
         if self.flavour == "px4":
             alt = self._home_amsl_m + cfg.altitude if self._home_amsl_m is not None else math.nan
-        result = await self.command_until_accepted(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
+        result = await self.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
         if result != mav.MAV_RESULT_ACCEPTED:
             raise CompanionError(f"takeoff refused (result {result})")
         self.say(f"taking off to {cfg.altitude:g} m")
