@@ -176,12 +176,22 @@ class Companion:
                 self._acks.pop(command, None)
         return None
 
+    async def command_until_accepted(self, command: int, *params: float, timeout_s: float = 10.0) -> int | None:
+        """Repeat a command until it is accepted or ``timeout_s`` passes: a lossy link drops
+        commands and acks, and PX4 denies OFFBOARD until it has seen setpoints streaming.
+        Returns the last result (None: never answered)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            result = await self.command(command, *params)
+            if result == mav.MAV_RESULT_ACCEPTED or time.monotonic() > deadline:
+                return result
+            await asyncio.sleep(0.2)
+
     async def set_mode(self, name: str) -> bool:
-        result = await self.command(mav.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(self.flavour, name))
-        ok = result == mav.MAV_RESULT_ACCEPTED
-        if not ok:
+        result = await self.command_until_accepted(mav.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(self.flavour, name))
+        if result != mav.MAV_RESULT_ACCEPTED:
             self.say(f"mode {name} refused (result {result})", "mode", "WARN")
-        return ok
+        return result == mav.MAV_RESULT_ACCEPTED
 
     # -- tasks -----------------------------------------------------------------------------
     def _on_message(self, rx) -> None:
@@ -348,9 +358,10 @@ class Companion:
             await asyncio.sleep(0.1 / min(max(self.clock.rate, 1.0), 20.0))
 
     async def _health(self) -> None:
+        """20 Hz of the autopilot's clock: freshness, hold streaming, status line."""
         cfg = self.cfg
         while True:
-            await asyncio.sleep(0.05)
+            await asyncio.sleep(0.05 / min(max(self.clock.rate, 1.0), 20.0))
             now = time.monotonic_ns()
             stale = self._last_rx_ns == 0 or (now - self._last_rx_ns) / 1e9 > cfg.telemetry_timeout
             if self.phase == TRACKING:
@@ -461,7 +472,7 @@ class Companion:
         alt = cfg.altitude
         if self.flavour == "px4":
             alt = self._home_amsl_m + cfg.altitude if self._home_amsl_m is not None else math.nan
-        result = await self.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
+        result = await self.command_until_accepted(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt)
         if result != mav.MAV_RESULT_ACCEPTED:
             raise CompanionError(f"takeoff refused (result {result})")
         self.say(f"taking off to {cfg.altitude:g} m")
