@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import json
 import sys
 
@@ -35,16 +36,24 @@ def rss_mb() -> float:
 
 
 class LatencySink:
-    """A dashboard sink that keeps (flight time, loop latency ms) of every control step."""
+    """A dashboard sink that keeps the loop latency (ms) of the control steps of the first
+    and of the latest simulated minute (constant memory: it must not blur the RSS figure)."""
 
     def __init__(self):
-        self.rows: list[tuple[float, float]] = []
+        self.first: list[float] = []
+        self.last: collections.deque = collections.deque()
         self.t0: float | None = None
+        self.t = 0.0
 
     def log_step(self, rec) -> None:
         if self.t0 is None:
             self.t0 = rec.t_flight_s
-        self.rows.append((rec.t_flight_s - self.t0, rec.loop_latency_ms))
+        self.t = t = rec.t_flight_s - self.t0
+        if t < 60.0:
+            self.first.append(rec.loop_latency_ms)
+        self.last.append((t, rec.loop_latency_ms))
+        while self.last[0][0] < t - 60.0:
+            self.last.popleft()
 
     def log_event(self, event) -> None:
         pass
@@ -115,10 +124,9 @@ async def soak(minutes: float, speedup: float, latency: float, jitter: float, lo
     sent = comp.metrics.setpoints
     tally["delivered"] = f.emulator.counters().get("setpoints_received", 0)
     at = tally["at_socket"]
-    rows = np.array(sink.rows)
-    last = rows[:, 0].max()
-    first_min = rows[rows[:, 0] < 60.0, 1]
-    last_min = rows[rows[:, 0] >= last - 60.0, 1]
+    last = sink.t
+    first_min = np.array(sink.first)
+    last_min = np.array([lat for _, lat in sink.last])
 
     def pct(a, q):
         return float(np.percentile(a, q))

@@ -87,12 +87,68 @@ def validate_sample(pos, vel) -> str | None:
     return None
 
 
+class RunningStats:
+    """Count, mean, RMS, max |x| and the last value of a series, in constant memory (a
+    companion may fly for hours). ``append`` like a list; true when not empty; ``[-1]`` is the
+    last value."""
+
+    def __init__(self):
+        self.n, self._sum, self._sumsq, self.max_abs, self.last = 0, 0.0, 0.0, 0.0, None
+
+    def append(self, x: float) -> None:
+        x = float(x)
+        self.n += 1
+        self._sum += x
+        self._sumsq += x * x
+        self.max_abs = max(self.max_abs, abs(x))
+        self.last = x
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> float:
+        if i != -1 or not self.n:
+            raise IndexError("RunningStats keeps only the last value")
+        return self.last
+
+    @property
+    def mean(self) -> float | None:
+        return self._sum / self.n if self.n else None
+
+    @property
+    def rms(self) -> float | None:
+        return math.sqrt(self._sumsq / self.n) if self.n else None
+
+
+class Reservoir:
+    """A uniform random sample of at most ``size`` values of a series (seeded: reproducible),
+    for percentiles in constant memory; exact while fewer than ``size`` values came."""
+
+    def __init__(self, size: int = 20000, seed: int = 0):
+        self.size, self.n, self.values = size, 0, []
+        self._rng = np.random.default_rng(seed)
+
+    def append(self, x: float) -> None:
+        self.n += 1
+        if len(self.values) < self.size:
+            self.values.append(float(x))
+        else:
+            j = int(self._rng.integers(self.n))
+            if j < self.size:
+                self.values[j] = float(x)
+
+    def __len__(self) -> int:
+        return self.n
+
+
 class FlightMetrics:
-    """Accumulates what `--metrics` reports, from ``settle_s`` after tracking starts."""
+    """Accumulates what `--metrics` reports, from ``settle_s`` after tracking starts, in
+    constant memory: running sums, and a reservoir sample for the latency percentiles."""
 
     def __init__(self, settle_s: float):
         self.settle_s = settle_s
-        self.cross, self.along, self.spe, self.fe, self.latency_ms = [], [], [], [], []
+        self.cross, self.along, self.spe, self.fe = (RunningStats() for _ in range(4))
+        self.latency_ms = Reservoir()
         self.received = self.rejected = self.setpoints = 0
         self.saturations = 0
         self.t_first = self.t_last = None
@@ -115,18 +171,18 @@ class FlightMetrics:
 
     def document(self, controller: str) -> dict:
         def rms(v):
-            return float(np.sqrt(np.mean(np.square(v)))) if v else None
+            return v.rms
 
-        lat = np.array(self.latency_ms) if self.latency_ms else None
+        lat = np.array(self.latency_ms.values) if self.latency_ms else None
         return {
             "controller": controller,
             "duration_s": (self.t_last - self.t_first) if self.t_first is not None else 0.0,
             "delay_estimate_s": self.delay_estimate_s,
             "rms_cross_track_m": rms(self.cross),
-            "max_cross_track_m": float(np.max(np.abs(self.cross))) if self.cross else None,
+            "max_cross_track_m": self.cross.max_abs if self.cross else None,
             "rms_along_track_m": rms(self.along),
             "rms_spe": rms(self.spe),
-            "mean_free_energy": float(np.mean(self.fe)) if self.fe else None,
+            "mean_free_energy": self.fe.mean,
             "telemetry_received": self.received,
             "telemetry_rejected": self.rejected,
             "setpoints_sent": self.setpoints,
