@@ -82,13 +82,8 @@ def run_paper(controllers=None, delays=None, seed: int = 0, jobs: int | None = N
         with multiprocessing.get_context("fork").Pool(min(jobs, len(tasks))) as pool:
             done = pool.map(_task, tasks, chunksize=1)
     by_key, results, spe = {}, [], {}
-    for kind, out in done:
-        if kind == "scalar":
-            results.append(out)
-            by_key.setdefault((out.scenario.controller, out.scenario.delay_s), out.metrics)
-            if out.scenario.controller == "daif":
-                spe[out.scenario.delay_s] = (out.t, out.spe)
-        else:
+    for kind, out in done:  # the batches first: their metrics and SPE series win
+        if kind == "batch":
             metrics, series = out
             for m in metrics:
                 by_key[(m["controller"], m["delay_s"])] = m
@@ -96,7 +91,14 @@ def run_paper(controllers=None, delays=None, seed: int = 0, jobs: int | None = N
                 t = np.array([ts for ts, _ in series])
                 values = np.array([v for _, v in series])
                 for j, m in enumerate(metrics):
-                    spe.setdefault(m["delay_s"], (t, values[:, j]))
+                    spe[m["delay_s"]] = (t, values[:, j])
+    for kind, out in done:
+        if kind == "scalar":
+            results.append(out)
+            by_key.setdefault((out.scenario.controller, out.scenario.delay_s), out.metrics)
+            if out.scenario.controller == "daif":
+                keep = out.t >= out.scenario.settle_s
+                spe.setdefault(out.scenario.delay_s, (out.t[keep], out.spe[keep]))
     order = {(sc.controller, sc.delay_s): i for i, sc in enumerate(scenarios)}
     results.sort(key=lambda r: order[(r.scenario.controller, r.scenario.delay_s)])
     metrics = [by_key[(sc.controller, sc.delay_s)] for sc in scenarios]
@@ -174,11 +176,17 @@ def write_figures(runs: PaperRuns, out: Path, delay_s: float = 0.1) -> list[Path
            lambda r: r.cross_track)
     series("fig9_free_energy.png", f"Fig. 9 - free energy (delay {delay_s} s)", "F (nats)",
            lambda r: r.free_energy if np.any(np.isfinite(r.free_energy)) else None, log=True)
+    # Fig. 10: the raw SPE traces of different delays lie on top of each other, so show each
+    # delay's 0.5 s moving RMS, with distinct line styles
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for d, (t, spe) in runs.spe_by_delay.items():
-        ax.plot(t, spe, lw=1, label=f"delay {d:.1f} s")
+    styles = ["-", "--", "-.", ":", (0, (5, 1))]
+    for j, (d, (t, spe)) in enumerate(runs.spe_by_delay.items()):
+        n = max(1, int(round(0.5 / max(float(np.median(np.diff(t))), 1e-9)))) if len(t) > 1 else 1
+        rms = np.sqrt(np.convolve(spe ** 2, np.ones(n) / n, mode="valid"))  # trailing window
+        ax.plot(t[n - 1:], rms, lw=1.4, ls=styles[j % len(styles)], label=f"delay {d:.1f} s (RMS {np.sqrt(np.mean(spe ** 2)):.4f})")
     ax.axvspan(5, 7, color="orange", alpha=0.15, label="disturbance")
-    ax.set(xlabel="t (s)", ylabel="|y - Cx|", title="Fig. 10 - D-AIFC sensory prediction error per delay")
+    ax.set(xlabel="t (s)", ylabel="|y - Cx|, 0.5 s moving RMS",
+           title="Fig. 10 - D-AIFC sensory prediction error per delay (after 3 s)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     save(fig, "fig10_spe_per_delay.png")
