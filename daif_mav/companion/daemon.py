@@ -387,7 +387,7 @@ class Companion:
         pos = self._position[0] if self._position is not None else None
         where = f"N {pos[0]:6.1f} E {pos[1]:6.1f} alt {-pos[2]:5.1f}" if pos is not None else "no telemetry"
         err = f"xtrack {m.cross[-1]:+6.2f} m" if m.cross else "xtrack   -   "
-        delay = m.delay_estimate_s
+        delay = m.last_delay_s
         d = f"delay {delay * 1000:5.0f} ms" if delay is not None else "delay   -   "
         rate = f"{m.received} rx"
         self.out.write(f"\r\033[K{self.phase:<10} {self.mode:<9} {where}  {err}  {d}  {rate}")

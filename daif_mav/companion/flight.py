@@ -152,13 +152,16 @@ class FlightMetrics:
         self.received = self.rejected = self.setpoints = 0
         self.saturations = 0
         self.t_first = self.t_last = None
-        self.delay_estimate_s = None
+        self.delay_s = Reservoir()  # the predictor's horizon, every step
+        self.last_delay_s = None
 
     def add(self, rec: StepRecord, t_track: float) -> None:
         if self.t_first is None:  # flight time, not the autopilot's clock (which a reboot restarts)
             self.t_first = t_track
         self.t_last = t_track
-        self.delay_estimate_s = rec.delay_estimate_s
+        if rec.delay_estimate_s is not None:
+            self.delay_s.append(rec.delay_estimate_s)
+            self.last_delay_s = rec.delay_estimate_s
         self.saturations += int(rec.saturated)
         if t_track < self.settle_s:
             return
@@ -169,6 +172,11 @@ class FlightMetrics:
         if rec.free_energy is not None:
             self.fe.append(rec.free_energy)
 
+    @property
+    def delay_estimate_s(self) -> float | None:
+        """The median predictor horizon so far (telemetry age + uplink + modelled dead time)."""
+        return float(np.median(self.delay_s.values)) if self.delay_s else None
+
     def document(self, controller: str) -> dict:
         def rms(v):
             return v.rms
@@ -177,7 +185,7 @@ class FlightMetrics:
         return {
             "controller": controller,
             "duration_s": (self.t_last - self.t_first) if self.t_first is not None else 0.0,
-            "delay_estimate_s": self.delay_estimate_s,
+            "delay_estimate_s": self.delay_estimate_s,  # median horizon of the flight
             "rms_cross_track_m": rms(self.cross),
             "max_cross_track_m": self.cross.max_abs if self.cross else None,
             "rms_along_track_m": rms(self.along),
