@@ -34,16 +34,25 @@ def valid_frame(draw, sysid: int, compid: int, other_sysid: int):
         i = draw(st.integers(0, 5))
         vals[i] = draw(st.sampled_from([math.nan, math.inf, -math.inf, 1e30, 2e4, -150.0]))
         msg = mav.MAVLink_local_position_ned_message(draw(u32), *vals)
-    elif kind == "setpoint":
+    elif kind == "setpoint":  # for the autopilot: a used field is non-finite; else anything
+        target = draw(st.sampled_from([(1, 1), (0, 0), (draw(st.integers(0, 255)), draw(st.integers(0, 255)))]))
+        vals = [f() for _ in range(11)]
+        mask = draw(st.sampled_from([0x0DC7, 0x0C3F, 0x0DC0]))
+        if target in ((1, 1), (0, 0)):
+            used = [i for i in range(9) if not mask & (1 << i)]
+            vals[draw(st.sampled_from(used))] = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+        else:
+            mask = draw(st.integers(0, 0xFFFF))
         msg = mav.MAVLink_set_position_target_local_ned_message(
-            draw(u32), draw(st.integers(0, 255)), draw(st.integers(0, 255)),
-            draw(st.sampled_from([1, 8, 7, 9, 12, 0, 255])), draw(st.integers(0, 0xFFFF)),
-            *[f() for _ in range(11)])
-    elif kind == "command":
+            draw(u32), *target, draw(st.sampled_from([1, 8, 7, 9, 12, 0, 255])), mask, *vals)
+    elif kind == "command":  # for the autopilot too, with only non-finite or absurd parameters
+        # (not LAND / RTL / TAKEOFF: NaN parameters mean "defaults" there, so those are valid
+        # commands whatever their values, spoofs that only signing can stop)
+        absurd = st.sampled_from([math.nan, math.inf, -math.inf, 1e30, -1e30, 3.4e38])
         msg = mav.MAVLink_command_long_message(
-            draw(st.integers(0, 255)), draw(st.integers(0, 255)),
-            draw(st.sampled_from([400, 176, 22, 511, 512, 21, 20, 0, 65535])),
-            draw(st.integers(0, 255)), *[f() for _ in range(7)])
+            *draw(st.sampled_from([(1, 1), (0, 0), (9, 9)])),
+            draw(st.sampled_from([400, 176, 511, 512, 0, 65535])),
+            draw(st.integers(0, 255)), *[draw(absurd) for _ in range(7)])
     elif kind == "timesync":
         msg = mav.MAVLink_timesync_message(draw(st.integers(-2**63, 2**63 - 1)),
                                            draw(st.integers(-2**63, 2**63 - 1)))

@@ -14,6 +14,9 @@ from .connection import ConnectionSpec, parse_connection
 from .signing import SigningMAVLink
 from .tlog import TlogWriter
 
+#: udpin: a system's address changes only after the known one is this silent (wall s)
+PEER_SWITCH_S = 1.0
+PEER_SWITCH_NS = int(PEER_SWITCH_S * 1e9)
 _SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z, MAVLink signing timestamps start here
 
 
@@ -123,8 +126,10 @@ class MavEndpoint:
     """One MAVLink link. Create with :func:`open_endpoint`.
 
     udpin replies to ``peer_address``, the last address a valid frame came from, or, once
-    ``peer_system`` is set, to the last address that system's frames came from (a second
-    vehicle on the port does not divert the stream).
+    ``peer_system`` is set, to that system's address (a second vehicle on the port does not
+    divert the stream; a datagram from another address claiming the same system id is counted
+    as ``rx_peer_conflicts`` and only taken as the new address once the known one has been
+    silent for ``PEER_SWITCH_S``, as after a restart).
 
     Receiving: pass ``on_message(Received)`` (called on the event loop as bytes arrive) or
     iterate / ``await recv()`` (a bounded queue; the oldest is dropped when full, counted as
@@ -154,7 +159,7 @@ class MavEndpoint:
         self._target: tuple | None = None  # where UDP datagrams go
         self.peer_address: tuple | None = None  # last address a valid frame came from
         self.peer_system: int | None = None  # udpin: send where this system's frames come from
-        self._system_peers: dict[int, tuple] = {}
+        self._system_peers: dict[int, tuple] = {}  # sysid -> (address, last rx_ns)
         self.local_address: tuple | None = None  # bound (host, port)
         self.connected = asyncio.Event()
         self._closed = False
@@ -255,7 +260,14 @@ class MavEndpoint:
             if self.spec.kind == "udpin":
                 peers = self._system_peers
                 for m in msgs:
-                    peers[m.get_srcSystem()] = addr
+                    sysid = m.get_srcSystem()
+                    known = peers.get(sysid)
+                    # a system's address is sticky: another address claiming its id takes over
+                    # only once the known one has been silent for PEER_SWITCH_S (a restart)
+                    if known is None or known[0] == addr or rx_ns - known[1] > PEER_SWITCH_NS:
+                        peers[sysid] = (addr, rx_ns)
+                    else:
+                        c["rx_peer_conflicts"] += 1
                 self.connected.set()
         tlog = self.tlog
         for m in msgs:
@@ -332,7 +344,8 @@ class MavEndpoint:
             return False
         try:
             if self._transport is not None:
-                target = self._target or self._system_peers.get(self.peer_system) or self.peer_address
+                peer = self._system_peers.get(self.peer_system)
+                target = self._target or (peer[0] if peer else self.peer_address)
                 if target is None:
                     c["tx_no_peer"] += 1
                     return False
