@@ -66,7 +66,7 @@ def test_flooded_flight_keeps_tracking(to_companion, to_emulator):
     f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=attack), 60.0))
     m, ec, cc = f.metrics, f.emulator.counters(), f.companion.ep.counters
     sent = [fl.sent for fl in state["floods"]]
-    print("flood sent", sent, "companion", dict(cc), dict(f.companion.counters), "emulator",
+    print("flood sent", sent, "companion", dict(cc), dict(f.companion.counters), "emulator",  # -s
           {k: v for k, v in ec.items() if not k.startswith(("link", "tx", "rx"))}, f.emulator.truth().mode)
     assert min(sent) > 300 * 6, sent           # >= 6 simulated s of flood at 300/s
     state["spy"].check()                        # finite measurements, time never steps back

@@ -204,7 +204,7 @@ def test_with_signing_the_attacker_cannot_move_the_aircraft(tmp_path):
     m, emu_c, comp_c = f.metrics, f.emulator.counters(), f.companion.ep.counters
     assert stats["sent"] > 100 and stats["sim_s"] > 6.0, stats
     assert stats["modes"] == {"OFFBOARD"} and not stats["disarmed"], stats
-    assert stats["max_east_speed"] < 1.0, stats      # the path runs north; 5 m/s east never came
+    assert stats["max_east_speed"] < 1.0, stats      # the path itself: 0.75 m/s east; 5 m/s never came
     # the same bound as an unattacked flight at this latency (test_companion_sitl: 0.35 m)
     assert m["rms_cross_track_m"] < 0.35, m
     assert m["telemetry_rejected"] == 0              # fake telemetry never reached validation
