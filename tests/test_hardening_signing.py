@@ -217,3 +217,13 @@ def test_with_signing_the_attacker_cannot_move_the_aircraft(tmp_path):
     assert np.isfinite(f.emulator.truth().position).all()
     tlog = open(tmp_path / "companion.tlog", "rb").read()
     assert bytes.fromhex(KEY_HEX) not in tlog and KEY_HEX.encode() not in tlog
+
+
+def test_a_wrong_key_says_so_in_one_line():
+    from daif_mav.companion.daemon import CompanionError
+    cfg = CompanionConfig(arm=True, duration=5.0, quiet=True, connect_timeout=1.0,
+                          signing_key="c3" * 32).validate()
+    emu = EmulatorConfig(autopilot="px4", speedup=4.0, signing_key=KEY_HEX)
+    with pytest.raises(CompanionError, match=r"frames refused by signing") as exc:
+        asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu), 30.0))
+    assert "\n" not in str(exc.value) and "c3c3" not in str(exc.value)

@@ -422,7 +422,10 @@ class Companion:
         try:
             await asyncio.wait_for(self._heartbeat_seen.wait(), cfg.connect_timeout)
         except asyncio.TimeoutError:
-            raise CompanionError(f"no autopilot HEARTBEAT on {cfg.connect} within {cfg.connect_timeout:g} s") from None
+            c = self.ep.counters
+            refused = c["signing.unsigned"] + c["signing.bad_mac"] + c["signing.replayed"]
+            hint = (f" ({refused} frames refused by signing: unsigned or another key?)" if refused else "")
+            raise CompanionError(f"no autopilot HEARTBEAT on {cfg.connect} within {cfg.connect_timeout:g} s{hint}") from None
         self.say(f"autopilot: system {self.target_sysid}, {self.flavour}, mode {self.mode}")
         self.phase = PREPARING
         interval_us = 1e6 / cfg.rate
