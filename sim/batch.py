@@ -323,6 +323,16 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000,
         d_max = cfg.max_disturbance
     bp = bv = u_prev = zsp_prev = zsv_prev = yv_prev = None
 
+    def belief_step(mp, mv, yp, yv, bp, bv, exact: bool):
+        """The belief flow's exact step towards the optimum (eq. 16; eq. 7 for AIFC, prior = target)."""
+        xsp, xsv = w_prior * mp + w_obs * yp, w_prior * mv + w_obs * yv
+        if exact:
+            return xsp, xsv
+        decay = math.exp(-flow.kappa * dt * p_scalar)
+        if decay < 1e-15:
+            return xsp, xsv
+        return xsp + decay * (bp - xsp), xsv + decay * (bv - xsv)
+
     # -- metrics accumulators ----------------------------------------------------------------
     alive = np.ones(B, dtype=bool)
     diverged_at = np.full(B, np.nan)
@@ -413,16 +423,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000,
                     mup = dp_ + Mg1 * dv_ + zsp
                     muv = Me * dv_ + zsv
                     if name == "daif":
-                        xsp = w_prior * mup + w_obs * yp       # eq. 16
-                        xsv = w_prior * muv + w_obs * yv
-                        if cfg.closed_form:
-                            xp, xv = xsp, xsv
-                        else:
-                            decay = math.exp(-flow.kappa * dt * p_scalar)
-                            if decay < 1e-15:
-                                xp, xv = xsp, xsv
-                            else:
-                                xp, xv = xsp + decay * (bp - xsp), xsv + decay * (bv - xsv)
+                        xp, xv = belief_step(mup, muv, yp, yv, bp, bv, cfg.closed_form)  # eq. 15/16
                     else:
                         # joint (x, d) optimum per axis: r = [Pi_mu mu0 + Pi_o y; -G^T Pi_mu mu0 + Pi_d d]
                         r0 = ps0 * mup + po0 * yp
@@ -489,16 +490,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000,
             elif name == "aifc":
                 tgt = path.state(t)
                 tp, tv = tgt[:k], tgt[k:]
-                xsp = w_prior * tp + w_obs * yp            # eq. 7
-                xsv = w_prior * tv + w_obs * yv
-                if cfg.closed_form or i == 0:
-                    xp, xv = xsp, xsv
-                else:
-                    decay = math.exp(-flow.kappa * dt * p_scalar)
-                    if decay < 1e-15:
-                        xp, xv = xsp, xsv
-                    else:
-                        xp, xv = xsp + decay * (bp - xsp), xsv + decay * (bv - xsv)
+                xp, xv = belief_step(tp, tv, yp, yv, bp, bv, cfg.closed_form or i == 0)  # eq. 4/7
                 eop, eov = yp - xp, yv - xv
                 u = law(eop, eov, tv, 0.0 if i == 0 else dt, alive)   # eq. 6
                 if record:

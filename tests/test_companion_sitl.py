@@ -47,9 +47,12 @@ def test_takes_off_and_tracks_the_line(autopilot, setpoint):
     assert m["rms_cross_track_m"] < bound, m
     assert m["telemetry_rejected"] == 0
     assert m["setpoints_sent"] >= m["telemetry_received"] * 0.5
-    # the horizon is the measured link delay (2 x 150 ms) plus the modelled dead time
+    # the link delay is measured (150 ms each way); the horizon is telemetry age + uplink + the
+    # modelled dead time, never shorter than the link's 2 x 150 ms + dead time. (Each wall ms the
+    # loop takes is `speedup` simulated ms of age, hence the upper margin on a busy machine.)
+    assert f.companion.clock.one_way_s == pytest.approx(0.15, abs=0.03)
     dead = 0.05 if autopilot == "px4" else 0.28
-    assert m["delay_estimate_s"] == pytest.approx(0.30 + dead, abs=0.04)
+    assert 0.30 + dead - 0.02 <= m["delay_estimate_s"] <= 0.30 + dead + 0.12
 
 
 @pytest.mark.parametrize("latency_s", [0.1, 0.3, 0.5])

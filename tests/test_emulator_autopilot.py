@@ -19,6 +19,7 @@ from daif_mav.link import open_endpoint
 from sim.emulator.emulator import Emulator, EmulatorConfig
 from sim.emulator.flavours import px4_custom_mode
 from sim.emulator.linkmodel import LinkParams
+from emulator_fixture import running as _running
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -27,17 +28,9 @@ ACC_MASK = 0x0C3F
 POS_MASK = 0x0DF8  # position only
 
 
-@contextlib.asynccontextmanager
-async def running(**cfg):
-    cli = await open_endpoint("udpin:127.0.0.1:0")
-    emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{cli.local_address[1]}", **cfg))
-    await emu.start()
-    try:
-        await cli.recv_match(lambda m: m.get_type() == "HEARTBEAT", 3)
-        yield emu, cli
-    finally:
-        await emu.stop()
-        await cli.close()
+
+def running(**cfg):
+    return _running(wait_heartbeat=True, **cfg)
 
 
 async def command(cli, cmd, *params, target=(1, 1), timeout_s=3.0, seen=None) -> int:

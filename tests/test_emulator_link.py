@@ -4,31 +4,21 @@ jitter and order. A pymavlink-codec client (daif_mav.link) talks to an in-proces
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 import time
 
 import numpy as np
 import pytest
 
-from daif_mav.link import TimesyncEstimator, open_endpoint, timesync_request
-from sim.emulator.emulator import Emulator, EmulatorConfig
+from daif_mav.link import TimesyncEstimator, timesync_request
+from emulator_fixture import running
 from sim.emulator.linkmodel import LinkDirection, LinkParams, SimClock
 
-pytestmark = pytest.mark.timeout(60)
+# timing: these measure the link model to the millisecond, so README runs them on their own,
+# after the parallel run (a second test process on a 2-core machine delays both event loops)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.timing]
 
 
-@contextlib.asynccontextmanager
-async def running(**cfg):
-    """An emulator sending to a fresh udpin client on a free port; yields (emu, client)."""
-    cli = await open_endpoint("udpin:127.0.0.1:0")
-    emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{cli.local_address[1]}", **cfg))
-    await emu.start()
-    try:
-        yield emu, cli
-    finally:
-        await emu.stop()
-        await cli.close()
 
 
 async def collect(cli, seconds: float, want=None):
