@@ -12,8 +12,10 @@ Threading model:
   Python layer costs ~0.2 ms per call, ~5 ms per batch; in a thread it would hold the GIL that
   long and delay control steps (measured: p99 x1.5-2 at 100 Hz with 50 ms batches).
 
-The default batch of 0.2 s keeps the writer's CPU low (~3% of a core at 100 Hz); the live
-viewer lags by about that much.
+The default batch of 0.5 s keeps the writer's CPU low and its wake-ups rare: with the
+dashboard on, a 100 Hz companion's loop-latency p99 stayed within 20% of it off (measured
+side by side with tools/bench_companion.py --viz: 0.73 vs 0.77 ms; with 0.2 s batches 0.95 vs
+0.77 ms). The live viewer lags by about half a second.
 
 ``flush()`` waits until everything enqueued so far is in rerun; ``close()`` flushes, ends the
 writer (the .rrd gets its footer, a served viewer stops) and also runs at interpreter exit; Ctrl-C
@@ -95,7 +97,7 @@ class RerunSink:
     def __init__(self, app_id: str = "daif-mav", rrd_path=None, viewer: str | None = None, *,
                  recording_id: str | None = None, prefix: str = "", frame: str = "ned",
                  web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT,
-                 spawn_port: int = DEFAULT_SPAWN_PORT, batch_interval_s: float = 0.2, out=None):
+                 spawn_port: int = DEFAULT_SPAWN_PORT, batch_interval_s: float = 0.5, out=None):
         if viewer not in VIEWERS:
             raise ValueError(f"viewer must be 'spawn', 'serve' or None, got {viewer!r}")
         if not batch_interval_s > 0:
