@@ -10,7 +10,7 @@ that is not a multiple of the step is applied exactly.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -122,7 +122,7 @@ def simulate(sc: Scenario) -> RunResult:
             rec["pred"][j] = it.predicted
             if has_belief:
                 rec["b"][j] = it.belief
-                spe[j] = float(np.linalg.norm(y - C @ it.belief))
+                spe[j] = float(np.linalg.norm(it.eps_obs))
                 fe[j] = it.free_energy.total
             j += 1
         plant.command(u, t + sc.delay_s)
@@ -170,9 +170,3 @@ def simulate(sc: Scenario) -> RunResult:
     return RunResult(sc, t_rec, x_true, rec["y"][:n_rec], rec["u"][:n_rec], rec["b"][:n_rec],
                      rec["pred"][:n_rec], spe[:n_rec], fe[:n_rec], D, along, metrics)
 
-
-def scenario_dict(sc: Scenario) -> dict:
-    """A JSON-friendly description of a scenario."""
-    out = asdict(sc)
-    out["path"] = {"points": sc.path.points.tolist(), "speed_mps": sc.path.speed_mps}
-    return out

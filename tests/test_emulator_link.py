@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from daif_mav.link import TimesyncEstimator, timesync_request
+from daif_mav.link import RemoteClock, timesync_request
 from emulator_fixture import running
 from sim.emulator.linkmodel import LinkDirection, LinkParams, SimClock
 
@@ -95,22 +95,22 @@ async def test_timesync_rtt_and_telemetry_age_seen_by_client():
     async with running(link=LinkParams(latency_up_s=lat, latency_down_s=lat),
                        position_rate_hz=50) as (emu, cli):
         await cli.recv_match(lambda m: m.get_type() == "HEARTBEAT", 3)
-        est = TimesyncEstimator(window=32)
-        samples, lpn = [], []
+        clock = RemoteClock()
+        rtts, lpn = [], []
         for _ in range(20):
-            cli.send(timesync_request(time.monotonic_ns()))
+            cli.send(timesync_request(clock.request(time.monotonic_ns())))
             for rx in await collect(cli, 0.1, {"TIMESYNC", "LOCAL_POSITION_NED"}):
                 if rx.msg.get_type() == "TIMESYNC":
-                    s = est.add(rx.msg, rx.rx_ns)
-                    if s is not None:
-                        samples.append(s)
+                    if clock.add(rx.msg.ts1, rx.msg.tc1, rx.rx_ns):
+                        rtts.append(rx.rx_ns - rx.msg.ts1)
                 else:
                     lpn.append(rx)
-    assert len(samples) >= 15
-    rtt = np.median([s.rtt_ns for s in samples]) / 1e9
+    assert len(rtts) >= 15
+    rtt = np.median(rtts) / 1e9
     assert rtt == pytest.approx(2 * lat, abs=0.004)
+    assert clock.rtt_s == pytest.approx(2 * lat, abs=0.004)
     # the age of each sample: our clock at arrival, in the autopilot's clock, minus its stamp
-    ages = [(est.to_remote_ns(rx.rx_ns) - rx.msg.time_boot_ms * 1e6) / 1e9 for rx in lpn]
+    ages = [clock.to_remote_s(rx.rx_ns) - rx.msg.time_boot_ms / 1e3 for rx in lpn]
     assert np.median(ages) == pytest.approx(lat, abs=0.004)
 
 

@@ -10,7 +10,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from daif_mav.link import (ConnectionSpec, TimesyncEstimator, TlogWriter, is_timesync_request,
+from daif_mav.link import (ConnectionSpec, RemoteClock, TlogWriter, is_timesync_request,
                            mavlink, open_endpoint, parse_connection, timesync_reply,
                            timesync_request, timesync_sample)
 
@@ -207,12 +207,15 @@ def test_timesync_rules():
     rep = timesync_reply(req, own_clock_ns=1400 + off)
     s = timesync_sample(rep, 1800)
     assert s.rtt_ns == 800 and s.offset_ns == off
-    est = TimesyncEstimator(window=4)
-    assert est.add(req, 2000) is None  # a request is not a sample
-    est.add(timesync_reply(timesync_request(0), 300 + off), 1000)  # rtt 1000
-    est.add(rep, 1800)
-    assert est.rtt_ns == 800 and est.offset_ns == off
-    assert est.to_remote_ns(10) == 10 + off
+    clock = RemoteClock()
+    assert not clock.add(1000, 1400 + off, 1800)  # a reply to no request of ours is not a sample
+    for k in range(8):  # round trips of 800 ns, every 0.1 s: offset and RTT follow
+        t = k * 100_000_000
+        ts1 = clock.request(t + 1000)
+        assert clock.add(ts1, t + 1400 + off, t + 1800)
+    assert clock.synced and clock.rtt_s == pytest.approx(800e-9)
+    assert clock.rate == pytest.approx(1.0, abs=1e-9)
+    assert clock.to_remote_s(10) * 1e9 == pytest.approx(10 + off, abs=1.0)
 
 
 async def test_async_iteration_ends_on_close():

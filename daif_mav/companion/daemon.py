@@ -24,12 +24,11 @@ from collections import Counter
 
 import numpy as np
 
-from daif_mav.link import TlogWriter, mavlink as mav, open_endpoint, timesync_reply
+from daif_mav.link import RemoteClock, TlogWriter, mavlink as mav, open_endpoint, timesync_reply
 from daif_mav.link import modes
 from daif_mav.link.signing import key_id, load_signing_key
 from daif_mav.records import Event
 
-from .clock import RemoteClock
 from .config import CompanionConfig
 from .flight import (MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PROFILES, FlightLoop,
                      FlightMetrics, validate_sample)

@@ -256,9 +256,5 @@ class FlightLoop:
         if fe is not None:
             rec.free_energy = fe.total
             rec.free_energy_state, rec.free_energy_sensory, rec.free_energy_control = fe.state, fe.sensory, fe.control
-            rec.spe = float(np.linalg.norm(y - self.model.C @ it.belief))
+            rec.spe = float(np.linalg.norm(it.eps_obs))
         return rec
-
-    def stop_setpoint(self) -> tuple[int, np.ndarray]:
-        """(type_mask, values) of the setpoint that stops motion: zero velocity."""
-        return MASK_VELOCITY, np.zeros(3)

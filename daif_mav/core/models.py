@@ -175,10 +175,6 @@ class AxisModel(LTIModel):
         return np.array([p + g1 * v + zi for p, v, zi in zip(d[:k], dv, z[:k])]
                         + [e * v + zi for v, zi in zip(dv, z[k:])])
 
-    def state_from_measurement(self, y: np.ndarray) -> np.ndarray:
-        """A full state with the measured parts of y and zeros elsewhere (C^T y for selections)."""
-        return self.C.T @ y
-
 
 def double_integrator(n_axes: int = 2, measure: str = "pv") -> AxisModel:
     """Acceleration-commanded point mass: the nominal model of the paper's UAV (eq. 18)."""

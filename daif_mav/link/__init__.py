@@ -41,8 +41,10 @@ replay timestamp: pymavlink 2.4.50 lets one forged frame poison a stream's times
 
 TIMESYNC: ``timesync_request(local_ns)`` (tc1=0), ``timesync_reply(request, own_clock_ns)``,
 ``is_timesync_request(msg)``, ``timesync_sample(reply, now_ns) -> TimesyncSample(rtt_ns,
-offset_ns, local_ns)``, ``TimesyncEstimator(window)`` (``add``, ``best``, ``offset_ns``,
-``rtt_ns``, ``to_remote_ns``). offset = remote - local = (2 tc1 - ts1 - now) / 2.
+offset_ns, local_ns)``. offset = remote - local = (2 tc1 - ts1 - now) / 2.
+``RemoteClock`` (``clock.py``): the autopilot's clock and the link delay from our own round
+trips: ``request(now_ns) -> ts1``, ``add(ts1, tc1, now_ns)``, ``to_remote_s(local_ns)``,
+``rate``, ``rtt_s``, ``one_way_s``, ``synced``, ``reset()``.
 
 ``mavlink``: the pymavlink dialect module (message classes, MAV_* constants).
 ``daif_mav.link.modes``: PX4 / ArduPilot Copter flight-mode encodings (companion side).
@@ -52,12 +54,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .connection import ConnectionSpec, free_udp_port, parse_connection
 from .endpoint import FrameParser, MavEndpoint, Received, open_endpoint
-from .timesync import (TimesyncEstimator, TimesyncSample, is_timesync_request, timesync_reply,
+from .clock import RemoteClock
+from .timesync import (TimesyncSample, is_timesync_request, timesync_reply,
                        timesync_request, timesync_sample)
 from .tlog import TlogWriter
 
 __all__ = [
     "mavlink", "ConnectionSpec", "free_udp_port", "parse_connection", "MavEndpoint", "Received", "FrameParser",
-    "open_endpoint", "TlogWriter", "TimesyncEstimator", "TimesyncSample", "is_timesync_request",
+    "open_endpoint", "TlogWriter", "RemoteClock", "TimesyncSample", "is_timesync_request",
     "timesync_reply", "timesync_request", "timesync_sample",
 ]
