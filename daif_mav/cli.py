@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     "demo": "daif_mav.demo",
     "replay": "daif_mav.viz.replay",
     "sweep": "sim.sweep",
+    "proxy": "daif_mav.link.proxy",
 }
 
 

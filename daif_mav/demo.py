@@ -60,7 +60,7 @@ class TraceSink:
 
 async def fly_one(controller: str, args, out: Path, tag: str) -> tuple[dict, TraceSink]:
     from sim.emulator.emulator import EmulatorConfig
-    from sim.emulator.linkmodel import LinkParams
+    from daif_mav.link.linkmodel import LinkParams
 
     inner = None
     try:

@@ -122,7 +122,7 @@ class _PILaw:
         self.integral = np.zeros((B, k))
         self.saturations = np.zeros(B, dtype=np.int64)
 
-    def __call__(self, e_p, e_v, tgt_v, dt: float, alive) -> np.ndarray:
+    def __call__(self, e_p, e_v, tgt_v, dt: float, alive, offset=None) -> np.ndarray:
         if self.kind == "acceleration":
             cmd = -self.k1 * e_p - self.k2 * e_v
             integral = None
@@ -131,6 +131,8 @@ class _PILaw:
             cmd = -self.k2 * e_p - self.k1 * integral
             if self.feedforward:
                 cmd = cmd + tgt_v
+        if offset is not None:
+            cmd = cmd + offset
         sat = None
         if self.max_command is not None:
             norm = np.sqrt(np.sum(cmd * cmd, axis=1))
@@ -320,7 +322,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000,
             A_d = ps0 + po0
             den_d = ps0 * (Gg1 * Gg1 + Gg2 * Gg2) * po0 / A_d
         d_ff = cfg.disturbance_feedforward
-        d_max = cfg.max_disturbance
+        d_max = ctrl.max_disturbance  # the scalar controller's bound (configured, or what max_command cancels)
     bp = bv = u_prev = zsp_prev = zsv_prev = yv_prev = None
 
     def belief_step(mp, mv, yp, yv, bp, bv, exact: bool):
@@ -463,9 +465,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000,
                     xpp = xpp + Hg2 * d
                     xpv = xpv + Hg1 * d
                 phi_p, phi_v = xpp - tgt_p, xpv - tgt_v
-                a_bar = law(phi_p, phi_v, tgt_v, step_dt, alive)
-                if name == "daif+" and d_ff:
-                    a_bar = a_bar - d / mb
+                a_bar = law(phi_p, phi_v, tgt_v, step_dt, alive,
+                            -d / mb if name == "daif+" and d_ff else None)
                 if i == 0:
                     u = a_bar
                 elif c_decay < 1e-15:

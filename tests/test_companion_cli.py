@@ -12,7 +12,7 @@ from pymavlink import mavutil
 
 from daif_mav.companion.config import CompanionConfig, ConfigError, add_arguments, from_args
 from sim.emulator.emulator import Emulator, EmulatorConfig
-from sim.emulator.linkmodel import LinkParams
+from daif_mav.link.linkmodel import LinkParams
 from daif_mav.link import free_udp_port
 
 

@@ -18,7 +18,7 @@ from daif_mav.link import mavlink as mav
 from daif_mav.link import open_endpoint
 from sim.emulator.emulator import Emulator, EmulatorConfig
 from sim.emulator.flavours import px4_custom_mode
-from sim.emulator.linkmodel import LinkParams
+from daif_mav.link.linkmodel import LinkParams
 from emulator_fixture import running as _running
 
 pytestmark = pytest.mark.timeout(60)

@@ -12,7 +12,7 @@ import pytest
 
 from daif_mav.link import RemoteClock, timesync_request
 from emulator_fixture import running
-from sim.emulator.linkmodel import LinkDirection, LinkParams, SimClock
+from daif_mav.link.linkmodel import LinkDirection, LinkParams, SimClock
 
 # timing: these measure the link model to the millisecond, so README runs them on their own,
 # after the parallel run (a second test process on a 2-core machine delays both event loops)

@@ -19,7 +19,7 @@ from daif_mav.link import FrameParser, mavlink as mav
 from daif_mav.sitl import fly_sitl
 from hostile import Flood, datagram, spy_when_ready
 from sim.emulator.emulator import EmulatorConfig
-from sim.emulator.linkmodel import LinkParams
+from daif_mav.link.linkmodel import LinkParams
 
 
 def _malformed(c):

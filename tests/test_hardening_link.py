@@ -11,7 +11,7 @@ from daif_mav.link import mavlink as mav, open_endpoint
 from daif_mav.sitl import fly_sitl
 from hostile import spy_when_ready
 from sim.emulator.emulator import EmulatorConfig
-from sim.emulator.linkmodel import LinkParams
+from daif_mav.link.linkmodel import LinkParams
 
 
 def test_lossy_jittery_link_stays_bounded_and_the_delay_estimate_right():

@@ -22,7 +22,7 @@ from daif_mav.link import FrameParser, mavlink as mav, open_endpoint
 from daif_mav.link.signing import SigningKeyError, load_signing_key
 from daif_mav.sitl import fly_sitl
 from sim.emulator.emulator import EmulatorConfig
-from sim.emulator.linkmodel import LinkParams
+from daif_mav.link.linkmodel import LinkParams
 
 KEY_HEX = "a1" * 32
 OTHER_KEY = bytes(range(32))

@@ -15,7 +15,7 @@ sitl = pytest.importorskip("daif_mav.sitl", reason="waits for the companion's SI
                            "(issue 4: daif_mav/sitl.py fly_sitl)")
 CompanionConfig = pytest.importorskip("daif_mav.companion").CompanionConfig
 EmulatorConfig = pytest.importorskip("sim.emulator.emulator").EmulatorConfig
-LinkParams = pytest.importorskip("sim.emulator.linkmodel").LinkParams
+LinkParams = pytest.importorskip("daif_mav.link.linkmodel").LinkParams
 
 
 class CountingSink(RerunSink):

@@ -1,4 +1,9 @@
-"""`daif-mav companion`: fly an autopilot over MAVLink with D-AIF (or a baseline)."""
+"""`daif-mav companion`: fly an autopilot over MAVLink with D-AIF (or a baseline).
+
+Exit status: 0 flew to the end (--duration, Ctrl-C, SIGTERM); 1 the flight could not go on (no
+autopilot, not ready in time, refused); 2 a usage error; 3 the operator took over (mode change,
+disarm, landing): the companion stopped streaming and sent nothing more.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,7 @@ import sys
 from daif_mav.cli import UsageError
 
 from .config import ConfigError, add_arguments, from_args
-from .daemon import Companion, CompanionError, summary_table
+from .daemon import EXIT_TAKEOVER, Companion, CompanionError, summary_table
 
 
 def make_sink(cfg, app_id: str = "daif-mav"):
@@ -47,7 +52,7 @@ def run(args) -> int:
     print(summary_table([doc]))
     if companion.exit_reason:
         print(f"stopped: {companion.exit_reason}", file=sys.stderr)
-    return 0
+    return EXIT_TAKEOVER if doc["operator_takeover"] else 0
 
 
 def register(sub) -> None:

@@ -44,8 +44,8 @@ class CompanionConfig:
     max_accel: float = 2.5
     rate: float = 50.0
     telemetry_timeout: float = 0.5
-    arm_timeout: float = 90.0
     connect_timeout: float = 30.0
+    ready_timeout: float = 300.0
     settle: float = 5.0
     k1: float | None = None
     k2: float | None = None
@@ -81,8 +81,8 @@ class CompanionConfig:
                 raise ConfigError(f"--delay must be 'auto' or seconds, got {self.delay!r}") from None
             if not (math.isfinite(d) and 0 <= d < 10):
                 raise ConfigError(f"--delay must be between 0 and 10 s, got {self.delay!r}")
-        positive = ("speed", "max_speed", "max_accel", "rate", "telemetry_timeout", "arm_timeout",
-                    "connect_timeout")
+        positive = ("speed", "max_speed", "max_accel", "rate", "telemetry_timeout", "connect_timeout",
+                    "ready_timeout")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -149,8 +149,8 @@ HELP = {
     "max_accel": "clamp of every acceleration command, m/s^2 (default 2.5)",
     "rate": "LOCAL_POSITION_NED rate to ask for, Hz (default 50)",
     "telemetry_timeout": "no telemetry for this long (s) -> stop commanding motion (default 0.5)",
-    "arm_timeout": "how long to keep asking the autopilot to arm, s (default 90)",
-    "connect_timeout": "how long to wait for the autopilot's HEARTBEAT and telemetry, s (default 30)",
+    "connect_timeout": "how long to wait for the autopilot's first HEARTBEAT, s (default 30)",
+    "ready_timeout": "after the HEARTBEAT, how long to wait (while the autopilot keeps talking) for a position estimate, TIMESYNC and, with --arm, arming: a cold-booted ArduCopter needs ~40 s (default 300)",
     "settle": "metrics ignore the first seconds of tracking (default 5)",
     "k1": "override the PI integral gain of the setpoint profile",
     "k2": "override the PI proportional gain of the setpoint profile",

@@ -9,8 +9,15 @@
 * health     - telemetry freshness (stop commanding motion when it stops, resume when it comes
                back), setpoint streaming while not tracking (PX4 wants it before OFFBOARD), the
                live status line;
-* sequence   - connect, ask for telemetry, arm / take off / switch mode (``--arm``) or wait for
-               the operator, track for ``--duration``, then hold.
+* sequence   - connect, wait until the autopilot is ready (position estimate, TIMESYNC; arming
+               with ``--arm``) while it keeps talking, arm / take off / switch mode (``--arm``)
+               or wait for the operator to have it airborne in OFFBOARD/GUIDED, track for
+               ``--duration``, then hold.
+
+The operator is in command: once the companion flies, a mode it did not ask for, a disarm or a
+landing is a takeover (:meth:`Companion._take_over`): setpoints stop at once, the metrics end
+there, and no mode, arm or hold command is sent afterwards. Every setpoint is bounded where it
+leaves (:func:`bound_setpoint`), whatever the controller computed.
 """
 
 from __future__ import annotations
@@ -31,10 +38,17 @@ from daif_mav.records import Event
 
 from .config import CompanionConfig
 from .flight import (MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PROFILES, FlightLoop,
-                     FlightMetrics, validate_sample)
+                     FlightMetrics, bound_setpoint, validate_sample)
 
-WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, DONE = (
-    "waiting", "preparing", "taking off", "tracking", "holding", "done")
+WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, TAKEN_OVER, DONE = (
+    "waiting", "preparing", "taking off", "tracking", "holding", "taken over", "done")
+
+#: exit status of `daif-mav companion` when the operator took the vehicle over
+EXIT_TAKEOVER = 3
+#: an autopilot silent for this long (s) while the companion waits for it to be ready is gone
+SILENT_AUTOPILOT_S = 5.0
+#: a change of the predictor horizon by more than this (s, and 25 %) is a dashboard event
+HORIZON_JUMP_S = 0.05
 
 
 class CompanionError(Exception):
@@ -67,6 +81,13 @@ class Companion:
         self.target_sysid = config.target_sysid
         self.mode = "?"
         self.armed = False
+        self.landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state, once heard
+        self._gps: tuple[int, int] | None = None  # GPS_RAW_INT (fix type, satellites)
+        self._ekf_flags: int | None = None        # EKF_STATUS_REPORT.flags (ArduPilot)
+        self._last_heartbeat_ns = 0
+        self._expected_modes: set[str] = set()  # modes the companion itself put the vehicle in
+        self._flying = False   # the companion commands the vehicle: a takeover is watched for
+        self._horizon_ref_s: float | None = None  # slow average of the horizon (jump events)
         self.flight: FlightLoop | None = None
         self.ep = None
         self.tlog: TlogWriter | None = None
@@ -142,6 +163,17 @@ class Companion:
         return max(0, int(self.clock.to_remote_s(time.monotonic_ns()) * 1000)) & 0xFFFFFFFF
 
     def _send_setpoint(self, mask: int, values: np.ndarray) -> None:
+        """Bound (finite, --max-speed / --max-accel) and send one setpoint; never after a takeover."""
+        if self.phase in (TAKEN_OVER, DONE):
+            return
+        mask, values, why = bound_setpoint(mask, values, self.cfg.max_speed, self.cfg.max_accel)
+        if why == "clamped":
+            self.metrics.setpoints_clamped += 1
+        elif why == "non-finite":
+            self.metrics.setpoints_nonfinite += 1
+            if self.metrics.setpoints_nonfinite in (1, 10, 100, 1000):
+                self.say(f"non-finite command replaced by zero velocity "
+                         f"({self.metrics.setpoints_nonfinite} so far)", "reject", "WARN")
         x = y = z = vx = vy = vz = ax = ay = az = 0.0
         if mask == MASK_VELOCITY:
             vx, vy, vz = (float(v) for v in values)
@@ -158,7 +190,10 @@ class Companion:
         self._send_setpoint(MASK_VELOCITY, np.zeros(3))
 
     async def command(self, command: int, *params: float, retries: int = 3) -> int | None:
-        """COMMAND_LONG with retries; the COMMAND_ACK result (None: no answer)."""
+        """COMMAND_LONG with retries; the COMMAND_ACK result (None: no answer). After a takeover
+        nothing is sent (the operator is in command)."""
+        if self.phase == TAKEN_OVER:
+            return None
         p = list(params) + [0.0] * (7 - len(params))
         rtt = self.clock.rtt_s or 0.0
         timeout = max(0.5, 3.0 * rtt / max(self.clock.rate, 1e-3))
@@ -187,6 +222,7 @@ class Companion:
             await asyncio.sleep(0.2)
 
     async def set_mode(self, name: str) -> bool:
+        self._expected_modes.add(name)
         result = await self.command_until_accepted(mav.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(self.flavour, name))
         if result != mav.MAV_RESULT_ACCEPTED:
             self.say(f"mode {name} refused (result {result})", "mode", "WARN")
@@ -197,6 +233,10 @@ class Companion:
         """The reader: called by the endpoint for every message it decodes."""
         msg = rx.msg
         mid = msg.get_msgId()
+        if (rx.source is not None and self.target_sysid is not None and msg.get_srcSystem() == self.target_sysid
+                and self.ep.address_of(self.target_sysid) not in (None, rx.source)):
+            self.counters["ignored_other_address"] += 1  # our autopilot's id from elsewhere: spoofed
+            return
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             self._on_heartbeat(msg)
             return
@@ -215,6 +255,12 @@ class Companion:
                 self.counters["clock_resets"] = self.clock.resets
         elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+        elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self._on_landed_state(msg.landed_state)
+        elif mid == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
+            self._gps = (msg.fix_type, msg.satellites_visible)
+        elif mid == mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
+            self._ekf_flags = msg.flags
         elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
             fut = self._acks.get(msg.command)
             if fut is not None and not fut.done():
@@ -244,14 +290,37 @@ class Companion:
             self.flavour = modes.flavour_of(msg.autopilot) or "px4"
         mode = modes.mode_name(self.flavour, msg.custom_mode) if msg.base_mode & 1 else "?"
         armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        self._last_heartbeat_ns = time.monotonic_ns()
         if mode != self.mode:
             if self._heartbeat_seen.is_set():
                 self.say(f"mode {self.mode} -> {mode}", "mode")
             self.mode = mode
+            if self._flying and mode not in self._expected_modes:
+                self._take_over(f"mode changed to {mode}")
         if armed != self.armed:
             self.say("armed" if armed else "disarmed", "arm")
             self.armed = armed
+            if self._flying and not armed:
+                self._take_over("disarmed")
         self._heartbeat_seen.set()
+
+    def _on_landed_state(self, state: int) -> None:
+        if state != self.landed_state and self._flying and self.phase == TRACKING and state in (
+                mav.MAV_LANDED_STATE_LANDING, mav.MAV_LANDED_STATE_ON_GROUND):
+            self._take_over("landing" if state == mav.MAV_LANDED_STATE_LANDING else "landed")
+        self.landed_state = state
+
+    def _take_over(self, why: str) -> None:
+        """The operator (or the autopilot's own failsafe) has the vehicle: stop streaming now,
+        end the metrics here, send nothing more, and end the run with :data:`EXIT_TAKEOVER`."""
+        if self.phase in (TAKEN_OVER, DONE):
+            return
+        self.phase = TAKEN_OVER
+        self._flying = False
+        t = (self._last_t_s - self._t_track0) if self._t_track0 is not None and self._last_t_s is not None else None
+        self.metrics.operator_takeover = {"reason": why, "mode": self.mode, "flight_time_s": t}
+        self.say(f"operator takeover ({why}): setpoints stopped, no further commands", "takeover", "WARN")
+        self.stop(f"operator takeover: {why}")
 
     def _on_position(self, msg, rx_ns: int) -> None:
         self.metrics.received += 1
@@ -314,9 +383,7 @@ class Companion:
                 horizon = cfg.fixed_delay_s
                 age = None
             else:
-                now_remote = self.clock.to_remote_s(time.monotonic_ns())
-                age = max(0.0, now_remote - t_s)
-                horizon = age + (self.clock.one_way_s or 0.0)
+                age, horizon = self._horizon(t_s)
             t_act = t_s + horizon + fl.profile.dead_time_s
             try:
                 cmd = fl.command(t_s, pos, vel, t_act)
@@ -343,6 +410,28 @@ class Companion:
             if cfg.duration is not None and t_track >= cfg.duration:
                 self.stop(f"flew {cfg.duration:g} s")
 
+    def _horizon(self, t_s: float) -> tuple[float, float]:
+        """(telemetry age, horizon) of a sample, autopilot seconds: age + uplink delay, never
+        less than the measured round trip (a sample cannot be younger than the downlink, nor a
+        command faster than the uplink). A jump of the horizon is an event."""
+        clock = self.clock
+        age = max(0.0, clock.to_remote_s(time.monotonic_ns()) - t_s)
+        rtt = clock.rate * (clock.rtt_s or 0.0)
+        horizon = age + (clock.one_way_s or 0.0)
+        if horizon < rtt:
+            self.counters["horizon_floored"] += 1
+            horizon = rtt
+        ref = self._horizon_ref_s
+        if ref is None:
+            self._horizon_ref_s = horizon
+        elif abs(horizon - ref) > max(HORIZON_JUMP_S, 0.25 * ref):
+            self.say(f"delay estimate jumped: horizon {ref * 1000:.0f} -> {horizon * 1000:.0f} ms "
+                     f"(round trip {rtt * 1000:.0f} ms)", "delay", "WARN")
+            self._horizon_ref_s = horizon
+        else:
+            self._horizon_ref_s = ref + 0.02 * (horizon - ref)
+        return age, horizon
+
     async def _heartbeat(self) -> None:
         """HEARTBEAT at 1 Hz; TIMESYNC requests at 10 Hz of the autopilot's clock."""
         next_hb = 0.0
@@ -362,7 +451,8 @@ class Companion:
         while True:
             await asyncio.sleep(0.05 / min(max(self.clock.rate, 1.0), 20.0))
             now = time.monotonic_ns()
-            stale = self._last_rx_ns == 0 or (now - self._last_rx_ns) / 1e9 > cfg.telemetry_timeout
+            # --telemetry-timeout is autopilot time (an emulator may run faster than wall time)
+            stale = self._last_rx_ns == 0 or (now - self._last_rx_ns) / 1e9 * self.clock.rate > cfg.telemetry_timeout
             if self.phase == TRACKING:
                 if stale and not self._failsafe:
                     self._failsafe = True
@@ -427,11 +517,11 @@ class Companion:
             raise CompanionError(f"no autopilot HEARTBEAT on {cfg.connect} within {cfg.connect_timeout:g} s{hint}") from None
         self.say(f"autopilot: system {self.target_sysid}, {self.flavour}, mode {self.mode}")
         self.phase = PREPARING
-        interval_us = 1e6 / cfg.rate
-        await self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us)
-        await self._wait(lambda: self._position is not None, cfg.connect_timeout, "LOCAL_POSITION_NED telemetry")
+        ready_by = time.monotonic() + cfg.ready_timeout
+        await self._wait_ready(lambda: self._position is not None, ready_by, "a position estimate (LOCAL_POSITION_NED)",
+                               request=self._request_streams)
         if cfg.fixed_delay_s is None:
-            await self._wait(lambda: self.clock.synced, cfg.connect_timeout, "TIMESYNC replies")
+            await self._wait_ready(lambda: self.clock.synced, ready_by, "TIMESYNC replies")
             self.say(f"link delay ~{self.clock.one_way_s * 1000:.0f} ms each way (clock rate x{self.clock.rate:.2f})", "delay")
         profile = self._profile()
         self.flight = FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude,
@@ -442,21 +532,75 @@ class Companion:
             self.sink.log_path(self._path_points())
         want = modes.SETPOINT_MODE[self.flavour]
         if cfg.arm:
-            await self._arm_and_take_off(want)
+            await self._arm_and_take_off(want, ready_by)
         else:
             self.say(f"waiting for the operator: arm, take off, switch to {want}")
-            await self._wait(lambda: self.armed and self.mode == want, 24 * 3600.0, f"{want} and armed")
+            await self._wait(lambda: self.armed and self.mode == want and self._airborne(), 24 * 3600.0,
+                             f"{want}, armed and airborne")
+            self._flying = True  # from here on, a disarm or a mode we did not ask for is a takeover
+        self._expected_modes = {want}
         self._t_track0 = self._last_t_s
         self.flight.begin(self._t_track0)
         self.phase = TRACKING
         self.say(f"tracking with {cfg.controller} ({profile.setpoint} setpoints)", "mode")
         await self._stop.wait()
 
-    async def _arm_and_take_off(self, want: str) -> None:
+    def _airborne(self) -> bool:
+        """In the air, by EXTENDED_SYS_STATE where the autopilot sends it, else by altitude."""
+        if self.landed_state is not None and self.landed_state != mav.MAV_LANDED_STATE_UNDEFINED:
+            return self.landed_state == mav.MAV_LANDED_STATE_IN_AIR
+        return self._position is not None and -self._position[0][2] > 1.0
+
+    def _request_streams(self) -> None:
+        """Ask for what the companion reads: position at --rate; HEARTBEAT at the same rate (a
+        takeover is seen within a telemetry period); landed state; GPS and EKF state to show
+        what a booting autopilot waits for. Fire and forget: repeated while waiting."""
+        rate = self.cfg.rate
+        for mid, hz in ((mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (mav.MAVLINK_MSG_ID_HEARTBEAT, rate),
+                        (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0), (mav.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0),
+                        (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1.0)):
+            self._send(mav.MAVLink_command_long_message(
+                self.target_sysid or 1, self.cfg.target_compid, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                float(mid), 1e6 / hz, 0, 0, 0, 0, 0))
+
+    def _readiness(self) -> str:
+        """What the autopilot says it is waiting for (last STATUSTEXT, GPS, EKF)."""
+        parts = []
+        if self._gps is not None:
+            parts.append(f"GPS fix {self._gps[0]}, {self._gps[1]} satellites")
+        if self._ekf_flags is not None:
+            parts.append(f"EKF flags 0x{self._ekf_flags:04x}")
+        if self._statustext:
+            parts.append(f"last: {self._statustext[-1]!r}")
+        return "; ".join(parts) or "nothing said"
+
+    async def _wait_ready(self, predicate, deadline: float, what: str, request=None) -> None:
+        """Wait for ``predicate`` until ``deadline`` (monotonic s) while the autopilot keeps
+        talking: silent for SILENT_AUTOPILOT_S is an error at once. Every 10 s says what the
+        autopilot reports it waits for; ``request()`` is repeated every 5 s."""
+        next_request = time.monotonic()
+        next_say = next_request + 10.0
+        while not predicate():
+            now = time.monotonic()
+            if (time.monotonic_ns() - self._last_heartbeat_ns) / 1e9 > SILENT_AUTOPILOT_S:
+                raise CompanionError(f"the autopilot went silent (no HEARTBEAT for {SILENT_AUTOPILOT_S:g} s) "
+                                     f"while waiting for {what}")
+            if now > deadline:
+                raise CompanionError(f"autopilot not ready after --ready-timeout {self.cfg.ready_timeout:g} s: "
+                                     f"no {what} ({self._readiness()})")
+            if request is not None and now >= next_request:
+                request()
+                next_request = now + 5.0
+            if now >= next_say:
+                self.say(f"waiting for {what} ({self._readiness()})", "info")
+                next_say = now + 10.0
+            await asyncio.sleep(0.02)
+
+    async def _arm_and_take_off(self, want: str, ready_by: float) -> None:
         cfg = self.cfg
+        self._expected_modes = {want, "TAKEOFF", modes.HOLD_MODE[self.flavour]}
         if self.flavour == "ardupilot":
             await self.set_mode("GUIDED")
-        deadline = time.monotonic() + cfg.arm_timeout
         shown = 0
         while True:
             result = await self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
@@ -465,11 +609,14 @@ class Companion:
                 break
             reason = self._statustext[-1] if len(self._statustext) > shown else f"result {result}"
             shown = len(self._statustext)
-            if time.monotonic() > deadline:
-                raise CompanionError(f"arming refused for {cfg.arm_timeout:g} s (last: {reason})")
+            if time.monotonic() > ready_by:
+                raise CompanionError(f"arming refused until --ready-timeout {cfg.ready_timeout:g} s (last: {reason})")
+            if (time.monotonic_ns() - self._last_heartbeat_ns) / 1e9 > SILENT_AUTOPILOT_S:
+                raise CompanionError(f"the autopilot went silent (no HEARTBEAT for {SILENT_AUTOPILOT_S:g} s) while arming")
             self.say(f"arming refused ({reason}); retrying", "arm", "WARN")
             await asyncio.sleep(1.0)
         self.phase = TAKING_OFF
+        self._flying = True  # from here on, a disarm or a mode we did not ask for is a takeover
         # ArduPilot takes a relative altitude; PX4 an AMSL one (NaN: its MIS_TAKEOFF_ALT)
         alt = cfg.altitude
         if self.flavour == "px4":
@@ -504,8 +651,8 @@ class Companion:
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        was_flying = self.phase in (TRACKING, TAKING_OFF, HOLDING)
-        self.phase = DONE
+        was_flying = self.phase in (TRACKING, TAKING_OFF, HOLDING)  # not after a takeover
+        self._flying = False
         if self.ep is not None and self.flavour is not None and was_flying:
             self._send_stop()
             try:  # best effort: a hold mode so the autopilot does not run its own failsafe
@@ -517,6 +664,7 @@ class Companion:
                 self.say(f"sent hold ({modes.HOLD_MODE[self.flavour]}): {'accepted' if ok else f'result {result}'}", "mode")
             except asyncio.TimeoutError:
                 self.say("sent hold (no answer)", "mode", "WARN")
+        self.phase = DONE
         if sys.stderr.isatty() and not self.cfg.quiet:
             self.out.write("\n")
         doc = self.metrics.document(self.cfg.controller)

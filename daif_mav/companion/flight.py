@@ -59,6 +59,29 @@ MAX_ABS_POSITION_M = 10_000.0
 MAX_ABS_VELOCITY_M_S = 100.0
 
 
+def bound_setpoint(mask: int, values: np.ndarray, max_speed_m_s: float,
+                   max_accel_m_s2: float) -> tuple[int, np.ndarray, str | None]:
+    """What may leave for the autopilot: ``(mask, values, why)``, whatever a controller computed.
+
+    A velocity (or the velocity part of position + velocity) is scaled to at most
+    ``max_speed_m_s`` in norm, an acceleration to ``max_accel_m_s2``; a non-finite command or an
+    absurd position becomes zero velocity (stop). ``why`` is None when nothing changed, else
+    ``"clamped"`` or ``"non-finite"``: the daemon counts both.
+    """
+    values = np.asarray(values, dtype=float)
+    if not np.isfinite(values).all() or (mask == MASK_POS_VEL
+                                          and np.abs(values[:3]).max() > MAX_ABS_POSITION_M):
+        return MASK_VELOCITY, np.zeros(3), "non-finite"
+    limit, part = ((max_accel_m_s2, slice(0, 3)) if mask == MASK_ACCELERATION else
+                   (max_speed_m_s, slice(3, 6) if mask == MASK_POS_VEL else slice(0, 3)))
+    norm = float(np.linalg.norm(values[part]))
+    if norm <= limit:
+        return mask, values, None
+    values = values.copy()
+    values[part] *= limit / norm
+    return mask, values, "clamped"
+
+
 class Target3D:
     """The target state [n, e, d, vn, ve, vd] from a horizontal path flown at an altitude."""
 
@@ -151,6 +174,8 @@ class FlightMetrics:
         self.latency_ms = Reservoir()
         self.received = self.rejected = self.setpoints = 0
         self.saturations = 0
+        self.setpoints_clamped = self.setpoints_nonfinite = 0
+        self.operator_takeover: dict | None = None
         self.t_first = self.t_last = None
         self.delay_s = Reservoir()  # the predictor's horizon, every step
         self.last_delay_s = None
@@ -195,6 +220,9 @@ class FlightMetrics:
             "telemetry_rejected": self.rejected,
             "setpoints_sent": self.setpoints,
             "saturations": self.saturations,
+            "setpoints_clamped": self.setpoints_clamped,
+            "setpoints_nonfinite": self.setpoints_nonfinite,
+            "operator_takeover": self.operator_takeover,
             "loop_latency_ms_p50": float(np.percentile(lat, 50)) if lat is not None else None,
             "loop_latency_ms_p99": float(np.percentile(lat, 99)) if lat is not None else None,
         }

@@ -94,7 +94,10 @@ class PILaw:
         self.integral[:] = 0.0
         self.saturated = False
 
-    def __call__(self, e: np.ndarray, target_state: np.ndarray, dt: float) -> np.ndarray:
+    def __call__(self, e: np.ndarray, target_state: np.ndarray, dt: float,
+                 offset: np.ndarray | None = None) -> np.ndarray:
+        """The command for error ``e``; ``offset`` (a feed-forward, e.g. daif+'s disturbance
+        cancellation) is added before the clamp, so the command stays within ``max_command``."""
         k = self.k
         if self.input_kind == "acceleration":
             es = e.tolist()
@@ -108,6 +111,8 @@ class PILaw:
             if self.feedforward:
                 cmd = cmd + target_state[k:]
             integrate = True
+        if offset is not None:
+            cmd = cmd + offset
         self.saturated = False
         if self.max_command is not None:
             norm = math.sqrt(float(cmd @ cmd))

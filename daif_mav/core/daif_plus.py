@@ -68,7 +68,7 @@ class DAIFPlusConfig(ControllerConfig):
     disturbance_rw_max_factor: float = 100.0  # ... bounded by this
     kappa_d: float = 1.0e7                # d's learning rate (converges within a 1 ms step)
     disturbance_feedforward: bool = True  # control prior cancels the inferred disturbance
-    max_disturbance: float | None = None  # clamp of |d| per axis (m/s^2); None = none
+    max_disturbance: float | None = None  # clamp of |d| per axis (m/s^2); None: what max_command can cancel
     adapt_precision: bool = False         # learn Pi_o, Pi_mu online (bounded)
     adapt_time_s: float = 1.0             # EWMA time constant of the variance estimates
     precision_bound: float = 10.0         # learned precisions stay within [P/b, P*b]
@@ -131,6 +131,10 @@ class DAIFPlusController(DAIFController):
         elif not isinstance(config, DAIFPlusConfig):
             config = DAIFPlusConfig(**{f: getattr(config, f) for f in config.__dataclass_fields__})
         super().__init__(model, config, keep_s)
+        # |d| per axis: as configured, else no more than the command limit can cancel
+        self.max_disturbance = (self.config.max_disturbance if self.config.max_disturbance is not None
+                                else None if self.config.max_command is None
+                                else self.config.max_command * abs(model.b))
         it = PlusInternals()
         it._C = model.C
         self.internals = it
@@ -269,8 +273,8 @@ class DAIFPlusController(DAIFController):
                 else:                                                       # exact flow step
                     z = z_star + E @ (np.concatenate([self.belief, d_prev]) - z_star)
                 x, d = z[:n], z[n:]
-                if cfg.max_disturbance is not None:
-                    d = np.clip(d, -cfg.max_disturbance, cfg.max_disturbance)
+                if self.max_disturbance is not None:
+                    d = np.clip(d, -self.max_disturbance, self.max_disturbance)
                 mu_hat = mu0 + G @ d
             else:
                 x, d, mu_hat, pi_d = self.belief, d_prev, mu0, None
@@ -284,9 +288,8 @@ class DAIFPlusController(DAIFController):
         x_pred = model.shift(x, z_s, z_act, h) + self._horizon_G(h) @ d     # eq. 10 + hidden cause
         x_tgt = target(t_act)
         phi = x_pred - x_tgt                                                # eq. 12's Phi
-        a_bar = self.law(phi, x_tgt, dt)                                    # eq. 13-14
-        if cfg.disturbance_feedforward:
-            a_bar = a_bar - d / model.b
+        offset = -d / model.b if cfg.disturbance_feedforward else None      # inside the clamp
+        a_bar = self.law(phi, x_tgt, dt, offset)                            # eq. 13-14
         if self.u is None:
             u = a_bar
         else:

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
+
+#: baud rate of a serial device named without one (pymavlink's default)
+DEFAULT_BAUD = 115200
+_SERIAL_DEVICE = re.compile(r"(/dev/\S+|COM\d+|\\\\\.\\COM\d+)", re.IGNORECASE)
+_HOST_PORT = re.compile(r"(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9_.-]*):\d+")
 
 #: transport kinds of a :class:`ConnectionSpec`
 KINDS = ("udpin", "udpout", "tcpin", "tcpout", "serial")
@@ -92,8 +98,9 @@ def _serial(rest: str, s: str) -> ConnectionSpec:
 
 
 def parse_connection(s: str) -> ConnectionSpec:
-    """Parse ``udpout:HOST:PORT``, ``udpin:``, ``udp:``, ``tcpin:``, ``tcp:``, ``serial:DEV:BAUD``
-    (pymavlink) or ``udp://``, ``udpin://``, ``udpout://``, ``tcp://``, ``tcpin://``,
+    """Parse ``udpout:HOST:PORT``, ``udpin:``, ``udp:``, ``tcpin:``, ``tcp:``, ``serial:DEV:BAUD``,
+    a bare ``HOST:PORT`` (UDP, listening), ``/dev/ttyACM0``, ``/dev/ttyUSB0,57600``, ``COM3``
+    (pymavlink / MAVProxy; a serial device without a rate gets 115200) or ``udp://``, ``udpin://``, ``udpout://``, ``tcp://``, ``tcpin://``,
     ``tcpout://``, ``serial:///dev/tty..:BAUD`` (MAVSDK; ``udp://`` listens, as in MAVSDK).
 
     An empty host of a listener means all interfaces (``udp://:14540``). Raises ``ValueError``
@@ -102,6 +109,9 @@ def parse_connection(s: str) -> ConnectionSpec:
     if not isinstance(s, str) or not s.strip():
         raise ValueError("empty connection string")
     s = s.strip()
+    dev, comma, baud = s.partition(",")
+    if _SERIAL_DEVICE.fullmatch(dev):  # MAVProxy/pymavlink: /dev/ttyACM0, /dev/ttyUSB0,57600, COM3
+        return _serial(f"{dev}:{baud if comma else DEFAULT_BAUD}", s)
     if "://" in s:
         scheme, _, rest = s.partition("://")
         kind = _MAVSDK_SCHEMES.get(scheme.lower())
@@ -111,6 +121,8 @@ def parse_connection(s: str) -> ConnectionSpec:
     else:
         prefix, sep, rest = s.partition(":")
         kind = _PYMAVLINK_PREFIXES.get(prefix.lower()) if sep else None
+        if kind is None and _HOST_PORT.fullmatch(s):  # pymavlink/MAVProxy: bare HOST:PORT listens (UDP)
+            kind, rest = "udpin", s
         if kind is None:
             raise ValueError(f"unknown connection string {s!r}; expected e.g. udpout:127.0.0.1:14540, "
                              "udpin:0.0.0.0:14550, tcp:HOST:PORT, tcpin:HOST:PORT, udp://:14540")

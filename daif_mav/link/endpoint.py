@@ -323,6 +323,11 @@ class MavEndpoint:
             raise StopAsyncIteration
         return rx
 
+    def address_of(self, sysid: int | None) -> tuple | None:
+        """udpin: the address a system's frames come from (sticky, see ``_on_bytes``); None if unknown."""
+        known = self._system_peers.get(sysid)
+        return known[0] if known else None
+
     # -- sending ---------------------------------------------------------------------------
     def encode(self, msg: mavlink.MAVLink_message) -> bytes:
         """Pack ``msg`` with our ids, next sequence number and (if enabled) a signature."""

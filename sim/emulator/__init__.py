@@ -17,7 +17,7 @@ Command line: ``daif-mav sim --help``. Vehicle dynamics: :class:`VehicleParams` 
 from .autopilot import Autopilot, Home
 from .emulator import TRUTH_COLUMNS, Emulator, EmulatorConfig, Truth
 from .flavours import ARDUPILOT, FLAVOURS, PX4
-from .linkmodel import LinkDirection, LinkParams, SimClock
+from daif_mav.link.linkmodel import LinkDirection, LinkParams, SimClock
 from .vehicle import PLANT_KINDS, Vehicle, VehicleParams
 
 __all__ = ["Emulator", "EmulatorConfig", "Truth", "TRUTH_COLUMNS", "LinkParams", "LinkDirection",

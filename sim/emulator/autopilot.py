@@ -157,10 +157,7 @@ class Autopilot:
         if mode.behaviour in (fl.HOLD, fl.IDLE):
             v.hold_here()
         elif mode.behaviour == fl.LAND:
-            p = v.position
-            v.target = Target(pos=np.array([p[0], p[1], np.nan]), vel=np.array([np.nan, np.nan,
-                              v.params.land_speed_m_s]), yaw=v.yaw,
-                              climb_limit_m_s=v.params.land_speed_m_s)
+            self._descend()
         elif mode.behaviour == fl.RTL:
             self._rtl_phase = "return"
         elif mode.behaviour == fl.SETPOINTS:
@@ -171,6 +168,13 @@ class Autopilot:
                 self._pending.append((t_rx + v.params.dead_time_s, target))
         if reason:
             self.statustext(reason)
+
+    def _descend(self) -> None:
+        """Land where we are (LAND, and the last phase of RTL)."""
+        v = self.vehicle
+        p = v.position
+        v.target = Target(pos=np.array([p[0], p[1], np.nan]), vel=np.array([np.nan, np.nan,
+                          v.params.land_speed_m_s]), yaw=v.yaw, climb_limit_m_s=v.params.land_speed_m_s)
 
     # -- main loop -----------------------------------------------------------------------------
     def tick(self, t: float) -> None:
@@ -224,9 +228,9 @@ class Autopilot:
                               yaw=v.yaw)
             self._rtl_phase = "returning"
         if b == fl.RTL and self._rtl_phase == "returning" and math.hypot(*v.position[:2]) < 0.3:
-            self._rtl_phase = None
-            self._set_mode(f.mode(f.land_mode))
-        if v.on_ground and self.armed and b == fl.LAND and v.touchdown_t is not None:
+            self._rtl_phase = "landing"  # PX4 and Copter land inside RTL: the mode stays RTL
+            self._descend()
+        if v.on_ground and self.armed and b in (fl.LAND, fl.RTL) and v.touchdown_t is not None:
             if t - v.touchdown_t >= v.params.disarm_after_land_s:
                 self._disarm("Disarmed after landing")
 
@@ -266,8 +270,75 @@ class Autopilot:
                                                    msg.get_srcComponent()))
         elif mtype == "HEARTBEAT":
             c["gcs_heartbeats"] += 1
+        elif mtype == "REQUEST_DATA_STREAM":
+            self._request_data_stream(msg)
+        elif mtype == "MISSION_REQUEST_LIST":
+            if self._for_us(msg):
+                self._mission_count(msg)
+        elif mtype in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            if self._for_us(msg):
+                self._mission_item(msg)
+        elif mtype == "FILE_TRANSFER_PROTOCOL":
+            self._ftp_refuse(msg)
         else:
             c[f"ignored.{mtype}"] += 1
+
+    # ArduPilot's stream groups (GCS_MAVLink_Parameters.cpp), the messages we have of each
+    _DATA_STREAMS = {mav.MAV_DATA_STREAM_EXTENDED_STATUS: (fl.SYS_STATUS,),
+                     mav.MAV_DATA_STREAM_POSITION: (fl.GLOBAL_POSITION_INT, fl.LOCAL_POSITION_NED),
+                     mav.MAV_DATA_STREAM_EXTRA1: (fl.ATTITUDE,),
+                     mav.MAV_DATA_STREAM_EXTRA3: (fl.SYSTEM_TIME,)}
+
+    def _request_data_stream(self, msg) -> None:
+        """REQUEST_DATA_STREAM: ArduPilot sets a group's rate (start_stop 0 stops it); PX4 has
+        no handler for it and ignores it."""
+        if self.flavour.name != "ardupilot" or not self._for_us(msg) or msg.start_stop not in (0, 1):
+            self.counters["ignored.REQUEST_DATA_STREAM"] += 1
+            return
+        hz = float(msg.req_message_rate) if msg.start_stop == 1 else 0.0
+        groups = (self._DATA_STREAMS.values() if msg.req_stream_id == mav.MAV_DATA_STREAM_ALL
+                  else [self._DATA_STREAMS.get(msg.req_stream_id, ())])
+        for mids in groups:
+            for mid in mids:
+                self.set_rate(mid, hz)
+        self.counters["data_stream_requests"] += 1
+
+    def _mission_count(self, msg) -> None:
+        """An empty mission. ArduPilot's item 0 is always home (count 1); PX4's list is empty."""
+        mtype = getattr(msg, "mission_type", 0)
+        count = 1 if self.flavour.name == "ardupilot" and mtype == mav.MAV_MISSION_TYPE_MISSION else 0
+        self.send(mav.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                    count, mtype))
+
+    def _mission_item(self, msg) -> None:
+        mtype = getattr(msg, "mission_type", 0)
+        if self.flavour.name != "ardupilot" or msg.seq != 0 or mtype != mav.MAV_MISSION_TYPE_MISSION:
+            self.send(mav.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                      mav.MAV_MISSION_INVALID_SEQUENCE, mtype))
+            return
+        h = self.home
+        self.send(mav.MAVLink_mission_item_int_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), 0, mav.MAV_FRAME_GLOBAL,
+            mav.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, int(round(h.lat_deg * 1e7)),
+            int(round(h.lon_deg * 1e7)), h.alt_m, mtype))
+
+    def _ftp_refuse(self, msg) -> None:
+        """MAVFTP is not served: every request gets a NAK (UnknownCommand), so a GCS falls back
+        at once (MAVProxy to PARAM_REQUEST_LIST) instead of waiting out its timeout."""
+        if msg.target_system not in (0, self.sysid):
+            return
+        req = bytes(msg.payload)
+        seq = int.from_bytes(req[0:2], "little")
+        nak = bytearray(251)
+        nak[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        nak[2] = req[2]             # session
+        nak[3] = 129                # NAK
+        nak[4] = 1                  # size of the data: the error code
+        nak[5] = req[3]             # the refused opcode
+        nak[12] = 7                 # MAV_FTP_ERR_UNKNOWNCOMMAND
+        self.counters["ftp_refused"] += 1
+        self.send(mav.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(),
+                                                             msg.get_srcComponent(), list(nak)))
 
     def _for_us(self, msg) -> bool:
         ok = (msg.target_system in (0, self.sysid)
@@ -303,8 +374,15 @@ class Autopilot:
             if f.name == "ardupilot":
                 v.hold_here()  # ArduPilot stops and holds
             return
-        if mask & _FORCE_BIT:
+        if mask & _FORCE_BIT and not mask & _ACC_BITS[0]:
+            # force setpoints are unsupported; the bit only matters with accelerations in use
+            # (Copter then holds; PX4 drops the acceleration): MAVProxy's `velocity` sets it
             c["ignored.setpoint_force"] += 1
+            if f.name == "ardupilot":
+                v.hold_here()
+            return
+        if f.name == "ardupilot" and v.on_ground:
+            c["ignored.setpoint_landed"] += 1  # Copter's GUIDED leaves the ground on NAV_TAKEOFF only
             return
         raw = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz)
         bits = _POS_BITS + _VEL_BITS + _ACC_BITS
@@ -605,7 +683,7 @@ class Autopilot:
             return R.MAV_LANDED_STATE_ON_GROUND
         if b == fl.TAKEOFF or self._takeoff_alt_m is not None:
             return R.MAV_LANDED_STATE_TAKEOFF
-        if b == fl.LAND:
+        if b == fl.LAND or (b == fl.RTL and self._rtl_phase == "landing"):
             return R.MAV_LANDED_STATE_LANDING
         return R.MAV_LANDED_STATE_IN_AIR
 

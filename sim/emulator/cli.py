@@ -15,7 +15,7 @@ from sim.plants import Disturbance
 
 from .autopilot import Home
 from .emulator import Emulator, EmulatorConfig
-from .linkmodel import LinkParams
+from daif_mav.link.proxy import add_link_arguments, link_params_from_args
 from .vehicle import PLANT_KINDS
 
 
@@ -67,15 +67,12 @@ def register(subparsers) -> None:
     a("--connect", default="udpout:127.0.0.1:14540",
       help="where to talk MAVLink: udpout:HOST:PORT (default, like PX4 SITL's offboard link), "
            "udpin:HOST:PORT, tcpin:HOST:PORT, tcp:HOST:PORT, udp://:PORT, udpout://HOST:PORT, ...")
+    a("--gcs", default=None,
+      help="a second MAVLink port without the link model, for a GCS or MAVProxy beside the "
+           "companion (e.g. udpout:127.0.0.1:14550, as PX4 SITL's GCS link)")
     a("--autopilot", default="px4", help="flavour to imitate: px4 (default) or ardupilot")
     a("--sysid", default="1", help="MAVLink system id (1..255, default 1); component id is 1")
-    a("--latency", default=None, help="one-way latency both ways, s (default 0)")
-    a("--latency-up", default=None, help="client->autopilot latency, s (overrides --latency)")
-    a("--latency-down", default=None, help="autopilot->client latency, s (overrides --latency)")
-    a("--jitter", default="0", help="uniform +-jitter around the latency, s (may reorder)")
-    a("--loss", default="0", help="loss probability per message, each direction (0..1)")
-    a("--loss-up", default=None, help="uplink loss (overrides --loss)")
-    a("--loss-down", default=None, help="downlink loss (overrides --loss)")
+    add_link_arguments(p)
     a("--rate", default=None,
       help="LOCAL_POSITION_NED rate, Hz (default: px4 30; ardupilot 0 = until asked)")
     a("--plant", default="double-integrator",
@@ -105,23 +102,21 @@ def register(subparsers) -> None:
 
 def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
     """Validate every option (one-line errors naming it) and build the config."""
-    try:
-        parse_connection(args.connect)
-    except ValueError as exc:
-        raise _usage_error(f"--connect: {exc}") from None
+    for opt, value in (("--connect", args.connect), ("--gcs", args.gcs)):
+        try:
+            if value is not None:
+                parse_connection(value)
+        except ValueError as exc:
+            raise _usage_error(f"{opt}: {exc}") from None
     if args.autopilot not in ("px4", "ardupilot"):
         raise _usage_error(f"--autopilot must be px4 or ardupilot, got {args.autopilot!r}")
     sysid = _num("--sysid", args.sysid, 1, 255)
     if sysid != int(sysid):
         raise _usage_error(f"--sysid must be an integer, got {args.sysid}")
-    lat = _num("--latency", args.latency, 0, 60) if args.latency is not None else 0.0
-    up = _num("--latency-up", args.latency_up, 0, 60) if args.latency_up is not None else lat
-    down = _num("--latency-down", args.latency_down, 0, 60) if args.latency_down is not None else lat
-    loss = _num("--loss", args.loss, 0, 1)
-    link = LinkParams(
-        latency_up_s=up, latency_down_s=down, jitter_s=_num("--jitter", args.jitter, 0, 60),
-        loss_up=_num("--loss-up", args.loss_up, 0, 1) if args.loss_up is not None else loss,
-        loss_down=_num("--loss-down", args.loss_down, 0, 1) if args.loss_down is not None else loss)
+    try:
+        link = link_params_from_args(args)
+    except ValueError as exc:
+        raise _usage_error(str(exc)) from None
     if args.plant not in PLANT_KINDS:
         raise _usage_error(f"--plant must be one of {', '.join(PLANT_KINDS)}, got {args.plant!r}")
     disturbances = []
@@ -155,7 +150,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
         except ValueError as exc:
             raise _usage_error(f"--signing-key: {exc}") from None
     cfg = EmulatorConfig(
-        connect=args.connect, autopilot=args.autopilot, sysid=int(sysid),
+        connect=args.connect, gcs_connect=args.gcs, autopilot=args.autopilot, sysid=int(sysid),
         speedup=_num("--speedup", args.speedup, 0, 1000, lo_open=True),
         link=link, plant=args.plant, process_noise=_num("--noise", args.noise, 0),
         sensor_noise=(sensor[0], sensor[1]), disturbances=disturbances, seed=int(seed), home=home,

@@ -27,7 +27,7 @@ from daif_mav.link.signing import load_signing_key
 
 from . import flavours as fl
 from .autopilot import Autopilot, Home
-from .linkmodel import TIMER_LEAD_S, LinkDirection, LinkParams, SimClock
+from daif_mav.link.linkmodel import TIMER_LEAD_S, LinkDirection, LinkParams, SimClock
 from .vehicle import PLANT_KINDS, Vehicle, VehicleParams
 
 
@@ -42,6 +42,9 @@ class EmulatorConfig:
     ``process_noise``: q (m^2/s^3) of white acceleration noise on the body;
     ``sensor_noise``: (position m, velocity m/s) std added to position telemetry.
     ``truth_path``: CSV of the true state at ``truth_rate_hz`` (flushed each second and on stop).
+    ``gcs_connect``: a second MAVLink port without the link model (a GCS or an operator's
+    MAVProxy beside the companion): it hears everything the autopilot sends, and what it sends is
+    handled at once.
     ``signing_key``: MAVLink 2 signing (64 hex digits or a 0600 key file): everything sent is
     signed, unsigned / wrongly signed / replayed input is dropped and counted
     (``malformed.bad_signature``, ``signing.*``). Not shown in ``repr``.
@@ -68,9 +71,12 @@ class EmulatorConfig:
     truth_rate_hz: float = 50.0
     tlog_path: str | None = None
     signing_key: str | None = field(default=None, repr=False)
+    gcs_connect: str | None = None  # a second, direct MAVLink port (PX4's 14550, Copter's SERIAL1)
 
     def validate(self) -> None:
         parse_connection(self.connect)
+        if self.gcs_connect is not None:
+            parse_connection(self.gcs_connect)
         if self.signing_key is not None:
             load_signing_key(self.signing_key)
         if self.autopilot not in fl.FLAVOURS:
@@ -140,6 +146,7 @@ class Emulator:
             counters=self._counters, loop_rate_hz=config.loop_rate_hz)
         self.clock: SimClock | None = None
         self.endpoint = None
+        self.gcs_endpoint = None
         self.uplink: LinkDirection | None = None
         self.downlink: LinkDirection | None = None
         self._dt = 1.0 / config.loop_rate_hz
@@ -158,8 +165,14 @@ class Emulator:
         self.endpoint = await open_endpoint(cfg.connect, source_system=cfg.sysid,
                                             source_component=cfg.compid, on_message=self._on_rx,
                                             tlog=cfg.tlog_path)
+        if cfg.gcs_connect is not None:
+            self.gcs_endpoint = await open_endpoint(
+                cfg.gcs_connect, source_system=cfg.sysid, source_component=cfg.compid,
+                on_message=lambda rx: self._on_rx(rx, direct=True))
         if self._signing_key is not None:
-            self.endpoint.setup_signing(self._signing_key, sign_outgoing=True)
+            for ep in (self.endpoint, self.gcs_endpoint):
+                if ep is not None:
+                    ep.setup_signing(self._signing_key, sign_outgoing=True)
         if cfg.truth_path:
             self._truth_file = open(cfg.truth_path, "w", buffering=1 << 16)
             self._truth_file.write(",".join(TRUTH_COLUMNS) + "\n")
@@ -181,6 +194,8 @@ class Emulator:
         for link in (self.uplink, self.downlink):
             link.close()
         await self.endpoint.close()
+        if self.gcs_endpoint is not None:
+            await self.gcs_endpoint.close()
         if self._truth_file is not None:
             self._truth_file.close()
         for _, fut in self._waiters:
@@ -274,17 +289,25 @@ class Emulator:
         await asyncio.wait_for(fut, timeout_s)
 
     # -- links ---------------------------------------------------------------------------------
-    def _on_rx(self, rx: Received) -> None:
+    def _on_rx(self, rx: Received, direct: bool = False) -> None:
         msg = rx.msg
         if msg.get_srcSystem() == self.config.sysid and msg.get_srcComponent() == self.config.compid:
             self._counters["ignored.own_echo"] += 1
             return
-        self.uplink.offer(msg, self.clock.from_mono_ns(rx.rx_ns))
+        t = self.clock.from_mono_ns(rx.rx_ns)
+        if direct:
+            self._counters["gcs.rx"] += 1
+            self.autopilot.handle(msg, t)
+        else:
+            self.uplink.offer(msg, t)
 
     def _send_down(self, msg, t: float) -> None:
         if self.endpoint is None or not self._running:
             return
-        self.downlink.offer(self.endpoint.encode(msg), t)
+        frame = self.endpoint.encode(msg)
+        self.downlink.offer(frame, t)
+        if self.gcs_endpoint is not None:
+            self.gcs_endpoint.send_bytes(frame)
 
     def _transmit(self, frame: bytes, t: float) -> None:
         self.endpoint.send_bytes(frame)
