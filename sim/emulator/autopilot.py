@@ -76,6 +76,9 @@ class Autopilot:
         home: the local origin. unix_boot_s: simulated unix time at boot (SYSTEM_TIME).
         sensor_noise: (position m, velocity m/s) std of the telemetry noise; rng its source.
         counters: a Counter to count into.
+        ekf_origin_s: no position estimate (LOCAL_POSITION_NED, GLOBAL_POSITION_INT) before this
+            simulated time, then the STATUSTEXT ArduCopter sends ("EKF3 IMU0 origin set"): a cold
+            boot (real Copter SITL: 30-40 s).
     """
 
     def __init__(self, flavour: fl.Flavour, vehicle: Vehicle, send: Callable, *, sysid: int = 1,
@@ -84,7 +87,8 @@ class Autopilot:
                  home: Home | None = None, unix_boot_s: float = 1.7e9,
                  sensor_noise: tuple[float, float] = (0.0, 0.0),
                  rng: np.random.Generator | None = None,
-                 counters: collections.Counter | None = None, loop_rate_hz: float = 250.0):
+                 counters: collections.Counter | None = None, loop_rate_hz: float = 250.0,
+                 ekf_origin_s: float = 0.0):
         self.flavour = flavour
         self.vehicle = vehicle
         self._send = send
@@ -98,6 +102,8 @@ class Autopilot:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.counters = counters if counters is not None else collections.Counter()
         self.loop_rate_hz = loop_rate_hz
+        self.ekf_origin_s = float(ekf_origin_s)
+        self._origin_said = ekf_origin_s <= 0
         self.t = 0.0
         self.armed = False
         self.mode = flavour.mode(flavour.boot_mode)
@@ -188,11 +194,17 @@ class Autopilot:
                 self.counters["setpoints_applied"] += 1
         v.step(t, self.armed)
         self._supervise(t)
+        estimating = t >= self.ekf_origin_s
+        if estimating and not self._origin_said:
+            self._origin_said = True
+            self.statustext("EKF3 IMU0 origin set", mav.MAV_SEVERITY_INFO)
         for mid, st in self.streams.items():
             if st[1] <= t + 1e-9:
                 st[1] += st[0]
                 if st[1] <= t:  # fell behind (rate change): no burst
                     st[1] = t + st[0]
+                if not estimating and mid in (fl.LOCAL_POSITION_NED, fl.GLOBAL_POSITION_INT):
+                    continue
                 gen = self._generators.get(mid)
                 if gen is not None:
                     self.send(gen())

@@ -70,6 +70,8 @@ def register(subparsers) -> None:
     a("--gcs", default=None,
       help="a second MAVLink port without the link model, for a GCS or MAVProxy beside the "
            "companion (e.g. udpout:127.0.0.1:14550, as PX4 SITL's GCS link)")
+    a("--ekf-origin", default="0",
+      help="no position estimate until this simulated time, s (a cold-booted ArduCopter: 30-40)")
     a("--autopilot", default="px4", help="flavour to imitate: px4 (default) or ardupilot")
     a("--sysid", default="1", help="MAVLink system id (1..255, default 1); component id is 1")
     add_link_arguments(p)
@@ -150,7 +152,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
         except ValueError as exc:
             raise _usage_error(f"--signing-key: {exc}") from None
     cfg = EmulatorConfig(
-        connect=args.connect, gcs_connect=args.gcs, autopilot=args.autopilot, sysid=int(sysid),
+        connect=args.connect, gcs_connect=args.gcs, ekf_origin_s=_num("--ekf-origin", args.ekf_origin, 0, 3600), autopilot=args.autopilot, sysid=int(sysid),
         speedup=_num("--speedup", args.speedup, 0, 1000, lo_open=True),
         link=link, plant=args.plant, process_noise=_num("--noise", args.noise, 0),
         sensor_noise=(sensor[0], sensor[1]), disturbances=disturbances, seed=int(seed), home=home,

@@ -72,6 +72,7 @@ class EmulatorConfig:
     tlog_path: str | None = None
     signing_key: str | None = field(default=None, repr=False)
     gcs_connect: str | None = None  # a second, direct MAVLink port (PX4's 14550, Copter's SERIAL1)
+    ekf_origin_s: float = 0.0  # no position estimate before (a cold-booted Copter: 30-40 s)
 
     def validate(self) -> None:
         parse_connection(self.connect)
@@ -143,7 +144,7 @@ class Emulator:
             position_rate_hz=config.position_rate_hz, arm_delay_s=config.arm_delay_s,
             setpoint_timeout_s=config.setpoint_timeout_s, home=config.home,
             unix_boot_s=time.time(), sensor_noise=tuple(config.sensor_noise), rng=rng_sensor,
-            counters=self._counters, loop_rate_hz=config.loop_rate_hz)
+            counters=self._counters, loop_rate_hz=config.loop_rate_hz, ekf_origin_s=config.ekf_origin_s)
         self.clock: SimClock | None = None
         self.endpoint = None
         self.gcs_endpoint = None
