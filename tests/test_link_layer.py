@@ -7,6 +7,7 @@ import os
 import struct
 import time
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
@@ -31,6 +32,16 @@ from daif_mav.link import (ConnectionSpec, RemoteClock, TlogWriter, is_timesync_
     ("tcpin://:5760", ConnectionSpec("tcpin", "0.0.0.0", 5760)),
     ("serial:///dev/ttyUSB0:57600", ConnectionSpec("serial", "/dev/ttyUSB0", 0, 57600)),
     ("udpin://[::1]:14540", ConnectionSpec("udpin", "::1", 14540)),
+    # as pymavlink and MAVProxy users type them (issue 10)
+    ("127.0.0.1:14550", ConnectionSpec("udpin", "127.0.0.1", 14550)),
+    ("localhost:14550", ConnectionSpec("udpin", "localhost", 14550)),
+    (":14550", ConnectionSpec("udpin", "0.0.0.0", 14550)),
+    ("/dev/ttyACM0", ConnectionSpec("serial", "/dev/ttyACM0", 0, 115200)),
+    ("/dev/ttyUSB0,57600", ConnectionSpec("serial", "/dev/ttyUSB0", 0, 57600)),
+    ("/dev/serial/by-id/usb-Holybro_Pixhawk6C-if00,921600",
+     ConnectionSpec("serial", "/dev/serial/by-id/usb-Holybro_Pixhawk6C-if00", 0, 921600)),
+    ("COM3", ConnectionSpec("serial", "COM3", 0, 115200)),
+    ("COM12,57600", ConnectionSpec("serial", "COM12", 0, 57600)),
 ])
 def test_parse_connection(s, want):
     assert parse_connection(s) == want
@@ -48,6 +59,9 @@ def test_parse_connection(s, want):
     ("udpout:127.0.0.1:0", "must not be 0"),
     ("serial:/dev/ttyUSB0", "DEVICE:BAUD"),
     ("serial:///dev/ttyUSB0:0", "positive"),
+    ("/dev/ttyUSB0,fast", "DEVICE:BAUD"),
+    ("127.0.0.1", "unknown connection string"),
+    ("udp:14550", "missing :PORT"),
 ])
 def test_parse_connection_errors(s, words):
     with pytest.raises(ValueError) as e:
@@ -238,3 +252,26 @@ async def test_async_iteration_ends_on_close():
     await asyncio.wait_for(task, 2)
     await b.close()
     assert got == ["HEARTBEAT", "TIMESYNC"]
+
+
+def test_clock_rate_and_horizon_survive_a_stray_reply():
+    """A reply that is off (a stale frame, a stalled exchange) must not tilt the clock rate (the
+    rate scales both the telemetry age and the uplink delay of the horizon). 150 ms each way,
+    10 Hz, one reply 2 s off in tc1: the median-of-slopes fit stays within 2e-4, least squares
+    over the same window is tilted 1.3e-3."""
+    clock = RemoteClock()
+    off, rtt = 7_000_000_000, 300_000_000
+    rng = np.random.default_rng(0)
+    for k in range(300):
+        t = k * 100_000_000
+        ts1 = clock.request(t)
+        jitter = int(rng.uniform(-2e6, 2e6))
+        tc1 = t + rtt // 2 + off + jitter + (2_000_000_000 if k == 299 else 0)
+        assert clock.add(ts1, tc1, t + rtt)
+    assert clock.rate == pytest.approx(1.0, abs=2e-4), clock.rate
+    assert clock.one_way_s == pytest.approx(0.15, abs=0.005)
+    # least squares over the same window would have been tilted by the stray reply
+    t_ns = np.arange(300) * 100_000_000 + rtt // 2
+    tc = t_ns + off
+    tc[-1] += 2_000_000_000
+    assert abs(np.polyfit(t_ns, tc, 1)[0] - 1.0) > 1e-3

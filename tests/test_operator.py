@@ -237,3 +237,30 @@ def test_no_setpoint_leaves_unbounded_whatever_the_controller_says(tmp_path):
     while (msg := log.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
         speeds.append(math.sqrt(msg.vx ** 2 + msg.vy ** 2 + msg.vz ** 2))
     assert len(speeds) > 200 and max(speeds) <= 2.0 + 1e-5, max(speeds)
+
+
+def test_horizon_never_below_the_round_trip_and_jumps_are_events():
+    """The predictor's horizon (age + uplink) cannot fall below the measured round trip, whatever
+    the clock fit says of a sample's age; a sudden change is logged as an event."""
+    import io
+    import time as _time
+
+    from daif_mav.companion.daemon import Companion
+
+    out = io.StringIO()
+    c = Companion(CompanionConfig(quiet=True).validate(), out=out)
+    now = _time.monotonic_ns()
+    off = 5_000_000_000
+    for k in range(20):  # 300 ms round trips, remote clock = local + 5 s
+        t = now - (20 - k) * 100_000_000
+        ts1 = c.clock.request(t)
+        assert c.clock.add(ts1, t + 150_000_000 + off, t + 300_000_000)
+    t_remote_now = (_time.monotonic_ns() + off) / 1e9
+    age, h = c._horizon(t_remote_now - 0.15)          # a sample 150 ms old: 150 + 150 ms
+    assert h == pytest.approx(0.30, abs=0.01) and c.counters["horizon_floored"] == 0
+    age, h = c._horizon(t_remote_now + 1.0)           # "from the future": a broken fit
+    assert age == 0.0 and h == pytest.approx(c.clock.rtt_s) and c.counters["horizon_floored"] == 1
+    assert "delay estimate jumped" not in out.getvalue()  # 300 ms floor: no change worth an event
+    age, h = c._horizon(t_remote_now - 1.0)           # 1 s old: the horizon jumps up
+    assert h == pytest.approx(1.15, abs=0.01)
+    assert "delay estimate jumped: horizon 300 -> 1150 ms" in out.getvalue()

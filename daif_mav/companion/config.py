@@ -51,6 +51,7 @@ class CompanionConfig:
     k2: float | None = None
     model_lag: float | None = None
     model_dead_time: float | None = None
+    disturbance_rw: float | None = None
     quiet: bool = False
     signing_key: str | None = field(default=None, repr=False)  # never shown: key material
 
@@ -87,7 +88,7 @@ class CompanionConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"--{name.replace('_', '-')} must be a positive number, got {v!r}")
-        for name in ("altitude", "settle", "duration", "k1", "k2", "model_lag", "model_dead_time"):
+        for name in ("altitude", "settle", "duration", "k1", "k2", "model_lag", "model_dead_time", "disturbance_rw"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"--{name.replace('_', '-')} must be a number >= 0, got {v!r}")
@@ -156,6 +157,7 @@ HELP = {
     "k2": "override the PI proportional gain of the setpoint profile",
     "model_lag": "override the modelled velocity-loop lag, s",
     "model_dead_time": "override the modelled autopilot dead time, s",
+    "disturbance_rw": "daif+: random-walk density of the inferred disturbance, (m/s^2)^2/s (default 1e-4: slow beside the loop)",
     "quiet": "no live status line",
     "signing_key": "MAVLink 2 signing: 64 hex digits or a key file with mode 0600; unsigned or replayed telemetry is ignored (counted)",
 }

@@ -497,7 +497,7 @@ class Companion:
             changes["lag_s"] = self.cfg.model_lag
         if self.cfg.model_dead_time is not None:
             changes["dead_time_s"] = self.cfg.model_dead_time
-        for name in ("k1", "k2"):
+        for name in ("k1", "k2", "disturbance_rw"):
             if getattr(self.cfg, name) is not None:
                 changes[name] = getattr(self.cfg, name)
         if changes:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from daif_mav.core import AxisModel, ControllerConfig, WaypointPath, make_controller
+from daif_mav.core.daif_plus import DAIFPlusConfig
 from daif_mav.records import StepRecord
 
 
@@ -35,6 +36,9 @@ class Profile:
     k1: float
     k2: float
     kappa_u: float
+    #: daif+: random-walk density of the hidden cause, (m/s^2)^2/s. Small: the disturbance
+    #: estimate is slow beside the loop (a real autopilot's model error must not look like one).
+    disturbance_rw: float = 1e-4
 
     def model(self) -> AxisModel:
         return AxisModel(3, self.lag_s if self.setpoint == "velocity" else 0.0)
@@ -45,7 +49,7 @@ class Profile:
 # offline simulator (README "Flying it"): stable with margin up to 1 s of total delay.
 PROFILES = {
     ("px4", "velocity"): Profile("velocity", 0.25, 0.05, k1=0.4, k2=1.5, kappa_u=1.5),
-    ("ardupilot", "velocity"): Profile("velocity", 0.40, 0.28, k1=0.3, k2=1.2, kappa_u=1.2),
+    ("ardupilot", "velocity"): Profile("velocity", 0.40, 0.28, k1=1.0, k2=1.6, kappa_u=1.2),
     ("px4", "acceleration"): Profile("acceleration", 0.0, 0.05, k1=4.0, k2=3.2, kappa_u=3.2),
     ("ardupilot", "acceleration"): Profile("acceleration", 0.0, 0.28, k1=2.5, k2=2.5, kappa_u=2.5),
 }
@@ -241,6 +245,9 @@ class FlightLoop:
         self.profile = profile
         self.kind = profile.setpoint if controller != "onboard" else "position"
         limit = max_speed_m_s if profile.setpoint == "velocity" else max_accel_m_s2
+        if config is None and controller == "daif+":
+            config = DAIFPlusConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
+                                    disturbance_rw=profile.disturbance_rw, adapt_disturbance=False)
         config = config or ControllerConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u)
         self.config = replace(config, max_command=limit)
         self.model = profile.model()

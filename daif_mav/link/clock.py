@@ -91,14 +91,16 @@ class RemoteClock:
         s = self._samples
         mids = [m for m, _, _ in s]
         if len(self._long) >= 4 and self._long[-1][0] - self._long[0][0] > 50_000_000:
-            # least-squares slope of remote vs local over the long window: the clock rate (a
-            # constant, so the long window averages the link's jitter away)
+            # the clock rate (a constant): the median slope of remote vs local between samples
+            # half the long window apart. The long window averages the link's jitter away, the
+            # median keeps a stray reply (a late frame, a stale timeline) from moving the fit, as
+            # least squares let it (the rate scales the telemetry age and the uplink delay).
             a = np.array(self._long, dtype=float)
-            lm, rm = a[:, 0].mean(), a[:, 1].mean()
-            dl = a[:, 0] - lm
-            sxx = float(dl @ dl)
-            if sxx > 0:
-                rate = float(dl @ (a[:, 1] - rm)) / sxx
+            half = len(a) // 2
+            dl = a[half:2 * half, 0] - a[:half, 0]
+            ok = dl > 0
+            if ok.any():
+                rate = float(np.median((a[half:2 * half, 1] - a[:half, 1])[ok] / dl[ok]))
                 if 0.01 < rate < 1000:
                     self.rate = rate
         # offset: the median of the samples' offsets at the fitted rate (robust to one bad trip)

@@ -1,0 +1,96 @@
+"""The companion against REAL autopilots (issue 10): ArduCopter SITL and PX4 SITL (SIH), each
+behind `daif-mav proxy` adding 150 ms each way, everything in a private network namespace.
+
+Opt-in: the binaries are not part of the project. Set
+    DAIF_ARDUCOPTER   an ArduCopter SITL binary (build/sitl/bin/arducopter); its defaults file is
+                      found beside the build, or set DAIF_ARDUCOPTER_DEFAULTS
+    DAIF_PX4          a PX4 px4_sitl_default build directory (bin/px4, etc/)
+and run `python -m pytest -m real_sitl -n 4` (each flight has its own namespace, so they run side
+by side). Each test runs `tools/real_sitl.py` (also the tool that measured README's figures) and
+reads its JSON: exit status, metrics, and every setpoint the companion's tlog recorded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TOOL = Path(__file__).resolve().parents[1] / "tools" / "real_sitl.py"
+ENV = {"ardupilot": "DAIF_ARDUCOPTER", "px4": "DAIF_PX4"}
+
+pytestmark = [pytest.mark.real_sitl, pytest.mark.timeout(420)]
+
+
+def fly(autopilot: str, *args: str, tmp_path: Path) -> dict:
+    var = ENV[autopilot]
+    if not os.environ.get(var):
+        pytest.skip(f"{var} is not set (path of a real {autopilot} SITL build)")
+    if os.geteuid() != 0 and shutil.which("unshare") is None:
+        pytest.skip("needs unshare for a private network namespace")
+    proc = subprocess.run([sys.executable, str(TOOL), "--autopilot", autopilot, "--out", str(tmp_path), *args],
+                          capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout)
+    result["companion_log"] = (tmp_path / "companion.log").read_text(errors="replace")
+    return result
+
+
+def assert_bounded(r: dict, max_speed: float = 5.0, max_accel: float = 2.5) -> None:
+    tl = r["tlog"]
+    assert tl["setpoints"] > 100, tl
+    assert tl["non_finite"] == 0 and tl["over_limit"] == 0, tl
+    assert tl["max_speed_m_s"] <= max_speed + 1e-4 and tl["max_accel_m_s2"] <= max_accel + 1e-4, tl
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_cold_boot_to_tracking(autopilot, tmp_path):
+    """Companion started 1.5 s after a cold-booted SITL: waits for the position estimate, arms,
+    takes off, tracks for 20 s, exits 0."""
+    r = fly(autopilot, "--duration", "20", tmp_path=tmp_path)
+    m = r["metrics"]
+    assert r["exit_status"] == 0, r["companion_log"][-2000:]
+    assert r["companion_started_s"] <= 2.0
+    assert m["duration_s"] == pytest.approx(20.0, abs=0.3) and m["operator_takeover"] is None, m
+    assert m["delay_estimate_s"] > 0.3, m  # the 2 x 150 ms of the proxy are measured
+    assert_bounded(r)
+    # Bounds with margin over what README reports for these builds (see "Real autopilots")
+    bound = {"ardupilot": (0.05, 0.1), "px4": (0.6, 0.6)}[autopilot]
+    assert m["rms_cross_track_m"] < bound[0] and m["rms_along_track_m"] < bound[1], m
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_operator_takeover_stops_the_companion(autopilot, tmp_path):
+    """The operator switches to RTL from a second MAVLink client mid-track: the companion's last
+    setpoint leaves no later than the HEARTBEAT that shows it, nothing follows, exit status 3."""
+    r = fly(autopilot, "--duration", "30", "--takeover-after", "6", tmp_path=tmp_path)
+    m = r["metrics"]
+    assert r["exit_status"] == 3, r["companion_log"][-2000:]
+    assert m["operator_takeover"]["reason"] == "mode changed to RTL", m
+    assert 5.0 < m["operator_takeover"]["flight_time_s"] < 8.0, m
+    tl = r["tlog"]
+    assert tl["sent_after_takeover"] == [], tl       # no setpoint, no mode or hold command
+    assert r["stop_after_notice_s"] <= 0.0, r        # stopped on the HEARTBEAT that showed it
+    assert r["stop_after_change_s"] < 0.15 + 0.1, r  # downlink + a telemetry period or two
+    assert_bounded(r)
+
+
+def test_ctrl_c_holds_and_exits_zero(tmp_path):
+    r = fly("ardupilot", "--duration", "60", "--interrupt-after", "5", tmp_path=tmp_path)
+    assert r["exit_status"] == 0
+    assert r["metrics"] is not None and 4.0 < r["metrics"]["duration_s"] < 7.0, r["metrics"]
+    assert "sent hold (LOITER): accepted" in r["companion_log"]
+    assert_bounded(r)
+
+
+@pytest.mark.parametrize("controller", ["daif", "daif+", "smith", "pi", "aifc", "onboard"])
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_every_controller_stays_within_the_limits(autopilot, controller, tmp_path):
+    r = fly(autopilot, "--duration", "15", "--controller", controller, tmp_path=tmp_path)
+    assert r["exit_status"] == 0, r["companion_log"][-2000:]
+    assert_bounded(r)
