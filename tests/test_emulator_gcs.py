@@ -81,13 +81,16 @@ async def test_rtl_stays_rtl_until_landed_and_disarmed():
 
 
 async def test_sys_status_reports_no_fence_breach():
-    async with running(autopilot="ardupilot", speedup=5.0) as (emu, cli):
+    """As the real Copter SITL: fence present and healthy but not enabled; pre-arm healthy once armable."""
+    async with running(autopilot="ardupilot", speedup=5.0, arm_delay_s=0.0) as (emu, cli):
         cli.send(cli.mav.command_long_encode(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 1, 1e5, 0, 0, 0, 0, 0))
         st = (await cli.recv_match(lambda m: m.get_type() == "SYS_STATUS", 2.0)).msg
         fence = mav.MAV_SYS_STATUS_GEOFENCE
         # MAVProxy shows a breach for a fence that is present and enabled but unhealthy
         assert not (st.onboard_control_sensors_enabled & fence and not st.onboard_control_sensors_health & fence)
         assert st.onboard_control_sensors_health & st.onboard_control_sensors_enabled == st.onboard_control_sensors_enabled
+        assert st.onboard_control_sensors_present & fence and st.onboard_control_sensors_health & fence
+        assert st.onboard_control_sensors_enabled & mav.MAV_SYS_STATUS_PREARM_CHECK
 
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])

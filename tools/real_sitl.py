@@ -79,6 +79,15 @@ def px4_command(run_dir: Path) -> tuple[list[str], dict]:
     return [str(build / "bin/px4"), "-d", str(build / "etc")], env
 
 
+def px4_lock():
+    """PX4 SITL instance 0 owns a UNIX socket under /tmp whatever the network namespace: one PX4
+    at a time on this machine. Returns the open lock file (held while it stays open)."""
+    import fcntl
+    lock = open(os.path.join(tempfile.gettempdir(), "daif-real-sitl-px4.lock"), "w")
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    return lock
+
+
 # where each SITL serves MAVLink: the companion's port (behind the proxy) and the operator's
 LINKS = {
     "ardupilot": {"autopilot": "tcp:127.0.0.1:5760", "operator": "tcp:127.0.0.1:5762", "rtl": ("RTL", 6, 0)},
@@ -190,11 +199,7 @@ def main() -> int:
     run_dir.mkdir(exist_ok=True)
     cmd, env = (arducopter_command if args.autopilot == "ardupilot" else px4_command)(run_dir)
     if args.autopilot == "px4":
-        # PX4 SITL instance 0 owns a UNIX socket under /tmp whatever the network namespace:
-        # one PX4 flight at a time on this machine
-        import fcntl
-        lock = open(os.path.join(tempfile.gettempdir(), "daif-real-sitl-px4.lock"), "w")
-        fcntl.flock(lock, fcntl.LOCK_EX)
+        lock = px4_lock()  # noqa: F841 - held until exit
     links = LINKS[args.autopilot]
     procs: list[subprocess.Popen] = []
     logs = []

@@ -642,10 +642,18 @@ class Autopilot:
                                            self.mode.custom_mode, state, 3)
 
     def sys_status(self):
-        health = _SENSORS
+        """Sensor bits as the real ones send them (tools/check_emulator.py): PX4 sets the pre-arm
+        bit in health only; Copter reports the pre-arm check present and enabled (healthy once
+        armable) and its fence present and healthy but not enabled (FENCE_ENABLE 0)."""
+        present = enabled = health = _SENSORS
+        prearm, fence = mav.MAV_SYS_STATUS_PREARM_CHECK, mav.MAV_SYS_STATUS_GEOFENCE
+        if self.flavour.name == "ardupilot":
+            present |= prearm | fence
+            enabled |= prearm
+            health |= fence
         if self.t >= self.arm_delay_s:
-            health |= mav.MAV_SYS_STATUS_PREARM_CHECK  # in health only, as PX4 does
-        return mav.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 200, 16200, 500, 90,
+            health |= prearm
+        return mav.MAVLink_sys_status_message(present, enabled, health, 200, 16200, 500, 90,
                                               0, 0, 0, 0, 0, 0)
 
     def system_time(self):
