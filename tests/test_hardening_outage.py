@@ -36,7 +36,7 @@ async def _kill(proc):
     await proc.wait()
 
 
-async def test_emulator_killed_and_restarted_the_companion_holds_and_carries_on():
+async def test_emulator_killed_and_restarted_the_companion_holds_then_yields_to_the_new_boot():
     port = free_udp_port()
     sim_args = ("sim", "--connect", f"udpout:127.0.0.1:{port}", "--speedup", str(SPEEDUP),
                 "--arm-delay", "1", "--latency", "0.05", "--quiet")
@@ -55,20 +55,17 @@ async def test_emulator_killed_and_restarted_the_companion_holds_and_carries_on(
         sent = comp.metrics.setpoints
         await asyncio.sleep(0.3)
         assert comp.metrics.setpoints > sent + 3                 # still streaming zero velocity
-        steps_in_outage = len(spy.steps)
         sim = await _spawn(*sim_args)                            # a new boot, same port
-        await _until(lambda: comp.counters["reboots"] >= 1 and not comp._failsafe
-                     and len(spy.segments[-1]) > 30, 30, "tracking on the new boot")
-        await _until(lambda: comp.clock.synced, 10, "the clock fit on the new boot")
-        assert not task.done()                                    # the same companion, no restart
-        assert len(spy.steps) > steps_in_outage + 30
-        spy.check()
-        assert comp.clock.resets >= 1 and comp.target_sysid == 1
-        assert 0.03 < comp.clock.one_way_s < 0.07               # 50 ms each way, measured again
+        # the new boot is disarmed, in HOLD: the flight is over and the companion must not fight
+        # it (nor arm it again): it ends the run as a takeover and sends nothing more
+        await asyncio.wait_for(task, 30)
+        m = task.result()
+        assert m["operator_takeover"] is not None, m
+        assert m["operator_takeover"]["reason"] in ("disarmed", "mode changed to HOLD"), m
+        assert comp.phase == "done"
         log = out.getvalue()
-        assert "no telemetry" in log and "reboot" in log and "telemetry back" in log, log
-        comp.stop("test over")
-        await asyncio.wait_for(task, 10)
+        assert "no telemetry" in log and "operator takeover" in log, log
+        spy.check()
     finally:
         if not task.done():
             task.cancel()

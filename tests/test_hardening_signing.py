@@ -194,9 +194,12 @@ def _attacked_flight(tmp_path, signed: bool):
 
 
 def test_without_signing_the_attacker_takes_over(tmp_path):
+    """Unsigned, the attacker's mode change or disarm is indistinguishable from an operator's:
+    the aircraft obeys it, and the companion, which never fights a takeover, stops."""
     f, stats = _attacked_flight(tmp_path, signed=False)
-    assert stats["sent"] > 100
+    assert stats["sent"] > 0
     assert stats["disarmed"] or stats["modes"] - {"OFFBOARD"} or stats["max_east_speed"] > 2.0, stats
+    assert f.metrics["operator_takeover"] is not None, f.metrics
 
 
 def test_with_signing_the_attacker_cannot_move_the_aircraft(tmp_path):

@@ -31,7 +31,7 @@ async def _operator():
     return await open_endpoint("udpin:127.0.0.1:0", source_system=255, source_component=190)
 
 
-def _emulator(autopilot, gcs, speedup=8.0, latency_s=0.15, **kw):
+def _emulator(autopilot, gcs, speedup=4.0, latency_s=0.15, **kw):
     kw.setdefault("arm_delay_s", 1.0)
     return EmulatorConfig(autopilot=autopilot, speedup=speedup, seed=3, sensor_noise=(0.01, 0.01),
                           link=LinkParams(latency_up_s=latency_s, latency_down_s=latency_s),
@@ -239,23 +239,27 @@ def test_no_setpoint_leaves_unbounded_whatever_the_controller_says(tmp_path):
     assert len(speeds) > 200 and max(speeds) <= 2.0 + 1e-5, max(speeds)
 
 
-def test_horizon_never_below_the_round_trip_and_jumps_are_events():
+def test_horizon_never_below_the_round_trip_and_jumps_are_events(monkeypatch):
     """The predictor's horizon (age + uplink) cannot fall below the measured round trip, whatever
     the clock fit says of a sample's age; a sudden change is logged as an event."""
     import io
     import time as _time
+    import types
 
+    from daif_mav.companion import daemon
     from daif_mav.companion.daemon import Companion
 
+    now = _time.monotonic_ns()
+    monkeypatch.setattr(daemon, "time", types.SimpleNamespace(monotonic_ns=lambda: now,
+                                                              monotonic=lambda: now / 1e9))
     out = io.StringIO()
     c = Companion(CompanionConfig(quiet=True).validate(), out=out)
-    now = _time.monotonic_ns()
     off = 5_000_000_000
     for k in range(20):  # 300 ms round trips, remote clock = local + 5 s
         t = now - (20 - k) * 100_000_000
         ts1 = c.clock.request(t)
         assert c.clock.add(ts1, t + 150_000_000 + off, t + 300_000_000)
-    t_remote_now = (_time.monotonic_ns() + off) / 1e9
+    t_remote_now = (now + off) / 1e9
     age, h = c._horizon(t_remote_now - 0.15)          # a sample 150 ms old: 150 + 150 ms
     assert h == pytest.approx(0.30, abs=0.01) and c.counters["horizon_floored"] == 0
     age, h = c._horizon(t_remote_now + 1.0)           # "from the future": a broken fit

@@ -85,6 +85,8 @@ class Companion:
         self._gps: tuple[int, int] | None = None  # GPS_RAW_INT (fix type, satellites)
         self._ekf_flags: int | None = None        # EKF_STATUS_REPORT.flags (ArduPilot)
         self._last_heartbeat_ns = 0
+        self._last_seq: int | None = None  # newest MAVLink sequence number from our autopilot
+        self._last_seq_ns = 0
         self._expected_modes: set[str] = set()  # modes the companion itself put the vehicle in
         self._flying = False   # the companion commands the vehicle: a takeover is watched for
         self._horizon_ref_s: float | None = None  # slow average of the horizon (jump events)
@@ -238,11 +240,13 @@ class Companion:
             self.counters["ignored_other_address"] += 1  # our autopilot's id from elsewhere: spoofed
             return
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            self._on_heartbeat(msg)
+            if not self._reordered(msg):
+                self._on_heartbeat(msg)
             return
         if self.target_sysid is None or msg.get_srcSystem() != self.target_sysid:
             self.counters["ignored_other_system"] += 1
             return
+        self._reordered(msg)  # keeps the newest sequence number
         if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             if msg.get_srcComponent() != self.cfg.target_compid:
                 self.counters["ignored_other_component"] += 1
@@ -270,6 +274,21 @@ class Companion:
             text = text.rstrip("\x00")
             self._statustext.append(text)
             self.say(f"autopilot: {text}", "info", "WARN" if msg.severity <= 4 else "INFO")
+
+    def _reordered(self, msg) -> bool:
+        """True for a frame of our autopilot's older than the newest one seen (MAVLink sequence
+        numbers, modulo 256): a jittery link delivers late HEARTBEATs, and a stale mode in one
+        would look like a takeover. Other frames only move the newest sequence number. After a
+        second of silence (an outage, a reboot: the counter restarts) any number is taken."""
+        if (self.target_sysid is None or msg.get_srcSystem() != self.target_sysid
+                or msg.get_srcComponent() != self.cfg.target_compid):
+            return False
+        seq, last, now = msg.get_seq(), self._last_seq, time.monotonic_ns()
+        if last is not None and now - self._last_seq_ns < 1_000_000_000 and 0 < (last - seq) % 256 < 128:
+            self.counters["reordered_heartbeats"] += msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT
+            return True
+        self._last_seq, self._last_seq_ns = seq, now
+        return False
 
     def _on_heartbeat(self, msg) -> None:
         if msg.autopilot == mav.MAV_AUTOPILOT_INVALID or msg.type == mav.MAV_TYPE_GCS:
@@ -654,6 +673,7 @@ class Companion:
         was_flying = self.phase in (TRACKING, TAKING_OFF, HOLDING)  # not after a takeover
         self._flying = False
         if self.ep is not None and self.flavour is not None and was_flying:
+            self.phase = HOLDING
             self._send_stop()
             try:  # best effort: a hold mode so the autopilot does not run its own failsafe
                 result = await asyncio.wait_for(
