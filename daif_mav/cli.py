@@ -9,12 +9,12 @@ import sys
 # subcommand name -> module exposing `register(subparsers)`; each registers a parser whose
 # `func(args) -> int` runs the job.
 SUBCOMMANDS = {
-    "paper": "sim.paper",
-    "sim": "sim.emulator.cli",
+    "paper": "daif_mav.sim.paper",
+    "sim": "daif_mav.sim.emulator.cli",
     "companion": "daif_mav.companion.cli",
     "demo": "daif_mav.demo",
     "replay": "daif_mav.viz.replay",
-    "sweep": "sim.sweep",
+    "sweep": "daif_mav.sim.sweep",
     "proxy": "daif_mav.link.proxy",
 }
 
@@ -33,12 +33,24 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             continue
         try:
             module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name and module_name.startswith(exc.name):
-                continue  # subcommand not built yet
-            raise
+        except ImportError as exc:  # loud: say which import failed, never drop the subcommand
+            _broken(sub, name, module_name, exc)
+            continue
         module.register(sub)
     return parser
+
+
+def _broken(sub, name: str, module_name: str, exc: ImportError) -> None:
+    """A subcommand whose module does not import: listed, and running it says why (exit 1)."""
+    why = f"cannot import {module_name} ({type(exc).__name__}: {exc})"
+    p = sub.add_parser(name, help=f"unavailable: {why}", add_help=False)
+    p.add_argument("rest", nargs="*")
+
+    def fail(args) -> int:
+        print(f"daif-mav {name}: {why}", file=sys.stderr)
+        return 1
+
+    p.set_defaults(func=fail)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,7 +21,7 @@ from daif_mav.cli import UsageError
 from daif_mav.companion import CompanionConfig, ConfigError, summary_table
 from daif_mav.sitl import fly_sitl
 from daif_mav.core import CONTROLLERS
-from sim.plants import Disturbance
+from daif_mav.sim.plants import Disturbance
 
 COMPARE = ["daif", "aifc", "pi", "smith", "onboard"]
 # a side gust across the paper's line (NED acceleration, m/s^2), ~15 s into the tracking
@@ -59,7 +59,7 @@ class TraceSink:
 
 
 async def fly_one(controller: str, args, out: Path, tag: str) -> tuple[dict, TraceSink]:
-    from sim.emulator.emulator import EmulatorConfig
+    from daif_mav.sim.emulator.emulator import EmulatorConfig
     from daif_mav.link.linkmodel import LinkParams
 
     inner = None

@@ -27,7 +27,7 @@ async def fly_sitl(cfg: CompanionConfig, emulator_config, sink=None, during=None
     ``during(companion, emulator)``, if given, is a coroutine run alongside the flight (to change
     the link mid-flight, say). Ground truth and the configured latency go to the dashboard.
     """
-    from sim.emulator.emulator import Emulator
+    from daif_mav.sim.emulator.emulator import Emulator
 
     cfg.connect = "udpin://127.0.0.1:0"
     link = emulator_config.link

@@ -3,7 +3,7 @@
 import contextlib
 
 from daif_mav.link import open_endpoint
-from sim.emulator.emulator import Emulator, EmulatorConfig
+from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
 
 
 @contextlib.asynccontextmanager

@@ -11,7 +11,7 @@ import pytest
 from pymavlink import mavutil
 
 from daif_mav.companion.config import CompanionConfig, ConfigError, add_arguments, from_args
-from sim.emulator.emulator import Emulator, EmulatorConfig
+from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.link import free_udp_port
 
@@ -122,3 +122,29 @@ def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
         types.append(m.get_type())
     assert "LOCAL_POSITION_NED" in types and "SET_POSITION_TARGET_LOCAL_NED" in types
     assert "COMMAND_LONG" in types[-40:]  # the hold command is in the log, near its end
+
+
+def _cli_with_path(tmp_path, *argv):
+    return subprocess.run([sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); "
+                           "from daif_mav.cli import main; sys.exit(main(sys.argv[2:]))", str(tmp_path), *argv],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_a_subcommand_that_cannot_import_fails_loudly(tmp_path):
+    """A broken import (a user's folder shadowing scipy) is reported by the subcommand that
+    needs it, never silently dropped (`invalid choice: 'paper'`)."""
+    (tmp_path / "scipy").mkdir()
+    (tmp_path / "scipy" / "__init__.py").write_text("raise ImportError('a user folder called scipy')\n")
+    proc = _cli_with_path(tmp_path, "paper")
+    assert proc.returncode == 1, proc.stderr
+    assert "daif-mav paper: cannot import daif_mav.sim.paper" in proc.stderr, proc.stderr
+    assert "a user folder called scipy" in proc.stderr and "invalid choice" not in proc.stderr
+
+
+def test_a_user_folder_named_sim_changes_nothing(tmp_path):
+    """One top-level package: the repo's sim/ ships as daif_mav.sim, so another `sim` on the
+    path (a user's folder, another distribution) is not ours."""
+    (tmp_path / "sim").mkdir()
+    (tmp_path / "sim" / "__init__.py").write_text("raise ImportError('not daif-mav')\n")
+    proc = _cli_with_path(tmp_path, "paper", "--help")
+    assert proc.returncode == 0 and "usage: daif-mav paper" in proc.stdout, proc.stderr

@@ -11,9 +11,9 @@ import pytest
 
 from daif_mav.companion import CompanionConfig
 from daif_mav.sitl import fly_sitl
-from sim.emulator.emulator import EmulatorConfig
+from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
-from sim.plants import Disturbance
+from daif_mav.sim.plants import Disturbance
 
 GUST = Disturbance(20.0, 22.0, (-1.0, 1.0, 0.0))  # across the paper's line, during tracking
 

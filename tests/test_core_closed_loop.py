@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from daif_mav.core import ControllerConfig, double_integrator, make_controller, paper_line
-from sim.closed_loop import Scenario, simulate
-from sim.paper import PAPER_DELAYS
-from sim.plants import Disturbance
+from daif_mav.sim.closed_loop import Scenario, simulate
+from daif_mav.sim.paper import PAPER_DELAYS
+from daif_mav.sim.plants import Disturbance
 
 
 @pytest.mark.parametrize("delay_s", PAPER_DELAYS)

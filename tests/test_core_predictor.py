@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from daif_mav.core import DelayPredictor, LTIModel, double_integrator, first_order_velocity, gamma_phi_sum
-from sim.plants import InputDelayLine
+from daif_mav.sim.plants import InputDelayLine
 
 
 def _fly(model, delays, dts, seed=0):

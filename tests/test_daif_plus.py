@@ -5,9 +5,9 @@ import pytest
 
 from daif_mav.core import CONTROLLERS, AxisModel, ControllerConfig, line_path, make_controller
 from daif_mav.core.daif_plus import DAIFPlusConfig, DAIFPlusController, accel_gains
-from sim.batch import simulate_batch
-from sim.closed_loop import PAPER_DISTURBANCE, Scenario
-from sim.plants import Disturbance, make_plant
+from daif_mav.sim.batch import simulate_batch
+from daif_mav.sim.closed_loop import PAPER_DISTURBANCE, Scenario
+from daif_mav.sim.plants import Disturbance, make_plant
 
 D_TRUE = np.array([1.5, -2.0])
 
@@ -154,7 +154,7 @@ def test_issue_targets_in_the_paper_scenario():
 def test_infers_the_delay_from_either_side(assumed_s):
     """-50 % and +100 % wrong delay: the bank locks to the true 0.1 s and the loop stays bounded."""
     from daif_mav.core.daif_plus import infer_delay_config
-    from sim.closed_loop import simulate
+    from daif_mav.sim.closed_loop import simulate
     cfg = infer_delay_config()
     sc = Scenario(controller="daif+", config=cfg, delay_s=0.1, assumed_delay_s=assumed_s, duration_s=4.0,
                   settle_s=1.0, disturbances=())

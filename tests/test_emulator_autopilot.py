@@ -16,8 +16,8 @@ import pytest
 from daif_mav.cli import main as cli_main
 from daif_mav.link import mavlink as mav
 from daif_mav.link import open_endpoint
-from sim.emulator.emulator import Emulator, EmulatorConfig
-from sim.emulator.flavours import px4_custom_mode
+from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
+from daif_mav.sim.emulator.flavours import px4_custom_mode
 from daif_mav.link.linkmodel import LinkParams
 from emulator_fixture import running as _running
 

@@ -110,7 +110,7 @@ async def test_mavsdk_offboard_velocity_flight(tmp_path, latency_s):
 async def test_mavsdk_ardupilot_flavour_guided_flight():
     """ArduPilot flavour, in process: arming refused until the arm delay, GUIDED takeoff,
     MAVSDK offboard (= GUIDED velocity), stop -> BRAKE; telemetry only once asked for."""
-    from sim.emulator import Emulator, EmulatorConfig
+    from daif_mav.sim.emulator import Emulator, EmulatorConfig
 
     port = free_udp_port()
     emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}", autopilot="ardupilot",

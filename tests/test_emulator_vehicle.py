@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.emulator.vehicle import Target, Vehicle, VehicleParams
+from daif_mav.sim.emulator.vehicle import Target, Vehicle, VehicleParams
 
 DT = 0.004
 

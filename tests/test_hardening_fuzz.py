@@ -18,7 +18,7 @@ from daif_mav.companion import CompanionConfig
 from daif_mav.link import FrameParser, mavlink as mav
 from daif_mav.sitl import fly_sitl
 from hostile import Flood, datagram, spy_when_ready
-from sim.emulator.emulator import EmulatorConfig
+from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
 
 

@@ -10,7 +10,7 @@ from daif_mav.companion import CompanionConfig
 from daif_mav.link import mavlink as mav, open_endpoint
 from daif_mav.sitl import fly_sitl
 from hostile import spy_when_ready
-from sim.emulator.emulator import EmulatorConfig
+from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
 
 

@@ -11,7 +11,7 @@ from pymavlink import mavutil
 from daif_mav.companion import Companion, CompanionConfig
 from daif_mav.link import free_udp_port
 from hostile import spy_when_ready
-from sim.emulator.emulator import Emulator, EmulatorConfig
+from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
 
 SPEEDUP = 4.0
 

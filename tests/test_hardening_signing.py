@@ -21,7 +21,7 @@ from daif_mav.companion.config import ConfigError
 from daif_mav.link import FrameParser, mavlink as mav, open_endpoint
 from daif_mav.link.signing import SigningKeyError, load_signing_key
 from daif_mav.sitl import fly_sitl
-from sim.emulator.emulator import EmulatorConfig
+from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
 
 KEY_HEX = "a1" * 32

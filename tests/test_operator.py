@@ -22,7 +22,7 @@ from daif_mav.link import mavlink as mav
 from daif_mav.link import modes, open_endpoint
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.sitl import fly_sitl
-from sim.emulator.emulator import EmulatorConfig
+from daif_mav.sim.emulator.emulator import EmulatorConfig
 
 pytestmark = pytest.mark.timeout(90)
 

@@ -8,10 +8,10 @@ import math
 import pytest
 
 from daif_mav.cli import main
-from sim.batch import simulate_batch
-from sim.closed_loop import Scenario, simulate
-from sim.plants import Disturbance
-from sim.sweep import COLUMNS, Progress, SweepSpec, batches, run_sweep
+from daif_mav.sim.batch import simulate_batch
+from daif_mav.sim.closed_loop import Scenario, simulate
+from daif_mav.sim.plants import Disturbance
+from daif_mav.sim.sweep import COLUMNS, Progress, SweepSpec, batches, run_sweep
 
 SHORT = dict(duration_s=2.5, settle_s=1.0, disturbances=(Disturbance(1.0, 1.8, (-40.0, -50.0)),))
 # (true delay, assumed delay, seed): a whole-step delay, a mismatch, and fractional delays on

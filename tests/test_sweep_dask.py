@@ -4,7 +4,7 @@ import pytest
 
 distributed = pytest.importorskip("distributed")
 
-from sim.sweep import SweepSpec, run_sweep  # noqa: E402
+from daif_mav.sim.sweep import SweepSpec, run_sweep  # noqa: E402
 
 SPEC = SweepSpec(controllers=("daif+", "smith"), delays_s=(0.1, 0.25), mismatch=(-0.2, 0.0),
                  seeds=(0, 3), duration_s=1.2)
@@ -33,6 +33,6 @@ def test_dask_via_cli(cluster, tmp_path):
 
 
 def test_unreachable_scheduler_is_a_clear_error():
-    from sim.sweep import SweepError
+    from daif_mav.sim.sweep import SweepError
     with pytest.raises(SweepError, match="Dask scheduler at tcp://127.0.0.1:9"):
         run_sweep(SPEC, dask_address="tcp://127.0.0.1:9", dask_timeout_s=1.0)

@@ -7,7 +7,7 @@ from daif_mav.cli import main
 from daif_mav.viz import rerun_api as rx
 from daif_mav.viz.dashboard import Layout
 from daif_mav.viz.paper import record_paper_runs, run_prefix
-from sim.closed_loop import Scenario, simulate
+from daif_mav.sim.closed_loop import Scenario, simulate
 
 
 def test_paper_rrd_records_every_run(tmp_path, capsys):

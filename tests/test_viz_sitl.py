@@ -14,7 +14,7 @@ from daif_mav.viz.dashboard import Layout
 sitl = pytest.importorskip("daif_mav.sitl", reason="waits for the companion's SITL harness "
                            "(issue 4: daif_mav/sitl.py fly_sitl)")
 CompanionConfig = pytest.importorskip("daif_mav.companion").CompanionConfig
-EmulatorConfig = pytest.importorskip("sim.emulator.emulator").EmulatorConfig
+EmulatorConfig = pytest.importorskip("daif_mav.sim.emulator.emulator").EmulatorConfig
 LinkParams = pytest.importorskip("daif_mav.link.linkmodel").LinkParams
 
 

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from daif_mav.core import CONTROLLERS, double_integrator, make_controller, paper_line
-from sim.plants import Plant
+from daif_mav.sim.plants import Plant
 
 
 def step_times_us(name: str, in_flight: int, steps: int = 10000, dt: float = 1e-3) -> dict:

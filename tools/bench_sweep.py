@@ -14,7 +14,7 @@ import os
 import sys
 import time
 
-from sim.sweep import SweepSpec, run_sweep
+from daif_mav.sim.sweep import SweepSpec, run_sweep
 
 
 def spec_for(runs: int, controllers: tuple[str, ...], duration_s: float) -> SweepSpec:

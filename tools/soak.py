@@ -21,7 +21,7 @@ import numpy as np
 
 from daif_mav.companion import CompanionConfig
 from daif_mav.sitl import fly_sitl
-from sim.emulator.emulator import EmulatorConfig
+from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
 
 SETPOINT = "SET_POSITION_TARGET_LOCAL_NED"

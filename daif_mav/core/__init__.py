@@ -8,9 +8,9 @@ Plain numpy/scipy: no I/O, no asyncio, no MAVLink. Step a controller in a loop::
     u = ctrl.step(t_s, y, t_act, paper_line().state)
 """
 
-from .controllers import (CONTROLLERS, AIFController, Controller, ControllerConfig,
-                          DAIFController, Internals, PIController, PILaw, SmithController,
-                          make_controller)
+from .controllers import (AIFController, Controller, ControllerConfig, DAIFController, Internals,
+                          PIController, PILaw, SmithController)
+from .registry import CONTROLLERS, make_controller
 from .free_energy import (BeliefFlow, FreeEnergyTerms, Precisions, aifc_free_energy,
                           aifc_gradient, control_flow_step, daif_free_energy, daif_gradients,
                           gaussian_term)

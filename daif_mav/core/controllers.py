@@ -168,7 +168,12 @@ class Controller:
         self.internals = Internals()
         self.internals._C = model.C
         self._C_pinv = np.linalg.pinv(model.C)
+        self._setup()
         self.reset()
+
+    def _setup(self) -> None:
+        """Build what a subclass needs (after the base's state, before the first reset());
+        overrides call ``super()._setup()`` first."""
 
     def _k1(self) -> float:
         return self.config.k1
@@ -212,21 +217,24 @@ class DAIFController(Controller):
     name = "daif"
 
     def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1):
+        self.keep_s = keep_s
         super().__init__(model, config)
-        cfg = self.config
+
+    def _setup(self) -> None:
+        super()._setup()
+        cfg, model = self.config, self.model
         self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
                                               cfg.obs_var, cfg.control_var)
         self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
         rate = cfg.kappa_a * self.prec.control
         self.control_rate = float(rate[0]) if np.all(rate == rate[0]) else rate
-        self.predictor = DelayPredictor(model, keep_s)
+        self.predictor = DelayPredictor(model, self.keep_s)
 
     def reset(self) -> None:
         super().reset()
         self.belief = None
         self.u = None
-        if hasattr(self, "predictor"):
-            self.predictor.clear()
+        self.predictor.clear()
 
     def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
         y = self._check(t_s, y, t_act)
@@ -276,9 +284,9 @@ class AIFController(Controller):
 
     name = "aifc"
 
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None):
-        super().__init__(model, config)
-        cfg = self.config
+    def _setup(self) -> None:
+        super()._setup()
+        cfg, model = self.config, self.model
         self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
                                               cfg.obs_var, cfg.control_var)
         self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
@@ -340,8 +348,12 @@ class SmithController(Controller):
     name = "smith"
 
     def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1):
-        self.predictor = DelayPredictor(model, keep_s)
+        self.keep_s = keep_s
         super().__init__(model, config)
+
+    def _setup(self) -> None:
+        super()._setup()
+        self.predictor = DelayPredictor(self.model, self.keep_s)
 
     def reset(self) -> None:
         super().reset()
@@ -363,23 +375,3 @@ class SmithController(Controller):
         self.t_prev = t_s
         self._record(t_s, y, t_act, None, None, x_pred, x_tgt, err, cmd, None)
         return cmd
-
-
-from .daif_plus import DAIFPlusController  # noqa: E402 (it subclasses DAIFController)
-
-CONTROLLERS: dict[str, type[Controller]] = {
-    "daif": DAIFController,
-    "aifc": AIFController,
-    "pi": PIController,
-    "smith": SmithController,
-    "daif+": DAIFPlusController,
-}
-
-
-def make_controller(name: str, model: AxisModel, config: ControllerConfig | None = None) -> Controller:
-    """A controller by name: one of ``daif``, ``aifc``, ``pi``, ``smith``."""
-    try:
-        cls = CONTROLLERS[name]
-    except KeyError:
-        raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}") from None
-    return cls(model, config)

@@ -131,18 +131,19 @@ class DAIFPlusController(DAIFController):
         elif not isinstance(config, DAIFPlusConfig):
             config = DAIFPlusConfig(**{f: getattr(config, f) for f in config.__dataclass_fields__})
         super().__init__(model, config, keep_s)
+        if self.config.infer_delay and model.measure != "pv":
+            raise ValueError("infer_delay needs velocity measurements (measure='pv')")
+
+    def _setup(self) -> None:
+        super()._setup()
+        cfg, model = self.config, self.model
         # |d| per axis: as configured, else no more than the command limit can cancel
-        self.max_disturbance = (self.config.max_disturbance if self.config.max_disturbance is not None
-                                else None if self.config.max_command is None
-                                else self.config.max_command * abs(model.b))
+        self.max_disturbance = (cfg.max_disturbance if cfg.max_disturbance is not None
+                                else None if cfg.max_command is None else cfg.max_command * abs(model.b))
         it = PlusInternals()
         it._C = model.C
         self.internals = it
-        self._cache_dt: float | None = None
         self._cache_h: tuple[float, np.ndarray] | None = None
-        if self.config.infer_delay and model.measure != "pv":
-            raise ValueError("infer_delay needs velocity measurements (measure='pv')")
-        self.reset()
 
     def reset(self) -> None:
         super().reset()
@@ -150,11 +151,10 @@ class DAIFPlusController(DAIFController):
         self.d = np.zeros(k)
         self.rw_ratio = 1.0      # EWMA of innovation variance / its nominal value
         self.rw_factor = 1.0
-        if hasattr(self, "prec"):
-            self.pi_state = self.prec.state.copy()
-            self.pi_obs = self.prec.obs.copy()
-            self._var_state = 1.0 / self.pi_state
-            self._var_obs = 1.0 / self.pi_obs
+        self.pi_state = self.prec.state.copy()
+        self.pi_obs = self.prec.obs.copy()
+        self._var_state = 1.0 / self.pi_state
+        self._var_obs = 1.0 / self.pi_obs
         self._cache_dt = None
         self.bank: DelayBank | None = None
         self._u0 = None

@@ -3,7 +3,7 @@ speaks MAVLink 2 over real sockets through a configurable laggy, lossy link.
 
 In-process::
 
-    from sim.emulator import Emulator, EmulatorConfig, LinkParams
+    from daif_mav.sim.emulator import Emulator, EmulatorConfig, LinkParams
     emu = Emulator(EmulatorConfig(connect="udpout:127.0.0.1:14540",
                                   link=LinkParams(latency_up_s=0.15, latency_down_s=0.15)))
     await emu.start()          # emu.local_address, emu.now(), emu.truth(), emu.counters()

@@ -11,7 +11,7 @@ import sys
 
 from daif_mav.link import parse_connection
 from daif_mav.link.signing import load_signing_key
-from sim.plants import Disturbance
+from daif_mav.sim.plants import Disturbance
 
 from .autopilot import Home
 from .emulator import Emulator, EmulatorConfig

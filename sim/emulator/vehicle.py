@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.plants import Disturbance, make_plant
+from daif_mav.sim.plants import Disturbance, make_plant
 
 GRAVITY_M_S2 = 9.80665
 

@@ -1,0 +1,28 @@
+"""Every controller by its one name (CLI, metrics, dashboard): ``make_controller(name, ...)``.
+
+Its own module so that the controllers' modules import nothing of each other's but what they
+subclass (daif+ subclasses D-AIF; nothing imports daif+ but this registry)."""
+
+from __future__ import annotations
+
+from .controllers import (AIFController, Controller, ControllerConfig, DAIFController, PIController,
+                          SmithController)
+from .daif_plus import DAIFPlusController
+from .models import AxisModel
+
+CONTROLLERS: dict[str, type[Controller]] = {
+    "daif": DAIFController,
+    "aifc": AIFController,
+    "pi": PIController,
+    "smith": SmithController,
+    "daif+": DAIFPlusController,
+}
+
+
+def make_controller(name: str, model: AxisModel, config: ControllerConfig | None = None) -> Controller:
+    """A controller by name: one of ``daif``, ``daif+``, ``aifc``, ``pi``, ``smith``."""
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}") from None
+    return cls(model, config)
