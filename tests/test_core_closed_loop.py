@@ -123,3 +123,20 @@ def test_paper_command_rejects_bad_options_in_one_line(tmp_path, args, needle):
     assert proc.returncode == 2
     assert needle in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_ppd_is_the_pd_on_a_constant_velocity_prediction():
+    """ppd: p + v h against the target at t_act, k2 on the position error, no integral (velocity
+    input); the law's closed form checked on one step, and no windup over many."""
+    from daif_mav.core import AxisModel, ControllerConfig, make_controller, paper_line
+    model = AxisModel(2, 0.3)
+    ctrl = make_controller("ppd", model, ControllerConfig(k1=0.7, k2=1.5))
+    path = paper_line(1.0)
+    y = np.array([0.2, -0.4, 0.5, 0.6])
+    u = ctrl.step(1.0, y, 1.4, path.state)
+    tgt = path.state(1.4)
+    p_pred = y[:2] + y[2:] * 0.4
+    assert np.allclose(u, tgt[2:] - 1.5 * (p_pred - tgt[:2]), atol=1e-12)
+    for i in range(1, 200):  # a constant offset: the command does not grow (no integral)
+        u2 = ctrl.step(1.0 + 0.02 * i, y, 1.4 + 0.02 * i, lambda t: tgt)
+    assert np.allclose(u2, tgt[2:] - 1.5 * (p_pred - tgt[:2]), atol=1e-12)

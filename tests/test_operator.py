@@ -260,11 +260,11 @@ def test_horizon_never_below_the_round_trip_and_jumps_are_events(monkeypatch):
         ts1 = c.clock.request(t)
         assert c.clock.add(ts1, t + 150_000_000 + off, t + 300_000_000)
     t_remote_now = (now + off) / 1e9
-    age, h = c._horizon(t_remote_now - 0.15)          # a sample 150 ms old: 150 + 150 ms
-    assert h == pytest.approx(0.30, abs=0.01) and c.counters["horizon_floored"] == 0
+    age, h = c._horizon(t_remote_now - 0.17)          # a sample 170 ms old: 170 + 150 ms
+    assert h == pytest.approx(0.32, abs=1e-6) and c.counters["horizon_floored"] == 0
     age, h = c._horizon(t_remote_now + 1.0)           # "from the future": a broken fit
     assert age == 0.0 and h == pytest.approx(c.clock.rtt_s) and c.counters["horizon_floored"] == 1
     assert "delay estimate jumped" not in out.getvalue()  # 300 ms floor: no change worth an event
     age, h = c._horizon(t_remote_now - 1.0)           # 1 s old: the horizon jumps up
-    assert h == pytest.approx(1.15, abs=0.01)
-    assert "delay estimate jumped: horizon 300 -> 1150 ms" in out.getvalue()
+    assert h == pytest.approx(1.15, abs=1e-6)
+    assert "delay estimate jumped: horizon 320 -> 1150 ms" in out.getvalue()

@@ -338,6 +338,32 @@ class PIController(Controller):
         return cmd
 
 
+class PredictivePDController(Controller):
+    """The anchor a drone developer writes first: the measured state extrapolated at constant
+    velocity over the horizon, p + v (t_act - t_s), compared with the target at t_act, through
+    the PI law without its integral (velocity input: v_target - k2 e_p; acceleration input:
+    -k1 e_p - k2 e_v). No model, no belief: what D-AIF must beat on a real autopilot."""
+
+    name = "ppd"
+
+    def _k1(self) -> float:  # no integral: with a velocity input, k1 is the law's integral gain
+        return 0.0 if self.model.input_kind == "velocity" else self.config.k1
+
+    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
+        y = self._check(t_s, y, t_act)
+        k = self.model.n_axes
+        x = self._C_pinv @ y
+        x_pred = x.copy()
+        x_pred[:k] += x[k:] * (t_act - t_s)
+        x_tgt = target(t_act)
+        dt = 0.0 if self.t_prev is None else t_s - self.t_prev
+        err = x_pred - x_tgt
+        cmd = self.law(err, x_tgt, dt)
+        self.t_prev = t_s
+        self._record(t_s, y, t_act, None, None, x_pred, x_tgt, err, cmd, None)
+        return cmd
+
+
 class SmithController(Controller):
     """The PI law on a Smith-predictor error: y + z(t_act) - z(t_s) - target(t_act).
 

@@ -6,7 +6,7 @@ subclass (daif+ subclasses D-AIF; nothing imports daif+ but this registry)."""
 from __future__ import annotations
 
 from .controllers import (AIFController, Controller, ControllerConfig, DAIFController, PIController,
-                          SmithController)
+                          PredictivePDController, SmithController)
 from .daif_plus import DAIFPlusController
 from .models import AxisModel
 
@@ -15,12 +15,13 @@ CONTROLLERS: dict[str, type[Controller]] = {
     "aifc": AIFController,
     "pi": PIController,
     "smith": SmithController,
+    "ppd": PredictivePDController,
     "daif+": DAIFPlusController,
 }
 
 
 def make_controller(name: str, model: AxisModel, config: ControllerConfig | None = None) -> Controller:
-    """A controller by name: one of ``daif``, ``daif+``, ``aifc``, ``pi``, ``smith``."""
+    """A controller by name: one of ``daif``, ``daif+``, ``aifc``, ``pi``, ``smith``, ``ppd``."""
     try:
         cls = CONTROLLERS[name]
     except KeyError:
