@@ -129,7 +129,7 @@ def build_path(spec: str, speed_mps: float) -> WaypointPath:
 
 
 HELP = {
-    "connect": "MAVLink connection: udpin://0.0.0.0:14540, udp://:14540, udpout:HOST:PORT, tcp://HOST:PORT, serial:/dev/ttyUSB0:921600",
+    "connect": "MAVLink connection: udpin://0.0.0.0:14540, udp://:14540, 127.0.0.1:14550 (UDP, listening), udpout:HOST:PORT, tcp:HOST:5760, /dev/ttyACM0, /dev/ttyUSB0,57600, COM3, serial:/dev/ttyUSB0:921600",
     "controller": "daif (default), aifc, pi, smith, or onboard (the autopilot tracks streamed target position+velocity)",
     "setpoint": "send velocity (default) or acceleration setpoints",
     "path": "'paper' (the paper's line, default), 'line:N0,E0,N1,E1', or a waypoint file (lines 'north,east[,down]' in m)",
