@@ -88,7 +88,7 @@ def test_ctrl_c_holds_and_exits_zero(tmp_path):
     assert_bounded(r)
 
 
-@pytest.mark.parametrize("controller", ["daif", "daif+", "smith", "pi", "aifc", "onboard"])
+@pytest.mark.parametrize("controller", ["daif", "daif+", "ppd", "smith", "pi", "aifc", "onboard"])
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_every_controller_stays_within_the_limits(autopilot, controller, tmp_path):
     r = fly(autopilot, "--duration", "15", "--controller", controller, tmp_path=tmp_path)
