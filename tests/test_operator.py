@@ -180,7 +180,7 @@ def test_not_ready_in_time_says_what_the_autopilot_waits_for():
         finally:
             await op.close()
 
-    with pytest.raises(CompanionError, match=r"not ready after --ready-timeout 1 s: no a position estimate"):
+    with pytest.raises(CompanionError, match=r"not ready after --ready-timeout 1 s: still waiting for a position estimate"):
         asyncio.run(main())
 
 

@@ -606,7 +606,7 @@ class Companion:
                                      f"while waiting for {what}")
             if now > deadline:
                 raise CompanionError(f"autopilot not ready after --ready-timeout {self.cfg.ready_timeout:g} s: "
-                                     f"no {what} ({self._readiness()})")
+                                     f"still waiting for {what} ({self._readiness()})")
             if request is not None and now >= next_request:
                 request()
                 next_request = now + 5.0
