@@ -88,6 +88,23 @@ def test_ctrl_c_holds_and_exits_zero(tmp_path):
     assert_bounded(r)
 
 
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_operator_flies_and_hands_over(autopilot, tmp_path):
+    """Without --arm: the operator (a second client) arms (Copter: in GUIDED), waits 3 s on the
+    ground, takes off (PX4: then OFFBOARD); the companion tracks only once airborne. On Copter it
+    sends nothing before; PX4 needs its zero-velocity stream to accept OFFBOARD."""
+    r = fly(autopilot, "--duration", "15", "--operator-flies", tmp_path=tmp_path)
+    assert r["exit_status"] == 0, r["companion_log"][-2000:]
+    op = r["operator"]
+    assert op["takeoff"] == 0 and op["phase_on_ground"] == 0, op  # not tracking while on the ground
+    assert op.get("guided", 0) == 0 and op.get("offboard", 0) == 0, op
+    if autopilot == "ardupilot":
+        assert r["tlog"]["first_setpoint_altitude_m"] > 0.5, r["tlog"]
+    assert r["metrics"]["duration_s"] == pytest.approx(15.0, abs=0.3), r["metrics"]
+    assert r["metrics"]["rms_cross_track_m"] < {"ardupilot": 0.05, "px4": 0.6}[autopilot], r["metrics"]
+    assert_bounded(r)
+
+
 @pytest.mark.parametrize("controller", ["daif", "daif+", "ppd", "smith", "pi", "aifc", "onboard"])
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_every_controller_stays_within_the_limits(autopilot, controller, tmp_path):

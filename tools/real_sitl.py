@@ -133,6 +133,42 @@ class Operator:
         p = list(params) + [0.0] * (7 - len(params))
         self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
 
+    def ack(self, cmd: int, *params: float, timeout_s: float = 2.0):
+        """COMMAND_LONG and its COMMAND_ACK result (None: no answer)."""
+        self.conn.mav.command_long_send(1, 1, cmd, 0, *(list(params) + [0.0] * (7 - len(params))))
+        deadline = time.time() + timeout_s
+        while time.time() < deadline:
+            m = self.conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
+            if m is not None and m.command == cmd:
+                return m.result
+        return None
+
+    def fly(self, autopilot: str, companion_log: Path) -> dict:
+        """The operator's flow: once the companion waits for the operator, arm (retried until
+        the autopilot is ready), take off, and hand over in GUIDED / OFFBOARD."""
+        self._stop = True  # this client now reads its own ACKs
+        self.thread.join(1.0)
+        deadline = time.time() + 180
+        while "waiting for the operator" not in companion_log.read_text(errors="replace"):
+            if time.time() > deadline:
+                return {"error": "the companion never waited for the operator"}
+            time.sleep(0.2)
+        steps = {}
+        if autopilot == "ardupilot":
+            steps["guided"] = self.ack(176, 1, 4)
+        while self.ack(400, 1) != 0 and time.time() < deadline:  # MAV_CMD_COMPONENT_ARM_DISARM
+            time.sleep(1.0)
+        steps["armed_s"] = time.time()
+        time.sleep(3.0)  # armed on the ground: the companion must not fly yet
+        steps["phase_on_ground"] = companion_log.read_text(errors="replace").count("tracking with")
+        if autopilot == "ardupilot":
+            steps["takeoff"] = self.ack(22, 0, 0, 0, 0, 0, 0, 5.0)  # MAV_CMD_NAV_TAKEOFF, relative
+        else:
+            steps["takeoff"] = self.ack(22, 0, 0, 0, float("nan"), float("nan"), float("nan"), float("nan"))
+            time.sleep(8.0)  # PX4 climbs to its default takeoff altitude, then holds
+            steps["offboard"] = self.ack(176, 1, 6, 0)
+        return steps
+
     def param_set(self, name: str, value: float) -> None:
         self.conn.mav.param_set_send(1, 1, name.encode(), float(value),
                                      self.mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
@@ -148,18 +184,23 @@ def analyse_tlog(path: Path, takeover_mode: int | None, max_speed: float, max_ac
     log = mavutil.mavlink_connection(str(path))
     out = {"setpoints": 0, "max_speed_m_s": 0.0, "max_accel_m_s2": 0.0, "non_finite": 0,
            "over_limit": 0, "takeover_heartbeat_unix_s": None, "last_setpoint_unix_s": None,
-           "sent_after_takeover": []}
+           "sent_after_takeover": [], "first_setpoint_altitude_m": None}
+    altitude = None
     while (m := log.recv_match()) is not None:
         t = m.get_type()
         if t == "BAD_DATA":
             continue
         src = m.get_srcSystem()
+        if t == "LOCAL_POSITION_NED" and src == 1:
+            altitude = -m.z
         if (t == "HEARTBEAT" and src == 1 and takeover_mode is not None
                 and out["takeover_heartbeat_unix_s"] is None and m.custom_mode == takeover_mode):
             out["takeover_heartbeat_unix_s"] = m._timestamp
         if src != 245:
             continue
         if t == "SET_POSITION_TARGET_LOCAL_NED":
+            if out["setpoints"] == 0:
+                out["first_setpoint_altitude_m"] = altitude
             out["setpoints"] += 1
             out["last_setpoint_unix_s"] = m._timestamp
             v = (m.vx, m.vy, m.vz)
@@ -188,6 +229,8 @@ def main() -> int:
                    help="the operator switches to RTL this many seconds after tracking starts")
     p.add_argument("--interrupt-after", type=float, default=None, help="Ctrl-C the companion after this many s of tracking")
     p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S: ArduCopter SIM_WIND_* step at AT_S of tracking")
+    p.add_argument("--operator-flies", action="store_true",
+                   help="the companion runs without --arm: the operator's client arms, takes off and hands over")
     p.add_argument("--start-delay", type=float, default=1.5, help="companion starts this long after SITL (s)")
     p.add_argument("--out", default=None, help="keep SITL/proxy/companion logs, tlog and metrics here")
     p.add_argument("companion_args", nargs="*", help="more `daif-mav companion` options (after --)")
@@ -222,13 +265,16 @@ def main() -> int:
         start("proxy", daif + ["proxy", f"udpout:127.0.0.1:{port}", links["autopilot"],
                                "--latency", str(args.latency), "--jitter", str(args.jitter)])
         time.sleep(max(0.0, args.start_delay - (time.time() - t_boot)))
-        companion_cmd = daif + ["companion", "--connect", f"udpin:127.0.0.1:{port}", "--arm",
+        companion_cmd = daif + ["companion", "--connect", f"udpin:127.0.0.1:{port}",
+                                *([] if args.operator_flies else ["--arm"]),
                                 "--controller", args.controller, "--duration", str(args.duration),
                                 "--metrics", str(out / "metrics.json"), "--tlog", str(out / "flight.tlog"),
                                 "--quiet", *args.companion_args]
         result["companion_started_s"] = round(time.time() - t_boot, 2)
         companion = start("companion", companion_cmd)
         operator = Operator(links["operator"])
+        if args.operator_flies:
+            result["operator"] = operator.fly(args.autopilot, out / "companion.log")
         log_path = out / "companion.log"
         t_track = None
         actions = []
