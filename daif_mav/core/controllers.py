@@ -326,10 +326,14 @@ class PIController(Controller):
 
     name = "pi"
 
+    def _estimate(self, x: np.ndarray, t_s: float, t_act: float) -> tuple[np.ndarray, float]:
+        """(the state the error is taken on, the instant of the target it is compared with)."""
+        return x, t_s
+
     def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
         y = self._check(t_s, y, t_act)
-        x = self._C_pinv @ y
-        x_tgt = target(t_s)
+        x, t_tgt = self._estimate(self._C_pinv @ y, t_s, t_act)
+        x_tgt = target(t_tgt)
         dt = 0.0 if self.t_prev is None else t_s - self.t_prev
         err = x - x_tgt
         cmd = self.law(err, x_tgt, dt)
@@ -338,7 +342,7 @@ class PIController(Controller):
         return cmd
 
 
-class PredictivePDController(Controller):
+class PredictivePDController(PIController):
     """The anchor a drone developer writes first: the measured state extrapolated at constant
     velocity over the horizon, p + v (t_act - t_s), compared with the target at t_act, through
     the PI law without its integral (velocity input: v_target - k2 e_p; acceleration input:
@@ -349,19 +353,11 @@ class PredictivePDController(Controller):
     def _k1(self) -> float:  # no integral: with a velocity input, k1 is the law's integral gain
         return 0.0 if self.model.input_kind == "velocity" else self.config.k1
 
-    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
-        y = self._check(t_s, y, t_act)
+    def _estimate(self, x: np.ndarray, t_s: float, t_act: float) -> tuple[np.ndarray, float]:
         k = self.model.n_axes
-        x = self._C_pinv @ y
         x_pred = x.copy()
         x_pred[:k] += x[k:] * (t_act - t_s)
-        x_tgt = target(t_act)
-        dt = 0.0 if self.t_prev is None else t_s - self.t_prev
-        err = x_pred - x_tgt
-        cmd = self.law(err, x_tgt, dt)
-        self.t_prev = t_s
-        self._record(t_s, y, t_act, None, None, x_pred, x_tgt, err, cmd, None)
-        return cmd
+        return x_pred, t_act
 
 
 class SmithController(Controller):
