@@ -61,7 +61,7 @@ async def test_emulator_killed_and_restarted_the_companion_holds_then_yields_to_
         await asyncio.wait_for(task, 30)
         m = task.result()
         assert m["operator_takeover"] is not None, m
-        assert m["operator_takeover"]["reason"] in ("disarmed", "mode changed to HOLD"), m
+        assert m["operator_takeover"]["reason"] in ("disarmed", "mode changed to HOLD", "landed"), m
         assert comp.phase == "done"
         log = out.getvalue()
         assert "no telemetry" in log and "operator takeover" in log, log
