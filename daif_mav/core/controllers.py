@@ -258,8 +258,8 @@ class DAIFController(Controller):
         z_act = pred.shadow(t_act)
         x_pred = model.shift(x, z_s, z_act, t_act - t_s)                 # eq. 10 over the horizon
         x_tgt = target(t_act)
-        phi = x_pred - x_tgt                                             # eq. 12's Phi
-        a_bar = self.law(phi, x_tgt, dt)                                 # eq. 13-14
+        psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act (eq. 12's Phi is e^{-A tau} psi)
+        a_bar = self.law(psi, x_tgt, dt)                                 # eq. 13-14 on psi
         if self.u is None:
             u = a_bar
         else:
@@ -268,7 +268,7 @@ class DAIFController(Controller):
         pred.forget_before(t_s)
         self.belief, self.u, self.t_prev, self._z_prev = x, u, t_s, z_s
         C, prec = model.C, self.prec
-        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, phi, u,
+        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, psi, u,
                      lambda: daif_free_energy(x, mu_hat, y, C, u, a_bar, prec))
         self.internals.a_bar = a_bar
         return u

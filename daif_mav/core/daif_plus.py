@@ -20,7 +20,7 @@ joint version of eq. 16). The prediction over the horizon h = t_act - t_s adds t
 effect in closed form: x_pred = e^{A h} (x - z(t_s)) + z(t_act) + G(h) d (eq. 10 with the hidden
 cause), which removes the ~ d * h bias that pure prediction has under a sustained disturbance.
 With ``disturbance_feedforward`` the control prior also cancels the inferred disturbance:
-a_bar = PI(Phi) - d / b (eq. 13-14 plus the hidden cause's input).
+a_bar = PI(psi) - d / b (eq. 13-14 on the predicted error psi(t + tau), plus the hidden cause's input).
 
 Adaptive precisions, two kinds:
 
@@ -287,9 +287,9 @@ class DAIFPlusController(DAIFController):
             z_act = pred.shadow(t_act)
         x_pred = model.shift(x, z_s, z_act, h) + self._horizon_G(h) @ d     # eq. 10 + hidden cause
         x_tgt = target(t_act)
-        phi = x_pred - x_tgt                                                # eq. 12's Phi
+        psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act (eq. 12's Phi is e^{-A tau} psi)
         offset = -d / model.b if cfg.disturbance_feedforward else None      # inside the clamp
-        a_bar = self.law(phi, x_tgt, dt, offset)                            # eq. 13-14
+        a_bar = self.law(psi, x_tgt, dt, offset)                            # eq. 13-14 on psi
         if self.u is None:
             u = a_bar
         else:
@@ -312,7 +312,7 @@ class DAIFPlusController(DAIFController):
                 state += gaussian_term(d - d_prev, np.full(d.size, pi_d))
             return FreeEnergyTerms(state, gaussian_term(y - C @ x, po), gaussian_term(u - a_bar, pa))
 
-        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, phi, u, fe)
+        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, psi, u, fe)
         it = self.internals
         it.a_bar, it.disturbance, it.pi_obs, it.pi_state = a_bar, d, po, ps
         it.horizon_s = h

@@ -68,7 +68,9 @@ def daif_gradients(x, mu_hat, y, C, u, a_bar, prec: Precisions) -> tuple[np.ndar
 
 
 def aifc_free_energy(x, x_target, y, C, prec: Precisions) -> FreeEnergyTerms:
-    """AIFC's VFE (section III, eq. 7's form): the target is the state prior's mean."""
+    """AIFC's VFE at the equilibrium eq. 7 solves for (section III): the target is the state
+    prior's mean, eps_mu = x - x_target; the model-based prediction error of eq. 4
+    (x' - A x - B u) is not in it."""
     return FreeEnergyTerms(gaussian_term(x - x_target, prec.state),
                            gaussian_term(y - C @ x, prec.obs), 0.0)
 

@@ -65,9 +65,12 @@ class DelayPredictor:
     def push(self, t_act: float, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
         """Command ``u`` acts from ``t_act`` until the next push.
 
-        A command whose activation precedes the newest buffered one (the delay shrank) overtakes
-        it: the overtaken commands never act, as on a real link where the autopilot applies the
-        newest setpoint it has. ``z_act``, if given, is ``shadow(t_act)`` already computed.
+        A command whose activation precedes the newest buffered one (the delay estimate shrank)
+        overtakes it: the predictor drops the overtaken commands. Real autopilots (ArduCopter,
+        PX4; AUTOPILOTS.md) and the emulator apply setpoints in arrival order, so on a link that
+        keeps order the overtaken command does act, briefly, before the newer one arrives: the
+        prediction is off by that command's effect over the gap (issue 12 measured 0.18-0.40 of a
+        unit command under reordering). ``z_act``, if given, is ``shadow(t_act)`` already computed.
         """
         if not self._times:
             self.reset(t_act, u)
