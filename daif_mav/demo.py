@@ -23,7 +23,7 @@ from daif_mav.sitl import fly_sitl
 from daif_mav.core import CONTROLLERS
 from daif_mav.sim.plants import Disturbance
 
-COMPARE = ["daif", "aifc", "pi", "smith", "onboard"]
+COMPARE = list(CONTROLLERS) + ["onboard"]  # every controller, and the autopilot's own loop
 # a side gust across the paper's line (NED acceleration, m/s^2), ~15 s into the tracking
 GUST = Disturbance(25.0, 27.0, (-1.0, 1.0, 0.0))
 
