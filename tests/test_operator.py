@@ -268,3 +268,28 @@ def test_horizon_never_below_the_round_trip_and_jumps_are_events(monkeypatch):
     age, h = c._horizon(t_remote_now - 1.0)           # 1 s old: the horizon jumps up
     assert h == pytest.approx(1.15, abs=1e-6)
     assert "delay estimate jumped: horizon 320 -> 1150 ms" in out.getvalue()
+
+
+def test_operator_mode_change_while_the_companion_is_still_arming_is_a_takeover():
+    """With --arm the companion commands the vehicle from its first command: the operator's
+    LOITER while Copter still refuses to arm ends the run; no arm command follows it."""
+    async def main():
+        op = await _operator()
+
+        async def operator(companion, emu):
+            await emu.wait_for(lambda e: e.counters().get("arm_refused", 0) >= 2, 20)
+            _set_mode(op, "ardupilot", "LOITER")
+
+        cfg = CompanionConfig(arm=True, duration=10.0, quiet=True).validate()
+        try:
+            f = await asyncio.wait_for(fly_sitl(cfg, _emulator("ardupilot", op, arm_delay_s=30.0), during=operator), 60)
+        finally:
+            await op.close()
+        return f
+
+    f = asyncio.run(main())
+    assert f.metrics["operator_takeover"]["reason"] == "mode changed to LOITER", f.metrics
+    assert f.metrics["operator_takeover"]["flight_time_s"] is None
+    refused = f.emulator.counters()["arm_refused"]
+    assert not f.emulator.truth().armed and f.emulator.truth().mode == "LOITER"
+    assert refused >= 2

@@ -88,7 +88,7 @@ class Companion:
         self._last_seq: int | None = None  # newest MAVLink sequence number from our autopilot
         self._last_seq_ns = 0
         self._expected_modes: set[str] = set()  # modes the companion itself put the vehicle in
-        self._flying = False   # the companion commands the vehicle: a takeover is watched for
+        self._in_command = False  # the companion commands the vehicle: a takeover is watched for
         self._horizon_ref_s: float | None = None  # slow average of the horizon (jump events)
         self.flight: FlightLoop | None = None
         self.ep = None
@@ -314,17 +314,17 @@ class Companion:
             if self._heartbeat_seen.is_set():
                 self.say(f"mode {self.mode} -> {mode}", "mode")
             self.mode = mode
-            if self._flying and mode not in self._expected_modes:
+            if self._in_command and mode not in self._expected_modes:
                 self._take_over(f"mode changed to {mode}")
         if armed != self.armed:
             self.say("armed" if armed else "disarmed", "arm")
             self.armed = armed
-            if self._flying and not armed:
+            if self._in_command and not armed:
                 self._take_over("disarmed")
         self._heartbeat_seen.set()
 
     def _on_landed_state(self, state: int) -> None:
-        if state != self.landed_state and self._flying and self.phase == TRACKING and state in (
+        if state != self.landed_state and self._in_command and self.phase == TRACKING and state in (
                 mav.MAV_LANDED_STATE_LANDING, mav.MAV_LANDED_STATE_ON_GROUND):
             self._take_over("landing" if state == mav.MAV_LANDED_STATE_LANDING else "landed")
         self.landed_state = state
@@ -335,7 +335,7 @@ class Companion:
         if self.phase in (TAKEN_OVER, DONE):
             return
         self.phase = TAKEN_OVER
-        self._flying = False
+        self._in_command = False
         t = (self._last_t_s - self._t_track0) if self._t_track0 is not None and self._last_t_s is not None else None
         self.metrics.operator_takeover = {"reason": why, "mode": self.mode, "flight_time_s": t}
         self.say(f"operator takeover ({why}): setpoints stopped, no further commands", "takeover", "WARN")
@@ -556,7 +556,7 @@ class Companion:
             self.say(f"waiting for the operator: arm, take off, switch to {want}")
             await self._wait(lambda: self.armed and self.mode == want and self._airborne(), 24 * 3600.0,
                              f"{want}, armed and airborne")
-            self._flying = True  # from here on, a disarm or a mode we did not ask for is a takeover
+            self._in_command = True  # from here on, a disarm or a mode we did not ask for is a takeover
         self._expected_modes = {want}
         self._t_track0 = self._last_t_s
         self.flight.begin(self._t_track0)
@@ -617,7 +617,11 @@ class Companion:
 
     async def _arm_and_take_off(self, want: str, ready_by: float) -> None:
         cfg = self.cfg
-        self._expected_modes = {want, "TAKEOFF", modes.HOLD_MODE[self.flavour]}
+        # PX4 takes off in its TAKEOFF mode and holds (HOLD) before OFFBOARD; Copter stays in GUIDED
+        self._expected_modes = {want, "TAKEOFF", "HOLD"} if self.flavour == "px4" else {want}
+        # from its first mode or arm command on, the companion commands the vehicle: a mode it
+        # did not ask for (the operator's, even before arming) or a disarm is a takeover
+        self._in_command = True
         if self.flavour == "ardupilot":
             await self.set_mode("GUIDED")
         shown = 0
@@ -635,7 +639,6 @@ class Companion:
             self.say(f"arming refused ({reason}); retrying", "arm", "WARN")
             await asyncio.sleep(1.0)
         self.phase = TAKING_OFF
-        self._flying = True  # from here on, a disarm or a mode we did not ask for is a takeover
         # ArduPilot takes a relative altitude; PX4 an AMSL one (NaN: its MIS_TAKEOFF_ALT)
         alt = cfg.altitude
         if self.flavour == "px4":
@@ -671,7 +674,7 @@ class Companion:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         was_flying = self.phase in (TRACKING, TAKING_OFF, HOLDING)  # not after a takeover
-        self._flying = False
+        self._in_command = False
         if self.ep is not None and self.flavour is not None and was_flying:
             self.phase = HOLDING
             self._send_stop()
