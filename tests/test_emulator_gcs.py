@@ -96,8 +96,9 @@ async def test_sys_status_reports_no_fence_breach():
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 async def test_force_bit_as_the_autopilots_treat_it(autopilot):
     """With accelerations ignored the bit is moot (MAVProxy's `velocity`); with accelerations
-    in use the setpoint is refused (Copter's handler; PX4's mavlink_receiver)."""
-    async with running(autopilot=autopilot, speedup=10.0, arm_delay_s=0.0) as (emu, cli):
+    in use the setpoint is refused (Copter's handler; PX4's mavlink_receiver). Speedup 4: PX4's
+    1 s offboard-loss timeout is 0.25 s of wall time, which a loaded machine does not miss."""
+    async with running(autopilot=autopilot, speedup=4.0, arm_delay_s=0.0) as (emu, cli):
         if autopilot == "ardupilot":
             await armed_guided(cli, emu)
             assert await command(cli, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
@@ -133,7 +134,7 @@ async def test_ardupilot_guided_on_the_ground_ignores_setpoints_until_takeoff():
 
 async def test_px4_offboard_on_the_ground_lifts_off_only_on_a_climb():
     """Real PX4 SIH: armed in OFFBOARD, vx = 2, vz = 0 did not move it; vz = -1.5 lifted off."""
-    async with running(autopilot="px4", speedup=10.0) as (emu, cli):
+    async with running(autopilot="px4", speedup=4.0) as (emu, cli):
         async with streaming(cli, emu, VEL_MASK, vx=2.0):
             await asyncio.sleep(0.05)
             assert await command(cli, mav.MAV_CMD_DO_SET_MODE, 1, 6) == mav.MAV_RESULT_ACCEPTED
