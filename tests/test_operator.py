@@ -161,7 +161,7 @@ def test_cold_boot_is_waited_for_beyond_the_connect_timeout():
         op = await _operator()
         cfg = CompanionConfig(arm=True, duration=6.0, quiet=True, connect_timeout=1.0).validate()
         try:
-            return await asyncio.wait_for(fly_sitl(cfg, _emulator("ardupilot", op, speedup=10.0, ekf_origin_s=35.0,
+            return await asyncio.wait_for(fly_sitl(cfg, _emulator("ardupilot", op, speedup=6.0, ekf_origin_s=35.0,
                                                                   arm_delay_s=36.0)), 80)
         finally:
             await op.close()
