@@ -5,7 +5,7 @@ Opt-in: the binaries are not part of the project. Set
     DAIF_ARDUCOPTER   an ArduCopter SITL binary (build/sitl/bin/arducopter); its defaults file is
                       found beside the build, or set DAIF_ARDUCOPTER_DEFAULTS
     DAIF_PX4          a PX4 px4_sitl_default build directory (bin/px4, etc/)
-and run `python -m pytest -m real_sitl -n 4` (each flight has its own namespace, so they run side
+and run `python -m pytest -m real_sitl -n 2` (each flight has its own namespace, so they run side
 by side). Each test runs `tools/real_sitl.py` (also the tool that measured README's figures) and
 reads its JSON: exit status, metrics, and every setpoint the companion's tlog recorded.
 """
