@@ -43,8 +43,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def _broken(sub, name: str, module_name: str, exc: ImportError) -> None:
     """A subcommand whose module does not import: listed, and running it says why (exit 1)."""
     why = f"cannot import {module_name} ({type(exc).__name__}: {exc})"
-    p = sub.add_parser(name, help=f"unavailable: {why}", add_help=False)
-    p.add_argument("rest", nargs="*")
+    p = sub.add_parser(name, help=f"unavailable: {why}", add_help=False, prefix_chars="\0")
+    p.add_argument("rest", nargs="*")  # whatever options were typed: the error is the import
 
     def fail(args) -> int:
         print(f"daif-mav {name}: {why}", file=sys.stderr)

@@ -135,7 +135,7 @@ def test_a_subcommand_that_cannot_import_fails_loudly(tmp_path):
     needs it, never silently dropped (`invalid choice: 'paper'`)."""
     (tmp_path / "scipy").mkdir()
     (tmp_path / "scipy" / "__init__.py").write_text("raise ImportError('a user folder called scipy')\n")
-    proc = _cli_with_path(tmp_path, "paper")
+    proc = _cli_with_path(tmp_path, "paper", "--out", str(tmp_path / "out"))  # its options too
     assert proc.returncode == 1, proc.stderr
     assert "daif-mav paper: cannot import daif_mav.sim.paper" in proc.stderr, proc.stderr
     assert "a user folder called scipy" in proc.stderr and "invalid choice" not in proc.stderr

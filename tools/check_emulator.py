@@ -32,6 +32,8 @@ import real_sitl  # noqa: E402  (the SITL launch recipe for a binary you built)
 
 from pymavlink import mavutil  # noqa: E402
 
+from daif_mav.link import free_udp_port  # noqa: E402
+
 M = mavutil.mavlink
 VEL_MASK = 0x0DC7
 MAVPROXY_VELOCITY_MASK = 0b0000111111000111
@@ -214,7 +216,7 @@ def main() -> int:
             url = real_sitl.LINKS[args.autopilot]["autopilot"]
             time.sleep(2.0)
         else:
-            port = real_sitl.free_udp_port()
+            port = free_udp_port()
             procs.append(subprocess.Popen([sys.executable, "-m", "daif_mav", "sim", "--autopilot", args.autopilot,
                                            "--connect", f"udpout:127.0.0.1:{port}"], stdin=subprocess.DEVNULL,
                                           stdout=open(out_dir / "sim.log", "w"), stderr=subprocess.STDOUT,

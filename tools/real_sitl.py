@@ -28,13 +28,14 @@ import os
 import shlex
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
+
+from daif_mav.link import free_udp_port
 
 HOME = "-35.363261,149.165230,584,353"
 
@@ -51,12 +52,6 @@ def reexec_in_private_netns() -> None:
     inner = " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])
     env = dict(os.environ, DAIF_NETNS_DONE="1")
     os.execvpe("unshare", ["unshare", "-n", "bash", "-c", f"ip link set lo up && exec {inner}"], env)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def arducopter_command(run_dir: Path) -> tuple[list[str], dict]:

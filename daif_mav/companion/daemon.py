@@ -593,6 +593,10 @@ class Companion:
             parts.append(f"last: {self._statustext[-1]!r}")
         return "; ".join(parts) or "nothing said"
 
+    def _check_alive(self, doing: str) -> None:
+        if (time.monotonic_ns() - self._last_heartbeat_ns) / 1e9 > SILENT_AUTOPILOT_S:
+            raise CompanionError(f"the autopilot went silent (no HEARTBEAT for {SILENT_AUTOPILOT_S:g} s) while {doing}")
+
     async def _wait_ready(self, predicate, deadline: float, what: str, request=None) -> None:
         """Wait for ``predicate`` until ``deadline`` (monotonic s) while the autopilot keeps
         talking: silent for SILENT_AUTOPILOT_S is an error at once. Every 10 s says what the
@@ -601,9 +605,7 @@ class Companion:
         next_say = next_request + 10.0
         while not predicate():
             now = time.monotonic()
-            if (time.monotonic_ns() - self._last_heartbeat_ns) / 1e9 > SILENT_AUTOPILOT_S:
-                raise CompanionError(f"the autopilot went silent (no HEARTBEAT for {SILENT_AUTOPILOT_S:g} s) "
-                                     f"while waiting for {what}")
+            self._check_alive(f"waiting for {what}")
             if now > deadline:
                 raise CompanionError(f"autopilot not ready after --ready-timeout {self.cfg.ready_timeout:g} s: "
                                      f"still waiting for {what} ({self._readiness()})")
@@ -634,8 +636,7 @@ class Companion:
             shown = len(self._statustext)
             if time.monotonic() > ready_by:
                 raise CompanionError(f"arming refused until --ready-timeout {cfg.ready_timeout:g} s (last: {reason})")
-            if (time.monotonic_ns() - self._last_heartbeat_ns) / 1e9 > SILENT_AUTOPILOT_S:
-                raise CompanionError(f"the autopilot went silent (no HEARTBEAT for {SILENT_AUTOPILOT_S:g} s) while arming")
+            self._check_alive("arming")
             self.say(f"arming refused ({reason}); retrying", "arm", "WARN")
             await asyncio.sleep(1.0)
         self.phase = TAKING_OFF

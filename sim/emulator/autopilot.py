@@ -642,9 +642,10 @@ class Autopilot:
                                            self.mode.custom_mode, state, 3)
 
     def sys_status(self):
-        """Sensor bits as the real ones send them (tools/check_emulator.py): PX4 sets the pre-arm
-        bit in health only; Copter reports the pre-arm check present and enabled (healthy once
-        armable) and its fence present and healthy but not enabled (FENCE_ENABLE 0)."""
+        """Sensor bits: PX4 sets the pre-arm bit in health only (AUTOPILOTS.md; the SIH build
+        checked here sent none); Copter, as read off its SITL with tools/check_emulator.py,
+        reports the pre-arm check present and enabled (healthy once armable) and its fence
+        present and healthy but not enabled (FENCE_ENABLE 0)."""
         present = enabled = health = _SENSORS
         prearm, fence = mav.MAV_SYS_STATUS_PREARM_CHECK, mav.MAV_SYS_STATUS_GEOFENCE
         if self.flavour.name == "ardupilot":
