@@ -1,5 +1,6 @@
 """Deterministic offline closed-loop simulator: plant + input delay + noise + disturbances +
-any controller, no sockets.
+any controller, no sockets; one run, or many in lockstep (the engine behind ``daif-mav sweep``
+and ``daif-mav paper``): the same batched plant and controllers either way.
 
 At every step of ``dt_s`` the controller gets the current noisy measurement of the true state
 (sample time t) and returns a command that takes effect at t + ``delay_s`` (the input delay of
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -74,99 +76,202 @@ class RunResult:
     metrics: dict
 
 
-def _rms(a: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(a * a))) if a.size else float("nan")
-
-
 def _nan_to_none(value: float) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
-def simulate(sc: Scenario) -> RunResult:
-    """Run one scenario; deterministic for a given seed."""
-    k = sc.path.n_axes
-    rng = np.random.default_rng(sc.seed)
-    plant = make_plant(sc.plant, k, lag_s=sc.plant_lag_s, x0=list(sc.start) + [0.0] * k,
-                       process_noise=sc.process_noise, disturbances=sc.disturbances, rng=rng)
-    if sc.model_lag_s is None:
-        model = AxisModel(k, plant.model.lag_s)
-    else:
-        model = AxisModel(k, sc.model_lag_s)
-    ctrl = make_controller(sc.controller, model, sc.config)
-    assumed = sc.delay_s if sc.assumed_delay_s is None else sc.assumed_delay_s
-    n_steps = int(round(sc.duration_s / sc.dt_s))
-    every = max(1, int(sc.record_every))
-    n_rec = (n_steps + every - 1) // every
-    obs_noise = rng.normal(0.0, math.sqrt(sc.obs_noise_var), (n_steps, model.p))
-    target = sc.path.state
-    has_belief = hasattr(ctrl, "belief")  # the active-inference controllers (daif, aifc, daif+)
-    rec = {name: np.full((n_rec, size), np.nan) for name, size in
-           (("x", 2 * k), ("y", model.p), ("u", k), ("b", 2 * k), ("pred", 2 * k))}
-    spe = np.full(n_rec, np.nan)
-    fe = np.full(n_rec, np.nan)
-    t_rec = np.full(n_rec, np.nan)
-    energy = 0.0
-    diverged_at = None
-    C = model.C
-    it = ctrl.internals
-    j = 0
-    for i in range(n_steps):
-        t = i * sc.dt_s
-        y = C @ plant.state + obs_noise[i]
-        u = ctrl.step(t, y, t + assumed, target)
-        if i % every == 0:
-            t_rec[j] = t
-            rec["x"][j] = plant.state
-            rec["y"][j] = y
-            rec["u"][j] = u
-            rec["pred"][j] = it.predicted
-            if has_belief:
-                rec["b"][j] = it.belief
-                spe[j] = float(np.linalg.norm(it.eps_obs))
-                fe[j] = it.free_energy.total
-            j += 1
-        plant.command(u, t + sc.delay_s)
-        plant.step(sc.dt_s)
-        energy += float(u @ u) * sc.dt_s
-        if i % 50 == 0:
-            s = plant.state
-            if not (np.all(np.isfinite(s)) and np.max(np.abs(s)) < sc.diverge_m + sc.path.speed_mps * t
-                    and np.all(np.isfinite(u))):
-                diverged_at = t
-                break
-    n_rec = j
-    t_rec = t_rec[:n_rec]
-    x_true = rec["x"][:n_rec]
-    D = sc.path.cross_track(x_true[:, :k]) if n_rec else np.zeros(0)
-    along = np.array([sc.path.along_track(x_true[m, :k], t_rec[m]) for m in range(n_rec)])
-    settled = t_rec >= sc.settle_s
-    dist_peak = None
-    if sc.disturbances:
-        d0 = min(d.start_s for d in sc.disturbances)
-        d1 = max(d.end_s for d in sc.disturbances)
-        win = (t_rec >= d0) & (t_rec <= d1 + 5.0)
-        dist_peak = float(np.max(np.abs(D[win]))) if np.any(win) else None
-    diverged = diverged_at is not None
-    metrics = {
-        "controller": sc.controller,
-        "delay_s": sc.delay_s,
-        "assumed_delay_s": assumed,
-        "plant": sc.plant,
-        "seed": sc.seed,
-        "rms_cross_track_m": _rms(D[settled]),
-        "max_cross_track_m": float(np.max(np.abs(D[settled]))) if np.any(settled) else float("nan"),
-        "rms_along_track_m": _rms(along[settled]),
-        "rms_spe": _nan_to_none(_rms(spe[:n_rec][settled])) if has_belief else None,
-        "mean_free_energy": _nan_to_none(float(np.mean(fe[:n_rec][settled]))) if has_belief and np.any(settled) else None,
-        "control_energy": energy,
-        "saturations": ctrl.law.saturations,
-        "disturbance_peak_m": dist_peak,
-        "diverged": diverged,
-        "diverged_at_s": diverged_at,
-    }
-    if diverged:  # errors of a diverged run are not comparable figures
-        metrics["rms_cross_track_m"] = _nan_to_none(metrics["rms_cross_track_m"])
-        metrics["max_cross_track_m"] = _nan_to_none(metrics["max_cross_track_m"])
-    return RunResult(sc, t_rec, x_true, rec["y"][:n_rec], rec["u"][:n_rec], rec["b"][:n_rec],
-                     rec["pred"][:n_rec], spe[:n_rec], fe[:n_rec], D, along, metrics)
+_SHARED = ("controller", "config", "plant", "plant_lag_s", "model_lag_s", "start", "duration_s",
+           "dt_s", "process_noise", "obs_noise_var", "settle_s", "diverge_m", "record_every")
 
+
+def batch_key(sc: Scenario) -> tuple:
+    """Scenarios with equal keys can share a batch (they differ only in delay, assumed delay,
+    disturbances and seed)."""
+    path = sc.path
+    return tuple(getattr(sc, f) for f in _SHARED) + (
+        tuple(map(tuple, path.points.tolist())), path.speed_mps, path.t0_s, path.extend)
+
+
+class _ObsNoise:
+    """Each run's measurement noise, drawn in chunks from its own generator (the same numbers
+    as one block of all steps: numpy's streams do not depend on the chunking)."""
+
+    def __init__(self, gens, n_steps: int, p: int, sd: float, chunk: int):
+        self.gens, self.n_steps, self.p, self.sd, self.chunk = gens, n_steps, p, sd, chunk
+        self.start = -(1 << 60)
+
+    def at(self, i: int) -> np.ndarray:
+        if not self.start <= i < self.start + self.chunk:
+            m = min(self.chunk, self.n_steps - i)
+            self.block = np.stack([g.normal(0.0, self.sd, (m, self.p)) for g in self.gens], axis=1)
+            self.start = i
+        return self.block[i - self.start]
+
+
+def _process_rngs(seeds, skip: int) -> list[np.random.Generator]:
+    """Per run, its generator advanced past its measurement-noise block (the scalar order)."""
+    out = []
+    for seed in seeds:
+        g = np.random.default_rng(seed)
+        left = skip
+        while left:
+            m = min(left, 1 << 18)
+            g.standard_normal(m)
+            left -= m
+        out.append(g)
+    return out
+
+
+def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_series: list | None = None,
+                   record: bool = False) -> list[dict] | list[RunResult]:
+    """Run scenarios in lockstep, one row each of a batched plant and controller; return each
+    run's metrics dict (or, with ``record``, its :class:`RunResult` with the time series).
+
+    The scenarios must share a :func:`batch_key`. Every operation is elementwise across runs, so
+    a run's numbers do not depend on which other runs share its batch: a sweep gives identical
+    results however it is split over processes or a Dask cluster. ``spe_series``, if a list,
+    receives ``(t, |y - Cx| per run)`` at every recorded step after the settling time (the
+    active-inference controllers only): Fig. 10 without a second run."""
+    scs = list(scenarios)
+    if not scs:
+        return []
+    sc0 = scs[0]
+    key = batch_key(sc0)
+    for sc in scs[1:]:
+        if batch_key(sc) != key:
+            raise ValueError("a batch needs scenarios that differ only in delay_s, assumed_delay_s, "
+                             "disturbances and seed")
+    B, path, k, dt = len(scs), sc0.path, sc0.path.n_axes, float(sc0.dt_s)
+    n_steps = int(round(sc0.duration_s / dt))
+    seeds = [sc.seed for sc in scs]
+    proc_rngs = _process_rngs(seeds, n_steps * 2 * k) if sc0.process_noise > 0.0 else None
+    plant = make_plant(sc0.plant, k, lag_s=sc0.plant_lag_s, x0=list(sc0.start) + [0.0] * k,
+                       process_noise=sc0.process_noise, disturbances=[sc.disturbances for sc in scs],
+                       rngs=proc_rngs, batch=B)
+    model = AxisModel(k, plant.model.lag_s if sc0.model_lag_s is None else sc0.model_lag_s)
+    ctrl = make_controller(sc0.controller, model, sc0.config, batch=B)
+    # every time is per run (B,): the elementwise paths, so a run's bits do not depend on its batch
+    delay = np.array([sc.delay_s for sc in scs], dtype=float)
+    assumed_list = [sc.delay_s if sc.assumed_delay_s is None else sc.assumed_delay_s for sc in scs]
+    assumed = np.array(assumed_list, dtype=float)
+    t_run = np.zeros(B)
+    noise = _ObsNoise([np.random.default_rng(s) for s in seeds], n_steps, model.p,
+                      math.sqrt(sc0.obs_noise_var), chunk_steps)
+    every = max(1, int(sc0.record_every))
+    target, C, it = path.state, model.C, ctrl.internals
+    has_belief = hasattr(ctrl, "belief")  # the active-inference controllers (daif, aifc, daif+)
+
+    # disturbance windows per run: [first onset, last end + 5 s]
+    win0 = np.array([min((d.start_s for d in sc.disturbances), default=np.inf) for sc in scs])
+    win1 = np.array([max((d.end_s for d in sc.disturbances), default=-np.inf) + 5.0 for sc in scs])
+    acc = {name: np.zeros(B) for name in ("d2", "a2", "spe2", "fe", "e")}
+    acc["max"], acc["peak"] = np.full(B, -np.inf), np.full(B, -np.inf)
+    acc["win"] = np.zeros(B, dtype=bool)
+    acc["n"] = np.zeros(B, dtype=np.int64)
+    alive = np.ones(B, dtype=bool)
+    diverged_at = np.full(B, np.nan)
+    frozen = {name: a.copy() for name, a in acc.items()}
+    frozen["sat"] = np.zeros(B, dtype=np.int64)
+    series = {name: [] for name in ("t", "x", "y", "u", "b", "pred", "spe", "fe", "D", "along")} if record else None
+    n_rec_of = np.zeros(B, dtype=np.int64)
+    with np.errstate(all="ignore"):
+        for i in range(n_steps):
+            t = i * dt
+            x_true = plant._x
+            y = x_true @ C.T + noise.at(i)
+            t_run[:] = t
+            u = ctrl.step(t_run.copy(), y, t + assumed, target, check=False)
+            if i % every == 0:   # metrics of the record at t (the state before the step)
+                settled = t >= sc0.settle_s
+                inwin = (t >= win0) & (t <= win1)
+                D = path.cross_track(x_true[:, :k])
+                if settled or record:
+                    along = path.along_track(x_true[:, :k], t)
+                if has_belief and (settled or record):
+                    spe = np.sqrt(np.sum(it.eps_obs ** 2, axis=1))
+                    fe = it.free_energy.total
+                if settled:
+                    acc["d2"] += D * D
+                    acc["a2"] += along * along
+                    acc["n"] += 1
+                    np.maximum(acc["max"], np.abs(D), out=acc["max"])
+                    if has_belief:
+                        acc["spe2"] += spe * spe
+                        acc["fe"] += fe
+                        if spe_series is not None:
+                            spe_series.append((t, spe))
+                if inwin.any():
+                    acc["peak"] = np.where(inwin, np.maximum(acc["peak"], np.abs(D)), acc["peak"])
+                    acc["win"] |= inwin
+                if record:
+                    for name, value in (("t", t), ("x", x_true.copy()), ("y", y), ("u", u), ("D", D),
+                                        ("along", along), ("pred", it.predicted),
+                                        ("b", it.belief if has_belief else None),
+                                        ("spe", spe if has_belief else None), ("fe", fe if has_belief else None)):
+                        series[name].append(value)
+                    n_rec_of += alive
+            plant.command(u, t + delay)
+            plant.step(dt)
+            acc["e"] += np.sum(u * u, axis=1) * dt
+            if i % 50 == 0:
+                s = plant._x
+                lim = sc0.diverge_m + path.speed_mps * t
+                ok = (np.all(np.isfinite(s), axis=1) & (np.max(np.abs(s), axis=1) < lim)
+                      & np.all(np.isfinite(u), axis=1))
+                newly = alive & ~ok
+                if newly.any():   # a diverged run's figures stop here
+                    diverged_at[newly] = t
+                    alive &= ok
+                    for name, a in acc.items():
+                        frozen[name][newly] = a[newly]
+                    frozen["sat"][newly] = ctrl.law.saturations[newly]
+                    if not alive.any():
+                        break
+    for name, a in acc.items():
+        a[~alive] = frozen[name][~alive]
+    saturations = np.where(alive, ctrl.law.saturations, frozen["sat"])
+    out = []
+    for r, sc in enumerate(scs):
+        cnt = int(acc["n"][r])
+        div = bool(np.isfinite(diverged_at[r]))
+        rms = math.sqrt(acc["d2"][r] / cnt) if cnt else float("nan")
+        mx = float(acc["max"][r]) if cnt else float("nan")
+        m = {
+            "controller": sc.controller,
+            "delay_s": sc.delay_s,
+            "assumed_delay_s": assumed_list[r],
+            "plant": sc.plant,
+            "seed": sc.seed,
+            "rms_cross_track_m": _nan_to_none(rms) if div else rms,
+            "max_cross_track_m": _nan_to_none(mx) if div else mx,
+            "rms_along_track_m": math.sqrt(acc["a2"][r] / cnt) if cnt else float("nan"),
+            "rms_spe": (_nan_to_none(math.sqrt(acc["spe2"][r] / cnt)) if cnt else None) if has_belief else None,
+            "mean_free_energy": _nan_to_none(acc["fe"][r] / cnt) if has_belief and cnt else None,
+            "control_energy": float(acc["e"][r]),
+            "saturations": int(saturations[r]),
+            "disturbance_peak_m": (float(acc["peak"][r]) if acc["win"][r] else None) if sc.disturbances else None,
+            "diverged": div,
+            "diverged_at_s": float(diverged_at[r]) if div else None,
+        }
+        out.append(m)
+    if not record:
+        return out
+    return [_run_result(sc, m, series, r, int(n_rec_of[r]), k, model.p, has_belief)
+            for r, (sc, m) in enumerate(zip(scs, out))]
+
+
+def _run_result(sc: Scenario, metrics: dict, series: dict, r: int, n: int, k: int, p: int,
+                has_belief: bool) -> RunResult:
+    """Run r's time series (its first n records: up to its divergence) as a RunResult."""
+    def rows(name, width):
+        if not n or series[name][0] is None:
+            return np.full((n, width), np.nan) if width else np.full(n, np.nan)
+        return np.array([v[r] for v in series[name][:n]])
+    return RunResult(sc, np.array(series["t"][:n], dtype=float), rows("x", 2 * k), rows("y", p), rows("u", k),
+                     rows("b", 2 * k), rows("pred", 2 * k), rows("spe", 0), rows("fe", 0), rows("D", 0),
+                     rows("along", 0), metrics)
+
+
+def simulate(sc: Scenario) -> RunResult:
+    """Run one scenario (a batch of one); deterministic for a given seed."""
+    return simulate_batch([sc], record=True)[0]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import RunResult, Scenario, simulate
+from .closed_loop import RunResult, Scenario, simulate, simulate_batch
 
 PAPER_CONTROLLERS = ["daif", "aifc", "pi", "smith", "daif+"]
 PAPER_DELAYS = [0.1, 0.2, 0.3, 0.4, 0.5]
@@ -50,7 +50,6 @@ def _task(task):
     kind, payload = task
     if kind == "scalar":
         return kind, simulate(payload)
-    from .batch import simulate_batch
     series: list = []
     metrics = simulate_batch(payload, spe_series=series if payload[0].controller == "daif" else None)
     return kind, (metrics, series)
@@ -58,17 +57,16 @@ def _task(task):
 
 def run_paper(controllers=None, delays=None, seed: int = 0, jobs: int | None = None,
               record_every: int = 10, full: bool = False) -> PaperRuns:
-    """Every (controller, delay) pair. Metrics come from the batched simulator (the runs of one
-    controller in lockstep, equal to the scalar one to 1e-9); the runs the figures plot (or all,
-    with ``full``) are simulated by the scalar simulator; in parallel processes (``jobs``)."""
-    from .batch import SUPPORTED_CONTROLLERS
+    """Every (controller, delay) pair. Metrics come from one batch per controller (its runs in
+    lockstep); the runs the figures plot (or all, with ``full``) are run again alone with their
+    time series recorded; in parallel processes (``jobs``)."""
     controllers = list(controllers or PAPER_CONTROLLERS)
     delays = list(delays or PAPER_DELAYS)
     scenarios = paper_scenarios(controllers, delays, seed, record_every)
     tasks = []
     for c in controllers:
         group = [sc for sc in scenarios if sc.controller == c]
-        if full or c not in SUPPORTED_CONTROLLERS:
+        if full:
             tasks += [("scalar", sc) for sc in group]
         else:
             tasks += [("batch", group), ("scalar", group[0])]

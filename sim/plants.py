@@ -8,53 +8,13 @@ coupling of eq. 18.
 
 from __future__ import annotations
 
-import bisect
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from daif_mav.core.models import AxisModel, check_dt, check_finite
-
-
-class InputDelayLine:
-    """Commands that take effect at given times: a piecewise-constant input signal.
-
-    ``push(t_act, u)`` says u acts from t_act on; ``pieces(t0, t1)`` splits [t0, t1] at every
-    switch, so a delay that is not a multiple of the step (the paper's eta) is applied exactly.
-    """
-
-    def __init__(self, u0: np.ndarray, t0: float = -np.inf):
-        self._times = [t0]
-        self._values = [np.array(u0, dtype=float)]
-
-    def push(self, t_act: float, u: np.ndarray) -> None:
-        if t_act < self._times[-1]:
-            # a later command overtakes queued ones (delay shrank): it replaces them
-            i = bisect.bisect_left(self._times, t_act)
-            del self._times[max(i, 1):], self._values[max(i, 1):]
-        self._times.append(float(t_act))
-        self._values.append(np.array(u, dtype=float))
-
-    def value(self, t: float) -> np.ndarray:
-        return self._values[bisect.bisect_right(self._times, t) - 1]
-
-    def pieces(self, t0: float, t1: float):
-        """Yield (duration, u) covering [t0, t1]; forget commands superseded before t0."""
-        i = bisect.bisect_right(self._times, t0) - 1
-        if i > 64:  # amortised pruning keeps lookups O(1)
-            del self._times[:i], self._values[:i]
-            i = 0
-        t = t0
-        times, values = self._times, self._values
-        while True:
-            nxt = times[i + 1] if i + 1 < len(times) else np.inf
-            end = min(nxt, t1)
-            if end - t > 1e-12:  # slivers from float rounding of activation times are dropped
-                yield end - t, values[i]
-            t = max(t, end)
-            if nxt >= t1:
-                return
-            i += 1
+from daif_mav.core.predictor import CommandLine
 
 
 @dataclass
@@ -69,83 +29,141 @@ class Disturbance:
         return np.asarray(self.accel, dtype=float) if self.start_s <= t < self.end_s else None
 
 
+_TURN = np.array([-1.0, 1.0])   # phi_dot * (-v_y, v_x): eq. 18's turn terms, applied to (v_y, v_x)
+
+
 class Plant:
-    """A true vehicle: an :class:`AxisModel` plus disturbance, noise and dead time.
+    """A true vehicle, or a batch of B of them stepped together: an :class:`AxisModel` plus
+    disturbance, noise and dead time.
 
     Args:
         model: the physics (``lag_s = 0``: acceleration input; ``lag_s > 0``: velocity input).
-        x0: initial state; zeros if omitted.
+        x0: initial state (n,) or one per row (B, n); zeros if omitted.
         process_noise: spectral density q (m^2/s^3) of white acceleration noise, applied as a
             zero-order-hold acceleration N(0, q/dt) on each step.
         dead_time_s: the vehicle's own delay between accepting and acting on an input.
         yaw_accel: the paper's yaw angular acceleration (rad/s^2): adds phi_dot(t) * (-v_y, v_x)
             with phi_dot = yaw_accel * t to the horizontal acceleration (eq. 18's turn terms).
-        disturbances: external acceleration windows.
-        seed: seed of the noise generator (or pass ``rng``).
+        disturbances: external acceleration windows, the same for every row, or one sequence
+            of them per row.
+        seed: seed of the noise generator (or pass ``rng``, or ``rngs``: one per row).
+        batch: the number of rows B.
+
+    One vehicle (``batch=1``) reads and writes ``state`` as an (n,) vector; a batch as (B, n).
     """
 
     def __init__(self, model: AxisModel, x0=None, *, t0: float = 0.0, process_noise: float = 0.0,
                  dead_time_s: float = 0.0, yaw_accel: float = 0.0,
-                 disturbances: list[Disturbance] | tuple = (), seed: int | None = 0,
-                 rng: np.random.Generator | None = None):
+                 disturbances=(), seed: int | None = 0,
+                 rng: np.random.Generator | None = None, rngs=None, batch: int = 1):
         self.model = model
-        k = model.n_axes
-        self.n_axes = k
+        k, B = model.n_axes, int(batch)
+        self.n_axes, self.B = k, B
         self.input_kind = model.input_kind
-        self.state = np.zeros(2 * k) if x0 is None else np.array(x0, dtype=float)
-        if self.state.shape != (2 * k,) or not np.all(np.isfinite(self.state)):
+        x = np.zeros((B, 2 * k)) if x0 is None else np.array(np.broadcast_to(np.asarray(x0, dtype=float), (B, 2 * k)))
+        if not np.all(np.isfinite(x)):
             raise ValueError(f"x0 must be {2 * k} finite numbers [positions, velocities]")
+        self._x = x
         self.t = check_finite("t0", t0)
         self.process_noise = check_dt("process_noise", process_noise)
         self.dead_time_s = check_dt("dead_time_s", dead_time_s)
         self.yaw_accel = check_finite("yaw_accel", yaw_accel)
-        self.disturbances = list(disturbances)
-        for d in self.disturbances:
-            if len(d.accel) != k:
-                raise ValueError(f"disturbance accel must have {k} entries, got {d.accel}")
-        self.rng = rng if rng is not None else np.random.default_rng(seed)
-        self._inputs = InputDelayLine(np.zeros(k), self.t)
-        self._noise_block = np.zeros((0, k))
+        self.disturbances = disturbances
+        if rngs is None:
+            rngs = [rng if rng is not None else np.random.default_rng(seed)] if B == 1 else \
+                [np.random.default_rng(None if seed is None else [seed, r]) for r in range(B)]
+        if len(rngs) != B:
+            raise ValueError(f"rngs must hold one generator per row ({B}), got {len(rngs)}")
+        self.rngs = list(rngs)
+        self._inputs = CommandLine(k, B)
+        self._float_times = B == 1   # one vehicle given float times: float durations (fast path)
+        self._inputs.reset(self.t)
+        self._noise_block = np.zeros((0, B, k))
         self._noise_i = 0
-        self.last_input = np.zeros(k)
+        self._last_input = np.zeros((B, k))
+
+    @property
+    def disturbances(self):
+        return self._disturbances
+
+    @disturbances.setter
+    def disturbances(self, value) -> None:
+        """The windows as arrays: start, end (B, W) and acceleration (B, W, k)."""
+        value = list(value)
+        per_row = [list(v) for v in value] if value and not isinstance(value[0], Disturbance) else [value] * self.B
+        if len(per_row) != self.B:
+            raise ValueError(f"disturbances: one sequence per row ({self.B}) or one for all, got {len(per_row)}")
+        k, W = self.n_axes, max([len(v) for v in per_row] + [0])
+        self._d_start = np.full((self.B, W), np.inf)
+        self._d_end = np.full((self.B, W), -np.inf)
+        self._d_acc = np.zeros((self.B, W, k))
+        for r, windows in enumerate(per_row):
+            for w, d in enumerate(windows):
+                if len(d.accel) != k:
+                    raise ValueError(f"disturbance accel must have {k} entries, got {d.accel}")
+                self._d_start[r, w], self._d_end[r, w], self._d_acc[r, w] = d.start_s, d.end_s, d.accel
+        self._disturbances = value
+
+    @property
+    def state(self) -> np.ndarray:
+        return self._x[0] if self.B == 1 else self._x
+
+    @state.setter
+    def state(self, value) -> None:
+        self._x[:] = value
 
     @property
     def position(self) -> np.ndarray:
-        return self.state[: self.n_axes]
+        return self.state[..., : self.n_axes]
 
     @property
     def velocity(self) -> np.ndarray:
-        return self.state[self.n_axes:]
+        return self.state[..., self.n_axes:]
+
+    @property
+    def last_input(self) -> np.ndarray:
+        return self._last_input[0] if self.B == 1 else self._last_input
+
+    def _external(self, t, x: np.ndarray) -> np.ndarray | None:
+        """(B, k) acceleration at time t (a float or (B,)) from the disturbances and the yaw
+        coupling; None when there is none."""
+        acc = None
+        if self._d_start.shape[1]:
+            tc = t[:, None] if isinstance(t, np.ndarray) else t
+            on = (self._d_start <= tc) & (tc < self._d_end)
+            if on.any():
+                acc = np.sum(on[:, :, None] * self._d_acc, axis=1)
+        if self.yaw_accel and self.n_axes >= 2:
+            k = self.n_axes
+            rate = self.yaw_accel * (t[:, None] if isinstance(t, np.ndarray) else t)
+            coup = (rate * _TURN) * x[:, k + 1:k - 1:-1] if k == 2 else \
+                np.concatenate(((rate * _TURN) * x[:, k + 1:k - 1:-1], np.zeros((self.B, k - 2))), axis=1)
+            acc = coup if acc is None else acc + coup
+        return acc
 
     def external_accel(self, t: float) -> np.ndarray:
         """Disturbances and the paper's yaw-rate coupling at time t (process noise excluded)."""
-        k = self.n_axes
-        acc = np.zeros(k)
-        for d in self.disturbances:
-            if d.start_s <= t < d.end_s:
-                acc += d.accel
-        if self.yaw_accel and k >= 2:
-            rate = self.yaw_accel * t
-            vx, vy = self.state[k], self.state[k + 1]
-            acc[0] -= rate * vy
-            acc[1] += rate * vx
-        return acc
+        acc = self._external(t, self._x)
+        acc = np.zeros((self.B, self.n_axes)) if acc is None else acc
+        return acc[0] if self.B == 1 else acc
 
-    def command(self, u: np.ndarray, t: float | None = None) -> None:
-        """Accept an input at time t (default now); it acts after the plant's dead time."""
+    def command(self, u: np.ndarray, t=None) -> None:
+        """Accept an input (k,) or (B, k) at time t (default now); it acts after the dead time."""
         t = self.t if t is None else t
-        self._inputs.push(t + self.dead_time_s, u)
+        self._float_times = self._float_times and not isinstance(t, np.ndarray)
+        self._inputs._push(t + self.dead_time_s, np.asarray(u, dtype=float))
+        self._inputs.forget_before(self.t)
 
     def _noise(self, dt: float) -> np.ndarray | None:
-        """A zero-order-hold sample of the white acceleration noise for a step of dt."""
+        """A zero-order-hold sample (B, k) of the white acceleration noise for a step of dt."""
         if self.process_noise <= 0.0:
             return None
         if self._noise_i >= len(self._noise_block):  # draw in blocks: one generator call per 1024 steps
-            self._noise_block = self.rng.standard_normal((1024, self.n_axes))
+            self._noise_block = np.stack([g.standard_normal((1024, self.n_axes)) for g in self.rngs], axis=1)
             self._noise_i = 0
         w = self._noise_block[self._noise_i]
         self._noise_i += 1
-        return w * np.sqrt(self.process_noise / dt)
+        return w * math.sqrt(self.process_noise / dt)
 
     def step(self, dt: float, u: np.ndarray | None = None) -> np.ndarray:
         """Advance dt seconds. ``u`` (if given) is accepted now, as ``command(u)`` would."""
@@ -157,14 +175,13 @@ class Plant:
         model = self.model
         noise = self._noise(dt)
         t0 = self.t
-        for piece, u_act in self._inputs.pieces(t0, t0 + dt):
-            acc = self.external_accel(self.t)
+        for start, piece, u_act in self._inputs.pieces(t0, t0 + dt, self._float_times):
+            acc = self._external(start, self._x)
             if noise is not None:
-                acc += noise
+                acc = noise if acc is None else acc + noise
             # an acceleration d on v' = -lam v + b u is the input u + d / b
-            self.state = model.propagate(self.state, u_act + acc / model.b, piece)
-            self.last_input = u_act
-            self.t += piece
+            self._x = model.propagate(self._x, u_act if acc is None else u_act + acc / model.b, piece)
+            self._last_input = u_act
         self.t = t0 + dt
         return self.state
 

@@ -1,5 +1,5 @@
 """``daif-mav sweep``: Monte Carlo grids over controllers x delays x delay mismatch x disturbance
-size x seeds, run by the batched simulator (:mod:`sim.batch`) on local processes or a Dask
+size x seeds, run by the batched simulator (:func:`daif_mav.sim.closed_loop.simulate_batch`) on local processes or a Dask
 cluster, written as a tidy table (CSV + JSON, one row per run) and summary PNGs.
 
 The grid is expanded in a fixed order and cut into batches of one controller each; a run's
@@ -26,10 +26,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-from .batch import SUPPORTED_CONTROLLERS, simulate_batch
+from daif_mav.core import CONTROLLERS
 from daif_mav.core.daif_plus import infer_delay_config
 
-from .closed_loop import PAPER_DISTURBANCE, Scenario
+from .closed_loop import PAPER_DISTURBANCE, Scenario, simulate_batch
 from .plants import PLANTS, Disturbance
 
 METRICS = ("rms_cross_track_m", "max_cross_track_m", "rms_along_track_m", "rms_spe",
@@ -62,8 +62,8 @@ class SweepSpec:
         if not self.controllers:
             raise SweepError("no controllers given")
         for c in self.controllers:
-            if c not in SUPPORTED_CONTROLLERS:
-                raise SweepError(f"unknown controller {c!r}; choose from {', '.join(SUPPORTED_CONTROLLERS)}")
+            if c not in CONTROLLERS:
+                raise SweepError(f"unknown controller {c!r}; choose from {', '.join(CONTROLLERS)}")
         if self.plant not in PLANTS:
             raise SweepError(f"unknown plant {self.plant!r}; choose from {', '.join(PLANTS)}")
         for name, values in (("delays", self.delays_s), ("mismatch", self.mismatch),
@@ -478,7 +478,7 @@ def register(subparsers) -> None:
     p.add_argument("--config", metavar="FILE.toml",
                    help="grid in TOML (keys: controllers, delays, mismatch, disturbance, seeds, "
                         "duration_s, dt_s, plant, infer_delay, workers, batch_size, dask); flags override it")
-    p.add_argument("--controllers", help=f"comma-separated, from {','.join(SUPPORTED_CONTROLLERS)} "
+    p.add_argument("--controllers", help=f"comma-separated, from {','.join(CONTROLLERS)} "
                                          "(default daif,daif+)")
     p.add_argument("--delays", help="true input delays in s, comma-separated (default 0.1,0.3,0.5)")
     p.add_argument("--mismatch", help="assumed-delay error as a fraction, e.g. -0.5,0,1 (default 0)")

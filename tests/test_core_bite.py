@@ -56,3 +56,24 @@ def test_belief_blends_the_eq10_prior_with_the_measurement():
         assert np.allclose(cur["belief"], (prior + cur["y"]) / 2.0, atol=1e-12), cur["t"]
     # the prior carries information the measurement does not: the belief is not the measurement
     assert max(np.abs(s["belief"] - s["y"]).max() for s in steps[1:]) > 1e-3
+
+
+def test_phi_literal_runs_the_law_on_the_papers_phi():
+    """With phi_literal the PI law acts on eq. 12's Phi = e^{-A tau} psi(t + tau): for the double
+    integrator Phi_p = psi_p - tau psi_v, Phi_v = psi_v, so a_bar = -k1 Phi_p - k2 Phi_v."""
+    from daif_mav.core import ControllerConfig, double_integrator, make_controller, paper_line
+    cfg = ControllerConfig(k1=3.0, k2=4.0, phi_literal=True)
+    ctrl = make_controller("daif", double_integrator(2), cfg)
+    rng = np.random.default_rng(1)
+    tau = 0.2
+    for i in range(50):
+        t = 0.01 * i
+        ctrl.step(t, rng.normal(0, 0.1, 4), t + tau, paper_line().state)
+        psi = ctrl.internals.error
+        phi_p, phi_v = psi[:2] - tau * psi[2:], psi[2:]
+        np.testing.assert_allclose(ctrl.internals.a_bar, -3.0 * phi_p - 4.0 * phi_v, rtol=1e-12, atol=1e-12)
+    # and the default acts on psi itself
+    plain = make_controller("daif", double_integrator(2), ControllerConfig(k1=3.0, k2=4.0))
+    plain.step(0.0, np.array([0.3, -0.2, 0.5, 0.1]), tau, paper_line().state)
+    e = plain.internals.error
+    np.testing.assert_allclose(plain.internals.a_bar, -3.0 * e[:2] - 4.0 * e[2:], rtol=1e-12)

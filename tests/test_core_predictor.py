@@ -1,10 +1,23 @@
 """Eq. 10: the predictor equals the true future state of a noise-free LTI plant."""
 
+import math
+
 import numpy as np
 import pytest
 
 from daif_mav.core import DelayPredictor, LTIModel, double_integrator, first_order_velocity, gamma_phi_sum
-from daif_mav.sim.plants import InputDelayLine
+
+
+def _pieces(acts, t0, t1):
+    """The reference input signal, independent of the code under test: (duration, command)
+    pieces of [t0, t1] from a plain list of (activation time, command), oldest first."""
+    out = []
+    for j, (ta, u) in enumerate(acts):
+        tb = acts[j + 1][0] if j + 1 < len(acts) else math.inf
+        lo, hi = max(ta, t0), min(tb, t1)
+        if hi > lo:
+            out.append((hi - lo, u))
+    return out
 
 
 def _fly(model, delays, dts, seed=0):
@@ -12,7 +25,7 @@ def _fly(model, delays, dts, seed=0):
     its own (time-varying, fractional) delay; check every prediction of x(t + delay)."""
     rng = np.random.default_rng(seed)
     x = rng.normal(size=model.n)
-    line = InputDelayLine(np.zeros(model.m), 0.0)
+    acts = [(0.0, np.zeros(model.m))]
     pred = DelayPredictor(model)
     pred.reset(0.0)
     t, worst, checked = 0.0, 0.0, 0
@@ -21,18 +34,18 @@ def _fly(model, delays, dts, seed=0):
         delay = delays(t)
         u = rng.normal(size=model.m)
         t_act = max(t + delay, last_act)  # activations stay ordered, as on a FIFO link
-        line.push(t_act, u)
+        acts.append((t_act, u))
         pred.push(t_act, u)
         last_act = t_act
         # prediction across the whole delay horizon, from the current true state
         x_hat = pred.predict(x, t, t_act)
         # truth: integrate the plant exactly through the same input signal
         x_true = x.copy()
-        for piece, u_act in line.pieces(t, t_act):
+        for piece, u_act in _pieces(acts, t, t_act):
             x_true = model.propagate(x_true, u_act, piece)
         worst = max(worst, float(np.max(np.abs(x_hat - x_true))))
         checked += 1
-        for piece, u_act in line.pieces(t, t + dt):
+        for piece, u_act in _pieces(acts, t, t + dt):
             x = model.propagate(x, u_act, piece)
         t += dt
         pred.forget_before(t)

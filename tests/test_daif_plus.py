@@ -5,8 +5,7 @@ import pytest
 
 from daif_mav.core import CONTROLLERS, AxisModel, ControllerConfig, line_path, make_controller
 from daif_mav.core.daif_plus import DAIFPlusConfig, DAIFPlusController, accel_gains
-from daif_mav.sim.batch import simulate_batch
-from daif_mav.sim.closed_loop import PAPER_DISTURBANCE, Scenario
+from daif_mav.sim.closed_loop import PAPER_DISTURBANCE, Scenario, simulate_batch
 from daif_mav.sim.plants import Disturbance, make_plant
 
 D_TRUE = np.array([1.5, -2.0])
@@ -65,7 +64,7 @@ def test_belief_is_the_joint_free_energy_minimum():
     target = line_path((0.0, 0.0), (1.0, 0.0)).state
     dt = 1e-3
     for i in range(30):
-        d_prev = ctrl.d.copy()
+        d_prev = ctrl.d[0].copy()
         y = np.array([0.1, 0.2, 0.3, -0.1]) + rng.normal(0, 0.03, 4)
         ctrl.step(i * dt, y, i * dt + 0.1, target)
     it = ctrl.internals
@@ -73,7 +72,7 @@ def test_belief_is_the_joint_free_energy_minimum():
     g2, g1 = accel_gains(model, dt)
     G = np.vstack([g2 * np.eye(2), g1 * np.eye(2)])
     mu0 = it.prior - G @ d
-    pi_s, pi_o = ctrl.pi_state, ctrl.pi_obs
+    pi_s, pi_o = ctrl.pi_state[0], ctrl.pi_obs[0]
     pi_d = 1.0 / (cfg.disturbance_rw * dt)
 
     def F(z):
@@ -95,7 +94,7 @@ def test_exact_flow_step_matches_fine_euler_integration():
     cfg = DAIFPlusConfig(kappa_x=0.05, kappa_d=20.0, disturbance_rw=1.0)
     ctrl = DAIFPlusController(AxisModel(2, 0.0), cfg)
     dt = 1e-3
-    G, H, H_inv, E, pi_d = ctrl._hessian(dt, ctrl.pi_state, ctrl.pi_obs)
+    G, H, H_inv, E, pi_d = ctrl._hessian(dt, ctrl.prec.state, ctrl.prec.obs)
     assert E is not None
     rng = np.random.default_rng(0)
     r, z0 = rng.normal(size=6), rng.normal(size=6)
@@ -127,9 +126,9 @@ def test_adaptive_precisions_stay_within_bounds():
     for i in range(400):
         ctrl.step(i * 1e-3, rng.normal(0, 0.5, 4), i * 1e-3 + 0.1, target)
     base = ctrl.prec
-    for got, ref in ((ctrl.pi_obs, base.obs), (ctrl.pi_state, base.state)):
+    for got, ref in ((ctrl.pi_obs[0], base.obs), (ctrl.pi_state[0], base.state)):
         assert np.all(got >= ref / 4.0 - 1e-9) and np.all(got <= ref * 4.0 + 1e-9)
-    assert np.all(ctrl.pi_obs < base.obs)  # noisier senses than configured: precision learned down
+    assert np.all(ctrl.pi_obs[0] < base.obs)  # noisier senses than configured: precision learned down
 
 
 def test_issue_targets_in_the_paper_scenario():
@@ -154,7 +153,7 @@ def test_issue_targets_in_the_paper_scenario():
 def test_infers_the_delay_from_either_side(assumed_s):
     """-50 % and +100 % wrong delay: the bank locks to the true 0.1 s and the loop stays bounded."""
     from daif_mav.core.daif_plus import infer_delay_config
-    from daif_mav.sim.closed_loop import simulate
+    from daif_mav.sim.closed_loop import simulate_batch, simulate
     cfg = infer_delay_config()
     sc = Scenario(controller="daif+", config=cfg, delay_s=0.1, assumed_delay_s=assumed_s, duration_s=4.0,
                   settle_s=1.0, disturbances=())

@@ -1,4 +1,5 @@
-"""The batched simulator against the scalar one, and `daif-mav sweep` (grid, outputs, CLI)."""
+"""A batch of runs against each run alone (a batch of one takes the one-flight paths: float
+times, scalar gains), and `daif-mav sweep` (grid, outputs, CLI)."""
 
 import csv
 import io
@@ -8,8 +9,7 @@ import math
 import pytest
 
 from daif_mav.cli import main
-from daif_mav.sim.batch import simulate_batch
-from daif_mav.sim.closed_loop import Scenario, simulate
+from daif_mav.sim.closed_loop import Scenario, simulate, simulate_batch
 from daif_mav.sim.plants import Disturbance
 from daif_mav.sim.sweep import COLUMNS, Progress, SweepSpec, batches, run_sweep
 
@@ -27,8 +27,8 @@ def close(a, b, rel):
     return math.isclose(a, b, rel_tol=rel, abs_tol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["daif", "daif+", "aifc", "pi", "smith"])
-def test_batch_matches_scalar_simulate(name):
+@pytest.mark.parametrize("name", ["daif", "daif+", "aifc", "pi", "smith", "ppd"])
+def test_batch_matches_each_run_alone(name):
     scs = [Scenario(controller=name, delay_s=d, assumed_delay_s=a, seed=s, **SHORT) for d, a, s in CASES]
     got = simulate_batch(scs)
     for sc, b in zip(scs, got):
@@ -36,14 +36,12 @@ def test_batch_matches_scalar_simulate(name):
         # tolerance: rounding only; runs the delay mismatch drives unstable grow large numbers
         rel = 1e-9 if not ref["diverged"] and ref["control_energy"] < 1e6 else 1e-6
         for key, want in ref.items():
-            if name == "daif+" and key in ("rms_spe", "mean_free_energy"):
-                continue  # simulate() records SPE/VFE for daif and aifc only
             assert close(b[key], want, rel), (name, sc.delay_s, key, b[key], want)
     if name in ("aifc", "pi"):
         assert all(m["diverged"] for m in got)  # the paper's gains without prediction: flagged
 
 
-def test_batch_matches_scalar_with_delay_inference():
+def test_batch_matches_each_run_alone_with_delay_inference():
     from daif_mav.core.daif_plus import DAIFPlusConfig, infer_delay_config
     full = infer_delay_config()
     decimated = DAIFPlusConfig(infer_delay=True, delay_score_every=3)   # adaptive d; own batch
@@ -55,8 +53,7 @@ def test_batch_matches_scalar_with_delay_inference():
             ref = simulate(sc).metrics
             assert not ref["diverged"]
             for key, want in ref.items():
-                if key not in ("rms_spe", "mean_free_energy"):
-                    assert close(b[key], want, 1e-9), (sc.delay_s, key, b[key], want)
+                assert close(b[key], want, 1e-9), (sc.delay_s, key, b[key], want)
 
 
 def test_batch_daif_plus_reports_spe_and_free_energy():
@@ -75,7 +72,7 @@ def test_a_run_does_not_depend_on_its_batch():
 def test_batch_rejects_mixed_scenarios():
     with pytest.raises(ValueError, match="differ only"):
         simulate_batch([Scenario(controller="daif"), Scenario(controller="smith")])
-    with pytest.raises(ValueError, match="no controller"):
+    with pytest.raises(ValueError, match="unknown controller 'nope'"):
         simulate_batch([Scenario(controller="nope")])
 
 

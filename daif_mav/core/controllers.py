@@ -1,4 +1,4 @@
-"""The four controllers, one step interface.
+"""The controllers, one step interface, for one flight or a batch of flights.
 
 ``step(t_s, y, t_act, target) -> command``:
 
@@ -6,6 +6,11 @@
 * ``t_act``: the instant the returned command will take effect (now + uplink delay);
   ``t_act - t_s`` is the delay horizon (measurement age + command delay);
 * ``target(t)``: the target state ``[p, v]`` at any time (a path's ``state``).
+
+One flight: ``y`` is (p,), the times are floats and the command comes back as (m,). A batch of
+B flights stepped together (a sweep, the offline simulator, a fleet): build the controller with
+``batch=B``; ``y`` is (B, p), each time a float or (B,), ``target`` takes a float or (B,) times
+and the commands come back as (B, m). Both are the same code: a flight is a batch of one.
 
 Each keeps what it computed in ``internals`` (belief, prior, prediction, errors, free energy)
 for the dashboard and the tests.
@@ -49,6 +54,8 @@ class ControllerConfig:
     max_command: float | None = None  # clamp of the command's norm (m/s or m/s^2); None = none
     closed_form: bool = False    # D-AIF/AIFC: belief by eq. 16 / eq. 7 instead of the flow
     feedforward: bool = True     # velocity-input models: add the target's velocity
+    phi_literal: bool = False    # D-AIF: the PI law acts on eq. 12's Phi = e^{-A tau} psi(t + tau)
+                                 # instead of psi(t + tau), the error predicted at t_act
 
     def __post_init__(self):
         for f in fields(self):
@@ -67,8 +74,13 @@ class ControllerConfig:
         return replace(self, **changes)
 
 
+def _col(t):
+    """A per-row time (B,) as a column (B, 1) that broadcasts against (B, k); floats as they are."""
+    return t[:, None] if isinstance(t, np.ndarray) else t
+
+
 class PILaw:
-    """The delay-feedback PI law (eq. 13-14) on an error state e = [e_p, e_v].
+    """The delay-feedback PI law (eq. 13-14) on error states e = [e_p, e_v], one row per flight.
 
     Eq. 13 reads a' = -k1 Phi - k2 Phi' with a the velocity-level command (its rate is the
     paper's "term containing forward acceleration"). So:
@@ -76,57 +88,65 @@ class PILaw:
     * acceleration-input model: command = a' = -k1 e_p - k2 e_v (e_v = d e_p / dt);
     * velocity-input model:     command = a  = v_ff - k2 e_p - k1 int e_p.
 
-    The command's norm is clamped to ``max_command``; the integral is frozen while clamped
-    (conditional-integration anti-windup). ``saturations`` counts clamped steps.
+    Each row's command norm is clamped to ``max_command``; its integral is frozen while clamped
+    (conditional-integration anti-windup). ``saturations`` counts each row's clamped steps.
     """
 
     def __init__(self, n_axes: int, input_kind: str, k1: float, k2: float,
-                 max_command: float | None = None, feedforward: bool = True):
+                 max_command: float | None = None, feedforward: bool = True, batch: int = 1):
         self.k, self.input_kind = n_axes, input_kind
         self.k1, self.k2 = float(k1), float(k2)
         self.max_command = max_command
         self.feedforward = feedforward
-        self.integral = np.zeros(n_axes)
-        self.saturated = False
-        self.saturations = 0
+        self.integral = np.zeros((batch, n_axes))
+        self.saturated = np.zeros(batch, dtype=bool)
+        self.saturations = np.zeros(batch, dtype=np.int64)
 
     def reset(self) -> None:
         self.integral[:] = 0.0
-        self.saturated = False
+        self.saturated[:] = False
 
-    def __call__(self, e: np.ndarray, target_state: np.ndarray, dt: float,
+    def __call__(self, e: np.ndarray, target_state: np.ndarray, dt,
                  offset: np.ndarray | None = None) -> np.ndarray:
-        """The command for error ``e``; ``offset`` (a feed-forward, e.g. daif+'s disturbance
-        cancellation) is added before the clamp, so the command stays within ``max_command``."""
+        """The commands (B, k) for errors ``e`` (B, 2k); ``offset`` (a feed-forward, e.g. daif+'s
+        disturbance cancellation) is added before the clamp, so a command stays within
+        ``max_command``."""
         k = self.k
+        e_p = e[:, :k]
         if self.input_kind == "acceleration":
-            es = e.tolist()
-            k1, k2 = self.k1, self.k2
-            cmd = np.array([-k1 * p - k2 * v for p, v in zip(es[:k], es[k:])])
-            integrate = False
+            cmd = -self.k1 * e_p - self.k2 * e[:, k:]
+            integral = None
         else:
-            e_p = e[:k]
-            integral = self.integral + e_p * dt
+            integral = self.integral + e_p * _col(dt)
             cmd = -self.k2 * e_p - self.k1 * integral
             if self.feedforward:
-                cmd = cmd + target_state[k:]
-            integrate = True
+                cmd = cmd + target_state[..., k:]
         if offset is not None:
             cmd = cmd + offset
-        self.saturated = False
+        sat = None
         if self.max_command is not None:
-            norm = math.sqrt(float(cmd @ cmd))
-            if norm > self.max_command:
-                cmd = cmd * (self.max_command / norm)
-                self.saturated = True
-                self.saturations += 1
-        if integrate and not self.saturated:
-            self.integral = integral
+            if len(cmd) == 1 and not isinstance(dt, np.ndarray):  # one flight: a float norm is cheaper
+                norm = math.sqrt(float(cmd[0] @ cmd[0]))
+                if norm > self.max_command:
+                    cmd = cmd * (self.max_command / norm)
+                    sat = np.ones(1, dtype=bool)
+            else:
+                norm = np.sqrt(np.sum(cmd * cmd, axis=1))
+                over = norm > self.max_command
+                if over.any():
+                    sat = over
+                    cmd = np.where(sat[:, None], cmd * (self.max_command / np.where(sat, norm, 1.0))[:, None], cmd)
+            if sat is not None:
+                self.saturations += sat
+        self.saturated = sat if sat is not None else np.zeros(len(cmd), dtype=bool)
+        if integral is not None:
+            self.integral = integral if sat is None else np.where(sat[:, None], self.integral, integral)
         return cmd
 
 
 class Internals:
-    """What a controller computed at its last step (read-only for the caller)."""
+    """What a controller computed at its last step (read-only for the caller): one flight's
+    vectors, or (B, ...) arrays for a batch."""
 
     __slots__ = ("t_s", "t_act", "y", "belief", "prior", "predicted", "target", "error",
                  "a_bar", "command", "saturated", "_fe", "_C")
@@ -137,14 +157,15 @@ class Internals:
 
     @property
     def free_energy(self) -> FreeEnergyTerms | None:
-        """The VFE and its terms at the last step (None for the classical controllers)."""
+        """The VFE and its terms at the last step (None for the classical controllers): floats
+        for one flight, (B,) arrays for a batch."""
         fe = self._fe
-        return fe() if callable(fe) else fe
+        return None if fe is None else fe(self)
 
     @property
     def eps_obs(self) -> np.ndarray | None:
         """Sensory prediction error y - C x."""
-        return None if self.belief is None else self.y - self._C @ self.belief
+        return None if self.belief is None else self.y - self.belief @ self._C.T
 
     def as_dict(self) -> dict:
         out = {name: getattr(self, name) for name in self.__slots__ if not name.startswith("_")}
@@ -153,23 +174,35 @@ class Internals:
         return out
 
 
+def _row(a):
+    """Row 0 of a batch of one (what one flight's caller sees); None and floats as they are."""
+    return a[0] if isinstance(a, np.ndarray) and a.ndim == 2 else a
+
+
 class Controller:
-    """Base: validation, time bookkeeping and the shared PI law."""
+    """Base: validation, time bookkeeping and the shared PI law, over B rows."""
 
     name = "base"
 
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None):
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, batch: int = 1):
         if not isinstance(model, AxisModel):
             raise ValueError("model must be an AxisModel (per-axis [position, velocity] state)")
+        if int(batch) != batch or batch < 1:
+            raise ValueError(f"batch must be a positive integer, got {batch!r}")
         self.model = model
         self.config = config or ControllerConfig()
+        self.B = int(batch)
         self.law = PILaw(model.n_axes, model.input_kind, self._k1(), self._k2(),
-                         self.config.max_command, self.config.feedforward)
-        self.internals = Internals()
+                         self.config.max_command, self.config.feedforward, self.B)
+        self.internals = self._new_internals()
         self.internals._C = model.C
-        self._C_pinv = np.linalg.pinv(model.C)
+        self._C_pinv_T = np.linalg.pinv(model.C).T
+        self._single = True
         self._setup()
         self.reset()
+
+    def _new_internals(self) -> Internals:
+        return Internals()
 
     def _setup(self) -> None:
         """Build what a subclass needs (after the base's state, before the first reset());
@@ -183,32 +216,55 @@ class Controller:
 
     def reset(self) -> None:
         """Forget the past: the next step starts afresh from its measurement."""
-        self.t_prev: float | None = None
+        self.t_prev = None
         self.law.reset()
 
-    def _check(self, t_s: float, y: np.ndarray, t_act: float) -> np.ndarray:
-        y = np.asarray(y, dtype=float)
-        if y.shape != (self.model.p,):
-            raise ValueError(f"measurement must have {self.model.p} entries, got shape {y.shape}")
-        if not math.isfinite(float(y @ y)):  # one dot product catches NaN and Inf
+    def _check(self, t_s, y: np.ndarray, t_act) -> None:
+        if y.shape != (self.B, self.model.p):
+            want = self.model.p if self._single else (self.B, self.model.p)
+            got = y.shape[1:] if self._single else y.shape
+            raise ValueError(f"measurement must have {want} entries, got shape {got}")
+        if not math.isfinite(y.sum()):  # one sum catches NaN and Inf
             raise ValueError("measurement contains NaN or Inf")
-        if not math.isfinite(t_s):
+        if isinstance(t_s, np.ndarray) or isinstance(t_act, np.ndarray):
+            finite, ahead = bool(np.isfinite(t_s).all()), bool(np.all(t_act >= t_s))
+            back = self.t_prev is not None and bool(np.any(t_s < self.t_prev))
+        else:
+            finite, ahead = math.isfinite(t_s), t_act >= t_s
+            back = self.t_prev is not None and t_s < self.t_prev
+        if not finite:
             raise ValueError(f"t_s must be finite, got {t_s}")
-        if not t_act >= t_s:
+        if not ahead:
             raise ValueError(f"t_act must be >= t_s (horizon >= 0), got t_s={t_s}, t_act={t_act}")
-        if self.t_prev is not None and t_s < self.t_prev:
+        if back:
             raise ValueError(f"sample time went backwards ({t_s} < {self.t_prev}): reset() first")
-        return y
+
+    def step(self, t_s, y, t_act, target: Target, check: bool = True) -> np.ndarray:
+        """The command(s) for measurement(s) y sampled at t_s, acting from t_act (module
+        docstring). ``check=False`` skips validating the inputs (a simulator's own, which are
+        NaN once a run has diverged)."""
+        y = np.asarray(y, dtype=float)
+        self._single = y.ndim == 1
+        if self._single:
+            y = y[None]
+        if check:
+            self._check(t_s, y, t_act)
+        u = self._step(t_s, y, t_act, target)
+        return u[0] if self._single else u
+
+    def _step(self, t_s, y: np.ndarray, t_act, target: Target) -> np.ndarray:
+        raise NotImplementedError
 
     def _record(self, t_s, y, t_act, belief, prior, predicted, target, error, cmd, fe) -> None:
         it = self.internals
+        sat = self.law.saturated
+        if self._single:
+            y, belief, prior, predicted = y[0], _row(belief), _row(prior), _row(predicted)
+            target, error, cmd, sat = _row(target), error[0], cmd[0], bool(sat[0])
         it.t_s, it.t_act, it.y, it.belief, it.prior = t_s, t_act, y, belief, prior
         it.predicted, it.target, it.error, it.command = predicted, target, error, cmd
-        it.saturated = self.law.saturated
+        it.saturated = sat
         it._fe = fe
-
-    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
-        raise NotImplementedError
 
 
 class DAIFController(Controller):
@@ -216,9 +272,10 @@ class DAIFController(Controller):
 
     name = "daif"
 
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1):
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
+                 batch: int = 1):
         self.keep_s = keep_s
-        super().__init__(model, config)
+        super().__init__(model, config, batch)
 
     def _setup(self) -> None:
         super()._setup()
@@ -228,7 +285,7 @@ class DAIFController(Controller):
         self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
         rate = cfg.kappa_a * self.prec.control
         self.control_rate = float(rate[0]) if np.all(rate == rate[0]) else rate
-        self.predictor = DelayPredictor(model, self.keep_s)
+        self.predictor = DelayPredictor(model, self.keep_s, self.B)
 
     def reset(self) -> None:
         super().reset()
@@ -236,42 +293,47 @@ class DAIFController(Controller):
         self.u = None
         self.predictor.clear()
 
-    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
-        y = self._check(t_s, y, t_act)
+    def _error(self, psi: np.ndarray, h) -> np.ndarray:
+        """The PI law's error: psi(t + tau), or with ``phi_literal`` eq. 12's Phi = e^{-A tau} psi."""
+        return self.model.free(psi, -h) if self.config.phi_literal else psi
+
+    def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
         pred, model = self.predictor, self.model
         if self.t_prev is None:
-            if pred.start > t_s:
+            if pred.start > np.min(t_s):
                 pred.reset(t_s)
-            x, dt = self._C_pinv @ y, 0.0
-            z_s = pred.shadow(t_s)
+            x, dt = y @ self._C_pinv_T, 0.0
+            z_s = pred._shadow(t_s)
             mu_hat = x
         else:
             # eq. 10 from the previous belief: e^{A dt} (x - z(t_prev)) + z(t_s), the prior
             dt = t_s - self.t_prev
-            z_s = pred.shadow(t_s)
+            z_s = pred._shadow(t_s)
             mu_hat = model.shift(self.belief, self._z_prev, z_s, dt)
             x = self.belief
         if self.config.closed_form:
             x = self.flow.optimum(mu_hat, y)                             # eq. 16
         else:
             x = self.flow.step(x, mu_hat, y, dt)                         # eq. 15, exact step
-        z_act = pred.shadow(t_act)
-        x_pred = model.shift(x, z_s, z_act, t_act - t_s)                 # eq. 10 over the horizon
+        z_act = pred._shadow(t_act)
+        h = t_act - t_s
+        x_pred = model.shift(x, z_s, z_act, h)                           # eq. 10 over the horizon
         x_tgt = target(t_act)
-        psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act (eq. 12's Phi is e^{-A tau} psi)
-        a_bar = self.law(psi, x_tgt, dt)                                 # eq. 13-14 on psi
+        psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act
+        a_bar = self.law(self._error(psi, h), x_tgt, dt)                 # eq. 13-14
         if self.u is None:
             u = a_bar
         else:
             u = control_flow_step(self.u, a_bar, self.control_rate, dt)  # eq. 15
-        pred.push(t_act, u, z_act)
+        pred._push(t_act, u, z_act)
         pred.forget_before(t_s)
         self.belief, self.u, self.t_prev, self._z_prev = x, u, t_s, z_s
-        C, prec = model.C, self.prec
-        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, psi, u,
-                     lambda: daif_free_energy(x, mu_hat, y, C, u, a_bar, prec))
-        self.internals.a_bar = a_bar
+        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, psi, u, self._free_energy)
+        self.internals.a_bar = a_bar[0] if self._single else a_bar
         return u
+
+    def _free_energy(self, it: Internals) -> FreeEnergyTerms:
+        return daif_free_energy(it.belief, it.prior, it.y, self.model.C, it.command, it.a_bar, self.prec)
 
 
 class AIFController(Controller):
@@ -301,24 +363,24 @@ class AIFController(Controller):
         super().reset()
         self.belief = None
 
-    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
-        y = self._check(t_s, y, t_act)
+    def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
         x_tgt = target(t_s)
         if self.t_prev is None:
-            x, dt = self._C_pinv @ y, 0.0
+            x, dt = y @ self._C_pinv_T, 0.0
         else:
             x, dt = self.belief, t_s - self.t_prev
-        if self.config.closed_form or dt == 0.0:
+        if self.config.closed_form or (not isinstance(dt, np.ndarray) and dt == 0.0):
             x = self.flow.optimum(x_tgt, y)                              # eq. 7
         else:
             x = self.flow.step(x, x_tgt, y, dt)                          # eq. 4, exact step
-        eps_o = self._C_pinv @ (y - self.model.C @ x)
+        eps_o = (y - x @ self.model.C.T) @ self._C_pinv_T
         cmd = self.law(eps_o, x_tgt, dt)                                 # eq. 6
         self.belief, self.t_prev = x, t_s
-        C, prec = self.model.C, self.prec
-        self._record(t_s, y, t_act, x, x_tgt, x, x_tgt, eps_o, cmd,
-                     lambda: aifc_free_energy(x, x_tgt, y, C, prec))
+        self._record(t_s, y, t_act, x, x_tgt, x, x_tgt, eps_o, cmd, self._free_energy)
         return cmd
+
+    def _free_energy(self, it: Internals) -> FreeEnergyTerms:
+        return aifc_free_energy(it.belief, it.prior, it.y, self.model.C, self.prec)
 
 
 class PIController(Controller):
@@ -326,13 +388,12 @@ class PIController(Controller):
 
     name = "pi"
 
-    def _estimate(self, x: np.ndarray, t_s: float, t_act: float) -> tuple[np.ndarray, float]:
+    def _estimate(self, x: np.ndarray, t_s, t_act) -> tuple[np.ndarray, float]:
         """(the state the error is taken on, the instant of the target it is compared with)."""
         return x, t_s
 
-    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
-        y = self._check(t_s, y, t_act)
-        x, t_tgt = self._estimate(self._C_pinv @ y, t_s, t_act)
+    def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
+        x, t_tgt = self._estimate(y @ self._C_pinv_T, t_s, t_act)
         x_tgt = target(t_tgt)
         dt = 0.0 if self.t_prev is None else t_s - self.t_prev
         err = x - x_tgt
@@ -353,10 +414,10 @@ class PredictivePDController(PIController):
     def _k1(self) -> float:  # no integral: with a velocity input, k1 is the law's integral gain
         return 0.0 if self.model.input_kind == "velocity" else self.config.k1
 
-    def _estimate(self, x: np.ndarray, t_s: float, t_act: float) -> tuple[np.ndarray, float]:
+    def _estimate(self, x: np.ndarray, t_s, t_act) -> tuple[np.ndarray, float]:
         k = self.model.n_axes
         x_pred = x.copy()
-        x_pred[:k] += x[k:] * (t_act - t_s)
+        x_pred[:, :k] += x[:, k:] * _col(t_act - t_s)
         return x_pred, t_act
 
 
@@ -369,30 +430,30 @@ class SmithController(Controller):
 
     name = "smith"
 
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1):
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
+                 batch: int = 1):
         self.keep_s = keep_s
-        super().__init__(model, config)
+        super().__init__(model, config, batch)
 
     def _setup(self) -> None:
         super()._setup()
-        self.predictor = DelayPredictor(self.model, self.keep_s)
+        self.predictor = DelayPredictor(self.model, self.keep_s, self.B)
 
     def reset(self) -> None:
         super().reset()
         self.predictor.clear()
 
-    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
-        y = self._check(t_s, y, t_act)
+    def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
         pred = self.predictor
-        if self.t_prev is None and pred.start > t_s:
+        if self.t_prev is None and pred.start > np.min(t_s):
             pred.reset(t_s)
         dt = 0.0 if self.t_prev is None else t_s - self.t_prev
-        x = self._C_pinv @ y
-        x_pred = x + pred.shadow(t_act) - pred.shadow(t_s)
+        x = y @ self._C_pinv_T
+        x_pred = x + pred._shadow(t_act) - pred._shadow(t_s)
         x_tgt = target(t_act)
         err = x_pred - x_tgt
         cmd = self.law(err, x_tgt, dt)
-        pred.push(t_act, cmd)
+        pred._push(t_act, cmd)
         pred.forget_before(t_s)
         self.t_prev = t_s
         self._record(t_s, y, t_act, None, None, x_pred, x_tgt, err, cmd, None)

@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .controllers import ControllerConfig, DAIFController, Internals, Target
+from .controllers import ControllerConfig, DAIFController, Internals, Target, _col
 from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term
 from .models import AxisModel
 
@@ -100,21 +100,46 @@ def infer_delay_config(**changes) -> DAIFPlusConfig:
                              "disturbance_rw": 4.0e3, **changes})
 
 
-def accel_gains(model: AxisModel, h: float) -> tuple[float, float]:
+def accel_gains(model: AxisModel, h) -> tuple:
     """(g2, g1): position and velocity response of the model to a unit acceleration over h."""
-    _, g1, g2 = model._gains(h)
+    _, g1, g2 = model.gains(h)
     return g2, g1
+
+
+def _times_G(model: AxisModel, d: np.ndarray, h) -> np.ndarray:
+    """G(h) d = [g2 d, g1 d] per row: the state response to the accelerations d over h."""
+    g2, g1 = accel_gains(model, h)
+    return np.concatenate((g2 * d, g1 * d), axis=-1)
+
+
+def _times_GT(model: AxisModel, v: np.ndarray, h) -> np.ndarray:
+    """G(h)^T v = g2 v_p + g1 v_v per row."""
+    g2, g1 = accel_gains(model, h)
+    k = model.n_axes
+    return g2 * v[:, :k] + g1 * v[:, k:]
+
+
+def _matvec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """M v per row: M (N, N) shared by the rows or (B, N, N) one per row; v (B, N). Elementwise
+    with a per-row sum (no BLAS kernel chosen by the batch size): a row's bits do not depend on
+    its batch."""
+    return np.sum(M * v[:, None, :], axis=-1)
+
+
+def _exp(x):
+    return np.exp(x) if isinstance(x, np.ndarray) else math.exp(x)
 
 
 class PlusInternals(Internals):
     """Internals plus the inferred disturbance (m/s^2 per axis) and the precisions in use."""
 
-    __slots__ = ("disturbance", "pi_obs", "pi_state", "horizon_s", "rw_factor")
+    __slots__ = ("disturbance", "pi_obs", "pi_state", "horizon_s", "rw_factor", "_d_prev", "_pi_d")
 
     def as_dict(self) -> dict:
         out = {name: getattr(self, name) for name in Internals.__slots__ if not name.startswith("_")}
         for name in PlusInternals.__slots__:
-            out[name] = getattr(self, name)
+            if not name.startswith("_"):
+                out[name] = getattr(self, name)
         fe = self.free_energy
         out["free_energy"] = None if fe is None else fe.total
         return out
@@ -125,14 +150,18 @@ class DAIFPlusController(DAIFController):
 
     name = "daif+"
 
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 2.0):
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 2.0,
+                 batch: int = 1):
         if config is None:
             config = DAIFPlusConfig()
         elif not isinstance(config, DAIFPlusConfig):
             config = DAIFPlusConfig(**{f: getattr(config, f) for f in config.__dataclass_fields__})
-        super().__init__(model, config, keep_s)
+        super().__init__(model, config, keep_s, batch)
         if self.config.infer_delay and model.measure != "pv":
             raise ValueError("infer_delay needs velocity measurements (measure='pv')")
+
+    def _new_internals(self) -> Internals:
+        return PlusInternals()
 
     def _setup(self) -> None:
         super()._setup()
@@ -140,19 +169,16 @@ class DAIFPlusController(DAIFController):
         # |d| per axis: as configured, else no more than the command limit can cancel
         self.max_disturbance = (cfg.max_disturbance if cfg.max_disturbance is not None
                                 else None if cfg.max_command is None else cfg.max_command * abs(model.b))
-        it = PlusInternals()
-        it._C = model.C
-        self.internals = it
-        self._cache_h: tuple[float, np.ndarray] | None = None
+        self._K = np.concatenate([np.full(model.n, cfg.kappa_x), np.full(model.n_axes, cfg.kappa_d)])
 
     def reset(self) -> None:
         super().reset()
-        k = self.model.n_axes
-        self.d = np.zeros(k)
-        self.rw_ratio = 1.0      # EWMA of innovation variance / its nominal value
-        self.rw_factor = 1.0
-        self.pi_state = self.prec.state.copy()
-        self.pi_obs = self.prec.obs.copy()
+        B, k = self.B, self.model.n_axes
+        self.d = np.zeros((B, k))
+        self.rw_ratio = np.ones(B)      # EWMA of innovation variance / its nominal value
+        self.rw_factor = np.ones(B)
+        self.pi_state = np.tile(self.prec.state, (B, 1))
+        self.pi_obs = np.tile(self.prec.obs, (B, 1))
         self._var_state = 1.0 / self.pi_state
         self._var_obs = 1.0 / self.pi_obs
         self._cache_dt = None
@@ -165,42 +191,53 @@ class DAIFPlusController(DAIFController):
         g2, g1 = accel_gains(self.model, h)
         return np.vstack([g2 * np.eye(k), g1 * np.eye(k)])
 
-    def _hessian(self, dt: float, pi_state: np.ndarray, pi_obs: np.ndarray, rw_factor: float = 1.0):
-        """(G, H, H^-1, e^{-K H dt}, Pi_d) for a step dt and the given precisions."""
+    def _hessian(self, dt: float, pi_state: np.ndarray, pi_obs: np.ndarray, rw_factor=1.0):
+        """(G, H, H^-1, e^{-K H dt} or None, Pi_d) for a step dt and the given precisions: one H
+        for precisions (n,), (p,) and a float factor, one per row for (B, n), (B, p), (B,)."""
         n, k, C = self.model.n, self.model.n_axes, self.model.C
         cfg = self.config
         G = self._G(dt)
+        g2, g1 = accel_gains(self.model, dt)
         pi_d = 1.0 / (cfg.disturbance_rw * rw_factor * dt)
-        H = np.zeros((n + k, n + k))
-        H[:n, :n] = np.diag(pi_state) + (C.T * pi_obs) @ C
-        H[:n, n:] = -(pi_state[:, None] * G)
-        H[n:, :n] = H[:n, n:].T
-        H[n:, n:] = G.T @ (pi_state[:, None] * G) + pi_d * np.eye(k)
+        rows = pi_state.shape[:-1]
+        H = np.zeros(rows + (n + k, n + k))
+        H[..., :n, :n] = pi_state[..., :, None] * np.eye(n) + (C.T * pi_obs[..., None, :]) @ C  # C is 0/1
+        H[..., :n, n:] = -(pi_state[..., :, None] * G)
+        H[..., n:, :n] = np.swapaxes(H[..., :n, n:], -1, -2)
+        # G^T Pi_mu G + Pi_d, diagonal: g2^2 pi_p + g1^2 pi_v + pi_d per axis
+        h_dd = g2 * g2 * pi_state[..., :k] + g1 * g1 * pi_state[..., k:] + np.asarray(pi_d)[..., None]
+        H[..., n:, n:] = h_dd[..., :, None] * np.eye(k)
         H_inv = np.linalg.inv(H)
-        K = np.concatenate([np.full(n, cfg.kappa_x), np.full(k, cfg.kappa_d)])
+        K = self._K
         E = None
         if not cfg.closed_form:
-            # eigenvalues of K H = those of K^1/2 H K^1/2; all above 36 / dt: e^{-K H dt} < 1e-15
+            # eigenvalues of K H = those of K^1/2 H K^1/2; all above 36 / dt: e^{-K H dt} < 1e-15,
+            # the flow lands on z* within the step (decided per row: a row's bits do not depend
+            # on its batch)
             sk = np.sqrt(K)
-            if np.linalg.eigvalsh(sk[:, None] * H * sk[None, :]).min() * dt < 36.0:
+            slow = np.linalg.eigvalsh(sk[:, None] * H * sk[None, :]).min(axis=-1) * dt < 36.0
+            if np.any(slow):
                 E = expm(-(K[:, None] * H) * dt)
-                if np.max(np.abs(E)) < 1e-15:
-                    E = None  # converged within the step: the flow lands on z*
+                slow = slow & (np.abs(E).max(axis=(-2, -1)) >= 1e-15)
+                if not np.any(slow):
+                    E = None
+                elif E.ndim == 3:
+                    E[~slow] = 0.0
         return G, H, H_inv, E, pi_d
 
-    def _step_matrices(self, dt: float):
-        if self.config.adapt_precision or self.rw_factor != 1.0:
-            return self._hessian(dt, self.pi_state, self.pi_obs, self.rw_factor)
-        # steps of "the same" dt differ in the last bits (t_s - t_prev): 1e-9 relative is equal
+    def _step_matrices(self, dt):
+        if isinstance(dt, np.ndarray):
+            if dt.min() != dt.max():
+                raise ValueError("daif+ steps a batch with one step for every row")
+            dt = float(dt[0])
+        # steps of "the same" dt differ in the last bits (t_s - t_prev): 1e-9 relative is equal,
+        # and they share one dt for their matrices
         if self._cache_dt is None or abs(dt - self._cache_dt) > 1e-9 * self._cache_dt:
-            self._cache = self._hessian(dt, self.pi_state, self.pi_obs)
+            self._cache = self._hessian(dt, self.prec.state, self.prec.obs)
             self._cache_dt = dt
+        if self.config.adapt_precision or np.any(self.rw_factor != 1.0):  # one H per row
+            return self._hessian(self._cache_dt, self.pi_state, self.pi_obs, self.rw_factor)
         return self._cache
-
-    def _horizon_G(self, h: float) -> np.ndarray:
-        if self._cache_h is None or abs(self._cache_h[0] - h) > 1e-12 * max(h, 1e-3):
-            self._cache_h = (h, self._G(h))
-        return self._cache_h[1]
 
     def _adapt_disturbance(self, y: np.ndarray, mu0: np.ndarray, d_prev: np.ndarray, dt: float) -> None:
         """Adaptive precision of the hidden cause: the velocity innovation y_v - (mu0_v + g1 d)
@@ -209,17 +246,18 @@ class DAIFPlusController(DAIFController):
         fast inference when d jumps, a smooth estimate (little command noise) when it does not."""
         cfg, k = self.config, self.model.n_axes
         _, g1 = accel_gains(self.model, dt)
-        nu = y[k:] - mu0[k:] - g1 * d_prev
-        nominal = (4.0 / 3.0) * float(np.mean(1.0 / self.pi_obs[k:]))
-        w = 1.0 - math.exp(-dt / cfg.disturbance_adapt_time_s)
-        self.rw_ratio += w * (float(np.sum(nu * nu)) / (k * nominal) - self.rw_ratio)
-        self.rw_factor = min(max(self.rw_ratio, 1.0) ** cfg.disturbance_adapt_power,
-                             cfg.disturbance_rw_max_factor)
+        nu = y[:, k:] - mu0[:, k:] - g1 * d_prev
+        nominal = (4.0 / 3.0) * np.mean(1.0 / self.pi_obs[:, k:], axis=1)
+        w = 1.0 - _exp(-dt / cfg.disturbance_adapt_time_s)
+        self.rw_ratio = self.rw_ratio + w * (np.sum(nu * nu, axis=1) / (k * nominal) - self.rw_ratio)
+        self.rw_factor = np.minimum(np.maximum(self.rw_ratio, 1.0) ** cfg.disturbance_adapt_power,
+                                    cfg.disturbance_rw_max_factor)
 
     def _adapt(self, eps_state: np.ndarray, eps_obs: np.ndarray, dt: float) -> None:
         """EWMA variances of the prediction errors -> bounded precisions."""
         cfg = self.config
-        w = 1.0 - math.exp(-dt / cfg.adapt_time_s)
+        w = 1.0 - _exp(-dt / cfg.adapt_time_s)
+        w = w[:, None] if isinstance(w, np.ndarray) else w
         self._var_state += w * (eps_state * eps_state - self._var_state)
         self._var_obs += w * (eps_obs * eps_obs - self._var_obs)
         b = cfg.precision_bound
@@ -228,68 +266,72 @@ class DAIFPlusController(DAIFController):
         self.pi_obs = np.clip(1.0 / np.maximum(self._var_obs, 1e-300),
                               self.prec.obs / b, self.prec.obs * b)
 
-    def step(self, t_s: float, y, t_act: float, target: Target) -> np.ndarray:
-        y = self._check(t_s, y, t_act)
+    def _shadows(self, t_s, y: np.ndarray, dt, d_prev: np.ndarray):
+        """(z(t_s), z(t_prev), horizon): from the predictor, or under the delay bank's best lag."""
+        if not self.config.infer_delay:
+            return self.predictor._shadow(t_s), self._z_prev, None
+        bank = self.bank
+        if bank is None:
+            bank = self.bank = DelayBank(self.model, self.prec.obs[self.model.n_axes:], float(np.ravel(dt)[0]),
+                                         np.broadcast_to(np.asarray(self._h0, dtype=float), (self.B,)),
+                                         self.config)
+            bank.U[0] = self._u0
+        bank.advance(dt, y, self._y_prev, d_prev)
+        return bank.z_s, bank.z_prev, bank.horizon_s
+
+    def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
         pred, model, cfg = self.predictor, self.model, self.config
-        n, C = model.n, model.C
+        n = model.n
         d_prev = self.d
         infer = cfg.infer_delay
         h = t_act - t_s
+        pi_d = None
         if self.t_prev is None:
             if infer:
-                z_s = np.zeros(n)
+                z_s = np.zeros((self.B, n))
                 self._h0 = h
             else:
-                if pred.start > t_s:
+                if pred.start > np.min(t_s):
                     pred.reset(t_s)
-                z_s = pred.shadow(t_s)
-            x, dt = self._C_pinv @ y, 0.0
-            mu_hat = x
-            d = d_prev
-            pi_d = None
+                z_s = pred._shadow(t_s)
+            x, dt = y @ self._C_pinv_T, 0.0
+            mu_hat, d = x, d_prev
         else:
             dt = t_s - self.t_prev
-            if infer:  # delay hypotheses scored on this measurement, then the shadow under the best
-                bank = self.bank
-                if bank is None:
-                    bank = self.bank = DelayBank(model, self.prec.obs[model.n_axes:], dt, self._h0, cfg)
-                    bank.U[0] = self._u0
-                bank.advance(dt, y, self._y_prev, d_prev)
-                z_s, z_prev = bank.z_s, bank.z_prev
-                h = bank.horizon_s
-            else:
-                z_s = pred.shadow(t_s)
-                z_prev = self._z_prev
+            z_s, z_prev, h_bank = self._shadows(t_s, y, dt, d_prev)
+            if h_bank is not None:
+                h = float(h_bank[0]) if self._single else h_bank
             mu0 = model.shift(self.belief, z_prev, z_s, dt)                # eq. 10, one step
-            if dt > 0.0 and cfg.adapt_disturbance and model.measure == "pv":
-                self._adapt_disturbance(y, mu0, d_prev, dt)
-            if dt > 0.0:
-                G, H, H_inv, E, pi_d = self._step_matrices(dt)
+            if np.all(dt > 0.0):
+                if cfg.adapt_disturbance and model.measure == "pv":
+                    self._adapt_disturbance(y, mu0, d_prev, dt)
+                G, _, H_inv, E, pi_d = self._step_matrices(dt)
                 ps, po = self.pi_state, self.pi_obs
-                r = np.concatenate([ps * mu0 + C.T @ (po * y), -G.T @ (ps * mu0) + pi_d * d_prev])
-                z_star = H_inv @ r                                          # joint eq. 16
+                r = np.concatenate([ps * mu0 + (po * y) @ model.C,                 # C is 0/1: exact
+                                    -_times_GT(model, ps * mu0, dt) + _col(pi_d) * d_prev], axis=1)
+                z_star = _matvec(H_inv, r)                                  # joint eq. 16
                 if E is None:
                     z = z_star
                 else:                                                       # exact flow step
-                    z = z_star + E @ (np.concatenate([self.belief, d_prev]) - z_star)
-                x, d = z[:n], z[n:]
+                    z = z_star + _matvec(E, np.concatenate([self.belief, d_prev], axis=1) - z_star)
+                x, d = z[:, :n], z[:, n:]
                 if self.max_disturbance is not None:
                     d = np.clip(d, -self.max_disturbance, self.max_disturbance)
-                mu_hat = mu0 + G @ d
+                mu_hat = mu0 + _times_G(model, d, dt)
             else:
-                x, d, mu_hat, pi_d = self.belief, d_prev, mu0, None
-        if cfg.adapt_precision and dt > 0.0:
-            self._adapt(x - mu_hat, y - C @ x, dt)
+                x, d, mu_hat = self.belief, d_prev, mu0
+        if cfg.adapt_precision and np.all(dt > 0.0):
+            self._adapt(x - mu_hat, y - x @ model.C.T, dt)
         if infer:
             t_act = t_s + h
-            z_act = self.bank.z_act if self.bank is not None else np.zeros(n)
+            z_act = self.bank.z_act if self.bank is not None else np.zeros((self.B, n))
         else:
-            z_act = pred.shadow(t_act)
-        x_pred = model.shift(x, z_s, z_act, h) + self._horizon_G(h) @ d     # eq. 10 + hidden cause
+            z_act = pred._shadow(t_act)
+        x_pred = model.shift(x, z_s, z_act, h) + _times_G(model, d, h)     # eq. 10 + hidden cause
         x_tgt = target(t_act)
-        psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act (eq. 12's Phi is e^{-A tau} psi)
+        psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act
         offset = -d / model.b if cfg.disturbance_feedforward else None      # inside the clamp
-        a_bar = self.law(psi, x_tgt, dt, offset)                            # eq. 13-14 on psi
+        a_bar = self.law(self._error(psi, h), x_tgt, dt, offset)            # eq. 13-14
         if self.u is None:
             u = a_bar
         else:
@@ -300,28 +342,33 @@ class DAIFPlusController(DAIFController):
             else:
                 self.bank.push(u)
         else:
-            pred.push(t_act, u, z_act)
+            pred._push(t_act, u, z_act)
             pred.forget_before(t_s)
         self.belief, self.u, self.t_prev, self._z_prev, self.d = x, u, t_s, z_s, d
         self._y_prev = y
-        ps, po, pa = self.pi_state, self.pi_obs, self.prec.control
-
-        def fe() -> FreeEnergyTerms:
-            state = gaussian_term(x - mu_hat, ps)
-            if pi_d is not None:
-                state += gaussian_term(d - d_prev, np.full(d.size, pi_d))
-            return FreeEnergyTerms(state, gaussian_term(y - C @ x, po), gaussian_term(u - a_bar, pa))
-
-        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, psi, u, fe)
-        it = self.internals
-        it.a_bar, it.disturbance, it.pi_obs, it.pi_state = a_bar, d, po, ps
-        it.horizon_s = h
-        it.rw_factor = self.rw_factor
+        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, psi, u, self._free_energy)
+        it, one = self.internals, self._single
+        it.a_bar, it.disturbance = (a_bar[0], d[0]) if one else (a_bar, d)
+        it.pi_obs, it.pi_state = (self.pi_obs[0], self.pi_state[0]) if one else (self.pi_obs, self.pi_state)
+        it.horizon_s = float(np.ravel(h)[0]) if one else h
+        it.rw_factor = float(self.rw_factor[0]) if one else self.rw_factor
+        it._d_prev = d_prev[0] if one else d_prev
+        it._pi_d = None if pi_d is None else (float(np.ravel(pi_d)[0]) if one else pi_d)
         return u
+
+    def _free_energy(self, it: PlusInternals) -> FreeEnergyTerms:
+        state = gaussian_term(it.belief - it.prior, it.pi_state)
+        if it._pi_d is not None:
+            d = it.disturbance
+            pi_d = it._pi_d if np.ndim(it._pi_d) == 0 else np.asarray(it._pi_d)[:, None]
+            state = state + gaussian_term(d - it._d_prev, np.broadcast_to(pi_d, d.shape))
+        return FreeEnergyTerms(state, gaussian_term(it.y - it.belief @ self.model.C.T, it.pi_obs),
+                               gaussian_term(it.command - it.a_bar, self.prec.control))
 
 
 class DelayBank:
-    """Inference of the command delay by free-energy model selection over whole-step lags.
+    """Inference of the command delay by free-energy model selection over whole-step lags, for
+    each row of a batch.
 
     Hypothesis m says the command issued m steps ago acts now. Each hypothesis' one-step
     velocity prediction from the last measurement, e^{-lam dt} y_v + g1 (b u_{i-1-m} + d), is
@@ -335,50 +382,55 @@ class DelayBank:
     on the delay), so changing the hypothesis needs no rebuild. Needs a uniform step.
     """
 
-    def __init__(self, model: AxisModel, pi_obs_v: np.ndarray, dt: float, h0: float, cfg: DAIFPlusConfig):
+    def __init__(self, model: AxisModel, pi_obs_v: np.ndarray, dt: float, h0, cfg: DAIFPlusConfig):
         self.model, self.dt = model, float(dt)
         self.k, self.n = model.n_axes, model.n
-        lag_max = cfg.delay_max_s if cfg.delay_max_s is not None else max(2.5 * h0, 0.05)
-        self.M = max(2, int(math.ceil(lag_max / dt)) + 1)
-        self.L = self.M + 2
-        self.U = np.zeros((self.L, self.k))
-        self.Z = np.zeros((self.L, self.n))
-        self.S = np.zeros(self.M)
-        self.lags = np.arange(self.M)
-        self.pen = np.zeros(self.M)
-        self.pen[0] = np.inf
+        h0 = np.atleast_1d(np.asarray(h0, dtype=float))
+        self.B = B = len(h0)
+        lag_max = (np.full(B, cfg.delay_max_s) if cfg.delay_max_s is not None
+                   else np.maximum(2.5 * h0, 0.05))
+        M_r = np.maximum(2, np.ceil(lag_max / dt).astype(np.int64) + 1)   # hypotheses per row
+        self.M = M = int(M_r.max())
+        self.L = M + 2
+        self.U = np.zeros((self.L, B, self.k))
+        self.Z = np.zeros((self.L, B, self.n))
+        self.S = np.zeros((M, B))
+        self.lags = np.arange(M)
+        self.pen = np.where((self.lags[:, None] >= 1) & (self.lags[:, None] < M_r[None, :]), 0.0, np.inf)
         self.i = 0
-        self.lag = int(min(max(round(h0 / dt), 1), self.M - 1))
+        self.lag = np.minimum(np.maximum(np.round(h0 / dt), 1), M_r - 1).astype(np.int64)
         self.every = max(1, int(cfg.delay_score_every))
         self.lam = math.exp(-self.every * dt / cfg.delay_score_time_s)
         self.keep = 1.0 - cfg.delay_switch_margin
         self.warmup_steps = int(math.ceil(cfg.delay_warmup_s / dt))
         self.pi_v = pi_obs_v
-        self.e, self.g1, _ = model._gains(dt)
-        self.z_s = self.z_prev = self.z_act = np.zeros(self.n)
+        self.e, self.g1, _ = model.gains(self.dt)
+        self._rows = np.arange(B)
+        self.z_s = self.z_prev = self.z_act = np.zeros((B, self.n))
 
     @property
-    def horizon_s(self) -> float:
+    def horizon_s(self) -> np.ndarray:
         return self.lag * self.dt
 
-    def _z(self, j: int) -> np.ndarray:
-        return self.Z[j % self.L] if j >= 0 else np.zeros(self.n)
+    def _z(self, j: np.ndarray) -> np.ndarray:
+        return np.where((j >= 0)[:, None], self.Z[j % self.L, self._rows], 0.0)
 
-    def advance(self, dt: float, y: np.ndarray, y_prev: np.ndarray, d: np.ndarray) -> None:
-        if abs(dt - self.dt) > 1e-6 + 1e-3 * self.dt:
+    def advance(self, dt, y: np.ndarray, y_prev: np.ndarray, d: np.ndarray) -> None:
+        if np.any(np.abs(dt - self.dt) > 1e-6 + 1e-3 * self.dt):
             raise ValueError(f"infer_delay needs a uniform step: got {dt} s after {self.dt} s")
         i = self.i = self.i + 1
         L, k, b = self.L, self.k, self.model.b
         self.Z[i % L] = self.model.propagate(self.Z[(i - 1) % L], self.U[(i - 1) % L], self.dt)
-        if i % self.every == 0:
-            lagged = self.U[(i - 1 - self.lags) % L]                  # (M, k)
-            base = y[k:] - self.e * y_prev[k:] - self.g1 * d           # the m-independent part
+        scored = i % self.every == 0
+        if scored:
+            lagged = self.U[(i - 1 - self.lags) % L]                  # (M, B, k)
+            base = y[:, k:] - self.e * y_prev[:, k:] - self.g1 * d     # the m-independent part
             eps = base - (self.g1 * b) * lagged
-            self.S = self.lam * self.S + (1.0 - self.lam) * np.sum(eps * eps * self.pi_v, axis=1)
-        if i >= self.warmup_steps and i % self.every == 0:
-            best = int(np.argmin(self.S + self.pen))
-            if self.S[best] < self.keep * self.S[self.lag]:  # hysteresis against brief flips
-                self.lag = best
+            self.S = self.lam * self.S + (1.0 - self.lam) * np.sum(eps * eps * self.pi_v, axis=-1)
+        if i >= self.warmup_steps and scored:
+            best = np.argmin(self.S + self.pen, axis=0)
+            S_best, S_lag = self.S[best, self._rows], self.S[self.lag, self._rows]
+            self.lag = np.where(S_best < self.keep * S_lag, best, self.lag)  # hysteresis against brief flips
         self.z_s, self.z_prev, self.z_act = self._z(i - self.lag), self._z(i - 1 - self.lag), self.Z[i % L]
 
     def push(self, u: np.ndarray) -> None:

@@ -35,10 +35,15 @@ class Precisions:
                    1.0 / _vector("control_var", control_var, m))
 
 
-def gaussian_term(eps: np.ndarray, precision: np.ndarray) -> float:
-    """One term of the VFE: 1/2 (eps^T Pi eps - ln|Pi| + d ln 2 pi)."""
-    return 0.5 * (float(eps @ (precision * eps)) - float(np.sum(np.log(precision)))
-                  + eps.size * LOG_2PI)
+def gaussian_term(eps: np.ndarray, precision: np.ndarray):
+    """One term of the VFE: 1/2 (eps^T Pi eps - ln|Pi| + d ln 2 pi); a float for one error
+    vector (d,), an array (B,) for a batch (B, d) (``precision`` (d,) or (B, d))."""
+    if eps.ndim == 1:
+        return 0.5 * (float(eps @ (precision * eps)) - float(np.sum(np.log(precision)))
+                      + eps.size * LOG_2PI)
+    precision = np.broadcast_to(precision, eps.shape)
+    return 0.5 * (np.sum(eps * eps * precision, axis=-1) - np.sum(np.log(precision), axis=-1)
+                  + eps.shape[-1] * LOG_2PI)
 
 
 @dataclass(frozen=True)
@@ -57,7 +62,7 @@ class FreeEnergyTerms:
 def daif_free_energy(x, mu_hat, y, C, u, a_bar, prec: Precisions) -> FreeEnergyTerms:
     """D-AIF's VFE (eq. 15): eps_mu = x - mu_hat, eps_o = y - C x, eps_a = u - a_bar."""
     return FreeEnergyTerms(gaussian_term(x - mu_hat, prec.state),
-                           gaussian_term(y - C @ x, prec.obs),
+                           gaussian_term(y - x @ C.T, prec.obs),
                            gaussian_term(u - a_bar, prec.control))
 
 
@@ -72,7 +77,7 @@ def aifc_free_energy(x, x_target, y, C, prec: Precisions) -> FreeEnergyTerms:
     prior's mean, eps_mu = x - x_target; the model-based prediction error of eq. 4
     (x' - A x - B u) is not in it."""
     return FreeEnergyTerms(gaussian_term(x - x_target, prec.state),
-                           gaussian_term(y - C @ x, prec.obs), 0.0)
+                           gaussian_term(y - x @ C.T, prec.obs), 0.0)
 
 
 def aifc_gradient(x, x_target, y, C, prec: Precisions) -> np.ndarray:
@@ -107,27 +112,34 @@ class BeliefFlow:
             self.eigval, self.eigvec = np.linalg.eigh(P)
         self.P_inv = np.linalg.inv(P)
 
+    # m, y and x are one vector or a batch (B, .); dt a float or one per row (B,).
     def optimum(self, m: np.ndarray, y: np.ndarray) -> np.ndarray:
         """x* = (Pi_mu + C^T Pi_o C)^-1 (Pi_mu m + C^T Pi_o y): eq. 16 (eq. 7 for AIFC)."""
         if self.diagonal:
-            return self.w_prior * m + self.W_obs @ y
-        return self.P_inv @ (self.pi_state * m + self.CT_pi @ y)
+            return self.w_prior * m + y @ self.W_obs.T
+        return (self.pi_state * m + y @ self.CT_pi.T) @ self.P_inv.T
 
-    def step(self, x: np.ndarray, m: np.ndarray, y: np.ndarray, dt: float) -> np.ndarray:
+    def step(self, x: np.ndarray, m: np.ndarray, y: np.ndarray, dt) -> np.ndarray:
         x_star = self.optimum(m, y)
+        if isinstance(dt, np.ndarray):
+            dt = dt[:, None]
         if self.diagonal:
-            if self.p_scalar is not None:
-                decay = math.exp(-self.kappa * dt * self.p_scalar)
-                return x_star if decay < 1e-15 else x_star + decay * (x - x_star)
-            return x_star + np.exp(-self.kappa * dt * self.p_diag) * (x - x_star)
+            if self.p_scalar is None:
+                return x_star + np.exp(-self.kappa * dt * self.p_diag) * (x - x_star)
+            if isinstance(dt, np.ndarray):
+                return x_star + np.exp(-self.kappa * dt * self.p_scalar) * (x - x_star)
+            decay = math.exp(-self.kappa * dt * self.p_scalar)
+            return x_star if decay < 1e-15 else x_star + decay * (x - x_star)
         V = self.eigvec
-        return x_star + V @ (np.exp(-self.kappa * dt * self.eigval) * (V.T @ (x - x_star)))
+        return x_star + (np.exp(-self.kappa * dt * self.eigval) * ((x - x_star) @ V)) @ V.T
 
 
-def control_flow_step(u: np.ndarray, a_bar: np.ndarray, rate, dt: float) -> np.ndarray:
+def control_flow_step(u: np.ndarray, a_bar: np.ndarray, rate, dt) -> np.ndarray:
     """Exact step of eq. 15's control flow u' = -kappa_a Pi_a (u - a_bar); rate = kappa_a Pi_a
-    (a float when all components share it, else an array)."""
-    if isinstance(rate, float):
+    (a float when all components share it, else an array); dt a float or one per row (B,)."""
+    if isinstance(dt, np.ndarray):
+        decay = np.exp(-rate * dt[:, None])
+    elif isinstance(rate, float):
         decay = math.exp(-rate * dt)
         if decay < 1e-15:  # converged within the step (the paper's rates at 1 ms)
             return a_bar

@@ -83,18 +83,37 @@ class LTIModel:
         block[:n, n:] = self.B
         return expm(block * zeta)[:n, n:]
 
-    def propagate(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    # Each method takes one state (n,) or a batch of states (B, n) with one dt or one per row (B,).
+    def _rows(self, x: np.ndarray, dt) -> list[tuple[np.ndarray, np.ndarray]]:
+        dts = np.broadcast_to(np.asarray(dt, dtype=float), x.shape[:-1])
+        return [self.discretize(float(h)) for h in dts.reshape(-1)]
+
+    def propagate(self, x: np.ndarray, u: np.ndarray, dt) -> np.ndarray:
         """x(t + dt) under constant input u (exact)."""
-        Ad, Bd = self.discretize(dt)
-        return Ad @ x + Bd @ u
+        if x.ndim == 1:
+            Ad, Bd = self.discretize(dt)
+            return Ad @ x + Bd @ u
+        return np.stack([Ad @ xi + Bd @ ui for (Ad, Bd), xi, ui in zip(self._rows(x, dt), x, u)])
 
-    def free(self, x: np.ndarray, dt: float) -> np.ndarray:
+    def free(self, x: np.ndarray, dt) -> np.ndarray:
         """x(t + dt) with zero input: e^{A dt} x."""
-        return self.phi1(dt) @ x
+        if x.ndim == 1:
+            return self.phi1(dt) @ x
+        return np.stack([Ad @ xi for (Ad, _), xi in zip(self._rows(x, dt), x)])
 
-    def shift(self, x: np.ndarray, z0: np.ndarray, z1: np.ndarray, dt: float) -> np.ndarray:
+    def shift(self, x: np.ndarray, z0: np.ndarray, z1: np.ndarray, dt) -> np.ndarray:
         """e^{A dt} (x - z0) + z1: eq. 10 written with the predictor's shadow model."""
         return self.free(x - z0, dt) + z1
+
+
+def _series_g1(x):
+    """g1 / dt = (1 - e^{-x}) / x to x^4 (Horner), for |x| < 1e-2."""
+    return 1.0 - x * (1.0 / 2.0 - x * (1.0 / 6.0 - x * (1.0 / 24.0 - x / 120.0)))
+
+
+def _series_g2(x):
+    """g2 / dt^2 = (x - 1 + e^{-x}) / x^2 to x^4 (Horner), for |x| < 1e-2."""
+    return 0.5 - x * (1.0 / 6.0 - x * (1.0 / 24.0 - x * (1.0 / 120.0 - x / 720.0)))
 
 
 class AxisModel(LTIModel):
@@ -125,17 +144,41 @@ class AxisModel(LTIModel):
         C = np.eye(2 * k) if measure == "pv" else np.hstack([eye, zero])
         super().__init__(A, B, C)
 
+    def gains(self, dt):
+        """(e^{-lam dt}, g1, g2) with g1 = int_0^dt e^{-lam s} ds, g2 = int_0^dt g1(s) ds.
+
+        ``dt`` is a float (floats back, by ``math``: one flight's fast path) or an array (B,)
+        of per-row steps ((B, 1) columns back, elementwise numpy: a row's bits do not depend on
+        the other rows of its batch)."""
+        if isinstance(dt, np.ndarray):
+            return self._gains_array(dt[:, None])
+        return self._gains(dt)
+
     def _gains(self, dt: float) -> tuple[float, float, float]:
-        """(e^{-lam dt}, g1, g2) with g1 = int_0^dt e^{-lam s} ds, g2 = int_0^dt g1(s) ds."""
         lam = self.lam
         x = lam * dt
-        if x < 1e-2:  # series: no cancellation for small lam*dt (exact when lam = 0)
-            g1 = dt * (1.0 - x / 2.0 + x * x / 6.0 - x**3 / 24.0 + x**4 / 120.0)
-            g2 = dt * dt * (0.5 - x / 6.0 + x * x / 24.0 - x**3 / 120.0 + x**4 / 720.0)
-            return math.exp(-x), g1, g2
+        if abs(x) < 1e-2:  # series: no cancellation for small lam*dt (exact when lam = 0)
+            return math.exp(-x), dt * _series_g1(x), dt * dt * _series_g2(x)
         e = math.exp(-x)
         g1 = -math.expm1(-x) / lam
         return e, g1, (dt - g1) / lam
+
+    def _gains_array(self, dt: np.ndarray):
+        """``_gains`` elementwise: each element takes the branch its own lam*dt selects."""
+        lam = self.lam
+        if lam == 0.0:  # the series at x = 0, exactly
+            return 1.0, dt * 1.0, dt * dt * 0.5
+        x = lam * dt
+        small = np.abs(x) < 1e-2
+        e = np.exp(-x)
+        if not small.any():
+            g1 = -np.expm1(-x) / lam
+            return e, g1, (dt - g1) / lam
+        g1, g2 = dt * _series_g1(x), dt * dt * _series_g2(x)
+        if small.all():
+            return e, g1, g2
+        g1x = -np.expm1(-x) / lam
+        return e, np.where(small, g1, g1x), np.where(small, g2, (dt - g1x) / lam)
 
     def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         dt = check_dt("dt", dt)
@@ -146,34 +189,32 @@ class AxisModel(LTIModel):
         Bd = np.vstack([self.b * g2 * eye, self.b * g1 * eye])
         return Ad, Bd
 
-    # The closed forms below work on Python floats: for the 4-6 numbers of a vehicle state
-    # that is several times faster than numpy's per-call overhead (the controller hot path).
-    def propagate(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-        e, g1, g2 = self._gains(dt)
+    # The closed forms below work on one state (n,) or a batch (B, n) alike: positions are
+    # x[..., :k], velocities x[..., k:]; dt is one step or one per row (see ``gains``).
+    def propagate(self, x: np.ndarray, u: np.ndarray, dt) -> np.ndarray:
+        e, g1, g2 = self.gains(dt)
         k = self.n_axes
-        xs = x.tolist()
-        b = self.b
-        bus = [b * ui for ui in u.tolist()]
-        vs = xs[k:]
-        return np.array([p + g1 * v + g2 * bu for p, v, bu in zip(xs[:k], vs, bus)]
-                        + [e * v + g1 * bu for v, bu in zip(vs, bus)])
+        bu = u if self.b == 1.0 else self.b * u
+        v = x[..., k:]
+        return np.concatenate((x[..., :k] + g1 * v + g2 * bu, (v if not isinstance(e, np.ndarray) and e == 1.0 else e * v) + g1 * bu), axis=-1)
 
-    def free(self, x: np.ndarray, dt: float) -> np.ndarray:
-        e, g1, _ = self._gains(dt)
+    def free(self, x: np.ndarray, dt) -> np.ndarray:
+        e, g1, _ = self.gains(dt)
         k = self.n_axes
-        xs = x.tolist()
-        vs = xs[k:]
-        return np.array([p + g1 * v for p, v in zip(xs[:k], vs)] + [e * v for v in vs])
+        out = x.copy()
+        out[..., :k] += g1 * x[..., k:]
+        out[..., k:] *= e
+        return out
 
-    def shift(self, x: np.ndarray, z0: np.ndarray, z1: np.ndarray, dt: float) -> np.ndarray:
+    def shift(self, x: np.ndarray, z0: np.ndarray, z1: np.ndarray, dt) -> np.ndarray:
         """e^{A dt} (x - z0) + z1: eq. 10 written with the predictor's shadow model."""
-        e, g1, _ = self._gains(dt)
+        e, g1, _ = self.gains(dt)
         k = self.n_axes
-        d = [a - b for a, b in zip(x.tolist(), z0.tolist())]
-        z = z1.tolist()
-        dv = d[k:]
-        return np.array([p + g1 * v + zi for p, v, zi in zip(d[:k], dv, z[:k])]
-                        + [e * v + zi for v, zi in zip(dv, z[k:])])
+        out = x - z0
+        out[..., :k] += g1 * out[..., k:]
+        out[..., k:] *= e
+        out += z1
+        return out
 
 
 def double_integrator(n_axes: int = 2, measure: str = "pv") -> AxisModel:

@@ -48,8 +48,14 @@ class WaypointPath:
     def _segment(self, s: float) -> int:
         return int(min(max(np.searchsorted(self._cum, s, side="right") - 1, 0), len(self._tangents) - 1))
 
-    def state(self, t: float) -> np.ndarray:
-        """Target [position, velocity] at time t."""
+    def state(self, t) -> np.ndarray:
+        """Target [position, velocity] at time t: (2k,) for a float, (B, 2k) for times (B,)."""
+        if isinstance(t, np.ndarray):
+            if self._line is not None and np.all(t > self.t0_s):
+                start, vel = self._line
+                pos = start + vel * (t - self.t0_s)[:, None]
+                return np.concatenate((pos, np.broadcast_to(vel, pos.shape)), axis=1)
+            return np.stack([self.state(float(ti)) for ti in t])
         s = (t - self.t0_s) * self.speed_mps
         if self._line is not None and s > 0.0:  # endless straight line: the hot path
             start, vel = self._line
@@ -79,6 +85,10 @@ class WaypointPath:
         P = np.asarray(p, dtype=float)
         single = P.ndim == 1
         P = np.atleast_2d(P)[:, :2]
+        if self._line is not None:  # endless straight line: D = d x (p - a), the paper's formula
+            (a0, a1), (d0, d1) = self.points[0, :2], self._tangents[0, :2] / np.hypot(*self._tangents[0, :2])
+            D = d0 * (P[:, 1] - a1) - d1 * (P[:, 0] - a0)
+            return float(D[0]) if single else D
         best = np.full(len(P), np.inf)
         last = len(self._tangents) - 1
         for i in range(len(self._tangents)):
@@ -100,15 +110,18 @@ class WaypointPath:
         best[~np.isfinite(best)] = 0.0
         return float(best[0]) if single else best
 
-    def along_track(self, p: np.ndarray, t: float) -> float:
-        """Signed distance of p ahead (+) or behind (-) the moving target point, along the path."""
+    def along_track(self, p, t: float):
+        """Signed distance of p ahead (+) or behind (-) the moving target point, along the path:
+        a float for one point (k,), an (N,) array for points (N, k)."""
         s = (t - self.t0_s) * self.speed_mps
         i = self._segment(min(max(s, 0.0), self.length_m))
         target = self.state(t)[: self.n_axes]
-        rel = np.asarray(p, dtype=float)[:2] - target[:2]
+        P = np.asarray(p, dtype=float)
+        rel = P[..., :2] - target[:2]
         d2 = self._tangents[i][:2]
-        n = np.linalg.norm(d2)
-        return float(rel @ d2 / n) if n > 0 else 0.0
+        n = float(np.linalg.norm(d2))
+        out = (rel[..., 0] * d2[0] + rel[..., 1] * d2[1]) / n if n > 0 else np.zeros(rel.shape[:-1])
+        return float(out) if P.ndim == 1 else out
 
     @classmethod
     def from_file(cls, path: str | Path, speed_mps: float = 1.0) -> "WaypointPath":

@@ -21,110 +21,270 @@ bisection over the buffered activation times).
 
 from __future__ import annotations
 
-import bisect
-
 import numpy as np
 
-from .models import LTIModel, check_finite
+from .models import LTIModel
 
 
-class DelayPredictor:
-    """Buffer of commands with their activation times, and eq. 10 predictions over it.
+class CommandLine:
+    """Commands and the instants they take effect, per row of a batch of B flights stepped
+    together: what acts when. The predictor's command buffer and the plant's input delay line.
+
+    Times are a float (every row) or an array (B,); commands (B, m). A command whose activation
+    precedes buffered ones (a shorter delay) overtakes them: they never act (their entries
+    collapse onto the new activation time).
+    """
+
+    def __init__(self, m: int, batch: int = 1, keep_s: float = 0.0, n_shadow: int = 0):
+        self.m, self.B, self.keep_s, self._n_shadow = int(m), int(batch), float(keep_s), int(n_shadow)
+        self._rows = np.arange(self.B)
+        self._cap = 64
+        self.clear()
+
+    def __len__(self) -> int:
+        return self._n - self._lo
+
+    @property
+    def start(self) -> float:
+        """The oldest time a lookup may ask for (the latest over the rows)."""
+        return float(self._t[:, self._lo].max()) if self._n > self._lo else float("inf")
+
+    def clear(self) -> None:
+        """Forget every command (the next push or reset starts a new history)."""
+        B, cap = self.B, self._cap
+        self._t = np.full((B, cap), np.inf)
+        self._u = np.zeros((B, cap, self.m))
+        self._z = np.zeros((B, cap, self._n_shadow))
+        self._n = self._lo = 0
+        self._hint = np.zeros(B, dtype=np.int64)
+        self._forget = None
+
+    def reset(self, t, u: np.ndarray | None = None) -> None:
+        """Forget all commands; ``u`` (default zero) acts from t on."""
+        self.clear()
+        t = np.broadcast_to(np.asarray(t, dtype=float), (self.B,))
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"t must be finite, got {t if self.B > 1 else float(t[0])}")
+        self._t[:, 0] = t
+        if u is not None:
+            self._u[:, 0] = u
+        self._n = 1
+
+    def _find(self, t) -> int | np.ndarray:
+        """Per row, the index of the command acting at t (the last activation <= t): one int
+        when it is the same for every row."""
+        lo, last, T = self._lo, self._n - 1, self._t
+        if last < lo:
+            raise ValueError("no commands: call reset() or push() first")
+        if self.B == 1:
+            t0 = float(t) if not isinstance(t, np.ndarray) else float(t[0])
+            if t0 >= T[0, last]:
+                j = last
+            else:
+                j = lo + int(np.searchsorted(T[0, lo:last + 1], t0, side="right")) - 1
+            if j < lo:
+                self._too_old(t0)
+            return j
+        if np.all(t >= T[:, last]):
+            return last
+        rows, j = self._rows, self._hint + 1
+        if np.all(T[rows, j] <= t) and np.all(T[rows, j + 1] > t):  # lockstep: one entry on
+            self._hint = j
+            return j
+        j = self._hint
+        for _ in range(4):  # from the last lookup's answer: a step or two on a uniform loop
+            fwd = T[rows, j + 1] <= t      # T is padded with inf past the newest command
+            back = T[rows, j] > t
+            if not (fwd.any() or back.any()):
+                self._hint = j
+                return j
+            j = j + fwd - back
+            if np.any(j < lo):
+                self._too_old(float(np.min(t)))
+        j = np.array([lo + int(np.searchsorted(T[r, lo:last + 1], tr, side="right")) - 1
+                      for r, tr in zip(rows, np.broadcast_to(t, (self.B,)))])
+        if np.any(j < lo):
+            self._too_old(float(np.min(t)))
+        self._hint = j
+        return j
+
+    def _too_old(self, t: float):
+        raise ValueError(f"time {t:.6f} s is older than the command history "
+                         f"(starts at {self.start:.6f} s)")
+
+    def _take(self, arr: np.ndarray, j) -> np.ndarray:
+        return arr[:, j] if isinstance(j, int) else arr[self._rows, j]
+
+    def _since(self, t, j):
+        """t - (activation time of entry j) per row; a float for one flight asked at a float
+        time (the float fast path of the models' closed forms)."""
+        if self.B == 1 and not isinstance(t, np.ndarray) and isinstance(j, int):
+            return t - float(self._t[0, j])
+        return t - self._take(self._t, j)
+
+    def command_at(self, t) -> np.ndarray:
+        """The command acting at time t, (B, m)."""
+        return self._take(self._u, self._find(t))
+
+    def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
+        """Command u (B, m) acts from t_act on, until the next push."""
+        if self._n == self._lo:
+            self.reset(t_act, u)
+            return
+        if self.B == 1 and not isinstance(t_act, np.ndarray):   # one flight: a float compare
+            over = np.array([t_act <= self._t[0, self._n - 1]])
+            overtaking = bool(over[0])
+        else:
+            over = t_act <= self._t[:, self._n - 1]
+            overtaking = bool(over.any())
+        if overtaking:
+            z_act = self._overtake(np.broadcast_to(np.asarray(t_act, dtype=float), (self.B,)), over, z_act)
+        if self._n == self._cap - 1:   # one spare slot: the inf that ends every row
+            self._make_room()
+        i = self._n
+        self._t[:, i] = t_act
+        self._u[:, i] = u
+        if z_act is not None:
+            self._z[:, i] = z_act
+        self._n = i + 1
+
+    def _overtake(self, t_act: np.ndarray, over: np.ndarray, z_act):
+        """The overtaken commands of each row collapse onto t_act; returns z_act."""
+        lo, last, T = self._lo, self._n - 1, self._t
+        for r in np.flatnonzero(over):
+            i = lo + int(np.searchsorted(T[r, lo:last + 1], t_act[r], side="left"))
+            T[r, i:last + 1] = t_act[r]
+            z_act = self._restart_shadow(r, i, t_act[r], z_act)
+        self._hint = np.minimum(self._hint, last)
+        return z_act
+
+    def _restart_shadow(self, r: int, i: int, t: float, z_act):
+        """Hook for the predictor: the shadow of a command that overtook entries i.. of row r."""
+        return z_act
+
+    def _make_room(self) -> None:
+        """Drop what no lookup from ``forget_before``'s time on needs, or grow."""
+        lo, n = self._lo, self._n
+        keep = lo
+        if self._forget is not None:
+            T = self._t
+            need = [lo + int(np.searchsorted(T[r, lo:n], tf, side="right")) - 1
+                    for r, tf in zip(self._rows, np.broadcast_to(self._forget, (self.B,)))]
+            keep = max(lo, min(need))
+        if keep - lo < self._cap // 4:  # not enough to drop: grow
+            self._cap *= 2
+        for name, fill in (("_t", np.inf), ("_u", 0.0), ("_z", 0.0)):
+            old = getattr(self, name)
+            new = np.full((self.B, self._cap) + old.shape[2:], fill)
+            new[:, :n - keep] = old[:, keep:n]
+            setattr(self, name, new)
+        self._n, self._lo = n - keep, 0
+        self._hint = np.clip(self._hint - keep, 0, max(self._n - 1, 0))
+
+    def forget_before(self, t) -> None:
+        """History older than what lookups at or after ``t - keep_s`` need may go."""
+        self._forget = t - self.keep_s
+
+    def pieces(self, t0: float, t1: float, floats: bool = False):
+        """Yield (start, duration, command) per row covering [t0, t1], split at activations:
+        start (B,) or a float, duration (B,) (zero once a row is done), command (B, m).
+        Slivers under 1e-12 s (float rounding of activation times) are dropped. ``floats``
+        (one row only): durations as floats, the fast path of the models' closed forms."""
+        j = self._find(t0)
+        cur = t0
+        if floats:
+            T = self._t[0]
+            while True:
+                nxt = float(T[j + 1])
+                end = min(nxt, t1)
+                dur = end - cur
+                yield cur, (dur if dur > 1e-12 else 0.0), self._u[:, j]
+                if nxt >= t1:
+                    return
+                cur, j = max(cur, end), j + 1
+        while True:
+            nxt = self._take(self._t, j + 1)
+            end = np.minimum(nxt, t1)
+            dur = end - cur
+            yield cur, np.where(dur > 1e-12, dur, 0.0), self._take(self._u, j)
+            if np.all(nxt >= t1):
+                return
+            cur = np.maximum(cur, end)
+            j = np.where(nxt < t1, j + 1, j)
+
+
+class DelayPredictor(CommandLine):
+    """The command buffer plus eq. 10 predictions over it (the shadow model z at each
+    command's activation), for one flight or a batch (see :class:`CommandLine`).
 
     Args:
         model: the nominal model (A, B) the prediction uses.
         keep_s: how much command history before the newest prediction start to keep.
+        batch: the number of rows B.
+
+    The public methods answer in the caller's shape: one flight gets (n,) vectors back.
+
+    Overtaken commands never act in the prediction. Real autopilots (ArduCopter, PX4;
+    AUTOPILOTS.md) and the emulator apply setpoints in arrival order, so on a link that keeps
+    order the overtaken command does act, briefly, before the newer one arrives: the prediction
+    is off by that command's effect over the gap (issue 12 measured 0.18-0.40 of a unit command
+    under reordering).
     """
 
-    def __init__(self, model: LTIModel, keep_s: float = 0.1):
+    def __init__(self, model: LTIModel, keep_s: float = 0.1, batch: int = 1):
         self.model = model
-        self.keep_s = float(keep_s)
-        self._times: list[float] = []
-        self._z: list[np.ndarray] = []
-        self._u: list[np.ndarray] = []
+        super().__init__(model.m, batch, keep_s, model.n)
 
-    def __len__(self) -> int:
-        return len(self._times)
+    def _shadow(self, t) -> np.ndarray:
+        """z(t) per row, (B, n)."""
+        j = self._find(t)
+        return self.model.propagate(self._take(self._z, j), self._take(self._u, j), self._since(t, j))
 
-    @property
-    def start(self) -> float:
-        """The oldest time a prediction may start from."""
-        return self._times[0] if self._times else float("inf")
+    def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
+        """``z_act`` is ``_shadow(t_act)`` if the caller has it (else computed here)."""
+        if z_act is None and self._n > self._lo:
+            last = self._n - 1
+            z_act = self.model.propagate(self._z[:, last], self._u[:, last], self._since(t_act, last))
+        super()._push(t_act, u, z_act)
 
-    def clear(self) -> None:
-        """Forget every command (the next push or reset starts a new history)."""
-        self._times, self._z, self._u = [], [], []
+    def _restart_shadow(self, r: int, i: int, t: float, z_act):
+        z_act = np.array(z_act, dtype=float)
+        if i == self._lo:      # every buffered command overtaken: a new history
+            z_act[r] = 0.0
+        else:                  # from the last command activated before t
+            z_act[r] = self.model.propagate(self._z[r, i - 1], self._u[r, i - 1], t - self._t[r, i - 1])
+        return z_act
 
-    def reset(self, t: float, u: np.ndarray | None = None) -> None:
-        """Forget all commands; ``u`` (default zero) acts from t on."""
-        u = np.zeros(self.model.m) if u is None else np.array(u, dtype=float)
-        self._times = [check_finite("t", t)]
-        self._z = [np.zeros(self.model.n)]
-        self._u = [u]
+    # -- the one-flight (or batch) interface ----------------------------------------------------
+    def _out(self, t, arr: np.ndarray) -> np.ndarray:
+        return arr[0] if self.B == 1 and np.ndim(t) == 0 else arr
 
-    def push(self, t_act: float, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
-        """Command ``u`` acts from ``t_act`` until the next push.
+    def push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
+        """Command ``u`` acts from ``t_act`` until the next push (see the class docstring for a
+        command that overtakes buffered ones). ``z_act``, if given, is ``shadow(t_act)``."""
+        self._push(t_act, np.asarray(u, dtype=float), z_act)
 
-        A command whose activation precedes the newest buffered one (the delay estimate shrank)
-        overtakes it: the predictor drops the overtaken commands. Real autopilots (ArduCopter,
-        PX4; AUTOPILOTS.md) and the emulator apply setpoints in arrival order, so on a link that
-        keeps order the overtaken command does act, briefly, before the newer one arrives: the
-        prediction is off by that command's effect over the gap (issue 12 measured 0.18-0.40 of a
-        unit command under reordering). ``z_act``, if given, is ``shadow(t_act)`` already computed.
-        """
-        if not self._times:
-            self.reset(t_act, u)
-            return
-        times = self._times
-        if t_act <= times[-1]:
-            i = bisect.bisect_left(times, t_act)
-            if i == 0:
-                self.reset(t_act, u)
-                return
-            del times[i:], self._z[i:], self._u[i:]
-            z_act = None
-        z = z_act if z_act is not None else self.model.propagate(self._z[-1], self._u[-1], t_act - times[-1])
-        times.append(t_act)
-        self._z.append(z)
-        self._u.append(u.copy() if isinstance(u, np.ndarray) else np.array(u, dtype=float))
-
-    def command_at(self, t: float) -> np.ndarray:
+    def command_at(self, t) -> np.ndarray:
         """The command acting at time t."""
-        return self._u[self._index(t)]
+        return self._out(t, super().command_at(t))
 
-    def _index(self, t: float) -> int:
-        i = bisect.bisect_right(self._times, t) - 1
-        if i < 0:
-            raise ValueError(
-                f"time {t:.6f} s is older than the command history (starts at {self._times[0]:.6f} s)")
-        return i
-
-    def shadow(self, t: float) -> np.ndarray:
+    def shadow(self, t) -> np.ndarray:
         """z(t): the command-driven shadow model at time t."""
-        if not self._times:
-            raise ValueError("the predictor has no commands: call reset() or push() first")
-        i = self._index(t)
-        return self.model.propagate(self._z[i], self._u[i], t - self._times[i])
+        return self._out(t, self._shadow(t))
 
-    def gamma(self, t0: float, t1: float) -> np.ndarray:
+    def gamma(self, t0, t1) -> np.ndarray:
         """Gamma(t0 -> t1) = int_{t0}^{t1} e^{A (t1 - s)} B a_act(s) ds (eq. 10)."""
         self._check_window(t0, t1)
-        return self.shadow(t1) - self.model.free(self.shadow(t0), t1 - t0)
+        return self._out(t0, self._shadow(t1) - self.model.free(self._shadow(t0), t1 - t0))
 
-    def predict(self, x0: np.ndarray, t0: float, t1: float) -> np.ndarray:
+    def predict(self, x0: np.ndarray, t0, t1) -> np.ndarray:
         """x(t1) from x(t0) and the commands acting in between (eq. 10)."""
         self._check_window(t0, t1)
-        return self.model.shift(x0, self.shadow(t0), self.shadow(t1), t1 - t0)
-
-    def forget_before(self, t: float) -> None:
-        """Drop history not needed for predictions starting at or after ``t - keep_s``."""
-        i = bisect.bisect_right(self._times, t - self.keep_s) - 1
-        if i > 32:  # amortised: keeps pushes and lookups O(1) on average
-            del self._times[:i], self._z[:i], self._u[:i]
+        return self._out(t0, self.model.shift(x0, self._shadow(t0), self._shadow(t1), t1 - t0))
 
     @staticmethod
-    def _check_window(t0: float, t1: float) -> None:
-        if not t1 >= t0:  # also catches NaN
+    def _check_window(t0, t1) -> None:
+        if not np.all(t1 >= t0):  # also catches NaN
             raise ValueError(f"prediction horizon must be >= 0, got t0={t0!r}, t1={t1!r}")
 
 

@@ -20,10 +20,12 @@ CONTROLLERS: dict[str, type[Controller]] = {
 }
 
 
-def make_controller(name: str, model: AxisModel, config: ControllerConfig | None = None) -> Controller:
-    """A controller by name: one of ``daif``, ``daif+``, ``aifc``, ``pi``, ``smith``, ``ppd``."""
+def make_controller(name: str, model: AxisModel, config: ControllerConfig | None = None,
+                    batch: int = 1) -> Controller:
+    """A controller by name: one of ``daif``, ``daif+``, ``aifc``, ``pi``, ``smith``, ``ppd``;
+    ``batch`` flights stepped together (see :mod:`daif_mav.core.controllers`)."""
     try:
         cls = CONTROLLERS[name]
     except KeyError:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}") from None
-    return cls(model, config)
+    return cls(model, config, batch=batch)
