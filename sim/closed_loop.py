@@ -16,7 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
-from daif_mav.core import ControllerConfig, WaypointPath, make_controller, paper_line
+from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
 from daif_mav.core.models import AxisModel, check_dt
 
 from .plants import Disturbance, make_plant
@@ -159,7 +159,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                       math.sqrt(sc0.obs_noise_var), chunk_steps)
     every = max(1, int(sc0.record_every))
     target, C, it = path.state, model.C, ctrl.internals
-    has_belief = hasattr(ctrl, "belief")  # the active-inference controllers (daif, aifc, daif+)
+    has_belief = isinstance(ctrl, (DAIFController, AIFController))  # the active-inference controllers
 
     # disturbance windows per run: [first onset, last end + 5 s]
     win0 = np.array([min((d.start_s for d in sc.disturbances), default=np.inf) for sc in scs])

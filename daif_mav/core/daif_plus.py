@@ -112,13 +112,6 @@ def _times_G(model: AxisModel, d: np.ndarray, h) -> np.ndarray:
     return np.concatenate((g2 * d, g1 * d), axis=-1)
 
 
-def _times_GT(model: AxisModel, v: np.ndarray, h) -> np.ndarray:
-    """G(h)^T v = g2 v_p + g1 v_v per row."""
-    g2, g1 = accel_gains(model, h)
-    k = model.n_axes
-    return g2 * v[:, :k] + g1 * v[:, k:]
-
-
 def _matvec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
     """M v per row: M (N, N) shared by the rows or (B, N, N) one per row; v (B, N). Elementwise
     with a per-row sum (no BLAS kernel chosen by the batch size): a row's bits do not depend on
@@ -181,9 +174,7 @@ class DAIFPlusController(DAIFController):
         self.pi_obs = np.tile(self.prec.obs, (B, 1))
         self._var_state = 1.0 / self.pi_state
         self._var_obs = 1.0 / self.pi_obs
-        self._cache_dt = None
-        self.bank: DelayBank | None = None
-        self._u0 = None
+        self._delays = _InferredDelay(self) if self.config.infer_delay else _CallerDelay(self)
 
     # -- the joint quadratic F(x, d) = 1/2 z^T H z - r^T z ------------------------------------
     def _G(self, h: float) -> np.ndarray:
@@ -225,19 +216,35 @@ class DAIFPlusController(DAIFController):
                     E[~slow] = 0.0
         return G, H, H_inv, E, pi_d
 
-    def _step_matrices(self, dt):
-        if isinstance(dt, np.ndarray):
-            if dt.min() != dt.max():
-                raise ValueError("daif+ steps a batch with one step for every row")
-            dt = float(dt[0])
-        # steps of "the same" dt differ in the last bits (t_s - t_prev): 1e-9 relative is equal,
-        # and they share one dt for their matrices
-        if self._cache_dt is None or abs(dt - self._cache_dt) > 1e-9 * self._cache_dt:
-            self._cache = self._hessian(dt, self.prec.state, self.prec.obs)
-            self._cache_dt = dt
-        if self.config.adapt_precision or np.any(self.rw_factor != 1.0):  # one H per row
-            return self._hessian(self._cache_dt, self.pi_state, self.pi_obs, self.rw_factor)
-        return self._cache
+    def _joint_optimum(self, mu0: np.ndarray, y: np.ndarray, d_prev: np.ndarray, dt, pi_d):
+        """z* = H^-1 r, the joint (x, d) optimum (eq. 16 with the hidden cause), per row.
+
+        H decouples by axis into 3x3 blocks over (p_a, v_a, d_a): the precisions are diagonal,
+        C holds positions (and velocities), and G = [g2 I; g1 I]. Each block is solved by its
+        Schur complement on d, elementwise: no matrix inverse, the same for one flight or a
+        batch."""
+        k, ps, po = self.model.n_axes, self.pi_state, self.pi_obs
+        g2, g1 = accel_gains(self.model, dt)
+        ps_p, ps_v, po_p = ps[:, :k], ps[:, k:], po[:, :k]
+        if self.model.measure == "pv":
+            po_v, y_v = po[:, k:], y[:, k:]
+        else:
+            po_v, y_v = 0.0, 0.0
+        A, Bv = ps_p + po_p, ps_v + po_v                   # the (p, p) and (v, v) entries
+        c1, c2 = -ps_p * g2, -ps_v * g1                    # the (p, d) and (v, d) entries
+        r0 = ps_p * mu0[:, :k] + po_p * y[:, :k]
+        r1 = ps_v * mu0[:, k:] + po_v * y_v
+        r2 = (c1 * mu0[:, :k] + c2 * mu0[:, k:]) + pi_d * d_prev
+        D = g2 * g2 * ps_p + g1 * g1 * ps_v + pi_d         # the (d, d) entry
+        d = (r2 - c1 * r0 / A - c2 * r1 / Bv) / (D - c1 * c1 / A - c2 * c2 / Bv)
+        x = np.concatenate(((r0 - c1 * d) / A, (r1 - c2 * d) / Bv), axis=1)
+        # Gershgorin's bound on the smallest eigenvalue of K^1/2 H K^1/2, per row: above 36 / dt
+        # the flow's e^{-K H dt} is below 1e-15 and lands on z* within the step
+        kx, kd = self.config.kappa_x, self.config.kappa_d
+        s = math.sqrt(kx * kd)
+        low = np.minimum(np.minimum(kx * A - s * np.abs(c1), kx * Bv - s * np.abs(c2)),
+                         kd * D - s * (np.abs(c1) + np.abs(c2))).min(axis=1)
+        return x, d, low * dt < 36.0
 
     def _adapt_disturbance(self, y: np.ndarray, mu0: np.ndarray, d_prev: np.ndarray, dt: float) -> None:
         """Adaptive precision of the hidden cause: the velocity innovation y_v - (mu0_v + g1 d)
@@ -266,84 +273,51 @@ class DAIFPlusController(DAIFController):
         self.pi_obs = np.clip(1.0 / np.maximum(self._var_obs, 1e-300),
                               self.prec.obs / b, self.prec.obs * b)
 
-    def _shadows(self, t_s, y: np.ndarray, dt, d_prev: np.ndarray):
-        """(z(t_s), z(t_prev), horizon): from the predictor, or under the delay bank's best lag."""
-        if not self.config.infer_delay:
-            return self.predictor._shadow(t_s), self._z_prev, None
-        bank = self.bank
-        if bank is None:
-            bank = self.bank = DelayBank(self.model, self.prec.obs[self.model.n_axes:], float(np.ravel(dt)[0]),
-                                         np.broadcast_to(np.asarray(self._h0, dtype=float), (self.B,)),
-                                         self.config)
-            bank.U[0] = self._u0
-        bank.advance(dt, y, self._y_prev, d_prev)
-        return bank.z_s, bank.z_prev, bank.horizon_s
+    def _belief(self, mu0: np.ndarray, y: np.ndarray, d_prev: np.ndarray, dt):
+        """(x, d, the state prior mu0 + G d, Pi_d): the joint belief over state and hidden cause
+        after a step dt from the one-step prediction mu0 (eq. 15-16 with the hidden cause)."""
+        cfg, model = self.config, self.model
+        if not np.all(dt > 0.0):
+            return self.belief, d_prev, mu0, None
+        if cfg.adapt_disturbance and model.measure == "pv":
+            self._adapt_disturbance(y, mu0, d_prev, dt)
+        pi_d = 1.0 / (cfg.disturbance_rw * self.rw_factor * dt)          # (B,)
+        x, d, slow = self._joint_optimum(mu0, y, d_prev, dt, pi_d[:, None])
+        if not cfg.closed_form and slow.any():                          # exact flow step
+            E = self._hessian(float(np.ravel(dt)[0]), self.pi_state, self.pi_obs, self.rw_factor)[3]
+            if E is not None:
+                z_star = np.concatenate([x, d], axis=1)
+                z = z_star + _matvec(E, np.concatenate([self.belief, d_prev], axis=1) - z_star)
+                x, d = z[:, :model.n], z[:, model.n:]
+        if self.max_disturbance is not None:
+            d = np.clip(d, -self.max_disturbance, self.max_disturbance)
+        mu_hat = mu0 + _times_G(model, d, dt)
+        if cfg.adapt_precision:
+            self._adapt(x - mu_hat, y - x @ model.C.T, dt)
+        return x, d, mu_hat, pi_d
 
     def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
-        pred, model, cfg = self.predictor, self.model, self.config
-        n = model.n
+        model, cfg, delays = self.model, self.config, self._delays
         d_prev = self.d
-        infer = cfg.infer_delay
         h = t_act - t_s
         pi_d = None
         if self.t_prev is None:
-            if infer:
-                z_s = np.zeros((self.B, n))
-                self._h0 = h
-            else:
-                if pred.start > np.min(t_s):
-                    pred.reset(t_s)
-                z_s = pred._shadow(t_s)
+            z_s = delays.first(t_s, h)
             x, dt = y @ self._C_pinv_T, 0.0
             mu_hat, d = x, d_prev
         else:
             dt = t_s - self.t_prev
-            z_s, z_prev, h_bank = self._shadows(t_s, y, dt, d_prev)
-            if h_bank is not None:
-                h = float(h_bank[0]) if self._single else h_bank
+            z_s, z_prev, h = delays.sample(t_s, y, self._y_prev, dt, d_prev, h)
             mu0 = model.shift(self.belief, z_prev, z_s, dt)                # eq. 10, one step
-            if np.all(dt > 0.0):
-                if cfg.adapt_disturbance and model.measure == "pv":
-                    self._adapt_disturbance(y, mu0, d_prev, dt)
-                G, _, H_inv, E, pi_d = self._step_matrices(dt)
-                ps, po = self.pi_state, self.pi_obs
-                r = np.concatenate([ps * mu0 + (po * y) @ model.C,                 # C is 0/1: exact
-                                    -_times_GT(model, ps * mu0, dt) + _col(pi_d) * d_prev], axis=1)
-                z_star = _matvec(H_inv, r)                                  # joint eq. 16
-                if E is None:
-                    z = z_star
-                else:                                                       # exact flow step
-                    z = z_star + _matvec(E, np.concatenate([self.belief, d_prev], axis=1) - z_star)
-                x, d = z[:, :n], z[:, n:]
-                if self.max_disturbance is not None:
-                    d = np.clip(d, -self.max_disturbance, self.max_disturbance)
-                mu_hat = mu0 + _times_G(model, d, dt)
-            else:
-                x, d, mu_hat = self.belief, d_prev, mu0
-        if cfg.adapt_precision and np.all(dt > 0.0):
-            self._adapt(x - mu_hat, y - x @ model.C.T, dt)
-        if infer:
-            t_act = t_s + h
-            z_act = self.bank.z_act if self.bank is not None else np.zeros((self.B, n))
-        else:
-            z_act = pred._shadow(t_act)
+            x, d, mu_hat, pi_d = self._belief(mu0, y, d_prev, dt)
+        t_act, z_act = delays.act(t_s, t_act, h)
         x_pred = model.shift(x, z_s, z_act, h) + _times_G(model, d, h)     # eq. 10 + hidden cause
         x_tgt = target(t_act)
         psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act
         offset = -d / model.b if cfg.disturbance_feedforward else None      # inside the clamp
         a_bar = self.law(self._error(psi, h), x_tgt, dt, offset)            # eq. 13-14
-        if self.u is None:
-            u = a_bar
-        else:
-            u = control_flow_step(self.u, a_bar, self.control_rate, dt)     # eq. 15
-        if infer:
-            if self.bank is None:
-                self._u0 = u.copy()
-            else:
-                self.bank.push(u)
-        else:
-            pred._push(t_act, u, z_act)
-            pred.forget_before(t_s)
+        u = a_bar if self.u is None else control_flow_step(self.u, a_bar, self.control_rate, dt)  # eq. 15
+        delays.push(t_s, t_act, u, z_act)
         self.belief, self.u, self.t_prev, self._z_prev, self.d = x, u, t_s, z_s, d
         self._y_prev = y
         self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, psi, u, self._free_energy)
@@ -364,6 +338,60 @@ class DAIFPlusController(DAIFController):
             state = state + gaussian_term(d - it._d_prev, np.broadcast_to(pi_d, d.shape))
         return FreeEnergyTerms(state, gaussian_term(it.y - it.belief @ self.model.C.T, it.pi_obs),
                                gaussian_term(it.command - it.a_bar, self.prec.control))
+
+
+class _CallerDelay:
+    """The shadows of eq. 10 over the caller's horizon, from the controller's predictor."""
+
+    def __init__(self, ctrl: "DAIFPlusController"):
+        self.ctrl, self.pred = ctrl, ctrl.predictor
+
+    def first(self, t_s, h) -> np.ndarray:
+        if self.pred.start > np.min(t_s):
+            self.pred.reset(t_s)
+        return self.pred._shadow(t_s)
+
+    def sample(self, t_s, y, y_prev, dt, d_prev, h):
+        """(z(t_s), z(t_prev), the horizon)."""
+        return self.pred._shadow(t_s), self.ctrl._z_prev, h
+
+    def act(self, t_s, t_act, h):
+        return t_act, self.pred._shadow(t_act)
+
+    def push(self, t_s, t_act, u, z_act) -> None:
+        self.pred._push(t_act, u, z_act)
+        self.pred.forget_before(t_s)
+
+
+class _InferredDelay:
+    """The shadows under the delay the :class:`DelayBank` infers (the caller's is the prior)."""
+
+    def __init__(self, ctrl: "DAIFPlusController"):
+        self.ctrl, self.bank, self._h0, self._u0 = ctrl, None, None, None
+
+    def first(self, t_s, h) -> np.ndarray:
+        self._h0 = h
+        return np.zeros((self.ctrl.B, self.ctrl.model.n))
+
+    def sample(self, t_s, y, y_prev, dt, d_prev, h):
+        ctrl = self.ctrl
+        if self.bank is None:  # sized from the first step
+            self.bank = DelayBank(ctrl.model, ctrl.prec.obs[ctrl.model.n_axes:], float(np.ravel(dt)[0]),
+                                  np.broadcast_to(np.asarray(self._h0, dtype=float), (ctrl.B,)), ctrl.config)
+            self.bank.U[0] = self._u0
+        self.bank.advance(dt, y, y_prev, d_prev)
+        h = self.bank.horizon_s
+        return self.bank.z_s, self.bank.z_prev, float(h[0]) if ctrl._single else h
+
+    def act(self, t_s, t_act, h):
+        z_act = self.bank.z_act if self.bank is not None else np.zeros((self.ctrl.B, self.ctrl.model.n))
+        return t_s + h, z_act
+
+    def push(self, t_s, t_act, u, z_act) -> None:
+        if self.bank is None:
+            self._u0 = u.copy()
+        else:
+            self.bank.push(u)
 
 
 class DelayBank:

@@ -190,13 +190,23 @@ class AxisModel(LTIModel):
         return Ad, Bd
 
     # The closed forms below work on one state (n,) or a batch (B, n) alike: positions are
-    # x[..., :k], velocities x[..., k:]; dt is one step or one per row (see ``gains``).
+    # x[..., :k], velocities x[..., k:]; dt is one step or one per row (see ``gains``). One row
+    # with a float dt (one flight) is computed on Python floats: for the 4-6 numbers of a vehicle
+    # state that is several times faster than numpy's per-call overhead (the companion's path).
+    def _one_row(self, x: np.ndarray, dt) -> bool:
+        return x.shape[0] == 1 and x.ndim == 2 and not isinstance(dt, np.ndarray)
+
     def propagate(self, x: np.ndarray, u: np.ndarray, dt) -> np.ndarray:
         e, g1, g2 = self.gains(dt)
-        k = self.n_axes
-        bu = u if self.b == 1.0 else self.b * u
+        k, b = self.n_axes, self.b
+        if self._one_row(x, dt):
+            xs, bus = x[0].tolist(), [b * ui for ui in u[0].tolist()]
+            vs = xs[k:]
+            return np.array([[p + g1 * v + g2 * bu for p, v, bu in zip(xs[:k], vs, bus)]
+                             + [e * v + g1 * bu for v, bu in zip(vs, bus)]])
+        bu = u if b == 1.0 else b * u
         v = x[..., k:]
-        return np.concatenate((x[..., :k] + g1 * v + g2 * bu, (v if not isinstance(e, np.ndarray) and e == 1.0 else e * v) + g1 * bu), axis=-1)
+        return np.concatenate((x[..., :k] + g1 * v + g2 * bu, e * v + g1 * bu), axis=-1)
 
     def free(self, x: np.ndarray, dt) -> np.ndarray:
         e, g1, _ = self.gains(dt)
@@ -210,6 +220,12 @@ class AxisModel(LTIModel):
         """e^{A dt} (x - z0) + z1: eq. 10 written with the predictor's shadow model."""
         e, g1, _ = self.gains(dt)
         k = self.n_axes
+        if self._one_row(x, dt):
+            d = [a - c for a, c in zip(x[0].tolist(), z0[0].tolist())]
+            z = z1[0].tolist()
+            dv = d[k:]
+            return np.array([[p + g1 * v + zi for p, v, zi in zip(d[:k], dv, z[:k])]
+                             + [e * v + zi for v, zi in zip(dv, z[k:])]])
         out = x - z0
         out[..., :k] += g1 * out[..., k:]
         out[..., k:] *= e
