@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .closed_loop import RunResult, Scenario, simulate, simulate_batch
+from .closed_loop import RunResult, Scenario, simulate_batch
 
 PAPER_CONTROLLERS = ["daif", "aifc", "pi", "smith", "daif+"]
 PAPER_DELAYS = [0.1, 0.2, 0.3, 0.4, 0.5]
@@ -45,58 +45,42 @@ class PaperRuns:
     spe_by_delay: dict
 
 
-def _task(task):
-    """One unit of parallel work: a batch of runs (metrics) or a scalar run (time series)."""
-    kind, payload = task
-    if kind == "scalar":
-        return kind, simulate(payload)
+def _task(group: list[Scenario]):
+    """One unit of parallel work: one controller's runs in one batch, time series recorded
+    (and D-AIFC's SPE after the settling time, for Fig. 10)."""
     series: list = []
-    metrics = simulate_batch(payload, spe_series=series if payload[0].controller == "daif" else None)
-    return kind, (metrics, series)
+    results = simulate_batch(group, record=True, spe_series=series if group[0].controller == "daif" else None)
+    return results, series
 
 
 def run_paper(controllers=None, delays=None, seed: int = 0, jobs: int | None = None,
               record_every: int = 10, full: bool = False) -> PaperRuns:
-    """Every (controller, delay) pair. Metrics come from one batch per controller (its runs in
-    lockstep); the runs the figures plot (or all, with ``full``) are run again alone with their
-    time series recorded; in parallel processes (``jobs``)."""
+    """Every (controller, delay) pair: one batch per controller (its runs in lockstep, time
+    series recorded), in parallel processes (``jobs``). The figures' runs are every controller
+    at the first delay (all runs with ``full``)."""
     controllers = list(controllers or PAPER_CONTROLLERS)
     delays = list(delays or PAPER_DELAYS)
     scenarios = paper_scenarios(controllers, delays, seed, record_every)
-    tasks = []
-    for c in controllers:
-        group = [sc for sc in scenarios if sc.controller == c]
-        if full:
-            tasks += [("scalar", sc) for sc in group]
-        else:
-            tasks += [("batch", group), ("scalar", group[0])]
+    groups = [[sc for sc in scenarios if sc.controller == c] for c in controllers]
     # longest first, so both processes stay busy to the end (diverging runs stop early)
     weight = {"daif+": 3, "daif": 2, "smith": 1}
-    tasks.sort(key=lambda t: -weight.get((t[1][0] if t[0] == "batch" else t[1]).controller, 0))
+    groups.sort(key=lambda g: -weight.get(g[0].controller, 0))
     jobs = jobs or os.cpu_count() or 1
     if jobs == 1:
-        done = [_task(t) for t in tasks]
+        done = [_task(g) for g in groups]
     else:
-        with multiprocessing.get_context("fork").Pool(min(jobs, len(tasks))) as pool:
-            done = pool.map(_task, tasks, chunksize=1)
+        with multiprocessing.get_context("fork").Pool(min(jobs, len(groups))) as pool:
+            done = pool.map(_task, groups, chunksize=1)
     by_key, results, spe = {}, [], {}
-    for kind, out in done:  # the batches first: their metrics and SPE series win
-        if kind == "batch":
-            metrics, series = out
-            for m in metrics:
-                by_key[(m["controller"], m["delay_s"])] = m
-            if series:
-                t = np.array([ts for ts, _ in series])
-                values = np.array([v for _, v in series])
-                for j, m in enumerate(metrics):
-                    spe[m["delay_s"]] = (t, values[:, j])
-    for kind, out in done:
-        if kind == "scalar":
-            results.append(out)
-            by_key.setdefault((out.scenario.controller, out.scenario.delay_s), out.metrics)
-            if out.scenario.controller == "daif":
-                keep = out.t >= out.scenario.settle_s
-                spe.setdefault(out.scenario.delay_s, (out.t[keep], out.spe[keep]))
+    for runs, series in done:
+        for r in runs:
+            by_key[(r.scenario.controller, r.scenario.delay_s)] = r.metrics
+        results += runs if full else runs[:1]
+        if series:
+            t = np.array([ts for ts, _ in series])
+            values = np.array([v for _, v in series])
+            for j, r in enumerate(runs):
+                spe[r.scenario.delay_s] = (t, values[:, j])
     order = {(sc.controller, sc.delay_s): i for i, sc in enumerate(scenarios)}
     results.sort(key=lambda r: order[(r.scenario.controller, r.scenario.delay_s)])
     metrics = [by_key[(sc.controller, sc.delay_s)] for sc in scenarios]

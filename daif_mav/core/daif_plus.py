@@ -277,7 +277,7 @@ class DAIFPlusController(DAIFController):
         """(x, d, the state prior mu0 + G d, Pi_d): the joint belief over state and hidden cause
         after a step dt from the one-step prediction mu0 (eq. 15-16 with the hidden cause)."""
         cfg, model = self.config, self.model
-        if not np.all(dt > 0.0):
+        if not (dt > 0.0 if not isinstance(dt, np.ndarray) else (dt > 0.0).all()):
             return self.belief, d_prev, mu0, None
         if cfg.adapt_disturbance and model.measure == "pv":
             self._adapt_disturbance(y, mu0, d_prev, dt)
@@ -444,7 +444,7 @@ class DelayBank:
         return np.where((j >= 0)[:, None], self.Z[j % self.L, self._rows], 0.0)
 
     def advance(self, dt, y: np.ndarray, y_prev: np.ndarray, d: np.ndarray) -> None:
-        if np.any(np.abs(dt - self.dt) > 1e-6 + 1e-3 * self.dt):
+        if (np.abs(dt - self.dt) > 1e-6 + 1e-3 * self.dt).any():
             raise ValueError(f"infer_delay needs a uniform step: got {dt} s after {self.dt} s")
         i = self.i = self.i + 1
         L, k, b = self.L, self.k, self.model.b

@@ -51,10 +51,13 @@ class WaypointPath:
     def state(self, t) -> np.ndarray:
         """Target [position, velocity] at time t: (2k,) for a float, (B, 2k) for times (B,)."""
         if isinstance(t, np.ndarray):
-            if self._line is not None and np.all(t > self.t0_s):
+            if self._line is not None and (t > self.t0_s).all():
                 start, vel = self._line
-                pos = start + vel * (t - self.t0_s)[:, None]
-                return np.concatenate((pos, np.broadcast_to(vel, pos.shape)), axis=1)
+                k = self.n_axes
+                out = np.empty((len(t), 2 * k))
+                out[:, :k] = start + vel * (t - self.t0_s)[:, None]
+                out[:, k:] = vel
+                return out
             return np.stack([self.state(float(ti)) for ti in t])
         s = (t - self.t0_s) * self.speed_mps
         if self._line is not None and s > 0.0:  # endless straight line: the hot path

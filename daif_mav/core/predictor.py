@@ -85,10 +85,10 @@ class CommandLine:
             if j < lo:
                 self._too_old(t0)
             return j
-        if np.all(t >= T[:, last]):
+        if (t >= T[:, last]).all():
             return last
         rows, j = self._rows, self._hint + 1
-        if np.all(T[rows, j] <= t) and np.all(T[rows, j + 1] > t):  # lockstep: one entry on
+        if (T[rows, j] <= t).all() and (T[rows, j + 1] > t).all():  # lockstep: one entry on
             self._hint = j
             return j
         j = self._hint
@@ -207,7 +207,7 @@ class CommandLine:
             end = np.minimum(nxt, t1)
             dur = end - cur
             yield cur, np.where(dur > 1e-12, dur, 0.0), self._take(self._u, j)
-            if np.all(nxt >= t1):
+            if (nxt >= t1).all():
                 return
             cur = np.maximum(cur, end)
             j = np.where(nxt < t1, j + 1, j)
