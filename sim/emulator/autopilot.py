@@ -128,6 +128,7 @@ class Autopilot:
             fl.SYSTEM_TIME: self.system_time, fl.ATTITUDE: self.attitude,
             fl.LOCAL_POSITION_NED: self.local_position, fl.GLOBAL_POSITION_INT: self.global_position,
             fl.HOME_POSITION: self.home_position, fl.EXTENDED_SYS_STATE: self.extended_sys_state,
+            fl.POSITION_TARGET_LOCAL_NED: self.position_target,
         }
         self._params = self._param_table()
 
@@ -679,6 +680,23 @@ class Autopilot:
         p, v = self._measured()
         return mav.MAVLink_local_position_ned_message(self.boot_ms, p[0], p[1], p[2], v[0], v[1],
                                                       v[2])
+
+    def position_target(self):
+        """POSITION_TARGET_LOCAL_NED (only when asked, as on both real autopilots): the newest
+        accepted setpoint in the setpoint mode, from its arrival on (the dead time delays its
+        effect, not the report), else the target of the mode. Unused fields: bit set, 0."""
+        target = (self._pending[-1][1] if self._pending and self.mode.behaviour == fl.SETPOINTS
+                  else self.vehicle.target)
+        vals = ([math.nan] * 9 if target is None
+                else [*target.pos, *target.vel, *target.acc])
+        mask = sum(bit for bit, x in zip(_POS_BITS + _VEL_BITS + _ACC_BITS, vals)
+                   if not math.isfinite(x))
+        yaw = target.yaw if target is not None and target.yaw is not None else None
+        rate = target.yaw_rate if target is not None and target.yaw_rate is not None else None
+        mask |= (_YAW_BIT if yaw is None else 0) | (_YAW_RATE_BIT if rate is None else 0)
+        f = [float(x) if math.isfinite(x) else 0.0 for x in vals]
+        return mav.MAVLink_position_target_local_ned_message(
+            self.boot_ms, mav.MAV_FRAME_LOCAL_NED, mask, *f, yaw or 0.0, rate or 0.0)
 
     def global_position(self):
         p, v = self._measured()

@@ -12,6 +12,7 @@ HOLD, SETPOINTS, TAKEOFF, LAND, RTL, IDLE = "hold", "setpoints", "takeoff", "lan
 # message ids the emulator can stream
 HEARTBEAT, SYS_STATUS, SYSTEM_TIME, ATTITUDE = 0, 1, 2, 30
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, HOME_POSITION, EXTENDED_SYS_STATE = 32, 33, 242, 245
+POSITION_TARGET_LOCAL_NED = 85
 
 
 @dataclass(frozen=True)
