@@ -1,9 +1,9 @@
 """``daif-mav sweep``: Monte Carlo grids over controllers x delays x delay mismatch x disturbance
-size x seeds, run by the batched simulator (:func:`daif_mav.sim.closed_loop.simulate_batch`) on local processes or a Dask
+size x seeds, run in batches (:func:`daif_mav.sim.closed_loop.simulate_batch`) on local processes or a Dask
 cluster, written as a tidy table (CSV + JSON, one row per run) and summary PNGs.
 
 The grid is expanded in a fixed order and cut into batches of one controller each; a run's
-numbers depend only on its own parameters (the batched simulator is elementwise across runs), so
+numbers depend only on its own parameters (the batched plant and controllers are elementwise across runs), so
 the table is identical whether the sweep ran serially, on local processes or on Dask.
 
 Mismatch m: the controller assumes a delay of ``delay_s * (1 + m)`` (m = -0.5 ... +1 is the

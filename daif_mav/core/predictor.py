@@ -224,11 +224,13 @@ class DelayPredictor(CommandLine):
 
     The public methods answer in the caller's shape: one flight gets (n,) vectors back.
 
-    Overtaken commands never act in the prediction. Real autopilots (ArduCopter, PX4;
-    AUTOPILOTS.md) and the emulator apply setpoints in arrival order, so on a link that keeps
-    order the overtaken command does act, briefly, before the newer one arrives: the prediction
-    is off by that command's effect over the gap (issue 12 measured 0.18-0.40 of a unit command
-    under reordering).
+    The link is modelled as order-keeping at the estimated delay: each command acts from its
+    activation until the next one's. Real ArduCopter and PX4 SITL, and the emulator, act on
+    setpoints in arrival order and never reject one for its timestamp (measured with
+    ``tools/check_reorder.py``; README, "The SITL emulator"). An overtaken command (the delay
+    estimate shrank) never acts in the prediction: the frames queued behind a congestion that
+    clears arrive in a burst. On a link that reorders frames, a late older setpoint acts until
+    the next arrives; that is an input error the prediction cannot see.
     """
 
     def __init__(self, model: LTIModel, keep_s: float = 0.1, batch: int = 1):
