@@ -10,7 +10,7 @@ API summary
     Bad strings raise ``ValueError`` (one line).
 
 ``await open_endpoint(spec_or_str, source_system=255, source_component=190, on_message=None,
-queue_size=10000, tlog=None) -> MavEndpoint``
+queue_size=10000, tlog=None, on_batch_end=None) -> MavEndpoint``
     Real sockets on the running asyncio loop, pymavlink ``ardupilotmega`` (MAVLink 2) codec.
     udpin: binds, replies to the last peer; udpout: sends to host:port and receives on the same
     socket; tcpin: server (sends to every client); tcpout: client, reconnects every 1 s;
@@ -18,10 +18,12 @@ queue_size=10000, tlog=None) -> MavEndpoint``
 
 ``MavEndpoint``
     ``send(msg) -> bool``; ``encode(msg) -> bytes`` + ``send_bytes(frame) -> bool`` (to put a
-    delay in between); ``await recv(timeout_s)``, ``await recv_match(pred, timeout_s)``,
+    delay in between); ``send_packed(packer, *fields) -> bool`` (a ``FramePacker``: the same
+    bytes without a message object); ``await recv(timeout_s)``, ``await recv_match(pred, timeout_s)``,
     ``async for rx in ep`` -> ``Received(msg, rx_ns, source)`` where ``rx_ns`` is
     ``time.monotonic_ns()`` at datagram/bytes arrival; or ``on_message(Received)`` callback
-    (no queue). ``mav`` (the bare pymavlink ``MAVLink`` encoder: ids, seq, signing),
+    (no queue), then ``on_batch_end()`` once per datagram / stream chunk. ``mav`` (the bare
+    pymavlink ``MAVLink`` encoder: ids, seq, signing),
     ``counters`` (Counter: rx_chunks, rx_bytes, rx_messages, tx_messages, tx_no_peer,
     tx_errors, malformed.<bad_prefix|bad_crc|bad_length|truncated|unknown_id|bad_signature|
     bad_flags|decode_error|parse_error>, signing.<unsigned|bad_mac|replayed>), ``peer_address``
@@ -34,6 +36,10 @@ queue_size=10000, tlog=None) -> MavEndpoint``
 ``daif_mav.link.signing``: ``load_signing_key(hex_or_0600_file) -> bytes`` (``SigningKeyError``,
 one line, never shows the key), ``key_id(key)``, ``SigningMAVLink`` (MAC checked before the
 replay timestamp: pymavlink 2.4.50 lets one forged frame poison a stream's timestamp).
+
+``FramePacker(msg_class)`` (``fastpack.py``): ``pack(mav, *fields_in_wire_order) -> bytes``,
+the bytes pymavlink packs for a message of plain-number fields, in one ``struct`` call;
+``SET_POSITION_TARGET_LOCAL_NED`` is the companion's setpoint.
 
 ``TlogWriter(path, flush_interval_s=0.5)``: ``write(frame_or_msg, unix_usec=None)``,
 ``flush()``, ``close()``; records ``struct.pack('>Q', unix_usec) + frame``. Pass ``tlog=`` to
@@ -54,6 +60,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .connection import ConnectionSpec, free_udp_port, parse_connection
 from .endpoint import FrameParser, MavEndpoint, Received, open_endpoint
+from .fastpack import FramePacker
 from .clock import RemoteClock
 from .timesync import (TimesyncSample, is_timesync_request, timesync_reply,
                        timesync_request, timesync_sample)
@@ -61,6 +68,6 @@ from .tlog import TlogWriter
 
 __all__ = [
     "mavlink", "ConnectionSpec", "free_udp_port", "parse_connection", "MavEndpoint", "Received", "FrameParser",
-    "open_endpoint", "TlogWriter", "RemoteClock", "TimesyncSample", "is_timesync_request",
+    "open_endpoint", "FramePacker", "TlogWriter", "RemoteClock", "TimesyncSample", "is_timesync_request",
     "timesync_reply", "timesync_request", "timesync_sample",
 ]

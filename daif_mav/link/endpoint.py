@@ -11,6 +11,7 @@ from typing import Callable, NamedTuple
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .connection import ConnectionSpec, parse_connection
+from .fastpack import FramePacker
 from .signing import SigningMAVLink
 from .tlog import TlogWriter
 
@@ -133,8 +134,12 @@ class MavEndpoint:
 
     Receiving: pass ``on_message(Received)`` (called on the event loop as bytes arrive) or
     iterate / ``await recv()`` (a bounded queue; the oldest is dropped when full, counted as
-    ``rx_queue_overflow``). Sending: ``send(msg)``; or ``encode(msg)`` now and
-    ``send_bytes(frame)`` later (a link model in between). Nothing blocks the loop.
+    ``rx_queue_overflow``). ``on_batch_end()``, if given, is called once the messages of one
+    datagram (or one chunk of a stream) have all been handed to ``on_message``: the place to act
+    on the newest of them at once, without a hop through the event loop. Sending: ``send(msg)``;
+    ``send_packed(packer, *fields)`` (a :class:`FramePacker`, the hot path: no message object);
+    or ``encode(msg)`` now and ``send_bytes(frame)`` later (a link model in between). Nothing
+    blocks the loop.
 
     ``mav`` is the encoder (source ids, sequence, signing): build messages with its
     ``*_encode`` methods or the ``mavlink.MAVLink_*_message`` classes.
@@ -142,11 +147,13 @@ class MavEndpoint:
 
     def __init__(self, spec: ConnectionSpec, *, source_system: int = 255,
                  source_component: int = 190, on_message: Callable[[Received], None] | None = None,
-                 queue_size: int = 10000, tlog: TlogWriter | str | None = None):
+                 queue_size: int = 10000, tlog: TlogWriter | str | None = None,
+                 on_batch_end: Callable[[], None] | None = None):
         self.spec = spec
         self.mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self.counters: collections.Counter = collections.Counter()
         self.on_message = on_message
+        self.on_batch_end = on_batch_end
         self._queue: asyncio.Queue | None = None if on_message else asyncio.Queue(queue_size)
         self.tlog = TlogWriter(tlog) if isinstance(tlog, str) else tlog
         self._udp_parser = FrameParser(self.mav.signing, self.counters, datagram=True)
@@ -286,6 +293,11 @@ class MavEndpoint:
                     q.get_nowait()
                     c["rx_queue_overflow"] += 1
                 q.put_nowait(rx)
+        if msgs and self.on_batch_end is not None:
+            try:
+                self.on_batch_end()
+            except Exception:
+                c["rx_callback_errors"] += 1
 
     async def recv(self, timeout_s: float | None = None) -> Received:
         """The next received message (raises ``asyncio.TimeoutError`` after ``timeout_s``)."""
@@ -340,6 +352,11 @@ class MavEndpoint:
     def send(self, msg: mavlink.MAVLink_message) -> bool:
         """Encode and transmit now; False if there is nowhere to send yet (counted)."""
         return self.send_bytes(self.encode(msg))
+
+    def send_packed(self, packer: FramePacker, *fields) -> bool:
+        """Encode one ``packer`` frame from ``fields`` (wire order) and transmit it now: the
+        same bytes and sequence numbers as ``send(msg)``, without building a message object."""
+        return self.send_bytes(packer.pack(self.mav, *fields))
 
     def send_bytes(self, frame: bytes) -> bool:
         """Transmit an encoded frame; False if there is no peer yet or the link is closed."""
@@ -437,7 +454,8 @@ async def open_endpoint(spec: ConnectionSpec | str, *, source_system: int = 255,
                         source_component: int = 190,
                         on_message: Callable[[Received], None] | None = None,
                         queue_size: int = 10000,
-                        tlog: TlogWriter | str | None = None) -> MavEndpoint:
+                        tlog: TlogWriter | str | None = None,
+                        on_batch_end: Callable[[], None] | None = None) -> MavEndpoint:
     """Open a :class:`MavEndpoint` for a spec or connection string (port 0 binds a free port;
     read it from ``.local_address``). Raises ``ValueError`` for a bad string, ``OSError`` if the
     socket cannot be opened. A TCP client that cannot connect yet keeps retrying every second.
@@ -445,6 +463,6 @@ async def open_endpoint(spec: ConnectionSpec | str, *, source_system: int = 255,
     if isinstance(spec, str):
         spec = parse_connection(spec)
     ep = MavEndpoint(spec, source_system=source_system, source_component=source_component,
-                     on_message=on_message, queue_size=queue_size, tlog=tlog)
+                     on_message=on_message, queue_size=queue_size, tlog=tlog, on_batch_end=on_batch_end)
     await ep._open()
     return ep
