@@ -4,7 +4,10 @@
                no queue between the socket and the controller): HEARTBEAT (autopilot, mode,
                armed), position telemetry (validated, handed to the controller), TIMESYNC,
                COMMAND_ACK, STATUSTEXT;
-* controller - one control step per fresh telemetry sample, setpoint sent at once;
+* controller - one control step per fresh telemetry sample, run by the reader itself once the
+               datagram's messages are handled (the endpoint's ``on_batch_end``: no hop through
+               the event loop), setpoint sent at once, bookkeeping after; the ``controller``
+               task only carries a failed step's exception to :meth:`Companion.run`;
 * heartbeat  - our HEARTBEAT at 1 Hz and TIMESYNC requests at 10 Hz (the delay measurement);
 * health     - telemetry freshness (stop commanding motion when it stops, resume when it comes
                back), setpoint streaming while not tracking (PX4 wants it before OFFBOARD), the
@@ -33,12 +36,13 @@ import numpy as np
 
 from daif_mav.link import RemoteClock, TlogWriter, mavlink as mav, open_endpoint, timesync_reply
 from daif_mav.link import modes
+from daif_mav.link.fastpack import SET_POSITION_TARGET_LOCAL_NED
 from daif_mav.link.signing import key_id, load_signing_key
 from daif_mav.records import Event
 
 from .config import CompanionConfig
 from .flight import (MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PROFILES, FlightLoop,
-                     FlightMetrics, bound_setpoint, validate_sample)
+                     FlightMetrics, bound_values, validate_sample)
 
 WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, TAKEN_OVER, DONE = (
     "waiting", "preparing", "taking off", "tracking", "holding", "taken over", "done")
@@ -95,8 +99,10 @@ class Companion:
         self.tlog: TlogWriter | None = None
         self._stop = asyncio.Event()
         self._heartbeat_seen = asyncio.Event()
-        self._new_sample = asyncio.Event()
-        self._sample = None            # (t_s, pos, vel, rx_ns)
+        self._sample = None            # (t_s, y = [pos, vel], rx_ns) of the last accepted sample
+        self._sample_fresh = False     # not yet seen by the controller
+        self._controlling = True       # control steps run (off once shutting down or after a fault)
+        self._fault: asyncio.Future | None = None  # a control step's exception, for run()
         self._last_t_s: float | None = None
         self._last_rx_ns = 0
         self._position = None          # last accepted (pos, vel)
@@ -123,12 +129,13 @@ class Companion:
             self.tlog = TlogWriter(cfg.tlog)
         self.ep = await open_endpoint(cfg.connect, source_system=cfg.sysid,
                                       source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
-                                      on_message=self._on_message)
+                                      on_message=self._on_message, on_batch_end=self._on_batch_end)
         if cfg.signing_key:  # sign everything sent; unsigned / replayed input is dropped, counted
             key = load_signing_key(cfg.signing_key)
             self.ep.setup_signing(key, sign_outgoing=True)
             self.say(f"MAVLink 2 signing on (key id {key_id(key)})")
         self.ep.peer_system = cfg.target_sysid  # reply to our autopilot only (set on its HEARTBEAT)
+        self._fault = asyncio.get_running_loop().create_future()
         self._tasks = [asyncio.create_task(coro, name=name) for name, coro in (
             ("controller", self._controller()),
             ("heartbeat", self._heartbeat()), ("health", self._health()))]
@@ -168,7 +175,8 @@ class Companion:
         """Bound (finite, --max-speed / --max-accel) and send one setpoint; never after a takeover."""
         if self.phase in (TAKEN_OVER, DONE):
             return
-        mask, values, why = bound_setpoint(mask, values, self.cfg.max_speed, self.cfg.max_accel)
+        values = values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
+        mask, values, why = bound_values(mask, values, self.cfg.max_speed, self.cfg.max_accel)
         if why == "clamped":
             self.metrics.setpoints_clamped += 1
         elif why == "non-finite":
@@ -178,14 +186,15 @@ class Companion:
                          f"({self.metrics.setpoints_nonfinite} so far)", "reject", "WARN")
         x = y = z = vx = vy = vz = ax = ay = az = 0.0
         if mask == MASK_VELOCITY:
-            vx, vy, vz = (float(v) for v in values)
+            vx, vy, vz = values
         elif mask == MASK_ACCELERATION:
-            ax, ay, az = (float(v) for v in values)
+            ax, ay, az = values
         else:  # position + velocity
-            x, y, z, vx, vy, vz = (float(v) for v in values)
-        self._send(mav.MAVLink_set_position_target_local_ned_message(
-            self._remote_ms(), self.target_sysid or 1, self.cfg.target_compid,
-            mav.MAV_FRAME_LOCAL_NED, mask, x, y, z, vx, vy, vz, ax, ay, az, 0.0, 0.0))
+            x, y, z, vx, vy, vz = values
+        # SET_POSITION_TARGET_LOCAL_NED, pre-compiled (fields in wire order)
+        self.ep.send_packed(SET_POSITION_TARGET_LOCAL_NED, self._remote_ms(), x, y, z, vx, vy, vz,
+                            ax, ay, az, 0.0, 0.0, mask, self.target_sysid or 1, self.cfg.target_compid,
+                            mav.MAV_FRAME_LOCAL_NED)
         self.metrics.setpoints += 1
 
     def _send_stop(self) -> None:
@@ -362,9 +371,10 @@ class Companion:
             return
         self._last_t_s = t_s
         self._last_rx_ns = rx_ns
-        self._position = (np.array(pos), np.array(vel))
-        self._sample = (t_s, self._position[0], self._position[1], rx_ns)
-        self._new_sample.set()
+        y = np.array((*pos, *vel))
+        self._position = (y[:3], y[3:])
+        self._sample = (t_s, y, rx_ns)
+        self._sample_fresh = True  # controlled by _on_batch_end, once the datagram is read
 
     def _confirms_reboot(self, t_s: float, needed: int = 3) -> bool:
         """A jump back of over 1 s counts as a reboot once ``needed`` samples in a row move
@@ -390,44 +400,62 @@ class Companion:
             self.flight.reset()
 
     async def _controller(self) -> None:
-        cfg = self.cfg
-        while True:
-            await self._new_sample.wait()
-            self._new_sample.clear()
-            if self.phase != TRACKING or self._failsafe or self._sample is None:
-                continue
-            t_s, pos, vel, rx_ns = self._sample
-            fl = self.flight
-            if cfg.fixed_delay_s is not None:
-                horizon = cfg.fixed_delay_s
-                age = None
+        """Ends, with its exception, only when a control step failed (the steps themselves run
+        in the reader, :meth:`_on_batch_end`): ``run()`` then raises it, as for any task."""
+        await self._fault
+
+    def _on_batch_end(self) -> None:
+        """After each datagram (stream chunk) is read: one control step for a fresh sample, at
+        once. Several samples in one chunk are one step, on the newest (as they were when the
+        step ran in its own task)."""
+        if not self._sample_fresh:
+            return
+        self._sample_fresh = False
+        if not self._controlling or self.phase != TRACKING or self._failsafe:
+            return
+        try:
+            self._control_step()
+        except Exception as exc:  # the run ends with it (the endpoint would only count it)
+            self._controlling = False
+            if self._fault is not None and not self._fault.done():
+                self._fault.set_exception(exc)
             else:
-                age, horizon = self._horizon(t_s)
-            t_act = t_s + horizon + fl.profile.dead_time_s
-            try:
-                cmd = fl.command(t_s, pos, vel, t_act)
-            except ValueError as exc:  # a sample the controller cannot use: drop, restart it
-                self.metrics.rejected += 1
-                self.counters[f"controller: {exc}"] += 1
-                fl.reset()
-                continue
-            self._send_setpoint(self._mask, cmd)
-            latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
-            rec = fl.record()  # bookkeeping after the setpoint is out
-            rec.loop_latency_ms = latency_ms
-            rec.telemetry_age_s = age
-            rec.configured_delay_s = self.configured_delay_s
-            t_track = t_s - self._t_track0
-            if t_track >= cfg.settle:
-                self.metrics.latency_ms.append(latency_ms)
-            if self.truth is not None:
-                tr = self.truth()
-                rec.truth = np.concatenate((tr.position, tr.velocity))
-            self.metrics.add(rec, t_track)
-            if self.sink is not None:
-                self.sink.log_step(rec)
-            if cfg.duration is not None and t_track >= cfg.duration:
-                self.stop(f"flew {cfg.duration:g} s")
+                raise
+
+    def _control_step(self) -> None:
+        cfg = self.cfg
+        t_s, y, rx_ns = self._sample
+        fl = self.flight
+        if cfg.fixed_delay_s is not None:
+            horizon = cfg.fixed_delay_s
+            age = None
+        else:
+            age, horizon = self._horizon(t_s)
+        t_act = t_s + horizon + fl.profile.dead_time_s
+        try:
+            cmd = fl.command_state(t_s, y, t_act)
+        except ValueError as exc:  # a sample the controller cannot use: drop, restart it
+            self.metrics.rejected += 1
+            self.counters[f"controller: {exc}"] += 1
+            fl.reset()
+            return
+        self._send_setpoint(self._mask, cmd)
+        latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
+        rec = fl.record()  # bookkeeping after the setpoint is out
+        rec.loop_latency_ms = latency_ms
+        rec.telemetry_age_s = age
+        rec.configured_delay_s = self.configured_delay_s
+        t_track = t_s - self._t_track0
+        if t_track >= cfg.settle:
+            self.metrics.latency_ms.append(latency_ms)
+        if self.truth is not None:
+            tr = self.truth()
+            rec.truth = np.concatenate((tr.position, tr.velocity))
+        self.metrics.add(rec, t_track)
+        if self.sink is not None:
+            self.sink.log_step(rec)
+        if cfg.duration is not None and t_track >= cfg.duration:
+            self.stop(f"flew {cfg.duration:g} s")
 
     def _horizon(self, t_s: float) -> tuple[float, float]:
         """(telemetry age, horizon) of a sample, autopilot seconds: age + uplink delay, never
@@ -671,6 +699,7 @@ class Companion:
 
     async def _shutdown(self) -> None:
         """Hold, flush, close: runs on every exit path (end, Ctrl-C, SIGTERM, error)."""
+        self._controlling = False  # no control step from here on (as the controller task ended)
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)

@@ -70,20 +70,47 @@ def bound_setpoint(mask: int, values: np.ndarray, max_speed_m_s: float,
     A velocity (or the velocity part of position + velocity) is scaled to at most
     ``max_speed_m_s`` in norm, an acceleration to ``max_accel_m_s2``; a non-finite command or an
     absurd position becomes zero velocity (stop). ``why`` is None when nothing changed, else
-    ``"clamped"`` or ``"non-finite"``: the daemon counts both.
+    ``"clamped"`` or ``"non-finite"``: the daemon counts both. (:func:`bound_values` on floats.)
     """
     values = np.asarray(values, dtype=float)
-    if not np.isfinite(values).all() or (mask == MASK_POS_VEL
-                                          and np.abs(values[:3]).max() > MAX_ABS_POSITION_M):
-        return MASK_VELOCITY, np.zeros(3), "non-finite"
-    limit, part = ((max_accel_m_s2, slice(0, 3)) if mask == MASK_ACCELERATION else
-                   (max_speed_m_s, slice(3, 6) if mask == MASK_POS_VEL else slice(0, 3)))
-    norm = float(np.linalg.norm(values[part]))
+    mask, out, why = bound_values(mask, values.tolist(), max_speed_m_s, max_accel_m_s2)
+    return mask, (values if why is None else np.array(out)), why
+
+
+_STOP = (0.0, 0.0, 0.0)
+
+
+def bound_values(mask: int, values: list, max_speed_m_s: float,
+                 max_accel_m_s2: float) -> tuple[int, list | tuple, str | None]:
+    """:func:`bound_setpoint` on a list of Python floats (the daemon's hot path: no NumPy call
+    between the controller and the socket). Returns ``(mask, values, why)``; ``values`` is the
+    list given when ``why`` is None. The norm is ``sqrt(sum of squares)`` in float64, as NumPy's
+    up to rounding (it may differ in the last bit; the float32 frame does not)."""
+    isfinite = math.isfinite
+    for v in values:
+        if not isfinite(v):
+            return MASK_VELOCITY, _STOP, "non-finite"
+    if mask == MASK_ACCELERATION:
+        limit, lo = max_accel_m_s2, 0
+    elif mask == MASK_POS_VEL:
+        if max(abs(values[0]), abs(values[1]), abs(values[2])) > MAX_ABS_POSITION_M:
+            return MASK_VELOCITY, _STOP, "non-finite"
+        limit, lo = max_speed_m_s, 3
+    else:
+        limit, lo = max_speed_m_s, 0
+    a, b, c = values[lo], values[lo + 1], values[lo + 2]
+    norm = math.sqrt(a * a + b * b + c * c)
     if norm <= limit:
         return mask, values, None
-    values = values.copy()
-    values[part] *= limit / norm
-    return mask, values, "clamped"
+    scale = limit / norm
+    while True:  # within the limit by this same norm, so bounding again changes nothing
+        x, y, z = a * scale, b * scale, c * scale
+        if math.sqrt(x * x + y * y + z * z) <= limit:
+            break
+        scale = math.nextafter(scale, 0.0)
+    out = list(values)
+    out[lo], out[lo + 1], out[lo + 2] = x, y, z
+    return mask, out, "clamped"
 
 
 class Target3D:
@@ -104,12 +131,16 @@ class Target3D:
 
 def validate_sample(pos, vel) -> str | None:
     """Why a LOCAL_POSITION_NED sample must be rejected (None when it is fine)."""
-    for v in (*pos, *vel):
-        if not math.isfinite(v):
+    isfinite = math.isfinite
+    for v in pos:
+        if not isfinite(v):
             return "non-finite value"
-    if max(abs(v) for v in pos) > MAX_ABS_POSITION_M:
+    for v in vel:
+        if not isfinite(v):
+            return "non-finite value"
+    if max(map(abs, pos)) > MAX_ABS_POSITION_M:
         return "position out of range"
-    if max(abs(v) for v in vel) > MAX_ABS_VELOCITY_M_S:
+    if max(map(abs, vel)) > MAX_ABS_VELOCITY_M_S:
         return "velocity out of range"
     return None
 
@@ -268,7 +299,12 @@ class FlightLoop:
     def command(self, t_s: float, pos, vel, t_act: float) -> np.ndarray:
         """The setpoint for a sample taken at ``t_s`` that will act at ``t_act`` (incl. dead
         time). Only the control step: the bookkeeping is in :meth:`record`, after sending."""
-        self._y = np.concatenate((pos, vel))
+        return self.command_state(t_s, np.concatenate((pos, vel)), t_act)
+
+    def command_state(self, t_s: float, y: np.ndarray, t_act: float) -> np.ndarray:
+        """:meth:`command` for the measured state ``y = [pos, vel]`` (a float array, not copied:
+        the caller does not modify it afterwards)."""
+        self._y = y
         self._t_s = t_s
         if self.ctrl is None:  # the autopilot's own controller tracks the target point
             self._cmd = self.target(t_s)
