@@ -242,6 +242,12 @@ def main() -> int:
               f"{r['loop_latency_ms_p50']:>7.3f} {r['loop_latency_ms_p99']:>7.3f} "
               f"{r['bare_loop_ms_p50']:>9.4f} {r['p50_over_bare']:>6.1f} "
               f"{r['bare_emulator_ms_p50']:>13.4f} {r['p50_over_bare_emulator']:>6.1f}")
+    for r in rows:  # every repeat, as measured side by side
+        for i, run in enumerate(r["runs"]):
+            print(f"  run {i + 1}: p50 {run['loop_latency_ms_p50']:.3f} p99 {run['loop_latency_ms_p99']:.3f}"
+                  f" | bare p50 {run['bare_loop_ms_p50']:.4f} p99 {run['bare_loop_ms_p99']:.4f}"
+                  f" ratio {run['p50_over_bare']:.1f} | bare-emu p50 {run['bare_emulator_ms_p50']:.4f}"
+                  f" p99 {run['bare_emulator_ms_p99']:.4f} ratio {run['p50_over_bare_emulator']:.1f}")
     print(json.dumps([{k: v for k, v in r.items() if k != "runs"} for r in rows]))
     return 0
 
