@@ -104,3 +104,101 @@ async def test_send_packed_and_batch_end_once_per_datagram():
     finally:
         await a.close()
         await b.close()
+
+
+# -- the datagram decoder: what pymavlink's parser returns, or nothing --------------------------
+import collections  # noqa: E402
+
+from daif_mav.link import FrameParser  # noqa: E402
+from daif_mav.link import endpoint as endpoint_module  # noqa: E402
+from daif_mav.link.fastpack import decode_datagram  # noqa: E402
+
+
+def _frames(draw_values, sysid, compid, seq):
+    enc = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    enc.seq = seq
+    v = draw_values
+    return [
+        bytes(mavlink.MAVLink_local_position_ned_message(int(abs(v[0]) * 1000) % 2**32, *v[1:7]).pack(enc)),
+        bytes(mavlink.MAVLink_set_position_target_local_ned_message(
+            5, 1, 1, 1, 0x0DC7, *v[:11]).pack(enc)),
+        bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(enc)),        # trailing zeros
+        bytes(mavlink.MAVLink_timesync_message(0, 123456789).pack(enc)),
+        bytes(mavlink.MAVLink_command_ack_message(511, 0).pack(enc)),                 # extensions
+        bytes(mavlink.MAVLink_statustext_message(4, b"hello").pack(enc)),             # a string
+        bytes(mavlink.MAVLink_attitude_message(0, 0, 0, 0, 0, 0, 0).pack(enc)),      # all zero
+    ]
+
+
+def _messages_state(msgs):
+    out = []
+    for m in msgs:
+        d = dict(vars(m))
+        d["_header"] = vars(d["_header"])
+        out.append(d)
+    return out
+
+
+def _parse_both(datagrams, key=None):
+    """(fast-path parser, pymavlink-only parser) results: messages, counters, parser totals."""
+    results = []
+    for fast in (True, False):
+        enc = mavlink.MAVLink(None)
+        if key is not None:
+            enc.signing.secret_key = key
+        parser = FrameParser(enc.signing, collections.Counter(), datagram=True)
+        real = endpoint_module.decode_datagram
+        if not fast:
+            endpoint_module.decode_datagram = lambda data, mav: None
+        try:
+            msgs = [_messages_state(parser.feed(d)) for d in datagrams]
+        finally:
+            endpoint_module.decode_datagram = real
+        m = parser.mav
+        results.append((msgs, dict(parser.counters), m.total_bytes_received, m.total_packets_received,
+                        m.total_receive_errors))
+    return results
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(st.lists(st.floats(-1e4, 1e4, width=32), min_size=11, max_size=11), st.integers(1, 255),
+       st.integers(0, 255), st.integers(0, 255), st.integers(0, 6), st.integers(0, 80), st.integers(0, 255))
+def test_datagram_decoder_returns_what_pymavlink_returns(values, sysid, compid, seq, pick, cut, flip):
+    frames = _frames(values, sysid, compid, seq)
+    f = frames[pick]
+    corrupt = bytearray(f)
+    corrupt[cut % len(f)] ^= flip or 1
+    datagrams = [f, bytes(corrupt), f[: cut % len(f)], f + frames[(pick + 1) % len(frames)], f + b"\x00", *frames]
+    fast, slow = _parse_both(datagrams)
+    assert fast == slow
+
+
+def test_datagram_decoder_takes_only_the_plain_case():
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    pos = bytes(mavlink.MAVLink_local_position_ned_message(1000, 1.0, 2.0, -5.0, 0.5, 0.5, 0.0).pack(enc))
+    mav = mavlink.MAVLink(None)
+    msg = decode_datagram(pos, mav)
+    assert msg.get_type() == "LOCAL_POSITION_NED" and (msg.x, msg.vz, msg.get_seq()) == (1.0, 0.0, 0)
+    assert mav.total_packets_received == 1
+    text = bytes(mavlink.MAVLink_statustext_message(4, b"hi").pack(enc))
+    assert decode_datagram(text, mav) is None                       # a string field
+    assert decode_datagram(pos + pos, mav) is None                  # two frames
+    assert decode_datagram(pos[:-1] + bytes([pos[-1] ^ 1]), mav) is None  # bad CRC
+    mav.signing.secret_key = bytes(32)
+    assert decode_datagram(pos, mav) is None                        # signatures required
+    signer = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    signer.signing.secret_key, signer.signing.sign_outgoing = bytes(32), True
+    signed = bytes(mavlink.MAVLink_local_position_ned_message(1, 1, 1, 1, 1, 1, 1).pack(signer))
+    assert decode_datagram(signed, mavlink.MAVLink(None)) is None   # signed
+
+
+def test_datagram_decoder_with_a_signing_key_leaves_everything_to_pymavlink():
+    key = bytes(range(32))
+    signer = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    signer.signing.secret_key, signer.signing.sign_outgoing, signer.signing.timestamp = key, True, 10**9
+    plain = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    datagrams = [bytes(mavlink.MAVLink_local_position_ned_message(i, 1, 2, 3, 4, 5, 6).pack(m))
+                 for i, m in enumerate((signer, plain, signer))]
+    fast, slow = _parse_both(datagrams, key=key)
+    assert fast == slow
+    assert [len(m) for m in fast[0]] == [1, 0, 1]  # the unsigned one refused

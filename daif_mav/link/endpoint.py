@@ -11,7 +11,7 @@ from typing import Callable, NamedTuple
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .connection import ConnectionSpec, parse_connection
-from .fastpack import FramePacker
+from .fastpack import FramePacker, decode_datagram
 from .signing import SigningMAVLink
 from .tlog import TlogWriter
 
@@ -47,7 +47,9 @@ class FrameParser:
     stream's last one, or a new stream over 60 s behind our clock).
 
     ``datagram=True``: each ``feed`` is a whole datagram; bytes left over are a truncated frame
-    and are dropped (so they cannot swallow the next datagram). Otherwise a byte stream.
+    and are dropped (so they cannot swallow the next datagram). A datagram that is one plain,
+    unsigned, well-formed frame is decoded at once (:func:`decode_datagram`: the same message
+    pymavlink returns); everything else goes through pymavlink. Otherwise a byte stream.
     """
 
     def __init__(self, signing: mavlink.MAVLinkSigning, counters: collections.Counter,
@@ -66,6 +68,10 @@ class FrameParser:
         mav.rejects.clear()
 
     def feed(self, data: bytes) -> list:
+        if self.datagram:
+            msg = decode_datagram(data, self.mav)
+            if msg is not None:
+                return [msg]
         counters = self.counters
         out = []
         try:
