@@ -39,7 +39,9 @@ replay timestamp: pymavlink 2.4.50 lets one forged frame poison a stream's times
 
 ``FramePacker(msg_class)`` (``fastpack.py``): ``pack(mav, *fields_in_wire_order) -> bytes``,
 the bytes pymavlink packs for a message of plain-number fields, in one ``struct`` call;
-``SET_POSITION_TARGET_LOCAL_NED`` is the companion's setpoint.
+``SET_POSITION_TARGET_LOCAL_NED`` is the companion's setpoint. ``decode_datagram(data, mav)``:
+the message pymavlink's parser returns for a datagram that is one unsigned, well-formed frame of
+such a message, else None (the UDP parsers try it first, then pymavlink).
 
 ``TlogWriter(path, flush_interval_s=0.5)``: ``write(frame_or_msg, unix_usec=None)``,
 ``flush()``, ``close()``; records ``struct.pack('>Q', unix_usec) + frame``. Pass ``tlog=`` to
