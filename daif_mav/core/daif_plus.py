@@ -143,7 +143,7 @@ class DAIFPlusController(DAIFController):
 
     name = "daif+"
 
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 2.0,
+    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
                  batch: int = 1):
         if config is None:
             config = DAIFPlusConfig()
