@@ -1,0 +1,24 @@
+"""The controller registry (daif_mav/core/registry.py): one name, one class, the config passed
+on, and an unknown name answered with the choices (tools/mutation.py's survivors)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from daif_mav.core import CONTROLLERS, AxisModel, ControllerConfig, make_controller
+
+
+def test_unknown_controller_lists_every_choice():
+    choices = ", ".join(CONTROLLERS)
+    assert "daif, " in choices   # the names, one by one
+    with pytest.raises(ValueError, match=f"^{re.escape(f'unknown controller {chr(39)}lqr{chr(39)}; choose one of {choices}')}$"):
+        make_controller("lqr", AxisModel(2))
+
+
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_each_name_makes_its_class_with_the_given_config(name):
+    ctrl = make_controller(name, AxisModel(2, 0.3), ControllerConfig(k1=3.0, k2=4.0))
+    assert type(ctrl) is CONTROLLERS[name]
+    assert (ctrl.config.k1, ctrl.config.k2) == (3.0, 4.0)
