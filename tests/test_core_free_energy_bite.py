@@ -90,12 +90,15 @@ def test_variances_of_the_wrong_size_are_refused():
 
 # --- the belief flow x' = -kappa (P x - r) --------------------------------------------------------
 def _structures():
-    """(C, pi_state, pi_obs) giving P uniform diagonal, diagonal but not uniform, and full."""
+    """(C, pi_state, pi_obs) giving P uniform diagonal, diagonal but not uniform (all different,
+    or all but the first alike), full, and a one-state model."""
     rng = np.random.default_rng(8)
     eye4 = np.eye(4)
     yield "uniform", eye4, np.full(4, 3.0), np.full(4, 2.0)
     yield "diagonal", np.hstack([np.eye(2), np.zeros((2, 2))]), np.array([1.0, 2.0, 3.0, 4.0]), np.array([5.0, 0.5])
+    yield "first-differs", eye4, np.array([1.0, 2.0, 2.0, 2.0]), np.ones(4)
     yield "full", rng.normal(size=(3, 4)), rng.uniform(0.5, 2.0, 4), rng.uniform(0.5, 2.0, 3)
+    yield "one-state", np.array([[2.0]]), np.array([0.5]), np.array([3.0])
 
 
 STRUCTURES = list(_structures())
@@ -109,7 +112,7 @@ def _P(C, ps, po):
 def test_belief_optimum_solves_eq16(kind, C, ps, po):
     rng = np.random.default_rng(9)
     flow = BeliefFlow(C, ps, po, kappa=2.0)
-    m, y = rng.normal(size=4), rng.normal(size=C.shape[0])
+    m, y = rng.normal(size=C.shape[1]), rng.normal(size=C.shape[0])
     want = np.linalg.solve(_P(C, ps, po), ps * m + C.T @ (po * y))
     np.testing.assert_allclose(flow.optimum(m, y), want, rtol=1e-12, atol=1e-14)
 
@@ -121,7 +124,7 @@ def test_belief_step_is_the_matrix_exponential_of_the_flow(kind, C, ps, po, dt):
     rng = np.random.default_rng(10)
     kappa = 1.7
     flow = BeliefFlow(C, ps, po, kappa)
-    x, m, y = rng.normal(size=4), rng.normal(size=4), rng.normal(size=C.shape[0])
+    x, m, y = rng.normal(size=C.shape[1]), rng.normal(size=C.shape[1]), rng.normal(size=C.shape[0])
     x_star = np.linalg.solve(_P(C, ps, po), ps * m + C.T @ (po * y))
     want = x_star + expm(-kappa * _P(C, ps, po) * dt) @ (x - x_star)
     np.testing.assert_allclose(flow.step(x, m, y, dt), want, rtol=1e-11, atol=1e-13)
@@ -135,7 +138,7 @@ def test_belief_step_matches_many_small_euler_steps_on_the_gradient(kind, C, ps,
     kappa, T, N = 0.8, 0.5, 2000
     prec = Precisions(ps, po, np.ones(1))
     flow = BeliefFlow(C, ps, po, kappa)
-    x0, m, y = rng.normal(size=4), rng.normal(size=4), rng.normal(size=C.shape[0])
+    x0, m, y = rng.normal(size=C.shape[1]), rng.normal(size=C.shape[1]), rng.normal(size=C.shape[0])
     x = x0.copy()
     for _ in range(N):
         x = x - (T / N) * kappa * aifc_gradient(x, m, y, C, prec)
@@ -149,7 +152,7 @@ def test_belief_step_composes_and_converges(kind, C, ps, po):
     zero step stays put."""
     rng = np.random.default_rng(12)
     flow = BeliefFlow(C, ps, po, 3.0)
-    x, m, y = rng.normal(size=4), rng.normal(size=4), rng.normal(size=C.shape[0])
+    x, m, y = rng.normal(size=C.shape[1]), rng.normal(size=C.shape[1]), rng.normal(size=C.shape[0])
     np.testing.assert_allclose(flow.step(flow.step(x, m, y, 0.1), m, y, 0.1), flow.step(x, m, y, 0.2),
                                rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(flow.step(x, m, y, 1e4), flow.optimum(m, y), rtol=1e-12, atol=1e-14)

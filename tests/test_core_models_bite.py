@@ -149,8 +149,9 @@ def test_phi1_phi2_against_quadrature(zeta):
 
 
 def test_one_dimensional_input_becomes_a_column_where_one_column_is_expected():
-    m = LTIModel([[0.0]], [[2.0]], [3.0])   # C of a 1-state model given as a flat vector
-    assert m.C.shape == (1, 1) and m.C[0, 0] == 3.0
+    m = LTIModel([[0.0]], [[2.0]], [3.0, 4.0])   # C of a 1-state model given as a flat vector
+    assert m.C.shape == (2, 1) and m.p == 2
+    np.testing.assert_array_equal(m.C @ [0.5], [1.5, 2.0])
     with pytest.raises(ValueError, match=re.escape("B must be a 2-D matrix, got shape (2,)")):
         LTIModel(np.zeros((2, 2)), [1.0, 2.0])   # B takes any number of columns: a flat B is ambiguous
 

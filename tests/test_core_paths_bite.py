@@ -49,6 +49,7 @@ def test_three_axis_path_keeps_the_third_axis():
 def test_an_extended_path_goes_on_along_its_last_leg():
     path = WaypointPath(U, speed_mps=1.0, extend=True)
     np.testing.assert_allclose(path.state(13.0), [-2, 3, -1, 0], atol=1e-12)
+    np.testing.assert_allclose(WaypointPath(U[:3], extend=True).state(9.0), [4, 5, 0, 1], atol=1e-12)
     # before the end it is the same path as without extend
     plain = WaypointPath(U, speed_mps=1.0)
     for t in np.linspace(-1.0, 10.99, 49):
@@ -63,11 +64,13 @@ def test_endless_line_is_the_two_point_path_up_to_its_end():
     for t in [0.0, 0.5, 0.50001, 1.0, 2.0, 2.999]:
         np.testing.assert_allclose(line.state(t), plain.state(t), atol=1e-12, err_msg=f"t={t}")
     np.testing.assert_allclose(line.state(5.5), [1 + 0.6 * 10, -2 + 0.8 * 10, 1.2, 1.6], atol=1e-12)
+    np.testing.assert_allclose(plain.state(5.5), [4.0, 2.0, 0.0, 0.0], atol=1e-12)   # without extend it stops
 
 
 def test_line_path_normalises_its_direction_and_starts_at_t0():
-    line = line_path((1.0, 1.0), (0.0, 10.0), speed_mps=3.0, t0_s=2.0)
-    np.testing.assert_allclose(line.state(4.0), [1.0, 7.0, 0.0, 3.0], atol=1e-12)
+    for direction in ((0.0, 10.0), (0.0, 0.5)):
+        line = line_path((1.0, 1.0), direction, speed_mps=3.0, t0_s=2.0)
+        np.testing.assert_allclose(line.state(4.0), [1.0, 7.0, 0.0, 3.0], atol=1e-12)
     np.testing.assert_allclose(line.state(1.0), [1.0, 1.0, 0.0, 0.0], atol=1e-12)
     line3 = line_path((0.0, 0.0, -5.0), (2.0, 0.0, 0.0), 1.5)
     np.testing.assert_allclose(line3.state(2.0), [3.0, 0.0, -5.0, 1.5, 0.0, 0.0], atol=1e-12)
@@ -77,7 +80,7 @@ def test_paper_line_is_the_papers_target():
     """Section V: target (sqrt(2)/2 t, sqrt(2)/2 t - 1) on -X + Y + 1 = 0."""
     r = math.sqrt(2) / 2
     for speed in (1.0, 2.5):
-        path = paper_line(speed)
+        path = paper_line(speed) if speed != 1.0 else paper_line()   # the paper's 1 m/s by default
         for t in (0.0, 0.7, 3.0, 40.0):
             np.testing.assert_allclose(path.state(t), [r * speed * t, r * speed * t - 1,
                                                        r * speed if t > 0 else 0, r * speed if t > 0 else 0],
@@ -125,6 +128,7 @@ def test_cross_track_of_an_extended_path_does_not_clip_at_its_ends():
     assert path.cross_track((-3.0, 0.5)) == pytest.approx(0.5)      # behind the start
     assert path.cross_track((-5.0, 2.5)) == pytest.approx(0.5)      # past the end
     assert path.cross_track((5.0, 1.5)) == pytest.approx(-1.0)      # inner leg, beside it
+    assert path.cross_track((4.5, 6.0)) == pytest.approx(-math.hypot(0.5, 3.0))  # not along inner legs
 
 
 def test_cross_track_is_horizontal():
@@ -148,6 +152,13 @@ def test_along_track_is_the_signed_distance_ahead_of_the_target():
     assert path.along_track((1.0, 0.0), -5.0) == pytest.approx(1.0)
     assert path.along_track((-1.0, 3.0), 20.0) == pytest.approx(1.0)
     assert isinstance(path.along_track((1.0, 0.0), 1.0), float)
+    # the leg is the target's: on a first leg shorter than 1 m, the first leg's direction
+    short = WaypointPath([(0.0, 0.0), (0.5, 0.0), (0.5, 2.0)], speed_mps=1.0)
+    assert short.along_track((0.3, 0.0), 0.1) == pytest.approx(0.2)
+    assert short.along_track((0.5, 1.0), 1.0) == pytest.approx(0.5)
+    # on a climbing leg it is the horizontal distance along the leg's horizontal direction
+    climb = WaypointPath([(0.0, 0.0, 0.0), (3.0, 0.0, -4.0)], speed_mps=1.0)   # 0.6 m north per m
+    assert climb.along_track((3.0, 2.0, 0.0), 0.0) == pytest.approx(3.0)
     line = paper_line(2.0)
     target = line.state(3.0)[:2]
     d = np.array([1.0, 1.0]) / math.sqrt(2)
@@ -156,7 +167,7 @@ def test_along_track_is_the_signed_distance_ahead_of_the_target():
 
 def test_waypoint_file(tmp_path):
     f = tmp_path / "wp.txt"
-    f.write_text("# a comment line\n0,0\n\n  4 ; 0   # trailing comment\n4,3\n")
+    f.write_text("# a comment line\n0,0\n\n  4 ; 0   # trailing comment # with a second #\n4,3\n")
     path = WaypointPath.from_file(f, speed_mps=2.0)
     np.testing.assert_array_equal(path.points, [[0, 0], [4, 0], [4, 3]])
     assert path.speed_mps == 2.0

@@ -26,8 +26,11 @@ What it does:
   only the mutants that were not killed.
 * Then it prints per module and in total: mutants, killed, survived, timeouts, kill rate, and the
   survivors (module, function, diff) for a human to judge. Survivors listed in
-  ``tools/mutation_equivalent.json`` (``--equivalent``) are marked equivalent with their reason and
-  a kill rate without them is printed too. ``--json FILE`` writes the same as JSON.
+  ``tools/mutation_equivalent.json`` (``--equivalent``) are marked with the reason given there: the
+  ones of kind "equivalent" leave the denominator of the "non-equiv" kill rate, others (kind
+  "constant": a default argument's value, deliberately not pinned by a test) are only labelled.
+  An entry also holds the mutated line, so an entry whose function has changed since is reported as
+  stale instead of being applied. ``--json FILE`` writes the same as JSON.
 
 Kill rate = (killed + timeouts) / (mutants - skipped): "no tests" (no test reaches the function)
 and "suspicious" mutants count as not killed.
@@ -227,7 +230,7 @@ def collect(modules: list[Path], equivalents: dict[str, dict], with_diffs: bool 
         data.load()
         counts = {k: 0 for k in (KILLED, SURVIVED, TIMEOUT, NO_TESTS, SUSPICIOUS, SKIPPED, NOT_CHECKED)}
         counts["other"] = 0
-        equivalent = 0
+        equivalent = accepted = 0
         for key, code in sorted(data.exit_code_by_key.items(), key=lambda kv: _mutant_sort_key(kv[0])):
             status = status_by_exit_code[code]
             if status in ("caught by type check", "segfault"):
@@ -245,9 +248,13 @@ def collect(modules: list[Path], equivalents: dict[str, dict], with_diffs: bool 
                     report["stale_equivalents"].append(
                         {"mutant": key, "expected": eq["mutated"], "now": added_lines(diff)})
                 else:
-                    entry["equivalent"] = eq["reason"]
-                    equivalent += 1
                     seen_equivalent.add(key)
+                    if eq.get("kind", "equivalent") == "equivalent":
+                        entry["equivalent"] = eq["reason"]
+                        equivalent += 1
+                    else:  # judged, but not equivalent: it stays in the kill rate's denominator
+                        entry["accepted"] = f"{eq['kind']}: {eq['reason']}"
+                        accepted += 1
             report["survivors"].append(entry)
         total = sum(counts.values())
         tested = total - counts[SKIPPED] - counts[NOT_CHECKED]
@@ -257,12 +264,13 @@ def collect(modules: list[Path], equivalents: dict[str, dict], with_diffs: bool 
             "timeouts": counts[TIMEOUT], "no_tests": counts[NO_TESTS], "suspicious": counts[SUSPICIOUS],
             "skipped": counts[SKIPPED], "not_checked": counts[NOT_CHECKED], "other": counts["other"],
             "kill_rate": detected / tested if tested else None,
-            "equivalent": equivalent,
+            "equivalent": equivalent, "accepted": accepted,
             "kill_rate_non_equivalent": detected / (tested - equivalent) if tested - equivalent else None,
         }
     mods = report["modules"].values()
     tot = {k: sum(m[k] for m in mods) for k in ("mutants", "killed", "survived", "timeouts", "no_tests",
-                                                 "suspicious", "skipped", "not_checked", "other", "equivalent")}
+                                                 "suspicious", "skipped", "not_checked", "other", "equivalent",
+                                                 "accepted")}
     tested = tot["mutants"] - tot["skipped"] - tot["not_checked"]
     detected = tot["killed"] + tot["timeouts"]
     tot["kill_rate"] = detected / tested if tested else None
@@ -295,13 +303,17 @@ def print_report(report: dict, show_diffs: bool, show_equivalent: bool) -> None:
             print("-" * len(head))
         print(f"{name:<14}" + "".join(f"{m[c]:>11}" for c in cols)
               + f"{_pct(m['kill_rate']):>11}{_pct(m['kill_rate_non_equivalent']):>11}")
+    if report["total"]["accepted"]:
+        print(f"({report['total']['accepted']} survivors judged not worth a test, e.g. default values: "
+              "they count as survivors in both rates)")
     if report["total"]["not_checked"] or report["total"]["other"]:
         print(f"(not checked: {report['total']['not_checked']}, other verdicts: {report['total']['other']})")
-    survivors = [s for s in report["survivors"] if show_equivalent or "equivalent" not in s]
+    survivors = [s for s in report["survivors"] if show_equivalent or not ("equivalent" in s or "accepted" in s)]
     if survivors:
-        print(f"\nsurvivors ({len(survivors)}" + ("" if show_equivalent else ", equivalent ones hidden") + "):")
+        print(f"\nsurvivors ({len(survivors)}" + ("" if show_equivalent else ", judged ones hidden") + "):")
     for s in survivors:
-        tag = f"  [equivalent: {s['equivalent']}]" if "equivalent" in s else ""
+        tag = (f"  [equivalent: {s['equivalent']}]" if "equivalent" in s
+               else f"  [{s['accepted']}]" if "accepted" in s else "")
         print(f"\n== {s['module']}.{s['function']}  {s['mutant'].rpartition('.')[2]}  ({s['status']}){tag}")
         if show_diffs and s["diff"]:
             print("\n".join(line for line in s["diff"].splitlines()[2:]))
@@ -330,9 +342,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep mutants/ and re-test only the mutants not killed last time")
     ap.add_argument("--report-only", action="store_true", help="report the results in mutants/ without running")
     ap.add_argument("--equivalent", default=str(EQUIVALENT_FILE), metavar="FILE",
-                    help="JSON list of {mutant, mutated, reason} judged equivalent (default: %(default)s)")
+                    help="JSON list of {mutant, mutated, reason[, kind]} judged by a human: kind 'equivalent' "
+                         "(the default) leaves the non-equivalent kill rate, any other kind (e.g. 'constant') "
+                         "is only labelled (default: %(default)s)")
     ap.add_argument("--no-diffs", action="store_true", help="list survivors without their diffs")
-    ap.add_argument("--hide-equivalent", action="store_true", help="leave survivors judged equivalent out of the list")
+    ap.add_argument("--hide-equivalent", action="store_true", help="leave the survivors judged in --equivalent out of the list")
     args = ap.parse_args(argv)
     args.deselect = [d for d in (list(DEFAULT_DESELECT) if args.deselect is None else args.deselect) if d]
 
