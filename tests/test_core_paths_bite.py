@@ -131,6 +131,12 @@ def test_cross_track_of_an_extended_path_does_not_clip_at_its_ends():
     assert path.cross_track((4.5, 6.0)) == pytest.approx(-math.hypot(0.5, 3.0))  # not along inner legs
 
 
+def test_cross_track_on_unit_legs():
+    path = WaypointPath([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)])
+    assert path.cross_track((0.5, 0.2)) == pytest.approx(0.2)
+    assert path.cross_track((1.3, 0.5)) == pytest.approx(-0.3)
+
+
 def test_cross_track_is_horizontal():
     path = WaypointPath([(0, 0, 0), (10, 0, 0)])
     assert path.cross_track((5.0, 2.0, -30.0)) == pytest.approx(2.0)
@@ -152,6 +158,10 @@ def test_along_track_is_the_signed_distance_ahead_of_the_target():
     assert path.along_track((1.0, 0.0), -5.0) == pytest.approx(1.0)
     assert path.along_track((-1.0, 3.0), 20.0) == pytest.approx(1.0)
     assert isinstance(path.along_track((1.0, 0.0), 1.0), float)
+    # the leg is the one the target is on at time t, at its speed from its start time
+    fast = WaypointPath(U, speed_mps=2.0, t0_s=1.0)
+    assert fast.along_track((4.0, 2.0), 3.5) == pytest.approx(1.0)     # target at (4, 1), heading E
+    assert fast.along_track((2.0, 3.0), 5.0) == pytest.approx(1.0)     # target at (3, 3), heading S
     # the leg is the target's: on a first leg shorter than 1 m, the first leg's direction
     short = WaypointPath([(0.0, 0.0), (0.5, 0.0), (0.5, 2.0)], speed_mps=1.0)
     assert short.along_track((0.3, 0.0), 0.1) == pytest.approx(0.2)

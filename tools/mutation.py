@@ -23,7 +23,8 @@ What it does:
   run against a mutant.
 * A fresh run (the default) deletes ``mutants/`` first: mutmut caches verdicts per function and
   would not re-test a survivor after tests were added. ``--reuse`` keeps the cache and re-tests
-  only the mutants that were not killed.
+  only the mutants that were not killed (a test file added under the same --tests globs is traced
+  as new tests; changing --tests or --deselect, or a module's source, re-tests what it affects).
 * Then it prints per module and in total: mutants, killed, survived, timeouts, kill rate, and the
   survivors (module, function, diff) for a human to judge. Survivors listed in
   ``tools/mutation_equivalent.json`` (``--equivalent``) are marked with the reason given there: the
@@ -121,8 +122,16 @@ def mutmut_overrides(modules: list[Path], tests: list[str], deselect: list[str])
     }
 
 
-def install_config(overrides: dict) -> None:
-    """Make mutmut read ``overrides`` before pyproject.toml's [tool.mutmut] (if any)."""
+def install_config(overrides: dict, selection_id: str | None = None) -> None:
+    """Make mutmut read ``overrides`` before pyproject.toml's [tool.mutmut] (if any).
+
+    mutmut resets every cached verdict when its test selection changes; the selection here is the
+    list of files the globs matched, which changes whenever a test file is added. With
+    ``selection_id`` (the globs and deselections as given) standing for it in the cache's
+    fingerprint, a new test file is picked up as new tests instead (killed mutants stay killed:
+    tests were only added), and only a change of --tests or --deselect starts over."""
+    import hashlib
+
     import mutmut.configuration as mc
 
     base_reader = mc._config_reader
@@ -133,6 +142,16 @@ def install_config(overrides: dict) -> None:
 
     mc._config_reader = reader
     mc.reset_config()
+    if selection_id is not None and not getattr(mc.Config, "_daif_fingerprint", False):
+        original = mc.Config.config_fingerprint
+
+        def config_fingerprint(self):
+            fp = original(self)
+            fp["test_selection"] = hashlib.sha256(selection_id.encode()).hexdigest()[:12]
+            return fp
+
+        mc.Config.config_fingerprint = config_fingerprint
+        mc.Config._daif_fingerprint = True
 
 
 def link_mapped_packages() -> None:
@@ -340,6 +359,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", metavar="FILE", help="write the counts and survivors as JSON")
     ap.add_argument("--reuse", action="store_true",
                     help="keep mutants/ and re-test only the mutants not killed last time")
+    ap.add_argument("--only", action="append", metavar="GLOB",
+                    help="test only the mutants whose name matches (repeatable), e.g. "
+                         "'daif_mav.core.paths.xǁWaypointPathǁcross_track__mutmut_*' or '*x_line_path*'; "
+                         "with --reuse the others keep their last verdict")
     ap.add_argument("--report-only", action="store_true", help="report the results in mutants/ without running")
     ap.add_argument("--equivalent", default=str(EQUIVALENT_FILE), metavar="FILE",
                     help="JSON list of {mutant, mutated, reason[, kind]} judged by a human: kind 'equivalent' "
@@ -363,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     os.chdir(ROOT)
     modules = resolve_modules(args.modules)
     tests = resolve_tests(args.tests)
-    install_config(mutmut_overrides(modules, tests, args.deselect))
+    install_config(mutmut_overrides(modules, tests, args.deselect),
+                   selection_id=json.dumps([args.tests, args.deselect]))
     equivalents = load_equivalents(Path(args.equivalent) if args.equivalent else None)
 
     code = 0
@@ -375,6 +399,8 @@ def main(argv: list[str] | None = None) -> int:
             names = not_killed_names(modules)
         elif Path("mutants").exists():
             shutil.rmtree("mutants")
+        if args.only:
+            names = list(args.only)
         if args.reuse and not names and Path("mutants", "mutmut-stats.json").exists():
             print("nothing to re-test: every mutant of these modules was killed")
         else:
