@@ -119,6 +119,8 @@ def mutmut_overrides(modules: list[Path], tests: list[str], deselect: list[str])
         "also_copy": [],
         # verdicts are re-computed from scratch on a fresh run; a stale cache only warns
         "on_dependency_change": "warn",
+        # ... and not about this tool's own files (the equivalents list changes with every review)
+        "cache_invalidation_exclude": ["tools/*"],
     }
 
 
@@ -210,17 +212,26 @@ def run_mutmut(max_children: int, mutant_names: list[str]) -> int:
     return 0
 
 
-def not_killed_names(modules: list[Path]) -> list[str]:
-    """Mutants of ``modules`` whose last verdict was not a kill (for --reuse)."""
+def forget_not_killed(modules: list[Path]) -> int:
+    """For --reuse: clear the verdict of every mutant of ``modules`` that was not killed, so that
+    mutmut, which runs only mutants without a verdict, re-tests exactly those (plus whatever its
+    own cache invalidation clears: functions whose source changed, or everything when the test
+    selection changed)."""
     from mutmut.mutation.data import SourceFileMutationData
     from mutmut.stats import status_by_exit_code
 
-    names = []
+    count = 0
     for path in modules:
         m = SourceFileMutationData(path=path)
         m.load()
-        names += [k for k, v in m.exit_code_by_key.items() if status_by_exit_code[v] not in (KILLED, TIMEOUT)]
-    return names
+        keys = [k for k, v in m.exit_code_by_key.items()
+                if v is not None and status_by_exit_code[v] not in (KILLED, TIMEOUT)]
+        for k in keys:
+            m.exit_code_by_key[k] = None
+        if keys:
+            m.save()
+        count += len(keys)
+    return count
 
 
 # --- reporting --------------------------------------------------------------------------------
@@ -394,20 +405,27 @@ def main(argv: list[str] | None = None) -> int:
     if not args.report_only:
         if args.nice:
             os.nice(args.nice)
-        names: list[str] = []
+        names = list(args.only or [])
+        run_file = Path("mutants") / "daif-mutation-run.json"
+        this_run = {"modules": [str(m) for m in modules], "tests": args.tests, "deselect": args.deselect}
+        if args.reuse and run_file.exists():
+            last = json.loads(run_file.read_text())
+            if last["modules"] != this_run["modules"]:
+                # mutmut would copy the unmutated source over the other modules' mutants
+                ap.error(f"--reuse needs the cached run's modules ({','.join(Path(m).stem for m in last['modules'])}); "
+                         "run without --reuse to start afresh")
         if args.reuse and Path("mutants").exists():
-            names = not_killed_names(modules)
+            if not names:
+                print(f"re-testing the {forget_not_killed(modules)} mutants not killed last time "
+                      "(and any whose function changed)")
         elif Path("mutants").exists():
             shutil.rmtree("mutants")
-        if args.only:
-            names = list(args.only)
-        if args.reuse and not names and Path("mutants", "mutmut-stats.json").exists():
-            print("nothing to re-test: every mutant of these modules was killed")
-        else:
-            link_mapped_packages()
-            print(f"mutating {', '.join(str(m) for m in modules)}\n"
-                  f"tests: {' '.join(tests)}" + "".join(f" --deselect {d}" for d in args.deselect), flush=True)
-            code = run_mutmut(args.max_children, names)
+        link_mapped_packages()
+        run_file.parent.mkdir(exist_ok=True)
+        run_file.write_text(json.dumps(this_run) + "\n")
+        print(f"mutating {', '.join(str(m) for m in modules)}\n"
+              f"tests: {' '.join(tests)}" + "".join(f" --deselect {d}" for d in args.deselect), flush=True)
+        code = run_mutmut(args.max_children, names)
     elif not Path("mutants").exists():
         ap.error("--report-only: no mutants/ folder, run without it first")
 
