@@ -87,23 +87,20 @@ class CommandLine:
             return j
         if (t >= T[:, last]).all():
             return last
-        rows, j = self._rows, self._hint + 1
-        if (T[rows, j] <= t).all() and (T[rows, j + 1] > t).all():  # lockstep: one entry on
-            self._hint = j
-            return j
-        j = self._hint
-        for _ in range(4):  # from the last lookup's answer: a step or two on a uniform loop
-            fwd = T[rows, j + 1] <= t      # T is padded with inf past the newest command
+        rows = self._rows
+        j = np.minimum(self._hint + 1, last)  # on a lockstep loop: one entry on since the last lookup
+        for _ in range(4):
+            fwd = T[rows, j + 1] <= t     # T is padded with inf past the newest command
             back = T[rows, j] > t
             if not (fwd.any() or back.any()):
+                if j.min() < lo:
+                    self._too_old(float(np.min(t)))
                 self._hint = j
                 return j
             j = j + fwd - back
-            if np.any(j < lo):
-                self._too_old(float(np.min(t)))
         j = np.array([lo + int(np.searchsorted(T[r, lo:last + 1], tr, side="right")) - 1
                       for r, tr in zip(rows, np.broadcast_to(t, (self.B,)))])
-        if np.any(j < lo):
+        if j.min() < lo:
             self._too_old(float(np.min(t)))
         self._hint = j
         return j
