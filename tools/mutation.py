@@ -14,9 +14,9 @@ What it does:
   ``daif_mav`` is copied as is. ``daif_mav.sim``, which setuptools maps from the repo's ``sim/``,
   is linked into ``mutants/daif_mav/sim`` so the tests import it whichever way daif_mav is installed.
 * The tests are the core suite (tests/test_core_*.py, which includes the tests/test_core_*_bite.py
-  files, and tests/test_daif_plus.py), minus ``--deselect``ed ones: by default the ones that run ``daif-mav paper`` in a
-  subprocess (they reach no function in mutmut's process) and the slowest redundant ones
-  (DEFAULT_DESELECT below), so that a survivor costs ~10 s of tests rather than ~50.
+  files, and tests/test_daif_plus.py), minus ``--deselect``ed ones: by default the ones that run
+  ``daif-mav paper`` in a subprocess (they reach no function in mutmut's process) and the slowest
+  redundant ones (DEFAULT_DESELECT below), so that a survivor costs ~10 s of tests rather than ~50.
   mutmut first runs them once with every function traced, maps each test to the functions it
   calls, and then runs each mutant against only the tests that reach its function, fastest first,
   stopping at the first failure. Tests that only start a subprocess reach no function and so never
@@ -33,8 +33,9 @@ What it does:
   An entry also holds the mutated line, so an entry whose function has changed since is reported as
   stale instead of being applied. ``--json FILE`` writes the same as JSON.
 
-Kill rate = (killed + timeouts) / (mutants - skipped): "no tests" (no test reaches the function)
-and "suspicious" mutants count as not killed.
+Kill rate = (killed + timeouts) / (mutants - skipped - not checked): "no tests" (no test reaches
+the function) and "suspicious" mutants count as not killed. Results of the last run are in
+tools/mutation_results.md.
 
 Runs niced (``--nice``, default 10) with ``--max-children`` workers (default 2). Needs mutmut 3.8
 (``pip install mutmut==3.8.1``); it drives mutmut's ``run`` in-process, with this file's
