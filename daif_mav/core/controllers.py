@@ -99,12 +99,14 @@ class PILaw:
         self.max_command = max_command
         self.feedforward = feedforward
         self.integral = np.zeros((batch, n_axes))
-        self.saturated = np.zeros(batch, dtype=bool)
+        self._none_saturated = np.zeros(batch, dtype=bool)
+        self._none_saturated.flags.writeable = False
+        self.saturated = self._none_saturated
         self.saturations = np.zeros(batch, dtype=np.int64)
 
     def reset(self) -> None:
         self.integral[:] = 0.0
-        self.saturated[:] = False
+        self.saturated = self._none_saturated
 
     def __call__(self, e: np.ndarray, target_state: np.ndarray, dt,
                  offset: np.ndarray | None = None) -> np.ndarray:
@@ -138,7 +140,7 @@ class PILaw:
                     cmd = np.where(sat[:, None], cmd * (self.max_command / np.where(sat, norm, 1.0))[:, None], cmd)
             if sat is not None:
                 self.saturations += sat
-        self.saturated = sat if sat is not None else np.zeros(len(cmd), dtype=bool)
+        self.saturated = sat if sat is not None else self._none_saturated
         if integral is not None:
             self.integral = integral if sat is None else np.where(sat[:, None], self.integral, integral)
         return cmd

@@ -79,11 +79,14 @@ class CommandLine:
         if self.B == 1:
             t0 = float(t) if not isinstance(t, np.ndarray) else float(t[0])
             if t0 >= T[0, last]:
-                j = last
-            else:
-                j = lo + int(np.searchsorted(T[0, lo:last + 1], t0, side="right")) - 1
-            if j < lo:
-                self._too_old(t0)
+                return last
+            row = T[0]
+            j = min(int(self._hint[0]) + 1, last)   # one entry on from the last answer, usually
+            if not (row[j] <= t0 < row[j + 1]):
+                j = lo + int(np.searchsorted(row[lo:last + 1], t0, side="right")) - 1
+                if j < lo:
+                    self._too_old(t0)
+            self._hint[0] = j
             return j
         if (t >= T[:, last]).all():
             return last
@@ -129,12 +132,13 @@ class CommandLine:
             self.reset(t_act, u)
             return
         if self.B == 1 and not isinstance(t_act, np.ndarray):   # one flight: a float compare
-            over = np.array([t_act <= self._t[0, self._n - 1]])
-            overtaking = bool(over[0])
+            over = None
+            overtaking = t_act <= self._t[0, self._n - 1]
         else:
             over = t_act <= self._t[:, self._n - 1]
             overtaking = bool(over.any())
         if overtaking:
+            over = np.ones(1, dtype=bool) if over is None else over
             z_act = self._overtake(np.broadcast_to(np.asarray(t_act, dtype=float), (self.B,)), over, z_act)
         if self._n == self._cap - 1:   # one spare slot: the inf that ends every row
             self._make_room()
