@@ -188,6 +188,7 @@ def test_batch_input_errors_catch_any_row(name):
         c.step(t, np.zeros((2, 4)), np.array([1.1, 0.9]), tgt)
     with pytest.raises(ValueError, match="t_act must be >= t_s"):
         c.step(1.0, np.zeros((2, 4)), np.array([1.1, 0.9]), tgt)   # a float t_s, per-row t_act
+    c.step(t, np.zeros((2, 4)), t, tgt)                   # a zero horizon is fine in a batch too
     c.step(t, np.zeros((2, 4)), t + 0.1, tgt)
     with pytest.raises(ValueError, match="sample time went backwards"):
         c.step(np.array([1.2, 0.9]), np.zeros((2, 4)), t + 0.3, tgt)
@@ -207,8 +208,8 @@ def test_daif_first_and_second_steps_in_closed_form():
     c = make_controller("daif", model, cfg)
     tgt_state = np.array([1.0, 0.5])
     tgt = _const_target(tgt_state)
-    y0, h = np.array([0.2, -0.3]), 0.3
-    u0 = c.step(0.0, y0, h, tgt)
+    t0, y0, h = 1.0, np.array([0.2, -0.3]), 0.3
+    u0 = c.step(t0, y0, t0 + h, tgt)
     it = c.internals
     np.testing.assert_array_equal(it.prior, y0)          # first step: the measurement is the prior
     np.testing.assert_allclose(it.belief, y0, atol=1e-15)  # ... and the belief (dt = 0)
@@ -218,10 +219,10 @@ def test_daif_first_and_second_steps_in_closed_form():
     a_bar0 = -1.5 * (x_pred[0] - 1.0) + 0.5             # no integral yet, plus feed-forward
     np.testing.assert_allclose(it.a_bar, [a_bar0], atol=1e-14)
     np.testing.assert_array_equal(u0, it.a_bar)         # first command: the prior mean itself
-    assert it.t_s == 0.0 and it.t_act == h and not it.saturated
-    # second step at 0.5: the prior is the belief carried through the command that acted from h
+    assert it.t_s == t0 and it.t_act == t0 + h and not it.saturated
+    # second step 0.5 s on: the prior is the belief carried through the command that acted from t0 + h
     dt, y1 = 0.5, np.array([0.1, 0.4])
-    u1 = c.step(dt, y1, dt + h, tgt)
+    u1 = c.step(t0 + dt, y1, t0 + dt + h, tgt)
     it = c.internals
     prior = model.propagate(model.free(y0, h), u0, dt - h)
     np.testing.assert_allclose(it.prior, prior, atol=1e-14)
@@ -235,6 +236,7 @@ def test_daif_first_and_second_steps_in_closed_form():
     np.testing.assert_allclose(it.a_bar, [a_bar1], atol=1e-13)
     np.testing.assert_allclose(u1, a_bar1 + math.exp(-3.0 * dt) * (u0 - a_bar1), atol=1e-13)
     np.testing.assert_allclose(it.eps_obs, y1 - belief, atol=1e-14)
+    assert it.t_s == t0 + dt and it.t_act == t0 + dt + h
     fe = daif_free_energy(it.belief, it.prior, it.y, model.C, it.command, it.a_bar, c.prec)
     assert it.free_energy.total == pytest.approx(fe.total, rel=1e-12)
     assert it.as_dict()["free_energy"] == pytest.approx(fe.total, rel=1e-12)
@@ -272,29 +274,33 @@ def test_reset_starts_afresh_even_at_an_earlier_time(name):
 
 def test_aifc_steps_in_closed_form():
     model = AxisModel(1, 0.5)
-    cfg = ControllerConfig(kappa_u=2.0, **SIMPLE)
+    # Pi_mu = 1, Pi_o = 1/3: the optimum is 3/4 prior + 1/4 measurement, the flow decays at exp(-4/3 dt)
+    cfg = ControllerConfig(kappa_u=2.0, state_var=1.0, obs_var=3.0, control_var=7.0, kappa_x=1.0)
     c = make_controller("aifc", model, cfg)
     tgt_state = np.array([1.0, 0.5])
     tgt = _const_target(tgt_state)
     y0 = np.array([0.2, -0.3])
-    u0 = c.step(0.0, y0, 0.3, tgt)
+    u0 = c.step(1.0, y0, 1.3, tgt)
     it = c.internals
-    x0 = 0.5 * (tgt_state + y0)                     # first step: the eq. 7 optimum
+    x0 = 0.75 * tgt_state + 0.25 * y0               # first step: the eq. 7 optimum
     np.testing.assert_allclose(it.belief, x0, atol=1e-15)
     np.testing.assert_array_equal(it.prior, tgt_state)
     eps = y0 - x0
     np.testing.assert_allclose(it.error, eps, atol=1e-15)
     np.testing.assert_allclose(u0, [-2.0 * eps[0] + 0.5], atol=1e-15)   # k2 = kappa_u, dt = 0
+    assert it.t_s == 1.0 and it.t_act == 1.3
     y1 = np.array([0.6, 0.1])
-    u1 = c.step(0.25, y1, 0.55, tgt)
-    x_star = 0.5 * (tgt_state + y1)
-    x1 = x_star + math.exp(-2.0 * 0.25) * (x0 - x_star)   # eq. 4's exact flow step
+    u1 = c.step(1.25, y1, 1.55, tgt)
+    x_star = 0.75 * tgt_state + 0.25 * y1
+    x1 = x_star + math.exp(-4.0 / 3.0 * 0.25) * (x0 - x_star)   # eq. 4's exact flow step
     np.testing.assert_allclose(c.internals.belief, x1, atol=1e-14)
     eps1 = y1 - x1
     np.testing.assert_allclose(u1, [-2.0 * eps1[0] - 2.0 * 0.25 * eps1[0] + 0.5], atol=1e-14)
     it = c.internals
+    assert it.t_s == 1.25 and it.t_act == 1.55
     fe = aifc_free_energy(it.belief, it.prior, it.y, model.C, c.prec)
     assert it.free_energy.total == pytest.approx(fe.total, rel=1e-12)
+    np.testing.assert_allclose(c.prec.state, [1.0, 1.0]) and np.testing.assert_allclose(c.prec.obs, [1 / 3, 1 / 3])
 
 
 def test_pi_is_the_law_on_the_raw_error_at_the_sample_time():
@@ -308,9 +314,10 @@ def test_pi_is_the_law_on_the_raw_error_at_the_sample_time():
     assert it.as_dict()["free_energy"] is None
     np.testing.assert_array_equal(it.target, [2.0, 1.0])
     vel = make_controller("pi", AxisModel(1, 0.4), ControllerConfig(k1=2.0, k2=3.0))
-    vel.step(0.0, [0.5, 0.0], 0.1, _const_target([0.0, 0.25]))
-    u = vel.step(0.2, [0.5, 0.0], 0.3, _const_target([0.0, 0.25]))
-    np.testing.assert_allclose(u, [-3.0 * 0.5 - 2.0 * 0.2 * 0.5 + 0.25], atol=1e-15)
+    vel.step(1.0, [0.5, 0.0], 1.1, _const_target([0.0, 0.25]))
+    u = vel.step(1.2, [0.5, 0.0], 1.3, _const_target([0.0, 0.25]))
+    np.testing.assert_allclose(u, [-3.0 * 0.5 - 2.0 * 0.2 * 0.5 + 0.25], atol=1e-14)
+    assert vel.internals.t_s == 1.2 and vel.internals.t_act == 1.3
 
 
 def test_ppd_with_an_acceleration_input_keeps_k1_on_the_predicted_position():
@@ -323,18 +330,46 @@ def test_ppd_with_an_acceleration_input_keeps_k1_on_the_predicted_position():
 
 def test_smith_adds_the_models_own_motion_over_the_horizon():
     model = AxisModel(1, 0.5)
-    c = make_controller("smith", model, ControllerConfig(k1=0.0, k2=1.0, feedforward=False))
-    tgt = _const_target([0.0, 0.0])
-    u0 = c.step(0.0, [1.0, 0.0], 0.3, tgt)
+    c = make_controller("smith", model, ControllerConfig(k1=0.7, k2=1.0, feedforward=False))
+    tgt = _const_target([0.3, 0.0])
+    u0 = c.step(1.0, [1.0, 0.0], 1.3, tgt)
     np.testing.assert_allclose(c.internals.predicted, [1.0, 0.0], atol=0)   # no command yet: z = 0
-    np.testing.assert_allclose(u0, [-1.0], atol=1e-15)
+    np.testing.assert_allclose(u0, [-0.7], atol=1e-15)                      # dt = 0: no integral
     y1 = np.array([0.8, -0.2])
-    u1 = c.step(0.2, y1, 0.5, tgt)
-    z = lambda t: model.propagate(np.zeros(2), u0, max(t - 0.3, 0.0))   # u0 acts from 0.3
-    x_pred = y1 + z(0.5) - z(0.2)
-    np.testing.assert_allclose(c.internals.predicted, x_pred, atol=1e-15)
-    np.testing.assert_allclose(u1, [-x_pred[0]], atol=1e-15)
-    assert c.internals.belief is None
+    u1 = c.step(1.2, y1, 1.5, tgt)
+    z = lambda t: model.propagate(np.zeros(2), u0, max(t - 1.3, 0.0))   # u0 acts from 1.3
+    x_pred = y1 + z(1.5) - z(1.2)
+    it = c.internals
+    np.testing.assert_allclose(it.predicted, x_pred, atol=1e-15)
+    np.testing.assert_allclose(it.error, x_pred - [0.3, 0.0], atol=1e-15)
+    e_p = x_pred[0] - 0.3
+    np.testing.assert_allclose(u1, [-e_p - 0.7 * 0.2 * e_p], atol=1e-15)
+    assert it.belief is None and it.t_s == 1.2 and it.t_act == 1.5
+
+
+@pytest.mark.parametrize("name", ["daif", "smith", "daif+"])
+def test_rows_on_their_own_clocks_are_the_rows_alone(name):
+    """Rows of a batch need not share a clock: row 1 runs 10 s ahead of row 0."""
+    model = AxisModel(2, 0.3)
+    cfg = DAIFPlusConfig(k1=0.5, k2=1.2) if name == "daif+" else ControllerConfig(k1=0.5, k2=1.2)
+    bat = make_controller(name, model, cfg, batch=2)
+    alone = [make_controller(name, model, cfg, batch=1) for _ in range(2)]
+    rng = np.random.default_rng(7)
+    path = paper_line(1.0).state
+    for i in range(40):
+        t = np.array([0.02 * i, 10.0 + 0.02 * i])
+        y = rng.normal(0, 0.3, (2, 4))
+        u = bat.step(t, y, t + 0.2, path)
+        for r in range(2):
+            assert np.array_equal(u[r], alone[r].step(t[r:r + 1], y[r:r + 1], t[r:r + 1] + 0.2, path)[0]), (i, r)
+
+
+@pytest.mark.parametrize("name", ["daif", "aifc", "pi", "smith", "ppd", "daif+"])
+def test_constructed_directly_a_controller_flies_one_flight(name):
+    from daif_mav.core import CONTROLLERS
+    c = CONTROLLERS[name](AxisModel(2, 0.3))
+    assert c.B == 1
+    assert c.step(0.0, np.zeros(4), 0.1, paper_line().state).shape == (2,)
 
 
 # -- shapes ----------------------------------------------------------------------------------------
@@ -361,8 +396,11 @@ def test_one_flight_and_batch_shapes_of_commands_and_internals(name):
         assert ib.belief.shape == (2, 6) and ib.eps_obs.shape == (2, 6)
         assert isinstance(it.free_energy.total, float) and ib.free_energy.total.shape == (2,)
     d = it.as_dict()
-    assert set(d) >= {"t_s", "t_act", "y", "belief", "prior", "predicted", "target", "error", "a_bar",
-                      "command", "saturated", "free_energy"}
+    assert (set(d) >= {"t_s", "t_act", "y", "belief", "prior", "predicted", "target", "error", "a_bar",
+                      "command", "saturated", "free_energy"}) if name == "daif+" else (set(d) == {
+        "t_s", "t_act", "y", "belief", "prior", "predicted", "target", "error", "a_bar", "command",
+        "saturated", "free_energy"})
+    assert it.t_s == 0.2 and it.t_act == pytest.approx(0.4) and ib.t_s.tolist() == [0.2, 0.2]
 
 
 def test_internals_start_empty():

@@ -315,3 +315,33 @@ def test_phi_sum_rejects_eta_outside_0_T_and_no_commands():
     with pytest.raises(ValueError, match="^need at least one command$"):
         gamma_phi_sum(model, 0.01, 0.0, [])
     assert gamma_phi_sum(AxisModel(1, 0.0), 0.01, 0.0, [np.ones(1)]).shape == (2,)
+
+
+def test_gamma_answers_in_the_callers_shape_too():
+    pred = DelayPredictor(first_order_velocity(2, 0.4))
+    pred.reset(0.0, np.ones(2))
+    t = np.array([0.1])
+    assert pred.gamma(t, t + 0.2).shape == (1, 4) and pred.gamma(0.1, 0.3).shape == (4,)
+    np.testing.assert_allclose(pred.gamma(t, t + 0.2)[0], pred.gamma(0.1, 0.3), rtol=1e-14)
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_pieces_after_an_overtaking_command_end_with_it(batch):
+    """The plant's delay line after a shorter delay: the overtaken command never acts and the
+    newest acts to the end of the window (the buffer stays padded past it)."""
+    line = CommandLine(1, batch=batch)
+    line.reset(0.0 if batch == 1 else np.zeros(batch), np.ones((batch, 1)))
+    for t, u in ((0.4, 2.0), (0.6, 3.0), (0.5, 4.0)):      # 4 overtakes 3
+        line._push(t, np.full((batch, 1), u))
+    floats = batch == 1
+    for t0, t1 in ((0.0, 1.0), (0.55, 1.0), (0.7, 1.2)):
+        got = [(float(np.ravel(d)[0]), float(u[0, 0])) for _, d, u in line.pieces(t0, t1, floats)]
+        got = [(d, u) for d, u in got if d > 0.0]
+        ref = Reference(0.0, [1.0])
+        for t, u in ((0.4, [2.0]), (0.6, [3.0]), (0.5, [4.0])):
+            ref.push(t, u)
+        want = [(d, float(u[0])) for d, u in ref.pieces(t0, t1)]
+        assert [u for _, u in got] == [u for _, u in want], (t0, t1, got)
+        np.testing.assert_allclose([d for d, _ in got], [d for d, _ in want], atol=1e-15)
+    line._push(1.5, np.full((batch, 1), 5.0))                # and the next one follows as usual
+    assert line.command_at(1.4)[0, 0] == 4.0 and line.command_at(1.6)[0, 0] == 5.0
