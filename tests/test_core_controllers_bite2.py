@@ -345,6 +345,15 @@ def test_smith_adds_the_models_own_motion_over_the_horizon():
     e_p = x_pred[0] - 0.3
     np.testing.assert_allclose(u1, [-e_p - 0.7 * 0.2 * e_p], atol=1e-15)
     assert it.belief is None and it.t_s == 1.2 and it.t_act == 1.5
+    # third step: both commands have acted by t_s, z(t_s) != 0
+    y2 = np.array([0.5, 0.1])
+    c.step(1.8, y2, 2.1, tgt)
+
+    def z(t):
+        out = model.propagate(np.zeros(2), u0, min(max(t - 1.3, 0.0), 0.2))   # u0 over [1.3, 1.5)
+        return model.propagate(out, u1, t - 1.5) if t > 1.5 else out
+    np.testing.assert_allclose(c.internals.predicted, y2 + z(2.1) - z(1.8), atol=1e-14)
+    assert np.abs(z(1.8)).max() > 0.05
 
 
 @pytest.mark.parametrize("name", ["daif", "smith", "daif+"])
