@@ -345,3 +345,24 @@ def test_pieces_after_an_overtaking_command_end_with_it(batch):
         np.testing.assert_allclose([d for d, _ in got], [d for d, _ in want], atol=1e-15)
     line._push(1.5, np.full((batch, 1), 5.0))                # and the next one follows as usual
     assert line.command_at(1.4)[0, 0] == 4.0 and line.command_at(1.6)[0, 0] == 5.0
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_a_window_ending_at_an_activation_never_yields_the_next_command(batch):
+    """Every piece, zero-length ones included, carries a command that acts inside [t0, t1): a
+    plant step ending exactly where the next command starts reports the one that acted."""
+    line = CommandLine(1, batch=batch)
+    line.reset(0.0 if batch == 1 else np.zeros(batch), np.ones((batch, 1)))
+    t_next = 0.25 if batch == 1 else np.array([0.25, 0.2])     # row 1 switches earlier
+    line._push(t_next, np.full((batch, 1), 2.0))
+    floats = batch == 1
+    pieces = list(line.pieces(0.1, 0.25, floats))
+    if floats:
+        assert [(d, u[0, 0]) for _, d, u in pieces] == [(pytest.approx(0.15), 1.0)]
+        assert all(isinstance(d, float) for _, d, _ in pieces)      # the float fast path
+    else:
+        cmds = np.array([u[:, 0] for _, _, u in pieces])
+        durs = np.array([d for _, d, _ in pieces])
+        assert (cmds[:, 0] == 1.0).all()                   # row 0 never reaches its 2.0
+        np.testing.assert_allclose(durs.sum(axis=0), [0.15, 0.15], atol=1e-15)
+        assert cmds[-1, 1] == 2.0 and durs[-1, 1] == pytest.approx(0.05)
