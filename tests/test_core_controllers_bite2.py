@@ -416,3 +416,10 @@ def test_internals_start_empty():
     it = Internals()
     assert it.belief is None and it.eps_obs is None and it.free_energy is None
     assert all(v is None for v in it.as_dict().values())
+
+
+def test_pi_law_clamps_each_row_of_a_batch_stepped_with_one_float_dt():
+    law = PILaw(1, "acceleration", k1=1.0, k2=0.0, max_command=2.0, batch=2)
+    cmd = law(np.array([[-1.0, 0.0], [-5.0, 0.0]]), np.zeros((2, 2)), 0.1)
+    assert cmd.tolist() == [[1.0], [2.0]]
+    assert law.saturated.tolist() == [False, True] and law.saturations.tolist() == [0, 1]
