@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .controllers import ControllerConfig, DAIFController, Internals, Target, _col
+from .controllers import ControllerConfig, DAIFController, Internals, Target
 from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term
 from .models import AxisModel
 
