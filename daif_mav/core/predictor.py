@@ -42,12 +42,12 @@ class CommandLine:
         self.clear()
 
     def __len__(self) -> int:
-        return self._n - self._lo
+        return self._n
 
     @property
     def start(self) -> float:
         """The oldest time a lookup may ask for (the latest over the rows)."""
-        return float(self._t[:, self._lo].max()) if self._n > self._lo else float("inf")
+        return float(self._t[:, 0].max()) if self._n else float("inf")
 
     def clear(self) -> None:
         """Forget every command (the next push or reset starts a new history)."""
@@ -55,7 +55,7 @@ class CommandLine:
         self._t = np.full((B, cap), np.inf)
         self._u = np.zeros((B, cap, self.m))
         self._z = np.zeros((B, cap, self._n_shadow))
-        self._n = self._lo = 0
+        self._n = 0
         self._hint = np.zeros(B, dtype=np.int64)
         self._forget = None
 
@@ -73,8 +73,8 @@ class CommandLine:
     def _find(self, t) -> int | np.ndarray:
         """Per row, the index of the command acting at t (the last activation <= t): one int
         when it is the same for every row."""
-        lo, last, T = self._lo, self._n - 1, self._t
-        if last < lo:
+        last, T = self._n - 1, self._t
+        if last < 0:
             raise ValueError("no commands: call reset() or push() first")
         if self.B == 1:
             t0 = float(t) if not isinstance(t, np.ndarray) else float(t[0])
@@ -83,8 +83,8 @@ class CommandLine:
             row = T[0]
             j = min(int(self._hint[0]) + 1, last)   # one entry on from the last answer, usually
             if not (row[j] <= t0 < row[j + 1]):
-                j = lo + int(np.searchsorted(row[lo:last + 1], t0, side="right")) - 1
-                if j < lo:
+                j = int(np.searchsorted(row[:last + 1], t0, side="right")) - 1
+                if j < 0:
                     self._too_old(t0)
             self._hint[0] = j
             return j
@@ -96,14 +96,14 @@ class CommandLine:
             fwd = T[rows, j + 1] <= t     # T is padded with inf past the newest command
             back = T[rows, j] > t
             if not (fwd.any() or back.any()):
-                if j.min() < lo:
+                if j.min() < 0:
                     self._too_old(float(np.min(t)))
                 self._hint = j
                 return j
             j = j + fwd - back
-        j = np.array([lo + int(np.searchsorted(T[r, lo:last + 1], tr, side="right")) - 1
+        j = np.array([int(np.searchsorted(T[r, :last + 1], tr, side="right")) - 1
                       for r, tr in zip(rows, np.broadcast_to(t, (self.B,)))])
-        if j.min() < lo:
+        if j.min() < 0:
             self._too_old(float(np.min(t)))
         self._hint = j
         return j
@@ -128,7 +128,7 @@ class CommandLine:
 
     def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
         """Command u (B, m) acts from t_act on, until the next push."""
-        if self._n == self._lo:
+        if self._n == 0:
             self.reset(t_act, u)
             return
         if self.B == 1 and not isinstance(t_act, np.ndarray):   # one flight: a float compare
@@ -151,9 +151,9 @@ class CommandLine:
 
     def _overtake(self, t_act: np.ndarray, over: np.ndarray, z_act):
         """The overtaken commands of each row collapse onto t_act; returns z_act."""
-        lo, last, T = self._lo, self._n - 1, self._t
+        last, T = self._n - 1, self._t
         for r in np.flatnonzero(over):
-            i = lo + int(np.searchsorted(T[r, lo:last + 1], t_act[r], side="left"))
+            i = int(np.searchsorted(T[r, :last + 1], t_act[r], side="left"))
             T[r, i:last + 1] = t_act[r]
             z_act = self._restart_shadow(r, i, t_act[r], z_act)
         self._hint = np.minimum(self._hint, last)
@@ -165,21 +165,21 @@ class CommandLine:
 
     def _make_room(self) -> None:
         """Drop what no lookup from ``forget_before``'s time on needs, or grow."""
-        lo, n = self._lo, self._n
-        keep = lo
+        n = self._n
+        keep = 0
         if self._forget is not None:
             T = self._t
-            need = [lo + int(np.searchsorted(T[r, lo:n], tf, side="right")) - 1
+            need = [int(np.searchsorted(T[r, :n], tf, side="right")) - 1
                     for r, tf in zip(self._rows, np.broadcast_to(self._forget, (self.B,)))]
-            keep = max(lo, min(need))
-        if keep - lo < self._cap // 4:  # not enough to drop: grow
+            keep = max(0, min(need))
+        if keep < self._cap // 4:  # not enough to drop: grow
             self._cap *= 2
         for name, fill in (("_t", np.inf), ("_u", 0.0), ("_z", 0.0)):
             old = getattr(self, name)
             new = np.full((self.B, self._cap) + old.shape[2:], fill)
             new[:, :n - keep] = old[:, keep:n]
             setattr(self, name, new)
-        self._n, self._lo = n - keep, 0
+        self._n = n - keep
         self._hint = np.clip(self._hint - keep, 0, max(self._n - 1, 0))
 
     def forget_before(self, t) -> None:
@@ -245,14 +245,14 @@ class DelayPredictor(CommandLine):
 
     def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
         """``z_act`` is ``_shadow(t_act)`` if the caller has it (else computed here)."""
-        if z_act is None and self._n > self._lo:
+        if z_act is None and self._n:
             last = self._n - 1
             z_act = self.model.propagate(self._z[:, last], self._u[:, last], self._since(t_act, last))
         super()._push(t_act, u, z_act)
 
     def _restart_shadow(self, r: int, i: int, t: float, z_act):
         z_act = np.array(z_act, dtype=float)
-        if i == self._lo:      # every buffered command overtaken: a new history
+        if i == 0:             # every buffered command overtaken: a new history
             z_act[r] = 0.0
         else:                  # from the last command activated before t
             z_act[r] = self.model.propagate(self._z[r, i - 1], self._u[r, i - 1], t - self._t[r, i - 1])
