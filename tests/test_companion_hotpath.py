@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from daif_mav.companion import Companion, CompanionConfig
+from daif_mav.companion import CompanionConfig, Vehicle
 from daif_mav.companion.flight import (MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, MAX_ABS_POSITION_M,
                                        MAX_ABS_VELOCITY_M_S, PROFILES, FlightLoop, bound_setpoint,
                                        bound_values, validate_sample)
@@ -41,7 +41,7 @@ class EndpointStub:
 
 
 def _tracking_companion(**cfg):
-    c = Companion(CompanionConfig(quiet=True, delay="0.1", **cfg).validate(), out=io.StringIO())
+    c = Vehicle(CompanionConfig(quiet=True, delay="0.1", **cfg).validate(), out=io.StringIO())
     c.ep = EndpointStub()
     c.target_sysid = 1
     c.flavour = "px4"

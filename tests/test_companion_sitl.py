@@ -99,11 +99,11 @@ def test_telemetry_blackout_holds_then_recovers():
         emu.downlink.loss = 1.0
         t1 = emu.now()
         while emu.now() < t1 + 3.0:
-            events.append(("dark", companion._failsafe))
+            events.append(("dark", companion.vehicle.failsafe))
             await asyncio.sleep(0.02)
         emu.downlink.loss = 0.0
         while True:
-            events.append(("lit", companion._failsafe))
+            events.append(("lit", companion.vehicle.failsafe))
             await asyncio.sleep(0.02)
 
     f = flight(duration_s=16.0, during=blackout, speedup=4.0, gust=False)

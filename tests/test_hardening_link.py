@@ -84,7 +84,7 @@ def test_a_second_autopilot_on_the_port_does_not_confuse_the_companion():
     f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=second), 60.0))
     m = f.metrics
     state["spy"].check()
-    assert f.companion.target_sysid == 1
+    assert f.companion.vehicle.target_sysid == 1
     assert f.companion.counters["ignored_other_system"] > 200, f.companion.counters
     assert state["setpoints_to_2"] == 0, state      # the companion's stream stayed on system 1
     assert m["rms_cross_track_m"] < 0.35, m          # as without the second autopilot

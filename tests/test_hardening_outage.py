@@ -48,10 +48,11 @@ async def test_emulator_killed_and_restarted_the_companion_holds_then_yields_to_
     sim = await _spawn(*sim_args)
     try:
         spy = await asyncio.wait_for(spy_when_ready(comp), 30)
-        await _until(lambda: comp.phase == "tracking" and comp._last_t_s - comp._t_track0 > 5.0,
+        v = comp.vehicle
+        await _until(lambda: v.phase == "tracking" and v._last_t_s - v._t_track0 > 5.0,
                      30, "5 s of tracking")
         await _kill(sim)                                          # SIGKILL
-        await _until(lambda: comp._failsafe, 5, "the companion's no-telemetry failsafe")
+        await _until(lambda: v.failsafe, 5, "the companion's no-telemetry failsafe")
         sent = comp.metrics.setpoints
         await asyncio.sleep(0.3)
         assert comp.metrics.setpoints > sent + 3                 # still streaming zero velocity

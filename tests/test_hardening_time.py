@@ -11,7 +11,7 @@ import pytest
 
 from hypothesis import given, settings, strategies as st
 
-from daif_mav.companion import Companion, CompanionConfig
+from daif_mav.companion import CompanionConfig, Vehicle
 from daif_mav.link import mavlink as mav
 
 
@@ -28,7 +28,7 @@ class FlightStub:
 
 
 def _companion():
-    c = Companion(CompanionConfig(quiet=True).validate(), out=io.StringIO())
+    c = Vehicle(CompanionConfig(quiet=True).validate(), out=io.StringIO())
     c.flight = FlightStub()
     c._t_track0 = 0.0
     return c

@@ -247,13 +247,13 @@ def test_horizon_never_below_the_round_trip_and_jumps_are_events(monkeypatch):
     import types
 
     from daif_mav.companion import daemon
-    from daif_mav.companion.daemon import Companion
+    from daif_mav.companion.daemon import Vehicle
 
     now = _time.monotonic_ns()
     monkeypatch.setattr(daemon, "time", types.SimpleNamespace(monotonic_ns=lambda: now,
                                                               monotonic=lambda: now / 1e9))
     out = io.StringIO()
-    c = Companion(CompanionConfig(quiet=True).validate(), out=out)
+    c = Vehicle(CompanionConfig(quiet=True).validate(), out=out)
     off = 5_000_000_000
     for k in range(20):  # 300 ms round trips, remote clock = local + 5 s
         t = now - (20 - k) * 100_000_000

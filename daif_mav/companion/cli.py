@@ -2,7 +2,8 @@
 
 Exit status: 0 flew to the end (--duration, Ctrl-C, SIGTERM); 1 the flight could not go on (no
 autopilot, not ready in time, refused); 2 a usage error; 3 the operator took over (mode change,
-disarm, landing): the companion stopped streaming and sent nothing more.
+disarm, landing): the companion stopped streaming and sent nothing more. With --fleet: 1 if any
+vehicle's flight could not go on, else 3 if an operator took any over, else 0.
 """
 
 from __future__ import annotations
@@ -14,14 +15,18 @@ import sys
 from daif_mav.cli import UsageError
 
 from .config import ConfigError, add_arguments, from_args
-from .daemon import EXIT_TAKEOVER, Companion, CompanionError, summary_table
+from .daemon import EXIT_TAKEOVER, Companion, CompanionError, fleet_table, summary_table
 
 
 def make_sink(cfg, app_id: str = "daif-mav"):
-    """The rerun dashboard sink for --rrd / --viewer (None when neither is asked for)."""
+    """The rerun dashboard sink for --rrd / --viewer (None when neither is asked for); with
+    --fleet one recording, each vehicle under ``vehicles/<sysid>/``."""
     if not cfg.rrd and not cfg.viewer:
         return None
     from daif_mav.viz import RerunSink
+    if cfg.fleet:
+        from daif_mav.viz import FleetSink
+        return FleetSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer)
     return RerunSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer)
 
 
@@ -41,18 +46,30 @@ def run(args) -> int:
         cfg = from_args(args)
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
-    companion = Companion(cfg, sink=make_sink(cfg))
     try:
-        doc = asyncio.run(fly(companion))
+        if cfg.workers > 1:
+            from .workers import run_sharded
+            doc = run_sharded(cfg)
+            companion = None
+        else:
+            companion = Companion(cfg, sink=make_sink(cfg))
+            doc = asyncio.run(fly(companion))
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
     except CompanionError as exc:
         print(f"daif-mav companion: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:
         raise UsageError(f"--connect {cfg.connect}: {exc.strerror or exc}") from None
-    print(summary_table([doc]))
-    if companion.exit_reason:
+    if companion is not None and companion.exit_reason:
         print(f"stopped: {companion.exit_reason}", file=sys.stderr)
-    return EXIT_TAKEOVER if doc["operator_takeover"] else 0
+    if not cfg.fleet:
+        print(summary_table([doc]))
+        return EXIT_TAKEOVER if doc["operator_takeover"] else 0
+    print(fleet_table(doc))
+    if doc["fleet"]["errors"]:
+        return 1
+    return EXIT_TAKEOVER if doc["fleet"]["takeovers"] else 0
 
 
 def register(sub) -> None:

@@ -37,7 +37,7 @@ class CompanionConfig:
     tlog: str | None = None
     metrics: str | None = None
     sysid: int = 245
-    target_sysid: int | None = None
+    target_sysid: str | None = None  # one system id, or with --fleet a list "1,2,5" (TOML: a list)
     target_compid: int = 1
     autopilot: str = "auto"
     max_speed: float = 5.0
@@ -53,6 +53,13 @@ class CompanionConfig:
     model_dead_time: float | None = None
     disturbance_rw: float | None = None
     quiet: bool = False
+    path_offset: str | None = None
+    fleet: bool = False
+    fleet_file: str | None = None
+    fleet_spacing: float = 10.0
+    min_separation: float | None = None
+    separation_hold: bool = False
+    workers: int = 1
     signing_key: str | None = field(default=None, repr=False)  # never shown: key material
 
     # -- derived ---------------------------------------------------------------------------
@@ -61,13 +68,30 @@ class CompanionConfig:
         return None if self.delay == "auto" else float(self.delay)
 
     def make_path(self) -> WaypointPath:
-        return build_path(self.path, self.speed)
+        path = build_path(self.path, self.speed)
+        if self.path_offset:
+            path = shift_path(path, parse_offset(self.path_offset))
+        return path
+
+    @property
+    def target_sysids(self) -> tuple[int, ...] | None:
+        """``--target-sysid`` as system ids (None: every autopilot heard / the first one)."""
+        v = self.target_sysid
+        if v is None:
+            return None
+        if isinstance(v, (list, tuple)):
+            return tuple(int(x) for x in v)
+        if isinstance(v, int):
+            return (v,)
+        return tuple(int(x) for x in str(v).split(","))
 
     def validate(self) -> "CompanionConfig":
+        from .fleet import expand_connection
         try:
-            parse_connection(self.connect)
+            for text in expand_connection(self.connect):
+                parse_connection(text)
         except ValueError as exc:
-            raise ConfigError(f"--connect: {exc}") from None
+            raise ConfigError(f"--connect: {exc}".replace("--connect: --connect:", "--connect:")) from None
         names = list(CONTROLLERS) + ["onboard"]
         if self.controller not in names:
             raise ConfigError(f"--controller must be one of {', '.join(names)}, got {self.controller!r}")
@@ -94,10 +118,35 @@ class CompanionConfig:
                 raise ConfigError(f"--{name.replace('_', '-')} must be a number >= 0, got {v!r}")
         if self.rate > 1000:
             raise ConfigError(f"--rate must be <= 1000 Hz, got {self.rate}")
-        for name in ("sysid", "target_sysid"):
+        if not (isinstance(self.sysid, int) and 1 <= self.sysid <= 255):
+            raise ConfigError(f"--sysid must be between 1 and 255, got {self.sysid!r}")
+        try:
+            ids = self.target_sysids
+        except (TypeError, ValueError):
+            raise ConfigError(f"--target-sysid must be system ids 1..255 (with --fleet a list "
+                              f"like 1,2,5), got {self.target_sysid!r}") from None
+        if ids is not None:
+            if not ids or any(not 1 <= i <= 255 for i in ids) or len(set(ids)) != len(ids):
+                raise ConfigError(f"--target-sysid must be distinct system ids 1..255, got {self.target_sysid!r}")
+            if len(ids) > 1 and not self.fleet:
+                raise ConfigError(f"--target-sysid {self.target_sysid} names several vehicles: add --fleet")
+        if self.path_offset is not None:
+            try:
+                parse_offset(self.path_offset)
+            except ValueError as exc:
+                raise ConfigError(f"--path-offset: {exc}") from None
+        if not (isinstance(self.workers, int) and 1 <= self.workers <= 64):
+            raise ConfigError(f"--workers must be between 1 and 64, got {self.workers!r}")
+        if self.workers > 1 and not self.fleet:
+            raise ConfigError("--workers shards a fleet: add --fleet")
+        for name in ("fleet_spacing", "min_separation"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, int) and 1 <= v <= 255):
-                raise ConfigError(f"--{name.replace('_', '-')} must be between 1 and 255, got {v!r}")
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"--{name.replace('_', '-')} must be a number >= 0, got {v!r}")
+        if self.separation_hold and not self.min_separation:
+            raise ConfigError("--separation-hold needs --min-separation M")
+        if (self.fleet_file or self.min_separation) and not self.fleet:
+            raise ConfigError(f"--{'fleet-file' if self.fleet_file else 'min-separation'} applies to a fleet: add --fleet")
         if self.signing_key is not None:
             try:
                 load_signing_key(self.signing_key)
@@ -110,6 +159,26 @@ class CompanionConfig:
         except (OSError, ValueError) as exc:
             raise ConfigError(f"--path: {exc}") from None
         return self
+
+
+def parse_offset(text) -> tuple[float, float]:
+    """``"N,E"`` (metres) or a 2-list, as (north, east)."""
+    parts = text if isinstance(text, (list, tuple)) else str(text).split(",")
+    try:
+        n, e = (float(v) for v in parts)
+    except (TypeError, ValueError):
+        raise ValueError(f"expected N,E in metres, got {text!r}") from None
+    if not (math.isfinite(n) and math.isfinite(e)):
+        raise ValueError(f"expected finite N,E in metres, got {text!r}")
+    return n, e
+
+
+def shift_path(path: WaypointPath, offset_ne: tuple[float, float]) -> WaypointPath:
+    """The same path moved by ``offset_ne`` (north, east) metres."""
+    pts = path.points.copy()
+    pts[:, 0] += offset_ne[0]
+    pts[:, 1] += offset_ne[1]
+    return WaypointPath(pts, path.speed_mps, path.t0_s, extend=path.extend)
 
 
 def build_path(spec: str, speed_mps: float) -> WaypointPath:
@@ -129,7 +198,7 @@ def build_path(spec: str, speed_mps: float) -> WaypointPath:
 
 
 HELP = {
-    "connect": "MAVLink connection: udpin://0.0.0.0:14540, udp://:14540, 127.0.0.1:14550 (UDP, listening), udpout:HOST:PORT, tcp:HOST:5760, /dev/ttyACM0, /dev/ttyUSB0,57600, COM3, serial:/dev/ttyUSB0:921600",
+    "connect": "MAVLink connection: udpin://0.0.0.0:14540, udp://:14540, 127.0.0.1:14550 (UDP, listening), udpout:HOST:PORT, tcp:HOST:5760, /dev/ttyACM0, /dev/ttyUSB0,57600, COM3, serial:/dev/ttyUSB0:921600; a fleet: a port range udpin://0.0.0.0:14541-14550 (one port per vehicle) or several separated by spaces",
     "controller": "daif (default), aifc, pi, smith, or onboard (the autopilot tracks streamed target position+velocity)",
     "setpoint": "send velocity (default) or acceleration setpoints",
     "path": "'paper' (the paper's line, default), 'line:N0,E0,N1,E1', or a waypoint file (lines 'north,east[,down]' in m)",
@@ -143,7 +212,7 @@ HELP = {
     "tlog": "write every MAVLink message both ways to this .tlog file",
     "metrics": "write the flight's metrics to this JSON file at the end",
     "sysid": "this companion's MAVLink system id (default 245)",
-    "target_sysid": "autopilot system id to fly (default: the first autopilot heard)",
+    "target_sysid": "autopilot system id to fly (default: the first autopilot heard); with --fleet a list, e.g. 1,2,5 (default: every autopilot heard)",
     "target_compid": "autopilot component id (default 1)",
     "autopilot": "auto (from its HEARTBEAT, default), px4 or ardupilot",
     "max_speed": "clamp of every velocity command, m/s (default 5)",
@@ -159,6 +228,13 @@ HELP = {
     "model_dead_time": "override the modelled autopilot dead time, s",
     "disturbance_rw": "daif+: random-walk density of the inferred disturbance, (m/s^2)^2/s (default 1e-4: slow beside the loop)",
     "quiet": "no live status line",
+    "path_offset": "move the path by N,E metres (the vehicle's own local frame)",
+    "fleet": "fly every autopilot heard (or those of --target-sysid), each with its own controller, clock, sequence and failsafe",
+    "fleet_file": "TOML file of per-vehicle options: [vehicles.<sysid>] path, altitude, speed, controller, offset, home, ... ([defaults] for all)",
+    "fleet_spacing": "default path offset between vehicles: system id s flies the path moved (s - 1) x this many metres to the right of its first leg (default 10)",
+    "min_separation": "warn when two vehicles' predicted positions (common frame) come within this many metres",
+    "separation_hold": "with --min-separation: the higher system id of each close pair holds (zero velocity) until they are apart",
+    "workers": "with --fleet: shard the vehicles over K processes behind one link (default 1)",
     "signing_key": "MAVLink 2 signing: 64 hex digits or a key file with mode 0600; unsigned or replayed telemetry is ignored (counted)",
 }
 

@@ -26,6 +26,7 @@ leaves (:func:`bound_setpoint`), whatever the controller computed.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import math
 import sys
@@ -41,11 +42,11 @@ from daif_mav.link.signing import key_id, load_signing_key
 from daif_mav.records import Event
 
 from .config import CompanionConfig
-from .flight import (MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PROFILES, FlightLoop,
-                     FlightMetrics, bound_values, validate_sample)
-
-WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, TAKEN_OVER, DONE = (
-    "waiting", "preparing", "taking off", "tracking", "holding", "taken over", "done")
+from .fleet import (FleetSpec, SeparationWatch, expand_connection, fleet_document, fleet_status_line,
+                    home_from_global)
+from .flight import (DONE, HOLDING, MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PREPARING, PROFILES,
+                     TAKEN_OVER, TAKING_OFF, TRACKING, WAITING, FlightLoop, FlightMetrics, bound_values,
+                     validate_sample)
 
 #: exit status of `daif-mav companion` when the operator took the vehicle over
 EXIT_TAKEOVER = 3
@@ -59,30 +60,59 @@ class CompanionError(Exception):
     """The flight cannot go on (no autopilot, arming refused for too long...): one-line reason."""
 
 
-class Companion:
-    """Runs one flight. ``await run()`` returns when tracking ends or ``stop()`` is called.
+class VehicleLink:
+    """What one vehicle's unit sends through: the shared endpoint, addressed to its autopilot
+    (on a shared port each system's frames go back to the address its own come from)."""
+
+    __slots__ = ("ep", "sysid")
+
+    def __init__(self, ep, sysid: int):
+        self.ep, self.sysid = ep, sysid
+
+    def send(self, msg) -> bool:
+        return self.ep.send(msg, system=self.sysid)
+
+    def send_packed(self, packer, *fields) -> bool:
+        return self.ep.send_packed(packer, *fields, system=self.sysid)
+
+    @property
+    def counters(self):
+        return self.ep.counters
+
+
+class Vehicle:
+    """One autopilot's flight: sequence, clock, controller, failsafe, takeover watch and metrics.
+
+    The unit a :class:`Companion` runs per system id (one for the single-vehicle companion, one
+    per autopilot with ``--fleet``). It never touches a socket: what it sends goes through
+    ``ep`` (a :class:`VehicleLink`), what it receives is handed to :meth:`_on_message` /
+    :meth:`_on_batch_end` by the companion's reader, and :meth:`health` is called by the
+    companion's ticker. ``await run()`` flies until ``stop()`` (or ``--duration``), then holds.
 
     Args:
-        config: validated options.
+        config: validated options of this vehicle (a fleet file may change them per vehicle).
+        sysid: the autopilot's system id.
         sink: optional dashboard sink (``log_step``, ``log_event``, ``log_path``, ``close``).
         truth: optional callable returning the emulator's ground truth (``.position``,
             ``.velocity``) for the dashboard; never used for control.
         configured_delay_s: the emulator's configured up + down latency, for the dashboard.
+        tag: prefix of the event lines (``"companion"``; ``"vehicle 3"`` in a fleet).
     """
 
-    def __init__(self, config: CompanionConfig, sink=None, truth=None,
-                 configured_delay_s: float | None = None, out=None):
+    def __init__(self, config: CompanionConfig, sysid: int | None = None, sink=None, truth=None,
+                 configured_delay_s: float | None = None, out=None, tag: str = "companion"):
         self.cfg = config
         self.sink = sink
         self.truth = truth
         self.configured_delay_s = configured_delay_s
         self.out = out or sys.stderr
+        self.tag = tag
         self.counters: Counter = Counter()
         self.metrics = FlightMetrics(config.settle)
         self.clock = RemoteClock()
         self.phase = WAITING
         self.flavour: str | None = None if config.autopilot == "auto" else config.autopilot
-        self.target_sysid = config.target_sysid
+        self.target_sysid = sysid
         self.mode = "?"
         self.armed = False
         self.landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state, once heard
@@ -96,7 +126,6 @@ class Companion:
         self._horizon_ref_s: float | None = None  # slow average of the horizon (jump events)
         self.flight: FlightLoop | None = None
         self.ep = None
-        self.tlog: TlogWriter | None = None
         self._stop = asyncio.Event()
         self._heartbeat_seen = asyncio.Event()
         self._sample = None            # (t_s, y = [pos, vel], rx_ns) of the last accepted sample
@@ -111,10 +140,13 @@ class Companion:
         self._t_track0: float | None = None
         self._reboot_candidates: list[float] = []  # samples on a new, earlier timeline
         self._home_amsl_m: float | None = None
+        self.home_lat_lon: tuple[float, float] | None = None  # HOME_POSITION (or GLOBAL_POSITION_INT - local)
+        self._home_from_position = True  # until a HOME_POSITION comes
+        self.predicted_ned: np.ndarray | None = None  # the controller's delay-horizon position
+        self.held = False              # the separation watch holds this vehicle (zero velocity)
         self._failsafe = False
-        self._status_ns = 0
-        self._tasks: list[asyncio.Task] = []
         self.exit_reason = ""
+        self.error: str | None = None  # why the flight could not go on (a fleet carries on)
 
     # -- public ----------------------------------------------------------------------------
     def stop(self, reason: str = "stop requested") -> None:
@@ -122,43 +154,42 @@ class Companion:
             self.exit_reason = reason
             self._stop.set()
 
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
     async def run(self) -> dict:
-        """Fly; returns the metrics document (also written to ``--metrics``)."""
-        cfg = self.cfg
-        if cfg.tlog:
-            self.tlog = TlogWriter(cfg.tlog)
-        self.ep = await open_endpoint(cfg.connect, source_system=cfg.sysid,
-                                      source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
-                                      on_message=self._on_message, on_batch_end=self._on_batch_end)
-        if cfg.signing_key:  # sign everything sent; unsigned / replayed input is dropped, counted
-            key = load_signing_key(cfg.signing_key)
-            self.ep.setup_signing(key, sign_outgoing=True)
-            self.say(f"MAVLink 2 signing on (key id {key_id(key)})")
-        self.ep.peer_system = cfg.target_sysid  # reply to our autopilot only (set on its HEARTBEAT)
+        """Fly this vehicle until stopped (``--duration``, takeover, ``stop()``), then hold;
+        returns its metrics document. A :class:`CompanionError` (not ready, refused) is raised
+        after the hold."""
         self._fault = asyncio.get_running_loop().create_future()
-        self._tasks = [asyncio.create_task(coro, name=name) for name, coro in (
-            ("controller", self._controller()),
-            ("heartbeat", self._heartbeat()), ("health", self._health()))]
-        sequence = asyncio.create_task(self._sequence(), name="sequence")
-        stop = asyncio.create_task(self._stop.wait())
+        tasks = [asyncio.create_task(self._sequence(), name=f"{self.tag} sequence"),
+                 asyncio.create_task(self._controller(), name=f"{self.tag} controller"),
+                 asyncio.create_task(self._stop.wait())]
         try:
-            done, _ = await asyncio.wait({sequence, stop, *self._tasks}, return_when=asyncio.FIRST_COMPLETED)
+            done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
             for task in done:
-                if task is not stop and task.exception() is not None:
+                if task is not tasks[2] and task.exception() is not None:
                     raise task.exception()
-                if task is not stop and task is not sequence:
-                    raise RuntimeError(f"the {task.get_name()} task ended unexpectedly")
+        except CompanionError as exc:
+            self.error = str(exc)
+            raise
         finally:
-            sequence.cancel()
-            stop.cancel()
-            await self._shutdown()
-        return self.metrics.document(cfg.controller)
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await self._finish()
+        return self.document()
+
+    def document(self) -> dict:
+        """The metrics document of this vehicle (``--metrics``; one entry of a fleet's)."""
+        return self.metrics.document(self.flight.name if self.flight is not None else self.cfg.controller)
 
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
         if sys.stderr.isatty() and not self.cfg.quiet:
             self.out.write("\r\033[K")
-        self.out.write(f"[companion] {text}\n")
+        self.out.write(f"[{self.tag}] {text}\n")
         self.out.flush()
         if self.sink is not None:
             t = self._last_t_s if self._last_t_s is not None else 0.0
@@ -241,19 +272,13 @@ class Companion:
 
     # -- tasks -----------------------------------------------------------------------------
     def _on_message(self, rx) -> None:
-        """The reader: called by the endpoint for every message it decodes."""
+        """The reader, for this vehicle's messages: the companion hands it every message whose
+        source system is this vehicle's (from the address that system is known at)."""
         msg = rx.msg
         mid = msg.get_msgId()
-        if (rx.source is not None and self.target_sysid is not None and msg.get_srcSystem() == self.target_sysid
-                and self.ep.address_of(self.target_sysid) not in (None, rx.source)):
-            self.counters["ignored_other_address"] += 1  # our autopilot's id from elsewhere: spoofed
-            return
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             if not self._reordered(msg):
                 self._on_heartbeat(msg)
-            return
-        if self.target_sysid is None or msg.get_srcSystem() != self.target_sysid:
-            self.counters["ignored_other_system"] += 1
             return
         self._reordered(msg)  # keeps the newest sequence number
         if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
@@ -268,6 +293,11 @@ class Companion:
                 self.counters["clock_resets"] = self.clock.resets
         elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             self._home_amsl_m = (msg.alt - msg.relative_alt) / 1000.0
+            if self._home_from_position and self._position is not None:  # until a HOME_POSITION
+                self.home_lat_lon = home_from_global(msg.lat / 1e7, msg.lon / 1e7, self._position[0])
+        elif mid == mav.MAVLINK_MSG_ID_HOME_POSITION:
+            self.home_lat_lon = (msg.latitude / 1e7, msg.longitude / 1e7)
+            self._home_from_position = False
         elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             self._on_landed_state(msg.landed_state)
         elif mid == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
@@ -296,6 +326,8 @@ class Companion:
         if last is not None and now - self._last_seq_ns < 1_000_000_000 and 0 < (last - seq) % 256 < 128:
             self.counters["reordered_heartbeats"] += msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT
             return True
+        if last is not None and now - self._last_seq_ns < 1_000_000_000:
+            self.metrics.frames_lost += (seq - last - 1) % 256  # gaps: link loss, full socket buffers
         self._last_seq, self._last_seq_ns = seq, now
         return False
 
@@ -303,11 +335,6 @@ class Companion:
         if msg.autopilot == mav.MAV_AUTOPILOT_INVALID or msg.type == mav.MAV_TYPE_GCS:
             return
         src = msg.get_srcSystem()
-        if self.target_sysid is None:
-            if msg.get_srcComponent() != self.cfg.target_compid:
-                return
-            self.target_sysid = src
-            self.ep.peer_system = src
         if src != self.target_sysid:
             self.counters["ignored_other_system"] += 1
             return
@@ -413,6 +440,7 @@ class Companion:
         self._sample_fresh = False
         if not self._controlling or self.phase != TRACKING or self._failsafe:
             return
+        self.metrics.tracking_samples += 1
         try:
             self._control_step()
         except Exception as exc:  # the run ends with it (the endpoint would only count it)
@@ -439,15 +467,23 @@ class Companion:
             self.counters[f"controller: {exc}"] += 1
             fl.reset()
             return
-        self._send_setpoint(self._mask, cmd)
+        if self.held:  # the separation watch: stay put until the pair is apart again
+            self._send_stop()
+        else:
+            self._send_setpoint(self._mask, cmd)
+        self.metrics.control_setpoints += 1
         latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
         rec = fl.record()  # bookkeeping after the setpoint is out
+        self.predicted_ned = rec.predicted[:3] if rec.predicted is not None else y[:3]
         rec.loop_latency_ms = latency_ms
         rec.telemetry_age_s = age
         rec.configured_delay_s = self.configured_delay_s
         t_track = t_s - self._t_track0
+        m = self.metrics
+        if latency_ms > m.window_latency_max_ms:
+            m.window_latency_max_ms = latency_ms
         if t_track >= cfg.settle:
-            self.metrics.latency_ms.append(latency_ms)
+            m.latency_ms.append(latency_ms)
         if self.truth is not None:
             tr = self.truth()
             rec.truth = np.concatenate((tr.position, tr.velocity))
@@ -479,55 +515,41 @@ class Companion:
             self._horizon_ref_s = ref + 0.02 * (horizon - ref)
         return age, horizon
 
-    async def _heartbeat(self) -> None:
-        """HEARTBEAT at 1 Hz; TIMESYNC requests at 10 Hz of the autopilot's clock."""
-        next_hb = 0.0
-        while True:
-            now = time.monotonic()
-            if now >= next_hb:
-                next_hb = now + 1.0
-                self._send(mav.MAVLink_heartbeat_message(
-                    mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3))
-            if self.target_sysid is not None:
-                self._send(mav.MAVLink_timesync_message(0, self.clock.request(time.monotonic_ns())))
-            await asyncio.sleep(0.1 / min(max(self.clock.rate, 1.0), 20.0))
-
-    async def _health(self) -> None:
-        """20 Hz of the autopilot's clock: freshness, hold streaming, status line."""
+    def health(self, now_ns: int) -> None:
+        """The companion's ticker, 20 Hz of the autopilot's clock: telemetry freshness (stop
+        motion when it stops, resume when it comes back) and hold streaming."""
         cfg = self.cfg
-        while True:
-            await asyncio.sleep(0.05 / min(max(self.clock.rate, 1.0), 20.0))
-            now = time.monotonic_ns()
-            # --telemetry-timeout is autopilot time (an emulator may run faster than wall time)
-            stale = self._last_rx_ns == 0 or (now - self._last_rx_ns) / 1e9 * self.clock.rate > cfg.telemetry_timeout
-            if self.phase == TRACKING:
-                if stale and not self._failsafe:
-                    self._failsafe = True
-                    self.say(f"no telemetry for {cfg.telemetry_timeout:g} s: stopping motion (zero velocity)",
-                             "failsafe", "WARN")
-                if self._failsafe:
-                    if not stale:
-                        self._failsafe = False
-                        self.flight.reset()
-                        self.say("telemetry back: resuming tracking", "failsafe")
-                    else:
-                        self._send_stop()
-            elif self.phase in (PREPARING, HOLDING) and self.flavour == "px4":
-                self._send_stop()  # PX4 enters (and stays in) OFFBOARD only while setpoints stream
-            if sys.stderr.isatty() and not cfg.quiet and now - self._status_ns > 250_000_000:
-                self._status_ns = now
-                self._status_line()
+        # --telemetry-timeout is autopilot time (an emulator may run faster than wall time)
+        stale = self._last_rx_ns == 0 or (now_ns - self._last_rx_ns) / 1e9 * self.clock.rate > cfg.telemetry_timeout
+        if self.phase == TRACKING:
+            if stale and not self._failsafe:
+                self._failsafe = True
+                self.say(f"no telemetry for {cfg.telemetry_timeout:g} s: stopping motion (zero velocity)",
+                         "failsafe", "WARN")
+            if self._failsafe:
+                if not stale:
+                    self._failsafe = False
+                    self.flight.reset()
+                    self.say("telemetry back: resuming tracking", "failsafe")
+                else:
+                    self._send_stop()
+        elif self.phase in (PREPARING, HOLDING) and self.flavour == "px4":
+            self._send_stop()  # PX4 enters (and stays in) OFFBOARD only while setpoints stream
 
-    def _status_line(self) -> None:
+    @property
+    def failsafe(self) -> bool:
+        """Tracking, but telemetry stopped: motion stopped until it comes back."""
+        return self._failsafe
+
+    def status_line(self) -> str:
+        """The live status line of a single-vehicle companion (fits 80 columns)."""
         m = self.metrics
         pos = self._position[0] if self._position is not None else None
         where = f"N {pos[0]:6.1f} E {pos[1]:6.1f} alt {-pos[2]:5.1f}" if pos is not None else "no telemetry"
         err = f"xtrack {m.cross[-1]:+6.2f} m" if m.cross else "xtrack   -   "
         delay = m.last_delay_s
         d = f"delay {delay * 1000:5.0f} ms" if delay is not None else "delay   -   "
-        rate = f"{m.received} rx"
-        self.out.write(f"\r\033[K{self.phase:<10} {self.mode:<9} {where}  {err}  {d}  {rate}")
-        self.out.flush()
+        return f"{self.phase:<10} {self.mode:<9} {where}  {err}  {d}  {m.received} rx"
 
     # -- the flight ------------------------------------------------------------------------
     async def _wait(self, predicate, timeout_s: float, what: str) -> None:
@@ -554,14 +576,7 @@ class Companion:
 
     async def _sequence(self) -> None:
         cfg = self.cfg
-        self.say(f"waiting for an autopilot on {cfg.connect}")
-        try:
-            await asyncio.wait_for(self._heartbeat_seen.wait(), cfg.connect_timeout)
-        except asyncio.TimeoutError:
-            c = self.ep.counters
-            refused = c["signing.unsigned"] + c["signing.bad_mac"] + c["signing.replayed"]
-            hint = (f" ({refused} frames refused by signing: unsigned or another key?)" if refused else "")
-            raise CompanionError(f"no autopilot HEARTBEAT on {cfg.connect} within {cfg.connect_timeout:g} s{hint}") from None
+        await self._heartbeat_seen.wait()  # the companion creates a vehicle on its first HEARTBEAT
         self.say(f"autopilot: system {self.target_sysid}, {self.flavour}, mode {self.mode}")
         self.phase = PREPARING
         ready_by = time.monotonic() + cfg.ready_timeout
@@ -697,12 +712,9 @@ class Companion:
             return np.array([s, e])[:, :2]
         return path.points[:, :2]
 
-    async def _shutdown(self) -> None:
-        """Hold, flush, close: runs on every exit path (end, Ctrl-C, SIGTERM, error)."""
-        self._controlling = False  # no control step from here on (as the controller task ended)
-        for task in self._tasks:
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+    async def _finish(self) -> None:
+        """Hold: runs on every exit path of :meth:`run` (end, Ctrl-C, SIGTERM, error)."""
+        self._controlling = False  # no control step from here on
         was_flying = self.phase in (TRACKING, TAKING_OFF, HOLDING)  # not after a takeover
         self._in_command = False
         if self.ep is not None and self.flavour is not None and was_flying:
@@ -718,18 +730,352 @@ class Companion:
             except asyncio.TimeoutError:
                 self.say("sent hold (no answer)", "mode", "WARN")
         self.phase = DONE
+
+
+class Companion:
+    """The link, and a :class:`Vehicle` per autopilot flown behind it. ``await run()`` returns
+    when every vehicle is done (its ``--duration``, a takeover; in a fleet also an error) or
+    ``stop()`` is called; it returns the metrics document (also written to ``--metrics``).
+
+    Without ``--fleet`` the companion is a fleet of one: the first autopilot heard (or
+    ``--target-sysid``), and the document is that vehicle's. With ``--fleet``: every autopilot
+    heard (or those of ``--target-sysid 1,2,5``), each with its own clock, sequence, controller,
+    failsafe and metrics (options per vehicle from ``--fleet-file``); the document is
+    ``{"vehicles": [...], "fleet": {...}}`` (:func:`fleet_document`).
+
+    One reader serves every vehicle: each message goes to the vehicle of its source system
+    (from the endpoint and address that system is known at), and each vehicle's fresh sample is
+    stepped once its datagram is read. One ticker (20 Hz) runs every vehicle's health check and
+    sends our HEARTBEAT (1 Hz) and TIMESYNC requests (10 Hz) once per peer address, each request
+    registered with the clock of every vehicle behind that address (a router answers with one
+    reply per vehicle). Nothing a vehicle does waits on another: its sequence is its own task,
+    and nothing on the socket path blocks.
+
+    Args:
+        config: validated options (``connect`` may name a port range: one endpoint per port).
+        sink: dashboard sink; in a fleet, each vehicle logs through ``sink.vehicle(sysid)``.
+        truth: optional ``truth(sysid)`` returning the emulator's ground truth (dashboard only).
+        configured_delay_s: the emulator's configured up + down latency, for the dashboard.
+        fleet: a :class:`FleetSpec` (default: from ``config.fleet_file`` when ``--fleet``).
+    """
+
+    def __init__(self, config: CompanionConfig, sink=None, truth=None,
+                 configured_delay_s: float | None = None, out=None, fleet: FleetSpec | None = None):
+        self.cfg = config
+        self.sink = sink
+        self.truth = truth
+        self.configured_delay_s = configured_delay_s
+        self.out = out or sys.stderr
+        self.is_fleet = bool(config.fleet)
+        self.fleet = fleet or (FleetSpec.load(config) if self.is_fleet else None)
+        self.counters: Counter = Counter()
+        self.vehicles: dict[int, Vehicle] = {}
+        self._runs: dict[int, asyncio.Task] = {}
+        self.endpoints: list = []
+        self.tlog: TlogWriter | None = None
+        self.separation = (SeparationWatch(config.min_separation, config.separation_hold, self.say)
+                           if config.min_separation else None)
+        self._touched: list[Vehicle] = []  # vehicles with messages in the datagram being read
+        self._stop = asyncio.Event()
+        self._changed = asyncio.Event()   # a vehicle was added
+        self._status_ns = 0
+        self._cpu0 = self._wall0 = None
+        self._exit_reason = ""
+
+    # -- the single vehicle (a fleet of one) -------------------------------------------------
+    @property
+    def vehicle(self) -> Vehicle | None:
+        """The first vehicle flown (the only one without ``--fleet``); None before its HEARTBEAT."""
+        return next(iter(self.vehicles.values()), None)
+
+    @property
+    def ep(self):
+        """The (first) endpoint, once open."""
+        return self.endpoints[0] if self.endpoints else None
+
+    @property
+    def phase(self) -> str:
+        v = self.vehicle
+        return v.phase if v is not None else WAITING
+
+    @property
+    def flight(self) -> FlightLoop | None:
+        v = self.vehicle
+        return v.flight if v is not None else None
+
+    @property
+    def metrics(self) -> FlightMetrics | None:
+        v = self.vehicle
+        return v.metrics if v is not None else None
+
+    @property
+    def clock(self) -> RemoteClock | None:
+        v = self.vehicle
+        return v.clock if v is not None else None
+
+    @property
+    def exit_reason(self) -> str:
+        v = self.vehicle
+        if self._exit_reason or self.is_fleet or v is None:
+            return self._exit_reason
+        return v.exit_reason
+
+    # -- public ----------------------------------------------------------------------------
+    def stop(self, reason: str = "stop requested") -> None:
+        if not self._stop.is_set():
+            self._exit_reason = reason
+            self._stop.set()
+
+    async def run(self) -> dict:
+        cfg = self.cfg
+        self._cpu0, self._wall0 = time.process_time(), time.monotonic()
+        if cfg.tlog:
+            self.tlog = TlogWriter(cfg.tlog)
+        try:
+            for i, spec in enumerate(expand_connection(cfg.connect)):
+                self.endpoints.append(None)  # a datagram may come before open_endpoint returns
+                ep = await open_endpoint(spec, source_system=cfg.sysid,
+                                         source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
+                                         on_message=functools.partial(self._on_message, i),
+                                         on_batch_end=self._on_batch_end)
+                self.endpoints[i] = ep
+                if cfg.signing_key:  # sign everything sent; unsigned / replayed input is dropped, counted
+                    key = load_signing_key(cfg.signing_key)
+                    ep.setup_signing(key, sign_outgoing=True)
+                    if i == 0:
+                        self.say(f"MAVLink 2 signing on (key id {key_id(key)})")
+            ticker = asyncio.create_task(self._ticker(), name="ticker")
+            try:
+                await self._fly()
+            finally:
+                ticker.cancel()
+                await asyncio.gather(ticker, return_exceptions=True)
+        finally:
+            await self._shutdown()
+        return self.document()
+
+    def document(self) -> dict:
+        """Without ``--fleet`` the vehicle's metrics document, else :func:`fleet_document`."""
+        if not self.is_fleet:
+            v = self.vehicle
+            return v.document() if v is not None else FlightMetrics(self.cfg.settle).document(self.cfg.controller)
+        cpu_s = time.process_time() - self._cpu0 if self._cpu0 is not None else 0.0
+        wall_s = time.monotonic() - self._wall0 if self._wall0 is not None else 0.0
+        return fleet_document(self.vehicles, cpu_s, wall_s, self.separation)
+
+    # -- logging ---------------------------------------------------------------------------
+    def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
+        if sys.stderr.isatty() and not self.cfg.quiet:
+            self.out.write("\r\033[K")
+        self.out.write(f"[companion] {text}\n")
+        self.out.flush()
+        if self.sink is not None:
+            self.sink.log_event(Event(0.0, kind, text, level))
+
+    # -- the reader --------------------------------------------------------------------------
+    def _on_message(self, i: int, rx) -> None:
+        """Every message of endpoint ``i``: to the vehicle of its source system; an autopilot's
+        first HEARTBEAT adds its vehicle (all of them with ``--fleet``, else the first)."""
+        ep = self.endpoints[i]
+        msg = rx.msg
+        src = msg.get_srcSystem()
+        v = self.vehicles.get(src)
+        if v is None:
+            if ep is None or msg.get_msgId() != mav.MAVLINK_MSG_ID_HEARTBEAT or not self._accepts(msg):
+                self.counters["ignored_other_system"] += 1
+                return
+            v = self._add_vehicle(src, ep)
+        elif v.ep.ep is not ep or (rx.source is not None and ep.address_of(src) not in (None, rx.source)):
+            self.counters["ignored_other_address"] += 1  # a vehicle's id from elsewhere: spoofed
+            return
+        v._on_message(rx)
+        if v not in self._touched:
+            self._touched.append(v)
+
+    def _on_batch_end(self) -> None:
+        """A datagram read: each vehicle it carried steps on its fresh sample, at once."""
+        touched = self._touched
+        for v in touched:
+            try:
+                v._on_batch_end()
+            except Exception:  # that vehicle's fault is its own (its run ends with it)
+                self.counters["control_errors"] += 1
+        touched.clear()
+
+    def _accepts(self, msg) -> bool:
+        """An autopilot's HEARTBEAT that adds a vehicle: the component flown, one of
+        ``--target-sysid`` if given, and (without ``--fleet``) only while none is flown."""
+        if msg.autopilot == mav.MAV_AUTOPILOT_INVALID or msg.type == mav.MAV_TYPE_GCS:
+            return False
+        if msg.get_srcComponent() != self.cfg.target_compid:
+            return False
+        wanted = self.cfg.target_sysids
+        if wanted is not None and msg.get_srcSystem() not in wanted:
+            return False
+        return self.is_fleet or not self.vehicles
+
+    def _add_vehicle(self, sysid: int, ep) -> Vehicle:
+        cfg = self.fleet.config_for(sysid) if self.fleet is not None else self.cfg
+        sink = self.sink
+        if self.is_fleet and sink is not None:
+            sink = sink.vehicle(sysid) if hasattr(sink, "vehicle") else None
+        truth = (lambda: self.truth(sysid)) if self.truth is not None else None
+        v = Vehicle(cfg, sysid, sink=sink, truth=truth, configured_delay_s=self.configured_delay_s,
+                    out=self.out, tag=f"vehicle {sysid}" if self.is_fleet else "companion")
+        v.ep = VehicleLink(ep, sysid)
+        if not self.is_fleet:
+            ep.peer_system = sysid  # what is sent without a system goes to this one's address
+        self.vehicles[sysid] = v
+        self._runs[sysid] = asyncio.get_running_loop().create_task(v.run(), name=v.tag)
+        self._changed.set()
+        return v
+
+    # -- the ticker --------------------------------------------------------------------------
+    def _peers(self) -> list[tuple]:
+        """``(endpoint, system to address it by, [vehicles])`` per peer address: one HEARTBEAT
+        and one TIMESYNC request each, whatever the number of vehicles behind it (a router)."""
+        groups: dict = {}
+        for sysid, v in self.vehicles.items():
+            if v.phase == DONE:
+                continue
+            ep = v.ep.ep
+            key = (id(ep), ep.address_of(sysid))
+            if key not in groups:
+                groups[key] = (ep, sysid, [])
+            groups[key][2].append(v)
+        return list(groups.values())
+
+    async def _ticker(self) -> None:
+        """20 Hz of the autopilots' clock: every vehicle's health; TIMESYNC requests at 10 Hz
+        and our HEARTBEAT at 1 Hz per peer address; the separation watch; the status line."""
+        cfg = self.cfg
+        next_hb, tick = 0.0, 0
+        while True:
+            now_ns = time.monotonic_ns()
+            rate = 1.0
+            for v in list(self.vehicles.values()):
+                rate = max(rate, v.clock.rate)
+                if v.phase != DONE:
+                    try:
+                        v.health(now_ns)
+                    except Exception:  # one vehicle's failing check must not stop the others'
+                        self.counters["health_errors"] += 1
+            peers = self._peers()
+            if time.monotonic() >= next_hb:
+                next_hb = time.monotonic() + 1.0
+                hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
+                                                   0, 0, mav.MAV_STATE_ACTIVE, 3)
+                with_peers = {id(ep) for ep, _, _ in peers}
+                for ep in self.endpoints:
+                    if ep is not None and id(ep) not in with_peers:
+                        ep.send(hb)  # nobody flown there yet: to whoever talks on it
+                for ep, sysid, _ in peers:
+                    ep.send(hb, system=sysid)
+            if tick % 2 == 0:
+                for ep, sysid, group in peers:
+                    ts1 = now_ns
+                    for v in group:
+                        v.clock.request(ts1)
+                    ep.send(mav.MAVLink_timesync_message(0, ts1), system=sysid)
+            tick += 1
+            if self.separation is not None:
+                self.separation.check(self.vehicles, self.fleet)
+            if sys.stderr.isatty() and not cfg.quiet and now_ns - self._status_ns > 250_000_000:
+                self._status_ns = now_ns
+                line = fleet_status_line(self.vehicles) if self.is_fleet else (
+                    self.vehicle.status_line() if self.vehicle is not None else "waiting")
+                self.out.write(f"\r\033[K{line}")
+                self.out.flush()
+            await asyncio.sleep(0.05 / min(rate, 20.0))
+
+    # -- the flight ------------------------------------------------------------------------
+    async def _until(self, event: asyncio.Event, timeout_s: float | None) -> bool:
+        """Wait for ``event`` or ``stop()``; True if ``event`` came (False on stop or timeout)."""
+        waits = [asyncio.ensure_future(event.wait()), asyncio.ensure_future(self._stop.wait())]
+        try:
+            await asyncio.wait(waits, timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for w in waits:
+                w.cancel()
+        return event.is_set() and not self._stop.is_set()
+
+    async def _fly(self) -> None:
+        cfg = self.cfg
+        wanted = cfg.target_sysids
+        who = "autopilots" if self.is_fleet else "an autopilot"
+        self.say(f"waiting for {who} on {cfg.connect}"
+                 + (f" (systems {', '.join(map(str, wanted))})" if wanted and self.is_fleet else ""))
+        deadline = time.monotonic() + cfg.connect_timeout
+        self._changed.clear()
+        if not self.vehicles and not await self._until(self._changed, cfg.connect_timeout):
+            if self._stop.is_set():
+                return
+            refused = sum(ep.counters[k] for ep in self.endpoints if ep is not None
+                          for k in ("signing.unsigned", "signing.bad_mac", "signing.replayed"))
+            hint = (f" ({refused} frames refused by signing: unsigned or another key?)" if refused else "")
+            raise CompanionError(f"no autopilot HEARTBEAT on {cfg.connect} within {cfg.connect_timeout:g} s{hint}")
+        missing_said = False
+        while True:
+            missing = [s for s in (wanted or ()) if s not in self.vehicles] if self.is_fleet else []
+            if missing and not missing_said and time.monotonic() > deadline:
+                missing_said = True
+                self.say(f"no HEARTBEAT from system{'s' if len(missing) > 1 else ''} "
+                         f"{', '.join(map(str, missing))} within --connect-timeout {cfg.connect_timeout:g} s: "
+                         f"flying the others", "info", "WARN")
+            running = [t for t in self._runs.values() if not t.done()]
+            if not running and (not missing or missing_said):
+                break
+            self._changed.clear()
+            waits = running + [asyncio.ensure_future(self._changed.wait()),
+                               asyncio.ensure_future(self._stop.wait())]
+            timeout = max(0.0, deadline - time.monotonic()) if missing and not missing_said else None
+            done, _ = await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            for w in waits[-2:]:
+                w.cancel()
+            for task in done:
+                if task in running:
+                    self._vehicle_ended(task)
+            if self._stop.is_set():
+                break
+        for v in self.vehicles.values():
+            v.stop(self._exit_reason or "companion stopping")
+        results = await asyncio.gather(*self._runs.values(), return_exceptions=True)
+        if not self.is_fleet:
+            for r in results:
+                if isinstance(r, BaseException) and not isinstance(r, asyncio.CancelledError):
+                    raise r
+
+    def _vehicle_ended(self, task: asyncio.Task) -> None:
+        """A vehicle's run ended. Without ``--fleet`` its error is the companion's (raised by
+        :meth:`_fly`); in a fleet it is that vehicle's alone: said, kept in its document."""
+        exc = task.exception()
+        if exc is None or not self.is_fleet:
+            return
+        sysid = next(s for s, t in self._runs.items() if t is task)
+        v = self.vehicles[sysid]
+        if v.error is None:
+            v.error = f"{type(exc).__name__}: {exc}"
+        self.say(f"vehicle {sysid} stopped: {v.error}", "info", "WARN")
+
+    async def _shutdown(self) -> None:
+        """Write the metrics, close the sink and the link: on every exit path."""
+        for task in self._runs.values():
+            task.cancel()
+        await asyncio.gather(*self._runs.values(), return_exceptions=True)
         if sys.stderr.isatty() and not self.cfg.quiet:
             self.out.write("\n")
-        doc = self.metrics.document(self.cfg.controller)
+        doc = self.document()
         if self.cfg.metrics:
             with open(self.cfg.metrics, "w") as fh:
                 json.dump(doc, fh, indent=2)
         if self.sink is not None:
             self.sink.close()
-        if self.ep is not None:
-            await self.ep.close()
+        for ep in self.endpoints:
+            if ep is not None:
+                await ep.close()
         if self.tlog is not None:
             self.tlog.close()
+
 
 def summary_table(docs: list[dict]) -> str:
     """A plain table of metrics documents, one column per run."""
@@ -748,4 +1094,25 @@ def summary_table(docs: list[dict]) -> str:
     lines = []
     for k in keys:
         lines.append(f"{k:<22}" + "".join(f"{fmt(d.get(k)):>{width}}" for d in docs))
+    return "\n".join(lines)
+
+
+def fleet_table(doc: dict) -> str:
+    """A fleet's metrics document as a table: one row per vehicle, then the fleet's figures."""
+    def f(v, spec):
+        return "-" if v is None else format(v, spec)
+
+    lines = [f"{'sysid':>5} {'phase':<10} {'rms xtrk m':>10} {'max xtrk m':>10} {'p99 ms':>7} "
+             f"{'sp/sample':>9} {'rx':>7}  note"]
+    for d in doc["vehicles"]:
+        note = d["error"] or (f"takeover: {d['operator_takeover']['reason']}" if d["operator_takeover"] else "")
+        lines.append(f"{d['sysid']:>5} {d['phase']:<10} {f(d['rms_cross_track_m'], '10.4f')} "
+                     f"{f(d['max_cross_track_m'], '10.3f')} {f(d['loop_latency_ms_p99'], '7.2f')} "
+                     f"{f(d['setpoints_per_sample'], '9.3f')} {d['telemetry_received']:>7}  {note}")
+    fl = doc["fleet"]
+    lines.append(f"fleet: {fl['vehicles']} vehicles, {fl['tracked']} tracked, rms xtrk "
+                 f"{f(fl['rms_cross_track_m'], '.4f')} m, max {f(fl['max_cross_track_m'], '.3f')} m, worst p99 "
+                 f"{f(fl['worst_loop_latency_ms_p99'], '.2f')} ms, setpoints/sample min "
+                 f"{f(fl['setpoints_per_sample_min'], '.3f')}, CPU {fl['companion_cpu_s']:.1f} s "
+                 f"({f(fl['cpu_us_per_vehicle_sample'], '.0f')} us/vehicle-sample)")
     return "\n".join(lines)

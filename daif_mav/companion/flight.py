@@ -54,6 +54,10 @@ PROFILES = {
     ("ardupilot", "acceleration"): Profile("acceleration", 0.0, 0.28, k1=2.5, k2=2.5, kappa_u=2.5),
 }
 
+#: the phases of a vehicle's flight sequence (daemon.Vehicle)
+WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, TAKEN_OVER, DONE = (
+    "waiting", "preparing", "taking off", "tracking", "holding", "taken over", "done")
+
 # SET_POSITION_TARGET_LOCAL_NED type masks (bits set = ignored)
 MASK_VELOCITY = 0x0DC7      # vx, vy, vz
 MASK_ACCELERATION = 0x0C3F  # afx, afy, afz
@@ -214,6 +218,10 @@ class FlightMetrics:
         self.t_first = self.t_last = None
         self.delay_s = Reservoir()  # the predictor's horizon, every step
         self.last_delay_s = None
+        self.tracking_samples = 0    # fresh samples while tracking (each should get a setpoint)
+        self.control_setpoints = 0   # setpoints the control steps sent for them
+        self.frames_lost = 0         # gaps in the autopilot's MAVLink sequence numbers
+        self.window_latency_max_ms = 0.0  # largest loop latency since the status line took it
 
     def add(self, rec: StepRecord, t_track: float) -> None:
         if self.t_first is None:  # flight time, not the autopilot's clock (which a reboot restarts)
@@ -260,6 +268,9 @@ class FlightMetrics:
             "operator_takeover": self.operator_takeover,
             "loop_latency_ms_p50": float(np.percentile(lat, 50)) if lat is not None else None,
             "loop_latency_ms_p99": float(np.percentile(lat, 99)) if lat is not None else None,
+            "setpoints_per_sample": (self.control_setpoints / self.tracking_samples
+                                     if self.tracking_samples else None),
+            "frames_lost": self.frames_lost,
         }
 
 

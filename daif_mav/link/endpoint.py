@@ -355,24 +355,27 @@ class MavEndpoint:
         mav.total_packets_sent += 1
         return bytes(buf)
 
-    def send(self, msg: mavlink.MAVLink_message) -> bool:
+    def send(self, msg: mavlink.MAVLink_message, system: int | None = None) -> bool:
         """Encode and transmit now; False if there is nowhere to send yet (counted)."""
-        return self.send_bytes(self.encode(msg))
+        return self.send_bytes(self.encode(msg), system)
 
-    def send_packed(self, packer: FramePacker, *fields) -> bool:
+    def send_packed(self, packer: FramePacker, *fields, system: int | None = None) -> bool:
         """Encode one ``packer`` frame from ``fields`` (wire order) and transmit it now: the
         same bytes and sequence numbers as ``send(msg)``, without building a message object."""
-        return self.send_bytes(packer.pack(self.mav, *fields))
+        return self.send_bytes(packer.pack(self.mav, *fields), system)
 
-    def send_bytes(self, frame: bytes) -> bool:
-        """Transmit an encoded frame; False if there is no peer yet or the link is closed."""
+    def send_bytes(self, frame: bytes, system: int | None = None) -> bool:
+        """Transmit an encoded frame; False if there is no peer yet or the link is closed.
+        udpin: to ``system``'s address when given and known (a fleet on one port: each
+        vehicle's frames go where its own come from), else to ``peer_system``'s, else to the
+        last peer heard."""
         c = self.counters
         if self._closed:
             c["tx_closed"] += 1
             return False
         try:
             if self._transport is not None:
-                peer = self._system_peers.get(self.peer_system)
+                peer = self._system_peers.get(self.peer_system if system is None else system)
                 target = self._target or (peer[0] if peer else self.peer_address)
                 if target is None:
                     c["tx_no_peer"] += 1

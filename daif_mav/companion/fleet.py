@@ -1,0 +1,317 @@
+"""A fleet behind one companion: per-vehicle options (the fleet file), the default path offset,
+the connection list, the minimum-separation watch, the fleet's metrics and status line.
+
+Fleet file (TOML, ``--fleet-file``)::
+
+    [defaults]            # any of the per-vehicle keys, for every vehicle
+    altitude = 8
+    [vehicles.1]
+    path = "line:0,0,200,0"
+    speed = 2.0
+    [vehicles.2]
+    controller = "pi"
+    offset = [0, 15]      # path moved 15 m east (north, east, m; its own local frame)
+    home = [0, 40]        # its home in the fleet's common frame (north, east, m), for the
+                          # separation watch (default: from HOME_POSITION / GLOBAL_POSITION_INT)
+
+Offset rule (no ``offset`` given): system id ``s`` flies the path moved ``(s - 1) *
+--fleet-spacing`` metres (default 10) to the right of the path's first leg, in its own local
+frame (its home is the origin): vehicles started from one spot fly parallel tracks. ``offset =
+[0, 0]`` (or ``--fleet-spacing 0``) flies the path as given, e.g. vehicles with homes apart.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from daif_mav.link import parse_connection
+
+from .config import CompanionConfig, ConfigError, build_path, parse_offset
+from .flight import DONE, TAKEN_OVER, TRACKING
+
+#: options a fleet file may set per vehicle (and in [defaults])
+VEHICLE_KEYS = ("path", "altitude", "speed", "controller", "setpoint", "autopilot", "duration",
+                "max_speed", "max_accel", "k1", "k2", "model_lag", "model_dead_time",
+                "disturbance_rw", "settle", "telemetry_timeout", "offset", "home")
+EARTH_RADIUS_M = 6_371_000.0
+
+
+def expand_connection(text: str) -> list[str]:
+    """``--connect``, one connection string per endpoint: several separated by spaces, and a UDP
+    port range ``udpin://HOST:A-B`` (one port per vehicle, as PX4's multi-instance 14540 + i)
+    is one endpoint per port."""
+    parts = text.split()
+    if len(parts) > 1:
+        return [c for p in parts for c in expand_connection(p)]
+    head, sep, ports = text.rpartition(":")
+    if sep and "-" in ports and not text.startswith(("/", "serial:", "COM")):
+        a, _, b = ports.partition("-")
+        try:
+            lo, hi = int(a), int(b)
+        except ValueError:
+            raise ValueError(f"--connect: bad port range {ports!r} in {text!r}") from None
+        if not 0 < lo <= hi < 65536 or hi - lo >= 1024:
+            raise ValueError(f"--connect: port range {ports!r} must be 1..65535, at most 1024 ports")
+        out = [f"{head}:{p}" for p in range(lo, hi + 1)]
+        if parse_connection(out[0]).kind != "udpin":
+            raise ValueError(f"--connect: a port range is for listening UDP (udpin), got {text!r}")
+        return out
+    return [text]
+
+
+def _right_of_first_leg(cfg: CompanionConfig) -> np.ndarray:
+    """Unit vector (north, east) to the right of the path's first leg."""
+    pts = build_path(cfg.path, cfg.speed).points
+    d = pts[1, :2] - pts[0, :2]
+    n = float(np.hypot(*d))
+    if n == 0:
+        return np.array([0.0, 1.0])
+    return np.array([-d[1], d[0]]) / n
+
+
+class FleetSpec:
+    """Per-vehicle options: the base config, changed by the fleet file's ``[defaults]`` and
+    ``[vehicles.<sysid>]`` tables, with the default path offset (module docstring)."""
+
+    def __init__(self, base: CompanionConfig, defaults: dict | None = None,
+                 vehicles: dict[int, dict] | None = None, source: str = "--fleet-file"):
+        self.base = base
+        self.defaults = dict(defaults or {})
+        self.vehicles = {int(k): dict(v) for k, v in (vehicles or {}).items()}
+        self.source = source
+        self._configs: dict[int, CompanionConfig] = {}
+        self.homes_ne: dict[int, tuple[float, float]] = {}
+        for sysid in self.vehicles:  # every listed vehicle's options are checked now
+            self.config_for(sysid)
+        self.config_for(0)  # and the defaults (system id 0: no vehicle has it)
+
+    @classmethod
+    def load(cls, cfg: CompanionConfig) -> "FleetSpec":
+        """From ``cfg.fleet_file`` (none: every vehicle on ``cfg`` with the offset rule).
+        Raises :class:`ConfigError` naming the file and the key."""
+        if not cfg.fleet_file:
+            return cls(cfg)
+        name = cfg.fleet_file
+        src = f"--fleet-file {name}"
+        try:
+            data = tomllib.loads(Path(name).read_text())
+        except OSError as exc:
+            raise ConfigError(f"{src}: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{src}: not valid TOML ({exc})") from None
+        for key in data:
+            if key not in ("defaults", "vehicles"):
+                raise ConfigError(f"{src}: unknown key {key!r} (expected [defaults] and [vehicles.<sysid>])")
+        defaults = data.get("defaults", {})
+        if not isinstance(defaults, dict):
+            raise ConfigError(f"{src}: 'defaults' must be a table")
+        vehicles = {}
+        table = data.get("vehicles", {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{src}: 'vehicles' must be tables [vehicles.<sysid>]")
+        for key, value in table.items():
+            if not key.isdigit() or not 1 <= int(key) <= 255:
+                raise ConfigError(f"{src}: vehicles.{key}: a system id 1..255 is expected")
+            if not isinstance(value, dict):
+                raise ConfigError(f"{src}: vehicles.{key} must be a table")
+            vehicles[int(key)] = value
+        return cls(cfg, defaults, vehicles, src)
+
+    def _options(self, sysid: int) -> tuple[dict, str]:
+        opts, where = dict(self.defaults), "defaults"
+        if sysid in self.vehicles:
+            opts.update(self.vehicles[sysid])
+            where = f"vehicles.{sysid}"
+        return opts, where
+
+    def config_for(self, sysid: int) -> CompanionConfig:
+        """The options of vehicle ``sysid`` (cached; :class:`ConfigError` naming the key)."""
+        if sysid in self._configs:
+            return self._configs[sysid]
+        opts, where = self._options(sysid)
+        changes = {}
+        for key, value in opts.items():
+            name = key.replace("-", "_")
+            if name not in VEHICLE_KEYS:
+                raise ConfigError(f"{self.source}: unknown key {where}.{key} "
+                                  f"(per-vehicle keys: {', '.join(VEHICLE_KEYS)})")
+            if name in ("offset", "home"):
+                try:
+                    parse_offset(value)
+                except ValueError as exc:
+                    raise ConfigError(f"{self.source}: {where}.{key}: {exc}") from None
+                continue
+            changes[name] = value
+        try:
+            cfg = replace(self.base, **changes, fleet_file=None, metrics=None, tlog=None, rrd=None,
+                          viewer=None).validate()
+        except (ConfigError, TypeError) as exc:
+            msg = str(exc)
+            for name in changes:
+                msg = msg.replace(f"--{name.replace('_', '-')}", f"{where}.{name}")
+            raise ConfigError(f"{self.source}: {msg}") from None
+        if "offset" in opts:
+            offset = parse_offset(opts["offset"])
+        else:
+            offset = tuple(float(x) for x in max(sysid - 1, 0) * self.base.fleet_spacing * _right_of_first_leg(cfg))
+        if any(offset):
+            base_offset = parse_offset(cfg.path_offset) if cfg.path_offset else (0.0, 0.0)
+            cfg = replace(cfg, path_offset=f"{base_offset[0] + offset[0]!r},{base_offset[1] + offset[1]!r}")
+        if "home" in opts:
+            self.homes_ne[sysid] = parse_offset(opts["home"])
+        self._configs[sysid] = cfg
+        return cfg
+
+
+# -- the common frame ------------------------------------------------------------------------
+def home_from_global(lat_deg: float, lon_deg: float, pos_ned) -> tuple[float, float]:
+    """Home (lat, lon) from a GLOBAL_POSITION_INT fix and the local position at that time
+    (flat earth: a fleet spans kilometres, not hundreds)."""
+    lat = lat_deg - math.degrees(pos_ned[0] / EARTH_RADIUS_M)
+    lon = lon_deg - math.degrees(pos_ned[1] / (EARTH_RADIUS_M * max(math.cos(math.radians(lat_deg)), 1e-6)))
+    return lat, lon
+
+
+def ne_of(lat_lon: tuple[float, float], ref: tuple[float, float]) -> tuple[float, float]:
+    """(north, east) metres of ``lat_lon`` from ``ref`` (flat earth)."""
+    dn = math.radians(lat_lon[0] - ref[0]) * EARTH_RADIUS_M
+    de = math.radians(lat_lon[1] - ref[1]) * EARTH_RADIUS_M * math.cos(math.radians(ref[0]))
+    return dn, de
+
+
+def close_pairs(positions: np.ndarray, min_m: float) -> list[tuple[int, int, float]]:
+    """Index pairs ``(i, j, distance)``, i < j, of rows of ``positions`` (k, 3) closer than ``min_m``."""
+    if len(positions) < 2:
+        return []
+    d = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
+    i, j = np.nonzero(np.triu(d < min_m, 1))
+    return [(int(a), int(b), float(d[a, b])) for a, b in zip(i, j)]
+
+
+class SeparationWatch:
+    """Warns when two tracking vehicles' predicted positions (each controller's delay-horizon
+    prediction, in the fleet's common frame) come within ``min_m``; with ``hold``, the higher
+    system id of each such pair holds (zero velocity) until the pair is ``min_m`` apart again
+    (the lower flies on, so the conflict clears).
+
+    Common frame: each vehicle's local position plus its home, from the fleet file's ``home``,
+    else from HOME_POSITION (or GLOBAL_POSITION_INT minus the local position) relative to the
+    home of the lowest system id that has one; a vehicle without either counts as at the origin.
+    """
+
+    def __init__(self, min_m: float, hold: bool, say):
+        self.min_m, self.hold, self.say = float(min_m), bool(hold), say
+        self.active: set[tuple[int, int]] = set()
+        self.warnings = 0
+        self.held: set[int] = set()
+        self.min_distance_m: float | None = None
+
+    def home_ne(self, vehicles: dict, fleet: FleetSpec | None) -> dict[int, tuple[float, float]]:
+        fixed = fleet.homes_ne if fleet is not None else {}
+        with_home = sorted(s for s, v in vehicles.items() if v.home_lat_lon is not None)
+        ref = vehicles[with_home[0]].home_lat_lon if with_home else None
+        out = {}
+        for s, v in vehicles.items():
+            if s in fixed:
+                out[s] = fixed[s]
+            elif v.home_lat_lon is not None:
+                out[s] = ne_of(v.home_lat_lon, ref)
+            else:
+                out[s] = (0.0, 0.0)
+        return out
+
+    def check(self, vehicles: dict, fleet: FleetSpec | None = None) -> None:
+        ids = [s for s, v in vehicles.items() if v.phase == TRACKING and v.predicted_ned is not None]
+        homes = self.home_ne(vehicles, fleet)
+        pos = np.array([[vehicles[s].predicted_ned[0] + homes[s][0], vehicles[s].predicted_ned[1] + homes[s][1],
+                         vehicles[s].predicted_ned[2]] for s in ids]).reshape(-1, 3)
+        now = set()
+        for i, j, dist in close_pairs(pos, self.min_m):
+            pair = (min(ids[i], ids[j]), max(ids[i], ids[j]))
+            now.add(pair)
+            self.min_distance_m = dist if self.min_distance_m is None else min(self.min_distance_m, dist)
+            if pair not in self.active:
+                self.warnings += 1
+                act = f": vehicle {pair[1]} holds" if self.hold else ""
+                self.say(f"separation: vehicles {pair[0]} and {pair[1]} predicted {dist:.1f} m apart "
+                         f"(< --min-separation {self.min_m:g} m){act}", "separation", "WARN")
+        for pair in self.active - now:
+            self.say(f"separation: vehicles {pair[0]} and {pair[1]} apart again", "separation")
+        self.active = now
+        held = {b for _, b in now} if self.hold else set()
+        for s, v in vehicles.items():
+            v.held = s in held
+        self.held = held
+
+
+# -- output ------------------------------------------------------------------------------------
+def _pooled_rms(stats) -> float | None:
+    n = sum(s.n for s in stats)
+    if not n:
+        return None
+    return math.sqrt(sum(s.rms ** 2 * s.n for s in stats if s.n) / n)
+
+
+def fleet_document(vehicles: dict, cpu_s: float, wall_s: float, separation: SeparationWatch | None = None,
+                   workers: int = 1) -> dict:
+    """``{"vehicles": [per-vehicle documents, by system id], "fleet": {...}}``: pooled RMS and
+    max cross-track, the worst p99 loop latency (and whose), the least setpoints per telemetry
+    sample, companion CPU seconds and CPU per vehicle-sample (all samples received)."""
+    docs = []
+    for sysid in sorted(vehicles):
+        v = vehicles[sysid]
+        doc = {"sysid": sysid, "autopilot": v.flavour, "phase": v.phase, "error": v.error,
+               "exit_reason": v.exit_reason}
+        doc.update(v.document())
+        docs.append(doc)
+    p99 = [(d["loop_latency_ms_p99"], d["sysid"]) for d in docs if d["loop_latency_ms_p99"] is not None]
+    sps = [d["setpoints_per_sample"] for d in docs if d["setpoints_per_sample"] is not None]
+    cross = [d["max_cross_track_m"] for d in docs if d["max_cross_track_m"] is not None]
+    received = sum(d["telemetry_received"] for d in docs)
+    worst = max(p99) if p99 else (None, None)
+    fleet = {
+        "vehicles": len(docs),
+        "tracked": sum(1 for d in docs if d["rms_cross_track_m"] is not None),
+        "errors": sum(1 for d in docs if d["error"]),
+        "takeovers": sum(1 for d in docs if d["operator_takeover"]),
+        "rms_cross_track_m": _pooled_rms([vehicles[s].metrics.cross for s in sorted(vehicles)]),
+        "max_cross_track_m": max(cross) if cross else None,
+        "worst_loop_latency_ms_p99": worst[0],
+        "worst_loop_latency_sysid": worst[1],
+        "setpoints_per_sample_min": min(sps) if sps else None,
+        "telemetry_received": received,
+        "frames_lost": sum(d["frames_lost"] for d in docs),
+        "companion_cpu_s": cpu_s,
+        "cpu_us_per_vehicle_sample": 1e6 * cpu_s / received if received else None,
+        "wall_s": wall_s,
+        "workers": workers,
+        "separation_warnings": separation.warnings if separation is not None else None,
+        "min_predicted_separation_m": separation.min_distance_m if separation is not None else None,
+    }
+    return {"vehicles": docs, "fleet": fleet}
+
+
+def fleet_status_line(vehicles: dict) -> str:
+    """One line (< 80 columns): vehicles per state, fleet cross-track, the worst loop latency
+    since the last line, telemetry received."""
+    vs = list(vehicles.values())
+    trk = sum(1 for v in vs if v.phase == TRACKING and not v.failsafe and not v.held)
+    fs = sum(1 for v in vs if v.phase == TRACKING and v.failsafe)
+    held = sum(1 for v in vs if v.phase == TRACKING and v.held)
+    off = sum(1 for v in vs if v.phase in (TAKEN_OVER, DONE))
+    other = len(vs) - trk - fs - held - off
+    last = [abs(v.metrics.cross.last) for v in vs if v.phase == TRACKING and v.metrics.cross.last is not None]
+    worst_ms = 0.0
+    for v in vs:
+        worst_ms = max(worst_ms, v.metrics.window_latency_max_ms)
+        v.metrics.window_latency_max_ms = 0.0
+    rx = sum(v.metrics.received for v in vs)
+    xt = f"xtrk max {max(last):5.2f} m" if last else "xtrk   -    "
+    line = (f"fleet {len(vs)}: {trk} trk {fs} fs {held} hold {other} prep {off} off | {xt} | "
+            f"lat {worst_ms:5.1f} ms | {rx} rx")
+    return line[:79]
