@@ -56,7 +56,7 @@ class CompanionConfig:
     path_offset: str | None = None
     fleet: bool = False
     fleet_file: str | None = None
-    fleet_spacing: float = 10.0
+    fleet_spacing: float = 0.0
     min_separation: float | None = None
     separation_hold: bool = False
     workers: int = 1
@@ -231,7 +231,7 @@ HELP = {
     "path_offset": "move the path by N,E metres (the vehicle's own local frame)",
     "fleet": "fly every autopilot heard (or those of --target-sysid), each with its own controller, clock, sequence and failsafe",
     "fleet_file": "TOML file of per-vehicle options: [vehicles.<sysid>] path, altitude, speed, controller, offset, home, ... ([defaults] for all)",
-    "fleet_spacing": "default path offset between vehicles: system id s flies the path moved (s - 1) x this many metres to the right of its first leg (default 10)",
+    "fleet_spacing": "vehicles sharing one home: system id s flies the path moved (s - 1) x this many metres to the right of its first leg (default 0: each flies the path in its own local frame, apart by their homes)",
     "min_separation": "warn when two vehicles' predicted positions (common frame) come within this many metres",
     "separation_hold": "with --min-separation: the higher system id of each close pair holds (zero velocity) until they are apart",
     "workers": "with --fleet: shard the vehicles over K processes behind one link (default 1)",

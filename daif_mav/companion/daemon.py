@@ -616,14 +616,21 @@ class Vehicle:
     def _request_streams(self) -> None:
         """Ask for what the companion reads: position at --rate; HEARTBEAT at the same rate (a
         takeover is seen within a telemetry period); landed state; GPS and EKF state to show
-        what a booting autopilot waits for. Fire and forget: repeated while waiting."""
+        what a booting autopilot waits for. In a fleet also what it does not read is turned
+        down (ATTITUDE off, GLOBAL_POSITION_INT and HOME_POSITION to 1 Hz for the home): PX4
+        streams ATTITUDE at 100 Hz on its onboard link, more messages than position itself, on a
+        link that carries every vehicle. Fire and forget: repeated while waiting."""
         rate = self.cfg.rate
-        for mid, hz in ((mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (mav.MAVLINK_MSG_ID_HEARTBEAT, rate),
-                        (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0), (mav.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0),
-                        (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1.0)):
+        streams = [(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (mav.MAVLINK_MSG_ID_HEARTBEAT, rate),
+                   (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0), (mav.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0),
+                   (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1.0)]
+        if self.cfg.fleet:
+            streams += [(mav.MAVLINK_MSG_ID_ATTITUDE, None), (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1.0),
+                        (mav.MAVLINK_MSG_ID_HOME_POSITION, 1.0)]
+        for mid, hz in streams:
             self._send(mav.MAVLink_command_long_message(
                 self.target_sysid or 1, self.cfg.target_compid, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                float(mid), 1e6 / hz, 0, 0, 0, 0, 0))
+                float(mid), 1e6 / hz if hz else -1.0, 0, 0, 0, 0, 0))
 
     def _readiness(self) -> str:
         """What the autopilot says it is waiting for (last STATUSTEXT, GPS, EKF)."""

@@ -14,10 +14,12 @@ Fleet file (TOML, ``--fleet-file``)::
     home = [0, 40]        # its home in the fleet's common frame (north, east, m), for the
                           # separation watch (default: from HOME_POSITION / GLOBAL_POSITION_INT)
 
-Offset rule (no ``offset`` given): system id ``s`` flies the path moved ``(s - 1) *
---fleet-spacing`` metres (default 10) to the right of the path's first leg, in its own local
-frame (its home is the origin): vehicles started from one spot fly parallel tracks. ``offset =
-[0, 0]`` (or ``--fleet-spacing 0``) flies the path as given, e.g. vehicles with homes apart.
+Offset rule: each vehicle flies the path in its own local frame (its home is the origin), so
+the fleet flies the same path moved by each vehicle's home (an emulated fleet's homes are a grid
+apart; real vehicles start from their own spots). Vehicles that share one home (separate
+``daif-mav sim`` processes, say) need ``--fleet-spacing M``: system id ``s`` then flies the path
+moved ``(s - 1) * M`` metres to the right of the path's first leg. A vehicle's ``offset`` in the
+fleet file replaces the rule for it.
 """
 
 from __future__ import annotations

@@ -1,0 +1,204 @@
+#!/usr/bin/env python3
+"""Benchmark of the fleet companion: N vehicles x 50 Hz telemetry, 150 ms each way, the
+emulator(s) in their own processes (their work is not charged to the companion).
+
+For each N: companion CPU per vehicle-sample (process CPU over the window where every vehicle
+tracks, over the telemetry samples received in it), p50 / p99 loop latency (telemetry datagram
+received -> its setpoint sent; the worst vehicle's), setpoints per telemetry sample (the least of
+any vehicle), frames lost (gaps in the autopilots' MAVLink sequence numbers: on a lossless link,
+datagrams the companion's socket dropped because it fell behind), the worst median predictor
+horizon (it grows when samples wait in the socket: the loop latency starts at the read), and
+whether every vehicle took off and tracked within the single-vehicle bound (RMS cross-track
+< 0.35 m after 5 s of settling, tests/test_companion_sitl.py). "keeps up": p99 <= 5 ms and
+>= 0.99 setpoints per sample for every vehicle, no frame lost.
+
+Emulator: ``daif-mav sim --vehicles N`` (one process) when the installed emulator has it
+(``--emulator fleet``), else N ``daif-mav sim --sysid s`` processes with homes 10 m apart
+(``--emulator processes``; N of them cost far more CPU than one fleet emulator). Wiring:
+``shared`` (every vehicle on one companion port, as behind a MAVLink router) or ``per-port``
+(one companion port per vehicle).
+
+    python tools/bench_fleet.py --vehicles 1,10,50,100          # table + JSON line
+    python tools/bench_fleet.py --vehicles 10 --faults          # fault isolation (in-process emulators)
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+from daif_mav.companion import Companion, CompanionConfig
+from daif_mav.link import free_udp_port
+
+SINGLE_VEHICLE_BOUND_M = 0.35
+HOME = (47.397742, 8.545594, 488.0)  # the emulator's default home (PX4 SITL's Zurich)
+
+
+def emulator_has_fleet() -> bool:
+    out = subprocess.run([sys.executable, "-m", "daif_mav", "sim", "--help"], capture_output=True, text=True)
+    return "--vehicles" in out.stdout
+
+
+def grid_home(k: int, spacing_m: float = 10.0) -> str:
+    """Home of the k-th vehicle: a grid ``spacing_m`` apart (as a fleet emulator lays them)."""
+    cols = 10
+    n, e = (k // cols) * spacing_m, (k % cols) * spacing_m
+    lat = HOME[0] + math.degrees(n / 6_371_000.0)
+    lon = HOME[1] + math.degrees(e / (6_371_000.0 * math.cos(math.radians(HOME[0]))))
+    return f"{lat:.8f},{lon:.8f},{HOME[2]}"
+
+
+def start_emulators(n: int, ports: list[int], args, mode: str) -> list[subprocess.Popen]:
+    common = ["--latency", str(args.latency), "--rate", str(args.rate), "--arm-delay", "1", "--quiet"]
+    if mode == "fleet":
+        cmd = [sys.executable, "-m", "daif_mav", "sim", "--vehicles", str(n), "--connect",
+               f"udpout:127.0.0.1:{ports[0]}", "--wiring", args.wiring, *common]
+        procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    else:
+        procs = [subprocess.Popen([sys.executable, "-m", "daif_mav", "sim", "--sysid", str(k + 1),
+                                   "--seed", str(k), "--home", grid_home(k), "--connect",
+                                   f"udpout:127.0.0.1:{ports[k % len(ports)]}", *common],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(n)]
+    for p in procs:  # see tools/bench_companion.py: a woken receiver must not preempt the sender
+        os.sched_setscheduler(p.pid, os.SCHED_BATCH, os.sched_param(0))
+    return procs
+
+
+async def one_run(n: int, args, mode: str) -> dict:
+    if args.wiring == "shared":
+        ports = [free_udp_port()]
+        connect = f"udpin://127.0.0.1:{ports[0]}"
+    else:  # one port per vehicle (the fleet emulator's per-port wiring counts up from the first)
+        base = free_udp_port()
+        ports = list(range(base, base + n))
+        connect = f"udpin://127.0.0.1:{base}-{base + n - 1}" if n > 1 else f"udpin://127.0.0.1:{base}"
+    cfg = CompanionConfig(connect=connect, fleet=True, arm=True, duration=args.duration, rate=args.rate,
+                          quiet=True, settle=5.0, connect_timeout=60.0, ready_timeout=120.0,
+                          controller=args.controller).validate()
+    companion = Companion(cfg, out=open(os.devnull, "w"))
+    window = {}
+
+    async def meter():
+        while len(companion.vehicles) < n or any(v.phase != "tracking" for v in companion.vehicles.values()):
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(1.0)
+        vs = list(companion.vehicles.values())
+        window["t0"], window["c0"], window["u0"] = time.monotonic(), time.process_time(), os.times().user
+        window["n0"] = sum(v.metrics.received for v in vs)
+        while all(v.phase == "tracking" for v in vs):
+            window["t1"], window["c1"], window["u1"] = time.monotonic(), time.process_time(), os.times().user
+            window["n1"] = sum(v.metrics.received for v in vs)
+            await asyncio.sleep(0.05)
+
+    procs = start_emulators(n, ports, args, mode)
+    m = asyncio.create_task(meter())
+    try:
+        doc = await asyncio.wait_for(companion.run(), args.duration + 120)
+    finally:
+        m.cancel()
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(10)
+    vs, fl = doc["vehicles"], doc["fleet"]
+    wall = window.get("t1", 0) - window.get("t0", 0)
+    samples = window.get("n1", 0) - window.get("n0", 0)
+    cpu = window.get("c1", 0) - window.get("c0", 0)
+    p50 = [v["loop_latency_ms_p50"] for v in vs if v["loop_latency_ms_p50"] is not None]
+    p99 = [v["loop_latency_ms_p99"] for v in vs if v["loop_latency_ms_p99"] is not None]
+    sps = [v["setpoints_per_sample"] or 0.0 for v in vs]
+    rms = [v["rms_cross_track_m"] for v in vs]
+    tracked = len(vs) == n and all(r is not None and r < SINGLE_VEHICLE_BOUND_M for r in rms)
+    row = {
+        "vehicles": n, "emulator": mode, "wiring": args.wiring, "heard": len(vs),
+        "window_s": wall,
+        "telemetry_hz_per_vehicle": samples / wall / n if wall > 0 else None,
+        "cpu_us_per_vehicle_sample": 1e6 * cpu / samples if samples else None,
+        "cpu_percent_of_core": 100.0 * cpu / wall if wall > 0 else None,
+        "cpu_user_share": (window.get("u1", 0) - window.get("u0", 0)) / cpu if cpu > 0 else None,
+        "loop_latency_ms_p50_worst": max(p50) if p50 else None,
+        "loop_latency_ms_p99_worst": max(p99) if p99 else None,
+        "loop_latency_ms_p99_median": sorted(p99)[len(p99) // 2] if p99 else None,
+        "setpoints_per_sample_min": min(sps) if sps else None,
+        "frames_lost": fl["frames_lost"],
+        "horizon_s_worst": max((v["delay_estimate_s"] or 0.0) for v in vs) if vs else None,
+        "rms_cross_track_m_max": max((r for r in rms if r is not None), default=None),
+        "all_tracked_within_bound": tracked,
+        "errors": [v["error"] for v in vs if v["error"]],
+    }
+    row["keeps_up"] = bool(p99 and max(p99) <= 5.0 and sps and min(sps) >= 0.99 and fl["frames_lost"] == 0
+                           and len(vs) == n)
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    head = (f"{'N':>4} {'emulator':<9} {'wiring':<8} {'us/veh-sample':>13} {'CPU %':>6} {'p50 ms':>7} "
+            f"{'p99 ms':>7} {'sp/sample':>9} {'lost':>5} {'horizon s':>9} {'rms max m':>9} {'tracked':>7} {'keeps up':>8}")
+    lines = [head]
+
+    def f(v, spec):
+        return "-" if v is None else format(v, spec)
+
+    for r in rows:
+        lines.append(f"{r['vehicles']:>4} {r['emulator']:<9} {r['wiring']:<8} {f(r['cpu_us_per_vehicle_sample'], '13.0f')} "
+                     f"{f(r['cpu_percent_of_core'], '6.1f')} {f(r['loop_latency_ms_p50_worst'], '7.2f')} "
+                     f"{f(r['loop_latency_ms_p99_worst'], '7.2f')} {f(r['setpoints_per_sample_min'], '9.3f')} "
+                     f"{r['frames_lost']:>5} {f(r['horizon_s_worst'], '9.3f')} {f(r['rms_cross_track_m_max'], '9.3f')} "
+                     f"{str(r['all_tracked_within_bound']):>7} {str(r['keeps_up']):>8}")
+    return "\n".join(lines)
+
+
+def faults_run(args) -> dict:
+    """Fault isolation: the fleet flown clean, then with one link dark for 3 s, one autopilot
+    rebooted and one taken over by its operator; the other vehicles' RMS cross-track compared."""
+    from daif_mav.sitl import fault_isolation
+
+    result = asyncio.run(fault_isolation(args.vehicles_list[0], duration_s=args.duration,
+                                         speedup=args.speedup, latency_s=args.latency, rate_hz=args.rate,
+                                         wiring=args.wiring))
+    return result
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--vehicles", default="1,10,50,100", help="fleet sizes, comma-separated (default 1,10,50,100)")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds of tracking per vehicle (default 20)")
+    p.add_argument("--rate", type=float, default=50.0, help="telemetry rate per vehicle, Hz (default 50)")
+    p.add_argument("--latency", type=float, default=0.15, help="link latency each way, s (default 0.15)")
+    p.add_argument("--wiring", default="shared", choices=("shared", "per-port"))
+    p.add_argument("--emulator", default="auto", choices=("auto", "fleet", "processes"))
+    p.add_argument("--controller", default="daif")
+    p.add_argument("--faults", action="store_true", help="fault isolation instead (first --vehicles size)")
+    p.add_argument("--speedup", type=float, default=1.0, help="--faults: emulator speedup (default 1)")
+    p.add_argument("--json", action="store_true", help="JSON only")
+    args = p.parse_args()
+    args.vehicles_list = [int(x) for x in args.vehicles.split(",")]
+    if args.faults:
+        result = faults_run(args)
+        if not args.json:
+            for k, v in result.items():
+                if k != "runs":
+                    print(f"{k:<34} {v}")
+        print(json.dumps(result))
+        return 0 if result["within_10_percent"] else 1
+    mode = args.emulator
+    if mode == "auto":
+        mode = "fleet" if emulator_has_fleet() else "processes"
+    rows = []
+    for n in args.vehicles_list:
+        row = asyncio.run(one_run(n, args, mode))
+        rows.append(row)
+        if not args.json:
+            print(table([row]).splitlines()[-1] if len(rows) > 1 else table([row]), flush=True)
+    print(json.dumps({"bench": "fleet", "rate_hz": args.rate, "latency_s": args.latency, "rows": rows}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
