@@ -113,6 +113,11 @@ class Plant:
         self._x[:] = value
 
     @property
+    def states(self) -> np.ndarray:
+        """The state as (B, n) whatever B (a view: writes go to the plant)."""
+        return self._x
+
+    @property
     def position(self) -> np.ndarray:
         return self.state[..., : self.n_axes]
 

@@ -79,6 +79,11 @@ class Autopilot:
         ekf_origin_s: no position estimate (LOCAL_POSITION_NED, GLOBAL_POSITION_INT) before this
             simulated time, then the STATUSTEXT ArduCopter sends ("EKF3 IMU0 origin set"): a cold
             boot (real Copter SITL: 30-40 s).
+
+    ``tick(t)`` = ``tick_before(t)``, the vehicle's step, ``tick_after(t)``: a fleet steps all
+    its vehicles' physics together between the two halves. ``arm_delay_s``, ``ekf_origin_s``
+    and every MAVLink time stamp count from the last boot (``boot_t``, moved by
+    :meth:`reboot`).
     """
 
     def __init__(self, flavour: fl.Flavour, vehicle: Vehicle, send: Callable, *, sysid: int = 1,
@@ -103,10 +108,28 @@ class Autopilot:
         self.counters = counters if counters is not None else collections.Counter()
         self.loop_rate_hz = loop_rate_hz
         self.ekf_origin_s = float(ekf_origin_s)
-        self._origin_said = ekf_origin_s <= 0
         self.t = 0.0
+        rate = flavour.position_rate_hz if position_rate_hz is None else float(position_rate_hz)
+        self.default_rates = dict(flavour.default_streams)
+        self.default_rates[fl.LOCAL_POSITION_NED] = rate
+        self.down_until_t: float | None = None  # rebooting: silent until then
+        self._boot(0.0)
+        self._generators = {
+            fl.HEARTBEAT: self.heartbeat, fl.SYS_STATUS: self.sys_status,
+            fl.SYSTEM_TIME: self.system_time, fl.ATTITUDE: self.attitude,
+            fl.LOCAL_POSITION_NED: self.local_position, fl.GLOBAL_POSITION_INT: self.global_position,
+            fl.HOME_POSITION: self.home_position, fl.EXTENDED_SYS_STATE: self.extended_sys_state,
+            fl.POSITION_TARGET_LOCAL_NED: self.position_target,
+        }
+        self._params = self._param_table()
+
+    def _boot(self, t: float) -> None:
+        """The state of a fresh boot at simulated time t (parameters persist)."""
+        self.boot_t = t
+        self.t = t
+        self._origin_said = self.ekf_origin_s <= 0
         self.armed = False
-        self.mode = flavour.mode(flavour.boot_mode)
+        self.mode = self.flavour.mode(self.flavour.boot_mode)
         self.last_setpoint_t = -math.inf  # delivery time of the last valid setpoint
         self.setpoint_active_kind = None  # "position" / "velocity" / "accel" of the target
         self._pending: collections.deque = collections.deque()  # (t_active, Target)
@@ -116,21 +139,26 @@ class Autopilot:
         self._ack_cache: dict = {}
         self._timesync_sent: dict = {}
         self.last_timesync_rtt_s: float | None = None
-        self._next_timesync_t = 1.0
-        rate = flavour.position_rate_hz if position_rate_hz is None else float(position_rate_hz)
-        self.default_rates = dict(flavour.default_streams)
-        self.default_rates[fl.LOCAL_POSITION_NED] = rate
+        self._next_timesync_t = t + 1.0
         self.streams: dict[int, list] = {}  # msg id -> [interval_s, next_due_t]
+        self._next_stream_t = math.inf  # the earliest next_due_t of the streams
         for mid, hz in self.default_rates.items():
             self.set_rate(mid, hz)
-        self._generators = {
-            fl.HEARTBEAT: self.heartbeat, fl.SYS_STATUS: self.sys_status,
-            fl.SYSTEM_TIME: self.system_time, fl.ATTITUDE: self.attitude,
-            fl.LOCAL_POSITION_NED: self.local_position, fl.GLOBAL_POSITION_INT: self.global_position,
-            fl.HOME_POSITION: self.home_position, fl.EXTENDED_SYS_STATE: self.extended_sys_state,
-            fl.POSITION_TARGET_LOCAL_NED: self.position_target,
-        }
-        self._params = self._param_table()
+
+    def reboot(self, t: float, down_s: float) -> None:
+        """Power-cycle at simulated time t: the motors stop (in the air the vehicle falls), the
+        autopilot is silent and deaf for ``down_s``, then boots afresh: disarmed, in its boot
+        mode, default streams (SET_MESSAGE_INTERVAL forgotten), boot clock from zero."""
+        self.t = max(self.t, t)
+        self.armed = False
+        self._pending.clear()
+        self.down_until_t = t + max(0.0, float(down_s))
+        self.counters["reboots"] += 1
+
+    def take_over(self) -> None:
+        """The operator switches to the hold mode (as a GCS's DO_SET_MODE would)."""
+        self.counters["takeovers"] += 1
+        self._set_mode(self.flavour.mode(self.flavour.hold_mode))
 
     # -- helpers -------------------------------------------------------------------------------
     def send(self, msg) -> None:
@@ -141,7 +169,7 @@ class Autopilot:
 
     @property
     def boot_ms(self) -> int:
-        return int(round(self.t * 1000.0)) & 0xFFFFFFFF
+        return int(round((self.t - self.boot_t) * 1000.0)) & 0xFFFFFFFF
 
     @property
     def in_air(self) -> bool:
@@ -154,6 +182,7 @@ class Autopilot:
             return
         interval = 1.0 / min(hz, self.loop_rate_hz)
         self.streams[mid] = [interval, self.t]
+        self._next_stream_t = min(self._next_stream_t, self.t)
 
     def _set_mode(self, mode: fl.Mode, reason: str | None = None) -> None:
         if mode.name == self.mode.name and mode.behaviour != fl.TAKEOFF:
@@ -186,32 +215,51 @@ class Autopilot:
     # -- main loop -----------------------------------------------------------------------------
     def tick(self, t: float) -> None:
         """Run the autopilot's loop at simulated time t: physics, failsafes, telemetry."""
+        self.tick_before(t)
+        self.vehicle.step(t, self.armed)
+        self.tick_after(t)
+
+    def tick_before(self, t: float) -> None:
+        """The loop's first half, before the physics step: due setpoints take effect."""
         self.t = t
-        v = self.vehicle
-        while self._pending and self._pending[0][0] <= t:
-            _, target = self._pending.popleft()
-            if self.mode.behaviour == fl.SETPOINTS:
-                v.target = target
-                self.counters["setpoints_applied"] += 1
-        v.step(t, self.armed)
+        pending = self._pending
+        if pending and pending[0][0] <= t:
+            v = self.vehicle
+            while pending and pending[0][0] <= t:
+                _, target = pending.popleft()
+                if self.mode.behaviour == fl.SETPOINTS:
+                    v.target = target
+                    self.counters["setpoints_applied"] += 1
+
+    def tick_after(self, t: float) -> None:
+        """The loop's second half, after the physics step: failsafes and telemetry."""
+        if self.down_until_t is not None:
+            if t < self.down_until_t:
+                return
+            self.down_until_t = None
+            self._boot(t)
         self._supervise(t)
-        estimating = t >= self.ekf_origin_s
+        estimating = t - self.boot_t >= self.ekf_origin_s
         if estimating and not self._origin_said:
             self._origin_said = True
             self.statustext("EKF3 IMU0 origin set", mav.MAV_SEVERITY_INFO)
-        for mid, st in self.streams.items():
-            if st[1] <= t + 1e-9:
-                st[1] += st[0]
-                if st[1] <= t:  # fell behind (rate change): no burst
-                    st[1] = t + st[0]
-                if not estimating and mid in (fl.LOCAL_POSITION_NED, fl.GLOBAL_POSITION_INT):
-                    continue
-                gen = self._generators.get(mid)
-                if gen is not None:
-                    self.send(gen())
+        if self._next_stream_t <= t + 1e-9:
+            nxt = math.inf
+            for mid, st in self.streams.items():
+                if st[1] <= t + 1e-9:
+                    st[1] += st[0]
+                    if st[1] <= t:  # fell behind (rate change): no burst
+                        st[1] = t + st[0]
+                    if estimating or mid not in (fl.LOCAL_POSITION_NED, fl.GLOBAL_POSITION_INT):
+                        gen = self._generators.get(mid)
+                        if gen is not None:
+                            self.send(gen())
+                if st[1] < nxt:
+                    nxt = st[1]
+            self._next_stream_t = nxt
         if t >= self._next_timesync_t:
             self._next_timesync_t = t + TIMESYNC_PERIOD_S
-            ns = int(t * 1e9)
+            ns = int((t - self.boot_t) * 1e9)
             self._timesync_sent[ns] = t
             if len(self._timesync_sent) > 8:  # forget requests whose replies were lost
                 del self._timesync_sent[min(self._timesync_sent)]
@@ -234,7 +282,9 @@ class Autopilot:
                 alt, self._takeoff_alt_m = self._takeoff_alt_m, None
                 if f.takeoff_mode is not None and b == fl.TAKEOFF:
                     self._set_mode(f.mode(f.hold_mode))  # PX4: Hold at the takeoff altitude
-                    v.target.pos[2] = -alt
+                    tg = v.target
+                    tg.pos[2] = -alt
+                    v.target = tg
         if b == fl.RTL and self._rtl_phase == "return":
             p = v.position
             v.target = Target(pos=np.array([0.0, 0.0, min(p[2], -2.0) if self.in_air else 0.0]),
@@ -259,6 +309,9 @@ class Autopilot:
         """A message delivered by the uplink at simulated time t."""
         self.t = max(self.t, t)
         c = self.counters
+        if self.down_until_t is not None:
+            c["ignored.rebooting"] += 1
+            return
         mtype = msg.get_type()
         c["handled"] += 1
         if mtype == "SET_POSITION_TARGET_LOCAL_NED":
@@ -363,7 +416,7 @@ class Autopilot:
     def _timesync(self, msg, t: float) -> None:
         if is_timesync_request(msg):
             self.counters["timesync_answered"] += 1
-            self.send(timesync_reply(msg, int(t * 1e9)))
+            self.send(timesync_reply(msg, int((t - self.boot_t) * 1e9)))
         elif msg.ts1 in self._timesync_sent:
             sent = self._timesync_sent.pop(msg.ts1)
             self.last_timesync_rtt_s = t - sent
@@ -482,7 +535,7 @@ class Autopilot:
             if _int(p[0]) == 1:
                 if self.armed:
                     return R.MAV_RESULT_ACCEPTED
-                if t < self.arm_delay_s and not force:
+                if t - self.boot_t < self.arm_delay_s and not force:
                     c["arm_refused"] += 1
                     self.statustext(f.arm_refusal_text, R.MAV_SEVERITY_CRITICAL)
                     return f.refuse_result
@@ -580,8 +633,11 @@ class Autopilot:
         real, i32 = R.MAV_PARAM_TYPE_REAL32, R.MAV_PARAM_TYPE_INT32
 
         def attr(obj, name, scale=1.0):
-            return (lambda: getattr(obj, name) * scale,
-                    lambda x: setattr(obj, name, float(x) / scale))
+            def set_(x):
+                setattr(obj, name, float(x) / scale)
+                if obj is v:
+                    self.vehicle.params_changed()  # the loops read their limits as arrays
+            return (lambda: getattr(obj, name) * scale, set_)
 
         if self.flavour.name == "px4":
             return [
@@ -653,7 +709,7 @@ class Autopilot:
             present |= prearm | fence
             enabled |= prearm
             health |= fence
-        if self.t >= self.arm_delay_s:
+        if self.t - self.boot_t >= self.arm_delay_s:
             health |= prearm
         return mav.MAVLink_sys_status_message(present, enabled, health, 200, 16200, 500, 90,
                                               0, 0, 0, 0, 0, 0)
@@ -714,7 +770,8 @@ class Autopilot:
         h = self.home
         return mav.MAVLink_home_position_message(
             int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), int(round(h.alt_m * 1000)),
-            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.t * 1e6))
+            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+            int((self.t - self.boot_t) * 1e6))
 
     def landed_state(self) -> int:
         R, b = mav, self.mode.behaviour

@@ -107,136 +107,255 @@ class Target:
 
 
 PLANT_KINDS = ("double-integrator", "paper-uav", "velocity-loop")
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap(x: np.ndarray) -> np.ndarray:
+    """Angles into [-pi, pi] (math.remainder(x, 2 pi) elementwise)."""
+    return x - _TWO_PI * np.round(x / _TWO_PI)
+
+
+class VehicleBatch:
+    """N aircraft stepped together: one :class:`sim.plants.Plant` with a batch row per aircraft
+    and the loops of the module docstring vectorised over the rows (the fleet axis). Each row is
+    seen through a :class:`Vehicle`; ``vehicles[i]``.
+
+    Args:
+        params: one :class:`VehicleParams` per aircraft (the velocity-loop plant needs one
+            ``vel_lag_s`` for all).
+        plant: one of :data:`PLANT_KINDS` for all.
+        process_noise: q (m^2/s^3) of each body's white acceleration noise.
+        disturbances: windows for every aircraft, or one sequence of them per aircraft.
+        seeds: one noise seed per aircraft.
+    """
+
+    def __init__(self, params, plant: str = "double-integrator", *, process_noise: float = 0.0,
+                 disturbances=(), seeds=None):
+        params = list(params)
+        n = len(params)
+        if n < 1:
+            raise ValueError("a vehicle batch needs at least one vehicle")
+        for p in params:
+            p.validate()
+        if plant not in PLANT_KINDS:
+            raise ValueError(f"unknown plant {plant!r}; choose {', '.join(PLANT_KINDS)}")
+        if plant == "velocity-loop" and len({p.vel_lag_s for p in params}) > 1:
+            raise ValueError("the velocity-loop plant needs the same vel_lag_s for every vehicle")
+        seeds = [0] * n if seeds is None else [int(s) for s in seeds]
+        if len(seeds) != n:
+            raise ValueError(f"seeds: one per vehicle ({n}), got {len(seeds)}")
+        dist = list(disturbances)
+        if dist and not isinstance(dist[0], (Disturbance, tuple)):  # one sequence per vehicle
+            per_row = [[d if isinstance(d, Disturbance) else Disturbance(*d) for d in row]
+                       for row in dist]
+        else:
+            per_row = [[d if isinstance(d, Disturbance) else Disturbance(*d) for d in dist]] * n
+        self.n = n
+        self.params = params
+        self.plant_kind = plant
+        self.plant = make_plant(plant, 3, lag_s=params[0].vel_lag_s, process_noise=process_noise,
+                                disturbances=per_row if n > 1 else per_row[0],
+                                rngs=[np.random.default_rng(s) for s in seeds], batch=n)
+        self.t = 0.0
+        self.yaw = np.zeros(n)
+        self.yaw_rate = np.zeros(n)
+        self.accel_cmd = np.zeros((n, 3))
+        self.on_ground = np.ones(n, dtype=bool)
+        self.touchdown_t = np.full(n, np.nan)
+        # the targets as arrays (NaN = unused / None) and as the objects the autopilot set
+        self.t_pos, self.t_vel, self.t_acc = (np.full((n, 3), np.nan) for _ in range(3))
+        self.t_yaw, self.t_yaw_rate, self.t_climb = (np.full(n, np.nan) for _ in range(3))
+        self.targets: list = [None] * n
+        self.params_changed()
+        self.vehicles = [Vehicle._view(self, i) for i in range(n)]
+        for v in self.vehicles:
+            v.target = Target.hold_at(np.zeros(3), 0.0)
+
+    def params_changed(self) -> None:
+        """Re-read the loop parameters (after a PARAM_SET changed one)."""
+        def col(name):
+            return np.array([getattr(p, name) for p in self.params], dtype=float)
+
+        self._gain = col("pos_gain_1_s")[:, None]
+        self._lag = col("vel_lag_s")[:, None]
+        self._vmax_xy, self._vup, self._vdown = (col("max_speed_xy_m_s"), col("max_speed_up_m_s"),
+                                                 col("max_speed_down_m_s"))
+        self._amax = col("max_accel_m_s2")
+        self._yaw_rate_max = col("max_yaw_rate_rad_s")
+
+    def set_target(self, i: int, tg: "Target") -> None:
+        self.targets[i] = tg
+        self.t_pos[i], self.t_vel[i], self.t_acc[i] = tg.pos, tg.vel, tg.acc
+        self.t_yaw[i] = np.nan if tg.yaw is None else tg.yaw
+        self.t_yaw_rate[i] = np.nan if tg.yaw_rate is None else tg.yaw_rate
+        self.t_climb[i] = np.nan if tg.climb_limit_m_s is None else tg.climb_limit_m_s
+
+    # -- the loops -------------------------------------------------------------------------
+    def _references(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(v_ref, a_cmd) (N, 3) for the current targets; NaN in v_ref marks open-loop axes."""
+        p, v = x[:, :3], x[:, 3:]
+        pos, vel, acc = self.t_pos, self.t_vel, self.t_acc
+        has_pos, has_vel, has_acc = pos == pos, vel == vel, acc == acc
+        vel0 = np.where(has_vel, vel, 0.0)
+        v_ref = np.where(has_pos, vel0 + self._gain * (pos - p), vel0)
+        open_loop = ~has_pos & ~has_vel & has_acc
+        a_ff = np.where(has_acc, acc, 0.0)
+        h = np.hypot(v_ref[:, 0], v_ref[:, 1])  # speed limits
+        over = h > self._vmax_xy
+        if over.any():
+            v_ref[over, :2] *= (self._vmax_xy[over] / h[over])[:, None]
+        climb = self.t_climb
+        limited = climb == climb
+        up = np.where(limited, climb, self._vup)
+        down = np.where(limited, climb, self._vdown)
+        v_ref[:, 2] = np.minimum(np.maximum(v_ref[:, 2], -up), down)
+        a = np.where(open_loop, a_ff, (v_ref - v) / self._lag + a_ff)
+        return np.where(open_loop, np.nan, v_ref), a
+
+    def _clip_accel(self, a: np.ndarray) -> np.ndarray:
+        amax = self._amax
+        h = np.hypot(a[:, 0], a[:, 1])
+        over = h > amax
+        if over.any():
+            a[over, :2] *= (amax[over] / h[over])[:, None]
+        a[:, 2] = np.minimum(np.maximum(a[:, 2], -amax), amax)
+        return a
+
+    def step(self, t: float, armed) -> None:
+        """Advance every aircraft to time t (ZOH of the loop output over the step); ``armed``
+        one bool per aircraft."""
+        dt = t - self.t
+        if dt <= 0:
+            return
+        armed = np.asarray(armed, dtype=bool).reshape(self.n)
+        x = self.plant.states
+        v_ref, a = self._references(x)
+        a = self._clip_accel(a)
+        falling = ~armed & ~self.on_ground  # disarmed in the air: it falls
+        resting = self.on_ground & (~armed | (a[:, 2] >= 0.0))  # resting on the ground
+        if falling.any():
+            a[falling] = (0.0, 0.0, GRAVITY_M_S2)
+        if resting.any():
+            a[resting] = 0.0
+            x[resting, 3:] = 0.0
+        self.on_ground = resting
+        self.accel_cmd = a
+        if self.plant_kind == "velocity-loop":
+            v = x[:, 3:]
+            u = np.where(np.isnan(v_ref) | ~armed[:, None], v + a * self._lag, v_ref)
+            u[resting] = 0.0
+        else:
+            u = a
+        self.plant.step(dt, u[0] if self.n == 1 else u)
+        self._yaw_step(dt)
+        x = self.plant.states
+        touch = (x[:, 2] >= 0.0) & ~self.on_ground  # touchdown
+        if touch.any():
+            self.on_ground = self.on_ground | touch
+            self.touchdown_t[touch] = t
+        if self.on_ground.any():
+            x[self.on_ground, 2] = 0.0
+            x[self.on_ground, 3:] = 0.0
+        self.t = t
+
+    def _yaw_step(self, dt: float) -> None:
+        r = self._yaw_rate_max
+        tyaw, trate = self.t_yaw, self.t_yaw_rate
+        err = _wrap(tyaw - self.yaw)
+        rate = np.where(tyaw == tyaw, np.clip(err / max(dt, 1e-9), -r, r),
+                        np.where(trate == trate, np.clip(trate, -r, r), 0.0))
+        rate[self.on_ground] = 0.0
+        self.yaw_rate = rate
+        self.yaw = _wrap(self.yaw + rate * dt)
 
 
 class Vehicle:
-    """True state + loops. ``step(t)`` advances to simulated time t.
+    """One aircraft: true state + loops. ``step(t)`` advances to simulated time t.
 
     ``plant`` kinds: ``double-integrator`` (default: the loops' acceleration drives a point
     mass), ``paper-uav`` (the same plus the paper's slowly growing yaw-rate coupling of the
     horizontal axes, eq. 18), ``velocity-loop`` (the body is the offline first-order velocity
     plant with lag ``vel_lag_s``, fed v_ref directly: exact and linear, no acceleration limit).
     Disturbances, process noise (``process_noise`` q, m^2/s^3) act on the body.
+
+    A Vehicle is a row of a :class:`VehicleBatch` (its own batch of one when built directly);
+    a fleet's rows are stepped together by ``VehicleBatch.step``.
     """
 
     def __init__(self, params: VehicleParams, plant: str = "double-integrator", *,
                  process_noise: float = 0.0, disturbances=(), seed: int = 0):
-        params.validate()
-        self.params = params
-        if plant not in PLANT_KINDS:
-            raise ValueError(f"unknown plant {plant!r}; choose {', '.join(PLANT_KINDS)}")
-        self.plant_kind = plant
-        dist = [d if isinstance(d, Disturbance) else Disturbance(*d) for d in disturbances]
-        kind = "velocity-loop" if plant == "velocity-loop" else plant
-        self.plant = make_plant(kind, 3, lag_s=params.vel_lag_s, process_noise=process_noise,
-                                disturbances=dist, seed=seed)
-        self.t = 0.0
-        self.yaw = 0.0
-        self.yaw_rate = 0.0
-        self.accel_cmd = np.zeros(3)
-        self.target = Target.hold_at(np.zeros(3), 0.0)
-        self.on_ground = True
-        self.touchdown_t: float | None = None
+        batch = VehicleBatch([params], plant, process_noise=process_noise,
+                             disturbances=list(disturbances), seeds=[seed])
+        self._b, self.i = batch, 0
+        batch.vehicles[0] = self
+
+    @classmethod
+    def _view(cls, batch: VehicleBatch, i: int) -> "Vehicle":
+        v = cls.__new__(cls)
+        v._b, v.i = batch, i
+        return v
+
+    # -- the row's state ---------------------------------------------------------------------
+    params = property(lambda self: self._b.params[self.i])
+    plant = property(lambda self: self._b.plant)
+    plant_kind = property(lambda self: self._b.plant_kind)
+    t = property(lambda self: self._b.t)
+    accel_cmd = property(lambda self: self._b.accel_cmd[self.i])
+    yaw_rate = property(lambda self: float(self._b.yaw_rate[self.i]))
 
     @property
     def position(self) -> np.ndarray:
-        return self.plant.position
+        return self._b.plant.states[self.i, :3]
 
     @property
     def velocity(self) -> np.ndarray:
-        return self.plant.velocity
+        return self._b.plant.states[self.i, 3:]
+
+    @property
+    def yaw(self) -> float:
+        return float(self._b.yaw[self.i])
+
+    @yaw.setter
+    def yaw(self, value: float) -> None:
+        self._b.yaw[self.i] = value
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self._b.on_ground[self.i])
+
+    @on_ground.setter
+    def on_ground(self, value: bool) -> None:
+        self._b.on_ground[self.i] = value
+
+    @property
+    def touchdown_t(self) -> float | None:
+        t = self._b.touchdown_t[self.i]
+        return None if t != t else float(t)
+
+    @touchdown_t.setter
+    def touchdown_t(self, value: float | None) -> None:
+        self._b.touchdown_t[self.i] = np.nan if value is None else value
+
+    @property
+    def target(self) -> Target:
+        return self._b.targets[self.i]
+
+    @target.setter
+    def target(self, tg: Target) -> None:
+        self._b.set_target(self.i, tg)
+
+    def params_changed(self) -> None:
+        """Call after changing ``params`` (a PARAM_SET)."""
+        self._b.params_changed()
 
     def hold_here(self) -> None:
         self.target = Target.hold_at(self.position.copy(), self.yaw)
 
-    # -- the loops -------------------------------------------------------------------------
-    def _references(self) -> tuple[np.ndarray, np.ndarray]:
-        """(v_ref, a_cmd) for the current target; NaN in v_ref marks open-loop axes."""
-        P = self.params
-        tg = self.target
-        p, v = self.position, self.velocity
-        v_ref = np.zeros(3)
-        a_ff = np.zeros(3)
-        open_loop = np.zeros(3, dtype=bool)
-        for i in range(3):
-            pos, vel, acc = tg.pos[i], tg.vel[i], tg.acc[i]
-            if pos == pos:  # finite position
-                v_ref[i] = (vel if vel == vel else 0.0) + P.pos_gain_1_s * (pos - p[i])
-            elif vel == vel:
-                v_ref[i] = vel
-            elif acc == acc:
-                open_loop[i] = True
-            if acc == acc:
-                a_ff[i] = acc
-        # speed limits
-        h = math.hypot(v_ref[0], v_ref[1])
-        if h > P.max_speed_xy_m_s:
-            v_ref[:2] *= P.max_speed_xy_m_s / h
-        up, down = P.max_speed_up_m_s, P.max_speed_down_m_s
-        if tg.climb_limit_m_s is not None:
-            up = down = tg.climb_limit_m_s
-        v_ref[2] = min(max(v_ref[2], -up), down)
-        a = np.where(open_loop, a_ff, (v_ref - v) / P.vel_lag_s + a_ff)
-        return np.where(open_loop, np.nan, v_ref), a
-
-    def _clip_accel(self, a: np.ndarray) -> np.ndarray:
-        amax = self.params.max_accel_m_s2
-        h = math.hypot(a[0], a[1])
-        if h > amax:
-            a[:2] *= amax / h
-        a[2] = min(max(a[2], -amax), amax)
-        return a
-
     def step(self, t: float, armed: bool) -> None:
-        """Advance to time t (ZOH of the loop output over the step)."""
-        dt = t - self.t
-        if dt <= 0:
-            return
-        v_ref, a = self._references()
-        a = self._clip_accel(a)
-        if not armed and not self.on_ground:
-            a[:] = (0.0, 0.0, GRAVITY_M_S2)  # disarmed in the air: it falls
-        elif self.on_ground and (not armed or a[2] >= 0.0):
-            a[:] = 0.0  # resting on the ground
-            self.plant.state[3:] = 0.0
-        else:
-            self.on_ground = False
-        self.accel_cmd = a
-        if self.plant_kind == "velocity-loop":
-            lag = self.params.vel_lag_s
-            v = self.velocity
-            u = np.where(np.isnan(v_ref) | (not armed), v + a * lag, v_ref)
-            if self.on_ground:
-                u = np.zeros(3)
-        else:
-            u = a
-        self.plant.step(dt, u)
-        self._yaw_step(dt)
-        st = self.plant.state
-        if st[2] >= 0.0 and not self.on_ground:  # touchdown
-            st[2] = 0.0
-            st[3:] = 0.0
-            self.on_ground = True
-            self.touchdown_t = t
-        elif self.on_ground:
-            st[2] = 0.0
-            st[3:] = 0.0
-        self.t = t
-
-    def _yaw_step(self, dt: float) -> None:
-        tg = self.target
-        r = self.params.max_yaw_rate_rad_s
-        if tg.yaw is not None:
-            err = math.remainder(tg.yaw - self.yaw, 2 * math.pi)
-            rate = min(max(err / max(dt, 1e-9), -r), r)
-        elif tg.yaw_rate is not None:
-            rate = min(max(tg.yaw_rate, -r), r)
-        else:
-            rate = 0.0
-        if self.on_ground:
-            rate = 0.0
-        self.yaw_rate = rate
-        self.yaw = math.remainder(self.yaw + rate * dt, 2 * math.pi)
+        """Advance to time t (a vehicle of its own; a fleet steps its batch)."""
+        if self._b.n != 1:
+            raise RuntimeError("a vehicle of a fleet is stepped by its VehicleBatch")
+        self._b.step(t, (armed,))
 
     def attitude(self) -> tuple[float, float]:
         """(roll, pitch) in rad that would produce the commanded horizontal acceleration."""
