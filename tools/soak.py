@@ -89,7 +89,7 @@ def count_setpoints(emu, tally: dict) -> None:
     close = up.close
 
     def counted_close():
-        tally["in_flight_at_stop"] = sum(item.get_type() == SETPOINT for _, _, item in up._heap)
+        tally["in_flight_at_stop"] = sum(item.get_type() == SETPOINT for item in up.in_flight_items())
         close()
 
     up.close = counted_close

@@ -349,11 +349,7 @@ class MavEndpoint:
     # -- sending ---------------------------------------------------------------------------
     def encode(self, msg: mavlink.MAVLink_message) -> bytes:
         """Pack ``msg`` with our ids, next sequence number and (if enabled) a signature."""
-        mav = self.mav
-        buf = msg.pack(mav)
-        mav.seq = (mav.seq + 1) % 256
-        mav.total_packets_sent += 1
-        return bytes(buf)
+        return encode_message(self.mav, msg)
 
     def send(self, msg: mavlink.MAVLink_message) -> bool:
         """Encode and transmit now; False if there is nowhere to send yet (counted)."""
@@ -450,6 +446,15 @@ class MavEndpoint:
 
     async def __aexit__(self, *exc) -> None:
         await self.close()
+
+
+def encode_message(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes:
+    """Pack ``msg`` with ``mav``'s ids, next sequence number and signing (an endpoint's
+    ``encode``; a second encoder lets one endpoint carry several systems, as a router does)."""
+    buf = msg.pack(mav)
+    mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    return bytes(buf)
 
 
 def _family(host: str) -> int:

@@ -63,42 +63,23 @@ class LinkParams:
                 raise ValueError(f"{name} must be between 0 and 1, got {v}")
 
 
-class LinkDirection:
-    """Delays, jitters and drops items between a sender and ``deliver(item, t_deliver)``.
+class DeliveryQueue:
+    """One heap and one event-loop timer for the items in flight on one or many
+    :class:`LinkDirection` s (a fleet shares one: a wake-up per due instant, not per link).
 
-    ``offer(item, t_send)`` (simulated time of sending) draws the loss and the delay and
-    schedules delivery at ``t_send + delay`` on the event loop (one timer for the earliest item
-    of a heap; ties keep sending order, so order is kept unless jitter reorders). Delivery times
-    are the nominal ones even if the loop wakes up a little late or early (|error| ~ 0.5 ms).
-    """
+    Ties keep pushing order. Items are delivered at their nominal times even if the loop wakes
+    up a little late or early (|error| ~ 0.5 ms)."""
 
-    def __init__(self, name: str, latency_s: float, jitter_s: float, loss: float,
-                 rng: np.random.Generator, clock: SimClock,
-                 deliver: Callable[[object, float], None], counters: collections.Counter):
-        self.name = name
-        self.latency_s, self.jitter_s, self.loss = latency_s, jitter_s, loss
-        self.rng, self.clock, self.deliver, self.counters = rng, clock, deliver, counters
-        self._heap: list = []
+    def __init__(self, clock: SimClock):
+        self.clock = clock
+        self._heap: list = []  # (t_deliver, seq, direction, item)
         self._seq = itertools.count()
         self._timer: asyncio.TimerHandle | None = None
         self._timer_t: float | None = None
         self._loop = asyncio.get_running_loop()
-        self._closed = False
 
-    def offer(self, item, t_send: float) -> None:
-        c = self.counters
-        c[f"link.{self.name}.offered"] += 1
-        if self.loss > 0 and self.rng.random() < self.loss:
-            c[f"link.{self.name}.dropped"] += 1
-            return
-        delay = self.latency_s
-        if self.jitter_s > 0:
-            delay = max(0.0, delay + self.rng.uniform(-self.jitter_s, self.jitter_s))
-        t_deliver = t_send + delay
-        if delay == 0.0 and not self._heap:
-            self._deliver(item, t_deliver)
-            return
-        heapq.heappush(self._heap, (t_deliver, next(self._seq), item))
+    def push(self, t_deliver: float, direction: "LinkDirection", item) -> None:
+        heapq.heappush(self._heap, (t_deliver, next(self._seq), direction, item))
         if self._timer_t is None or t_deliver < self._timer_t:
             self._arm(t_deliver)
 
@@ -113,11 +94,70 @@ class LinkDirection:
         due = max(self._timer_t or 0.0, self.clock.now() + TIMER_LEAD_S * self.clock.speedup)
         self._timer_t = None
         heap = self._heap
-        while heap and heap[0][0] <= due and not self._closed:
-            t, _, item = heapq.heappop(heap)
-            self._deliver(item, t)
-        if heap and not self._closed:
+        while heap and heap[0][0] <= due:
+            t, _, direction, item = heapq.heappop(heap)
+            direction._in_flight -= 1
+            if not direction._closed:
+                direction._deliver(item, t)
+        if heap:
             self._arm(heap[0][0])
+
+    def items(self, direction: "LinkDirection") -> list:
+        """The items of ``direction`` in flight, in delivery order."""
+        return [e[3] for e in sorted(self._heap) if e[2] is direction]
+
+    def discard(self, direction: "LinkDirection") -> None:
+        """Forget the items of a closed direction (all of them when none other is left)."""
+        self._heap = [e for e in self._heap if e[2] is not direction]
+        heapq.heapify(self._heap)
+        if not self._heap and self._timer is not None:
+            self._timer.cancel()
+            self._timer = self._timer_t = None
+
+
+class LinkDirection:
+    """Delays, jitters and drops items between a sender and ``deliver(item, t_deliver)``.
+
+    ``offer(item, t_send)`` (simulated time of sending) draws the loss and the delay and
+    schedules delivery at ``t_send + delay`` on a :class:`DeliveryQueue` (its own, or
+    ``queue`` shared with other directions; ties keep sending order, so order is kept unless
+    jitter reorders). ``outages``: (start_s, end_s) windows in which everything offered is
+    dropped (a dead link; counted ``link.<name>.outage``).
+    """
+
+    def __init__(self, name: str, latency_s: float, jitter_s: float, loss: float,
+                 rng: np.random.Generator, clock: SimClock,
+                 deliver: Callable[[object, float], None], counters: collections.Counter,
+                 queue: DeliveryQueue | None = None):
+        self.name = name
+        self.latency_s, self.jitter_s, self.loss = latency_s, jitter_s, loss
+        self.rng, self.clock, self.deliver, self.counters = rng, clock, deliver, counters
+        self.outages: list[tuple[float, float]] = []
+        self._queue = queue if queue is not None else DeliveryQueue(clock)
+        self._own_queue = queue is None
+        self._in_flight = 0
+        self._closed = False
+        self._keys = tuple(f"link.{name}.{k}" for k in ("offered", "dropped", "outage"))
+
+    def offer(self, item, t_send: float) -> None:
+        c = self.counters
+        offered, dropped, outage = self._keys
+        c[offered] += 1
+        if self.outages and any(a <= t_send < b for a, b in self.outages):
+            c[outage] += 1
+            return
+        if self.loss > 0 and self.rng.random() < self.loss:
+            c[dropped] += 1
+            return
+        delay = self.latency_s
+        if self.jitter_s > 0:
+            delay = max(0.0, delay + self.rng.uniform(-self.jitter_s, self.jitter_s))
+        t_deliver = t_send + delay
+        if delay == 0.0 and not self._in_flight:
+            self._deliver(item, t_deliver)
+            return
+        self._in_flight += 1
+        self._queue.push(t_deliver, self, item)
 
     def _deliver(self, item, t: float) -> None:
         self.counters[f"link.{self.name}.delivered"] += 1
@@ -129,10 +169,13 @@ class LinkDirection:
 
     @property
     def in_flight(self) -> int:
-        return len(self._heap)
+        return self._in_flight
+
+    def in_flight_items(self) -> list:
+        """What is on the way, in delivery order."""
+        return self._queue.items(self)
 
     def close(self) -> None:
         self._closed = True
-        if self._timer is not None:
-            self._timer.cancel()
-        self._heap.clear()
+        self._queue.discard(self)
+        self._in_flight = 0

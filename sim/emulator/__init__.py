@@ -15,11 +15,11 @@ Command line: ``daif-mav sim --help``. Vehicle dynamics: :class:`VehicleParams` 
 """
 
 from .autopilot import Autopilot, Home
-from .emulator import TRUTH_COLUMNS, Emulator, EmulatorConfig, Truth
+from .emulator import TRUTH_COLUMNS, Emulator, EmulatorConfig, Fault, Truth, fleet_offsets, instance_connection
 from .flavours import ARDUPILOT, FLAVOURS, PX4
 from daif_mav.link.linkmodel import LinkDirection, LinkParams, SimClock
 from .vehicle import PLANT_KINDS, Vehicle, VehicleParams
 
-__all__ = ["Emulator", "EmulatorConfig", "Truth", "TRUTH_COLUMNS", "LinkParams", "LinkDirection",
+__all__ = ["Emulator", "EmulatorConfig", "Fault", "fleet_offsets", "instance_connection", "Truth", "TRUTH_COLUMNS", "LinkParams", "LinkDirection",
            "SimClock", "VehicleParams", "Vehicle", "PLANT_KINDS", "Autopilot", "Home", "PX4",
            "ARDUPILOT", "FLAVOURS"]

@@ -110,9 +110,12 @@ PLANT_KINDS = ("double-integrator", "paper-uav", "velocity-loop")
 _TWO_PI = 2.0 * math.pi
 
 
+_nz = np.count_nonzero  # a faster any() for the small arrays of a step
+
+
 def _wrap(x: np.ndarray) -> np.ndarray:
-    """Angles into [-pi, pi] (math.remainder(x, 2 pi) elementwise)."""
-    return x - _TWO_PI * np.round(x / _TWO_PI)
+    """Angles into [-pi, pi) (math.remainder(x, 2 pi) elementwise but at +pi)."""
+    return np.mod(x + math.pi, _TWO_PI) - math.pi
 
 
 class VehicleBatch:
@@ -162,10 +165,18 @@ class VehicleBatch:
         self.accel_cmd = np.zeros((n, 3))
         self.on_ground = np.ones(n, dtype=bool)
         self.touchdown_t = np.full(n, np.nan)
-        # the targets as arrays (NaN = unused / None) and as the objects the autopilot set
-        self.t_pos, self.t_vel, self.t_acc = (np.full((n, 3), np.nan) for _ in range(3))
-        self.t_yaw, self.t_yaw_rate, self.t_climb = (np.full(n, np.nan) for _ in range(3))
+        # per row, from its target (set_target): the loop terms that stay until it changes
         self.targets: list = [None] * n
+        self._kp = np.zeros((n, 3))           # position gain on axes with a position target
+        self._p_ref = np.zeros((n, 3))        # the position target (0 where none)
+        self._v_ff = np.zeros((n, 3))         # velocity target / feed-forward (0 where none)
+        self._a_ff = np.zeros((n, 3))         # acceleration feed-forward (0 where none)
+        self._closed = np.ones((n, 3))        # 0 on open-loop (acceleration-only) axes
+        self._up, self._down = np.zeros(n), np.zeros(n)  # vertical speed limits
+        self._yaw_t = np.zeros(n)             # yaw target (rad), where _has_yaw
+        self._has_yaw = np.zeros(n, dtype=bool)
+        self._rate_t = np.zeros(n)            # yaw-rate target where no yaw target (else 0)
+        self._open_rows = 0                   # rows with an open-loop axis
         self.params_changed()
         self.vehicles = [Vehicle._view(self, i) for i in range(n)]
         for v in self.vehicles:
@@ -176,47 +187,57 @@ class VehicleBatch:
         def col(name):
             return np.array([getattr(p, name) for p in self.params], dtype=float)
 
-        self._gain = col("pos_gain_1_s")[:, None]
+        self._gain = col("pos_gain_1_s")
         self._lag = col("vel_lag_s")[:, None]
         self._vmax_xy, self._vup, self._vdown = (col("max_speed_xy_m_s"), col("max_speed_up_m_s"),
                                                  col("max_speed_down_m_s"))
         self._amax = col("max_accel_m_s2")
         self._yaw_rate_max = col("max_yaw_rate_rad_s")
+        for i, tg in enumerate(self.targets):
+            if tg is not None:
+                self.set_target(i, tg)
 
     def set_target(self, i: int, tg: "Target") -> None:
+        """Row i now tracks ``tg`` (NaN entries unused)."""
         self.targets[i] = tg
-        self.t_pos[i], self.t_vel[i], self.t_acc[i] = tg.pos, tg.vel, tg.acc
-        self.t_yaw[i] = np.nan if tg.yaw is None else tg.yaw
-        self.t_yaw_rate[i] = np.nan if tg.yaw_rate is None else tg.yaw_rate
-        self.t_climb[i] = np.nan if tg.climb_limit_m_s is None else tg.climb_limit_m_s
+        pos, vel, acc = (np.asarray(a, dtype=float) for a in (tg.pos, tg.vel, tg.acc))
+        has_pos, has_vel, has_acc = pos == pos, vel == vel, acc == acc
+        self._kp[i] = np.where(has_pos, self._gain[i], 0.0)
+        self._p_ref[i] = np.where(has_pos, pos, 0.0)
+        self._v_ff[i] = np.where(has_vel, vel, 0.0)
+        self._a_ff[i] = np.where(has_acc, acc, 0.0)
+        was_open = not self._closed[i].all()
+        self._closed[i] = ~(has_acc & ~has_pos & ~has_vel)
+        self._open_rows += int(not self._closed[i].all()) - int(was_open)
+        climb = tg.climb_limit_m_s
+        self._up[i] = self.params[i].max_speed_up_m_s if climb is None else climb
+        self._down[i] = self.params[i].max_speed_down_m_s if climb is None else climb
+        self._has_yaw[i] = tg.yaw is not None
+        self._yaw_t[i] = 0.0 if tg.yaw is None else tg.yaw
+        self._rate_t[i] = tg.yaw_rate if tg.yaw is None and tg.yaw_rate is not None else 0.0
 
     # -- the loops -------------------------------------------------------------------------
     def _references(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(v_ref, a_cmd) (N, 3) for the current targets; NaN in v_ref marks open-loop axes."""
-        p, v = x[:, :3], x[:, 3:]
-        pos, vel, acc = self.t_pos, self.t_vel, self.t_acc
-        has_pos, has_vel, has_acc = pos == pos, vel == vel, acc == acc
-        vel0 = np.where(has_vel, vel, 0.0)
-        v_ref = np.where(has_pos, vel0 + self._gain * (pos - p), vel0)
-        open_loop = ~has_pos & ~has_vel & has_acc
-        a_ff = np.where(has_acc, acc, 0.0)
+        """(v_ref, a_cmd) (N, 3) for the current targets:
+        v_ref = v_ff + kp (p* - p), clipped to the speed limits; a = (v_ref - v) / lag + a_ff,
+        a = a_ff on open-loop axes (where v_ref is meaningless)."""
+        v_ref = self._v_ff + self._kp * (self._p_ref - x[:, :3])
         h = np.hypot(v_ref[:, 0], v_ref[:, 1])  # speed limits
         over = h > self._vmax_xy
-        if over.any():
+        if _nz(over):
             v_ref[over, :2] *= (self._vmax_xy[over] / h[over])[:, None]
-        climb = self.t_climb
-        limited = climb == climb
-        up = np.where(limited, climb, self._vup)
-        down = np.where(limited, climb, self._vdown)
-        v_ref[:, 2] = np.minimum(np.maximum(v_ref[:, 2], -up), down)
-        a = np.where(open_loop, a_ff, (v_ref - v) / self._lag + a_ff)
-        return np.where(open_loop, np.nan, v_ref), a
+        v_ref[:, 2] = np.minimum(np.maximum(v_ref[:, 2], -self._up), self._down)
+        a = (v_ref - x[:, 3:]) / self._lag
+        if self._open_rows:
+            a *= self._closed
+        a += self._a_ff
+        return v_ref, a
 
     def _clip_accel(self, a: np.ndarray) -> np.ndarray:
         amax = self._amax
         h = np.hypot(a[:, 0], a[:, 1])
         over = h > amax
-        if over.any():
+        if _nz(over):
             a[over, :2] *= (amax[over] / h[over])[:, None]
         a[:, 2] = np.minimum(np.maximum(a[:, 2], -amax), amax)
         return a
@@ -227,46 +248,50 @@ class VehicleBatch:
         dt = t - self.t
         if dt <= 0:
             return
-        armed = np.asarray(armed, dtype=bool).reshape(self.n)
+        armed = np.array(armed, dtype=bool)
         x = self.plant.states
         v_ref, a = self._references(x)
         a = self._clip_accel(a)
-        falling = ~armed & ~self.on_ground  # disarmed in the air: it falls
-        resting = self.on_ground & (~armed | (a[:, 2] >= 0.0))  # resting on the ground
-        if falling.any():
+        on_ground = self.on_ground
+        falling = ~(armed | on_ground)  # disarmed in the air: it falls
+        resting = on_ground & ~(armed & (a[:, 2] < 0.0))  # on the ground unless asked to climb
+        if _nz(falling):
             a[falling] = (0.0, 0.0, GRAVITY_M_S2)
-        if resting.any():
+        if _nz(resting):
             a[resting] = 0.0
             x[resting, 3:] = 0.0
         self.on_ground = resting
         self.accel_cmd = a
-        if self.plant_kind == "velocity-loop":
-            v = x[:, 3:]
-            u = np.where(np.isnan(v_ref) | ~armed[:, None], v + a * self._lag, v_ref)
+        if self.plant_kind == "velocity-loop":  # the body is fed v_ref (open-loop axes: v + a lag)
+            u = np.where((self._closed > 0) & armed[:, None], v_ref, x[:, 3:] + a * self._lag)
             u[resting] = 0.0
         else:
             u = a
         self.plant.step(dt, u[0] if self.n == 1 else u)
         self._yaw_step(dt)
         x = self.plant.states
-        touch = (x[:, 2] >= 0.0) & ~self.on_ground  # touchdown
-        if touch.any():
+        down = x[:, 2] >= 0.0
+        if _nz(down):
+            touch = down & ~self.on_ground  # touchdown
             self.on_ground = self.on_ground | touch
             self.touchdown_t[touch] = t
-        if self.on_ground.any():
-            x[self.on_ground, 2] = 0.0
-            x[self.on_ground, 3:] = 0.0
+        if _nz(self.on_ground):
+            x[self.on_ground, 2:] = 0.0
         self.t = t
 
     def _yaw_step(self, dt: float) -> None:
+        """Yaw slews to its target (or turns at the target rate) at most max_yaw_rate."""
         r = self._yaw_rate_max
-        tyaw, trate = self.t_yaw, self.t_yaw_rate
-        err = _wrap(tyaw - self.yaw)
-        rate = np.where(tyaw == tyaw, np.clip(err / max(dt, 1e-9), -r, r),
-                        np.where(trate == trate, np.clip(trate, -r, r), 0.0))
+        if _nz(self._has_yaw):
+            want = np.where(self._has_yaw, _wrap(self._yaw_t - self.yaw) / max(dt, 1e-9),
+                            self._rate_t)
+        else:
+            want = self._rate_t
+        rate = np.minimum(np.maximum(want, -r), r)
         rate[self.on_ground] = 0.0
         self.yaw_rate = rate
-        self.yaw = _wrap(self.yaw + rate * dt)
+        if _nz(rate):
+            self.yaw = _wrap(self.yaw + rate * dt)
 
 
 class Vehicle:
