@@ -14,9 +14,12 @@ from daif_mav.link.signing import load_signing_key
 from daif_mav.sim.plants import Disturbance
 
 from .autopilot import Home
-from .emulator import Emulator, EmulatorConfig
+from .emulator import FAULT_KINDS, REBOOT_DOWN_S, WIRINGS, Emulator, EmulatorConfig, Fault, instance_connection
 from daif_mav.link.proxy import add_link_arguments, link_params_from_args
 from .vehicle import PLANT_KINDS
+
+#: the link options that may give one value per vehicle (comma-separated)
+LINK_OPTIONS = ("latency", "latency_up", "latency_down", "jitter", "loss", "loss_up", "loss_down")
 
 
 def _usage_error(msg: str) -> Exception:
@@ -52,6 +55,60 @@ def _vector(opt: str, text: str, n_min: int, n_max: int) -> list[float]:
     return [_num(opt, p) for p in parts]
 
 
+def _int(opt: str, value, lo: int, hi: int) -> int:
+    x = _num(opt, value, lo, hi)
+    if x != int(x):
+        raise _usage_error(f"{opt} must be an integer, got {value}")
+    return int(x)
+
+
+def _faults(texts: list[str], sysids: list[int]) -> list[Fault]:
+    out = []
+    for text in texts:
+        parts = text.split(":")
+        if len(parts) < 2 or parts[1] not in FAULT_KINDS:
+            raise _usage_error(f"--fault needs SYSID:KIND[:AT_S[:DUR_S]] with KIND one of "
+                               f"{', '.join(FAULT_KINDS)}, got {text!r}")
+        sysid, kind = _int("--fault SYSID", parts[0], 1, 255), parts[1]
+        if sysid not in sysids:
+            raise _usage_error(f"--fault {text!r}: sysid {sysid} is not one of the vehicles "
+                               f"({sysids[0]}..{sysids[-1]})")
+        n_times = {"link-down": (2, 2), "reboot": (1, 2), "takeover": (1, 1),
+                   "refuse-arm": (0, 0)}[kind]
+        times = [_num(f"--fault {kind}", x, 0) for x in parts[2:]]
+        if not n_times[0] <= len(times) <= n_times[1]:
+            want = {"link-down": "AT_S:DUR_S", "reboot": "AT_S[:DUR_S]", "takeover": "AT_S",
+                    "refuse-arm": "nothing"}[kind]
+            raise _usage_error(f"--fault {kind} needs SYSID:{kind}"
+                               f"{'' if kind == 'refuse-arm' else ':' + want}, got {text!r}")
+        if kind == "reboot" and len(times) == 1:
+            times.append(REBOOT_DOWN_S)
+        out.append(Fault(sysid, kind, *times))
+    return out
+
+
+def _per_vehicle_links(args, n: int) -> list:
+    """One LinkParams per vehicle from the link options, each a value or N comma-separated
+    values (a one-line error naming the option on a wrong count)."""
+    lists = {}
+    for name in LINK_OPTIONS:
+        value = getattr(args, name)
+        parts = [None] if value is None else str(value).split(",")
+        if len(parts) not in (1, n):
+            opt = "--" + name.replace("_", "-")
+            raise _usage_error(f"{opt} needs one value or one per vehicle ({n}), got "
+                               f"{len(parts)}: {value!r}")
+        lists[name] = parts
+    links = []
+    for i in range(n):
+        one = argparse.Namespace(**{k: v[i if len(v) > 1 else 0] for k, v in lists.items()})
+        try:
+            links.append(link_params_from_args(one))
+        except ValueError as exc:
+            raise _usage_error(str(exc)) from None
+    return links
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "sim", help="SITL MAVLink plant emulator (PX4 or ArduPilot flavour) with a laggy link",
@@ -73,7 +130,27 @@ def register(subparsers) -> None:
     a("--ekf-origin", default="0",
       help="no position estimate until this simulated time, s (a cold-booted ArduCopter: 30-40)")
     a("--autopilot", default="px4", help="flavour to imitate: px4 (default) or ardupilot")
-    a("--sysid", default="1", help="MAVLink system id (1..255, default 1); component id is 1")
+    a("--sysid", default="1", help="MAVLink system id (1..255, default 1) of the first vehicle; "
+                                   "component id is 1")
+    a("--vehicles", default="1",
+      help="fly N aircraft in this process (default 1), system ids SYSID..SYSID+N-1, each with "
+           "its own autopilot, link model (seed + index), home and noise")
+    a("--wiring", default="shared",
+      help="shared (default): every vehicle on the --connect endpoint, as behind a MAVLink "
+           "router (a message for target_system S reaches vehicle S only, 0 reaches all); "
+           "per-port: one endpoint per vehicle, the --connect port + i for px4 (multi-instance "
+           "SITL's 14540 + i) and + 10 i for ardupilot (-I i: 5760 + 10 i)")
+    a("--spacing", default="5",
+      help="metres between the vehicles' homes: a grid of ceil(sqrt(N)) columns eastwards, "
+           "rows northwards (N <= 3: a line eastwards); default 5")
+    a("--fault", action="append", default=[], metavar="SYSID:KIND[:AT_S[:DUR_S]]",
+      help="a fault of one vehicle (repeatable): SYSID:link-down:AT_S:DUR_S (its link drops "
+           "everything both ways), SYSID:reboot:AT_S[:DUR_S] (power cycle, silent DUR_S, "
+           "default 3), SYSID:takeover:AT_S (its operator switches to hold: PX4 Hold, Copter "
+           "LOITER), SYSID:refuse-arm (arming refused: no position estimate)")
+    a("--json", action="store_true",
+      help="print the start (which sysid is on which endpoint, homes, links) and the stop "
+           "summary as one JSON line each on stdout")
     add_link_arguments(p)
     a("--rate", default=None,
       help="LOCAL_POSITION_NED rate, Hz (default: px4 30; ardupilot 0 = until asked)")
@@ -81,7 +158,8 @@ def register(subparsers) -> None:
       help=f"body physics: {', '.join(PLANT_KINDS)} (default double-integrator)")
     a("--wind", default=None, help="constant disturbance acceleration AN,AE[,AD] m/s^2")
     a("--disturbance", action="append", default=[],
-      help="START:END:AN,AE,AD acceleration window (repeatable)")
+      help="[SYSID:]START:END:AN,AE,AD acceleration window (repeatable; with SYSID only that "
+           "vehicle's)")
     a("--noise", default="0", help="process noise q of the body, m^2/s^3 (default 0)")
     a("--sensor-noise", default="0", help="telemetry noise std POS_M[,VEL_M_S] (default 0)")
     a("--seed", default="0", help="seed of link and noise randomness (default 0)")
@@ -115,24 +193,47 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
     sysid = _num("--sysid", args.sysid, 1, 255)
     if sysid != int(sysid):
         raise _usage_error(f"--sysid must be an integer, got {args.sysid}")
-    try:
-        link = link_params_from_args(args)
-    except ValueError as exc:
-        raise _usage_error(str(exc)) from None
+    n = _int("--vehicles", args.vehicles, 1, 256 - int(sysid))
+    sysids = list(range(int(sysid), int(sysid) + n))
+    if args.wiring not in WIRINGS:
+        raise _usage_error(f"--wiring must be shared or per-port, got {args.wiring!r}")
+    if args.wiring == "per-port" and n > 1:
+        for i in (0, n - 1):
+            try:
+                instance_connection(args.connect, args.autopilot, i)
+            except ValueError as exc:
+                raise _usage_error(f"--wiring per-port with --connect {args.connect}: {exc}") from None
+    spacing = _num("--spacing", args.spacing, 0, 1e5)
+    faults = _faults(args.fault, sysids)
+    links = _per_vehicle_links(args, n)
+    link = links[0]
     if args.plant not in PLANT_KINDS:
         raise _usage_error(f"--plant must be one of {', '.join(PLANT_KINDS)}, got {args.plant!r}")
     disturbances = []
+    own_disturbances: dict[int, list] = {}  # sysid -> windows of that vehicle only
     if args.wind:
         w = _vector("--wind", args.wind, 2, 3) + [0.0]
         disturbances.append(Disturbance(0.0, math.inf, tuple(w[:3])))
     for text in args.disturbance:
         parts = text.split(":")
-        if len(parts) != 3:
-            raise _usage_error(f"--disturbance needs START:END:AN,AE,AD, got {text!r}")
+        if len(parts) not in (3, 4):
+            raise _usage_error(f"--disturbance needs [SYSID:]START:END:AN,AE,AD, got {text!r}")
+        into = disturbances
+        if len(parts) == 4:
+            who = _int("--disturbance SYSID", parts.pop(0), 1, 255)
+            if who not in sysids:
+                raise _usage_error(f"--disturbance {text!r}: sysid {who} is not one of the "
+                                   f"vehicles ({sysids[0]}..{sysids[-1]})")
+            into = own_disturbances.setdefault(who, [])
         start, end = _num("--disturbance", parts[0], 0), _num("--disturbance", parts[1], 0)
         if end <= start:
             raise _usage_error(f"--disturbance END must be after START, got {text!r}")
-        disturbances.append(Disturbance(start, end, tuple(_vector("--disturbance", parts[2], 3, 3))))
+        into.append(Disturbance(start, end, tuple(_vector("--disturbance", parts[2], 3, 3))))
+    per_vehicle = []
+    if n > 1 or own_disturbances:
+        per_vehicle = [{"link": links[i],
+                        "disturbances": disturbances + own_disturbances.get(s, [])}
+                       for i, s in enumerate(sysids)]
     sensor = _vector("--sensor-noise", args.sensor_noise, 1, 2) + [0.0]
     if min(sensor) < 0:
         raise _usage_error(f"--sensor-noise must be >= 0, got {args.sensor_noise!r}")
@@ -162,11 +263,51 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
                             if args.setpoint_timeout is not None else None),
         truth_path=args.truth, truth_rate_hz=_num("--truth-rate", args.truth_rate, 0, 1000,
                                                   lo_open=True),
-        tlog_path=args.tlog, signing_key=args.signing_key)
+        tlog_path=args.tlog, signing_key=args.signing_key, vehicles=n, wiring=args.wiring,
+        spacing_m=spacing, per_vehicle=per_vehicle, faults=faults)
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise _usage_error(str(exc)) from None
     return cfg, duration
 
 
-async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool) -> None:
+def _start_lines(emu: Emulator) -> list[str]:
+    cfg = emu.config
+    if len(emu.aircraft) == 1:
+        L = cfg.link
+        return [f"daif-mav sim: {cfg.autopilot} sysid {cfg.sysid} on {cfg.connect} "
+                f"(bound {emu.local_address[0]}:{emu.local_address[1]}), latency up "
+                f"{L.latency_up_s:g} s down {L.latency_down_s:g} s, jitter {L.jitter_s:g} s, loss "
+                f"{L.loss_up:g}/{L.loss_down:g}, speedup {cfg.speedup:g}"
+                f"{', signed' if cfg.signing_key else ''}"]
+    lines = [f"daif-mav sim: {len(emu.aircraft)} {cfg.autopilot} vehicles, {cfg.wiring} wiring, "
+             f"speedup {cfg.speedup:g}{', signed' if cfg.signing_key else ''}"]
+    for v in emu.layout():
+        b = v["bound"]
+        faults = "".join(f", {f['kind']}" + (f" at {f['at_s']:g} s" if f["kind"] != "refuse-arm"
+                                              else "") for f in v["faults"])
+        lines.append(f"daif-mav sim:   sysid {v['sysid']} on {v['connect']} (bound {b[0]}:{b[1]}), "
+                     f"home {v['home_offset_ned_m'][0]:+g} N {v['home_offset_ned_m'][1]:+g} E m, "
+                     f"latency up {v['latency_up_s']:g} s down {v['latency_down_s']:g} s, jitter "
+                     f"{v['jitter_s']:g} s, loss {v['loss_up']:g}/{v['loss_down']:g}{faults}")
+    return lines
+
+
+_SUMMARY_KEYS = ("received", "malformed", "link.up.dropped", "link.up.delivered",
+                 "link.down.dropped", "link.down.delivered", "setpoints_applied")
+
+
+def _summary(c: dict) -> dict:
+    out = {k: c.get(k, 0) for k in _SUMMARY_KEYS}
+    out.update({k: v for k, v in c.items()
+                if k.startswith(("malformed.", "ignored.", "signing.", "link.up.outage",
+                                 "link.down.outage", "routed.")) or k in ("reboots", "takeovers")})
+    return out
+
+
+async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool,
+               as_json: bool = False) -> None:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -177,12 +318,11 @@ async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool) -> None
     emu = Emulator(cfg)
     await emu.start()
     if not quiet:
-        L = cfg.link
-        print(f"daif-mav sim: {cfg.autopilot} sysid {cfg.sysid} on {cfg.connect} "
-              f"(bound {emu.local_address[0]}:{emu.local_address[1]}), latency up "
-              f"{L.latency_up_s:g} s down {L.latency_down_s:g} s, jitter {L.jitter_s:g} s, loss "
-              f"{L.loss_up:g}/{L.loss_down:g}, speedup {cfg.speedup:g}"
-              f"{', signed' if cfg.signing_key else ''}", file=sys.stderr, flush=True)
+        for line in _start_lines(emu):
+            print(line, file=sys.stderr, flush=True)
+    if as_json:
+        print(json.dumps({"event": "start", "autopilot": cfg.autopilot, "wiring": cfg.wiring,
+                          "speedup": cfg.speedup, "vehicles": emu.layout()}), flush=True)
     try:
         waits = [asyncio.ensure_future(stop.wait())]
         if duration is not None:
@@ -193,21 +333,20 @@ async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool) -> None
             p.cancel()
     finally:
         await emu.stop()
+    summary = _summary(emu.counters())
     if not quiet:
-        c = emu.counters()
-        keys = ("received", "malformed", "link.up.dropped", "link.up.delivered",
-                "link.down.dropped", "link.down.delivered", "setpoints_applied")
-        summary = {k: c.get(k, 0) for k in keys}
-        summary.update({k: v for k, v in c.items()
-                        if k.startswith(("malformed.", "ignored.", "signing."))})
         print(f"daif-mav sim: stopped at t={emu.now():.1f} s {json.dumps(summary)}",
               file=sys.stderr, flush=True)
+    if as_json:
+        per = {str(ac.sysid): _summary(emu.counters(ac.sysid)) for ac in emu.aircraft}
+        print(json.dumps({"event": "stop", "t_s": round(emu.now(), 3), "fleet": summary,
+                          "vehicles": per}), flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
     cfg, duration = config_from_args(args)
     try:
-        asyncio.run(_run(cfg, duration, args.quiet))
+        asyncio.run(_run(cfg, duration, args.quiet, args.json))
     except KeyboardInterrupt:
         pass
     except OSError as exc:

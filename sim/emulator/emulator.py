@@ -66,7 +66,7 @@ class Fault:
     * ``link-down``: its link drops everything sent in [at_s, at_s + duration_s), both ways
       (the GCS port is not affected);
     * ``reboot``: at at_s its autopilot power-cycles (:meth:`Autopilot.reboot`), silent for
-      ``duration_s`` (default 3 s);
+      ``duration_s`` (the command line's default: :data:`REBOOT_DOWN_S`);
     * ``takeover``: at at_s its operator switches it to the hold mode (PX4 Hold, Copter LOITER);
     * ``refuse-arm``: it refuses to arm (its arm delay is infinite; the refusal of a missing
       position estimate).
@@ -471,7 +471,7 @@ class Emulator:
     def _apply(self, fault: Fault, t: float) -> None:
         ap = self.by_sysid[fault.sysid].autopilot
         if fault.kind == "reboot":
-            ap.reboot(t, fault.duration_s or REBOOT_DOWN_S)
+            ap.reboot(t, fault.duration_s)
         elif fault.kind == "takeover":
             ap.take_over()
 
