@@ -43,7 +43,7 @@ from daif_mav.records import Event
 
 from .config import CompanionConfig
 from .fleet import (FleetSpec, SeparationWatch, expand_connection, fleet_document, fleet_status_line,
-                    home_from_global)
+                    home_from_global, homes_ne)
 from .flight import (DONE, HOLDING, MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PREPARING, PROFILES,
                      TAKEN_OVER, TAKING_OFF, TRACKING, WAITING, FlightLoop, FlightMetrics, bound_values,
                      validate_sample)
@@ -144,6 +144,7 @@ class Vehicle:
         self._home_from_position = True  # until a HOME_POSITION comes
         self.predicted_ned: np.ndarray | None = None  # the controller's delay-horizon position
         self.held = False              # the separation watch holds this vehicle (zero velocity)
+        self.on_map = False            # placed at its home on a fleet's dashboard map
         self._failsafe = False
         self.exit_reason = ""
         self.error: str | None = None  # why the flight could not go on (a fleet carries on)
@@ -978,6 +979,8 @@ class Companion:
                         ep.send(hb)  # nobody flown there yet: to whoever talks on it
                 for ep, sysid, _ in peers:
                     ep.send(hb, system=sysid)
+                if self.is_fleet and self.sink is not None:
+                    self._place_on_map()
             if tick % 2 == 0:
                 for ep, sysid, group in peers:
                     ts1 = now_ns
@@ -994,6 +997,16 @@ class Companion:
                 self.out.write(f"\r\033[K{line}")
                 self.out.flush()
             await asyncio.sleep(0.05 / min(rate, 20.0))
+
+    def _place_on_map(self) -> None:
+        """Each vehicle's local frame on the fleet map, at its home, once known."""
+        homes = None
+        for sysid, v in self.vehicles.items():
+            known = v.home_lat_lon is not None or (self.fleet is not None and sysid in self.fleet.homes_ne)
+            if known and not v.on_map and hasattr(v.sink, "set_home"):
+                homes = homes or homes_ne(self.vehicles, self.fleet)
+                v.sink.set_home(homes[sysid])
+                v.on_map = True
 
     # -- the flight ------------------------------------------------------------------------
     async def _until(self, event: asyncio.Event, timeout_s: float | None) -> bool:

@@ -186,6 +186,24 @@ def ne_of(lat_lon: tuple[float, float], ref: tuple[float, float]) -> tuple[float
     return dn, de
 
 
+def homes_ne(vehicles: dict, fleet: FleetSpec | None = None) -> dict[int, tuple[float, float]]:
+    """Each vehicle's home in the fleet's common frame (north, east m): the fleet file's
+    ``home``, else its HOME_POSITION (or GLOBAL_POSITION_INT minus the local position) from the
+    home of the lowest system id that has one (the frame's origin); else the origin."""
+    fixed = fleet.homes_ne if fleet is not None else {}
+    with_home = sorted(s for s, v in vehicles.items() if v.home_lat_lon is not None)
+    ref = vehicles[with_home[0]].home_lat_lon if with_home else None
+    out = {}
+    for s, v in vehicles.items():
+        if s in fixed:
+            out[s] = fixed[s]
+        elif v.home_lat_lon is not None:
+            out[s] = ne_of(v.home_lat_lon, ref)
+        else:
+            out[s] = (0.0, 0.0)
+    return out
+
+
 def close_pairs(positions: np.ndarray, min_m: float) -> list[tuple[int, int, float]]:
     """Index pairs ``(i, j, distance)``, i < j, of rows of ``positions`` (k, 3) closer than ``min_m``."""
     if len(positions) < 2:
@@ -213,23 +231,9 @@ class SeparationWatch:
         self.held: set[int] = set()
         self.min_distance_m: float | None = None
 
-    def home_ne(self, vehicles: dict, fleet: FleetSpec | None) -> dict[int, tuple[float, float]]:
-        fixed = fleet.homes_ne if fleet is not None else {}
-        with_home = sorted(s for s, v in vehicles.items() if v.home_lat_lon is not None)
-        ref = vehicles[with_home[0]].home_lat_lon if with_home else None
-        out = {}
-        for s, v in vehicles.items():
-            if s in fixed:
-                out[s] = fixed[s]
-            elif v.home_lat_lon is not None:
-                out[s] = ne_of(v.home_lat_lon, ref)
-            else:
-                out[s] = (0.0, 0.0)
-        return out
-
     def check(self, vehicles: dict, fleet: FleetSpec | None = None) -> None:
         ids = [s for s, v in vehicles.items() if v.phase == TRACKING and v.predicted_ned is not None]
-        homes = self.home_ne(vehicles, fleet)
+        homes = homes_ne(vehicles, fleet)
         pos = np.array([[vehicles[s].predicted_ned[0] + homes[s][0], vehicles[s].predicted_ned[1] + homes[s][1],
                          vehicles[s].predicted_ned[2]] for s in ids]).reshape(-1, 3)
         now = set()

@@ -5,6 +5,6 @@
 calls rerun itself.
 """
 
-from .sink import RerunSink, add_viewer_args
+from .sink import FleetSink, RerunSink, VehicleSink, add_viewer_args
 
-__all__ = ["RerunSink", "add_viewer_args"]
+__all__ = ["FleetSink", "RerunSink", "VehicleSink", "add_viewer_args"]

@@ -40,14 +40,24 @@ def main() -> int:
         return 1
     try:
         from . import rerun_api as rx
-        from .blueprint import dashboard_blueprint
+        from .blueprint import dashboard_blueprint, fleet_blueprint
         from .dashboard import Layout
+        fleet = cfg.get("fleet")  # None: one vehicle; a list (maybe empty): a fleet's sysids
         layout = Layout(cfg["prefix"], cfg["frame"])
+        bp = dashboard_blueprint(cfg["prefix"], cfg["frame"]) if fleet is None else fleet_blueprint(fleet)
         rec = rx.open_stream(cfg["app_id"], recording_id=cfg["recording_id"], rrd_path=cfg["rrd_path"],
-                             spawn_port=cfg["spawn_port"], serve_grpc_port=cfg["grpc_port"],
-                             blueprint=dashboard_blueprint(cfg["prefix"], cfg["frame"]))
+                             spawn_port=cfg["spawn_port"], serve_grpc_port=cfg["grpc_port"], blueprint=bp)
         url = rx.serve_web_viewer(cfg["web_port"], cfg["grpc_port"]) if cfg["grpc_port"] else None
-        layout.log_styles(rec)
+        layouts = {None: layout}
+        if fleet is None:
+            layout.log_styles(rec)
+
+        def layout_of(msg, n):  # a fleet vehicle's messages carry its prefix after n fields
+            prefix = msg[n] if len(msg) > n else None
+            if prefix not in layouts:
+                layouts[prefix] = Layout(prefix, cfg["frame"])
+                layouts[prefix].log_styles(rec, label=prefix.rsplit("/", 1)[-1])
+            return layouts[prefix]
     except Exception as exc:
         answer(fatal=f"{type(exc).__name__}: {exc}")
         return 1
@@ -61,13 +71,15 @@ def main() -> int:
         try:
             kind = msg[0]
             if kind == "steps":
-                layout.write_steps(rec, msg[1])
+                layout_of(msg, 2).write_steps(rec, msg[1])
                 counts["steps"] += len(msg[1].t_s)
             elif kind == "events":
-                layout.write_events(rec, msg[1], msg[2], msg[3])
+                layout_of(msg, 4).write_events(rec, msg[1], msg[2], msg[3])
                 counts["events"] += len(msg[2])
             elif kind == "path":
-                layout.log_target_path(rec, msg[1])
+                layout_of(msg, 2).log_target_path(rec, msg[1])
+            elif kind == "home":
+                layout_of(msg, 2).log_home(rec, msg[1])
             elif kind == "flush":
                 rx.flush(rec)
                 answer(flushed=msg[1], **counts)

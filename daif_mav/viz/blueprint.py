@@ -58,3 +58,18 @@ def compare_blueprint(runs: list[tuple[str, str]], frame: str = "xy", groups=Non
     for prefix, title in runs:
         tabs.append(_views(Layout(prefix, frame), title))
     return rx.blueprint(rx.tabs(*tabs))
+
+
+def fleet_blueprint(sysids=()):
+    """A fleet's recording: the fleet map (every vehicle under ``vehicles/``, each placed at its
+    home) beside every vehicle's cross-track error and loop latency, then a dashboard tab per
+    vehicle of ``sysids`` (none when not known at the start: the fleet tab shows them all)."""
+    lays = [Layout(f"vehicles/{s}") for s in sysids]
+    cross = [lay.path(d.SCALARS["cross_track_m"][0]) for lay in lays] or ["vehicles/**"]
+    latency = [lay.path("timing/**") for lay in lays] or ["vehicles/**"]
+    fleet = rx.horizontal(
+        rx.map_view("fleet map (north up, m)", ["vehicles/**"], trail=True),
+        rx.vertical(rx.series_view("cross-track error, every vehicle (m)", cross),
+                    rx.series_view("loop latency, every vehicle (ms)", latency)),
+        shares=[3, 2], name="fleet")
+    return rx.blueprint(rx.tabs(fleet, *(_views(lay, f"vehicle {s}") for s, lay in zip(sysids, lays))))

@@ -132,6 +132,11 @@ class Layout:
             rx.style_points(rec, self.path(path), color if color and key == "truth" else default, radius)
         rx.style_arrows(rec, self.path(SETPOINT), (240, 170, 40), 0.03)
 
+    def log_home(self, rec, north_east) -> None:
+        """Place this vehicle's map on a fleet's common frame: its home, north/east metres."""
+        xy = self.map_xy(np.array([[north_east[0], north_east[1]]]))[0]
+        rx.log_translation(rec, self.path("map"), xy)
+
     def log_target_path(self, rec, points) -> None:
         pts = np.asarray(points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] < 2 or len(pts) < 2:

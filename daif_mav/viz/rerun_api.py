@@ -108,6 +108,11 @@ def style_arrows(rec, path: str, color, radius: float) -> None:
     rec.log(path, rr.Arrows2D.from_fields(colors=[color], radii=[radius]), static=True)
 
 
+def log_translation(rec, path: str, xy) -> None:
+    """A static 2-D translation of ``path`` and everything under it (display coordinates)."""
+    rr.log(path, rr.Transform3D(translation=[float(xy[0]), float(xy[1]), 0.0]), static=True, recording=rec)
+
+
 # --- blueprint -------------------------------------------------------------------------------
 
 def map_view(name: str, contents: list[str], trail: bool):

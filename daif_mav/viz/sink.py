@@ -68,6 +68,11 @@ class _Path:
         self.points = np.array(points, dtype=float)
 
 
+class _Home:
+    def __init__(self, north_east):
+        self.north_east = (float(north_east[0]), float(north_east[1]))
+
+
 def free_port() -> int:
     """A TCP port free on localhost right now."""
     with socket.socket() as s:
@@ -221,32 +226,41 @@ class RerunSink:
                 return
 
     def _drain(self) -> None:
-        steps, events = [], []
+        groups: dict = {}  # prefix (None: the sink's own) -> (steps, events), in arrival order
         q = self._queue
         while q:
             item = q.popleft()
+            prefix = None
+            if type(item) is tuple:  # (prefix, item): one vehicle of a fleet (FleetSink)
+                prefix, item = item
             if isinstance(item, StepRecord):
-                steps.append(item)
+                groups.setdefault(prefix, ([], []))[0].append(item)
             elif isinstance(item, Event):
-                events.append(item)
+                groups.setdefault(prefix, ([], []))[1].append(item)
             else:  # keep the order around anything else
-                self._send_batch(steps, events)
-                steps, events = [], []
+                for p, (steps, events) in groups.items():
+                    self._send_batch(steps, events, p)
+                groups = {}
+                tag = () if prefix is None else (prefix,)
                 if isinstance(item, StepColumns):
-                    self._send(("steps", item))
+                    self._send(("steps", item, *tag))
                 elif isinstance(item, _Path):
-                    self._send(("path", item.points))
+                    self._send(("path", item.points, *tag))
+                elif isinstance(item, _Home):
+                    self._send(("home", item.north_east, *tag))
                 elif isinstance(item, _Flush):
                     self._send(("flush", item.n))
-        self._send_batch(steps, events)
+        for p, (steps, events) in groups.items():
+            self._send_batch(steps, events, p)
 
-    def _send_batch(self, steps, events) -> None:
+    def _send_batch(self, steps, events, prefix: str | None = None) -> None:
+        tag = () if prefix is None else (prefix,)
         if steps:
             for kind in dict.fromkeys(r.setpoint_kind for r in steps):  # normally one kind
-                self._send(("steps", records_to_columns([r for r in steps if r.setpoint_kind == kind])))
+                self._send(("steps", records_to_columns([r for r in steps if r.setpoint_kind == kind]), *tag))
         if events:
             self._send(("events", [e.t_flight_s for e in events], [f"[{e.kind}] {e.text}" for e in events],
-                        [e.level for e in events]))
+                        [e.level for e in events], *tag))
 
     def _send(self, obj) -> None:
         if self._broken:
@@ -328,4 +342,52 @@ def wait_forever(what: str = "serving", out=None) -> None:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
+        pass
+
+
+class FleetSink(RerunSink):
+    """One recording for a fleet: vehicle ``s`` logs through ``vehicle(s)`` (the same calls as a
+    RerunSink) under ``vehicles/<s>/``, one writer process for all. ``set_home`` places a
+    vehicle's local frame on the fleet map (its home, north/east metres in the common frame).
+    The blueprint opens on the fleet map (every vehicle's path, track and prediction) beside
+    every vehicle's cross-track error, then one dashboard tab per vehicle of ``sysids`` (when
+    known at the start)."""
+
+    def __init__(self, app_id: str = "daif-mav", rrd_path=None, viewer: str | None = None, *,
+                 sysids=None, **kw):
+        self._sysids = sorted(sysids) if sysids else []
+        super().__init__(app_id, rrd_path, viewer, **kw)
+
+    def _send(self, obj) -> None:
+        if isinstance(obj, dict):  # the config: the writer lays out a fleet
+            obj = dict(obj, fleet=self._sysids)
+        super()._send(obj)
+
+    def vehicle(self, sysid: int) -> "VehicleSink":
+        return VehicleSink(self, f"vehicles/{int(sysid)}")
+
+
+class VehicleSink:
+    """One vehicle's view of a :class:`FleetSink` (``close`` leaves the fleet's recording open)."""
+
+    def __init__(self, fleet: FleetSink, prefix: str):
+        self.fleet, self.prefix = fleet, prefix
+
+    def _put(self, item) -> None:
+        if not self.fleet._closed:
+            self.fleet._queue.append((self.prefix, item))
+
+    def log_step(self, record: StepRecord) -> None:
+        self._put(record)
+
+    def log_event(self, event: Event) -> None:
+        self._put(event)
+
+    def log_path(self, points) -> None:
+        self._put(_Path(points))
+
+    def set_home(self, north_east) -> None:
+        self._put(_Home(north_east))
+
+    def close(self) -> None:
         pass
