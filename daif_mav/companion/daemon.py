@@ -54,6 +54,11 @@ EXIT_TAKEOVER = 3
 SILENT_AUTOPILOT_S = 5.0
 #: a change of the predictor horizon by more than this (s, and 25 %) is a dashboard event
 HORIZON_JUMP_S = 0.05
+#: a fleet's UDP receive buffer (the kernel caps it at net.core.rmem_max): 50 vehicles' bursts
+FLEET_RCVBUF_BYTES = 4 << 20
+#: a fleet asks for HEARTBEAT at most this often (Hz): a takeover is seen within 0.1 s, and
+#: the link does not carry as many HEARTBEATs as positions
+FLEET_HEARTBEAT_HZ = 10.0
 
 
 class CompanionError(Exception):
@@ -617,12 +622,14 @@ class Vehicle:
     def _request_streams(self) -> None:
         """Ask for what the companion reads: position at --rate; HEARTBEAT at the same rate (a
         takeover is seen within a telemetry period); landed state; GPS and EKF state to show
-        what a booting autopilot waits for. In a fleet also what it does not read is turned
-        down (ATTITUDE off, GLOBAL_POSITION_INT and HOME_POSITION to 1 Hz for the home): PX4
+        what a booting autopilot waits for. In a fleet HEARTBEAT comes at FLEET_HEARTBEAT_HZ,
+        and what it does not read is turned down (ATTITUDE off, GLOBAL_POSITION_INT and
+        HOME_POSITION to 1 Hz for the home): PX4
         streams ATTITUDE at 100 Hz on its onboard link, more messages than position itself, on a
         link that carries every vehicle. Fire and forget: repeated while waiting."""
         rate = self.cfg.rate
-        streams = [(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (mav.MAVLINK_MSG_ID_HEARTBEAT, rate),
+        hb_hz = min(rate, FLEET_HEARTBEAT_HZ) if self.cfg.fleet else rate
+        streams = [(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate), (mav.MAVLINK_MSG_ID_HEARTBEAT, hb_hz),
                    (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0), (mav.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0),
                    (mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1.0)]
         if self.cfg.fleet:
@@ -847,6 +854,8 @@ class Companion:
                                          on_message=functools.partial(self._on_message, i),
                                          on_batch_end=self._on_batch_end)
                 self.endpoints[i] = ep
+                if self.is_fleet:
+                    ep.set_receive_buffer(FLEET_RCVBUF_BYTES)
                 if cfg.signing_key:  # sign everything sent; unsigned / replayed input is dropped, counted
                     key = load_signing_key(cfg.signing_key)
                     ep.setup_signing(key, sign_outgoing=True)

@@ -341,6 +341,19 @@ class MavEndpoint:
             raise StopAsyncIteration
         return rx
 
+    def set_receive_buffer(self, size_bytes: int) -> int | None:
+        """UDP: ask the kernel for a receive buffer of ``size_bytes`` (it caps it at
+        net.core.rmem_max); returns the size granted (None: not a UDP endpoint). A fleet's
+        datagrams come in bursts: a bigger buffer rides out a stall of the reader."""
+        sock = self._transport.get_extra_info("socket") if self._transport is not None else None
+        if sock is None:
+            return None
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(size_bytes))
+        except OSError:
+            self.counters["rcvbuf_refused"] += 1
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
     def address_of(self, sysid: int | None) -> tuple | None:
         """udpin: the address a system's frames come from (sticky, see ``_on_bytes``); None if unknown."""
         known = self._system_peers.get(sysid)
