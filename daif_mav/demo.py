@@ -4,7 +4,10 @@ Starts the bundled emulator (150 ms of latency each way by default) and the comp
 loopback in one process, flies the paper's line, and writes into ``--out``:
 ``summary.json`` (one metrics document per controller flown), ``flight.rrd`` (rerun
 dashboard), ``flight.tlog`` (every MAVLink message), ``trajectory.png``; ``--compare`` flies the
-same flight with every controller (files ``flight-<controller>.rrd/.tlog``).
+same flight with every controller (files ``flight-<controller>.rrd/.tlog``). ``--vehicles N``
+flies a fleet: ``daif-mav sim --vehicles N`` in its own process (every vehicle on one port, as
+behind a MAVLink router, homes a grid apart) and ``companion --fleet``; the same files, with
+``summary.json`` the fleet's metrics document and every vehicle on one dashboard map.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import numpy as np
 
 from daif_mav.cli import UsageError
 from daif_mav.companion import CompanionConfig, ConfigError, summary_table
+from daif_mav.companion.daemon import fleet_table
 from daif_mav.sitl import fly_sitl
 from daif_mav.core import CONTROLLERS
 from daif_mav.sim.plants import Disturbance
@@ -35,6 +39,13 @@ class TraceSink:
         self.inner = inner
         self.measured, self.truth, self.t = [], [], []
         self.path = None
+        self.home = (0.0, 0.0)  # a fleet vehicle's home on the common map (north, east m)
+        self.vehicles: dict[int, TraceSink] = {}
+
+    def vehicle(self, sysid: int) -> "TraceSink":
+        """A fleet vehicle's trace (its dashboard entities under ``vehicles/<sysid>/``)."""
+        self.vehicles[sysid] = TraceSink(self.inner.vehicle(sysid) if self.inner is not None else None)
+        return self.vehicles[sysid]
 
     def log_step(self, rec) -> None:
         self.t.append(rec.t_flight_s)
@@ -52,6 +63,11 @@ class TraceSink:
         self.path = np.asarray(points)
         if self.inner is not None:
             self.inner.log_path(points)
+
+    def set_home(self, north_east) -> None:
+        self.home = tuple(north_east)
+        if self.inner is not None:
+            self.inner.set_home(north_east)
 
     def close(self) -> None:
         if self.inner is not None:
@@ -108,9 +124,87 @@ def plot(traces: dict, path: Path) -> None:
     plt.close(fig)
 
 
+async def fly_fleet(args, out: Path) -> tuple[dict, TraceSink]:
+    """``--vehicles N``: the fleet emulator in its own process, the fleet companion here."""
+    import subprocess
+
+    from daif_mav.companion import Companion
+    from daif_mav.companion.cli import fly
+    from daif_mav.link import free_udp_port
+
+    inner = None
+    try:
+        from daif_mav.viz import FleetSink
+        inner = FleetSink(app_id="daif-mav-demo-fleet", rrd_path=str(out / "flight.rrd"), viewer=args.viewer,
+                          sysids=range(1, args.vehicles + 1))
+    except ImportError:
+        pass
+    sink = TraceSink(inner)
+    port = free_udp_port()
+    try:
+        cfg = CompanionConfig(connect=f"udpin://127.0.0.1:{port}", fleet=True, controller=args.controller,
+                              setpoint=args.setpoint, arm=True, duration=args.duration,
+                              tlog=str(out / "flight.tlog"), quiet=args.quiet, autopilot=args.autopilot,
+                              connect_timeout=60.0).validate()
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    cmd = [sys.executable, "-m", "daif_mav", "sim", "--vehicles", str(args.vehicles), "--connect",
+           f"udpout:127.0.0.1:{port}", "--autopilot", args.autopilot, "--latency", str(args.latency),
+           "--speedup", str(args.speedup), "--seed", str(args.seed), "--arm-delay", "1",
+           "--sensor-noise", "0.02,0.02", "--quiet"]
+    if args.gust:
+        g = GUST
+        cmd += ["--disturbance", f"{g.start_s:g}:{g.end_s:g}:{','.join(f'{a:g}' for a in g.accel)}"]
+    emu = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
+    try:
+        companion = Companion(cfg, sink=sink, configured_delay_s=2 * args.latency)
+        doc = await fly(companion)
+    finally:
+        emu.terminate()
+        emu.wait(10)
+    doc["fleet"].update(configured_latency_s=args.latency, autopilot=args.autopilot, setpoint=args.setpoint)
+    return doc, sink
+
+
+def plot_fleet(trace: TraceSink, path: Path) -> None:
+    """Every vehicle's measured track and target path, each at its home (north up)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 7))
+    for sysid, tr in sorted(trace.vehicles.items()):
+        n0, e0 = tr.home
+        if tr.path is not None:
+            ax.plot(tr.path[:, 1] + e0, tr.path[:, 0] + n0, "k--", lw=0.6)
+        track = np.array(tr.measured)
+        if len(track):
+            ax.plot(track[:, 1] + e0, track[:, 0] + n0, lw=1, label=f"vehicle {sysid}")
+    ax.set(xlabel="east (m)", ylabel="north (m)",
+           title=f"SITL fleet demo: {len(trace.vehicles)} vehicles (measured tracks, dashed: paths)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    if len(trace.vehicles) <= 12:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 async def demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.vehicles > 1:
+        print(f"flying a fleet of {args.vehicles} ({args.controller}, {args.setpoint} setpoints, {args.autopilot}, "
+              f"{args.latency * 1000:.0f} ms each way, speedup x{args.speedup:g})...", file=sys.stderr)
+        t0 = time.perf_counter()
+        doc, trace = await fly_fleet(args, out)
+        doc["fleet"]["demo_wall_s"] = time.perf_counter() - t0
+        (out / "summary.json").write_text(json.dumps(doc, indent=2))
+        plot_fleet(trace, out / "trajectory.png")
+        print(fleet_table(doc))
+        print(f"\nwrote {out}/summary.json, trajectory.png, flight.rrd and flight.tlog")
+        return 0
     controllers = COMPARE if args.compare else [args.controller]
     docs, traces = [], {}
     for name in controllers:
@@ -143,6 +237,10 @@ def run(args) -> int:
             raise UsageError(f"--{name} must be > 0, got {v}")
     if not 0 <= args.latency < 5:
         raise UsageError(f"--latency must be between 0 and 5 s, got {args.latency}")
+    if not 1 <= args.vehicles <= 255:
+        raise UsageError(f"--vehicles must be between 1 and 255, got {args.vehicles}")
+    if args.vehicles > 1 and args.compare:
+        raise UsageError("--compare flies one vehicle per controller: not with --vehicles")
     if args.viewer not in (None, "spawn", "serve"):
         raise UsageError(f"--viewer must be spawn or serve, got {args.viewer!r}")
     try:
@@ -166,5 +264,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="noise seed of the emulator (default 0)")
     p.add_argument("--no-gust", dest="gust", action="store_false",
                    help="no side gust (default: 1.4 m/s^2 across the path for 2 s, 25-27 s after boot)")
+    p.add_argument("--vehicles", type=int, default=1,
+                   help="fly a fleet of N: the emulator's --vehicles N in its own process, companion --fleet (default 1)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.set_defaults(func=run)
