@@ -8,8 +8,17 @@
    --speedup 1 and --speedup 10; wall time of the fast one (target <= 4 s) and the deviation
    between the two ground-truth trajectories (from --truth CSVs, compared at equal simulated
    times).
+3. Fleet (``--fleet 1,10,50,100``): ``daif-mav sim --vehicles N`` (shared wiring, 50 Hz
+   LOCAL_POSITION_NED plus the PX4 default streams, 150 ms each way) in its own process; a
+   companion-like client answers every LOCAL_POSITION_NED with a velocity setpoint to its
+   vehicle (all armed, OFFBOARD, flying). Per vehicle over the window: LOCAL_POSITION_NED rate
+   received, interval jitter (std and p99 |interval - 20 ms|), lateness (arrival, stamped by the
+   kernel, minus time_boot_ms, minus its minimum: how late the emulator delivers, p50 / p99),
+   setpoints applied per telemetry sample; the emulator's CPU (% of one core) and its late
+   main-loop ticks.
 
     python tools/bench_emulator.py [--cpu-s 10] [--flight-s 30] [--json]
+    python tools/bench_emulator.py --fleet 1,10,50,100 [--fleet-s 10] [--json]
 """
 
 from __future__ import annotations
@@ -19,7 +28,10 @@ import asyncio
 import csv
 import json
 import os
+import select
 import signal
+import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -32,6 +44,7 @@ sys.path.insert(0, ROOT)
 
 from daif_mav.link import mavlink as mav  # noqa: E402
 from daif_mav.link import open_endpoint  # noqa: E402
+from daif_mav.link.fastpack import SET_POSITION_TARGET_LOCAL_NED  # noqa: E402
 
 VEL_MASK = 0x09C7
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -47,7 +60,7 @@ def cpu_s(pid: int) -> float:
 def start_emulator(port: int, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "daif_mav", "sim", "--connect",
                              f"udpout:127.0.0.1:{port}", *extra], cwd=ROOT,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
 
 def stop_emulator(proc: subprocess.Popen) -> dict:
@@ -223,6 +236,125 @@ async def bench_speedup(flight_s: float, fast: float = 10.0) -> dict:
             "setpoints_applied": [slow["setpoints_applied"], quick["setpoints_applied"]]}
 
 
+# ------------------------------------------------------------------------------------ fleet
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; the cmsg carries a timespec
+_TIMESPEC = struct.Struct("@qq")
+
+
+def _recv_stamped(sock):
+    """(datagram, kernel receive time ns) or (None, 0) when nothing is waiting."""
+    try:
+        data, anc, _, _ = sock.recvmsg(2048, 64)
+    except BlockingIOError:
+        return None, 0
+    for level, kind, payload in anc:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+            sec, ns = _TIMESPEC.unpack(payload[:_TIMESPEC.size])
+            return data, sec * 1_000_000_000 + ns
+    return data, time.time_ns()
+
+
+def fleet_run(n: int, window_s: float, warmup_s: float = 4.0, latency_s: float = 0.15,
+              rate_hz: float = 50.0) -> dict:
+    """One fleet of n vehicles (see the module docstring, 3.)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    proc = start_emulator(sock.getsockname()[1], "--vehicles", str(n), "--rate", str(rate_hz),
+                          "--latency", str(latency_s), "--json", "--quiet")
+    enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+    start = json.loads(proc.stdout.readline())  # where the emulator is bound
+    peer = ("127.0.0.1", start["vehicles"][0]["bound"][1])
+    stats = {s: ([], []) for s in range(1, n + 1)}  # sysid -> (kernel rx ns, time_boot_ms)
+    commanded = False
+    t_start = time.monotonic()
+    t_cpu0 = t_win0 = None
+    client_cpu0 = 0.0
+    try:
+        while True:
+            now = time.monotonic()
+            if t_win0 is None and now - t_start >= warmup_s:
+                t_win0, t_cpu0, client_cpu0 = now, cpu_s(proc.pid), time.process_time()
+            if t_win0 is not None and now - t_win0 >= window_s:
+                break
+            if proc.poll() is not None:
+                raise RuntimeError(f"the emulator exited: {proc.stderr.read()[-500:]}")
+            if not commanded and now - t_start >= 1.0:
+                for s in range(1, n + 1):  # setpoints stream already: OFFBOARD, then arm
+                    for cmd, p1, p2 in ((mav.MAV_CMD_DO_SET_MODE, 1, 6),
+                                        (mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0)):
+                        sock.sendto(mav.MAVLink_command_long_message(
+                            s, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0).pack(enc), peer)
+                commanded = True
+            select.select([sock], [], [], 0.05)
+            while True:
+                data, rx_ns = _recv_stamped(sock)
+                if data is None:
+                    break
+                if len(data) < 14 or data[0] != 0xFD:
+                    continue
+                sysid, msgid = data[5], data[7] | data[8] << 8 | data[9] << 16
+                if msgid != 32 or sysid not in stats:
+                    continue
+                payload = data[10:10 + data[1]] + bytes(4)
+                boot_ms = struct.unpack_from("<I", payload)[0]
+                if t_win0 is not None:
+                    stats[sysid][0].append(rx_ns)
+                    stats[sysid][1].append(boot_ms)
+                vz = -0.5 if now - t_start < warmup_s else 0.0  # climb, then fly level
+                frame = SET_POSITION_TARGET_LOCAL_NED.pack(
+                    enc, boot_ms, 0, 0, 0, 1.0, 0, vz, 0, 0, 0, 0, 0, VEL_MASK, sysid, 1,
+                    mav.MAV_FRAME_LOCAL_NED)
+                sock.sendto(frame, peer)
+        wall = time.monotonic() - t_win0
+        emu_cpu = cpu_s(proc.pid) - t_cpu0
+        client_cpu = time.process_time() - client_cpu0
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+        sock.close()
+    stop = next((json.loads(line) for line in out.splitlines() if '"event": "stop"' in line), {})
+    per = []
+    nominal_ms = 1e3 / rate_hz
+    for s, (rx, boot) in stats.items():
+        rx, boot = np.array(rx, dtype=np.int64), np.array(boot, dtype=np.int64)
+        if len(rx) < 3:
+            per.append({"sysid": s, "rate_hz": round(len(rx) / wall, 1)})
+            continue
+        iv = np.diff(rx) / 1e6
+        late = (rx / 1e6 - boot) - np.min(rx / 1e6 - boot)
+        applied = stop.get("vehicles", {}).get(str(s), {}).get("setpoints_applied", 0)
+        per.append({"sysid": s, "rate_hz": round(len(rx) / wall, 2),
+                    "interval_std_ms": round(float(np.std(iv)), 2),
+                    "interval_p99_dev_ms": round(float(np.percentile(np.abs(iv - nominal_ms), 99)), 2),
+                    "late_p50_ms": round(float(np.percentile(late, 50)), 2),
+                    "late_p99_ms": round(float(np.percentile(late, 99)), 2),
+                    "setpoints_applied": applied})
+
+    def worst(key, fn=max):
+        vals = [p[key] for p in per if key in p]
+        return fn(vals) if vals else None
+
+    return {"vehicles": n, "window_s": round(wall, 2),
+            "emulator_cpu_percent_of_one_core": round(100 * emu_cpu / wall, 1),
+            "client_cpu_percent_of_one_core": round(100 * client_cpu / wall, 1),
+            "lpn_rate_hz_min": worst("rate_hz", min), "lpn_rate_hz_mean":
+                round(float(np.mean([p["rate_hz"] for p in per])), 2),
+            "interval_std_ms_max": worst("interval_std_ms"),
+            "interval_p99_dev_ms_max": worst("interval_p99_dev_ms"),
+            "late_p50_ms_max": worst("late_p50_ms"), "late_p99_ms_max": worst("late_p99_ms"),
+            "ticks_late": stop.get("fleet", {}).get("ticks_late", 0),
+            "link_up_delivered": stop.get("fleet", {}).get("link.up.delivered", 0),
+            "per_vehicle": per}
+
+
+def bench_fleet(sizes: list[int], window_s: float) -> list[dict]:
+    return [fleet_run(n, window_s) for n in sizes]
+
+
 async def main_async(args) -> dict:
     out = {}
     if args.cpu_s > 0:
@@ -234,11 +366,25 @@ async def main_async(args) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cpu-s", type=float, default=10.0, help="CPU window, s (0 skips)")
-    ap.add_argument("--flight-s", type=float, default=30.0, help="scripted flight, sim s (0 skips)")
+    ap.add_argument("--cpu-s", type=float, default=None, help="CPU window, s (0 skips; default 10, "
+                                                               "0 with --fleet)")
+    ap.add_argument("--flight-s", type=float, default=None,
+                    help="scripted flight, sim s (0 skips; default 30, 0 with --fleet)")
+    ap.add_argument("--fleet", default=None, metavar="N,N,...",
+                    help="fleet sizes to measure (e.g. 1,10,50,100)")
+    ap.add_argument("--fleet-s", type=float, default=10.0, help="fleet measuring window, s")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON only")
     args = ap.parse_args(argv)
+    for name, default in (("cpu_s", 10.0), ("flight_s", 30.0)):
+        if getattr(args, name) is None:
+            setattr(args, name, 0.0 if args.fleet else default)
     res = asyncio.run(main_async(args))
+    if args.fleet:
+        try:
+            sizes = [int(x) for x in args.fleet.split(",")]
+        except ValueError:
+            ap.error(f"--fleet needs comma-separated vehicle counts, got {args.fleet!r}")
+        res["fleet"] = bench_fleet(sizes, args.fleet_s)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
@@ -254,6 +400,13 @@ def main(argv=None) -> int:
               f"{s['wall_s_speedup_10']} s at speedup 10 (target <= 4 s); trajectories differ by "
               f"max {s['max_position_deviation_m']} m, rms {s['rms_position_deviation_m']} m over "
               f"a {s['path_length_m']} m path")
+    for f in res.get("fleet", []):
+        print(f"fleet of {f['vehicles']:3d}: emulator CPU {f['emulator_cpu_percent_of_one_core']:5.1f} % "
+              f"of one core; LOCAL_POSITION_NED per vehicle min {f['lpn_rate_hz_min']} Hz (mean "
+              f"{f['lpn_rate_hz_mean']}), interval std <= {f['interval_std_ms_max']} ms, p99 "
+              f"|dev| <= {f['interval_p99_dev_ms_max']} ms, late p50 <= {f['late_p50_ms_max']} ms "
+              f"p99 <= {f['late_p99_ms_max']} ms; {f['ticks_late']} late ticks; client CPU "
+              f"{f['client_cpu_percent_of_one_core']} %")
     print(json.dumps(res))
     return 0
 

@@ -10,11 +10,12 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from daif_mav.link import mavlink as mav
+from daif_mav.link.fastpack import FramePacker
 from daif_mav.link.timesync import is_timesync_request, timesync_reply, timesync_request
 
 from . import flavours as fl
@@ -37,6 +38,19 @@ _SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACC
             | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
             | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
             | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_AHRS)
+
+
+class Packed(NamedTuple):
+    """A message to send as fields in wire order for a :class:`FramePacker` (the hot streams:
+    the same bytes as the message object, without building one)."""
+
+    packer: FramePacker
+    fields: tuple
+
+
+_ATTITUDE = FramePacker(mav.MAVLink_attitude_message)
+_LOCAL_POSITION_NED = FramePacker(mav.MAVLink_local_position_ned_message)
+_GLOBAL_POSITION_INT = FramePacker(mav.MAVLink_global_position_int_message)
 
 
 def _int(x, default: int = 0) -> int:
@@ -68,7 +82,8 @@ class Autopilot:
     Args:
         flavour: :data:`flavours.PX4` or :data:`flavours.ARDUPILOT`.
         vehicle: the true aircraft.
-        send: ``send(msg, t)`` puts a message on the downlink at simulated time t.
+        send: ``send(msg, t)`` puts a message on the downlink at simulated time t (a pymavlink
+            message, or a :class:`Packed` one for the hot streams).
         sysid, compid: our MAVLink ids.
         position_rate_hz: LOCAL_POSITION_NED rate from boot (None: the flavour's default).
         arm_delay_s: arming is refused until this simulated time (None: flavour default).
@@ -721,7 +736,7 @@ class Autopilot:
     def attitude(self):
         v = self.vehicle
         roll, pitch = v.attitude()
-        return mav.MAVLink_attitude_message(self.boot_ms, roll, pitch, v.yaw, 0.0, 0.0, v.yaw_rate)
+        return Packed(_ATTITUDE, (self.boot_ms, roll, pitch, v.yaw, 0.0, 0.0, v.yaw_rate))
 
     def _measured(self):
         p, vel = self.vehicle.position, self.vehicle.velocity
@@ -734,8 +749,7 @@ class Autopilot:
 
     def local_position(self):
         p, v = self._measured()
-        return mav.MAVLink_local_position_ned_message(self.boot_ms, p[0], p[1], p[2], v[0], v[1],
-                                                      v[2])
+        return Packed(_LOCAL_POSITION_NED, (self.boot_ms, *p.tolist(), *v.tolist()))
 
     def position_target(self):
         """POSITION_TARGET_LOCAL_NED (only when asked, as on both real autopilots): the newest
@@ -762,9 +776,9 @@ class Autopilot:
         def cm(x):
             return int(max(-32767, min(32767, round(x * 100))))
 
-        return mav.MAVLink_global_position_int_message(
+        return Packed(_GLOBAL_POSITION_INT, (
             self.boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-            int(round(-p[2] * 1000)), cm(v[0]), cm(v[1]), cm(v[2]), hdg)
+            int(round(-p[2] * 1000)), cm(v[0]), cm(v[1]), cm(v[2]), hdg))
 
     def home_position(self):
         h = self.home

@@ -296,13 +296,14 @@ def _start_lines(emu: Emulator) -> list[str]:
 
 _SUMMARY_KEYS = ("received", "malformed", "link.up.dropped", "link.up.delivered",
                  "link.down.dropped", "link.down.delivered", "setpoints_applied")
+_EXTRA_KEYS = ("reboots", "takeovers", "ticks_late")
 
 
 def _summary(c: dict) -> dict:
     out = {k: c.get(k, 0) for k in _SUMMARY_KEYS}
     out.update({k: v for k, v in c.items()
                 if k.startswith(("malformed.", "ignored.", "signing.", "link.up.outage",
-                                 "link.down.outage", "routed.")) or k in ("reboots", "takeovers")})
+                                 "link.down.outage", "routed.")) or k in _EXTRA_KEYS})
     return out
 
 

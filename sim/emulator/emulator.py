@@ -47,7 +47,7 @@ from daif_mav.link.endpoint import encode_message
 from daif_mav.link.signing import load_signing_key
 
 from . import flavours as fl
-from .autopilot import Autopilot, Home
+from .autopilot import Autopilot, Home, Packed
 from daif_mav.link.linkmodel import (TIMER_LEAD_S, DeliveryQueue, LinkDirection, LinkParams,
                                      SimClock)
 from .vehicle import PLANT_KINDS, VehicleBatch, VehicleParams
@@ -544,7 +544,10 @@ class Emulator:
     def _send_down(self, ac: Aircraft, msg, t: float) -> None:
         if ac.encoder is None or not self._running:
             return
-        frame = encode_message(ac.encoder, msg)
+        if type(msg) is Packed:
+            frame = msg.packer.pack(ac.encoder, *msg.fields)
+        else:
+            frame = encode_message(ac.encoder, msg)
         ac.downlink.offer(frame, t)
         if self.gcs_endpoint is not None:
             self.gcs_endpoint.send_bytes(frame)

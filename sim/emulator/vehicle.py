@@ -177,6 +177,8 @@ class VehicleBatch:
         self._has_yaw = np.zeros(n, dtype=bool)
         self._rate_t = np.zeros(n)            # yaw-rate target where no yaw target (else 0)
         self._open_rows = 0                   # rows with an open-loop axis
+        self._attitude_t = None               # time of the (roll, pitch) arrays below
+        self._roll = self._pitch = np.zeros(n)
         self.params_changed()
         self.vehicles = [Vehicle._view(self, i) for i in range(n)]
         for v in self.vehicles:
@@ -279,6 +281,17 @@ class VehicleBatch:
             x[self.on_ground, 2:] = 0.0
         self.t = t
 
+    def attitude(self) -> tuple[np.ndarray, np.ndarray]:
+        """(roll, pitch) per row, rad, that would produce the commanded horizontal acceleration
+        (computed for all rows at once, when first asked after a step)."""
+        if self._attitude_t != self.t:
+            c, s = np.cos(self.yaw), np.sin(self.yaw)
+            an, ae = self.accel_cmd[:, 0], self.accel_cmd[:, 1]
+            self._roll = np.arctan2(-s * an + c * ae, GRAVITY_M_S2)
+            self._pitch = -np.arctan2(c * an + s * ae, GRAVITY_M_S2)
+            self._attitude_t = self.t
+        return self._roll, self._pitch
+
     def _yaw_step(self, dt: float) -> None:
         """Yaw slews to its target (or turns at the target rate) at most max_yaw_rate."""
         r = self._yaw_rate_max
@@ -343,6 +356,7 @@ class Vehicle:
     @yaw.setter
     def yaw(self, value: float) -> None:
         self._b.yaw[self.i] = value
+        self._b._attitude_t = None
 
     @property
     def on_ground(self) -> bool:
@@ -384,10 +398,8 @@ class Vehicle:
 
     def attitude(self) -> tuple[float, float]:
         """(roll, pitch) in rad that would produce the commanded horizontal acceleration."""
-        an, ae = self.accel_cmd[0], self.accel_cmd[1]
-        c, s = math.cos(self.yaw), math.sin(self.yaw)
-        fwd, right = c * an + s * ae, -s * an + c * ae
-        return math.atan2(right, GRAVITY_M_S2), -math.atan2(fwd, GRAVITY_M_S2)
+        roll, pitch = self._b.attitude()
+        return float(roll[self.i]), float(pitch[self.i])
 
     def body_to_ned(self, x: float, y: float) -> tuple[float, float]:
         c, s = math.cos(self.yaw), math.sin(self.yaw)
