@@ -72,6 +72,7 @@ def _velocity(cli, target, vx):
 # ------------------------------------------------------------------------------- layout
 def test_instance_ports_and_home_grid():
     assert instance_connection("udpout:127.0.0.1:14540", "px4", 3) == "udpout:127.0.0.1:14543"
+    assert instance_connection("udpout:127.0.0.1:14540", "px4", 12) == "udpout:127.0.0.1:14549"
     assert instance_connection("tcpin:0.0.0.0:5760", "ardupilot", 2) == "tcpin:0.0.0.0:5780"
     assert instance_connection("udpin:127.0.0.1:0", "px4", 5) == "udpin:127.0.0.1:0"
     with pytest.raises(ValueError, match="serial"):

@@ -139,7 +139,8 @@ def register(subparsers) -> None:
       help="shared (default): every vehicle on the --connect endpoint, as behind a MAVLink "
            "router (a message for target_system S reaches vehicle S only, 0 reaches all); "
            "per-port: one endpoint per vehicle, the --connect port + i for px4 (multi-instance "
-           "SITL's 14540 + i) and + 10 i for ardupilot (-I i: 5760 + 10 i)")
+           "SITL's 14540 + i; instances from 10 on share + 9, as PX4 does) and + 10 i for "
+           "ardupilot (-I i: 5760 + 10 i)")
     a("--spacing", default="5",
       help="metres between the vehicles' homes: a grid of ceil(sqrt(N)) columns eastwards, "
            "rows northwards (N <= 3: a line eastwards); default 5")
@@ -203,6 +204,11 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
                 instance_connection(args.connect, args.autopilot, i)
             except ValueError as exc:
                 raise _usage_error(f"--wiring per-port with --connect {args.connect}: {exc}") from None
+        spec = parse_connection(args.connect)
+        if args.autopilot == "px4" and n > 10 and spec.is_listener and spec.port != 0:
+            raise _usage_error(f"--wiring per-port: PX4 instances from 10 on share one port "
+                               f"(14549), which a listening --connect cannot bind twice; use "
+                               f"udpout (as PX4 does) or at most 10 vehicles")
     spacing = _num("--spacing", args.spacing, 0, 1e5)
     faults = _faults(args.fault, sysids)
     links = _per_vehicle_links(args, n)

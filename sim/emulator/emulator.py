@@ -57,6 +57,8 @@ FAULT_KINDS = ("link-down", "reboot", "takeover", "refuse-arm")
 REBOOT_DOWN_S = 3.0  # a reboot's silence when none is given (PX4 SITL is back in ~2-3 s)
 #: per-port wiring: how far each instance's port moves (PX4 -i: +1; ArduPilot -I: +10)
 INSTANCE_PORT_STEP = {"px4": 1, "ardupilot": 10}
+#: PX4's px4-rc.mavlink: instances above 9 all send to 14549 (the port of instance 9)
+PX4_LAST_OWN_PORT_INSTANCE = 9
 
 
 @dataclass(frozen=True)
@@ -87,14 +89,18 @@ def fleet_offsets(n: int, spacing_m: float) -> list[tuple[float, float]]:
 
 def instance_connection(connect: str, flavour: str, index: int) -> str:
     """The connection of instance ``index`` in the per-port wiring: ``connect``'s port + index
-    (PX4 multi-instance SITL: instance i's offboard link is UDP 14540 + i) or + 10 index
-    (ArduPilot ``-I i`` moves every port by 10 i: TCP 5760 + 10 i). Port 0 (a free port) stays
-    0 for every instance."""
+    (PX4 multi-instance SITL, px4-rc.mavlink: instance i's offboard link sends to UDP
+    14540 + i, and every instance from 10 on to 14549, so those share the port of instance 9;
+    sysid i + 1) or + 10 index (ArduPilot ``-I i`` moves every port by 10 i: TCP 5760 + 10 i;
+    its sysid stays 1 unless ``--sysid`` sets it, here it is SYSID + i). Port 0 (a free port)
+    stays 0 for every instance."""
     spec = parse_connection(connect)
     if spec.kind == "serial":
         raise ValueError("the per-port wiring needs a UDP or TCP connection, not a serial port")
     if spec.port == 0:
         return str(spec)
+    if flavour == "px4":
+        index = min(index, PX4_LAST_OWN_PORT_INSTANCE)
     port = spec.port + INSTANCE_PORT_STEP[flavour] * index
     if port > 65535:
         raise ValueError(f"instance {index} would need port {port} (> 65535)")
