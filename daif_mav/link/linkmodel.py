@@ -137,11 +137,12 @@ class LinkDirection:
         self._own_queue = queue is None
         self._in_flight = 0
         self._closed = False
-        self._keys = tuple(f"link.{name}.{k}" for k in ("offered", "dropped", "outage"))
+        self._keys = tuple(f"link.{name}.{k}" for k in ("offered", "dropped", "outage",
+                                                        "delivered"))
 
     def offer(self, item, t_send: float) -> None:
         c = self.counters
-        offered, dropped, outage = self._keys
+        offered, dropped, outage, _ = self._keys
         c[offered] += 1
         if self.outages and any(a <= t_send < b for a, b in self.outages):
             c[outage] += 1
@@ -160,7 +161,7 @@ class LinkDirection:
         self._queue.push(t_deliver, self, item)
 
     def _deliver(self, item, t: float) -> None:
-        self.counters[f"link.{self.name}.delivered"] += 1
+        self.counters[self._keys[3]] += 1
         try:
             self.deliver(item, t)
         except Exception:  # keep the link alive, but say what broke
