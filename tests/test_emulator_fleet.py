@@ -298,3 +298,27 @@ def test_fleet_cli_prints_which_sysid_is_where(tmp_path, capsys):
     assert rows[0].startswith("sysid,t_s,x_m")
     assert {r.split(",")[0] for r in rows[1:]} == {"4", "5", "6"}
     assert math.isclose(len(rows) - 1, 3 * 50, rel_tol=0.1)
+
+
+async def test_signed_fleet_each_system_signs_and_checks():
+    """--signing-key on a shared endpoint: every aircraft's frames are signed (its own stream),
+    a signed setpoint reaches its aircraft, an unsigned one is refused."""
+    key = "b2" * 32
+    cli = await open_endpoint("udpin:127.0.0.1:0")
+    cli.setup_signing(bytes.fromhex(key))
+    emu = _fleet(f"udpout:127.0.0.1:{cli.local_address[1]}", n=2, signing_key=key)
+    await emu.start()
+    try:
+        seen = await _gather(cli, 0.4, {"HEARTBEAT", "LOCAL_POSITION_NED"})
+        assert {m.get_srcSystem() for m, _ in seen} == {1, 2}
+        assert all(m.get_signed() for m, _ in seen) and cli.counters["malformed.bad_signature"] == 0
+        _velocity(cli, 2, 1.0)
+        await emu.wait_for(lambda e: e.counters(2).get("setpoints_valid", 0) == 1, 3)
+        plain = await open_endpoint(f"udpout:127.0.0.1:{emu.local_address[1]}")
+        _velocity(plain, 1, 1.0)
+        await emu.wait_for(lambda e: e.counters().get("signing.unsigned", 0) >= 1, 3)
+        await plain.close()
+        assert emu.counters(1).get("setpoints_received", 0) == 0
+    finally:
+        await emu.stop()
+        await cli.close()
