@@ -1,6 +1,8 @@
 """The emulator tests' shared fixture: an emulator sending to a fresh udpin client."""
 
+import asyncio
 import contextlib
+import time
 
 from daif_mav.link import open_endpoint
 from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
@@ -20,3 +22,17 @@ async def running(wait_heartbeat: bool = False, **cfg):
     finally:
         await emu.stop()
         await cli.close()
+
+
+async def collect(cli, seconds: float, want=None):
+    """Every message received within ``seconds`` wall time (optionally only types in want)."""
+    out = []
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            rx = await cli.recv(left)
+        except asyncio.TimeoutError:
+            break
+        if want is None or rx.msg.get_type() in want:
+            out.append(rx)
+    return out

@@ -23,6 +23,7 @@ from daif_mav.link import mavlink as mav
 from daif_mav.link import open_endpoint
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.link.timesync import timesync_request
+from emulator_fixture import collect
 from daif_mav.sim.emulator import Emulator, EmulatorConfig, Fault, fleet_offsets, instance_connection
 
 pytestmark = pytest.mark.timeout(60)
@@ -36,16 +37,7 @@ def _fleet(connect, n=3, **kw):
 
 async def _gather(cli, seconds, want=None):
     """(message, rx_ns) received within ``seconds`` wall, of the types in ``want``."""
-    out = []
-    deadline = time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
-        try:
-            rx = await cli.recv(left)
-        except asyncio.TimeoutError:
-            break
-        if want is None or rx.msg.get_type() in want:
-            out.append((rx.msg, rx.rx_ns))
-    return out
+    return [(rx.msg, rx.rx_ns) for rx in await collect(cli, seconds, want)]
 
 
 async def _acks(cli, cmd, n, timeout_s=3.0):

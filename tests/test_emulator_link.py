@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from daif_mav.link import RemoteClock, timesync_request
-from emulator_fixture import running
+from emulator_fixture import collect, running
 from daif_mav.link.linkmodel import LinkDirection, LinkParams, SimClock
 
 # timing: these measure the link model to the millisecond, so README runs them on their own,
@@ -19,20 +19,6 @@ from daif_mav.link.linkmodel import LinkDirection, LinkParams, SimClock
 pytestmark = [pytest.mark.timeout(60), pytest.mark.timing]
 
 
-
-
-async def collect(cli, seconds: float, want=None):
-    """Every message received within ``seconds`` wall time (optionally only types in want)."""
-    out = []
-    deadline = time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
-        try:
-            rx = await cli.recv(left)
-        except asyncio.TimeoutError:
-            break
-        if want is None or rx.msg.get_type() in want:
-            out.append(rx)
-    return out
 
 
 def p95_abs(x) -> float:
