@@ -16,7 +16,7 @@ import pytest
 
 from daif_mav.companion import CompanionConfig, ConfigError, FleetSpec
 from daif_mav.companion.fleet import (SeparationWatch, close_pairs, expand_connection, fleet_document,
-                                      fleet_status_line, home_from_global, ne_of)
+                                      fleet_status_line, home_from_global, ne_of, vehicle_documents)
 from daif_mav.companion.daemon import Vehicle
 from daif_mav.sitl import fault_isolation, fleet_emulators, fly_emulated
 
@@ -189,7 +189,7 @@ def test_fleet_status_line_fits_80_columns_and_document_shape():
     vs[9].phase = "done"
     line = fleet_status_line(vs)
     assert len(line) < 80 and "fleet 100:" in line and "1 fs" in line and "1 off" in line, line
-    doc = fleet_document(vs, cpu_s=2.0, wall_s=10.0)
+    doc = fleet_document(vehicle_documents(vs), cpu_s=2.0, wall_s=10.0)
     json.dumps(doc)
     assert len(doc["vehicles"]) == 100 and doc["fleet"]["telemetry_received"] == 100 * 123456
     assert doc["fleet"]["rms_cross_track_m"] == pytest.approx(0.1234)

@@ -43,7 +43,7 @@ from daif_mav.records import Event
 
 from .config import CompanionConfig
 from .fleet import (FleetSpec, SeparationWatch, expand_connection, fleet_document, fleet_status_line,
-                    home_from_global, homes_ne)
+                    home_from_global, homes_ne, vehicle_documents)
 from .flight import (DONE, HOLDING, MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PREPARING, PROFILES,
                      TAKEN_OVER, TAKING_OFF, TRACKING, WAITING, FlightLoop, FlightMetrics, bound_values,
                      validate_sample)
@@ -772,11 +772,15 @@ class Companion:
         truth: optional ``truth(sysid)`` returning the emulator's ground truth (dashboard only).
         configured_delay_s: the emulator's configured up + down latency, for the dashboard.
         fleet: a :class:`FleetSpec` (default: from ``config.fleet_file`` when ``--fleet``).
+        endpoint_factory: ``await factory(connection, **open_endpoint options)`` instead of
+            :func:`open_endpoint` (a ``--workers`` shard's endpoints, fed by its parent).
     """
 
     def __init__(self, config: CompanionConfig, sink=None, truth=None,
-                 configured_delay_s: float | None = None, out=None, fleet: FleetSpec | None = None):
+                 configured_delay_s: float | None = None, out=None, fleet: FleetSpec | None = None,
+                 endpoint_factory=None):
         self.cfg = config
+        self._open_endpoint = endpoint_factory or open_endpoint
         self.sink = sink
         self.truth = truth
         self.configured_delay_s = configured_delay_s
@@ -849,7 +853,7 @@ class Companion:
         try:
             for i, spec in enumerate(expand_connection(cfg.connect)):
                 self.endpoints.append(None)  # a datagram may come before open_endpoint returns
-                ep = await open_endpoint(spec, source_system=cfg.sysid,
+                ep = await self._open_endpoint(spec, source_system=cfg.sysid,
                                          source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
                                          on_message=functools.partial(self._on_message, i),
                                          on_batch_end=self._on_batch_end)
@@ -878,7 +882,7 @@ class Companion:
             return v.document() if v is not None else FlightMetrics(self.cfg.settle).document(self.cfg.controller)
         cpu_s = time.process_time() - self._cpu0 if self._cpu0 is not None else 0.0
         wall_s = time.monotonic() - self._wall0 if self._wall0 is not None else 0.0
-        return fleet_document(self.vehicles, cpu_s, wall_s, self.separation)
+        return fleet_document(vehicle_documents(self.vehicles), cpu_s, wall_s, self.separation)
 
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:

@@ -256,36 +256,39 @@ class SeparationWatch:
 
 
 # -- output ------------------------------------------------------------------------------------
-def _pooled_rms(stats) -> float | None:
-    n = sum(s.n for s in stats)
-    if not n:
-        return None
-    return math.sqrt(sum(s.rms ** 2 * s.n for s in stats if s.n) / n)
-
-
-def fleet_document(vehicles: dict, cpu_s: float, wall_s: float, separation: SeparationWatch | None = None,
-                   workers: int = 1) -> dict:
-    """``{"vehicles": [per-vehicle documents, by system id], "fleet": {...}}``: pooled RMS and
-    max cross-track, the worst p99 loop latency (and whose), the least setpoints per telemetry
-    sample, companion CPU seconds and CPU per vehicle-sample (all samples received)."""
+def vehicle_documents(vehicles: dict) -> list[dict]:
+    """Each vehicle's metrics document, by system id, with its id, autopilot, final phase,
+    error, exit reason and the number of scored cross-track samples."""
     docs = []
     for sysid in sorted(vehicles):
         v = vehicles[sysid]
         doc = {"sysid": sysid, "autopilot": v.flavour, "phase": v.phase, "error": v.error,
-               "exit_reason": v.exit_reason}
+               "exit_reason": v.exit_reason, "cross_track_samples": v.metrics.cross.n}
         doc.update(v.document())
         docs.append(doc)
+    return docs
+
+
+def fleet_document(docs: list[dict], cpu_s: float, wall_s: float, separation: SeparationWatch | None = None,
+                   workers: int = 1) -> dict:
+    """``{"vehicles": docs, "fleet": {...}}`` from the vehicles' documents
+    (:func:`vehicle_documents`, maybe from several workers): pooled RMS and max cross-track,
+    the worst p99 loop latency (and whose), the least setpoints per telemetry sample, companion
+    CPU seconds (every process) and CPU per vehicle-sample (every sample received)."""
+    docs = sorted(docs, key=lambda d: d["sysid"])
     p99 = [(d["loop_latency_ms_p99"], d["sysid"]) for d in docs if d["loop_latency_ms_p99"] is not None]
     sps = [d["setpoints_per_sample"] for d in docs if d["setpoints_per_sample"] is not None]
     cross = [d["max_cross_track_m"] for d in docs if d["max_cross_track_m"] is not None]
+    scored = [(d["rms_cross_track_m"], d["cross_track_samples"]) for d in docs if d["rms_cross_track_m"] is not None]
+    n_scored = sum(n for _, n in scored)
     received = sum(d["telemetry_received"] for d in docs)
     worst = max(p99) if p99 else (None, None)
     fleet = {
         "vehicles": len(docs),
-        "tracked": sum(1 for d in docs if d["rms_cross_track_m"] is not None),
+        "tracked": len(scored),
         "errors": sum(1 for d in docs if d["error"]),
         "takeovers": sum(1 for d in docs if d["operator_takeover"]),
-        "rms_cross_track_m": _pooled_rms([vehicles[s].metrics.cross for s in sorted(vehicles)]),
+        "rms_cross_track_m": math.sqrt(sum(r * r * n for r, n in scored) / n_scored) if n_scored else None,
         "max_cross_track_m": max(cross) if cross else None,
         "worst_loop_latency_ms_p99": worst[0],
         "worst_loop_latency_sysid": worst[1],
