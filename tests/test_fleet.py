@@ -193,3 +193,31 @@ def test_fleet_status_line_fits_80_columns_and_document_shape():
     json.dumps(doc)
     assert len(doc["vehicles"]) == 100 and doc["fleet"]["telemetry_received"] == 100 * 123456
     assert doc["fleet"]["rms_cross_track_m"] == pytest.approx(0.1234)
+
+
+def test_workers_shard_the_fleet_behind_one_port(tmp_path):
+    from daif_mav.link import free_udp_port
+    port = free_udp_port()
+    emu = subprocess.Popen([sys.executable, "-m", "daif_mav", "sim", "--vehicles", "3", "--connect",
+                            f"udpout:127.0.0.1:{port}", "--speedup", "2", "--latency", "0.05",
+                            "--arm-delay", "1", "--quiet"])
+    try:
+        r = subprocess.run([sys.executable, "-m", "daif_mav", "companion", "--fleet", "--workers", "2",
+                            "--connect", f"udpin://127.0.0.1:{port}", "--arm", "--duration", "6",
+                            "--settle", "2", "--quiet", "--metrics", str(tmp_path / "m.json")],
+                           capture_output=True, text=True, timeout=90)
+    finally:
+        emu.terminate()
+        emu.wait(10)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert [v["sysid"] for v in doc["vehicles"]] == [1, 2, 3]
+    assert all(v["rms_cross_track_m"] < BOUND_M and v["setpoints_per_sample"] >= 0.99 for v in doc["vehicles"]), doc
+    fl = doc["fleet"]
+    assert fl["workers"] == 2 and fl["tracked"] == 3 and fl["link"]["forwarded"] > 1000, fl
+
+
+def test_workers_refuse_what_needs_one_process():
+    r = subprocess.run([sys.executable, "-m", "daif_mav", "companion", "--fleet", "--workers", "2",
+                        "--rrd", "x.rrd"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "--workers" in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
