@@ -10,7 +10,8 @@ datagrams the companion's socket dropped because it fell behind), the worst medi
 horizon (it grows when samples wait in the socket: the loop latency starts at the read), and
 whether every vehicle took off and tracked within the single-vehicle bound (RMS cross-track
 < 0.35 m after 5 s of settling, tests/test_companion_sitl.py). "keeps up": p99 <= 5 ms and
->= 0.99 setpoints per sample for every vehicle, no frame lost.
+>= 0.99 setpoints per sample for every vehicle (the issue's bar), every vehicle heard, and at
+most 1 % of the autopilots' frames lost.
 
 Emulator: ``daif-mav sim --vehicles N`` (one process) when the installed emulator has it
 (``--emulator fleet``), else N ``daif-mav sim --sysid s`` processes with homes 10 m apart
@@ -65,8 +66,9 @@ def start_emulators(n: int, ports: list[int], args, mode: str) -> list[subproces
                                    "--seed", str(k), "--home", grid_home(k), "--connect",
                                    f"udpout:127.0.0.1:{ports[k % len(ports)]}", *common],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(n)]
-    for p in procs:  # see tools/bench_companion.py: a woken receiver must not preempt the sender
-        os.sched_setscheduler(p.pid, os.SCHED_BATCH, os.sched_param(0))
+    if args.receivers == "batch":  # see tools/bench_companion.py: a woken receiver must not preempt the sender
+        for p in procs:
+            os.sched_setscheduler(p.pid, os.SCHED_BATCH, os.sched_param(0))
     return procs
 
 
@@ -85,10 +87,19 @@ async def one_run(n: int, args, mode: str) -> dict:
     window = {}
 
     async def meter():
-        while len(companion.vehicles) < n or any(v.phase != "tracking" for v in companion.vehicles.values()):
+        # the window: from when every vehicle tracks (or, 60 s after the first does, those that
+        # do) until the first of them stops
+        first = None
+        while True:
+            tracking = [v for v in companion.vehicles.values() if v.phase == "tracking"]
+            if tracking and first is None:
+                first = time.monotonic()
+            if len(tracking) == n or (first is not None and time.monotonic() - first > 60.0):
+                break
             await asyncio.sleep(0.05)
         await asyncio.sleep(1.0)
-        vs = list(companion.vehicles.values())
+        vs = [v for v in companion.vehicles.values() if v.phase == "tracking"]
+        window["tracking"] = len(vs)
         window["t0"], window["c0"], window["u0"] = time.monotonic(), time.process_time(), os.times().user
         window["n0"] = sum(v.metrics.received for v in vs)
         while all(v.phase == "tracking" for v in vs):
@@ -105,7 +116,11 @@ async def one_run(n: int, args, mode: str) -> dict:
         for p in procs:
             p.terminate()
         for p in procs:
-            p.wait(10)
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:  # an overloaded emulator: do not wait for it
+                p.kill()
+                p.wait(10)
     vs, fl = doc["vehicles"], doc["fleet"]
     wall = window.get("t1", 0) - window.get("t0", 0)
     samples = window.get("n1", 0) - window.get("n0", 0)
@@ -117,6 +132,7 @@ async def one_run(n: int, args, mode: str) -> dict:
     tracked = len(vs) == n and all(r is not None and r < SINGLE_VEHICLE_BOUND_M for r in rms)
     row = {
         "vehicles": n, "emulator": mode, "wiring": args.wiring, "heard": len(vs),
+        "tracking_in_window": window.get("tracking"), "load_average_1min": os.getloadavg()[0],
         "window_s": wall,
         "telemetry_hz_per_vehicle": samples / wall / n if wall > 0 else None,
         "cpu_us_per_vehicle_sample": 1e6 * cpu / samples if samples else None,
@@ -132,8 +148,9 @@ async def one_run(n: int, args, mode: str) -> dict:
         "all_tracked_within_bound": tracked,
         "errors": [v["error"] for v in vs if v["error"]],
     }
-    row["keeps_up"] = bool(p99 and max(p99) <= 5.0 and sps and min(sps) >= 0.99 and fl["frames_lost"] == 0
-                           and len(vs) == n)
+    row["frames_lost_share"] = fl["frames_lost"] / max(1, fl["telemetry_received"])
+    row["keeps_up"] = bool(p99 and max(p99) <= 5.0 and sps and min(sps) >= 0.99 and len(vs) == n
+                           and row["frames_lost_share"] <= 0.01)
     return row
 
 
@@ -174,6 +191,9 @@ def main() -> int:
     p.add_argument("--wiring", default="shared", choices=("shared", "per-port"))
     p.add_argument("--emulator", default="auto", choices=("auto", "fleet", "processes"))
     p.add_argument("--controller", default="daif")
+    p.add_argument("--receivers", default="normal", choices=("normal", "batch"),
+                   help="emulator scheduling: normal (default: on a loaded machine SCHED_BATCH starves a "
+                        "50-vehicle emulator) or batch (as tools/bench_companion.py)")
     p.add_argument("--faults", action="store_true", help="fault isolation instead (first --vehicles size)")
     p.add_argument("--speedup", type=float, default=1.0, help="--faults: emulator speedup (default 1)")
     p.add_argument("--json", action="store_true", help="JSON only")

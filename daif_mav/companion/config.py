@@ -112,7 +112,8 @@ class CompanionConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"--{name.replace('_', '-')} must be a positive number, got {v!r}")
-        for name in ("altitude", "settle", "duration", "k1", "k2", "model_lag", "model_dead_time", "disturbance_rw"):
+        for name in ("altitude", "settle", "duration", "k1", "k2", "model_lag", "model_dead_time", "disturbance_rw",
+                     "fleet_spacing", "min_separation"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"--{name.replace('_', '-')} must be a number >= 0, got {v!r}")
@@ -139,10 +140,6 @@ class CompanionConfig:
             raise ConfigError(f"--workers must be between 1 and 64, got {self.workers!r}")
         if self.workers > 1 and not self.fleet:
             raise ConfigError("--workers shards a fleet: add --fleet")
-        for name in ("fleet_spacing", "min_separation"):
-            v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ConfigError(f"--{name.replace('_', '-')} must be a number >= 0, got {v!r}")
         if self.separation_hold and not self.min_separation:
             raise ConfigError("--separation-hold needs --min-separation M")
         if (self.fleet_file or self.min_separation) and not self.fleet:

@@ -1,26 +1,34 @@
-"""The companion daemon: asyncio tasks around one MAVLink endpoint.
+"""The companion daemon: a :class:`Companion` owns the link, a :class:`Vehicle` per autopilot
+flies behind it (one without ``--fleet``: the single-vehicle companion is a fleet of one).
 
-* reader     - every message from the link, as the endpoint receives it (its datagram callback:
-               no queue between the socket and the controller): HEARTBEAT (autopilot, mode,
-               armed), position telemetry (validated, handed to the controller), TIMESYNC,
-               COMMAND_ACK, STATUSTEXT;
-* controller - one control step per fresh telemetry sample, run by the reader itself once the
-               datagram's messages are handled (the endpoint's ``on_batch_end``: no hop through
-               the event loop), setpoint sent at once, bookkeeping after; the ``controller``
-               task only carries a failed step's exception to :meth:`Companion.run`;
-* heartbeat  - our HEARTBEAT at 1 Hz and TIMESYNC requests at 10 Hz (the delay measurement);
+Companion (the link):
+
+* reader     - every message from the link(s), as the endpoint receives it (its datagram
+               callback: no queue between the socket and the controller), handed to the vehicle
+               of its source system (an autopilot's first HEARTBEAT adds it); once the datagram
+               is read (the endpoint's ``on_batch_end``), each vehicle it carried steps on its
+               fresh sample at once;
+* ticker     - 20 Hz: every vehicle's health check; our HEARTBEAT at 1 Hz and TIMESYNC requests at
+               10 Hz once per peer address; the separation watch; the live status line.
+
+Vehicle (one autopilot):
+
+* its messages - HEARTBEAT (autopilot, mode, armed), position telemetry (validated, handed to
+               the controller), TIMESYNC, COMMAND_ACK, STATUSTEXT;
+* controller - one control step per fresh telemetry sample, setpoint sent at once, bookkeeping
+               after; its ``controller`` task only carries a failed step's exception to
+               :meth:`Vehicle.run`;
 * health     - telemetry freshness (stop commanding motion when it stops, resume when it comes
-               back), setpoint streaming while not tracking (PX4 wants it before OFFBOARD), the
-               live status line;
-* sequence   - connect, wait until the autopilot is ready (position estimate, TIMESYNC; arming
-               with ``--arm``) while it keeps talking, arm / take off / switch mode (``--arm``)
-               or wait for the operator to have it airborne in OFFBOARD/GUIDED, track for
-               ``--duration``, then hold.
+               back), setpoint streaming while not tracking (PX4 wants it before OFFBOARD);
+* sequence   - its own task: wait until the autopilot is ready (position estimate, TIMESYNC;
+               arming with ``--arm``) while it keeps talking, arm / take off / switch mode
+               (``--arm``) or wait for the operator to have it airborne in OFFBOARD/GUIDED, track
+               for ``--duration``, then hold.
 
-The operator is in command: once the companion flies, a mode it did not ask for, a disarm or a
-landing is a takeover (:meth:`Companion._take_over`): setpoints stop at once, the metrics end
-there, and no mode, arm or hold command is sent afterwards. Every setpoint is bounded where it
-leaves (:func:`bound_setpoint`), whatever the controller computed.
+The operator is in command: once the companion flies a vehicle, a mode it did not ask for, a
+disarm or a landing is a takeover (:meth:`Vehicle._take_over`): setpoints stop at once, the
+metrics end there, and no mode, arm or hold command is sent afterwards. Every setpoint is
+bounded where it leaves (:func:`bound_setpoint`), whatever the controller computed.
 """
 
 from __future__ import annotations
@@ -747,6 +755,23 @@ class Vehicle:
         self.phase = DONE
 
 
+class _OfVehicle:
+    """A read-through to the single vehicle's attribute of the same name (``default`` before
+    its first HEARTBEAT)."""
+
+    def __init__(self, default=None):
+        self.default = default
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        v = obj.vehicle
+        return getattr(v, self.name) if v is not None else self.default
+
+
 class Companion:
     """The link, and a :class:`Vehicle` per autopilot flown behind it. ``await run()`` returns
     when every vehicle is done (its ``--duration``, a takeover; in a fleet also an error) or
@@ -812,25 +837,10 @@ class Companion:
         """The (first) endpoint, once open."""
         return self.endpoints[0] if self.endpoints else None
 
-    @property
-    def phase(self) -> str:
-        v = self.vehicle
-        return v.phase if v is not None else WAITING
-
-    @property
-    def flight(self) -> FlightLoop | None:
-        v = self.vehicle
-        return v.flight if v is not None else None
-
-    @property
-    def metrics(self) -> FlightMetrics | None:
-        v = self.vehicle
-        return v.metrics if v is not None else None
-
-    @property
-    def clock(self) -> RemoteClock | None:
-        v = self.vehicle
-        return v.clock if v is not None else None
+    phase = _OfVehicle(WAITING)   # the single vehicle's, read through
+    flight = _OfVehicle()
+    metrics = _OfVehicle()
+    clock = _OfVehicle()
 
     @property
     def exit_reason(self) -> str:
