@@ -154,6 +154,51 @@ async def one_run(n: int, args, mode: str) -> dict:
     return row
 
 
+def one_run_workers(n: int, args, mode: str) -> dict:
+    """The same flight with ``daif-mav companion --fleet --workers K`` as a process (its own
+    document: CPU of every process over the whole run, startup included)."""
+    import tempfile
+    port = free_udp_port()
+    metrics = os.path.join(tempfile.mkdtemp(prefix="bench-fleet-"), "m.json")
+    procs = start_emulators(n, [port], args, mode)
+    try:
+        subprocess.run([sys.executable, "-m", "daif_mav", "companion", "--fleet", "--workers", str(args.workers),
+                        "--connect", f"udpin://127.0.0.1:{port}", "--arm", "--duration", str(args.duration),
+                        "--rate", str(args.rate), "--settle", "5", "--connect-timeout", "60", "--ready-timeout", "120",
+                        "--controller", args.controller, "--quiet", "--metrics", metrics],
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=args.duration + 180)
+    finally:
+        for p in procs:
+            p.terminate()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(10)
+    doc = json.loads(open(metrics).read())
+    vs, fl = doc["vehicles"], doc["fleet"]
+    p50 = [v["loop_latency_ms_p50"] for v in vs if v["loop_latency_ms_p50"] is not None]
+    p99 = [v["loop_latency_ms_p99"] for v in vs if v["loop_latency_ms_p99"] is not None]
+    sps = [v["setpoints_per_sample"] or 0.0 for v in vs]
+    rms = [v["rms_cross_track_m"] for v in vs]
+    row = {"vehicles": n, "emulator": mode, "wiring": f"shared/{args.workers}w", "heard": len(vs),
+           "load_average_1min": os.getloadavg()[0],
+           "cpu_us_per_vehicle_sample": fl["cpu_us_per_vehicle_sample"],
+           "cpu_percent_of_core": 100.0 * fl["companion_cpu_s"] / fl["wall_s"],
+           "loop_latency_ms_p50_worst": max(p50) if p50 else None,
+           "loop_latency_ms_p99_worst": max(p99) if p99 else None,
+           "setpoints_per_sample_min": min(sps) if sps else None,
+           "frames_lost": fl["frames_lost"],
+           "frames_lost_share": fl["frames_lost"] / max(1, fl["telemetry_received"]),
+           "horizon_s_worst": max((v["delay_estimate_s"] or 0.0) for v in vs) if vs else None,
+           "rms_cross_track_m_max": max((r for r in rms if r is not None), default=None),
+           "all_tracked_within_bound": len(vs) == n and all(r is not None and r < SINGLE_VEHICLE_BOUND_M for r in rms),
+           "link": fl.get("link"), "errors": [v["error"] for v in vs if v["error"]]}
+    row["keeps_up"] = bool(p99 and max(p99) <= 5.0 and sps and min(sps) >= 0.99 and len(vs) == n
+                           and row["frames_lost_share"] <= 0.01)
+    return row
+
+
 def table(rows: list[dict]) -> str:
     head = (f"{'N':>4} {'emulator':<9} {'wiring':<8} {'us/veh-sample':>13} {'CPU %':>6} {'p50 ms':>7} "
             f"{'p99 ms':>7} {'sp/sample':>9} {'lost':>5} {'horizon s':>9} {'rms max m':>9} {'tracked':>7} {'keeps up':>8}")
@@ -191,6 +236,7 @@ def main() -> int:
     p.add_argument("--wiring", default="shared", choices=("shared", "per-port"))
     p.add_argument("--emulator", default="auto", choices=("auto", "fleet", "processes"))
     p.add_argument("--controller", default="daif")
+    p.add_argument("--workers", type=int, default=1, help="companion --workers K (as a process; default 1: in this process)")
     p.add_argument("--receivers", default="normal", choices=("normal", "batch"),
                    help="emulator scheduling: normal (default: on a loaded machine SCHED_BATCH starves a "
                         "50-vehicle emulator) or batch (as tools/bench_companion.py)")
@@ -212,7 +258,7 @@ def main() -> int:
         mode = "fleet" if emulator_has_fleet() else "processes"
     rows = []
     for n in args.vehicles_list:
-        row = asyncio.run(one_run(n, args, mode))
+        row = one_run_workers(n, args, mode) if args.workers > 1 else asyncio.run(one_run(n, args, mode))
         rows.append(row)
         if not args.json:
             print(table([row]).splitlines()[-1] if len(rows) > 1 else table([row]), flush=True)

@@ -4,13 +4,15 @@ The parent owns the socket(s) (``--connect``: one port, a range, a list) and onl
 it reads each datagram, takes the source system id from the MAVLink header (v2 byte 5, v1 byte
 3), and forwards ``(endpoint, source address, receive time, datagram)`` over a Unix datagram
 socket to the worker of that system (``sysid % K``; a datagram of several frames goes by its
-first). A worker is an ordinary fleet :class:`Companion` whose endpoints are fed by that pipe
+first), length-prefixed on a Unix stream socket (a datagram pipe would hold only
+``net.unix.max_dgram_qlen`` datagrams: 10 by default). A worker is an ordinary fleet :class:`Companion` whose endpoints are fed by that pipe
 and send through the parent's own sockets (inherited): replies leave from the port the vehicles
 talk to, and no reply waits on the parent. The receive time is the parent's
 (``CLOCK_MONOTONIC`` is one clock for every process): the hop to the worker (its wake-up
 included) is reported apart (``fleet.link.hop_ms_p50/p99``), and a worker's loop latency starts
-at its own read, as a single process's starts at its own. A full pipe drops the datagram
-(counted), so one slow worker never holds up the others.
+at its own read, as a single process's starts at its own. The parent never waits on a
+pipe: what a busy worker's pipe does not take is kept (up to 8 MiB, then dropped, counted), so
+one slow worker never holds up the others.
 
 Output: each worker writes its vehicles' documents; the parent merges them into one fleet
 document (CPU: the parent's and every worker's). Not sharded: the separation watch (it needs
@@ -44,6 +46,10 @@ from .fleet import expand_connection, fleet_document
 
 _HEADER = struct.Struct("<BqH")  # endpoint index, receive time (ns), address length
 PIPE_BUFFER_BYTES = 4 << 20
+#: bytes a worker reads from its pipe per callback before its other tasks get a turn
+DRAIN_BYTES = 16384
+#: a worker's backlog the parent keeps while its pipe is full; beyond it datagrams are dropped
+BACKLOG_MAX_BYTES = 8 << 20
 
 
 def source_system(data: bytes) -> int | None:
@@ -78,7 +84,8 @@ class _SocketTransport:
         pass  # the parent's socket
 
 
-def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: socket.socket, out: str) -> None:
+def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: socket.socket, out: str,
+            show: bool) -> None:
     """A worker process: a fleet companion fed by ``pipe``; its document to ``out``."""
     from .cli import fly
     from .daemon import Companion, CompanionError
@@ -99,17 +106,37 @@ def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: sock
     async def main():
         loop = asyncio.get_running_loop()
 
+        addresses: dict[bytes, tuple] = {}
+
+        buf = bytearray()
+
+        def frames():
+            """Whole frames from the stream: [length u32][header][address][datagram]."""
+            o = 0
+            while len(buf) - o >= 4:
+                n = int.from_bytes(buf[o:o + 4], "little")
+                if len(buf) - o - 4 < n:
+                    break
+                yield bytes(buf[o + 4:o + 4 + n])
+                o += 4 + n
+            del buf[:o]
+
         def readable():
-            while True:
-                try:
-                    msg = pipe.recv(70000)
-                except BlockingIOError:
-                    return
-                if not msg:
-                    return
+            try:
+                chunk = pipe.recv(DRAIN_BYTES)  # then back to the loop: the ticker and sequences run too
+            except BlockingIOError:
+                return
+            if not chunk:
+                loop.remove_reader(pipe.fileno())
+                return
+            buf.extend(chunk)
+            for msg in frames():
                 i, rx_ns, alen = _HEADER.unpack_from(msg)
                 o = _HEADER.size
-                host, port = json.loads(msg[o:o + alen])
+                key = msg[o:o + alen]
+                if key not in addresses:
+                    addresses[key] = tuple(json.loads(key))
+                host, port = addresses[key]
                 if i < len(eps):
                     now = time.monotonic_ns()
                     hops.append((now - rx_ns) / 1e6)
@@ -118,7 +145,10 @@ def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: sock
 
         pipe.setblocking(False)
         loop.add_reader(pipe.fileno(), readable)
-        companion = Companion(cfg, out=open(os.devnull, "w") if cfg.quiet else sys.stderr,
+        if os.environ.get("DAIF_WORKER_DEBUG"):
+            loop.set_debug(True)
+            loop.slow_callback_duration = 0.05
+        companion = Companion(cfg, out=sys.stderr if show else open(os.devnull, "w"),
                               endpoint_factory=factory)
         try:
             await fly(companion)
@@ -160,7 +190,8 @@ def run_sharded(cfg: CompanionConfig) -> dict:
     tmp = tempfile.mkdtemp(prefix="daif-workers-")
     workers = []
     for k in range(cfg.workers):
-        parent_end, child_end = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        # a stream (a datagram pipe holds net.unix.max_dgram_qlen datagrams: 10 by default)
+        parent_end, child_end = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         for end in (parent_end, child_end):
             end.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, PIPE_BUFFER_BYTES)
             end.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, PIPE_BUFFER_BYTES)
@@ -172,7 +203,7 @@ def run_sharded(cfg: CompanionConfig) -> dict:
             try:
                 parent_end.close()
                 signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides (SIGTERM: a clean stop)
-                _worker(k, wcfg, socks, child_end, out)
+                _worker(k, wcfg, socks, child_end, out, show=not cfg.quiet)
             except BaseException:
                 import traceback
                 traceback.print_exc()
@@ -183,6 +214,8 @@ def run_sharded(cfg: CompanionConfig) -> dict:
         parent_end.setblocking(False)
         workers.append((pid, parent_end, out))
     counters = {"forwarded": 0, "dropped_full": 0, "not_mavlink": 0}
+    packed: dict = {}  # source address -> its bytes on the pipe
+    backlog = [bytearray() for _ in workers]  # per worker: framed datagrams its pipe has not taken yet
     sel = selectors.DefaultSelector()
     for i, s in enumerate(socks):
         sel.register(s, selectors.EVENT_READ, i)
@@ -200,7 +233,7 @@ def run_sharded(cfg: CompanionConfig) -> dict:
     alive = {pid for pid, _, _ in workers}
     try:
         while alive:
-            for key, _ in sel.select(0.2):
+            for key, _ in sel.select(0.005 if any(backlog) else 0.2):
                 sock, i = key.fileobj, key.data
                 while True:
                     try:
@@ -212,12 +245,25 @@ def run_sharded(cfg: CompanionConfig) -> dict:
                     if sysid is None:
                         counters["not_mavlink"] += 1
                         continue
-                    a = json.dumps(list(addr[:2])).encode()
-                    try:
-                        workers[sysid % len(workers)][1].send(_HEADER.pack(i, rx_ns, len(a)) + a + data)
-                        counters["forwarded"] += 1
-                    except (BlockingIOError, ConnectionRefusedError, OSError):
+                    a = packed.get(addr)
+                    if a is None:
+                        a = packed[addr] = json.dumps(list(addr[:2])).encode()
+                    frame = _HEADER.pack(i, rx_ns, len(a)) + a + data
+                    k = sysid % len(workers)
+                    if len(backlog[k]) + len(frame) > BACKLOG_MAX_BYTES:
                         counters["dropped_full"] += 1
+                        continue
+                    backlog[k] += len(frame).to_bytes(4, "little") + frame
+                    counters["forwarded"] += 1
+            for k, (_, end, _) in enumerate(workers):  # what each pipe takes now, never waiting
+                if backlog[k]:
+                    try:
+                        sent = end.send(backlog[k])
+                        del backlog[k][:sent]
+                    except BlockingIOError:
+                        pass
+                    except OSError:  # that worker is gone
+                        backlog[k].clear()
             for pid in list(alive):
                 done, _ = os.waitpid(pid, os.WNOHANG)
                 if done:
