@@ -56,7 +56,8 @@ def grid_home(k: int, spacing_m: float = 10.0) -> str:
 
 
 def start_emulators(n: int, ports: list[int], args, mode: str) -> list[subprocess.Popen]:
-    common = ["--latency", str(args.latency), "--rate", str(args.rate), "--arm-delay", "1", "--quiet"]
+    common = ["--latency", str(args.latency), "--rate", str(args.rate), "--arm-delay", "1", "--quiet",
+              *getattr(args, "emulator_extra", [])]
     if mode == "fleet":
         cmd = [sys.executable, "-m", "daif_mav", "sim", "--vehicles", str(n), "--connect",
                f"udpout:127.0.0.1:{ports[0]}", "--wiring", args.wiring, *common]
@@ -72,7 +73,7 @@ def start_emulators(n: int, ports: list[int], args, mode: str) -> list[subproces
     return procs
 
 
-async def one_run(n: int, args, mode: str) -> dict:
+async def one_run(n: int, args, mode: str, keep_docs: bool = False) -> dict:
     if args.wiring == "shared":
         ports = [free_udp_port()]
         connect = f"udpin://127.0.0.1:{ports[0]}"
@@ -148,6 +149,8 @@ async def one_run(n: int, args, mode: str) -> dict:
         "all_tracked_within_bound": tracked,
         "errors": [v["error"] for v in vs if v["error"]],
     }
+    if keep_docs:
+        row["docs"] = vs
     row["frames_lost_share"] = fl["frames_lost"] / max(1, fl["telemetry_received"])
     row["keeps_up"] = bool(p99 and max(p99) <= 5.0 and sps and min(sps) >= 0.99 and len(vs) == n
                            and row["frames_lost_share"] <= 0.01)
@@ -216,15 +219,44 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+#: --faults --emulator fleet: the fleet emulator's own faults (simulated s since boot; tracking
+#: starts some 10 s after boot)
+EMULATOR_FAULTS = ["--fault", "1:link-down:18:3", "--fault", "2:reboot:20", "--fault", "3:takeover:22"]
+
+
 def faults_run(args) -> dict:
     """Fault isolation: the fleet flown clean, then with one link dark for 3 s, one autopilot
-    rebooted and one taken over by its operator; the other vehicles' RMS cross-track compared."""
-    from daif_mav.sitl import fault_isolation
+    rebooted and one taken over by its operator; the other vehicles' RMS cross-track compared.
+    ``--emulator inprocess`` (default for --faults): emulators in this process, faults injected
+    from the flight's own clock (daif_mav.sitl.fault_isolation); ``--emulator fleet``: ``daif-mav
+    sim --vehicles N --fault ...`` in its own process."""
+    if args.emulator != "fleet":
+        from daif_mav.sitl import fault_isolation
+        return asyncio.run(fault_isolation(args.vehicles_list[0], duration_s=args.duration,
+                                           speedup=args.speedup, latency_s=args.latency, rate_hz=args.rate,
+                                           wiring=args.wiring))
+    import math
+    n = args.vehicles_list[0]
+    docs = {}
+    for name, extra in (("clean", []), ("faulted", EMULATOR_FAULTS)):
+        args.emulator_extra = extra
+        docs[name] = asyncio.run(one_run(n, args, "fleet", keep_docs=True))["docs"]
+    rc = {v["sysid"]: v["rms_cross_track_m"] for v in docs["clean"]}
+    rf = {v["sysid"]: v["rms_cross_track_m"] for v in docs["faulted"]}
+    others = [s for s in sorted(rc) if s > 3]
+    ratio = {s: rf[s] / rc[s] if rc.get(s) and rf.get(s) is not None else None for s in others}
 
-    result = asyncio.run(fault_isolation(args.vehicles_list[0], duration_s=args.duration,
-                                         speedup=args.speedup, latency_s=args.latency, rate_hz=args.rate,
-                                         wiring=args.wiring))
-    return result
+    def pooled(r):
+        vals = [r[s] for s in others if r.get(s) is not None]
+        return math.sqrt(sum(v * v for v in vals) / len(vals)) if vals else None
+
+    return {"vehicles": n, "emulator": "fleet", "faults": " ".join(EMULATOR_FAULTS), "others": others,
+            "rms_clean_m": {s: rc[s] for s in others}, "rms_faulted_m": {s: rf[s] for s in others},
+            "ratio": ratio, "worst_ratio": max((abs(x - 1) for x in ratio.values() if x is not None), default=None),
+            "pooled_rms_clean_m": pooled(rc), "pooled_rms_faulted_m": pooled(rf),
+            "faulted_vehicles": {v["sysid"]: {"phase": v["phase"], "operator_takeover": v["operator_takeover"],
+                                              "error": v["error"]} for v in docs["faulted"] if v["sysid"] <= 3},
+            "within_10_percent": bool(others) and all(x is not None and abs(x - 1) <= 0.10 for x in ratio.values())}
 
 
 def main() -> int:
@@ -234,7 +266,8 @@ def main() -> int:
     p.add_argument("--rate", type=float, default=50.0, help="telemetry rate per vehicle, Hz (default 50)")
     p.add_argument("--latency", type=float, default=0.15, help="link latency each way, s (default 0.15)")
     p.add_argument("--wiring", default="shared", choices=("shared", "per-port"))
-    p.add_argument("--emulator", default="auto", choices=("auto", "fleet", "processes"))
+    p.add_argument("--emulator", default="auto", choices=("auto", "fleet", "processes", "inprocess"),
+                   help="auto: the fleet emulator if installed, else processes; --faults: inprocess unless fleet")
     p.add_argument("--controller", default="daif")
     p.add_argument("--workers", type=int, default=1, help="companion --workers K (as a process; default 1: in this process)")
     p.add_argument("--receivers", default="normal", choices=("normal", "batch"),
