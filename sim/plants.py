@@ -29,6 +29,35 @@ class Disturbance:
         return np.asarray(self.accel, dtype=float) if self.start_s <= t < self.end_s else None
 
 
+class DisturbanceWindows:
+    """Acceleration windows of B rows as arrays: start, end (B, W) and acceleration (B, W, k);
+    ``disturbances`` the same for every row, or one sequence of them per row."""
+
+    def __init__(self, disturbances, batch: int, n_axes: int):
+        value = list(disturbances)
+        per_row = [list(v) for v in value] if value and not isinstance(value[0], Disturbance) else [value] * batch
+        if len(per_row) != batch:
+            raise ValueError(f"disturbances: one sequence per row ({batch}) or one for all, got {len(per_row)}")
+        k, W = n_axes, max([len(v) for v in per_row] + [0])
+        self.start = np.full((batch, W), np.inf)
+        self.end = np.full((batch, W), -np.inf)
+        self.acc = np.zeros((batch, W, k))
+        for r, windows in enumerate(per_row):
+            for w, d in enumerate(windows):
+                if len(d.accel) != k:
+                    raise ValueError(f"disturbance accel must have {k} entries, got {d.accel}")
+                self.start[r, w], self.end[r, w], self.acc[r, w] = d.start_s, d.end_s, d.accel
+        self.disturbances = value
+
+    def at(self, t) -> np.ndarray | None:
+        """(B, k) acceleration at time t (a float or (B,)); None when no window is on."""
+        if not self.start.shape[1]:
+            return None
+        tc = t[:, None] if isinstance(t, np.ndarray) else t
+        on = (self.start <= tc) & (tc < self.end)
+        return np.sum(on[:, :, None] * self.acc, axis=1) if on.any() else None
+
+
 _TURN = np.array([-1.0, 1.0])   # phi_dot * (-v_y, v_x): eq. 18's turn terms, applied to (v_y, v_x)
 
 
@@ -84,25 +113,11 @@ class Plant:
 
     @property
     def disturbances(self):
-        return self._disturbances
+        return self._windows.disturbances
 
     @disturbances.setter
     def disturbances(self, value) -> None:
-        """The windows as arrays: start, end (B, W) and acceleration (B, W, k)."""
-        value = list(value)
-        per_row = [list(v) for v in value] if value and not isinstance(value[0], Disturbance) else [value] * self.B
-        if len(per_row) != self.B:
-            raise ValueError(f"disturbances: one sequence per row ({self.B}) or one for all, got {len(per_row)}")
-        k, W = self.n_axes, max([len(v) for v in per_row] + [0])
-        self._d_start = np.full((self.B, W), np.inf)
-        self._d_end = np.full((self.B, W), -np.inf)
-        self._d_acc = np.zeros((self.B, W, k))
-        for r, windows in enumerate(per_row):
-            for w, d in enumerate(windows):
-                if len(d.accel) != k:
-                    raise ValueError(f"disturbance accel must have {k} entries, got {d.accel}")
-                self._d_start[r, w], self._d_end[r, w], self._d_acc[r, w] = d.start_s, d.end_s, d.accel
-        self._disturbances = value
+        self._windows = DisturbanceWindows(value, self.B, self.n_axes)
 
     @property
     def state(self) -> np.ndarray:
@@ -127,12 +142,7 @@ class Plant:
     def _external(self, t, x: np.ndarray) -> np.ndarray | None:
         """(B, k) acceleration at time t (a float or (B,)) from the disturbances and the yaw
         coupling; None when there is none."""
-        acc = None
-        if self._d_start.shape[1]:
-            tc = t[:, None] if isinstance(t, np.ndarray) else t
-            on = (self._d_start <= tc) & (tc < self._d_end)
-            if on.any():
-                acc = np.sum(on[:, :, None] * self._d_acc, axis=1)
+        acc = self._windows.at(t)
         if self.yaw_accel and self.n_axes >= 2:
             k = self.n_axes
             rate = self.yaw_accel * (t[:, None] if isinstance(t, np.ndarray) else t)

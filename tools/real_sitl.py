@@ -141,21 +141,38 @@ class Operator:
     def fly(self, autopilot: str, companion_log: Path) -> dict:
         """The operator's flow: once the companion waits for the operator, arm (retried until
         the autopilot is ready), take off, and hand over in GUIDED / OFFBOARD."""
-        self._stop = True  # this client now reads its own ACKs
-        self.thread.join(1.0)
+        self.stop_watching()  # this client now reads its own ACKs
         deadline = time.time() + 180
         while "waiting for the operator" not in companion_log.read_text(errors="replace"):
             if time.time() > deadline:
                 return {"error": "the companion never waited for the operator"}
             time.sleep(0.2)
+        steps = self.arm(autopilot, deadline)
+        time.sleep(3.0)  # armed on the ground: the companion must not fly yet
+        steps["phase_on_ground"] = companion_log.read_text(errors="replace").count("tracking with")
+        steps.update(self.take_off(autopilot))
+        return steps
+
+    def stop_watching(self) -> None:
+        """Stop the HEARTBEAT watcher: the caller reads the connection from now on."""
+        self._stop = True
+        self.thread.join(1.0)
+
+    def arm(self, autopilot: str, deadline: float) -> dict:
+        """GUIDED first on ArduCopter, then arm, retried until the autopilot accepts (or the
+        ``deadline``, a time.time())."""
         steps = {}
         if autopilot == "ardupilot":
             steps["guided"] = self.ack(176, 1, 4)
         while self.ack(400, 1) != 0 and time.time() < deadline:  # MAV_CMD_COMPONENT_ARM_DISARM
             time.sleep(1.0)
         steps["armed_s"] = time.time()
-        time.sleep(3.0)  # armed on the ground: the companion must not fly yet
-        steps["phase_on_ground"] = companion_log.read_text(errors="replace").count("tracking with")
+        return steps
+
+    def take_off(self, autopilot: str) -> dict:
+        """ArduCopter: NAV_TAKEOFF to 5 m in GUIDED. PX4: NAV_TAKEOFF to its default altitude,
+        then OFFBOARD (setpoints must already stream: the caller's job)."""
+        steps = {}
         if autopilot == "ardupilot":
             steps["takeoff"] = self.ack(22, 0, 0, 0, 0, 0, 0, 5.0)  # MAV_CMD_NAV_TAKEOFF, relative
         else:
