@@ -338,24 +338,30 @@ def trim(plant: AirframePlant, velocity) -> None:
 
 _register(Airframe(
     "arducopter", "ardupilot",
-    "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED, fitted to its measured "
-    "velocity steps: a jerk-limited shaper in front of a well-damped loop, no horizontal overshoot; "
-    "the vertical loop is faster-starting with ~9 % overshoot.",
-    dead_time_s=0.16,
-    horizontal=AxisLoop(kp_1_s=2.0, ki_1_s2=1.0, tau_att_s=0.12, tau_shape_s=0.25, max_accel_m_s2=2.5,
+    "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED, fitted "
+    "(tools/fit_airframe.py, RMS residual 0.019 m/s horizontal, 0.033 m/s vertical) to the "
+    "velocity steps tools/step_response.py measured on it: a slow setpoint shaper (jerk 5 m/s^3, "
+    "2.5 m/s^2) in front of an integral-heavy loop, no horizontal overshoot; the vertical loop "
+    "overshoots ~9 %. Drag is not identifiable from calm steps (the integral hides it): set to "
+    "rotor drag of a 1.5 kg quad.",
+    dead_time_s=0.093,
+    horizontal=AxisLoop(kp_1_s=1.31, ki_1_s2=7.49, tau_att_s=0.02, tau_shape_s=0.417, max_accel_m_s2=2.5,
                         max_jerk_m_s3=5.0, drag_lin_1_s=0.25, drag_quad_1_m=0.02),
-    vertical=AxisLoop(kp_1_s=4.0, ki_1_s2=4.0, tau_att_s=0.1, tau_shape_s=0.3, max_accel_m_s2=2.5,
+    vertical=AxisLoop(kp_1_s=1.25, ki_1_s2=2.15, tau_att_s=0.115, tau_shape_s=0.38, max_accel_m_s2=2.5,
                       max_jerk_m_s3=5.0, drag_lin_1_s=0.1),
     max_tilt_rad=math.radians(30.0), max_tilt_rate_rad_s=math.radians(90.0)))
 
 _register(Airframe(
     "px4-sih", "px4",
-    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD, fitted to its measured velocity steps.",
+    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD, fitted to the velocity steps measured on "
+    "it (horizontal RMS residual 0.17 m/s: SIH's velocity estimate is noisy and wanders): a "
+    "weak velocity integral against SIH's large linear drag, so a step first settles 5-15 % "
+    "short and creeps up for seconds; a fast vertical loop (63 % in ~0.2 s).",
     dead_time_s=0.05,
-    horizontal=AxisLoop(kp_1_s=1.8, ki_1_s2=0.4, tau_att_s=0.1, tau_shape_s=0.15, max_accel_m_s2=5.0,
-                        max_jerk_m_s3=8.0, drag_lin_1_s=0.3, drag_quad_1_m=0.02),
-    vertical=AxisLoop(kp_1_s=4.0, ki_1_s2=2.0, tau_att_s=0.05, tau_shape_s=0.1, max_accel_m_s2=4.0,
-                      max_jerk_m_s3=10.0, drag_lin_1_s=0.1),
+    horizontal=AxisLoop(kp_1_s=2.26, ki_1_s2=0.235, tau_att_s=0.02, tau_shape_s=0.427, max_accel_m_s2=5.0,
+                        max_jerk_m_s3=8.0, drag_lin_1_s=0.44, drag_quad_1_m=0.0),
+    vertical=AxisLoop(kp_1_s=5.0, ki_1_s2=1.0, tau_att_s=0.03, tau_shape_s=0.06, max_accel_m_s2=4.0,
+                      max_jerk_m_s3=60.0, drag_lin_1_s=0.38),
     max_tilt_rad=math.radians(45.0), max_tilt_rate_rad_s=math.radians(220.0)))
 
 _register(Airframe(
@@ -363,8 +369,8 @@ _register(Airframe(
     "Synthetic: a sluggish heavy-lift octocopter: long dead time, soft attitude loop, low "
     "acceleration and jerk limits, large drag area, slow thrust response.",
     dead_time_s=0.12,
-    horizontal=AxisLoop(kp_1_s=1.0, ki_1_s2=0.3, tau_att_s=0.3, tau_shape_s=0.5, max_accel_m_s2=1.5,
-                        max_jerk_m_s3=2.0, drag_lin_1_s=0.4, drag_quad_1_m=0.04),
+    horizontal=AxisLoop(kp_1_s=1.0, ki_1_s2=0.3, tau_att_s=0.3, tau_shape_s=0.5, max_accel_m_s2=2.0,
+                        max_jerk_m_s3=2.0, drag_lin_1_s=0.2, drag_quad_1_m=0.015),
     vertical=AxisLoop(kp_1_s=1.5, ki_1_s2=0.5, tau_att_s=0.4, tau_shape_s=0.6, max_accel_m_s2=1.2,
                       max_jerk_m_s3=2.0, drag_lin_1_s=0.2),
     max_tilt_rad=math.radians(20.0), max_tilt_rate_rad_s=math.radians(30.0)))

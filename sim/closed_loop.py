@@ -19,7 +19,9 @@ import numpy as np
 from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
 from daif_mav.core.models import AxisModel, check_dt
 
+from .airframes import AirframePlant, airframe
 from .plants import Disturbance, make_plant
+from .wind import CALM, Wind
 
 PAPER_DISTURBANCE = Disturbance(5.0, 7.0, (-40.0, -50.0))
 
@@ -46,6 +48,9 @@ class Scenario:
     seed: int = 0
     diverge_m: float = 100.0              # |state| beyond this is divergence
     record_every: int = 1                 # keep every n-th step in the time series
+    airframe: str | None = None           # an airframe preset (sim.airframes) flies instead of `plant`
+    wind: Wind = CALM                     # the air's velocity (acts through an airframe's drag)
+    model_dead_time_s: float = 0.0        # the controller adds it to its horizon (the companion's profile)
 
     def __post_init__(self):
         for name in ("duration_s", "delay_s", "process_noise", "obs_noise_var", "settle_s"):
@@ -56,6 +61,15 @@ class Scenario:
             check_dt("assumed_delay_s", self.assumed_delay_s)
         if len(self.start) != self.path.n_axes:
             raise ValueError(f"start must have {self.path.n_axes} coordinates, got {self.start}")
+        check_dt("model_dead_time_s", self.model_dead_time_s)
+        if self.airframe is not None:
+            airframe(self.airframe)
+            if self.model_lag_s is None:
+                raise ValueError("an airframe scenario needs the controller's model_lag_s (its profile's)")
+            if self.process_noise:
+                raise ValueError("an airframe scenario has no process noise (use wind turbulence)")
+        elif not self.wind.calm:
+            raise ValueError("wind acts through an airframe's drag: set airframe too")
 
 
 @dataclass
@@ -81,12 +95,13 @@ def _nan_to_none(value: float) -> float | None:
 
 
 _SHARED = ("controller", "config", "plant", "plant_lag_s", "model_lag_s", "start", "duration_s",
-           "dt_s", "process_noise", "obs_noise_var", "settle_s", "diverge_m", "record_every")
+           "dt_s", "process_noise", "obs_noise_var", "settle_s", "diverge_m", "record_every", "airframe",
+           "model_dead_time_s")
 
 
 def batch_key(sc: Scenario) -> tuple:
     """Scenarios with equal keys can share a batch (they differ only in delay, assumed delay,
-    disturbances and seed)."""
+    disturbances, wind and seed)."""
     path = sc.path
     return tuple(getattr(sc, f) for f in _SHARED) + (
         tuple(map(tuple, path.points.tolist())), path.speed_mps, path.t0_s, path.extend)
@@ -140,20 +155,28 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
     for sc in scs[1:]:
         if batch_key(sc) != key:
             raise ValueError("a batch needs scenarios that differ only in delay_s, assumed_delay_s, "
-                             "disturbances and seed")
+                             "disturbances, wind and seed")
     B, path, k, dt = len(scs), sc0.path, sc0.path.n_axes, float(sc0.dt_s)
     n_steps = int(round(sc0.duration_s / dt))
     seeds = [sc.seed for sc in scs]
     proc_rngs = _process_rngs(seeds, n_steps * 2 * k) if sc0.process_noise > 0.0 else None
-    plant = make_plant(sc0.plant, k, lag_s=sc0.plant_lag_s, x0=list(sc0.start) + [0.0] * k,
-                       process_noise=sc0.process_noise, disturbances=[sc.disturbances for sc in scs],
-                       rngs=proc_rngs, batch=B)
-    model = AxisModel(k, plant.model.lag_s if sc0.model_lag_s is None else sc0.model_lag_s)
+    if sc0.airframe is not None:
+        plant = AirframePlant(airframe(sc0.airframe), k, x0=list(sc0.start) + [0.0] * k,
+                              wind=[sc.wind for sc in scs], seeds=seeds,
+                              disturbances=[sc.disturbances for sc in scs], batch=B)
+        model = AxisModel(k, sc0.model_lag_s)
+    else:
+        plant = make_plant(sc0.plant, k, lag_s=sc0.plant_lag_s, x0=list(sc0.start) + [0.0] * k,
+                           process_noise=sc0.process_noise, disturbances=[sc.disturbances for sc in scs],
+                           rngs=proc_rngs, batch=B)
+        model = AxisModel(k, plant.model.lag_s if sc0.model_lag_s is None else sc0.model_lag_s)
     ctrl = make_controller(sc0.controller, model, sc0.config, batch=B)
     # every time is per run (B,): the elementwise paths, so a run's bits do not depend on its batch
     delay = np.array([sc.delay_s for sc in scs], dtype=float)
     assumed_list = [sc.delay_s if sc.assumed_delay_s is None else sc.assumed_delay_s for sc in scs]
     assumed = np.array(assumed_list, dtype=float)
+    if sc0.model_dead_time_s:   # the horizon also spans the autopilot's modelled dead time
+        assumed = assumed + sc0.model_dead_time_s
     t_run = np.zeros(B)
     noise = _ObsNoise([np.random.default_rng(s) for s in seeds], n_steps, model.p,
                       math.sqrt(sc0.obs_noise_var), chunk_steps)
@@ -161,9 +184,9 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
     target, C, it = path.state, model.C, ctrl.internals
     has_belief = isinstance(ctrl, (DAIFController, AIFController))  # the active-inference controllers
 
-    # disturbance windows per run: [first onset, last end + 5 s]
-    win0 = np.array([min((d.start_s for d in sc.disturbances), default=np.inf) for sc in scs])
-    win1 = np.array([max((d.end_s for d in sc.disturbances), default=-np.inf) + 5.0 for sc in scs])
+    # disturbance windows per run: [first onset, last end + 5 s] (wind: its event window)
+    win0 = np.array([min([d.start_s for d in sc.disturbances] + [_wind_window(sc)[0]]) for sc in scs])
+    win1 = np.array([max([d.end_s + 5.0 for d in sc.disturbances] + [_wind_window(sc)[1]]) for sc in scs])
     acc = {name: np.zeros(B) for name in ("d2", "a2", "spe2", "fe", "e")}
     acc["max"], acc["peak"] = np.full(B, -np.inf), np.full(B, -np.inf)
     acc["win"] = np.zeros(B, dtype=bool)
@@ -240,7 +263,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
             "controller": sc.controller,
             "delay_s": sc.delay_s,
             "assumed_delay_s": assumed_list[r],
-            "plant": sc.plant,
+            "plant": sc.plant if sc.airframe is None else sc.airframe,
             "seed": sc.seed,
             "rms_cross_track_m": _nan_to_none(rms) if div else rms,
             "max_cross_track_m": _nan_to_none(mx) if div else mx,
@@ -249,7 +272,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
             "mean_free_energy": _nan_to_none(acc["fe"][r] / cnt) if has_belief and cnt else None,
             "control_energy": float(acc["e"][r]),
             "saturations": int(saturations[r]),
-            "disturbance_peak_m": (float(acc["peak"][r]) if acc["win"][r] else None) if sc.disturbances else None,
+            "disturbance_peak_m": ((float(acc["peak"][r]) if acc["win"][r] else None)
+                                   if sc.disturbances or sc.wind.event_window() else None),
             "diverged": div,
             "diverged_at_s": float(diverged_at[r]) if div else None,
         }
@@ -258,6 +282,32 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
         return out
     return [_run_result(sc, m, series, r, int(n_rec_of[r]), k, model.p, has_belief)
             for r, (sc, m) in enumerate(zip(scs, out))]
+
+
+def _wind_window(sc: Scenario) -> tuple[float, float]:
+    w = sc.wind.event_window()
+    return (np.inf, -np.inf) if w is None else w
+
+
+def airframe_scenario(controller: str, airframe_name: str, delay_s: float, *, wind: Wind = CALM,
+                      seed: int = 0, autopilot: str | None = None, **kw) -> Scenario:
+    """A companion-like flight of an airframe preset: the companion's velocity profile of the
+    autopilot family that flies it (its model, gains and dead time: never the preset's), the
+    paper's line at 1 m/s from its start, 50 Hz control, 0.02 m / 0.02 m/s telemetry noise, 5 s
+    settling (the companion's --settle), 25 s. ``delay_s`` is the link's round trip (the offline
+    loop holds it all as input delay: for a linear loop the split does not matter)."""
+    from daif_mav.companion.flight import PROFILES, profile_config  # pure: no I/O
+
+    af = airframe(airframe_name)
+    profile = PROFILES[(autopilot or af.autopilot, "velocity")]
+    path = kw.pop("path", paper_line(1.0))
+    base = dict(controller=controller, config=profile_config(controller, profile, 5.0),
+                airframe=airframe_name, model_lag_s=profile.lag_s, model_dead_time_s=profile.dead_time_s,
+                path=path, start=tuple(path.points[0]), duration_s=25.0, dt_s=0.02, delay_s=delay_s,
+                process_noise=0.0, obs_noise_var=0.02 ** 2, disturbances=(), settle_s=5.0,
+                seed=seed, wind=wind)
+    base.update(kw)
+    return Scenario(**base)
 
 
 def _run_result(sc: Scenario, metrics: dict, series: dict, r: int, n: int, k: int, p: int,

@@ -9,6 +9,12 @@ the table is identical whether the sweep ran serially, on local processes or on 
 Mismatch m: the controller assumes a delay of ``delay_s * (1 + m)`` (m = -0.5 ... +1 is the
 issue's -50 % ... +100 %). Disturbance size s scales the paper's (-40, -50) m/s^2 window from 5 s
 to 7 s (s = 0: no disturbance).
+
+With ``airframes`` the grid is controllers x airframe presets x winds x delays x seeds instead:
+companion-like flights (:func:`sim.closed_loop.airframe_scenario`: the companion's profile of
+the autopilot family, never the preset) through named wind cases (:data:`WIND_CASES`), and the
+outputs add ``airframes.md`` (peak and calm RMS cross-track per controller x preset x delay)
+and ``airframes.png``.
 """
 
 from __future__ import annotations
@@ -29,14 +35,27 @@ from typing import Callable, Sequence
 from daif_mav.core import CONTROLLERS
 from daif_mav.core.daif_plus import infer_delay_config
 
-from .closed_loop import PAPER_DISTURBANCE, Scenario, simulate_batch
+from .airframes import AIRFRAMES
+from .closed_loop import PAPER_DISTURBANCE, Scenario, airframe_scenario, simulate_batch
 from .plants import PLANTS, Disturbance
+from .wind import CALM, Gust, Turbulence, Wind, WindStep, wind_from
+
+SIDE_FROM_DEG = 135.0   # across the paper's line (it heads 45 deg): the real-SITL side wind
+#: the sweeps' wind cases: the issue's 6 m/s step from the side (12 s: 7 s into tracking), a
+#: 1-cos gust of the same peak over 3 s, Dryden turbulence (MIL-F-8785C, 10 m, 5 m/s)
+WIND_CASES = {
+    "calm": CALM,
+    "step": Wind(steps=(WindStep(12.0, wind_from(6.0, SIDE_FROM_DEG)),)),
+    "gust": Wind(gusts=(Gust(12.0, 3.0, wind_from(6.0, SIDE_FROM_DEG)),)),
+    "light": Wind(turbulence=Turbulence("light")),
+    "moderate": Wind(turbulence=Turbulence("moderate")),
+}
 
 METRICS = ("rms_cross_track_m", "max_cross_track_m", "rms_along_track_m", "rms_spe",
            "mean_free_energy", "control_energy", "saturations", "disturbance_peak_m",
            "diverged", "diverged_at_s")
-GRID_COLUMNS = ("run", "controller", "delay_s", "mismatch", "assumed_delay_s", "disturbance_scale",
-                "seed")
+GRID_COLUMNS = ("run", "controller", "airframe", "wind", "delay_s", "mismatch", "assumed_delay_s",
+                "disturbance_scale", "seed")
 COLUMNS = GRID_COLUMNS + METRICS
 
 
@@ -53,12 +72,26 @@ class SweepSpec:
     mismatch: tuple[float, ...] = (0.0,)
     disturbance: tuple[float, ...] = (1.0,)
     seeds: tuple[int, ...] = tuple(range(5))
-    duration_s: float = 30.0
-    dt_s: float = 1e-3
+    duration_s: float | None = None   # None: 30 s (paper), 25 s (airframes)
+    dt_s: float | None = None         # None: 1 ms (paper), 20 ms (airframes: 50 Hz telemetry)
     plant: str = "paper-uav"
     infer_delay: bool = False      # daif+ infers the delay (its assumed one is the prior)
+    airframes: tuple[str, ...] = ()   # non-empty: the airframe grid (module docstring)
+    winds: tuple[str, ...] = ("calm", "step")
 
     def __post_init__(self):
+        if self.duration_s is None:
+            object.__setattr__(self, "duration_s", 25.0 if self.airframes else 30.0)
+        if self.dt_s is None:
+            object.__setattr__(self, "dt_s", 0.02 if self.airframes else 1e-3)
+        for a in self.airframes:
+            if a not in AIRFRAMES:
+                raise SweepError(f"unknown airframe {a!r}; choose from {', '.join(AIRFRAMES)}")
+        for w in self.winds:
+            if w not in WIND_CASES:
+                raise SweepError(f"unknown wind {w!r}; choose from {', '.join(WIND_CASES)}")
+        if not self.winds:
+            raise SweepError("winds: empty list")
         if not self.controllers:
             raise SweepError("no controllers given")
         for c in self.controllers:
@@ -83,24 +116,42 @@ class SweepSpec:
 
     @property
     def n_runs(self) -> int:
+        if self.airframes:
+            return (len(self.controllers) * len(self.airframes) * len(self.winds) * len(self.delays_s)
+                    * len(self.seeds))
         return (len(self.controllers) * len(self.delays_s) * len(self.mismatch)
                 * len(self.disturbance) * len(self.seeds))
 
     def runs(self) -> list[dict]:
         """The grid, expanded in a fixed order: one dict of grid columns per run."""
         out = []
+        if self.airframes:
+            for c in self.controllers:
+                for a in self.airframes:
+                    for w in self.winds:
+                        for d in self.delays_s:
+                            for s in self.seeds:
+                                out.append({"run": len(out), "controller": c, "airframe": a, "wind": w,
+                                            "delay_s": float(d), "mismatch": 0.0, "assumed_delay_s": float(d),
+                                            "disturbance_scale": 0.0, "seed": int(s)})
+            return out
         for c in self.controllers:
             for dist in self.disturbance:
                 for m in self.mismatch:
                     for d in self.delays_s:
                         for s in self.seeds:
-                            out.append({"run": len(out), "controller": c, "delay_s": float(d),
+                            out.append({"run": len(out), "controller": c, "airframe": None, "wind": None,
+                                        "delay_s": float(d),
                                         "mismatch": float(m), "assumed_delay_s": float(d) * (1.0 + m),
                                         "disturbance_scale": float(dist), "seed": int(s)})
         return out
 
     def scenario(self, run: dict) -> Scenario:
         """The closed-loop scenario of one grid cell."""
+        if run.get("airframe"):
+            return airframe_scenario(run["controller"], run["airframe"], run["delay_s"],
+                                     wind=WIND_CASES[run["wind"]], seed=run["seed"],
+                                     duration_s=self.duration_s, dt_s=self.dt_s)
         s = run["disturbance_scale"]
         dists = () if s == 0 else (Disturbance(PAPER_DISTURBANCE.start_s, PAPER_DISTURBANCE.end_s,
                                                tuple(a * s for a in PAPER_DISTURBANCE.accel)),)
@@ -130,9 +181,9 @@ def batches(spec: SweepSpec, batch_size: int) -> list[list[dict]]:
     """The runs cut into batches of one controller, at most ``batch_size`` each."""
     if batch_size < 1:
         raise SweepError(f"batch size must be >= 1, got {batch_size}")
-    by_ctrl: dict[str, list[dict]] = {}
+    by_ctrl: dict[tuple, list[dict]] = {}
     for r in spec.runs():
-        by_ctrl.setdefault(r["controller"], []).append(r)
+        by_ctrl.setdefault((r["controller"], r["airframe"]), []).append(r)
     out = []
     for runs in by_ctrl.values():
         # similar assumed delays share a batch (daif+'s delay bank is sized by the largest);
@@ -146,7 +197,7 @@ def batches(spec: SweepSpec, batch_size: int) -> list[list[dict]]:
 def default_batch_size(spec: SweepSpec, workers: int) -> int:
     """About one batch per worker, at most 512 runs each (numpy's per-call overhead is paid once
     per step for the whole batch; measured: B = 500 steps a run about 2x faster than B = 100)."""
-    per_ctrl = spec.n_runs // len(spec.controllers)
+    per_ctrl = spec.n_runs // (len(spec.controllers) * max(1, len(spec.airframes)))
     want = max(1, math.ceil(spec.n_runs / max(1, workers)))
     return max(1, min(512, want, per_ctrl))
 
@@ -354,6 +405,88 @@ def plot_summary(rows: Sequence[dict], spec: SweepSpec, out: Path) -> list[Path]
     return paths
 
 
+def _airframe_metric(wind: str) -> tuple[str, str]:
+    """(metric, label) a wind case is judged by: calm RMS, the peak after a step or gust, the
+    maximum in turbulence."""
+    if wind == "calm":
+        return "rms_cross_track_m", "calm RMS"
+    if WIND_CASES[wind].event_window() is not None:
+        return "disturbance_peak_m", f"{wind} peak"
+    return "max_cross_track_m", f"{wind} max"
+
+
+def airframe_cells(rows: Sequence[dict], spec: SweepSpec) -> dict:
+    """{(controller, airframe, wind, delay): median over seeds of the wind's metric, or the
+    string "div" when most seeds diverged}."""
+    import numpy as np
+    cells: dict = {}
+    for r in rows:
+        cells.setdefault((r["controller"], r["airframe"], r["wind"], r["delay_s"]), []).append(r)
+    out = {}
+    for key, runs in cells.items():
+        metric = _airframe_metric(key[2])[0]
+        ok = [r[metric] for r in runs if not r["diverged"] and r[metric] is not None]
+        out[key] = "div" if sum(r["diverged"] for r in runs) > len(runs) / 2 or not ok else float(np.median(ok))
+    return out
+
+
+def airframe_table(rows: Sequence[dict], spec: SweepSpec) -> str:
+    """Markdown: one row per preset x delay, per controller the wind cases' metrics (m)."""
+    cells = airframe_cells(rows, spec)
+    labels = [_airframe_metric(w)[1] for w in spec.winds]
+    head = "| airframe | delay (s) | " + " | ".join(f"{c} {lab}" for c in spec.controllers for lab in labels) + " |"
+    lines = [head, "|" + "---|" * (2 + len(spec.controllers) * len(labels))]
+    for a in spec.airframes:
+        for d in spec.delays_s:
+            vals = []
+            for c in spec.controllers:
+                for w in spec.winds:
+                    v = cells.get((c, a, w, float(d)))
+                    vals.append("-" if v is None else v if isinstance(v, str) else f"{v:.3f}")
+            lines.append(f"| {a} | {d:g} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_airframes(rows: Sequence[dict], spec: SweepSpec, out: Path) -> Path:
+    """airframes.png: per wind case (rows) and preset (columns), the metric against the delay,
+    one line per controller; a diverged cell is an x at the bottom."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = airframe_cells(rows, spec)
+    nw, na = len(spec.winds), len(spec.airframes)
+    fig, axes = plt.subplots(nw, na, figsize=(3.6 * na, 3.0 * nw), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, w in enumerate(spec.winds):
+        for j, a in enumerate(spec.airframes):
+            ax = axes[i][j]
+            for ci, c in enumerate(spec.controllers):
+                vals = [cells.get((c, a, w, float(d))) for d in spec.delays_s]
+                xs = [d for d, v in zip(spec.delays_s, vals) if isinstance(v, float)]
+                ys = [v for v in vals if isinstance(v, float)]
+                col = colours[ci % len(colours)]
+                ax.plot(xs, ys, "o-", color=col, label=c, ms=3)
+                div = [d for d, v in zip(spec.delays_s, vals) if v == "div"]
+                if div:
+                    ax.plot(div, [0.0] * len(div), "x", color=col, ms=8, mew=2, clip_on=False,
+                            transform=ax.get_xaxis_transform())
+            ax.set_yscale("log")
+            ax.set_title(f"{a}: {_airframe_metric(w)[1]}", fontsize=9)
+            ax.set_xlabel("delay, round trip (s)", fontsize=8)
+            ax.grid(alpha=0.3, which="both")
+            if j == 0:
+                ax.set_ylabel("cross-track (m)", fontsize=8)
+            if i == 0 and j == 0:
+                ax.legend(fontsize=7)
+    fig.suptitle(f"airframe presets: median over {len(spec.seeds)} seed(s)", fontsize=10)
+    fig.tight_layout()
+    p = out / "airframes.png"
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    return p
+
+
 # -- CLI ---------------------------------------------------------------------------------------
 
 def _floats(text: str, what: str) -> tuple[float, ...]:
@@ -387,7 +520,7 @@ def _seeds(value) -> tuple[int, ...]:
 
 
 _TOML_KEYS = {"controllers", "delays", "mismatch", "disturbance", "seeds", "duration_s", "dt_s",
-              "plant", "workers", "batch_size", "dask", "infer_delay"}
+              "plant", "workers", "batch_size", "dask", "infer_delay", "airframes", "winds"}
 
 
 def spec_from_args(args) -> tuple[SweepSpec, dict]:
@@ -428,6 +561,10 @@ def spec_from_args(args) -> tuple[SweepSpec, dict]:
         v = pick(flag, key, float)
         if v is not None:
             kw[key] = v
+    for flag, key in ((args.airframes, "airframes"), (args.winds, "winds")):
+        v = pick(flag, key, lambda v: tuple(x.strip() for x in str(v).split(",") if x.strip()))
+        if v is not None:
+            kw[key] = v
     p = pick(args.plant, "plant", str)
     if p is not None:
         kw["plant"] = p
@@ -463,7 +600,13 @@ def _cmd(args) -> int:
     except SweepError as exc:
         raise UsageError(str(exc)) from None
     csv_path, json_path = write_table(rows, spec, out)
-    pngs = plot_summary(rows, spec, out)
+    if spec.airframes:
+        table = airframe_table(rows, spec)
+        (out / "airframes.md").write_text(table)
+        print(table)
+        pngs = [out / "airframes.md", plot_airframes(rows, spec, out)]
+    else:
+        pngs = plot_summary(rows, spec, out)
     n_div = sum(r["diverged"] for r in rows)
     print(f"{len(rows)} runs in {wall:.1f} s ({len(rows) / wall:.1f} runs/s), {n_div} diverged")
     for p in (csv_path, json_path, *pngs):
@@ -477,7 +620,8 @@ def register(subparsers) -> None:
         description=__doc__.split("\n\n")[0])
     p.add_argument("--config", metavar="FILE.toml",
                    help="grid in TOML (keys: controllers, delays, mismatch, disturbance, seeds, "
-                        "duration_s, dt_s, plant, infer_delay, workers, batch_size, dask); flags override it")
+                        "duration_s, dt_s, plant, infer_delay, airframes, winds, workers, batch_size, "
+                        "dask); flags override it")
     p.add_argument("--controllers", help=f"comma-separated, from {','.join(CONTROLLERS)} "
                                          "(default daif,daif+)")
     p.add_argument("--delays", help="true input delays in s, comma-separated (default 0.1,0.3,0.5)")
@@ -487,6 +631,11 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, help="run length in s (default 30)")
     p.add_argument("--dt", type=float, help="step in s (default 0.001)")
     p.add_argument("--plant", help=f"one of {', '.join(PLANTS)} (default paper-uav)")
+    p.add_argument("--airframes", help=f"comma-separated presets, from {','.join(AIRFRAMES)}: the grid "
+                                       "becomes controllers x presets x winds x delays x seeds of "
+                                       "companion-like flights (delays = the link's round trip)")
+    p.add_argument("--winds", help=f"with --airframes: wind cases, from {','.join(WIND_CASES)} "
+                                   "(default calm,step: a 6 m/s step from the side at 12 s)")
     p.add_argument("--infer-delay", action="store_true",
                    help="daif+ infers the delay online (its assumed delay is only the prior)")
     p.add_argument("--workers", type=int, help="local processes (default: all cores)")

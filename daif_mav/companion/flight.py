@@ -54,6 +54,17 @@ PROFILES = {
     ("ardupilot", "acceleration"): Profile("acceleration", 0.0, 0.28, k1=2.5, k2=2.5, kappa_u=2.5),
 }
 
+def profile_config(controller: str, profile: Profile, limit: float,
+                   config: ControllerConfig | None = None) -> ControllerConfig:
+    """The controller configuration the companion flies with a profile: its gains (daif+: its
+    slow hidden cause, no adaptive inflation) and ``limit`` as the command clamp."""
+    if config is None and controller == "daif+":
+        config = DAIFPlusConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
+                                disturbance_rw=profile.disturbance_rw, adapt_disturbance=False)
+    config = config or ControllerConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u)
+    return replace(config, max_command=limit)
+
+
 # SET_POSITION_TARGET_LOCAL_NED type masks (bits set = ignored)
 MASK_VELOCITY = 0x0DC7      # vx, vy, vz
 MASK_ACCELERATION = 0x0C3F  # afx, afy, afz
@@ -276,11 +287,7 @@ class FlightLoop:
         self.profile = profile
         self.kind = profile.setpoint if controller != "onboard" else "position"
         limit = max_speed_m_s if profile.setpoint == "velocity" else max_accel_m_s2
-        if config is None and controller == "daif+":
-            config = DAIFPlusConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
-                                    disturbance_rw=profile.disturbance_rw, adapt_disturbance=False)
-        config = config or ControllerConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u)
-        self.config = replace(config, max_command=limit)
+        self.config = profile_config(controller, profile, limit, config)
         self.model = profile.model()
         self.ctrl = None if controller == "onboard" else make_controller(controller, self.model, self.config)
         self.target = Target3D(path, altitude_m)
