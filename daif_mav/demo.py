@@ -74,12 +74,14 @@ async def fly_one(controller: str, args, out: Path, tag: str) -> tuple[dict, Tra
         cfg = CompanionConfig(controller=controller, setpoint=args.setpoint, arm=True,
                               duration=args.duration, tlog=str(out / f"flight{tag}.tlog"),
                               quiet=args.quiet, autopilot=args.autopilot).validate()
+        # the companion knows the autopilot family (as a HEARTBEAT says), never the airframe
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
     emu_cfg = EmulatorConfig(autopilot=args.autopilot, speedup=args.speedup, seed=args.seed,
                              link=LinkParams(latency_up_s=args.latency, latency_down_s=args.latency),
                              sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
-                             disturbances=[GUST] if args.gust else [])
+                             disturbances=[GUST] if args.gust else [], airframe=args.airframe,
+                             wind=args.wind_field)
     flight = await fly_sitl(cfg, emu_cfg, sink)
     doc = flight.metrics
     doc.update(configured_latency_s=args.latency, autopilot=args.autopilot, setpoint=args.setpoint)
@@ -135,6 +137,11 @@ def run(args) -> int:
         raise UsageError(f"--controller must be one of {', '.join(names)}, got {args.controller!r}")
     if args.setpoint not in ("velocity", "acceleration"):
         raise UsageError(f"--setpoint must be velocity or acceleration, got {args.setpoint!r}")
+    from daif_mav.sim.airframes import AIRFRAMES
+    from daif_mav.sim.emulator.cli import wind_from_args
+    args.airframe, args.wind_field = wind_from_args(args, args.seed)
+    if args.autopilot is None:
+        args.autopilot = AIRFRAMES[args.airframe].autopilot if args.airframe else "px4"
     if args.autopilot not in ("px4", "ardupilot"):
         raise UsageError(f"--autopilot must be px4 or ardupilot, got {args.autopilot!r}")
     for name in ("duration", "speedup"):
@@ -161,10 +168,13 @@ def register(sub) -> None:
     p.add_argument("--controller", default="daif", help="daif (default), aifc, pi, smith, onboard")
     p.add_argument("--compare", action="store_true", help="fly every controller and compare them")
     p.add_argument("--setpoint", default="velocity", help="velocity (default) or acceleration")
-    p.add_argument("--autopilot", default="px4", help="emulated autopilot flavour: px4 (default) or ardupilot")
+    p.add_argument("--autopilot", default=None,
+                   help="emulated autopilot flavour: px4 (default; with --airframe, the preset's family) or ardupilot")
     p.add_argument("--viewer", default=None, help="rerun viewer: spawn or serve")
     p.add_argument("--seed", type=int, default=0, help="noise seed of the emulator (default 0)")
     p.add_argument("--no-gust", dest="gust", action="store_false",
                    help="no side gust (default: 1.4 m/s^2 across the path for 2 s, 25-27 s after boot)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    from daif_mav.sim.emulator.cli import add_wind_arguments
+    add_wind_arguments(p)
     p.set_defaults(func=run)

@@ -43,6 +43,11 @@ GRAVITY_M_S2 = 9.80665
 H_MAX_S = 0.004   # integration substep (the emulator's 250 Hz tick)
 
 
+def substep_for(step_s: float) -> float:
+    """The substep for a caller stepping every ``step_s``: step_s / n, at most :data:`H_MAX_S`."""
+    return step_s / max(1, math.ceil(step_s / H_MAX_S - 1e-9))
+
+
 @dataclass(frozen=True)
 class AxisLoop:
     """One axis group's velocity loop and body (see the module docstring)."""
@@ -205,7 +210,7 @@ class AirframePlant:
         dt = check_dt("dt", dt)
         if u is not None:
             self.command(u)
-        n = max(1, int(math.ceil(dt / self.h - 1e-9))) if dt > 0 else 0
+        n = self._substeps(dt)
         for i in range(n):
             t = self.t + i * self.h
             u_act = self._inputs.command_at(np.full(self.B, t) if self.B > 1 else t)
@@ -214,30 +219,40 @@ class AirframePlant:
         self.t += dt
         return self.state
 
+    def _substeps(self, dt: float) -> int:
+        n = int(round(dt / self.h))
+        if abs(n * self.h - dt) > 1e-9 * max(1.0, dt):
+            raise ValueError(f"an airframe steps in multiples of its substep {self.h:g} s, got {dt:g} s")
+        return n
+
     # -- the emulator's entry ----------------------------------------------------------------
     def advance(self, dt: float, v_ref: np.ndarray, a_ff: np.ndarray | None = None,
                 open_loop: np.ndarray | None = None) -> None:
         """Advance dt with references given directly (one vehicle, (k,) arrays): velocity
         ``v_ref``, acceleration feed-forward ``a_ff``; ``open_loop`` axes follow ``a_ff`` alone
         (no velocity loop), as autopilots follow acceleration-only setpoints."""
-        n = max(1, int(math.ceil(dt / self.h - 1e-9)))
-        h_left = dt
         v_ref = np.asarray(v_ref, dtype=float)[None]
         a_ff = None if a_ff is None else np.asarray(a_ff, dtype=float)[None]
-        for i in range(n):
-            self._substep(v_ref, a_ff, open_loop, self.t + i * self.h, h=min(self.h, h_left))
-            h_left -= self.h
+        for i in range(self._substeps(dt)):
+            self._substep(v_ref, a_ff, open_loop, self.t + i * self.h)
+        self.t += dt
+
+    def idle(self, dt: float) -> None:
+        """Advance dt at rest (on the ground): loops zeroed, the wind goes on."""
+        self.rest()
+        for _ in range(self._substeps(dt)):
+            self.air = self.wind.advance()
         self.t += dt
 
     # -- one substep -------------------------------------------------------------------------
-    def _substep(self, v_ref, a_ff, open_loop, t: float, h: float | None = None) -> None:
-        h = self.h if h is None else h
+    def _substep(self, v_ref, a_ff, open_loop, t: float) -> None:
+        h = self.h
         k = self.n_axes
         x = self._x
         p, v = x[:, :k], x[:, k:]
         # 1. shaper: jerk- and acceleration-limited setpoint
         a_ref = _clip_h((v_ref - self.v_s) / self.tau_shape, self.amax_h, self.amax_z, k)
-        jerk = self.jerk_h if h == self.h else self.jerk_h * (h / self.h)
+        jerk = self.jerk_h
         self.a_s = self.a_s + np.minimum(np.maximum(a_ref - self.a_s, -jerk), jerk)
         self.v_s = self.v_s + self.a_s * h
         # 2. PI velocity loop with the shaped acceleration as feed-forward
@@ -252,14 +267,13 @@ class AirframePlant:
             self.integ = np.where(open_loop[None, :k], 0.0, self.integ)
         a_des = _clip_h(a_des, self.amax_h, self.amax_z, k)
         # 3. attitude (tilt per horizontal axis) and thrust lags
-        g = 1.0 if h == self.h else h / self.h
         tilt_des = np.arctan(a_des[:, :2] * (1.0 / GRAVITY_M_S2))
-        rate = self.tilt_rate_h * g
-        d = np.minimum(np.maximum((tilt_des - self.tilt) * (self.att_gain[:2] * g), -rate), rate)
+        rate = self.tilt_rate_h
+        d = np.minimum(np.maximum((tilt_des - self.tilt) * self.att_gain[:2], -rate), rate)
         self.tilt = np.minimum(np.maximum(self.tilt + d, -self.max_tilt), self.max_tilt)
         thrust = GRAVITY_M_S2 * np.tan(self.tilt)
         if k == 3:
-            tz = self.thrust[:, 2:] + (a_des[:, 2:] - self.thrust[:, 2:]) * self.att_gain[2:] * g
+            tz = self.thrust[:, 2:] + (a_des[:, 2:] - self.thrust[:, 2:]) * self.att_gain[2:]
             thrust = np.concatenate((thrust, tz), axis=1)
         self.thrust = thrust
         # 4. body in the air

@@ -19,7 +19,7 @@ import numpy as np
 from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
 from daif_mav.core.models import AxisModel, check_dt
 
-from .airframes import AirframePlant, airframe
+from .airframes import AirframePlant, airframe, substep_for
 from .plants import Disturbance, make_plant
 from .wind import CALM, Wind
 
@@ -162,7 +162,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
     proc_rngs = _process_rngs(seeds, n_steps * 2 * k) if sc0.process_noise > 0.0 else None
     if sc0.airframe is not None:
         plant = AirframePlant(airframe(sc0.airframe), k, x0=list(sc0.start) + [0.0] * k,
-                              wind=[sc.wind for sc in scs], seeds=seeds,
+                              wind=[sc.wind for sc in scs], seeds=seeds, h_s=substep_for(dt),
                               disturbances=[sc.disturbances for sc in scs], batch=B)
         model = AxisModel(k, sc0.model_lag_s)
     else:

@@ -11,7 +11,9 @@ import sys
 
 from daif_mav.link import parse_connection
 from daif_mav.link.signing import load_signing_key
+from daif_mav.sim.airframes import AIRFRAMES
 from daif_mav.sim.plants import Disturbance
+from daif_mav.sim.wind import INTENSITY_W20_KT, Gust, Turbulence, Wind, WindStep, wind_from
 
 from .autopilot import Home
 from .emulator import Emulator, EmulatorConfig
@@ -52,6 +54,57 @@ def _vector(opt: str, text: str, n_min: int, n_max: int) -> list[float]:
     return [_num(opt, p) for p in parts]
 
 
+def add_wind_arguments(p) -> None:
+    """--airframe and the wind options (``daif-mav sim`` and ``daif-mav demo``)."""
+    a = p.add_argument
+    a("--airframe", default=None, metavar="NAME",
+      help=f"fly an airframe preset instead of the flavour's first-order loop: {', '.join(AIRFRAMES)} "
+           "(the companion is not told)")
+    a("--wind-steady", default=None, metavar="SPEED,FROM_DEG",
+      help="steady wind (air velocity), m/s and the direction it blows from, deg (needs --airframe)")
+    a("--wind-step", action="append", default=[], metavar="SPEED,FROM_DEG,AT_S",
+      help="from AT_S on, add a wind of SPEED m/s from FROM_DEG (repeatable; needs --airframe)")
+    a("--gust", dest="gusts", action="append", default=[], metavar="SPEED,FROM_DEG,START_S,DURATION_S",
+      help="a 1-cos discrete gust peaking at SPEED m/s (repeatable; needs --airframe)")
+    a("--turbulence", default=None, metavar="LEVEL",
+      help=f"Dryden turbulence (MIL-F-8785C): {', '.join(INTENSITY_W20_KT)} (needs --airframe)")
+    a("--turbulence-alt", default="10", metavar="M", help="altitude of the turbulence scales, m (default 10)")
+
+
+def wind_from_args(args, seed: int = 0) -> tuple[str | None, Wind]:
+    """(airframe, wind) from the options, one-line errors naming the option."""
+    if args.airframe is not None and args.airframe not in AIRFRAMES:
+        raise _usage_error(f"--airframe must be one of {', '.join(AIRFRAMES)}, got {args.airframe!r}")
+    steady = (0.0, 0.0, 0.0)
+    if args.wind_steady:
+        speed, frm = _vector("--wind-steady", args.wind_steady, 2, 2)
+        steady = wind_from(speed, frm)
+    steps = []
+    for text in args.wind_step:
+        speed, frm, at = _vector("--wind-step", text, 3, 3)
+        if at < 0:
+            raise _usage_error(f"--wind-step AT_S must be >= 0, got {text!r}")
+        steps.append(WindStep(at, wind_from(speed, frm)))
+    gusts = []
+    for text in args.gusts:
+        speed, frm, start, dur = _vector("--gust", text, 4, 4)
+        if dur <= 0:
+            raise _usage_error(f"--gust DURATION_S must be > 0, got {text!r}")
+        gusts.append(Gust(start, dur, wind_from(speed, frm)))
+    turb = None
+    if args.turbulence is not None:
+        if args.turbulence.lower() not in INTENSITY_W20_KT:
+            raise _usage_error(f"--turbulence must be one of {', '.join(INTENSITY_W20_KT)}, "
+                               f"got {args.turbulence!r}")
+        turb = Turbulence(args.turbulence.lower(), _num("--turbulence-alt", args.turbulence_alt, 0, lo_open=True),
+                          seed=seed)
+    wind = Wind(steady, tuple(steps), tuple(gusts), turb)
+    if not wind.calm and args.airframe is None:
+        raise _usage_error("wind options need --airframe (wind acts through an airframe's drag; "
+                           "--wind is an acceleration)")
+    return args.airframe, wind
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "sim", help="SITL MAVLink plant emulator (PX4 or ArduPilot flavour) with a laggy link",
@@ -62,7 +115,11 @@ def register(subparsers) -> None:
                "the horizontal axes; velocity-loop = the offline first-order velocity plant fed "
                "the velocity reference directly (linear, no acceleration limit). Dynamics per "
                "flavour: px4 0.05 s dead time + 0.25 s velocity lag, 5 m/s^2; ardupilot 0.28 s + "
-               "0.4 s, 2.5 m/s^2 (sim.emulator.vehicle.VehicleParams).")
+               "0.4 s, 2.5 m/s^2 (sim.emulator.vehicle.VehicleParams). Airframes (--airframe): "
+               "second-order velocity loops with jerk, acceleration and tilt-rate limits, drag and "
+               "unequal axes (sim.airframes): " + "; ".join(
+                   f"{n} ({af.autopilot}, {af.dead_time_s:g} s dead time)" for n, af in AIRFRAMES.items())
+               + "; tools/step_response.py measures their step responses.")
     a = p.add_argument
     a("--connect", default="udpout:127.0.0.1:14540",
       help="where to talk MAVLink: udpout:HOST:PORT (default, like PX4 SITL's offboard link), "
@@ -79,7 +136,9 @@ def register(subparsers) -> None:
       help="LOCAL_POSITION_NED rate, Hz (default: px4 30; ardupilot 0 = until asked)")
     a("--plant", default="double-integrator",
       help=f"body physics: {', '.join(PLANT_KINDS)} (default double-integrator)")
-    a("--wind", default=None, help="constant disturbance acceleration AN,AE[,AD] m/s^2")
+    a("--wind", default=None, metavar="AN,AE[,AD]",
+      help="a constant disturbance ACCELERATION, m/s^2 (not an air velocity: see --wind-step)")
+    add_wind_arguments(p)
     a("--disturbance", action="append", default=[],
       help="START:END:AN,AE,AD acceleration window (repeatable)")
     a("--noise", default="0", help="process noise q of the body, m^2/s^3 (default 0)")
@@ -146,6 +205,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
             raise _usage_error(f"--home latitude/longitude out of range, got {args.home!r}")
         home = Home(la, lo, al)
     duration = _num("--duration", args.duration, 0, lo_open=True) if args.duration else None
+    airframe, wind = wind_from_args(args, int(seed))
     if args.signing_key is not None:
         try:
             load_signing_key(args.signing_key)
@@ -162,7 +222,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
                             if args.setpoint_timeout is not None else None),
         truth_path=args.truth, truth_rate_hz=_num("--truth-rate", args.truth_rate, 0, 1000,
                                                   lo_open=True),
-        tlog_path=args.tlog, signing_key=args.signing_key)
+        tlog_path=args.tlog, signing_key=args.signing_key, airframe=airframe, wind=wind)
     return cfg, duration
 
 

@@ -18,7 +18,7 @@ import asyncio
 import collections
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -29,6 +29,8 @@ from . import flavours as fl
 from .autopilot import Autopilot, Home
 from daif_mav.link.linkmodel import TIMER_LEAD_S, LinkDirection, LinkParams, SimClock
 from .vehicle import PLANT_KINDS, Vehicle, VehicleParams
+from daif_mav.sim.airframes import airframe as airframe_by_name
+from daif_mav.sim.wind import CALM, Wind
 
 
 @dataclass
@@ -39,6 +41,9 @@ class EmulatorConfig:
     ``arm_delay_s``, ``setpoint_timeout_s`` None -> the flavour's defaults (PX4: 30 Hz, 0 s,
     COM_OF_LOSS_T 1 s; ArduPilot: nothing until SET_MESSAGE_INTERVAL, 2 s, GUID_TIMEOUT 3 s).
     ``disturbances``: :class:`sim.plants.Disturbance` windows (acceleration, m/s^2, NED).
+    ``airframe``: a preset of :mod:`sim.airframes` flies instead of ``plant`` (its dead time
+    and acceleration limit replace the flavour's); ``wind``: a :class:`sim.wind.Wind` (air
+    velocity, acting through the airframe's drag).
     ``process_noise``: q (m^2/s^3) of white acceleration noise on the body;
     ``sensor_noise``: (position m, velocity m/s) std added to position telemetry.
     ``truth_path``: CSV of the true state at ``truth_rate_hz`` (flushed each second and on stop).
@@ -73,6 +78,8 @@ class EmulatorConfig:
     signing_key: str | None = field(default=None, repr=False)
     gcs_connect: str | None = None  # a second, direct MAVLink port (PX4's 14550, Copter's SERIAL1)
     ekf_origin_s: float = 0.0  # no position estimate before (a cold-booted Copter: 30-40 s)
+    airframe: str | None = None
+    wind: Wind = CALM
 
     def validate(self) -> None:
         parse_connection(self.connect)
@@ -88,6 +95,10 @@ class EmulatorConfig:
             raise ValueError(f"speedup must be > 0, got {self.speedup}")
         if self.plant not in PLANT_KINDS:
             raise ValueError(f"plant must be one of {', '.join(PLANT_KINDS)}, got {self.plant!r}")
+        if self.airframe is not None:
+            airframe_by_name(self.airframe)
+        elif not self.wind.calm:
+            raise ValueError("wind acts through an airframe's drag: choose an airframe")
         self.link.validate()
         if not 10 <= self.loop_rate_hz <= 2000:
             raise ValueError(f"loop_rate_hz must be between 10 and 2000, got {self.loop_rate_hz}")
@@ -133,12 +144,17 @@ class Emulator:
         self._signing_key = load_signing_key(config.signing_key) if config.signing_key else None
         self.flavour = fl.FLAVOURS[config.autopilot]
         self.params = config.vehicle or VehicleParams.for_flavour(config.autopilot)
+        if config.airframe is not None:
+            af = airframe_by_name(config.airframe)
+            self.params = replace(self.params, dead_time_s=af.dead_time_s,
+                                  max_accel_m_s2=af.horizontal.max_accel_m_s2)
         rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(4)]
         self._rng_up, self._rng_down, rng_plant, rng_sensor = rngs
         self._counters: collections.Counter = collections.Counter()
         self.vehicle = Vehicle(self.params, config.plant, process_noise=config.process_noise,
                                disturbances=config.disturbances,
-                               seed=int(rng_plant.integers(2**31)))
+                               seed=int(rng_plant.integers(2**31)), airframe=config.airframe,
+                               wind=config.wind, step_s=1.0 / config.loop_rate_hz)
         self.autopilot = Autopilot(
             self.flavour, self.vehicle, self._send_down, sysid=config.sysid, compid=config.compid,
             position_rate_hz=config.position_rate_hz, arm_delay_s=config.arm_delay_s,

@@ -12,6 +12,10 @@ Loops, per tick (all in simulated time):
 * acceleration-only axes: ``a = a*`` (open loop, as PX4 and ArduPilot follow them);
 * a is clipped to ``max_accel_m_s2`` (horizontal norm and vertical separately).
 
+With an airframe preset (:mod:`sim.airframes`) the velocity references drive the preset's own
+velocity loop, body and drag in the wind instead of the first-order loop (the autopilot still
+applies the dead time, the preset's).
+
 Hold = position target at the current position, zero feed-forward. No integral action: a constant
 disturbance d leaves a position offset d * vel_lag_s / pos_gain_1_s in hold. Gravity is perfectly
 compensated; the ground is at z = 0 (down positive): on the ground the body does not move
@@ -25,7 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from daif_mav.sim.airframes import AirframePlant, airframe as airframe_by_name, substep_for
 from daif_mav.sim.plants import Disturbance, make_plant
+from daif_mav.sim.wind import CALM, Wind
 
 GRAVITY_M_S2 = 9.80665
 
@@ -116,11 +122,14 @@ class Vehicle:
     mass), ``paper-uav`` (the same plus the paper's slowly growing yaw-rate coupling of the
     horizontal axes, eq. 18), ``velocity-loop`` (the body is the offline first-order velocity
     plant with lag ``vel_lag_s``, fed v_ref directly: exact and linear, no acceleration limit).
-    Disturbances, process noise (``process_noise`` q, m^2/s^3) act on the body.
+    Disturbances, process noise (``process_noise`` q, m^2/s^3) act on the body. ``airframe``
+    (a preset name) replaces the loops' physics by the preset's, in ``wind``; ``step_s`` is the
+    caller's tick (the preset integrates in whole substeps of it).
     """
 
     def __init__(self, params: VehicleParams, plant: str = "double-integrator", *,
-                 process_noise: float = 0.0, disturbances=(), seed: int = 0):
+                 process_noise: float = 0.0, disturbances=(), seed: int = 0,
+                 airframe: str | None = None, wind: Wind = CALM, step_s: float = 0.004):
         params.validate()
         self.params = params
         if plant not in PLANT_KINDS:
@@ -128,8 +137,16 @@ class Vehicle:
         self.plant_kind = plant
         dist = [d if isinstance(d, Disturbance) else Disturbance(*d) for d in disturbances]
         kind = "velocity-loop" if plant == "velocity-loop" else plant
-        self.plant = make_plant(kind, 3, lag_s=params.vel_lag_s, process_noise=process_noise,
-                                disturbances=dist, seed=seed)
+        self.airframe = None if airframe is None else airframe_by_name(airframe)
+        if self.airframe is not None:
+            self.plant_kind = "airframe"
+            self.plant = AirframePlant(self.airframe, 3, wind=wind, seeds=[seed], disturbances=dist,
+                                       dead_time_s=0.0, h_s=substep_for(step_s))
+        else:
+            if not wind.calm:
+                raise ValueError("wind acts through an airframe's drag: choose an airframe")
+            self.plant = make_plant(kind, 3, lag_s=params.vel_lag_s, process_noise=process_noise,
+                                    disturbances=dist, seed=seed)
         self.t = 0.0
         self.yaw = 0.0
         self.yaw_rate = 0.0
@@ -177,6 +194,7 @@ class Vehicle:
             up = down = tg.climb_limit_m_s
         v_ref[2] = min(max(v_ref[2], -up), down)
         a = np.where(open_loop, a_ff, (v_ref - v) / P.vel_lag_s + a_ff)
+        self._a_ff, self._open_loop = a_ff, open_loop
         return np.where(open_loop, np.nan, v_ref), a
 
     def _clip_accel(self, a: np.ndarray) -> np.ndarray:
@@ -202,7 +220,16 @@ class Vehicle:
         else:
             self.on_ground = False
         self.accel_cmd = a
-        if self.plant_kind == "velocity-loop":
+        if self.airframe is not None:
+            pl = self.plant
+            if self.on_ground:
+                pl.idle(dt)
+            elif not armed:  # no thrust: gravity and drag
+                pl.advance(dt, np.zeros(3), np.array([0.0, 0.0, GRAVITY_M_S2]), np.ones(3, dtype=bool))
+            else:
+                pl.advance(dt, np.nan_to_num(v_ref), self._a_ff, self._open_loop)
+            self.accel_cmd = pl.thrust[0].copy()
+        elif self.plant_kind == "velocity-loop":
             lag = self.params.vel_lag_s
             v = self.velocity
             u = np.where(np.isnan(v_ref) | (not armed), v + a * lag, v_ref)
@@ -210,7 +237,8 @@ class Vehicle:
                 u = np.zeros(3)
         else:
             u = a
-        self.plant.step(dt, u)
+        if self.airframe is None:
+            self.plant.step(dt, u)
         self._yaw_step(dt)
         st = self.plant.state
         if st[2] >= 0.0 and not self.on_ground:  # touchdown
