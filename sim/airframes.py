@@ -93,7 +93,8 @@ class Airframe:
         return t, v
 
     def dominant_time_constant_s(self, axis: str = "horizontal") -> float:
-        """From the end of the dead time to 63 % of a 1 m/s step's final value (noise-free)."""
+        """From the end of the dead time to 63 % of a 1 m/s step's final value (noise-free; the
+        final value is the setpoint, which the loop's integral reaches)."""
         return _tau63(self, axis)
 
     def figures(self, axis: str = "horizontal") -> dict:
@@ -103,9 +104,9 @@ class Airframe:
 
 @functools.lru_cache(maxsize=64)
 def _figures(af: Airframe, axis: str) -> dict:
-    t, v = af.step_response(1.0, 0 if axis == "horizontal" else 2, duration_s=15.0)
-    final = float(np.mean(v[t >= t[-1] - 1.0]))
-    frac = v / final
+    # the final value is the setpoint: every preset's velocity loop has integral action
+    t, v = af.step_response(1.0, 0 if axis == "horizontal" else 2, duration_s=30.0)
+    frac = v
     i63 = int(np.argmax(frac >= 1.0 - math.exp(-1.0)))
     f0, f1 = frac[i63 - 1], frac[i63]
     t63 = t[i63 - 1] + (1.0 - math.exp(-1.0) - f0) / (f1 - f0) * (t[i63] - t[i63 - 1])
