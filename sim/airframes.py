@@ -29,14 +29,14 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from daif_mav.core.models import check_dt, check_finite
 from daif_mav.core.predictor import CommandLine
 
-from .plants import DisturbanceWindows
+from .plants import DisturbanceWindows, StateView
 from .wind import CALM, Wind, WindField
 
 GRAVITY_M_S2 = 9.80665
@@ -120,7 +120,7 @@ def _tau63(af: Airframe, axis: str) -> float:
     return _figures(af, axis)["tau63_s"]
 
 
-class AirframePlant:
+class AirframePlant(StateView):
     """A batch of B vehicles of one preset (k = 2: north, east; k = 3: plus down), input the
     velocity setpoint (after ``dead_time_s``), in wind (one :class:`Wind` for all or one per row;
     ``seeds`` seed their turbulence) and external acceleration windows
@@ -174,27 +174,7 @@ class AirframePlant:
         self.tilt = np.zeros((B, 2))
         self.thrust = np.zeros((B, k))   # the acceleration the rotors give (vertical: above hover)
 
-    # -- Plant's interface -------------------------------------------------------------------
-    @property
-    def state(self) -> np.ndarray:
-        return self._x[0] if self.B == 1 else self._x
-
-    @state.setter
-    def state(self, value) -> None:
-        self._x[:] = value
-
-    @property
-    def position(self) -> np.ndarray:
-        return self.state[..., : self.n_axes]
-
-    @property
-    def velocity(self) -> np.ndarray:
-        return self.state[..., self.n_axes:]
-
-    @property
-    def last_input(self) -> np.ndarray:
-        return self._last_input[0] if self.B == 1 else self._last_input
-
+    # -- Plant's interface (and StateView's state, position, velocity, last_input) ----------
     def air_velocity(self) -> np.ndarray:
         """The wind (the air's velocity) now, (B, 3) or (3,)."""
         return self.air[0] if self.B == 1 else self.air

@@ -58,10 +58,35 @@ class DisturbanceWindows:
         return np.sum(on[:, :, None] * self.acc, axis=1) if on.any() else None
 
 
+class StateView:
+    """The true state ``_x`` (B, 2k) of B rows as callers read it: one vehicle (B = 1) as (n,)
+    vectors, a batch as (B, n)."""
+
+    @property
+    def state(self) -> np.ndarray:
+        return self._x[0] if self.B == 1 else self._x
+
+    @state.setter
+    def state(self, value) -> None:
+        self._x[:] = value
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.state[..., : self.n_axes]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.state[..., self.n_axes:]
+
+    @property
+    def last_input(self) -> np.ndarray:
+        return self._last_input[0] if self.B == 1 else self._last_input
+
+
 _TURN = np.array([-1.0, 1.0])   # phi_dot * (-v_y, v_x): eq. 18's turn terms, applied to (v_y, v_x)
 
 
-class Plant:
+class Plant(StateView):
     """A true vehicle, or a batch of B of them stepped together: an :class:`AxisModel` plus
     disturbance, noise and dead time.
 
@@ -118,26 +143,6 @@ class Plant:
     @disturbances.setter
     def disturbances(self, value) -> None:
         self._windows = DisturbanceWindows(value, self.B, self.n_axes)
-
-    @property
-    def state(self) -> np.ndarray:
-        return self._x[0] if self.B == 1 else self._x
-
-    @state.setter
-    def state(self, value) -> None:
-        self._x[:] = value
-
-    @property
-    def position(self) -> np.ndarray:
-        return self.state[..., : self.n_axes]
-
-    @property
-    def velocity(self) -> np.ndarray:
-        return self.state[..., self.n_axes:]
-
-    @property
-    def last_input(self) -> np.ndarray:
-        return self._last_input[0] if self.B == 1 else self._last_input
 
     def _external(self, t, x: np.ndarray) -> np.ndarray | None:
         """(B, k) acceleration at time t (a float or (B,)) from the disturbances and the yaw

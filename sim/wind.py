@@ -22,7 +22,7 @@ air-relative velocity (:mod:`sim.airframes`). Directions follow the meteorologic
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm, solve_continuous_lyapunov

@@ -343,20 +343,26 @@ def main() -> int:
     finally:
         if operator is not None:
             operator.close()
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-        for proc in procs:
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-        for fh in logs:
-            fh.close()
+        stop_processes(procs, logs)
     text = json.dumps(result, indent=2)
     (out / "result.json").write_text(text)
     print(text)
     return 0
+
+
+def stop_processes(procs: list, logs: list) -> None:
+    """SIGTERM the process groups started (newest first), SIGKILL what is left after 10 s,
+    close the log files."""
+    for proc in reversed(procs):
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+    for proc in procs:
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+    for fh in logs:
+        fh.close()
 
 
 def _opt(argv: list[str], name: str, default):

@@ -26,7 +26,6 @@ import argparse
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -314,16 +313,7 @@ def main() -> int:
     finally:
         if op is not None:
             op.conn.close()
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-        for proc in procs:
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-        for fh in logs:
-            fh.close()
+        real_sitl.stop_processes(procs, logs)
     (out / "trace.json").write_text(json.dumps(trace))
     result = analyse(trace)
     result.update(target=args.target, airframe=args.airframe, autopilot=family, out=str(out))
