@@ -170,3 +170,21 @@ def test_airframe_by_name():
     assert airframe("racer") is AIRFRAMES["racer"]
     with pytest.raises(ValueError, match="choose one of arducopter"):
         airframe("nope")
+
+
+def test_sim_cli_builds_the_airframe_and_its_wind():
+    import argparse
+    from daif_mav.sim.emulator import cli as emu_cli
+    parser = argparse.ArgumentParser()
+    emu_cli.register(parser.add_subparsers())
+    args = parser.parse_args(["sim", "--airframe", "heavy-lift", "--wind-steady", "2,90",
+                              "--wind-step", "6,135,12", "--gust", "4,180,20,3", "--turbulence", "light",
+                              "--wind", "0.5,0"])
+    cfg, _ = emu_cli.config_from_args(args)
+    assert cfg.airframe == "heavy-lift"
+    w = cfg.wind
+    assert w.steady == pytest.approx(wind_from(2.0, 90.0))
+    assert w.steps == (WindStep(12.0, wind_from(6.0, 135.0)),)
+    assert w.gusts == (Gust(20.0, 3.0, wind_from(4.0, 180.0)),)
+    assert w.turbulence.intensity == "light" and w.turbulence.altitude_m == 10.0
+    assert cfg.disturbances[0].accel == (0.5, 0.0, 0.0)   # --wind stays an acceleration

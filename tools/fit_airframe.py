@@ -3,8 +3,12 @@
 
 Each measured step (a single-axis change of the velocity setpoint) is one row of a batched
 :class:`sim.airframes.AirframePlant` trimmed at the step's start; scipy's least squares fits the
-horizontal loop (dead time, kp, ki, attitude lag, shaper time constant, linear drag) to the
-north/east steps, then the vertical loop (same dead time) to the down steps. Prints the fitted
+horizontal loop (dead time, kp, ki, attitude lag, shaper time constant) to the north/east
+steps, then the vertical loop (same dead time) to the down steps. Calm steps cannot identify
+drag or how stiff the loop is (a stiff loop and a soft one both follow the shaper): with a wind
+step in the trace (``step_response.py --wind``), the loop gains and the drag are fitted to the
+wind responses, then dead time, attitude lag and shaper to the steps again. Without one, drag
+stays the preset's. Prints the fitted
 parameters, the RMS residual, and the preset's figures beside the measured ones.
 
     python tools/fit_airframe.py arducopter sr-ardupilot/trace.json
@@ -21,12 +25,13 @@ import numpy as np
 from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from step_response import analyse, to_autopilot_clock  # noqa: E402
+from step_response import analyse, to_autopilot_clock, wind_events  # noqa: E402
 
 from daif_mav.sim.airframes import AirframePlant, airframe, trim  # noqa: E402
+from daif_mav.sim.wind import Wind, WindStep  # noqa: E402
 
 WINDOW_S = 4.0
-H_PARAMS = ("kp_1_s", "ki_1_s2", "tau_att_s", "tau_shape_s", "drag_lin_1_s")
+H_PARAMS = ("kp_1_s", "ki_1_s2", "tau_att_s", "tau_shape_s")
 
 
 def measured_steps(trace: dict, axes: str) -> list[tuple[float, float, np.ndarray, np.ndarray]]:
@@ -64,6 +69,30 @@ def simulate(af, steps, axis: int) -> list[np.ndarray]:
     return [np.interp(s[2], ts, vs[:, r]) for r, s in enumerate(steps)]
 
 
+def measured_winds(trace: dict, window_s: float = 8.0):
+    """(air velocity before, its change, t since the change, (vn, ve)) per wind step."""
+    samples, _ = to_autopilot_clock(trace)
+    out, before = [], np.zeros(3)
+    for t0, dw in wind_events(trace):
+        sel = (samples[:, 0] >= t0) & (samples[:, 0] < t0 + window_s)
+        out.append((before.copy(), np.array(dw), samples[sel, 0] - t0, samples[sel, 1:3]))
+        before = before + np.array(dw)
+    return out
+
+
+def simulate_winds(af, winds, window_s: float = 8.0) -> list[np.ndarray]:
+    """The preset's (vn, ve) holding zero velocity through each wind step."""
+    rows = [Wind(steady=tuple(b), steps=(WindStep(1e-9, tuple(d)),)) for b, d, _, _ in winds]
+    plant = AirframePlant(af, n_axes=3, batch=len(rows), wind=rows)
+    trim(plant, np.zeros(3))
+    n = int(window_s / plant.h) + 1
+    ts, vs = np.zeros(n + 1), np.zeros((n + 1, len(rows), 2))
+    for i in range(n):
+        plant.step(plant.h)
+        ts[i + 1], vs[i + 1] = plant.t, plant._x[:, 3:5]
+    return [np.column_stack([np.interp(w[2], ts, vs[:, r, j]) for j in range(2)]) for r, w in enumerate(winds)]
+
+
 def _with(af, group: str, names, x, dead: float | None = None):
     loop = replace(getattr(af, group), **dict(zip(names, map(float, x))))
     return replace(af, **{group: loop}, **({} if dead is None else {"dead_time_s": float(dead)}))
@@ -75,21 +104,43 @@ def fit(name: str, trace: dict) -> tuple[object, dict]:
     h_steps = measured_steps(trace, "ne")
     if h_steps:
         x0 = [af.dead_time_s] + [getattr(af.horizontal, p) for p in H_PARAMS]
-        lo = [0.0, 0.2, 0.0, 0.02, 0.01, 0.0]
-        hi = [0.5, 10.0, 10.0, 0.6, 1.5, 2.0]
+        lo = [0.0, 0.2, 0.0, 0.01, 0.01]
+        hi = [0.5, 15.0, 15.0, 0.6, 1.5]
 
         def res_h(x):
             trial = _with(af, "horizontal", H_PARAMS, x[1:], dead=x[0])
             return np.concatenate([s - m[3] for s, m in zip(simulate(trial, h_steps, 0), h_steps)])
         r = least_squares(res_h, np.clip(x0, lo, hi), bounds=(lo, hi), diff_step=0.02, max_nfev=60)
         af = _with(af, "horizontal", H_PARAMS, r.x[1:], dead=r.x[0])
-        report["horizontal"] = {"dead_time_s": round(float(r.x[0]), 4),
-                                **{p: round(float(v), 4) for p, v in zip(H_PARAMS, r.x[1:])},
+        winds = measured_winds(trace)
+        if winds:   # the loop's stiffness and the drag from the wind, then the rest from the steps
+            W = ("kp_1_s", "ki_1_s2", "drag_lin_1_s", "drag_quad_1_m")
+            xw = [getattr(af.horizontal, p) for p in W]
+            lw, hw = [0.2, 0.0, 0.0, 0.0], [15.0, 15.0, 2.0, 0.2]
+
+            def res_w(x):
+                trial = _with(af, "horizontal", W, x)
+                return np.concatenate([(s - m[3]).ravel() for s, m in zip(simulate_winds(trial, winds), winds)])
+            rw = least_squares(res_w, np.clip(xw, lw, hw), bounds=(lw, hw), diff_step=0.02, max_nfev=60)
+            af = _with(af, "horizontal", W, rw.x)
+            S = ("tau_att_s", "tau_shape_s")
+
+            def res_s(x):
+                trial = _with(af, "horizontal", S, x[1:], dead=x[0])
+                return np.concatenate([s - m[3] for s, m in zip(simulate(trial, h_steps, 0), h_steps)])
+            xs = [af.dead_time_s] + [getattr(af.horizontal, p) for p in S]
+            ls_, hs_ = [0.0, 0.01, 0.01], [0.5, 0.6, 1.5]
+            r = least_squares(res_s, np.clip(xs, ls_, hs_), bounds=(ls_, hs_), diff_step=0.02, max_nfev=60)
+            af = _with(af, "horizontal", S, r.x[1:], dead=r.x[0])
+            report["wind"] = {**{p: round(float(v), 4) for p, v in zip(W, rw.x)},
+                              "rms_residual_m_s": round(float(np.sqrt(np.mean(rw.fun ** 2))), 4)}
+        report["horizontal"] = {"dead_time_s": round(af.dead_time_s, 4),
+                                **{p: round(float(getattr(af.horizontal, p)), 4) for p in H_PARAMS},
                                 "rms_residual_m_s": round(float(np.sqrt(np.mean(r.fun ** 2))), 4)}
     v_steps = measured_steps(trace, "d")
     if v_steps:
         x0 = [getattr(af.vertical, p) for p in H_PARAMS]
-        lo, hi = [0.2, 0.0, 0.01, 0.01, 0.0], [15.0, 15.0, 0.6, 1.5, 2.0]
+        lo, hi = [0.2, 0.0, 0.01, 0.01], [15.0, 15.0, 0.6, 1.5]
 
         def res_v(x):
             trial = _with(af, "vertical", H_PARAMS, x)

@@ -122,8 +122,10 @@ def schedule(axes: str, levels_xy: list[float], levels_z: list[float]) -> list[t
     return out
 
 
-def fly_steps(op: real_sitl.Operator, autopilot: str, plan, hold_s: float, hold_z_s: float) -> dict:
-    """Arm, take off, then the velocity steps; returns the raw trace."""
+def fly_steps(op: real_sitl.Operator, autopilot: str, plan, hold_s: float, hold_z_s: float,
+              wind: tuple[float, float] | None = None, wind_hold_s: float = 10.0) -> dict:
+    """Arm, take off, then the velocity steps (and with ``wind`` = (speed, from_deg), on
+    ArduCopter SITL, a wind step on and off while holding zero velocity); returns the raw trace."""
     info = op.arm(autopilot, time.time() + 150)
     rec = Recorder(op)
     if autopilot == "px4":  # OFFBOARD needs the stream first
@@ -147,8 +149,19 @@ def fly_steps(op: real_sitl.Operator, autopilot: str, plan, hold_s: float, hold_
         time.sleep(hold_z_s if ax == 2 else hold_s)
     rec.set((0.0, 0.0, 0.0))
     time.sleep(hold_s)
+    winds = []
+    if wind is not None:
+        # SITL's defaults scale the wind by sqrt(altitude / 60 m) and slew it with a 5 s "time
+        # constant" (a low-pass of cutoff 1/5 Hz): ask for the wind itself, at once
+        for name, value in (("SIM_WIND_T", 1), ("SIM_WIND_TC", 0.1), ("SIM_WIND_DIR", wind[1])):
+            op.param_set(name, value)
+        time.sleep(2.0)
+        for speed in (wind[0], 0.0):
+            winds.append((time.time(), speed, wind[1]))
+            op.param_set("SIM_WIND_SPD", speed)
+            time.sleep(wind_hold_s)
     rec.close()
-    return {"info": info, "commands": rec.commands, "samples": rec.samples}
+    return {"info": info, "commands": rec.commands, "samples": rec.samples, "winds": winds}
 
 
 def to_autopilot_clock(trace: dict) -> tuple[np.ndarray, list]:
@@ -216,7 +229,40 @@ def analyse(trace: dict) -> dict:
         fig = step_figures(t[sel], samples[sel, 1 + ax], t_cmd, prev[ax], v[ax])
         fig["axis"] = "ned"[ax]
         steps.append(fig)
-    return {"steps": steps, "summary": summarise(steps)}
+    return {"steps": steps, "summary": summarise(steps), "wind": wind_figures(trace)}
+
+
+def wind_events(trace: dict) -> list[tuple[float, tuple]]:
+    """Each wind change as (time on the autopilot's clock, its NED air-velocity change)."""
+    from daif_mav.sim.wind import wind_from
+    if not trace.get("winds"):
+        return []
+    lagged = {"commands": [(t, (0.0, 0.0, 0.0)) for t, _, _ in trace["winds"]], "samples": trace["samples"]}
+    times = [t for t, _ in to_autopilot_clock(lagged)[1]]
+    out, prev = [], np.zeros(3)
+    for t, (_, speed, frm) in zip(times, trace["winds"]):
+        w = np.array(wind_from(speed, frm))
+        out.append((t, tuple(w - prev)))
+        prev = w
+    return out
+
+
+def wind_figures(trace: dict, window_s: float = 8.0) -> list[dict]:
+    """Per wind change while holding zero velocity: the peak horizontal speed it caused, when,
+    and the time until the speed is back under 10 % of that peak for good."""
+    if not trace.get("winds"):
+        return []
+    samples, _ = to_autopilot_clock(trace)
+    out = []
+    for t0, dw in wind_events(trace):
+        sel = (samples[:, 0] >= t0) & (samples[:, 0] < t0 + window_s)
+        t, speed = samples[sel, 0] - t0, np.hypot(samples[sel, 1], samples[sel, 2])
+        i = int(np.argmax(speed))
+        above = np.nonzero(speed > 0.1 * speed[i])[0]
+        out.append({"wind_change_m_s": round(float(np.hypot(dw[0], dw[1])), 2),
+                    "peak_speed_m_s": round(float(speed[i]), 3), "peak_at_s": round(float(t[i]), 3),
+                    "recovered_10pct_s": round(float(t[above[-1]]), 3) if len(above) else 0.0})
+    return out
 
 
 def summarise(steps: list[dict]) -> dict:
@@ -265,6 +311,8 @@ def print_table(result: dict) -> None:
               f"{s['tau63_s']:7.3f} {s['rise_10_90_s']:7.3f} {s['overshoot_pct']:6.1f} {s['settling_5pct_s']:8.3f}")
     for k, v in result["summary"].items():
         print(f"{k}: {json.dumps(v)}")
+    for w in result.get("wind", []):
+        print(f"wind step: {json.dumps(w)}")
 
 
 def main() -> int:
@@ -277,6 +325,8 @@ def main() -> int:
     p.add_argument("--levels-down", default="-1,0,1,0", help="vertical (down) levels, m/s (default -1,0,1,0)")
     p.add_argument("--hold", type=float, default=5.0, help="seconds per horizontal level (default 5)")
     p.add_argument("--hold-down", type=float, default=3.0, help="seconds per vertical level (default 3)")
+    p.add_argument("--wind", default=None, metavar="SPEED,FROM_DEG",
+                   help="ArduCopter SITL: then a wind step on and off (SIM_WIND_*) while holding zero velocity")
     p.add_argument("--out", default=None, help="directory for trace.json, result.json and logs")
     p.add_argument("--fit", default=None, metavar="AIRFRAME", help="fit this preset to --trace instead of flying")
     p.add_argument("--trace", default=None, help="a trace.json to analyse (or fit) instead of flying")
@@ -308,7 +358,10 @@ def main() -> int:
         wait_position(op, 150)
         plan = schedule(args.axes, [float(x) for x in args.levels.split(",")],
                         [float(x) for x in args.levels_down.split(",")])
-        trace = fly_steps(op, family, plan, args.hold, args.hold_down)
+        wind = tuple(float(x) for x in args.wind.split(",")) if args.wind else None
+        if wind is not None and args.target != "ardupilot":
+            raise SystemExit("step_response: --wind needs --target ardupilot (SIM_WIND_* parameters)")
+        trace = fly_steps(op, family, plan, args.hold, args.hold_down, wind)
         trace.update(target=args.target, airframe=args.airframe, autopilot=family)
     finally:
         if op is not None:
