@@ -188,3 +188,17 @@ def test_sim_cli_builds_the_airframe_and_its_wind():
     assert w.gusts == (Gust(20.0, 3.0, wind_from(4.0, 180.0)),)
     assert w.turbulence.intensity == "light" and w.turbulence.altitude_m == 10.0
     assert cfg.disturbances[0].accel == (0.5, 0.0, 0.0)   # --wind stays an acceleration
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("autopilot, params", [("ardupilot", (("SIM_WIND_DIR", 90.0), ("SIM_WIND_SPD", 5.0))),
+                                               ("px4", (("SIH_WIND_N", 0.0), ("SIH_WIND_E", 5.0)))])
+async def test_the_sitls_wind_parameters_set_the_emulators_wind(autopilot, params):
+    from daif_mav.link import mavlink as mav
+    async with ea.running(autopilot=autopilot, airframe="racer", speedup=4) as (emu, cli):
+        for name, value in params:
+            cli.send(cli.mav.param_set_encode(1, 1, name.encode(), value, mav.MAV_PARAM_TYPE_REAL32))
+            rx = await cli.recv_match(lambda m: m.get_type() == "PARAM_VALUE"
+                                      and m.param_id.rstrip("\0") == name, 3)
+            assert rx.msg.param_value == value
+        np.testing.assert_allclose(emu.vehicle.plant.wind.steady[0], wind_from(5.0, 90.0), atol=1e-12)

@@ -6,8 +6,9 @@ Each measured step (a single-axis change of the velocity setpoint) is one row of
 horizontal loop (dead time, kp, ki, attitude lag, shaper time constant) to the north/east
 steps, then the vertical loop (same dead time) to the down steps. Calm steps cannot identify
 drag or how stiff the loop is (a stiff loop and a soft one both follow the shaper): with a wind
-step in the trace (``step_response.py --wind``), the loop gains and the drag are fitted to the
-wind responses, then dead time, attitude lag and shaper to the steps again. Without one, drag
+step in the trace (``step_response.py --wind``), the loop gains, attitude and estimator lags and drag are
+fitted to the wind responses (a few starting points), then dead time, shaper and feed-forward
+to the steps again. Without one, drag
 stays the preset's. Prints the fitted
 parameters, the RMS residual, and the preset's figures beside the measured ones.
 
@@ -70,27 +71,29 @@ def simulate(af, steps, axis: int) -> list[np.ndarray]:
 
 
 def measured_winds(trace: dict, window_s: float = 8.0):
-    """(air velocity before, its change, t since the change, (vn, ve)) per wind step."""
+    """The wind sequence as one segment: [(t of each change since the first, its change)],
+    t since the first change, (vn, ve) from it to the last change + ``window_s``."""
+    events = wind_events(trace)
+    if not events:
+        return None
     samples, _ = to_autopilot_clock(trace)
-    out, before = [], np.zeros(3)
-    for t0, dw in wind_events(trace):
-        sel = (samples[:, 0] >= t0) & (samples[:, 0] < t0 + window_s)
-        out.append((before.copy(), np.array(dw), samples[sel, 0] - t0, samples[sel, 1:3]))
-        before = before + np.array(dw)
-    return out
+    t0 = events[0][0]
+    sel = (samples[:, 0] >= t0) & (samples[:, 0] < events[-1][0] + window_s)
+    return [(t - t0, dw) for t, dw in events], samples[sel, 0] - t0, samples[sel, 1:3]
 
 
-def simulate_winds(af, winds, window_s: float = 8.0) -> list[np.ndarray]:
-    """The preset's (vn, ve) holding zero velocity through each wind step."""
-    rows = [Wind(steady=tuple(b), steps=(WindStep(1e-9, tuple(d)),)) for b, d, _, _ in winds]
-    plant = AirframePlant(af, n_axes=3, batch=len(rows), wind=rows)
+def simulate_winds(af, winds) -> np.ndarray:
+    """The preset's (vn, ve) holding zero velocity, calm at first, through the wind changes."""
+    changes, t, _ = winds
+    wind = Wind(steps=tuple(WindStep(max(at, 1e-9), tuple(d)) for at, d in changes))
+    plant = AirframePlant(af, n_axes=3, wind=wind)
     trim(plant, np.zeros(3))
-    n = int(window_s / plant.h) + 1
-    ts, vs = np.zeros(n + 1), np.zeros((n + 1, len(rows), 2))
+    n = int(t[-1] / plant.h) + 2
+    ts, vs = np.zeros(n + 1), np.zeros((n + 1, 2))
     for i in range(n):
         plant.step(plant.h)
-        ts[i + 1], vs[i + 1] = plant.t, plant._x[:, 3:5]
-    return [np.column_stack([np.interp(w[2], ts, vs[:, r, j]) for j in range(2)]) for r, w in enumerate(winds)]
+        ts[i + 1], vs[i + 1] = plant.t, plant._x[0, 3:5]
+    return np.column_stack([np.interp(t, ts, vs[:, j]) for j in range(2)])
 
 
 def _with(af, group: str, names, x, dead: float | None = None):
@@ -114,28 +117,32 @@ def fit(name: str, trace: dict) -> tuple[object, dict]:
         af = _with(af, "horizontal", H_PARAMS, r.x[1:], dead=r.x[0])
         winds = measured_winds(trace)
         if winds:   # the loop's stiffness and the drag from the wind, then the rest from the steps
-            W = ("kp_1_s", "ki_1_s2", "drag_lin_1_s", "drag_quad_1_m")
-            xw = [getattr(af.horizontal, p) for p in W]
-            lw, hw = [0.2, 0.0, 0.0, 0.0], [15.0, 15.0, 2.0, 0.2]
+            W = ("kp_1_s", "ki_1_s2", "tau_att_s", "tau_est_s", "drag_lin_1_s", "drag_quad_1_m")
+            lw, hw = [0.1, 0.0, 0.01, 0.0, 0.0, 0.0], [15.0, 15.0, 0.6, 0.6, 2.0, 0.2]
 
             def res_w(x):
                 trial = _with(af, "horizontal", W, x)
-                return np.concatenate([(s - m[3]).ravel() for s, m in zip(simulate_winds(trial, winds), winds)])
-            rw = least_squares(res_w, np.clip(xw, lw, hw), bounds=(lw, hw), diff_step=0.02, max_nfev=60)
+                return (simulate_winds(trial, winds) - winds[2]).ravel()
+            # a few starts: a lightly damped PI loop (ArduCopter's), a stiff one, the preset's
+            starts = [[getattr(af.horizontal, p) for p in W], [0.6, 2.2, 0.1, 0.1, 0.25, 0.02],
+                      [1.5, 1.0, 0.05, 0.2, 0.5, 0.0], [3.0, 3.0, 0.1, 0.3, 0.3, 0.02],
+                      [1.8, 0.4, 0.05, 0.0, 1.0, 0.0]]
+            rw = min((least_squares(res_w, np.clip(x, lw, hw), bounds=(lw, hw), diff_step=0.02, max_nfev=40)
+                      for x in starts), key=lambda r: r.cost)
             af = _with(af, "horizontal", W, rw.x)
-            S = ("tau_att_s", "tau_shape_s")
+            S = ("tau_shape_s", "ff")
 
             def res_s(x):
                 trial = _with(af, "horizontal", S, x[1:], dead=x[0])
                 return np.concatenate([s - m[3] for s, m in zip(simulate(trial, h_steps, 0), h_steps)])
             xs = [af.dead_time_s] + [getattr(af.horizontal, p) for p in S]
-            ls_, hs_ = [0.0, 0.01, 0.01], [0.5, 0.6, 1.5]
+            ls_, hs_ = [0.0, 0.01, 0.0], [0.5, 1.5, 1.5]
             r = least_squares(res_s, np.clip(xs, ls_, hs_), bounds=(ls_, hs_), diff_step=0.02, max_nfev=60)
             af = _with(af, "horizontal", S, r.x[1:], dead=r.x[0])
             report["wind"] = {**{p: round(float(v), 4) for p, v in zip(W, rw.x)},
                               "rms_residual_m_s": round(float(np.sqrt(np.mean(rw.fun ** 2))), 4)}
         report["horizontal"] = {"dead_time_s": round(af.dead_time_s, 4),
-                                **{p: round(float(getattr(af.horizontal, p)), 4) for p in H_PARAMS},
+                                **{p: round(float(getattr(af.horizontal, p)), 4) for p in H_PARAMS + ("ff",)},
                                 "rms_residual_m_s": round(float(np.sqrt(np.mean(r.fun ** 2))), 4)}
     v_steps = measured_steps(trace, "d")
     if v_steps:

@@ -150,7 +150,7 @@ def fly_steps(op: real_sitl.Operator, autopilot: str, plan, hold_s: float, hold_
     rec.set((0.0, 0.0, 0.0))
     time.sleep(hold_s)
     winds = []
-    if wind is not None:
+    if wind is not None and autopilot == "ardupilot":
         # SITL's defaults scale the wind by sqrt(altitude / 60 m) and slew it with a 5 s "time
         # constant" (a low-pass of cutoff 1/5 Hz): ask for the wind itself, at once
         for name, value in (("SIM_WIND_T", 1), ("SIM_WIND_TC", 0.1), ("SIM_WIND_DIR", wind[1])):
@@ -159,6 +159,13 @@ def fly_steps(op: real_sitl.Operator, autopilot: str, plan, hold_s: float, hold_
         for speed in (wind[0], 0.0):
             winds.append((time.time(), speed, wind[1]))
             op.param_set("SIM_WIND_SPD", speed)
+            time.sleep(wind_hold_s)
+    elif wind is not None:  # PX4 SIH: SIH_WIND_N/E, the components of where it blows from
+        a = math.radians(wind[1])
+        for speed in (wind[0], 0.0):
+            winds.append((time.time(), speed, wind[1]))
+            op.param_set("SIH_WIND_N", speed * math.cos(a))
+            op.param_set("SIH_WIND_E", speed * math.sin(a))
             time.sleep(wind_hold_s)
     rec.close()
     return {"info": info, "commands": rec.commands, "samples": rec.samples, "winds": winds}
@@ -326,7 +333,8 @@ def main() -> int:
     p.add_argument("--hold", type=float, default=5.0, help="seconds per horizontal level (default 5)")
     p.add_argument("--hold-down", type=float, default=3.0, help="seconds per vertical level (default 3)")
     p.add_argument("--wind", default=None, metavar="SPEED,FROM_DEG",
-                   help="ArduCopter SITL: then a wind step on and off (SIM_WIND_*) while holding zero velocity")
+                   help="then a wind step on and off while holding zero velocity, set as the SITLs' "
+                        "parameters (ArduCopter SIM_WIND_*, PX4 SIH_WIND_N/E; the emulator takes both)")
     p.add_argument("--out", default=None, help="directory for trace.json, result.json and logs")
     p.add_argument("--fit", default=None, metavar="AIRFRAME", help="fit this preset to --trace instead of flying")
     p.add_argument("--trace", default=None, help="a trace.json to analyse (or fit) instead of flying")
@@ -359,8 +367,6 @@ def main() -> int:
         plan = schedule(args.axes, [float(x) for x in args.levels.split(",")],
                         [float(x) for x in args.levels_down.split(",")])
         wind = tuple(float(x) for x in args.wind.split(",")) if args.wind else None
-        if wind is not None and args.target != "ardupilot":
-            raise SystemExit("step_response: --wind needs --target ardupilot (SIM_WIND_* parameters)")
         trace = fly_steps(op, family, plan, args.hold, args.hold_down, wind)
         trace.update(target=args.target, airframe=args.airframe, autopilot=family)
     finally:

@@ -18,6 +18,7 @@ from daif_mav.link import mavlink as mav
 from daif_mav.link.timesync import is_timesync_request, timesync_reply, timesync_request
 
 from . import flavours as fl
+from daif_mav.sim.wind import wind_from
 from .vehicle import Target, Vehicle
 
 FORCE_ARM_MAGIC = 21196
@@ -583,6 +584,23 @@ class Autopilot:
             return (lambda: getattr(obj, name) * scale,
                     lambda x: setattr(obj, name, float(x) / scale))
 
+        wind = []
+        if self.vehicle.airframe is not None:   # the SITLs' wind parameters, acting at once
+            w = self._sim_wind = [0.0, 0.0]
+
+            def wind_param(i, to_air):
+                def set_(x):
+                    w[i] = float(x)
+                    self.vehicle.set_steady_wind(to_air(*w))
+                return (lambda: w[i]), set_
+
+            if self.flavour.name == "px4":   # SIH_WIND_N/E: the components it blows from
+                air = lambda n, e: (-n, -e, 0.0)  # noqa: E731
+                wind = [("SIH_WIND_N", *wind_param(0, air), real), ("SIH_WIND_E", *wind_param(1, air), real)]
+            else:                            # SIM_WIND_SPD, SIM_WIND_DIR (where it blows from)
+                w[1] = 180.0
+                air = lambda spd, frm: wind_from(spd, frm)  # noqa: E731
+                wind = [("SIM_WIND_SPD", *wind_param(0, air), real), ("SIM_WIND_DIR", *wind_param(1, air), real)]
         if self.flavour.name == "px4":
             return [
                 ("COM_OF_LOSS_T", *attr(self, "setpoint_timeout_s"), real),
@@ -590,14 +608,14 @@ class Autopilot:
                 ("MPC_XY_VEL_MAX", *attr(v, "max_speed_xy_m_s"), real),
                 ("MPC_LAND_SPEED", *attr(v, "land_speed_m_s"), real),
                 ("MAV_SYS_ID", lambda: self.sysid, None, i32),
-            ]
+            ] + wind
         return [
             ("GUID_TIMEOUT", *attr(self, "setpoint_timeout_s"), real),
             ("WPNAV_SPEED", *attr(v, "max_speed_xy_m_s", 100.0), real),
             ("LAND_SPEED", *attr(v, "land_speed_m_s", 100.0), real),
             ("PILOT_SPEED_UP", *attr(v, "max_speed_up_m_s", 100.0), real),
             ("SYSID_THISMAV", lambda: self.sysid, None, i32),
-        ]
+        ] + wind
 
     def _param_value(self, i: int):
         name, get, _, ptype = self._params[i]
@@ -624,7 +642,8 @@ class Autopilot:
             else str(msg.param_id)
         for i, (pname, _, setter, _) in enumerate(self._params):
             if pname == name:
-                if setter is not None and math.isfinite(msg.param_value) and msg.param_value >= 0:
+                signed = pname.startswith("SIH_WIND_")
+                if setter is not None and math.isfinite(msg.param_value) and (msg.param_value >= 0 or signed):
                     setter(msg.param_value)
                 self.send(self._param_value(i))
                 return

@@ -163,6 +163,10 @@ class Vehicle:
     def velocity(self) -> np.ndarray:
         return self.plant.velocity
 
+    def set_steady_wind(self, air_ned) -> None:
+        """The steady part of the wind from now on (an airframe's; the SITLs' wind parameters)."""
+        self.plant.wind.steady[:] = np.asarray(air_ned, dtype=float)
+
     def hold_here(self) -> None:
         self.target = Target.hold_at(self.position.copy(), self.yaw)
 
