@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -79,7 +79,6 @@ class Airframe:
     vertical: AxisLoop
     max_tilt_rad: float = math.radians(35.0)
     max_tilt_rate_rad_s: float = math.radians(120.0)
-    measured: dict = field(default_factory=dict, compare=False)   # the SITL figures it was fitted to
 
     def step_response(self, step_m_s: float = 1.0, axis: int = 0, duration_s: float = 8.0,
                       wind: Wind = CALM, h_s: float = H_MAX_S) -> tuple[np.ndarray, np.ndarray]:
@@ -341,28 +340,34 @@ def trim(plant: AirframePlant, velocity) -> None:
 _register(Airframe(
     "arducopter", "ardupilot",
     "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED, fitted "
-    "(tools/fit_airframe.py, RMS residual 0.019 m/s horizontal, 0.033 m/s vertical) to the "
-    "velocity steps tools/step_response.py measured on it: a slow setpoint shaper (jerk 5 m/s^3, "
-    "2.5 m/s^2) in front of an integral-heavy loop, no horizontal overshoot; the vertical loop "
-    "overshoots ~9 %. Drag is not identifiable from calm steps (the integral hides it): set to "
-    "rotor drag of a 1.5 kg quad.",
+    "(tools/fit_airframe.py) to what tools/step_response.py --wind 6,135 measured on it: loop "
+    "gains, attitude lag and drag to its response to a 6 m/s wind step at zero velocity (RMS "
+    "residual 0.074 m/s; SITL: 0.66-0.79 m/s peak ground speed 0.62 s after the step, back under "
+    "10 % after 4.7-5.5 s), then dead time, shaper and feed-forward to its velocity steps (0.031 "
+    "m/s; SITL 1 m/s steps: 5 % at 0.22 s, 63 % at 0.72 s, 10-90 % in 0.93 s, no overshoot; "
+    "vertical 0.18 / 0.77 / 0.76 s, 8.7 % overshoot). A slow setpoint shaper (jerk 5 m/s^3, "
+    "2.5 m/s^2) in front of a lightly damped PI loop.",
     dead_time_s=0.093,
-    horizontal=AxisLoop(kp_1_s=1.31, ki_1_s2=7.49, tau_att_s=0.02, tau_shape_s=0.417, max_accel_m_s2=2.5,
-                        max_jerk_m_s3=5.0, drag_lin_1_s=0.25, drag_quad_1_m=0.02),
-    vertical=AxisLoop(kp_1_s=1.25, ki_1_s2=2.15, tau_att_s=0.115, tau_shape_s=0.38, max_accel_m_s2=2.5,
+    horizontal=AxisLoop(kp_1_s=1.114, ki_1_s2=3.199, tau_att_s=0.0155, tau_shape_s=0.279, max_accel_m_s2=2.5,
+                        max_jerk_m_s3=5.0, drag_lin_1_s=0.299, drag_quad_1_m=0.0085, ff=0.964),
+    vertical=AxisLoop(kp_1_s=0.809, ki_1_s2=2.516, tau_att_s=0.115, tau_shape_s=0.326, max_accel_m_s2=2.5,
                       max_jerk_m_s3=5.0, drag_lin_1_s=0.1),
     max_tilt_rad=math.radians(30.0), max_tilt_rate_rad_s=math.radians(90.0)))
 
 _register(Airframe(
     "px4-sih", "px4",
-    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD, fitted to the velocity steps measured on "
-    "it (horizontal RMS residual 0.17 m/s: SIH's velocity estimate is noisy and wanders): a "
-    "weak velocity integral against SIH's large linear drag, so a step first settles 5-15 % "
-    "short and creeps up for seconds; a fast vertical loop (63 % in ~0.2 s).",
+    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD: PX4's default velocity gains "
+    "(MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4, tilt up to MPC_TILTMAX_AIR 45 deg) on SIH's "
+    "linear drag (SIH_KDV 1 on 1 kg), which reproduce its response to a 6 m/s wind step "
+    "(tools/step_response.py --wind 6,135: RMS residual 0.081 m/s over the 8 s after it; SITL: 2.07 m/s peak ground speed at 0.97 s, "
+    "still drifting 0.5 m/s after 8 s), then dead time, shaper and feed-forward fitted to its "
+    "velocity steps (RMS residual 0.20 m/s: SIH's velocity estimate is noisy; SITL 1 m/s steps "
+    "reach 63 % at ~0.75 s, first settle 5-15 % short and creep up for seconds); the vertical "
+    "loop fitted to its down steps (0.061 m/s; 63 % at ~0.22-0.26 s).",
     dead_time_s=0.05,
-    horizontal=AxisLoop(kp_1_s=2.26, ki_1_s2=0.235, tau_att_s=0.02, tau_shape_s=0.427, max_accel_m_s2=5.0,
-                        max_jerk_m_s3=8.0, drag_lin_1_s=0.44, drag_quad_1_m=0.0),
-    vertical=AxisLoop(kp_1_s=5.0, ki_1_s2=1.0, tau_att_s=0.03, tau_shape_s=0.06, max_accel_m_s2=4.0,
+    horizontal=AxisLoop(kp_1_s=1.8, ki_1_s2=0.4, tau_att_s=0.05, tau_shape_s=0.183, max_accel_m_s2=9.0,
+                        max_jerk_m_s3=8.0, drag_lin_1_s=1.0, drag_quad_1_m=0.0, ff=0.715),
+    vertical=AxisLoop(kp_1_s=2.57, ki_1_s2=2.82, tau_att_s=0.01, tau_shape_s=0.171, max_accel_m_s2=4.0,
                       max_jerk_m_s3=60.0, drag_lin_1_s=0.38),
     max_tilt_rad=math.radians(45.0), max_tilt_rate_rad_s=math.radians(220.0)))
 

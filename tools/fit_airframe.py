@@ -123,11 +123,11 @@ def fit(name: str, trace: dict) -> tuple[object, dict]:
             def res_w(x):
                 trial = _with(af, "horizontal", W, x)
                 return (simulate_winds(trial, winds) - winds[2]).ravel()
-            # a few starts: a lightly damped PI loop (ArduCopter's), a stiff one, the preset's
-            starts = [[getattr(af.horizontal, p) for p in W], [0.6, 2.2, 0.1, 0.1, 0.25, 0.02],
-                      [1.5, 1.0, 0.05, 0.2, 0.5, 0.0], [3.0, 3.0, 0.1, 0.3, 0.3, 0.02],
+            # a few starts: the preset's, a lightly damped PI loop (ArduCopter's), PX4's defaults on
+            # SIH's drag (MPC_XY_VEL_P/I_ACC 1.8 / 0.4, SIH_KDV 1 on 1 kg)
+            starts = [[getattr(af.horizontal, p) for p in W], [1.1, 3.2, 0.02, 0.0, 0.3, 0.01],
                       [1.8, 0.4, 0.05, 0.0, 1.0, 0.0]]
-            rw = min((least_squares(res_w, np.clip(x, lw, hw), bounds=(lw, hw), diff_step=0.02, max_nfev=40)
+            rw = min((least_squares(res_w, np.clip(x, lw, hw), bounds=(lw, hw), diff_step=0.02, max_nfev=12)
                       for x in starts), key=lambda r: r.cost)
             af = _with(af, "horizontal", W, rw.x)
             S = ("tau_shape_s", "ff")
