@@ -72,14 +72,21 @@ def simulate(af, steps, axis: int) -> list[np.ndarray]:
 
 def measured_winds(trace: dict, window_s: float = 8.0):
     """The wind sequence as one segment: [(t of each change since the first, its change)],
-    t since the first change, (vn, ve) from it to the last change + ``window_s``."""
+    t since the first change, (vn, ve) from it to the last change + ``window_s`` (or to a jump
+    of the estimate)."""
     events = wind_events(trace)
     if not events:
         return None
     samples, _ = to_autopilot_clock(trace)
     t0 = events[0][0]
     sel = (samples[:, 0] >= t0) & (samples[:, 0] < events[-1][0] + window_s)
-    return [(t - t0, dw) for t, dw in events], samples[sel, 0] - t0, samples[sel, 1:3]
+    t, v = samples[sel, 0] - t0, samples[sel, 1:3]
+    # an estimate that jumps (an EKF reset: no airframe changes speed by 0.3 m/s in a sample)
+    # ends the usable segment
+    jump = np.nonzero(np.max(np.abs(np.diff(v, axis=0)), axis=1) > 0.3)[0]
+    if len(jump):
+        t, v = t[:jump[0] + 1], v[:jump[0] + 1]
+    return [(at - t0, dw) for at, dw in events if at - t0 < t[-1]], t, v
 
 
 def simulate_winds(af, winds) -> np.ndarray:
