@@ -356,17 +356,18 @@ _register(Airframe(
 
 _register(Airframe(
     "px4-sih", "px4",
-    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD: PX4's default velocity gains "
-    "(MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4, tilt up to MPC_TILTMAX_AIR 45 deg) on SIH's "
-    "linear drag (SIH_KDV 1 on 1 kg), which reproduce its response to a 6 m/s wind step "
-    "(tools/step_response.py --wind 6,135: RMS residual 0.081 m/s over the 8 s after it; SITL: 2.07 m/s peak ground speed at 0.97 s, "
-    "still drifting 0.5 m/s after 8 s), then dead time, shaper and feed-forward fitted to its "
-    "velocity steps (RMS residual 0.20 m/s: SIH's velocity estimate is noisy; SITL 1 m/s steps "
-    "reach 63 % at ~0.75 s, first settle 5-15 % short and creep up for seconds); the vertical "
-    "loop fitted to its down steps (0.061 m/s; 63 % at ~0.22-0.26 s).",
+    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD, fitted (tools/fit_airframe.py) to what "
+    "tools/step_response.py --wind 6,135 measured on it: loop gains, attitude lag and drag to its "
+    "response to a 6 m/s wind step at zero velocity (RMS residual 0.054 m/s over the 8 s up to an "
+    "estimate jump; SITL: 2.07 m/s peak ground speed at 0.97 s, still drifting 0.5 m/s after 8 s), "
+    "which land on PX4's default gains (MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4) and SIH's drag "
+    "(SIH_KDV 1 on 1 kg); then dead time, shaper and feed-forward to its velocity steps (0.22 "
+    "m/s: SIH's velocity estimate is noisy; SITL 1 m/s steps reach 63 % at ~0.75 s, first settle "
+    "5-15 % short and creep up for seconds); the vertical loop to its down steps (0.061 m/s; 63 % "
+    "at ~0.22-0.26 s). Tilt up to MPC_TILTMAX_AIR 45 deg.",
     dead_time_s=0.05,
-    horizontal=AxisLoop(kp_1_s=1.8, ki_1_s2=0.4, tau_att_s=0.05, tau_shape_s=0.183, max_accel_m_s2=9.0,
-                        max_jerk_m_s3=8.0, drag_lin_1_s=1.0, drag_quad_1_m=0.0, ff=0.715),
+    horizontal=AxisLoop(kp_1_s=1.717, ki_1_s2=0.409, tau_att_s=0.068, tau_shape_s=0.184, max_accel_m_s2=9.0,
+                        max_jerk_m_s3=8.0, drag_lin_1_s=1.057, drag_quad_1_m=0.0015, ff=0.756),
     vertical=AxisLoop(kp_1_s=2.57, ki_1_s2=2.82, tau_att_s=0.01, tau_shape_s=0.171, max_accel_m_s2=4.0,
                       max_jerk_m_s3=60.0, drag_lin_1_s=0.38),
     max_tilt_rad=math.radians(45.0), max_tilt_rate_rad_s=math.radians(220.0)))
