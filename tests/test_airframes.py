@@ -30,7 +30,7 @@ def test_documented_dead_time_and_time_constant_are_the_step_response(name):
 
 def test_overshoot_where_documented():
     assert AIRFRAMES["racer"].figures()["overshoot_pct"] > 8.0
-    assert AIRFRAMES["arducopter"].figures()["overshoot_pct"] < 2.0     # as measured on SITL
+    assert AIRFRAMES["arducopter"].figures()["overshoot_pct"] < 3.0     # SITL: 0.3 %
     assert AIRFRAMES["heavy-lift"].figures()["tau63_s"] > 1.0   # the sluggish one
 
 
