@@ -13,10 +13,8 @@ Per axis group (horizontal: north, east; vertical: down), every ``h`` (<= 4 ms) 
 
 1. setpoint shaper: a_ref = clip(v_ref - v_s, +-a_max) / tau_shape; the shaped acceleration a_s
    moves towards a_ref at most j_max (jerk limit), v_s' = a_s;
-2. velocity loop: a_des = ff a_s + kp (v_s - v_est) + ki int(v_s - v_est) (integral bounded by
-   a_max), clipped to a_max (horizontal: in norm, and to the tilt limit); v_est is the velocity
-   through a first-order estimator lag tau_est (it delays the response to a disturbance, not to
-   a setpoint);
+2. velocity loop: a_des = ff a_s + kp (v_s - v) + ki int(v_s - v) (integral bounded by a_max),
+   clipped to a_max (horizontal: in norm, and to the tilt limit);
 3. horizontal: the tilt theta = atan(a_des / g) per axis follows a first-order lag tau_att at most
    tilt_rate_max fast, thrust gives g tan(theta); vertical: the thrust acceleration follows
    a_des with the lag tau_att;
@@ -63,7 +61,6 @@ class AxisLoop:
     drag_lin_1_s: float      # linear drag (rotor drag), 1/s
     drag_quad_1_m: float = 0.0   # quadratic (body) drag, 1/m
     ff: float = 1.0          # feed-forward of the shaped acceleration
-    tau_est_s: float = 0.0   # lag of the velocity estimate the loop closes on (EKF, sensors)
 
 
 @dataclass(frozen=True)
@@ -154,8 +151,6 @@ class AirframePlant(StateView):
         self.kp, self.ki, self.ff = col("kp_1_s"), col("ki_1_s2"), col("ff")
         self.tau_shape = col("tau_shape_s")
         self.att_gain = 1.0 - np.exp(-self.h / col("tau_att_s"))
-        tau_est = col("tau_est_s")
-        self.est_gain = np.where(tau_est > 0, 1.0 - np.exp(-self.h / np.where(tau_est > 0, tau_est, 1.0)), 1.0)
         self.jerk_h = col("max_jerk_m_s3") * self.h
         self.drag_lin, self.drag_quad = col("drag_lin_1_s"), col("drag_quad_1_m")
         self.amax_h = min(airframe.horizontal.max_accel_m_s2, GRAVITY_M_S2 * math.tan(airframe.max_tilt_rad))
@@ -173,7 +168,6 @@ class AirframePlant(StateView):
         """Loops at rest (on the ground): shaper, integrator, tilt and thrust zeroed."""
         B, k = self.B, self.n_axes
         self.v_s = self._x[:, k:].copy()
-        self.v_est = self._x[:, k:].copy()
         self.a_s = np.zeros((B, k))
         self.integ = np.zeros((B, k))
         self.tilt = np.zeros((B, 2))
@@ -241,9 +235,8 @@ class AirframePlant(StateView):
         jerk = self.jerk_h
         self.a_s = self.a_s + np.minimum(np.maximum(a_ref - self.a_s, -jerk), jerk)
         self.v_s = self.v_s + self.a_s * h
-        # 2. PI velocity loop on the estimate, with the shaped acceleration as feed-forward
-        self.v_est = self.v_est + (v - self.v_est) * self.est_gain
-        e = self.v_s - self.v_est
+        # 2. PI velocity loop with the shaped acceleration as feed-forward
+        e = self.v_s - v
         self.integ = np.minimum(np.maximum(self.integ + e * h, -self.ilim), self.ilim)
         a_des = self.ff * self.a_s + self.kp * e + self.ki * self.integ
         if a_ff is not None:

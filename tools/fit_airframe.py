@@ -6,7 +6,7 @@ Each measured step (a single-axis change of the velocity setpoint) is one row of
 horizontal loop (dead time, kp, ki, attitude lag, shaper time constant) to the north/east
 steps, then the vertical loop (same dead time) to the down steps. Calm steps cannot identify
 drag or how stiff the loop is (a stiff loop and a soft one both follow the shaper): with a wind
-step in the trace (``step_response.py --wind``), the loop gains, attitude and estimator lags and drag are
+step in the trace (``step_response.py --wind``), the loop gains, attitude lag and drag are
 fitted to the wind responses (a few starting points), then dead time, shaper and feed-forward
 to the steps again. Without one, drag
 stays the preset's. Prints the fitted
@@ -124,16 +124,16 @@ def fit(name: str, trace: dict) -> tuple[object, dict]:
         af = _with(af, "horizontal", H_PARAMS, r.x[1:], dead=r.x[0])
         winds = measured_winds(trace)
         if winds:   # the loop's stiffness and the drag from the wind, then the rest from the steps
-            W = ("kp_1_s", "ki_1_s2", "tau_att_s", "tau_est_s", "drag_lin_1_s", "drag_quad_1_m")
-            lw, hw = [0.1, 0.0, 0.01, 0.0, 0.0, 0.0], [15.0, 15.0, 0.6, 0.6, 2.0, 0.2]
+            W = ("kp_1_s", "ki_1_s2", "tau_att_s", "drag_lin_1_s", "drag_quad_1_m")
+            lw, hw = [0.1, 0.0, 0.01, 0.0, 0.0], [15.0, 15.0, 0.6, 2.0, 0.2]
 
             def res_w(x):
                 trial = _with(af, "horizontal", W, x)
                 return (simulate_winds(trial, winds) - winds[2]).ravel()
             # a few starts: the preset's, a lightly damped PI loop (ArduCopter's), PX4's defaults on
             # SIH's drag (MPC_XY_VEL_P/I_ACC 1.8 / 0.4, SIH_KDV 1 on 1 kg)
-            starts = [[getattr(af.horizontal, p) for p in W], [1.1, 3.2, 0.02, 0.0, 0.3, 0.01],
-                      [1.8, 0.4, 0.05, 0.0, 1.0, 0.0]]
+            starts = [[getattr(af.horizontal, p) for p in W], [1.1, 3.2, 0.02, 0.3, 0.01],
+                      [1.8, 0.4, 0.05, 1.0, 0.0]]
             rw = min((least_squares(res_w, np.clip(x, lw, hw), bounds=(lw, hw), diff_step=0.02, max_nfev=12)
                       for x in starts), key=lambda r: r.cost)
             af = _with(af, "horizontal", W, rw.x)
