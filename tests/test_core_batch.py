@@ -5,22 +5,30 @@ import numpy as np
 import pytest
 
 from daif_mav.core import CONTROLLERS, AxisModel, ControllerConfig, make_controller, paper_line
-from daif_mav.core.daif_plus import DAIFPlusConfig
+from daif_mav.core.daif_plus import DAIFPlusConfig, model_error_config
 
 HORIZONS = np.array([0.1, 0.37, 0.25, 0.5])
+# every controller, plus daif+ with the "explained" rule of the hidden cause's precision
+NAMES = list(CONTROLLERS) + ["daif+explained"]
 
 
 def _config(name, lag):
     gains = dict(k1=1.0, k2=1.6, max_command=3.0) if lag else dict(k1=20.0, k2=30.0, max_command=50.0)
+    if name == "daif+explained":
+        return model_error_config(**gains)
     return DAIFPlusConfig(**gains) if name == "daif+" else ControllerConfig(**gains)
 
 
+def _make(name, model, config, batch=1):
+    return make_controller(name.removesuffix("explained"), model, config, batch=batch)
+
+
 @pytest.mark.parametrize("lag", [0.0, 0.35])
-@pytest.mark.parametrize("name", list(CONTROLLERS))
+@pytest.mark.parametrize("name", NAMES)
 def test_a_batch_row_is_the_row_alone(name, lag):
     model = AxisModel(2, lag)
-    batch = make_controller(name, model, _config(name, lag), batch=4)
-    alone = [make_controller(name, model, _config(name, lag), batch=1) for _ in range(4)]
+    batch = _make(name, model, _config(name, lag), batch=4)
+    alone = [_make(name, model, _config(name, lag)) for _ in range(4)]
     rng = np.random.default_rng(0)
     target = paper_line().state
     for i in range(400):
@@ -33,11 +41,11 @@ def test_a_batch_row_is_the_row_alone(name, lag):
     assert u.shape == (4, 2)
 
 
-@pytest.mark.parametrize("name", list(CONTROLLERS))
+@pytest.mark.parametrize("name", NAMES)
 def test_one_flight_api_matches_a_batch_of_one(name):
     model = AxisModel(3, 0.4)
-    one = make_controller(name, model, _config(name, 0.4))
-    bat = make_controller(name, model, _config(name, 0.4), batch=1)
+    one = _make(name, model, _config(name, 0.4))
+    bat = _make(name, model, _config(name, 0.4), batch=1)
     rng = np.random.default_rng(2)
     path = paper_line().state
     target = lambda t: np.concatenate([path(t)[:2], [0.0], path(t)[2:], [0.0]], axis=-1) \

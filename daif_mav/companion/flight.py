@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from daif_mav.core import AxisModel, ControllerConfig, WaypointPath, make_controller
-from daif_mav.core.daif_plus import DAIFPlusConfig
+from daif_mav.core.daif_plus import model_error_config
 from daif_mav.records import StepRecord
 
 
@@ -36,9 +36,11 @@ class Profile:
     k1: float
     k2: float
     kappa_u: float
-    #: daif+: random-walk density of the hidden cause, (m/s^2)^2/s. Small: the disturbance
-    #: estimate is slow beside the loop (a real autopilot's model error must not look like one).
-    disturbance_rw: float = 1e-4
+    #: daif+: base random-walk density of the hidden cause, (m/s^2)^2/s. Small: at rest the
+    #: disturbance estimate is slow beside the loop (a real autopilot's model error must not
+    #: look like one); it speeds up only while the innovations say something the model cannot
+    #: explain (:func:`daif_mav.core.daif_plus.model_error_config`).
+    disturbance_rw: float = 1e-3
 
     def model(self) -> AxisModel:
         return AxisModel(3, self.lag_s if self.setpoint == "velocity" else 0.0)
@@ -277,8 +279,8 @@ class FlightLoop:
         self.kind = profile.setpoint if controller != "onboard" else "position"
         limit = max_speed_m_s if profile.setpoint == "velocity" else max_accel_m_s2
         if config is None and controller == "daif+":
-            config = DAIFPlusConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
-                                    disturbance_rw=profile.disturbance_rw, adapt_disturbance=False)
+            config = model_error_config(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
+                                        disturbance_rw=profile.disturbance_rw)
         config = config or ControllerConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u)
         self.config = replace(config, max_command=limit)
         self.model = profile.model()

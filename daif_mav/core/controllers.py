@@ -60,7 +60,7 @@ class ControllerConfig:
     def __post_init__(self):
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, bool) or value is None:
+            if isinstance(value, bool) or value is None or (f.type == "str" and isinstance(value, str)):
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value)) or value < 0:
                 raise ValueError(f"{f.name} must be a finite number >= 0, got {value!r}")

@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .controllers import ControllerConfig, DAIFController, Internals, Target
+from .controllers import ControllerConfig, DAIFController, Internals, Target, _col
 from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term
 from .models import AxisModel
 
@@ -66,6 +66,15 @@ class DAIFPlusConfig(ControllerConfig):
     disturbance_adapt_time_s: float = 0.02  # memory of the innovation-variance ratio
     disturbance_adapt_power: float = 2.0  # inflation = ratio ** power ...
     disturbance_rw_max_factor: float = 100.0  # ... bounded by this
+    disturbance_adapt_rule: str = "variance"  # or "explained": see _ExplainedGate
+    disturbance_bias_time_s: float = 0.3  # "explained": memory of the innovation's mean
+    disturbance_bias_z: float = 2.0       # "explained": z-score of that mean where inflation starts
+    disturbance_model_error: float = 0.5  # "explained": share of the model's own velocity change
+                                          # that model error may account for
+    disturbance_calm_time_s: float = 5.0  # "explained": memory of the calm innovation variance
+    disturbance_rw_cap: float | None = None  # "explained": rw <= cap / (horizon + lag)^4, (m/s^2)^2 s^3
+    disturbance_flips: int = 3            # "explained": sign flips of d in ...
+    disturbance_flip_window_s: float = 4.0  # ... this long halve the axis' cap (an oscillation)
     kappa_d: float = 1.0e7                # d's learning rate (converges within a 1 ms step)
     disturbance_feedforward: bool = True  # control prior cancels the inferred disturbance
     max_disturbance: float | None = None  # clamp of |d| per axis (m/s^2); None: what max_command can cancel
@@ -85,6 +94,9 @@ class DAIFPlusConfig(ControllerConfig):
                      "disturbance_adapt_time_s", "disturbance_adapt_power"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.disturbance_adapt_rule not in ("variance", "explained"):
+            raise ValueError(f"disturbance_adapt_rule must be 'variance' or 'explained', "
+                             f"got {self.disturbance_adapt_rule!r}")
         if not self.disturbance_rw_max_factor >= 1.0:
             raise ValueError(f"disturbance_rw_max_factor must be >= 1, got {self.disturbance_rw_max_factor!r}")
         if not self.precision_bound >= 1.0:
@@ -98,6 +110,19 @@ def infer_delay_config(**changes) -> DAIFPlusConfig:
     k2 = 500, a wrong lag is an oscillation (measured: control energy up to 500 x at 0.4 s)."""
     return DAIFPlusConfig(**{"infer_delay": True, "adapt_disturbance": False,
                              "disturbance_rw": 4.0e3, **changes})
+
+
+def model_error_config(**changes) -> DAIFPlusConfig:
+    """daif+ for a model that is not the aircraft (a companion flying a real autopilot): the
+    "explained" rule on a slow base random walk (1e-3 (m/s^2)^2/s), inflated up to 1e5 x while
+    the innovations carry an unexplained one-signed mean, within rw <= 20 / (horizon + lag)^4.
+    Chosen on velocity loops with overshoot, integral action, jerk limits and drag that the
+    model (dead time + first-order lag) does not contain, 0.1-0.5 s each way (README "daif+
+    under model error")."""
+    return DAIFPlusConfig(**{"adapt_disturbance": True, "disturbance_adapt_rule": "explained",
+                             "disturbance_rw": 1.0e-3, "disturbance_adapt_power": 5.0,
+                             "disturbance_rw_max_factor": 1.0e5, "disturbance_rw_cap": 20.0,
+                             **changes})
 
 
 def accel_gains(model: AxisModel, h) -> tuple:
@@ -168,12 +193,14 @@ class DAIFPlusController(DAIFController):
         super().reset()
         B, k = self.B, self.model.n_axes
         self.d = np.zeros((B, k))
-        self.rw_ratio = np.ones(B)      # EWMA of innovation variance / its nominal value
-        self.rw_factor = np.ones(B)
+        self.rw_axes = np.ones((B, k))  # the hidden cause's random-walk inflation, per axis
+        self.rw_factor = np.ones(B)     # its largest axis (what internals report)
         self.pi_state = np.tile(self.prec.state, (B, 1))
         self.pi_obs = np.tile(self.prec.obs, (B, 1))
         self._var_state = 1.0 / self.pi_state
         self._var_obs = 1.0 / self.pi_obs
+        self._gate = (_ExplainedGate(self) if self.config.disturbance_adapt_rule == "explained"
+                      else _VarianceGate(self))
         self._delays = _InferredDelay(self) if self.config.infer_delay else _CallerDelay(self)
 
     # -- the joint quadratic F(x, d) = 1/2 z^T H z - r^T z ------------------------------------
@@ -184,7 +211,8 @@ class DAIFPlusController(DAIFController):
 
     def _hessian(self, dt: float, pi_state: np.ndarray, pi_obs: np.ndarray, rw_factor=1.0):
         """(G, H, H^-1, e^{-K H dt} or None, Pi_d) for a step dt and the given precisions: one H
-        for precisions (n,), (p,) and a float factor, one per row for (B, n), (B, p), (B,)."""
+        for precisions (n,), (p,) and a float factor, one per row for (B, n), (B, p), (B,) or
+        per axis (B, k)."""
         n, k, C = self.model.n, self.model.n_axes, self.model.C
         cfg = self.config
         G = self._G(dt)
@@ -196,7 +224,8 @@ class DAIFPlusController(DAIFController):
         H[..., :n, n:] = -(pi_state[..., :, None] * G)
         H[..., n:, :n] = np.swapaxes(H[..., :n, n:], -1, -2)
         # G^T Pi_mu G + Pi_d, diagonal: g2^2 pi_p + g1^2 pi_v + pi_d per axis
-        h_dd = g2 * g2 * pi_state[..., :k] + g1 * g1 * pi_state[..., k:] + np.asarray(pi_d)[..., None]
+        pi_d = np.asarray(pi_d)
+        h_dd = g2 * g2 * pi_state[..., :k] + g1 * g1 * pi_state[..., k:] + (pi_d if pi_d.ndim == 2 else pi_d[..., None])
         H[..., n:, n:] = h_dd[..., :, None] * np.eye(k)
         H_inv = np.linalg.inv(H)
         K = self._K
@@ -246,20 +275,6 @@ class DAIFPlusController(DAIFController):
                          kd * D - s * (np.abs(c1) + np.abs(c2))).min(axis=1)
         return x, d, low * dt < 36.0
 
-    def _adapt_disturbance(self, y: np.ndarray, mu0: np.ndarray, d_prev: np.ndarray, dt: float) -> None:
-        """Adaptive precision of the hidden cause: the velocity innovation y_v - (mu0_v + g1 d)
-        has variance ~ 4/3 of the sensory one at rest (a 50/50 belief); while it runs higher the
-        disturbance is moving, so its random-walk variance is inflated by ratio**power (bounded):
-        fast inference when d jumps, a smooth estimate (little command noise) when it does not."""
-        cfg, k = self.config, self.model.n_axes
-        _, g1 = accel_gains(self.model, dt)
-        nu = y[:, k:] - mu0[:, k:] - g1 * d_prev
-        nominal = (4.0 / 3.0) * np.mean(1.0 / self.pi_obs[:, k:], axis=1)
-        w = 1.0 - _exp(-dt / cfg.disturbance_adapt_time_s)
-        self.rw_ratio = self.rw_ratio + w * (np.sum(nu * nu, axis=1) / (k * nominal) - self.rw_ratio)
-        self.rw_factor = np.minimum(np.maximum(self.rw_ratio, 1.0) ** cfg.disturbance_adapt_power,
-                                    cfg.disturbance_rw_max_factor)
-
     def _adapt(self, eps_state: np.ndarray, eps_obs: np.ndarray, dt: float) -> None:
         """EWMA variances of the prediction errors -> bounded precisions."""
         cfg = self.config
@@ -280,11 +295,12 @@ class DAIFPlusController(DAIFController):
         if not (dt > 0.0 if not isinstance(dt, np.ndarray) else (dt > 0.0).all()):
             return self.belief, d_prev, mu0, None
         if cfg.adapt_disturbance and model.measure == "pv":
-            self._adapt_disturbance(y, mu0, d_prev, dt)
-        pi_d = 1.0 / (cfg.disturbance_rw * self.rw_factor * dt)          # (B,)
-        x, d, slow = self._joint_optimum(mu0, y, d_prev, dt, pi_d[:, None])
+            self.rw_axes = self._gate.factors(y, mu0, d_prev, dt)
+            self.rw_factor = self.rw_axes.max(axis=1)
+        pi_d = 1.0 / (cfg.disturbance_rw * self.rw_axes * _col(dt))      # (B, k)
+        x, d, slow = self._joint_optimum(mu0, y, d_prev, dt, pi_d)
         if not cfg.closed_form and slow.any():                          # exact flow step
-            E = self._hessian(float(np.ravel(dt)[0]), self.pi_state, self.pi_obs, self.rw_factor)[3]
+            E = self._hessian(float(np.ravel(dt)[0]), self.pi_state, self.pi_obs, self.rw_axes)[3]
             if E is not None:
                 z_star = np.concatenate([x, d], axis=1)
                 z = z_star + _matvec(E, np.concatenate([self.belief, d_prev], axis=1) - z_star)
@@ -300,6 +316,7 @@ class DAIFPlusController(DAIFController):
         model, cfg, delays = self.model, self.config, self._delays
         d_prev = self.d
         h = t_act - t_s
+        self._gate.horizon_s = _col(h)
         pi_d = None
         if self.t_prev is None:
             z_s = delays.first(t_s, h)
@@ -327,17 +344,113 @@ class DAIFPlusController(DAIFController):
         it.horizon_s = float(np.ravel(h)[0]) if one else h
         it.rw_factor = float(self.rw_factor[0]) if one else self.rw_factor
         it._d_prev = d_prev[0] if one else d_prev
-        it._pi_d = None if pi_d is None else (float(np.ravel(pi_d)[0]) if one else pi_d)
+        it._pi_d = None if pi_d is None else (pi_d[0] if one else pi_d)
         return u
 
     def _free_energy(self, it: PlusInternals) -> FreeEnergyTerms:
         state = gaussian_term(it.belief - it.prior, it.pi_state)
         if it._pi_d is not None:
             d = it.disturbance
-            pi_d = it._pi_d if np.ndim(it._pi_d) == 0 else np.asarray(it._pi_d)[:, None]
-            state = state + gaussian_term(d - it._d_prev, np.broadcast_to(pi_d, d.shape))
+            state = state + gaussian_term(d - it._d_prev, np.broadcast_to(it._pi_d, d.shape))
         return FreeEnergyTerms(state, gaussian_term(it.y - it.belief @ self.model.C.T, it.pi_obs),
                                gaussian_term(it.command - it.a_bar, self.prec.control))
+
+
+class _VarianceGate:
+    """The "variance" rule: the velocity innovation y_v - (mu0_v + g1 d) has variance ~ 4/3 of
+    the sensory one at rest (a 50/50 belief); while it runs higher the disturbance is moving, so
+    its random-walk variance is inflated by ratio**power (bounded), one factor per row: fast
+    inference when d jumps, a smooth estimate (little command noise) when it does not."""
+
+    def __init__(self, ctrl: "DAIFPlusController"):
+        self.ctrl = ctrl
+        self.ratio = np.ones(ctrl.B)    # EWMA of innovation variance / its nominal value
+
+    def factors(self, y, mu0, d_prev, dt) -> np.ndarray:
+        ctrl = self.ctrl
+        cfg, k = ctrl.config, ctrl.model.n_axes
+        _, g1 = accel_gains(ctrl.model, dt)
+        nu = y[:, k:] - mu0[:, k:] - g1 * d_prev
+        nominal = (4.0 / 3.0) * np.mean(1.0 / ctrl.pi_obs[:, k:], axis=1)
+        w = 1.0 - _exp(-dt / cfg.disturbance_adapt_time_s)
+        self.ratio = self.ratio + w * (np.sum(nu * nu, axis=1) / (k * nominal) - self.ratio)
+        f = np.minimum(np.maximum(self.ratio, 1.0) ** cfg.disturbance_adapt_power,
+                       cfg.disturbance_rw_max_factor)
+        return np.repeat(f[:, None], k, axis=1)
+
+
+class _ExplainedGate:
+    """The "explained" rule, for a model that is not the aircraft: the hidden cause may move
+    fast only while the innovations say something the model cannot explain.
+
+    Per axis, the velocity innovation nu = y_v - (mu0_v + g1 d) is averaged over
+    ``disturbance_bias_time_s``. Sensor noise and model error both make it nonzero; a gust makes
+    it large, one-signed and unrelated to what the model itself predicted. So its mean is scored
+    against what those two can explain: z = |mean nu| / sqrt(sd_noise^2 + (e |dv|)^2), with
+    sd_noise from the calm innovation variance (learned while z is small) and dv the model's own
+    velocity change over the step (mean |mu0_v - x_v|, e = ``disturbance_model_error``): a
+    command in flight whose response the model gets wrong explains its innovation away, an
+    onset while the commands are steady does not. Above ``disturbance_bias_z`` the random walk
+    is inflated by (z / z0) ** power, at most ``disturbance_rw_max_factor`` and at most
+    ``disturbance_rw_cap / (horizon + lag)^4`` in absolute terms (a longer loop must infer more
+    slowly to stay stable under model error). ``disturbance_flips`` sign flips of a significant
+    d (beyond 3 sd of its calm wander) within ``disturbance_flip_window_s`` are an oscillation the model error drives: the axis'
+    cap is quartered each time, down to the base random walk (plain daif behaviour).
+    """
+
+    def __init__(self, ctrl: "DAIFPlusController"):
+        B, k = ctrl.B, ctrl.model.n_axes
+        self.ctrl = ctrl
+        self.mean = np.zeros((B, k))
+        self.var = (4.0 / 3.0) / ctrl.pi_obs[:, k:]        # the calm innovation variance (learned)
+        self.dv = np.zeros((B, k))
+        self.d_var = np.zeros((B, k))                     # d's calm wander (learned)
+        self.cap_scale = np.ones((B, k))
+        self.sign = np.zeros((B, k))
+        self.flips: list[list[float]] = [[] for _ in range(B * k)]
+        self.horizon_s = np.zeros((B, 1))
+
+    def factors(self, y, mu0, d_prev, dt) -> np.ndarray:
+        ctrl = self.ctrl
+        cfg, k = ctrl.config, ctrl.model.n_axes
+        _, g1 = accel_gains(ctrl.model, dt)
+        nu = y[:, k:] - mu0[:, k:] - g1 * d_prev
+        dt_col = _col(dt)
+        wb = 1.0 - _exp(-dt_col / cfg.disturbance_bias_time_s)
+        self.mean = self.mean + wb * (nu - self.mean)
+        self.dv = self.dv + wb * (np.abs(mu0[:, k:] - ctrl.belief[:, k:]) - self.dv)
+        explained = cfg.disturbance_model_error * self.dv
+        z = np.abs(self.mean) / np.sqrt(self.var * wb / (2.0 - wb) + explained * explained)
+        calm = z < cfg.disturbance_bias_z
+        wv = 1.0 - _exp(-dt_col / cfg.disturbance_calm_time_s)
+        self.var = np.where(calm, self.var + wv * (nu * nu - self.var), self.var)
+        f = np.minimum(np.maximum(z / cfg.disturbance_bias_z, 1.0) ** cfg.disturbance_adapt_power,
+                       cfg.disturbance_rw_max_factor)
+        if cfg.disturbance_rw_cap is not None:
+            loop_s = np.maximum(self.horizon_s + ctrl.model.lag_s, 1e-3)
+            cap = cfg.disturbance_rw_cap / loop_s ** 4 / cfg.disturbance_rw * self.cap_scale
+            f = np.minimum(f, np.maximum(cap, 1.0))
+        self.d_var = np.where(calm, self.d_var + wv * (d_prev * d_prev - self.d_var), self.d_var)
+        self._watch_flips(d_prev, ctrl.t_prev)
+        return f
+
+    def _watch_flips(self, d: np.ndarray, t: float) -> None:
+        """Quarter an axis' cap when its significant d flips sign too often (an oscillation)."""
+        cfg = self.ctrl.config
+        significant = d * d > 9.0 * self.d_var + 1e-6      # beyond 3 sd of its calm wander
+        s = np.where(significant, np.sign(d), 0.0)
+        flipped = (s != 0.0) & (self.sign != 0.0) & (s != self.sign)
+        self.sign = np.where(s != 0.0, s, self.sign)
+        k, t = d.shape[1], np.broadcast_to(np.asarray(t, dtype=float), (d.shape[0],))
+        for r, a in zip(*np.nonzero(flipped)):
+            times = self.flips[r * k + a]
+            times.append(float(t[r]))
+            while times[0] < t[r] - cfg.disturbance_flip_window_s:
+                times.pop(0)
+            if len(times) >= cfg.disturbance_flips:
+                self.cap_scale[r, a] *= 0.25
+                times.clear()
+
 
 
 class _CallerDelay:
