@@ -157,7 +157,7 @@ HELP = {
     "k2": "override the PI proportional gain of the setpoint profile",
     "model_lag": "override the modelled velocity-loop lag, s",
     "model_dead_time": "override the modelled autopilot dead time, s",
-    "disturbance_rw": "daif+: random-walk density of the inferred disturbance, (m/s^2)^2/s (base, default 1e-3; it speeds up only while the model cannot explain the innovations)",
+    "disturbance_rw": "daif+: random-walk density of the inferred disturbance, (m/s^2)^2/s (base, default 1e-4; it speeds up only while the model cannot explain the innovations)",
     "quiet": "no live status line",
     "signing_key": "MAVLink 2 signing: 64 hex digits or a key file with mode 0600; unsigned or replayed telemetry is ignored (counted)",
 }

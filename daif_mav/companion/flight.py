@@ -40,7 +40,7 @@ class Profile:
     #: disturbance estimate is slow beside the loop (a real autopilot's model error must not
     #: look like one); it speeds up only while the innovations say something the model cannot
     #: explain (:func:`daif_mav.core.daif_plus.model_error_config`).
-    disturbance_rw: float = 1e-3
+    disturbance_rw: float = 1e-4
 
     def model(self) -> AxisModel:
         return AxisModel(3, self.lag_s if self.setpoint == "velocity" else 0.0)

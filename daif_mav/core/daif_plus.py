@@ -114,14 +114,14 @@ def infer_delay_config(**changes) -> DAIFPlusConfig:
 
 def model_error_config(**changes) -> DAIFPlusConfig:
     """daif+ for a model that is not the aircraft (a companion flying a real autopilot): the
-    "explained" rule on a slow base random walk (1e-3 (m/s^2)^2/s), inflated up to 1e5 x while
+    "explained" rule on a slow base random walk (1e-4 (m/s^2)^2/s), inflated up to 1e6 x while
     the innovations carry an unexplained one-signed mean, within rw <= 20 / (horizon + lag)^4.
     Chosen on velocity loops with overshoot, integral action, jerk limits and drag that the
     model (dead time + first-order lag) does not contain, 0.1-0.5 s each way (README "daif+
     under model error")."""
     return DAIFPlusConfig(**{"adapt_disturbance": True, "disturbance_adapt_rule": "explained",
-                             "disturbance_rw": 1.0e-3, "disturbance_adapt_power": 5.0,
-                             "disturbance_rw_max_factor": 1.0e5, "disturbance_rw_cap": 20.0,
+                             "disturbance_rw": 1.0e-4, "disturbance_adapt_power": 6.5,
+                             "disturbance_rw_max_factor": 1.0e6, "disturbance_rw_cap": 20.0,
                              **changes})
 
 
