@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from daif_mav.core import AxisModel, ControllerConfig, WaypointPath, make_controller
-from daif_mav.core.daif_plus import DAIFPlusConfig
+from daif_mav.core.daif_plus import model_error_config
 from daif_mav.records import StepRecord
 
 
@@ -36,8 +36,10 @@ class Profile:
     k1: float
     k2: float
     kappa_u: float
-    #: daif+: random-walk density of the hidden cause, (m/s^2)^2/s. Small: the disturbance
-    #: estimate is slow beside the loop (a real autopilot's model error must not look like one).
+    #: daif+: base random-walk density of the hidden cause, (m/s^2)^2/s. Small: at rest the
+    #: disturbance estimate is slow beside the loop (a real autopilot's model error must not
+    #: look like one); it speeds up only while the innovations say something the model cannot
+    #: explain (:func:`daif_mav.core.daif_plus.model_error_config`).
     disturbance_rw: float = 1e-4
 
     def model(self) -> AxisModel:
@@ -56,11 +58,12 @@ PROFILES = {
 
 def profile_config(controller: str, profile: Profile, limit: float,
                    config: ControllerConfig | None = None) -> ControllerConfig:
-    """The controller configuration the companion flies with a profile: its gains (daif+: its
-    slow hidden cause, no adaptive inflation) and ``limit`` as the command clamp."""
+    """The controller configuration the companion flies with a profile: its gains (daif+: the
+    hidden cause for a model that is not the aircraft, :func:`model_error_config`) and ``limit``
+    as the command clamp."""
     if config is None and controller == "daif+":
-        config = DAIFPlusConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
-                                disturbance_rw=profile.disturbance_rw, adapt_disturbance=False)
+        config = model_error_config(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
+                                    disturbance_rw=profile.disturbance_rw)
     config = config or ControllerConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u)
     return replace(config, max_command=limit)
 
