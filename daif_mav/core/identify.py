@@ -1,0 +1,496 @@
+"""Identification of an autopilot's velocity loop from flight data: dead time + dynamics.
+
+The companion models the velocity loop behind velocity setpoints as a dead time ``theta``
+followed by a first-order lag ``tau`` (``Profile``, :class:`daif_mav.core.AxisModel`):
+
+    v(t) + tau v'(t) = v_cmd(t - theta)
+
+:func:`fit_velocity_loop` fits that model (and, as a report, a second-order one,
+``v'' + 2 zeta wn v' + wn^2 v = wn^2 v_cmd(t - theta)``) to setpoints and measured velocities by
+least squares on the simulated response:
+
+* the response is simulated on a uniform grid (``dt_s``) by the exact zero-order-hold
+  discretisation of the lag (``scipy.signal.lfilter``), the input delayed by the dead time with a
+  linear interpolation between grid samples (a fractional dead time moves the fit smoothly);
+* the dead time is first searched on a grid (the profile of the cost over ``theta`` with the
+  dynamics re-fitted at each point: it also shows a second minimum, i.e. an ambiguous dead
+  time), then refined jointly with the dynamics and the initial velocity of each axis
+  (``scipy.optimize.least_squares``);
+* quality: R^2 and NRMSE of the velocity, the residuals' lag-1 autocorrelation (whiteness);
+* confidence: 95 % intervals from the Jacobian, inflated for coloured residuals (AR(1)
+  effective sample count), and for the dead time the wider of that and the profile interval;
+* the fit is refused (``refused`` says why) when the data do not support it: too short, too
+  little excitation, a parameter at its bound, a poor R^2, an ambiguous dead time, or intervals
+  wider than the limits.
+
+What the numbers mean is what the times given mean: with command times at the autopilot (the
+instant each setpoint reached it) the dead time is the autopilot's own, from arrival to the first
+effect on the reported velocity. The profile's ``lag_s`` is the model's *dominant time constant*:
+the time from the end of the dead time to 63 % of a step's final value (``tau`` itself for the
+first-order model).
+
+Plain numpy / scipy: no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize, signal
+
+#: 63.2 %: the fraction of a first-order step response reached after one time constant
+ONE_TAU = 1.0 - math.exp(-1.0)
+
+
+@dataclass(frozen=True)
+class FitLimits:
+    """Search bounds and the thresholds below which a fit is refused."""
+
+    dt_s: float = 0.005                  # simulation grid
+    max_dead_time_s: float = 1.0         # dead time searched in [0, max]
+    dead_time_grid_s: float = 0.01       # profile grid step
+    lag_bounds_s: tuple[float, float] = (0.01, 5.0)
+    wn_bounds_rad_s: tuple[float, float] = (0.3, 60.0)
+    zeta_bounds: tuple[float, float] = (0.1, 3.0)
+    min_samples: int = 30
+    min_span_s: float = 2.0
+    min_excitation_m_s: float = 0.2      # the setpoint must move at least this much (peak to peak)
+    min_r2: float = 0.8
+    max_dead_time_ci_s: float = 0.04     # 95 % half-width
+    max_lag_ci_rel: float = 0.25         # 95 % half-width / value
+    #: the second-order model is preferred when it leaves at most this fraction of the
+    #: first-order model's residual sum of squares
+    second_order_gain: float = 0.8
+
+
+@dataclass(frozen=True)
+class SecondOrderFit:
+    """The second-order report: dead time, natural frequency, damping, and its step response's
+    dominant time constant (dead time end to 63 %) and overshoot."""
+
+    dead_time_s: float
+    wn_rad_s: float
+    zeta: float
+    dominant_time_constant_s: float
+    overshoot: float
+    r2: float
+    dead_time_ci_s: float
+    dominant_time_constant_ci_s: float
+    at_bound: str | None = None
+
+
+@dataclass
+class VelocityFit:
+    """The result of :func:`fit_velocity_loop`. ``refused`` is None for a fit to use.
+
+    ``dead_time_s`` and ``lag_s`` are the chosen model's (``model``): the first-order fit's
+    theta and tau, or the second-order fit's theta and dominant time constant when that model
+    explains the data clearly better (``FitLimits.second_order_gain``). ``first_order`` always
+    holds the first-order fit ``(theta, tau)``. Intervals are 95 % half-widths.
+    """
+
+    dead_time_s: float
+    lag_s: float
+    dead_time_ci_s: float
+    lag_ci_s: float
+    r2: float
+    nrmse: float
+    residual_autocorr: float  # lag-1 autocorrelation of the residuals (0: white)
+    n_samples: int
+    n_effective: float
+    span_s: float
+    excitation_m_s: float
+    model: str = "first-order"
+    first_order: tuple[float, float] = (math.nan, math.nan)
+    second_order: SecondOrderFit | None = None
+    r2_per_axis: list = field(default_factory=list)
+    refused: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.refused is None
+
+    def summary(self) -> dict:
+        """Plain numbers (JSON / TOML ready)."""
+        d = {k: getattr(self, k) for k in (
+            "dead_time_s", "lag_s", "dead_time_ci_s", "lag_ci_s", "r2", "nrmse", "residual_autocorr",
+            "n_samples", "n_effective", "span_s", "excitation_m_s", "model")}
+        d["first_order_dead_time_s"], d["first_order_lag_s"] = self.first_order
+        d["r2_per_axis"] = list(self.r2_per_axis)
+        if self.second_order is not None:
+            so = self.second_order
+            d["second_order"] = {k: getattr(so, k) for k in (
+                "dead_time_s", "wn_rad_s", "zeta", "dominant_time_constant_s", "overshoot", "r2",
+                "dead_time_ci_s", "dominant_time_constant_ci_s", "at_bound")}
+        d["refused"] = self.refused
+        return {k: (float(v) if isinstance(v, (np.floating, np.integer)) else v) for k, v in d.items()}
+
+
+# -- the models' responses ---------------------------------------------------------------------
+
+def first_order_filter(tau_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(b, a) of the lag's exact ZOH discretisation: v[k+1] = e v[k] + (1 - e) u[k]."""
+    e = math.exp(-dt_s / tau_s)
+    return np.array([0.0, 1.0 - e]), np.array([1.0, -e])
+
+
+def second_order_filter(wn_rad_s: float, zeta: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(b, a) of wn^2 / (s^2 + 2 zeta wn s + wn^2), exact ZOH discretisation, unit DC gain."""
+    A = np.array([[0.0, 1.0], [-wn_rad_s ** 2, -2.0 * zeta * wn_rad_s]])
+    B = np.array([[0.0], [wn_rad_s ** 2]])
+    C = np.array([[1.0, 0.0]])
+    Ad, Bd, Cd, Dd, _ = signal.cont2discrete((A, B, C, np.zeros((1, 1))), dt_s, method="zoh")
+    num, den = signal.ss2tf(Ad, Bd, Cd, Dd)
+    b, a = np.ravel(num), np.ravel(den)
+    return b / (b.sum() / a.sum()), a  # exact unit gain (rounding)
+
+
+def delayed(u: np.ndarray, delay_s: float, dt_s: float) -> np.ndarray:
+    """``u`` (rows on the grid, ZOH) delayed by ``delay_s``: whole steps shifted, the fraction
+    interpolated linearly; before the start, the first value holds."""
+    n = len(u)
+    steps = delay_s / dt_s
+    m = int(math.floor(steps))
+    f = steps - m
+    idx = np.arange(n) - m
+    a = u[np.clip(idx, 0, n - 1)]
+    b = u[np.clip(idx - 1, 0, n - 1)]
+    return (1.0 - f) * a + f * b
+
+
+def simulate(u_grid: np.ndarray, v0: np.ndarray, dead_time_s: float, dt_s: float,
+             filt: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """The response on the grid to the setpoints ``u_grid`` (n, axes), starting at rest at
+    ``v0`` (per axis), through the dead time and the unit-gain filter ``filt``."""
+    b, a = filt
+    x = delayed(u_grid, dead_time_s, dt_s) - v0
+    return signal.lfilter(b, a, x, axis=0) + v0
+
+
+def step_response_t63(wn_rad_s: float, zeta: float, dt_s: float = 1e-3) -> tuple[float, float]:
+    """(time to 63.2 % of the final value, overshoot fraction) of the second-order step."""
+    t_end = 20.0 / max(zeta * wn_rad_s, 0.05) if zeta < 1 else 20.0 * (2 * zeta / wn_rad_s)
+    n = int(min(max(t_end, 1.0) / dt_s, 2_000_000))
+    y = signal.lfilter(*second_order_filter(wn_rad_s, zeta, dt_s), np.ones(n))
+    k = int(np.argmax(y >= ONE_TAU))
+    # linear interpolation between the grid samples around the crossing (y[0] = 0 < 0.632)
+    t63 = dt_s * (k - 1 + (ONE_TAU - y[k - 1]) / (y[k] - y[k - 1]))
+    return float(t63), float(max(0.0, y.max() - 1.0))
+
+
+# -- the data on a grid --------------------------------------------------------------------------
+
+@dataclass
+class _Data:
+    t_grid: np.ndarray
+    u_grid: np.ndarray
+    t_meas: np.ndarray
+    v_meas: np.ndarray
+    dt_s: float
+    v0: np.ndarray  # the initial velocity from the first samples (start of the refinement)
+
+    def model_at_meas(self, v_grid: np.ndarray) -> np.ndarray:
+        pos = (self.t_meas - self.t_grid[0]) / self.dt_s
+        i = np.clip(np.floor(pos).astype(int), 0, len(self.t_grid) - 2)
+        f = (pos - i)[:, None]
+        return (1.0 - f) * v_grid[i] + f * v_grid[i + 1]
+
+
+def _prepare(t_s, v_cmd, v_meas, t_cmd_s, dt_s) -> _Data:
+    t_meas = np.asarray(t_s, dtype=float)
+    v_meas = np.asarray(v_meas, dtype=float)
+    v_cmd = np.asarray(v_cmd, dtype=float)
+    if v_meas.ndim == 1:
+        v_meas = v_meas[:, None]
+    if v_cmd.ndim == 1:
+        v_cmd = v_cmd[:, None]
+    t_cmd = t_meas if t_cmd_s is None else np.asarray(t_cmd_s, dtype=float)
+    if len(t_cmd) != len(v_cmd) or len(t_meas) != len(v_meas) or v_cmd.shape[1] != v_meas.shape[1]:
+        raise ValueError("t_s/v_meas and the command times/v_cmd must have matching lengths and axes")
+    ok = np.isfinite(t_meas) & np.isfinite(v_meas).all(axis=1)
+    t_meas, v_meas = t_meas[ok], v_meas[ok]
+    okc = np.isfinite(t_cmd) & np.isfinite(v_cmd).all(axis=1)
+    t_cmd, v_cmd = t_cmd[okc], v_cmd[okc]
+    om, oc = np.argsort(t_meas, kind="stable"), np.argsort(t_cmd, kind="stable")
+    t_meas, v_meas, t_cmd, v_cmd = t_meas[om], v_meas[om], t_cmd[oc], v_cmd[oc]
+    if len(t_cmd) == 0 or len(t_meas) < 2:
+        return _Data(np.zeros(2), np.zeros((2, v_meas.shape[1])), t_meas, v_meas, dt_s,
+                     np.zeros(v_meas.shape[1]))
+    # the measurements from the first command on
+    keep = t_meas >= t_cmd[0]
+    t_meas, v_meas = t_meas[keep], v_meas[keep]
+    t0 = t_cmd[0]
+    t1 = t_meas[-1] if len(t_meas) else t0
+    n = int(math.ceil((t1 - t0) / dt_s)) + 2
+    t_grid = t0 + dt_s * np.arange(n)
+    u_grid = cell_means(t_cmd, v_cmd, t_grid, dt_s)
+    k0 = max(1, min(len(v_meas), 5))
+    v0 = v_meas[:k0].mean(axis=0) if len(v_meas) else np.zeros(v_meas.shape[1])
+    return _Data(t_grid, u_grid, t_meas, v_meas, dt_s, v0)
+
+
+def cell_means(t_cmd: np.ndarray, v_cmd: np.ndarray, t_grid: np.ndarray, dt_s: float) -> np.ndarray:
+    """The zero-order-hold setpoints averaged over each grid cell [t, t + dt): a switch inside
+    a cell blends the two values in proportion (no rounding of switch times to the grid)."""
+    edges = np.append(t_grid, t_grid[-1] + dt_s)
+    area = np.concatenate((np.zeros((1, v_cmd.shape[1])),
+                           np.cumsum(v_cmd[:-1] * np.diff(t_cmd)[:, None], axis=0)))
+    j = np.clip(np.searchsorted(t_cmd, edges, side="right") - 1, 0, len(t_cmd) - 1)
+    integral = area[j] + v_cmd[j] * (edges - t_cmd[j])[:, None]
+    return np.diff(integral, axis=0) / dt_s
+
+
+def _ar1(res: np.ndarray) -> float:
+    """Lag-1 autocorrelation of the residuals (per axis, pooled)."""
+    num = den = 0.0
+    for r in res.T:
+        r = r - r.mean()
+        num += float(np.dot(r[1:], r[:-1]))
+        den += float(np.dot(r, r))
+    return num / den if den > 0 else 0.0
+
+
+def _jacobian_cov(res, jac, n_eff_ratio) -> np.ndarray:
+    n, p = jac.shape
+    s2 = float(np.dot(res, res)) / max(n - p, 1)
+    try:
+        cov = np.linalg.pinv(jac.T @ jac) * s2
+    except np.linalg.LinAlgError:
+        return np.full((p, p), np.inf)
+    return cov / n_eff_ratio
+
+
+# -- the fits -----------------------------------------------------------------------------------
+
+def _residuals(d: _Data, dead_time_s: float, filt, v0) -> np.ndarray:
+    return (d.model_at_meas(simulate(d.u_grid, v0, dead_time_s, d.dt_s, filt)) - d.v_meas).ravel()
+
+
+def _profile_first_order(d: _Data, lim: FitLimits, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cost (SSR) and best tau at each dead time of the grid, the initial velocity held at its
+    first-samples estimate."""
+    lo, hi = np.log(lim.lag_bounds_s)
+    costs, taus = np.empty(len(thetas)), np.empty(len(thetas))
+    for i, th in enumerate(thetas):
+        def cost(log_tau, th=th):
+            r = _residuals(d, th, first_order_filter(math.exp(log_tau), d.dt_s), d.v0)
+            return float(np.dot(r, r))
+        res = optimize.minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
+        costs[i], taus[i] = res.fun, math.exp(res.x)
+    return costs, taus
+
+
+def _second_minimum(thetas, costs, best: int, tol: float, min_sep_s: float) -> float | None:
+    """A local minimum of the profile away from the best one that fits about as well."""
+    c = costs
+    for i in range(1, len(c) - 1):
+        if abs(thetas[i] - thetas[best]) < min_sep_s or i == best:
+            continue
+        if c[i] <= c[i - 1] and c[i] <= c[i + 1] and c[i] <= c[best] * (1.0 + tol):
+            # a separate minimum: the profile rises between it and the best one
+            a, b = sorted((i, best))
+            if c[a:b + 1].max() > c[i] * (1.0 + 0.5 * tol):
+                return float(thetas[i])
+    return None
+
+
+def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None = None) -> VelocityFit:
+    """Fit dead time + first-order lag (and report a second-order fit) of a velocity loop.
+
+    Args:
+        t_s: measurement times (s), shape (n,).
+        v_cmd: the setpoints per axis, (m, axes) or (m,); each holds from its time until the
+            next (zero-order hold). Sampled at ``t_s`` unless ``t_cmd_s`` is given.
+        v_meas: the measured velocities at ``t_s``, (n, axes) or (n,).
+        t_cmd_s: the setpoints' times, (m,): where they took effect at the autopilot, for the
+            dead time to be the autopilot's own.
+        limits: bounds and refusal thresholds.
+
+    All axes share one model (as the companion's profile does); ``r2_per_axis`` shows how well
+    it explains each.
+    """
+    lim = limits or FitLimits()
+    d = _prepare(t_s, v_cmd, v_meas, t_cmd_s, lim.dt_s)
+    n, k = d.v_meas.shape
+    span = float(d.t_meas[-1] - d.t_meas[0]) if n else 0.0
+    excitation = float(np.ptp(d.u_grid, axis=0).max()) if n else 0.0
+    base = dict(n_samples=n * k, span_s=span, excitation_m_s=excitation)
+    nan = math.nan
+
+    def refuse(why: str, **kw) -> VelocityFit:
+        vals = dict(dead_time_s=nan, lag_s=nan, dead_time_ci_s=nan, lag_ci_s=nan, r2=nan, nrmse=nan,
+                    residual_autocorr=nan, n_effective=0.0)
+        vals.update(base)
+        vals.update(kw)
+        return VelocityFit(**vals, refused=why)
+
+    if n < lim.min_samples or span < lim.min_span_s:
+        return refuse(f"too little data: {n} samples over {span:.1f} s "
+                      f"(needs {lim.min_samples} over {lim.min_span_s:g} s)")
+    if excitation < lim.min_excitation_m_s:
+        return refuse(f"too little excitation: the setpoint moves by at most {excitation:.3f} m/s "
+                      f"(needs {lim.min_excitation_m_s:g} m/s of steps or sweeps)")
+
+    # 1. the dead-time profile (first order), then the joint refinement
+    thetas = np.arange(0.0, lim.max_dead_time_s + 1e-9, lim.dead_time_grid_s)
+    costs, taus = _profile_first_order(d, lim, thetas)
+    best = int(np.argmin(costs))
+    x0 = np.concatenate(([thetas[best], math.log(taus[best])], d.v0))
+    lo = np.concatenate(([0.0, math.log(lim.lag_bounds_s[0])], np.full(k, -np.inf)))
+    hi = np.concatenate(([lim.max_dead_time_s, math.log(lim.lag_bounds_s[1])], np.full(k, np.inf)))
+
+    def res1(x):
+        return _residuals(d, x[0], first_order_filter(math.exp(x[1]), d.dt_s), x[2:])
+
+    sol = optimize.least_squares(res1, np.clip(x0, lo + 1e-9, hi - 1e-9), bounds=(lo, hi),
+                                 diff_step=np.concatenate(([1e-3 / max(x0[0], 1e-2)], np.full(k + 1, 1e-4))),
+                                 x_scale=np.concatenate(([0.05, 0.1], np.full(k, 0.1))))
+    theta, tau = float(sol.x[0]), math.exp(sol.x[1])
+    r = sol.fun
+    ssr1 = float(np.dot(r, r))
+    res_mat = r.reshape(n, k)
+    sst = float(((d.v_meas - d.v_meas.mean(axis=0)) ** 2).sum())
+    r2 = 1.0 - ssr1 / sst if sst > 0 else nan
+    nrmse = math.sqrt(ssr1 / (n * k)) / math.sqrt(sst / (n * k)) if sst > 0 else nan
+    rho = _ar1(res_mat)
+    ratio = (1.0 - max(rho, 0.0)) / (1.0 + max(rho, 0.0))  # AR(1) effective-sample fraction
+    n_eff = max(n * k * ratio, 1.0)
+    cov = _jacobian_cov(r, sol.jac, ratio)
+    z = 1.96
+    theta_ci = z * math.sqrt(max(cov[0, 0], 0.0))
+    tau_ci = z * tau * math.sqrt(max(cov[1, 1], 0.0))  # d tau = tau d log tau
+    # the profile interval: dead times whose cost is within the 95 % chi-square of the best
+    tol = 3.84 / n_eff
+    inside = thetas[costs <= costs[best] * (1.0 + tol)]
+    if len(inside):
+        theta_ci = max(theta_ci, float(max(inside.max() - theta, theta - inside.min())))
+    per_axis = [1.0 - float((res_mat[:, j] ** 2).sum()) / float(((d.v_meas[:, j] - d.v_meas[:, j].mean()) ** 2).sum())
+                if np.ptp(d.v_meas[:, j]) > 0 else nan for j in range(k)]
+    fit = VelocityFit(dead_time_s=theta, lag_s=tau, dead_time_ci_s=theta_ci, lag_ci_s=tau_ci, r2=r2,
+                      nrmse=nrmse, residual_autocorr=rho, n_effective=n_eff, first_order=(theta, tau),
+                      r2_per_axis=per_axis, **base)
+
+    # 2. the second-order report
+    fit.second_order, ssr2 = _fit_second_order(d, lim, theta, tau, sst, ratio)
+    so = fit.second_order
+    if (so is not None and so.at_bound is None and ssr2 <= lim.second_order_gain * ssr1
+            and so.dead_time_ci_s <= lim.max_dead_time_ci_s
+            and so.dominant_time_constant_ci_s <= lim.max_lag_ci_rel * so.dominant_time_constant_s):
+        fit.model = "second-order"
+        fit.dead_time_s, fit.lag_s = so.dead_time_s, so.dominant_time_constant_s
+        fit.dead_time_ci_s, fit.lag_ci_s = so.dead_time_ci_s, so.dominant_time_constant_ci_s
+        fit.r2 = so.r2
+        fit.nrmse = math.sqrt(max(ssr2, 0.0) / sst) if sst > 0 else nan
+
+    # 3. what the data do not support
+    lag_lo, lag_hi = lim.lag_bounds_s
+    other = _second_minimum(thetas, costs, best, max(tol, 0.02), 5 * lim.dead_time_grid_s)
+    if theta >= lim.max_dead_time_s - lim.dead_time_grid_s:
+        fit.refused = f"dead time at the search bound ({lim.max_dead_time_s:g} s)"
+    elif tau <= lag_lo * 1.02 or tau >= lag_hi * 0.98:
+        fit.refused = f"lag at a bound ({tau:.3f} s, bounds {lag_lo:g}-{lag_hi:g} s)"
+    elif not r2 >= lim.min_r2:
+        fit.refused = f"poor fit: R^2 {r2:.2f} below {lim.min_r2:g} (the model does not explain the velocity)"
+    elif other is not None:
+        fit.refused = (f"ambiguous dead time: {theta * 1000:.0f} ms and {other * 1000:.0f} ms fit about "
+                       f"as well (periodic excitation? add steps of different lengths)")
+    elif fit.dead_time_ci_s > lim.max_dead_time_ci_s:
+        fit.refused = (f"dead time not confident: +/- {fit.dead_time_ci_s * 1000:.0f} ms "
+                       f"(limit {lim.max_dead_time_ci_s * 1000:.0f} ms)")
+    elif fit.lag_ci_s > lim.max_lag_ci_rel * fit.lag_s:
+        fit.refused = (f"lag not confident: +/- {100 * fit.lag_ci_s / fit.lag_s:.0f} % "
+                       f"(limit {100 * lim.max_lag_ci_rel:.0f} %)")
+    return fit
+
+
+def _fit_second_order(d: _Data, lim: FitLimits, theta1: float, tau1: float, sst: float,
+                      ratio: float) -> tuple[SecondOrderFit | None, float]:
+    """Dead time + second order, started from the first-order fit: a coarse dead-time grid
+    below it (a second order explains part of the apparent dead time), then joint refinement."""
+    n, k = d.v_meas.shape
+    wlo, whi = lim.wn_bounds_rad_s
+    zlo, zhi = lim.zeta_bounds
+
+    def res2(x, th=None):
+        theta = x[0] if th is None else th
+        off = 1 if th is None else 0
+        wn, zeta = math.exp(x[off]), x[off + 1]
+        return _residuals(d, theta, second_order_filter(wn, zeta, d.dt_s), d.v0 if th is not None else x[off + 2:])
+
+    best = None
+    for th in np.arange(max(0.0, theta1 - 0.2), theta1 + 0.021, 0.02):
+        for z0 in (0.5, 1.0):
+            x0 = np.array([math.log(min(max(2.0 / tau1, wlo * 1.01), whi * 0.99)), z0])
+            s = optimize.least_squares(res2, x0, args=(th,), bounds=([math.log(wlo), zlo], [math.log(whi), zhi]),
+                                       max_nfev=40)
+            if best is None or s.cost < best[0]:
+                best = (s.cost, th, s.x)
+    _, th, (lwn, zeta) = best
+    x0 = np.concatenate(([th, lwn, zeta], d.v0))
+    lo = np.concatenate(([0.0, math.log(wlo), zlo], np.full(k, -np.inf)))
+    hi = np.concatenate(([lim.max_dead_time_s, math.log(whi), zhi], np.full(k, np.inf)))
+    try:
+        sol = optimize.least_squares(res2, np.clip(x0, lo + 1e-9, hi - 1e-9), bounds=(lo, hi),
+                                     diff_step=np.concatenate(([1e-3 / max(th, 1e-2)], np.full(k + 2, 1e-4))),
+                                     x_scale=np.concatenate(([0.05, 0.1, 0.1], np.full(k, 0.1))))
+    except ValueError:
+        return None, math.inf
+    theta, wn, zeta = float(sol.x[0]), math.exp(sol.x[1]), float(sol.x[2])
+    ssr = float(np.dot(sol.fun, sol.fun))
+    t63, overshoot = step_response_t63(wn, zeta)
+    cov = _jacobian_cov(sol.fun, sol.jac, ratio)
+    # the dominant time constant's interval: its gradient in (log wn, zeta), by differences
+    h = 1e-4
+    g = np.array([(step_response_t63(wn * math.exp(h), zeta)[0] - t63) / h,
+                  (step_response_t63(wn, min(zeta + h, zhi))[0] - t63) / h])
+    t63_ci = 1.96 * math.sqrt(max(float(g @ cov[1:3, 1:3] @ g), 0.0))
+    at = None
+    if wn <= wlo * 1.02 or wn >= whi * 0.98:
+        at = f"wn {wn:.2f} rad/s"
+    elif zeta <= zlo * 1.02 or zeta >= zhi * 0.98:
+        at = f"zeta {zeta:.2f}"
+    elif theta >= lim.max_dead_time_s - lim.dead_time_grid_s:
+        at = f"dead time {theta:.2f} s"
+    so = SecondOrderFit(dead_time_s=theta, wn_rad_s=wn, zeta=zeta, dominant_time_constant_s=t63,
+                        overshoot=overshoot, r2=1.0 - ssr / sst if sst > 0 else math.nan,
+                        dead_time_ci_s=1.96 * math.sqrt(max(cov[0, 0], 0.0)),
+                        dominant_time_constant_ci_s=t63_ci, at_bound=at)
+    return so, ssr
+
+
+# -- the excitation ------------------------------------------------------------------------------
+
+def step_excitation(speed_m_s: float, duration_s: float = 10.0, axes: int = 2,
+                    lead_s: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A bounded step sequence for identification: ``(t_s, v_cmd)`` breakpoints (each row holds
+    until the next; the last is zero).
+
+    ``lead_s`` of hold first (the response starts from rest at a known setpoint), then per
+    horizontal axis in turn the steps 0 -> +v -> 0 -> -v -> 0, of unequal lengths (1 : 1.4 :
+    1 : 1.4, no period for the dead time to alias with). Every setpoint is at most ``speed_m_s``
+    and each axis's steps integrate to zero: the vehicle ends where it started (up to the
+    lag's transients, which cancel too for a linear loop).
+    """
+    if not (speed_m_s > 0 and duration_s > lead_s):
+        raise ValueError("the excitation needs a positive speed and a duration beyond its lead")
+    per_axis = (duration_s - lead_s) / axes
+    unit = per_axis / 4.8
+    pattern = ((1.0, 1.0), (0.0, 1.4), (-1.0, 1.0), (0.0, 1.4))
+    t, rows = [0.0], [np.zeros(axes)]
+    now = lead_s
+    for ax in range(axes):
+        for sign, length in pattern:
+            row = np.zeros(axes)
+            row[ax] = sign * speed_m_s
+            t.append(now)
+            rows.append(row)
+            now += length * unit
+    return np.array(t), np.array(rows)
+
+
+def excitation_at(schedule: tuple[np.ndarray, np.ndarray], t_s: float) -> np.ndarray:
+    """The setpoint of a :func:`step_excitation` schedule at ``t_s`` from its start."""
+    t, rows = schedule
+    return rows[max(0, int(np.searchsorted(t, t_s, side="right")) - 1)]
