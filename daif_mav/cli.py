@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "replay": "daif_mav.viz.replay",
     "sweep": "daif_mav.sim.sweep",
     "proxy": "daif_mav.link.proxy",
+    "identify": "daif_mav.companion.identify",
 }
 
 

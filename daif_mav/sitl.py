@@ -20,19 +20,21 @@ class Flight:
     emulator: object
 
 
-async def fly_sitl(cfg: CompanionConfig, emulator_config, sink=None, during=None) -> Flight:
+async def fly_sitl(cfg: CompanionConfig, emulator_config, sink=None, during=None,
+                   companion_class=Companion) -> Flight:
     """Fly ``cfg`` (its ``connect`` is replaced by a free loopback port) against an emulator
     built from ``emulator_config`` (an ``EmulatorConfig`` whose ``connect`` is filled in).
 
     ``during(companion, emulator)``, if given, is a coroutine run alongside the flight (to change
     the link mid-flight, say). Ground truth and the configured latency go to the dashboard.
+    ``companion_class``: a :class:`Companion` subclass to fly instead (e.g. identification's).
     """
     from daif_mav.sim.emulator.emulator import Emulator
 
     cfg.connect = "udpin://127.0.0.1:0"
     link = emulator_config.link
     holder = {}
-    companion = Companion(cfg, sink=sink, truth=lambda: holder["emu"].truth(),
+    companion = companion_class(cfg, sink=sink, truth=lambda: holder["emu"].truth(),
                           configured_delay_s=link.latency_up_s + link.latency_down_s)
     task = asyncio.create_task(fly(companion))
     while companion.ep is None:

@@ -13,6 +13,8 @@ from daif_mav.core import CONTROLLERS, WaypointPath, line_path, paper_line
 from daif_mav.link import parse_connection
 from daif_mav.link.signing import load_signing_key
 
+from .profile_file import ProfileError, load_profile
+
 SETPOINTS = ("velocity", "acceleration")
 AUTOPILOTS = ("auto", "px4", "ardupilot")
 
@@ -49,6 +51,7 @@ class CompanionConfig:
     settle: float = 5.0
     k1: float | None = None
     k2: float | None = None
+    profile: str | None = None
     model_lag: float | None = None
     model_dead_time: float | None = None
     disturbance_rw: float | None = None
@@ -105,6 +108,18 @@ class CompanionConfig:
                 raise ConfigError(f"--signing-key: {exc}") from None
         if self.viewer not in (None, "spawn", "serve"):
             raise ConfigError(f"--viewer must be spawn or serve, got {self.viewer!r}")
+        self.profile_values = None  # the --profile file's validated numbers
+        if self.profile is not None:
+            try:
+                self.profile_values = load_profile(self.profile)
+            except ProfileError as exc:
+                raise ConfigError(str(exc)) from None
+            ap = self.profile_values.get("autopilot")
+            if ap is not None and self.autopilot not in ("auto", ap):
+                raise ConfigError(f"--profile {self.profile}: identified on {ap}, but --autopilot is {self.autopilot}")
+            if self.setpoint != self.profile_values["setpoint"]:
+                raise ConfigError(f"--profile {self.profile}: identified with {self.profile_values['setpoint']} "
+                                  f"setpoints, but --setpoint is {self.setpoint}")
         try:
             self.make_path()
         except (OSError, ValueError) as exc:
@@ -155,6 +170,7 @@ HELP = {
     "settle": "metrics ignore the first seconds of tracking (default 5)",
     "k1": "override the PI integral gain of the setpoint profile",
     "k2": "override the PI proportional gain of the setpoint profile",
+    "profile": "a profile TOML written by `daif-mav identify`: its dead_time_s and lag_s replace the built-in profile's (--model-lag / --model-dead-time still win)",
     "model_lag": "override the modelled velocity-loop lag, s",
     "model_dead_time": "override the modelled autopilot dead time, s",
     "disturbance_rw": "daif+: random-walk density of the inferred disturbance, (m/s^2)^2/s (default 1e-4: slow beside the loop)",
@@ -163,10 +179,14 @@ HELP = {
 }
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """One option per CompanionConfig field; defaults are None so a config file can fill them."""
-    p.add_argument("--config", help="TOML file whose keys match these options (command line wins)")
+def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
+    """One option per CompanionConfig field (``only``: just those, no --config); defaults are
+    None so a config file can fill them."""
+    if only is None:
+        p.add_argument("--config", help="TOML file whose keys match these options (command line wins)")
     for f in fields(CompanionConfig):
+        if only is not None and f.name not in only:
+            continue
         flag = "--" + f.name.replace("_", "-")
         if f.type in (bool, "bool"):
             p.add_argument(flag, action="store_true", default=None, help=HELP[f.name])

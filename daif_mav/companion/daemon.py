@@ -540,6 +540,9 @@ class Companion:
     def _profile(self):
         prof = PROFILES[(self.flavour, self.cfg.setpoint)]
         changes = {}
+        identified = getattr(self.cfg, "profile_values", None)
+        if identified is not None:  # --profile FILE (validated with the options)
+            changes["lag_s"], changes["dead_time_s"] = identified["lag_s"], identified["dead_time_s"]
         if self.cfg.model_lag is not None:
             changes["lag_s"] = self.cfg.model_lag
         if self.cfg.model_dead_time is not None:
@@ -571,8 +574,10 @@ class Companion:
             await self._wait_ready(lambda: self.clock.synced, ready_by, "TIMESYNC replies")
             self.say(f"link delay ~{self.clock.one_way_s * 1000:.0f} ms each way (clock rate x{self.clock.rate:.2f})", "delay")
         profile = self._profile()
-        self.flight = FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude,
-                                 cfg.max_speed, cfg.max_accel)
+        if getattr(cfg, "profile_values", None) is not None:
+            self.say(f"model from --profile {cfg.profile}: dead time {profile.dead_time_s * 1000:.0f} ms, "
+                     f"lag {profile.lag_s * 1000:.0f} ms")
+        self.flight = self._make_flight(profile)
         self._mask = {"velocity": MASK_VELOCITY, "acceleration": MASK_ACCELERATION}.get(
             self.flight.kind, MASK_POS_VEL)
         if self.sink is not None:
@@ -591,6 +596,11 @@ class Companion:
         self.phase = TRACKING
         self.say(f"tracking with {cfg.controller} ({profile.setpoint} setpoints)", "mode")
         await self._stop.wait()
+
+    def _make_flight(self, profile) -> FlightLoop:
+        """What flies once tracking starts (a subclass may fly something else, e.g. an excitation)."""
+        cfg = self.cfg
+        return FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude, cfg.max_speed, cfg.max_accel)
 
     def _airborne(self) -> bool:
         """In the air, by EXTENDED_SYS_STATE where the autopilot sends it, else by altitude."""

@@ -98,7 +98,7 @@ class VelocityFit:
     r2: float
     nrmse: float
     residual_autocorr: float  # lag-1 autocorrelation of the residuals (0: white)
-    n_samples: int
+    n_samples: int            # measurement instants (each with every axis)
     n_effective: float
     span_s: float
     excitation_m_s: float
@@ -316,7 +316,7 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
     n, k = d.v_meas.shape
     span = float(d.t_meas[-1] - d.t_meas[0]) if n else 0.0
     excitation = float(np.ptp(d.u_grid, axis=0).max()) if n else 0.0
-    base = dict(n_samples=n * k, span_s=span, excitation_m_s=excitation)
+    base = dict(n_samples=n, span_s=span, excitation_m_s=excitation)
     nan = math.nan
 
     def refuse(why: str, **kw) -> VelocityFit:

@@ -1,0 +1,269 @@
+"""Velocity setpoints and measured velocities out of flight logs, for identification.
+
+Three formats, each giving :class:`VelocityData` (horizontal N, E; autopilot seconds):
+
+* ``.tlog`` (the companion's ``--tlog``, a GCS's): SET_POSITION_TARGET_LOCAL_NED with a velocity
+  mask sent to the autopilot, LOCAL_POSITION_NED received, while the autopilot was armed in
+  OFFBOARD / GUIDED. The setpoints' times at the autopilot are their send times mapped to its
+  clock with the log's own TIMESYNC round trips, plus half the median round trip (the uplink, as
+  the companion estimates it): the fitted dead time is then the autopilot's, the link's delay
+  apart. Without TIMESYNC in the log the mapping comes from the telemetry (received time vs
+  its stamp), and the dead time includes the link's round trip (said in ``notes``).
+* ArduPilot ``.bin`` (DFReader): GUIP (the GUIDED velocity target, logged when the setpoint
+  arrives) against PSCN.VN / PSCE.VE (the EKF velocity the position controller uses), in GUIDED.
+* PX4 ``.ulg`` (``pyulog``): trajectory_setpoint velocity (what the velocity controller is
+  asked, in any mode: OFFBOARD or the autopilot's own flight tasks) against
+  vehicle_local_position vx, vy.
+
+The longest stretch of streamed velocity setpoints (no gap over ``MAX_GAP_S``) is used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from daif_mav.link import modes
+
+#: setpoints further apart than this (autopilot s) split the log into stretches
+MAX_GAP_S = 0.5
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: position and acceleration ignored, velocity used
+_POS_IGNORED, _VEL_IGNORED, _ACC_IGNORED = 0x7, 0x38, 0x1C0
+
+
+class LogError(ValueError):
+    """A log that cannot be read or holds nothing to identify from: one line."""
+
+
+@dataclass
+class VelocityData:
+    """What the fit needs (:func:`daif_mav.core.identify.fit_velocity_loop`), and where it came from."""
+
+    t_s: np.ndarray        # measurement times, autopilot s
+    v_meas: np.ndarray     # (n, 2) measured velocity N, E
+    t_cmd_s: np.ndarray    # when each setpoint took effect at the autopilot (its arrival), s
+    v_cmd: np.ndarray      # (m, 2) the setpoints N, E
+    source: str
+    autopilot: str | None = None
+    link_one_way_s: float | None = None   # the link's delay kept out of the dead time
+    dead_time_includes: str = "the autopilot only (from the setpoint's arrival)"
+    notes: list = field(default_factory=list)
+
+    def window(self, unusable: np.ndarray | None = None, max_gap_s: float = MAX_GAP_S) -> "VelocityData":
+        """The longest stretch of streamed setpoints, with the measurements inside it.
+
+        ``unusable``: a mask over all the log's setpoints (of which ``t_cmd_s`` holds the usable
+        ones, in order) marking those of another kind or outside the mode: they end a stretch."""
+        t = self.t_cmd_s
+        if len(t) == 0:
+            raise LogError(f"{self.source}: no velocity setpoints")
+        split = np.diff(t) > max_gap_s
+        if unusable is not None:
+            split |= np.diff(np.cumsum(unusable)[~unusable]) != 0
+        cuts = np.flatnonzero(split) + 1
+        starts = np.concatenate(([0], cuts))
+        ends = np.concatenate((cuts, [len(t)]))
+        i = int(np.argmax(t[ends - 1] - t[starts]))
+        a, b = starts[i], ends[i]
+        t0, t1 = t[a], t[b - 1] + min(max_gap_s, 0.5)
+        keep = (self.t_s >= t0) & (self.t_s <= t1)
+        if len(starts) > 1:
+            self.notes.append(f"used the longest of {len(starts)} stretches of setpoints "
+                              f"({t1 - t0:.1f} s from t = {t0:.1f} s)")
+        return VelocityData(self.t_s[keep], self.v_meas[keep], t[a:b], self.v_cmd[a:b], self.source,
+                            self.autopilot, self.link_one_way_s, self.dead_time_includes, self.notes)
+
+
+def read_log(path: str) -> VelocityData:
+    """By extension: .tlog, .bin (ArduPilot dataflash), .ulg (PX4)."""
+    p = Path(path)
+    if not p.is_file():
+        raise LogError(f"--log {path}: no such file")
+    ext = p.suffix.lower()
+    if ext == ".tlog":
+        return read_tlog(path)
+    if ext in (".bin", ".log"):
+        return read_dataflash(path)
+    if ext == ".ulg":
+        return read_ulog(path)
+    raise LogError(f"--log {path}: unknown log type {ext!r} (expected .tlog, .bin or .ulg)")
+
+
+# -- tlog ------------------------------------------------------------------------------------------
+
+def read_tlog(path: str) -> VelocityData:
+    from pymavlink import mavutil
+
+    try:
+        log = mavutil.mavlogfile(path, notimestamps=False, dialect="ardupilotmega")
+    except OSError as exc:
+        raise LogError(f"--log {path}: {exc.strerror or exc}") from None
+    ap_sys = flavour = None
+    hb = []        # (unix s, mode name, armed)
+    pos = []       # (stamp s, vx, vy, unix s received)
+    sp = []        # (unix s sent, vx, vy, commander sysid)
+    requests = {}  # (commander sysid, ts1) -> unix s sent
+    pairs = []     # (unix sent, unix received, remote s)
+    while True:
+        try:
+            m = log.recv_msg()
+        except Exception:  # a truncated or corrupt record ends the log
+            break
+        if m is None:
+            break
+        kind = m.get_type()
+        ts = m._timestamp
+        src = m.get_srcSystem()
+        if kind == "HEARTBEAT":
+            if ap_sys is None and m.autopilot != mavutil.mavlink.MAV_AUTOPILOT_INVALID and m.type != mavutil.mavlink.MAV_TYPE_GCS:
+                ap_sys = src
+                flavour = modes.flavour_of(m.autopilot)
+            if src == ap_sys and m.get_srcComponent() == 1 and flavour is not None:
+                hb.append((ts, modes.mode_name(flavour, m.custom_mode),
+                           bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)))
+        elif ap_sys is None:
+            continue
+        elif kind == "LOCAL_POSITION_NED" and src == ap_sys:
+            pos.append((m.time_boot_ms / 1000.0, m.vx, m.vy, ts))
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and m.target_system == ap_sys and src != ap_sys:
+            mask = m.type_mask
+            if (mask & _POS_IGNORED) == _POS_IGNORED and not mask & _VEL_IGNORED and (mask & _ACC_IGNORED) == _ACC_IGNORED:
+                sp.append((ts, m.vx, m.vy, src))
+            else:
+                sp.append((ts, math.nan, math.nan, src))  # not a velocity setpoint: a gap
+        elif kind == "TIMESYNC":
+            if m.tc1 == 0 and src != ap_sys:
+                requests[(src, m.ts1)] = ts
+            elif m.tc1 != 0 and src == ap_sys:
+                for key in [k for k in requests if k[1] == m.ts1][:1]:
+                    pairs.append((requests.pop(key), ts, m.tc1 / 1e9))
+    if ap_sys is None:
+        raise LogError(f"--log {path}: no autopilot HEARTBEAT in the log")
+    if not pos:
+        raise LogError(f"--log {path}: no LOCAL_POSITION_NED from the autopilot (system {ap_sys})")
+    if not sp:
+        raise LogError(f"--log {path}: no SET_POSITION_TARGET_LOCAL_NED sent to the autopilot")
+    P = np.array(pos)
+    S = np.array([s[:3] for s in sp])
+    want = modes.SETPOINT_MODE.get(flavour or "px4")
+    notes = []
+    # the setpoints that count: sent while the autopilot was armed in OFFBOARD / GUIDED
+    if hb:
+        H = sorted(hb)
+        hb_t = np.array([h[0] for h in H])
+        ok_hb = np.array([h[1] == want and h[2] for h in H])
+        j = np.searchsorted(hb_t, S[:, 0], side="right") - 1
+        in_mode = (j >= 0) & ok_hb[np.clip(j, 0, None)]
+        S[~in_mode, 1:] = math.nan
+    # the autopilot's clock against the log's (wall) clock
+    if len(pairs) >= 3:
+        A = np.array(pairs)
+        mid, rtt, remote = (A[:, 0] + A[:, 1]) / 2, A[:, 1] - A[:, 0], A[:, 2]
+        rate = _slope(mid, remote)
+        offset = float(np.median(remote - rate * mid))
+        one_way = rate * float(np.median(rtt)) / 2.0
+        t_cmd = rate * S[:, 0] + offset + one_way
+        includes = "the autopilot only (the link's delay, from the log's TIMESYNC, kept apart)"
+    else:
+        # telemetry: stamp = remote(received) - downlink; the lower envelope of the lag
+        rate = _slope(P[:, 3], P[:, 0])
+        offset = float(np.max(P[:, 0] - rate * P[:, 3]))
+        one_way = None
+        t_cmd = rate * S[:, 0] + offset
+        includes = "the autopilot and the link's round trip (no TIMESYNC in the log)"
+        notes.append("no TIMESYNC round trips in the log: the dead time includes the link's delay both ways")
+    good = np.isfinite(S[:, 1])
+    if not good.any():
+        raise LogError(f"--log {path}: no velocity setpoints while the autopilot was armed in {want}")
+    data = VelocityData(P[:, 0], P[:, 1:3], t_cmd[good], S[good, 1:3], f"tlog {path}", flavour, one_way,
+                        includes, notes)
+    return data.window(~good)
+
+
+def _slope(x: np.ndarray, y: np.ndarray) -> float:
+    """The clock rate: least squares slope (1 when the span is too short to tell)."""
+    if len(x) < 2 or np.ptp(x) < 1.0:
+        return 1.0
+    return float(np.polyfit(x - x.mean(), y, 1)[0])
+
+
+# -- ArduPilot dataflash -----------------------------------------------------------------------------
+
+GUIDED_VELACCEL = 4   # ModeGuided::SubMode::VelAccel
+GUIDED_MODE_NUMBER = 4
+
+
+def read_dataflash(path: str) -> VelocityData:
+    from pymavlink import DFReader
+
+    try:
+        log = DFReader.DFReader_binary(path, zero_time_base=True)
+    except Exception as exc:  # DFReader raises what its parser meets
+        raise LogError(f"--log {path}: not an ArduPilot dataflash log ({exc})") from None
+    guip, pn, pe, mode = [], {}, {}, []
+    while True:
+        try:
+            m = log.recv_match(type=["GUIP", "PSCN", "PSCE", "MODE"])
+        except Exception:
+            break
+        if m is None:
+            break
+        kind = m.get_type()
+        t = m.TimeUS / 1e6
+        if kind == "GUIP":
+            guip.append((t, m.Type, m.vX, m.vY))
+        elif kind == "PSCN":
+            pn[m.TimeUS] = m.VN
+        elif kind == "PSCE":
+            pe[m.TimeUS] = m.VE
+        elif kind == "MODE":
+            mode.append((t, m.Mode))
+    both = sorted(set(pn) & set(pe))
+    if not both:
+        raise LogError(f"--log {path}: no PSCN/PSCE (position controller) messages")
+    t_meas = np.array(both) / 1e6
+    v_meas = np.array([(pn[k], pe[k]) for k in both])
+    G = np.array(guip) if guip else np.zeros((0, 4))
+    good = G[:, 1] == GUIDED_VELACCEL if len(G) else np.zeros(0, bool)
+    if mode and len(G):
+        M = np.array(mode)
+        j = np.searchsorted(M[:, 0], G[:, 0], side="right") - 1
+        good &= (j >= 0) & (M[np.clip(j, 0, None), 1] == GUIDED_MODE_NUMBER)
+    if not good.any():
+        raise LogError(f"--log {path}: no GUIDED velocity targets (GUIP) in the log")
+    data = VelocityData(t_meas, v_meas, G[good, 0], G[good][:, 2:4], f"ArduPilot log {path}", "ardupilot",
+                        None, "the autopilot only (GUIP is logged when the setpoint arrives)")
+    return data.window(~good)
+
+
+# -- PX4 ULog ------------------------------------------------------------------------------------------
+
+def read_ulog(path: str) -> VelocityData:
+    try:
+        from pyulog import ULog
+    except ImportError:
+        raise LogError(f"--log {path}: reading PX4 logs needs pyulog (pip install pyulog)") from None
+    try:
+        ulog = ULog(path, ["trajectory_setpoint", "vehicle_local_position"])
+    except Exception as exc:
+        raise LogError(f"--log {path}: not a readable ULog ({exc})") from None
+    topics = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
+    if "vehicle_local_position" not in topics or "trajectory_setpoint" not in topics:
+        raise LogError(f"--log {path}: needs the trajectory_setpoint and vehicle_local_position topics")
+    lp, sp = topics["vehicle_local_position"], topics["trajectory_setpoint"]
+    vx = sp.get("velocity[0]", sp.get("vx"))
+    vy = sp.get("velocity[1]", sp.get("vy"))
+    if vx is None or vy is None:
+        raise LogError(f"--log {path}: trajectory_setpoint has no velocity fields")
+    t_cmd = sp["timestamp"] / 1e6
+    v_cmd = np.column_stack((vx, vy)).astype(float)
+    good = np.isfinite(v_cmd).all(axis=1)
+    if not good.any():
+        raise LogError(f"--log {path}: no velocity setpoints (all NaN: position-only control)")
+    data = VelocityData(lp["timestamp"] / 1e6, np.column_stack((lp["vx"], lp["vy"])).astype(float),
+                        t_cmd[good], v_cmd[good], f"PX4 log {path}", "px4", None,
+                        "the autopilot only (trajectory_setpoint is published when the setpoint arrives)")
+    return data.window(~good)
