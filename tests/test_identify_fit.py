@@ -146,3 +146,21 @@ def test_refuses_a_lag_at_its_bound():
     t, v = fly(sched, 0.1, first_order_filter(30.0, 0.001), seed=4, noise=0.002)
     fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], limits=FitLimits(min_r2=0.0))
     assert not fit.ok and ("lag at a bound" in fit.refused or "not confident" in fit.refused), fit.refused
+
+
+@pytest.mark.parametrize("wn,zeta", [(5.0, 0.3), (5.0, 1.0), (5.0, 2.5), (40.0, 0.7)])
+def test_second_order_filter_samples_the_closed_form_step_response(wn, zeta):
+    from daif_mav.core.identify import second_order_step
+    y = signal.lfilter(*second_order_filter(wn, zeta, 0.005), np.ones(400))
+    assert np.abs(y - second_order_step(wn, zeta, 0.005 * np.arange(400))).max() < 1e-9
+
+
+def test_a_gust_the_setpoints_did_not_cause_is_left_out():
+    sched = step_excitation(1.0, 10.0)
+    t, v = fly(sched, 0.2, first_order_filter(0.4, 0.001), seed=6, duration_s=14.0)
+    gust = (t > 11.0) & (t < 12.5)
+    v[gust, 1] += 0.4 * np.sin(np.pi * (t[gust] - 11.0) / 1.5)  # pushed sideways for 1.5 s
+    fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
+    assert fit.ok, fit.refused
+    assert 1.0 <= fit.excluded_s <= 5.0
+    assert abs(fit.dead_time_s - 0.2) < 0.02 and abs(fit.lag_s / 0.4 - 1) < 0.15

@@ -594,7 +594,7 @@ class Companion:
         self._t_track0 = self._last_t_s
         self.flight.begin(self._t_track0)
         self.phase = TRACKING
-        self.say(f"tracking with {cfg.controller} ({profile.setpoint} setpoints)", "mode")
+        self.say(f"tracking with {self.flight.name} ({profile.setpoint} setpoints)", "mode")
         await self._stop.wait()
 
     def _make_flight(self, profile) -> FlightLoop:

@@ -98,7 +98,7 @@ def read_tlog(path: str) -> VelocityData:
     from pymavlink import mavutil
 
     try:
-        log = mavutil.mavlogfile(path, notimestamps=False, dialect="ardupilotmega")
+        log = mavutil.mavlogfile(path, notimestamps=False)
     except OSError as exc:
         raise LogError(f"--log {path}: {exc.strerror or exc}") from None
     ap_sys = flavour = None

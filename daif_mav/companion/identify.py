@@ -162,6 +162,8 @@ def human_summary(fit, data: VelocityData) -> str:
                          (f"; second order: {so.dead_time_s * 1000:.0f} ms, wn {so.wn_rad_s:.2f} rad/s, "
                           f"zeta {so.zeta:.2f}, overshoot {100 * so.overshoot:.0f} %, R^2 {so.r2:.3f}"
                           if so is not None else ""))
+    if fit.excluded_s > 0:
+        lines.append(f"  left out {fit.excluded_s:.1f} s of disturbance the setpoints did not cause (a gust?)")
     if data.link_one_way_s is not None:
         lines.append(f"  link: {data.link_one_way_s * 1000:.0f} ms each way (TIMESYNC), not in the dead time")
     for note in data.notes:

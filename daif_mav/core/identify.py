@@ -50,7 +50,7 @@ class FitLimits:
 
     dt_s: float = 0.005                  # simulation grid
     max_dead_time_s: float = 1.0         # dead time searched in [0, max]
-    dead_time_grid_s: float = 0.01       # profile grid step
+    dead_time_grid_s: float = 0.02       # profile grid step (refined 4x around its minimum)
     lag_bounds_s: tuple[float, float] = (0.01, 5.0)
     wn_bounds_rad_s: tuple[float, float] = (0.3, 60.0)
     zeta_bounds: tuple[float, float] = (0.1, 3.0)
@@ -63,6 +63,12 @@ class FitLimits:
     #: the second-order model is preferred when it leaves at most this fraction of the
     #: first-order model's residual sum of squares
     second_order_gain: float = 0.8
+    #: disturbances: windows of this length whose RMS residual exceeds this factor times the
+    #: median window's (and the floor) are left out, up to this fraction of the data
+    disturbance_window_s: float = 1.0
+    disturbance_factor: float = 4.0
+    disturbance_floor_m_s: float = 0.05
+    max_excluded: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -106,6 +112,7 @@ class VelocityFit:
     first_order: tuple[float, float] = (math.nan, math.nan)
     second_order: SecondOrderFit | None = None
     r2_per_axis: list = field(default_factory=list)
+    excluded_s: float = 0.0   # seconds left out as disturbances the setpoints did not cause
     refused: str | None = None
 
     @property
@@ -116,7 +123,7 @@ class VelocityFit:
         """Plain numbers (JSON / TOML ready)."""
         d = {k: getattr(self, k) for k in (
             "dead_time_s", "lag_s", "dead_time_ci_s", "lag_ci_s", "r2", "nrmse", "residual_autocorr",
-            "n_samples", "n_effective", "span_s", "excitation_m_s", "model")}
+            "n_samples", "n_effective", "span_s", "excitation_m_s", "excluded_s", "model")}
         d["first_order_dead_time_s"], d["first_order_lag_s"] = self.first_order
         d["r2_per_axis"] = list(self.r2_per_axis)
         if self.second_order is not None:
@@ -136,15 +143,26 @@ def first_order_filter(tau_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarra
     return np.array([0.0, 1.0 - e]), np.array([1.0, -e])
 
 
+def second_order_step(wn_rad_s: float, zeta: float, t_s):
+    """The unit step response of wn^2 / (s^2 + 2 zeta wn s + wn^2) at ``t_s`` (closed form)."""
+    t = np.asarray(t_s, dtype=float)
+    if abs(zeta - 1.0) < 1e-6:
+        return 1.0 - (1.0 + wn_rad_s * t) * np.exp(-wn_rad_s * t)
+    root = wn_rad_s * np.sqrt(complex(zeta * zeta - 1.0))
+    s1, s2 = -zeta * wn_rad_s + root, -zeta * wn_rad_s - root
+    return np.real(1.0 + (s2 * np.exp(s1 * t) - s1 * np.exp(s2 * t)) / (s1 - s2))
+
+
 def second_order_filter(wn_rad_s: float, zeta: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """(b, a) of wn^2 / (s^2 + 2 zeta wn s + wn^2), exact ZOH discretisation, unit DC gain."""
-    A = np.array([[0.0, 1.0], [-wn_rad_s ** 2, -2.0 * zeta * wn_rad_s]])
-    B = np.array([[0.0], [wn_rad_s ** 2]])
-    C = np.array([[1.0, 0.0]])
-    Ad, Bd, Cd, Dd, _ = signal.cont2discrete((A, B, C, np.zeros((1, 1))), dt_s, method="zoh")
-    num, den = signal.ss2tf(Ad, Bd, Cd, Dd)
-    b, a = np.ravel(num), np.ravel(den)
-    return b / (b.sum() / a.sum()), a  # exact unit gain (rounding)
+    """(b, a) of wn^2 / (s^2 + 2 zeta wn s + wn^2), exact ZOH discretisation, unit DC gain:
+    the poles are exp(s_i dt), the numerator matches the step response's first two samples."""
+    root = wn_rad_s * np.sqrt(complex(zeta * zeta - 1.0))
+    p1, p2 = np.exp((-zeta * wn_rad_s + root) * dt_s), np.exp((-zeta * wn_rad_s - root) * dt_s)
+    a1, a2 = -float(np.real(p1 + p2)), float(np.real(p1 * p2))
+    y1, y2 = second_order_step(wn_rad_s, zeta, [dt_s, 2.0 * dt_s])
+    b1 = y1
+    b2 = (1.0 + a1 + a2) - b1  # unit DC gain (y2 + a1 y1 - b1, without its rounding)
+    return np.array([0.0, b1, b2]), np.array([1.0, a1, a2])
 
 
 def delayed(u: np.ndarray, delay_s: float, dt_s: float) -> np.ndarray:
@@ -190,6 +208,11 @@ class _Data:
     v_meas: np.ndarray
     dt_s: float
     v0: np.ndarray  # the initial velocity from the first samples (start of the refinement)
+    w: np.ndarray = None  # 0/1 weight per measurement (0: left out, a disturbance)
+
+    def __post_init__(self):
+        if self.w is None:
+            self.w = np.ones(len(self.t_meas))
 
     def model_at_meas(self, v_grid: np.ndarray) -> np.ndarray:
         pos = (self.t_meas - self.t_grid[0]) / self.dt_s
@@ -252,8 +275,8 @@ def _ar1(res: np.ndarray) -> float:
     return num / den if den > 0 else 0.0
 
 
-def _jacobian_cov(res, jac, n_eff_ratio) -> np.ndarray:
-    n, p = jac.shape
+def _jacobian_cov(res, jac, n_eff_ratio, n: int) -> np.ndarray:
+    p = jac.shape[1]
     s2 = float(np.dot(res, res)) / max(n - p, 1)
     try:
         cov = np.linalg.pinv(jac.T @ jac) * s2
@@ -264,8 +287,9 @@ def _jacobian_cov(res, jac, n_eff_ratio) -> np.ndarray:
 
 # -- the fits -----------------------------------------------------------------------------------
 
-def _residuals(d: _Data, dead_time_s: float, filt, v0) -> np.ndarray:
-    return (d.model_at_meas(simulate(d.u_grid, v0, dead_time_s, d.dt_s, filt)) - d.v_meas).ravel()
+def _residuals(d: _Data, dead_time_s: float, filt, v0, weighted: bool = True) -> np.ndarray:
+    r = d.model_at_meas(simulate(d.u_grid, v0, dead_time_s, d.dt_s, filt)) - d.v_meas
+    return (r * d.w[:, None] if weighted else r).ravel()
 
 
 def _profile_first_order(d: _Data, lim: FitLimits, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -282,17 +306,25 @@ def _profile_first_order(d: _Data, lim: FitLimits, thetas: np.ndarray) -> tuple[
     return costs, taus
 
 
-def _second_minimum(thetas, costs, best: int, tol: float, min_sep_s: float) -> float | None:
-    """A local minimum of the profile away from the best one that fits about as well."""
+def _profile_cost(d: _Data, lim: FitLimits, theta: float) -> float:
+    return float(_profile_first_order(d, lim, np.array([theta]))[0][0])
+
+
+def _second_minimum(d: _Data, lim: FitLimits, thetas, costs, best: int, tol: float,
+                    min_sep_s: float, candidates: int = 3) -> float | None:
+    """A local minimum of the dead-time profile, away from the best one, that fits about as
+    well once refined between its grid neighbours (the grid alone may straddle it)."""
     c = costs
-    for i in range(1, len(c) - 1):
-        if abs(thetas[i] - thetas[best]) < min_sep_s or i == best:
-            continue
-        if c[i] <= c[i - 1] and c[i] <= c[i + 1] and c[i] <= c[best] * (1.0 + tol):
+    local = [i for i in range(1, len(c) - 1)
+             if abs(thetas[i] - thetas[best]) >= min_sep_s and c[i] <= c[i - 1] and c[i] <= c[i + 1]]
+    for i in sorted(local, key=lambda i: c[i])[:candidates]:
+        res = optimize.minimize_scalar(lambda th: _profile_cost(d, lim, th), method="bounded",
+                                       bounds=(thetas[i - 1], thetas[i + 1]), options={"xatol": 1e-3})
+        if res.fun <= c[best] * (1.0 + tol):
             # a separate minimum: the profile rises between it and the best one
             a, b = sorted((i, best))
-            if c[a:b + 1].max() > c[i] * (1.0 + 0.5 * tol):
-                return float(thetas[i])
+            if c[a:b + 1].max() > res.fun * (1.0 + 0.5 * tol):
+                return float(res.x)
     return None
 
 
@@ -333,9 +365,61 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
         return refuse(f"too little excitation: the setpoint moves by at most {excitation:.3f} m/s "
                       f"(needs {lim.min_excitation_m_s:g} m/s of steps or sweeps)")
 
+    fit, res_mat, profile = _fit_pass(d, lim, base)
+    # 2. disturbances the setpoints did not cause (a gust): seconds whose residuals stand far
+    # above the rest are left out, and the fit is made again without them
+    # (repeated: a first fit the disturbance pulled off spreads its residuals everywhere)
+    for _ in range(4):
+        w = _undisturbed(d.t_meas, res_mat, lim)
+        if w is None or np.array_equal(w, d.w):
+            break
+        d.w = w
+        fit, res_mat, profile = _fit_pass(d, lim, base)
+    fit.excluded_s = float(span * (1.0 - d.w.mean()))
+    _judge(fit, lim, d, *profile)
+    return fit
+
+
+def _undisturbed(t: np.ndarray, res: np.ndarray, lim: FitLimits) -> np.ndarray | None:
+    """A 0/1 weight per measurement leaving out the seconds (and their neighbours) whose RMS
+    residual is over ``lim.disturbance_factor`` times the median second's; None when none is,
+    or when they would be over ``lim.max_excluded`` of the data (then the fit stands or falls
+    on all of it)."""
+    bins = np.floor((t - t[0]) / lim.disturbance_window_s).astype(int)
+    nb = int(bins.max()) + 1
+    if nb < 4:
+        return None
+    e2 = (res ** 2).sum(axis=1)
+    sums = np.bincount(bins, weights=e2, minlength=nb)
+    counts = np.bincount(bins, minlength=nb)
+    rms = np.sqrt(sums / np.maximum(counts, 1))
+    occupied = counts > 0
+    med = float(np.median(rms[occupied]))
+    bad = occupied & (rms > lim.disturbance_factor * med) & (rms > lim.disturbance_floor_m_s)
+    if not bad.any():
+        return None
+    bad = bad | np.roll(bad, 1) & (np.arange(nb) > 0) | np.roll(bad, -1) & (np.arange(nb) < nb - 1)
+    w = (~bad[bins]).astype(float)
+    if w.mean() < 1.0 - lim.max_excluded:
+        return None
+    return w
+
+
+def _fit_pass(d: _Data, lim: FitLimits, base: dict):
+    """One fit on the measurements weighted by ``d.w``: (fit, residual matrix, profile)."""
+    nan = math.nan
+    n, k = d.v_meas.shape
+    kept = d.w > 0
     # 1. the dead-time profile (first order), then the joint refinement
     thetas = np.arange(0.0, lim.max_dead_time_s + 1e-9, lim.dead_time_grid_s)
     costs, taus = _profile_first_order(d, lim, thetas)
+    # finer around the best grid point
+    fine = np.arange(-4, 5) * lim.dead_time_grid_s / 4 + thetas[int(np.argmin(costs))]
+    fine = fine[(fine >= 0) & (fine <= lim.max_dead_time_s) & ~np.isin(np.round(fine, 9), np.round(thetas, 9))]
+    fc, ft = _profile_first_order(d, lim, fine)
+    order = np.argsort(np.concatenate((thetas, fine)), kind="stable")
+    thetas = np.concatenate((thetas, fine))[order]
+    costs, taus = np.concatenate((costs, fc))[order], np.concatenate((taus, ft))[order]
     best = int(np.argmin(costs))
     x0 = np.concatenate(([thetas[best], math.log(taus[best])], d.v0))
     lo = np.concatenate(([0.0, math.log(lim.lag_bounds_s[0])], np.full(k, -np.inf)))
@@ -350,14 +434,17 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
     theta, tau = float(sol.x[0]), math.exp(sol.x[1])
     r = sol.fun
     ssr1 = float(np.dot(r, r))
-    res_mat = r.reshape(n, k)
-    sst = float(((d.v_meas - d.v_meas.mean(axis=0)) ** 2).sum())
+    res_all = _residuals(d, theta, first_order_filter(tau, d.dt_s), sol.x[2:], weighted=False).reshape(n, k)
+    res_mat = res_all[kept]
+    vm = d.v_meas[kept]
+    n_kept = len(vm)
+    sst = float(((vm - vm.mean(axis=0)) ** 2).sum())
     r2 = 1.0 - ssr1 / sst if sst > 0 else nan
-    nrmse = math.sqrt(ssr1 / (n * k)) / math.sqrt(sst / (n * k)) if sst > 0 else nan
+    nrmse = math.sqrt(ssr1 / sst) if sst > 0 else nan
     rho = _ar1(res_mat)
     ratio = (1.0 - max(rho, 0.0)) / (1.0 + max(rho, 0.0))  # AR(1) effective-sample fraction
-    n_eff = max(n * k * ratio, 1.0)
-    cov = _jacobian_cov(r, sol.jac, ratio)
+    n_eff = max(n_kept * k * ratio, 1.0)
+    cov = _jacobian_cov(r, sol.jac, ratio, n_kept * k)
     z = 1.96
     theta_ci = z * math.sqrt(max(cov[0, 0], 0.0))
     tau_ci = z * tau * math.sqrt(max(cov[1, 1], 0.0))  # d tau = tau d log tau
@@ -366,14 +453,14 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
     inside = thetas[costs <= costs[best] * (1.0 + tol)]
     if len(inside):
         theta_ci = max(theta_ci, float(max(inside.max() - theta, theta - inside.min())))
-    per_axis = [1.0 - float((res_mat[:, j] ** 2).sum()) / float(((d.v_meas[:, j] - d.v_meas[:, j].mean()) ** 2).sum())
-                if np.ptp(d.v_meas[:, j]) > 0 else nan for j in range(k)]
+    per_axis = [1.0 - float((res_mat[:, j] ** 2).sum()) / float(((vm[:, j] - vm[:, j].mean()) ** 2).sum())
+                if np.ptp(vm[:, j]) > 0 else nan for j in range(k)]
     fit = VelocityFit(dead_time_s=theta, lag_s=tau, dead_time_ci_s=theta_ci, lag_ci_s=tau_ci, r2=r2,
                       nrmse=nrmse, residual_autocorr=rho, n_effective=n_eff, first_order=(theta, tau),
                       r2_per_axis=per_axis, **base)
 
-    # 2. the second-order report
-    fit.second_order, ssr2 = _fit_second_order(d, lim, theta, tau, sst, ratio)
+    # the second-order report
+    fit.second_order, ssr2 = _fit_second_order(d, lim, theta, tau, sst, ratio, n_kept * k)
     so = fit.second_order
     if (so is not None and so.at_bound is None and ssr2 <= lim.second_order_gain * ssr1
             and so.dead_time_ci_s <= lim.max_dead_time_ci_s
@@ -383,10 +470,15 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
         fit.dead_time_ci_s, fit.lag_ci_s = so.dead_time_ci_s, so.dominant_time_constant_ci_s
         fit.r2 = so.r2
         fit.nrmse = math.sqrt(max(ssr2, 0.0) / sst) if sst > 0 else nan
+    return fit, res_all, (thetas, costs, best, tol)
 
-    # 3. what the data do not support
+
+def _judge(fit: VelocityFit, lim: FitLimits, d: _Data, thetas, costs, best, tol) -> None:
+    """Sets ``fit.refused`` when the data do not support the fit."""
+    theta, tau = fit.first_order
+    r2 = fit.r2
     lag_lo, lag_hi = lim.lag_bounds_s
-    other = _second_minimum(thetas, costs, best, max(tol, 0.02), 5 * lim.dead_time_grid_s)
+    other = _second_minimum(d, lim, thetas, costs, best, max(tol, 0.02), 5 * lim.dead_time_grid_s)
     if theta >= lim.max_dead_time_s - lim.dead_time_grid_s:
         fit.refused = f"dead time at the search bound ({lim.max_dead_time_s:g} s)"
     elif tau <= lag_lo * 1.02 or tau >= lag_hi * 0.98:
@@ -402,11 +494,10 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
     elif fit.lag_ci_s > lim.max_lag_ci_rel * fit.lag_s:
         fit.refused = (f"lag not confident: +/- {100 * fit.lag_ci_s / fit.lag_s:.0f} % "
                        f"(limit {100 * lim.max_lag_ci_rel:.0f} %)")
-    return fit
 
 
 def _fit_second_order(d: _Data, lim: FitLimits, theta1: float, tau1: float, sst: float,
-                      ratio: float) -> tuple[SecondOrderFit | None, float]:
+                      ratio: float, n_used: int) -> tuple[SecondOrderFit | None, float]:
     """Dead time + second order, started from the first-order fit: a coarse dead-time grid
     below it (a second order explains part of the apparent dead time), then joint refinement."""
     n, k = d.v_meas.shape
@@ -440,7 +531,7 @@ def _fit_second_order(d: _Data, lim: FitLimits, theta1: float, tau1: float, sst:
     theta, wn, zeta = float(sol.x[0]), math.exp(sol.x[1]), float(sol.x[2])
     ssr = float(np.dot(sol.fun, sol.fun))
     t63, overshoot = step_response_t63(wn, zeta)
-    cov = _jacobian_cov(sol.fun, sol.jac, ratio)
+    cov = _jacobian_cov(sol.fun, sol.jac, ratio, n_used)
     # the dominant time constant's interval: its gradient in (log wn, zeta), by differences
     h = 1e-4
     g = np.array([(step_response_t63(wn * math.exp(h), zeta)[0] - t63) / h,
