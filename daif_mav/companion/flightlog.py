@@ -51,6 +51,9 @@ class VelocityData:
     link_one_way_s: float | None = None   # the link's delay kept out of the dead time
     dead_time_includes: str = "the autopilot only (from the setpoint's arrival)"
     notes: list = field(default_factory=list)
+    #: how late a recorded setpoint time may be after the change (a log sampling the
+    #: setpoints at intervals); 0 when every setpoint is recorded as it arrives
+    t_cmd_uncertainty_s: float = 0.0
 
     def window(self, unusable: np.ndarray | None = None, max_gap_s: float = MAX_GAP_S) -> "VelocityData":
         """The longest stretch of streamed setpoints, with the measurements inside it.
@@ -74,7 +77,8 @@ class VelocityData:
             self.notes.append(f"used the longest of {len(starts)} stretches of setpoints "
                               f"({t1 - t0:.1f} s from t = {t0:.1f} s)")
         return VelocityData(self.t_s[keep], self.v_meas[keep], t[a:b], self.v_cmd[a:b], self.source,
-                            self.autopilot, self.link_one_way_s, self.dead_time_includes, self.notes)
+                            self.autopilot, self.link_one_way_s, self.dead_time_includes, self.notes,
+                            self.t_cmd_uncertainty_s)
 
 
 def read_log(path: str) -> VelocityData:
@@ -247,23 +251,38 @@ def read_ulog(path: str) -> VelocityData:
     except ImportError:
         raise LogError(f"--log {path}: reading PX4 logs needs pyulog (pip install pyulog)") from None
     try:
-        ulog = ULog(path, ["trajectory_setpoint", "vehicle_local_position"])
+        ulog = ULog(path, ["trajectory_setpoint", "vehicle_local_position_setpoint", "vehicle_local_position"])
     except Exception as exc:
         raise LogError(f"--log {path}: not a readable ULog ({exc})") from None
     topics = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
-    if "vehicle_local_position" not in topics or "trajectory_setpoint" not in topics:
-        raise LogError(f"--log {path}: needs the trajectory_setpoint and vehicle_local_position topics")
-    lp, sp = topics["vehicle_local_position"], topics["trajectory_setpoint"]
-    vx = sp.get("velocity[0]", sp.get("vx"))
-    vy = sp.get("velocity[1]", sp.get("vy"))
-    if vx is None or vy is None:
-        raise LogError(f"--log {path}: trajectory_setpoint has no velocity fields")
-    t_cmd = sp["timestamp"] / 1e6
-    v_cmd = np.column_stack((vx, vy)).astype(float)
+    if "vehicle_local_position" not in topics:
+        raise LogError(f"--log {path}: no vehicle_local_position topic")
+    # the velocity loop's setpoint: vehicle_local_position_setpoint (what the velocity controller
+    # tracks, position corrections included), else trajectory_setpoint (OFFBOARD's setpoint)
+    t_parts, v_parts = [], []
+    for name, fx, fy in (("vehicle_local_position_setpoint", "vx", "vy"),
+                         ("trajectory_setpoint", "velocity[0]", "velocity[1]"),
+                         ("trajectory_setpoint", "vx", "vy")):
+        d = topics.get(name)
+        if d is not None and fx in d and fy in d and np.isfinite(d[fx]).any():
+            t_parts.append(d["timestamp"] / 1e6)
+            v_parts.append(np.column_stack((d[fx], d[fy])).astype(float))
+            break
+    t_cmd = np.concatenate(t_parts)
+    v_cmd = np.concatenate(v_parts)
+    order = np.argsort(t_cmd, kind="stable")
+    t_cmd, v_cmd = t_cmd[order], v_cmd[order]
     good = np.isfinite(v_cmd).all(axis=1)
     if not good.any():
         raise LogError(f"--log {path}: no velocity setpoints (all NaN: position-only control)")
+    lp = topics["vehicle_local_position"]
+    interval = float(np.median(np.diff(t_cmd[good]))) if good.sum() > 1 else 0.0
+    notes = []
+    if interval > 0.03:
+        notes.append(f"setpoints logged every {interval * 1000:.0f} ms (PX4's default logging): the dead time "
+                     f"is known to that much at best; a tlog of the same flight places it better")
     data = VelocityData(lp["timestamp"] / 1e6, np.column_stack((lp["vx"], lp["vy"])).astype(float),
                         t_cmd[good], v_cmd[good], f"PX4 log {path}", "px4", None,
-                        "the autopilot only (trajectory_setpoint is published when the setpoint arrives)")
-    return data.window(~good)
+                        "the autopilot only (the setpoint as PX4's controllers received it)", notes,
+                        t_cmd_uncertainty_s=interval if interval > 0.03 else 0.0)
+    return data.window(~good, max_gap_s=max(MAX_GAP_S, 3 * interval))

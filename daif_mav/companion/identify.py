@@ -207,7 +207,8 @@ def run(args) -> int:
         if data is None:
             print(f"daif-mav identify: no excitation flown ({companion.exit_reason or 'stopped'})", file=sys.stderr)
             return 1
-    fit = fit_velocity_loop(data.t_s, data.v_cmd, data.v_meas, t_cmd_s=data.t_cmd_s, limits=FitLimits())
+    fit = fit_velocity_loop(data.t_s, data.v_cmd, data.v_meas, t_cmd_s=data.t_cmd_s, limits=FitLimits(),
+                            t_cmd_uncertainty_s=data.t_cmd_uncertainty_s)
     doc = profile_document(fit, data)
     if args.json:
         print(json.dumps({"ok": fit.ok, "refused": fit.refused, "profile": doc,

@@ -328,7 +328,8 @@ def _second_minimum(d: _Data, lim: FitLimits, thetas, costs, best: int, tol: flo
     return None
 
 
-def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None = None) -> VelocityFit:
+def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None = None,
+                      t_cmd_uncertainty_s: float = 0.0) -> VelocityFit:
     """Fit dead time + first-order lag (and report a second-order fit) of a velocity loop.
 
     Args:
@@ -339,6 +340,8 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
         t_cmd_s: the setpoints' times, (m,): where they took effect at the autopilot, for the
             dead time to be the autopilot's own.
         limits: bounds and refusal thresholds.
+        t_cmd_uncertainty_s: how late a setpoint's recorded time may be after its real change
+            (a log that samples the setpoints every I s: I): added to the dead time's interval.
 
     All axes share one model (as the companion's profile does); ``r2_per_axis`` shows how well
     it explains each.
@@ -376,6 +379,8 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
         d.w = w
         fit, res_mat, profile = _fit_pass(d, lim, base)
     fit.excluded_s = float(span * (1.0 - d.w.mean()))
+    if t_cmd_uncertainty_s > 0:  # uniform in [0, I]: a 95 % half-width of 0.475 I
+        fit.dead_time_ci_s = math.hypot(fit.dead_time_ci_s, 0.475 * t_cmd_uncertainty_s)
     _judge(fit, lim, d, *profile)
     return fit
 
