@@ -8,7 +8,6 @@ Live flights run at a speedup; every time below is simulated seconds.
 from __future__ import annotations
 
 import asyncio
-import functools
 import math
 
 import numpy as np
@@ -20,7 +19,7 @@ from daif_mav.cli import main
 from daif_mav.companion import CompanionConfig, Companion
 from daif_mav.companion.config import ConfigError, from_args
 from daif_mav.companion.flightlog import read_tlog
-from daif_mav.companion.identify import IdentifyingCompanion
+from daif_mav.companion.identify import identify_sitl
 from daif_mav.companion.profile_file import load_profile
 from daif_mav.core.identify import first_order_filter, fit_velocity_loop
 from daif_mav.link import TlogWriter, mavlink as mav
@@ -39,14 +38,7 @@ def identify_flight(vehicle, latency_s, autopilot="px4", speedup=4.0, tlog=None,
                          link=LinkParams(latency_up_s=latency_s, latency_down_s=latency_s),
                          sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
                          gcs_connect=None if gcs is None else f"udpout:127.0.0.1:{gcs.local_address[1]}")
-    make = functools.partial(IdentifyingCompanion, step_speed_m_s=1.0)
-    return fly_sitl(cfg, emu, during=during, companion_class=make)
-
-
-def fit_of(flight):
-    c = flight.companion
-    data = c.excitation.data("live", c.flavour, c.clock.one_way_s)
-    return data, fit_velocity_loop(data.t_s, data.v_cmd, data.v_meas, t_cmd_s=data.t_cmd_s)
+    return identify_sitl(cfg, emu, during=during)
 
 
 @pytest.mark.parametrize("autopilot,vehicle,latency_s", [
@@ -56,8 +48,8 @@ def fit_of(flight):
 ])
 def test_live_identification_recovers_the_autopilot_dead_time_without_the_link(tmp_path, autopilot, vehicle, latency_s):
     tlog = str(tmp_path / "live.tlog")
-    f = asyncio.run(asyncio.wait_for(identify_flight(vehicle, latency_s, autopilot, tlog=tlog), 90))
-    data, fit = fit_of(f)
+    f, data = asyncio.run(asyncio.wait_for(identify_flight(vehicle, latency_s, autopilot, tlog=tlog), 90))
+    fit = fit_velocity_loop(data.t_s, data.v_cmd, data.v_meas, t_cmd_s=data.t_cmd_s)
     assert fit.ok, fit.refused
     span = data.t_s[-1] - data.t_s[0]
     assert 9.0 < span <= 10.05  # the excitation: at most 10 s
@@ -116,7 +108,8 @@ def test_operator_mode_change_aborts_the_excitation_at_once(tmp_path):
         finally:
             await op.close()
 
-    f = asyncio.run(run())
+    f, data = asyncio.run(run())
+    assert data is None  # nothing to fit: no profile
     assert f.metrics["operator_takeover"]["reason"] == "mode changed to LOITER"
     assert f.metrics["operator_takeover"]["flight_time_s"] < 4.0
     # nothing sent after the operator's mode showed

@@ -17,6 +17,8 @@ operator's client) in a private network namespace: it re-executes itself under `
     python tools/real_sitl.py --autopilot ardupilot --controller daif --duration 30
     python tools/real_sitl.py --autopilot px4 --takeover-after 8
     python tools/real_sitl.py --autopilot ardupilot --wind 6,90,15   # 6 m/s from 90 deg at +15 s
+    python tools/real_sitl.py --autopilot px4 --identify             # `daif-mav identify` live, then from the logs
+    python tools/real_sitl.py --autopilot ardupilot --identify-logs  # a companion flight, identified from its logs
 """
 
 from __future__ import annotations
@@ -228,6 +230,11 @@ def main() -> int:
                    help="the companion runs without --arm: the operator's client arms, takes off and hands over")
     p.add_argument("--start-delay", type=float, default=1.5, help="companion starts this long after SITL (s)")
     p.add_argument("--out", default=None, help="keep SITL/proxy/companion logs, tlog and metrics here")
+    p.add_argument("--identify", action="store_true",
+                   help="run `daif-mav identify` (a <= 10 s step excitation) instead of the companion, "
+                        "then identify again from its tlog and from the autopilot's own log (.bin / .ulg)")
+    p.add_argument("--identify-logs", action="store_true",
+                   help="after the companion's flight, identify from its tlog and the autopilot's own log")
     p.add_argument("companion_args", nargs="*", help="more `daif-mav companion` options (after --)")
     args = p.parse_args()
     reexec_in_private_netns()
@@ -260,11 +267,17 @@ def main() -> int:
         start("proxy", daif + ["proxy", f"udpout:127.0.0.1:{port}", links["autopilot"],
                                "--latency", str(args.latency), "--jitter", str(args.jitter)])
         time.sleep(max(0.0, args.start_delay - (time.time() - t_boot)))
-        companion_cmd = daif + ["companion", "--connect", f"udpin:127.0.0.1:{port}",
-                                *([] if args.operator_flies else ["--arm"]),
-                                "--controller", args.controller, "--duration", str(args.duration),
-                                "--metrics", str(out / "metrics.json"), "--tlog", str(out / "flight.tlog"),
-                                "--quiet", *args.companion_args]
+        if args.identify:
+            companion_cmd = daif + ["identify", "--connect", f"udpin:127.0.0.1:{port}",
+                                    *([] if args.operator_flies else ["--arm"]), "--json",
+                                    "--out", str(out / "profile.toml"), "--tlog", str(out / "flight.tlog"),
+                                    "--quiet", *args.companion_args]
+        else:
+            companion_cmd = daif + ["companion", "--connect", f"udpin:127.0.0.1:{port}",
+                                    *([] if args.operator_flies else ["--arm"]),
+                                    "--controller", args.controller, "--duration", str(args.duration),
+                                    "--metrics", str(out / "metrics.json"), "--tlog", str(out / "flight.tlog"),
+                                    "--quiet", *args.companion_args]
         result["companion_started_s"] = round(time.time() - t_boot, 2)
         companion = start("companion", companion_cmd)
         operator = Operator(links["operator"])
@@ -321,6 +334,8 @@ def main() -> int:
                 result["stop_after_notice_s"] = tl["last_setpoint_unix_s"] - tl["takeover_heartbeat_unix_s"]
                 if result.get("takeover_at_autopilot_unix_s"):
                     result["stop_after_change_s"] = tl["last_setpoint_unix_s"] - result["takeover_at_autopilot_unix_s"]
+        if args.identify or args.identify_logs:
+            result["identify"] = identify_results(out, run_dir, args.identify, daif)
         result["final_modes"] = [m for _, m in operator.modes[-3:]]
         result["out"] = str(out)
     finally:
@@ -340,6 +355,39 @@ def main() -> int:
     (out / "result.json").write_text(text)
     print(text)
     return 0
+
+
+def _json_in(text: str):
+    """The JSON document `daif-mav identify --json` printed (amid the companion's log lines)."""
+    start, end = text.find("\n{"), text.rfind("}")
+    if start < 0 or end < start:
+        return None
+    try:
+        return json.loads(text[start:end + 1])
+    except ValueError:
+        return None
+
+
+def identify_results(out: Path, run_dir: Path, live: bool, daif: list[str]) -> dict:
+    """`daif-mav identify`'s answers: live (from the companion's log), from the flight's tlog and
+    from the autopilot's own newest log (ArduPilot logs/*.BIN, PX4 **/*.ulg under its run dir)."""
+    res = {}
+    if live:
+        res["live"] = _json_in((out / "companion.log").read_text(errors="replace"))
+    logs = {"tlog": out / "flight.tlog"}
+    own = sorted([*run_dir.rglob("*.BIN"), *run_dir.rglob("*.bin"), *run_dir.rglob("*.ulg")],
+                 key=lambda q: q.stat().st_mtime)
+    if own:
+        logs["autopilot_log"] = own[-1]
+    for name, path in logs.items():
+        if not path.is_file():
+            res[name] = {"error": f"no {path}"}
+            continue
+        proc = subprocess.run(daif + ["identify", "--log", str(path), "--json", "--out", str(out / f"profile-{name}.toml")],
+                              capture_output=True, text=True, timeout=300)
+        res[name] = _json_in("\n" + proc.stdout) or {"error": (proc.stderr or proc.stdout).strip()[-500:]}
+        res[name]["log"] = str(path)
+    return res
 
 
 def _opt(argv: list[str], name: str, default):

@@ -121,6 +121,23 @@ async def identify_live(cfg, step_speed_m_s: float, duration_s: float, companion
     return exc.data(f"live {cfg.connect}", companion.flavour, companion.clock.one_way_s), companion
 
 
+async def identify_sitl(cfg, emulator_config, step_speed_m_s: float = 1.0, duration_s: float = MAX_EXCITATION_S,
+                        during=None):
+    """Identification against the bundled emulator on loopback (:func:`daif_mav.sitl.fly_sitl`):
+    ``(Flight, VelocityData | None)``."""
+    import functools
+
+    from daif_mav.sitl import fly_sitl
+
+    make = functools.partial(IdentifyingCompanion, step_speed_m_s=step_speed_m_s, duration_s=duration_s)
+    flight = await fly_sitl(cfg, emulator_config, during=during, companion_class=make)
+    c = flight.companion
+    exc = c.excitation
+    if flight.metrics["operator_takeover"] or exc is None or not exc.samples:
+        return flight, None
+    return flight, exc.data(f"live {cfg.connect}", c.flavour, c.clock.one_way_s)
+
+
 def profile_document(fit, data: VelocityData, setpoint: str = "velocity") -> dict:
     """The profile TOML's content: what the companion reads, then how it was obtained."""
     s = fit.summary()
