@@ -111,3 +111,26 @@ def test_every_controller_stays_within_the_limits(autopilot, controller, tmp_pat
     r = fly(autopilot, "--duration", "15", "--controller", controller, tmp_path=tmp_path)
     assert r["exit_status"] == 0, r["companion_log"][-2000:]
     assert_bounded(r)
+
+
+def test_identify_real_arducopter_live_and_from_its_own_log(tmp_path):
+    """`daif-mav identify --arm` through the proxy's 150 ms each way: a <= 10 s excitation, the
+    autopilot's own dead time (the link kept apart) and lag; the same from the companion's tlog
+    and from ArduCopter's own .bin (GUIP against PSCN/PSCE). Measured (README): first order
+    ~300 ms + ~420 ms, 63 % at ~0.72 s after arrival whichever model."""
+    r = fly("ardupilot", "--identify", tmp_path=tmp_path)
+    assert r["exit_status"] == 0, r["companion_log"][-2000:]
+    ident = r["identify"]
+    for source in ("live", "tlog", "autopilot_log"):
+        doc = ident[source]
+        assert doc and doc["ok"], (source, doc)
+        fit = doc["profile"]["fit"]
+        assert fit["span_s"] <= 10.5
+        # the step's 63 % point after arrival: dead time + dominant time constant
+        t63 = doc["profile"]["dead_time_s"] + doc["profile"]["lag_s"]
+        assert 0.55 < t63 < 0.9, (source, doc["profile"])
+    assert ident["autopilot_log"]["log"].lower().endswith(".bin")
+    assert ident["live"]["profile"]["fit"]["link_one_way_s"] == pytest.approx(0.15, abs=0.03)
+    # the link's 150 ms each way is not in the dead time: live and the autopilot's own log agree
+    assert abs(ident["live"]["profile"]["fit"]["first_order_dead_time_s"]
+               - ident["autopilot_log"]["profile"]["fit"]["first_order_dead_time_s"]) < 0.03

@@ -379,10 +379,21 @@ def fit_velocity_loop(t_s, v_cmd, v_meas, t_cmd_s=None, limits: FitLimits | None
         d.w = w
         fit, res_mat, profile = _fit_pass(d, lim, base)
     fit.excluded_s = float(span * (1.0 - d.w.mean()))
+    kept_excitation = _excitation(d)
     if t_cmd_uncertainty_s > 0:  # uniform in [0, I]: a 95 % half-width of 0.475 I
         fit.dead_time_ci_s = math.hypot(fit.dead_time_ci_s, 0.475 * t_cmd_uncertainty_s)
     _judge(fit, lim, d, *profile)
+    if fit.excluded_s > 0 and kept_excitation < lim.min_excitation_m_s:
+        fit.refused = (f"too little excitation outside the {fit.excluded_s:.1f} s left out (not explained by the setpoints: "
+                       f"a gust, a saturated manoeuvre): the "
+                       f"setpoint moves by {kept_excitation:.3f} m/s there (needs {lim.min_excitation_m_s:g})")
     return fit
+
+
+def _excitation(d: _Data) -> float:
+    """Peak-to-peak of the setpoint over the kept measurements (and the dead time before them)."""
+    cells = np.clip(np.round((d.t_meas[d.w > 0] - d.t_grid[0]) / d.dt_s).astype(int), 0, len(d.u_grid) - 1)
+    return float(np.ptp(d.u_grid[cells], axis=0).max()) if len(cells) else 0.0
 
 
 def _undisturbed(t: np.ndarray, res: np.ndarray, lim: FitLimits) -> np.ndarray | None:
@@ -547,8 +558,8 @@ def _fit_second_order(d: _Data, lim: FitLimits, theta1: float, tau1: float, sst:
         at = f"wn {wn:.2f} rad/s"
     elif zeta <= zlo * 1.02 or zeta >= zhi * 0.98:
         at = f"zeta {zeta:.2f}"
-    elif theta >= lim.max_dead_time_s - lim.dead_time_grid_s:
-        at = f"dead time {theta:.2f} s"
+    elif theta >= lim.max_dead_time_s - lim.dead_time_grid_s or theta <= 1e-3:
+        at = f"dead time {theta:.3f} s"
     so = SecondOrderFit(dead_time_s=theta, wn_rad_s=wn, zeta=zeta, dominant_time_constant_s=t63,
                         overshoot=overshoot, r2=1.0 - ssr / sst if sst > 0 else math.nan,
                         dead_time_ci_s=1.96 * math.sqrt(max(cov[0, 0], 0.0)),
