@@ -32,7 +32,7 @@ from daif_mav.sitl import fly_sitl
 pytestmark = pytest.mark.timeout(120)
 
 
-def identify_flight(vehicle, latency_s, autopilot="px4", speedup=4.0, tlog=None, during=None, gcs=None):
+def identify_flight(vehicle, latency_s, autopilot="px4", speedup=2.0, tlog=None, during=None, gcs=None):
     cfg = CompanionConfig(arm=True, quiet=True, tlog=tlog).validate()
     emu = EmulatorConfig(autopilot=autopilot, speedup=speedup, seed=1, vehicle=vehicle,
                          link=LinkParams(latency_up_s=latency_s, latency_down_s=latency_s),

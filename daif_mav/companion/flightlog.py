@@ -28,8 +28,9 @@ import numpy as np
 
 from daif_mav.link import modes
 
-#: setpoints further apart than this (autopilot s) split the log into stretches
-MAX_GAP_S = 0.5
+#: setpoints further apart than this (autopilot s) split the log into stretches (an autopilot
+#: holds the last one meanwhile: PX4 for COM_OF_LOSS_T, ArduPilot for GUID_TIMEOUT)
+MAX_GAP_S = 1.0
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: position and acceleration ignored, velocity used
 _POS_IGNORED, _VEL_IGNORED, _ACC_IGNORED = 0x7, 0x38, 0x1C0
 
