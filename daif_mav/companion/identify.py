@@ -152,11 +152,12 @@ def profile_document(fit, data: VelocityData, setpoint: str = "velocity") -> dic
             "dead_time_includes": data.dead_time_includes,
             "link_one_way_s": None if data.link_one_way_s is None else round(data.link_one_way_s, 4),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            **{k: v for k, v in s.items() if k not in ("dead_time_s", "lag_s", "model", "refused", "second_order")},
+            **{k: v for k, v in s.items() if k not in ("dead_time_s", "lag_s", "model", "refused", "second_order", "third_order")},
         },
     }
-    if s.get("second_order"):
-        doc["fit"]["second_order"] = s["second_order"]
+    for name in ("second_order", "third_order"):
+        if s.get(name):
+            doc["fit"][name] = s[name]
     if data.notes:
         doc["fit"]["notes"] = list(data.notes)
     return doc
@@ -173,12 +174,15 @@ def human_summary(fit, data: VelocityData) -> str:
         lines.append(f"  lag (dominant time constant) {fit.lag_s * 1000:.0f} ms +/- "
                      f"{100 * fit.lag_ci_s / fit.lag_s:.0f} %, {fit.model} model, R^2 {fit.r2:.3f}, "
                      f"NRMSE {fit.nrmse:.3f}, residual autocorrelation {fit.residual_autocorr:.2f}")
-        if fit.model == "second-order" or so is not None:
-            fo = fit.first_order
-            lines.append(f"  first order: {fo[0] * 1000:.0f} ms + {fo[1] * 1000:.0f} ms lag" +
-                         (f"; second order: {so.dead_time_s * 1000:.0f} ms, wn {so.wn_rad_s:.2f} rad/s, "
-                          f"zeta {so.zeta:.2f}, overshoot {100 * so.overshoot:.0f} %, R^2 {so.r2:.3f}"
-                          if so is not None else ""))
+        fo = fit.first_order
+        lines.append(f"  first order: {fo[0] * 1000:.0f} ms + {fo[1] * 1000:.0f} ms lag")
+        for name, h in (("second order", so), ("third order", fit.third_order)):
+            if h is not None:
+                lines.append(f"  {name}: {h.dead_time_s * 1000:.0f} ms + 63 % in {h.dominant_time_constant_s * 1000:.0f} ms "
+                             f"(wn {h.wn_rad_s:.2f} rad/s, zeta {h.zeta:.2f}"
+                             + (f", tau3 {h.tau3_s * 1000:.0f} ms" if h.tau3_s is not None else "")
+                             + f"), overshoot {100 * h.overshoot:.0f} %, R^2 {h.r2:.3f}"
+                             + (f", at its bound: {h.at_bound}" if h.at_bound else ""))
     if fit.excluded_s > 0:
         lines.append(f"  left out {fit.excluded_s:.1f} s of disturbance the setpoints did not cause (a gust?)")
     if data.link_one_way_s is not None:

@@ -12,6 +12,8 @@ least squares on the simulated response:
 * the response is simulated on a uniform grid (``dt_s``) by the exact zero-order-hold
   discretisation of the lag (``scipy.signal.lfilter``), the input delayed by the dead time with a
   linear interpolation between grid samples (a fractional dead time moves the fit smoothly);
+* the higher orders (second, and second times a first-order lag: third) start from the
+  first-order fit and are chosen when they explain the data clearly better;
 * the dead time is first searched on a grid (the profile of the cost over ``theta`` with the
   dynamics re-fitted at each point: it also shows a second minimum, i.e. an ambiguous dead
   time), then refined jointly with the dynamics and the initial velocity of each axis
@@ -85,6 +87,7 @@ class SecondOrderFit:
     dead_time_ci_s: float
     dominant_time_constant_ci_s: float
     at_bound: str | None = None
+    tau3_s: float | None = None   # the third order's extra lag (None: second order)
 
 
 @dataclass
@@ -92,8 +95,9 @@ class VelocityFit:
     """The result of :func:`fit_velocity_loop`. ``refused`` is None for a fit to use.
 
     ``dead_time_s`` and ``lag_s`` are the chosen model's (``model``): the first-order fit's
-    theta and tau, or the second-order fit's theta and dominant time constant when that model
-    explains the data clearly better (``FitLimits.second_order_gain``). ``first_order`` always
+    theta and tau, or a higher order's theta and dominant time constant when it explains the
+    data clearly better (``FitLimits.second_order_gain``: second over first, third over the
+    chosen one). ``first_order`` always
     holds the first-order fit ``(theta, tau)``. Intervals are 95 % half-widths.
     """
 
@@ -111,6 +115,7 @@ class VelocityFit:
     model: str = "first-order"
     first_order: tuple[float, float] = (math.nan, math.nan)
     second_order: SecondOrderFit | None = None
+    third_order: SecondOrderFit | None = None
     r2_per_axis: list = field(default_factory=list)
     excluded_s: float = 0.0   # seconds left out as disturbances the setpoints did not cause
     refused: str | None = None
@@ -126,11 +131,12 @@ class VelocityFit:
             "n_samples", "n_effective", "span_s", "excitation_m_s", "excluded_s", "model")}
         d["first_order_dead_time_s"], d["first_order_lag_s"] = self.first_order
         d["r2_per_axis"] = list(self.r2_per_axis)
-        if self.second_order is not None:
-            so = self.second_order
-            d["second_order"] = {k: getattr(so, k) for k in (
-                "dead_time_s", "wn_rad_s", "zeta", "dominant_time_constant_s", "overshoot", "r2",
-                "dead_time_ci_s", "dominant_time_constant_ci_s", "at_bound")}
+        for name in ("second_order", "third_order"):
+            so = getattr(self, name)
+            if so is not None:
+                d[name] = {k: getattr(so, k) for k in (
+                    "dead_time_s", "wn_rad_s", "zeta", "tau3_s", "dominant_time_constant_s", "overshoot", "r2",
+                    "dead_time_ci_s", "dominant_time_constant_ci_s", "at_bound")}
         d["refused"] = self.refused
         return {k: (float(v) if isinstance(v, (np.floating, np.integer)) else v) for k, v in d.items()}
 
@@ -165,6 +171,15 @@ def second_order_filter(wn_rad_s: float, zeta: float, dt_s: float) -> tuple[np.n
     return np.array([0.0, b1, b2]), np.array([1.0, a1, a2])
 
 
+def higher_order_filter(wn_rad_s: float, zeta: float, tau3_s: float | None, dt_s: float):
+    """(b, a) of the second order, times a first-order lag ``tau3_s`` when given (third order)."""
+    b, a = second_order_filter(wn_rad_s, zeta, dt_s)
+    if tau3_s is None:
+        return b, a
+    b1, a1 = first_order_filter(tau3_s, dt_s)
+    return np.convolve(b, b1), np.convolve(a, a1)
+
+
 def delayed(u: np.ndarray, delay_s: float, dt_s: float) -> np.ndarray:
     """``u`` (rows on the grid, ZOH) delayed by ``delay_s``: whole steps shifted, the fraction
     interpolated linearly; before the start, the first value holds."""
@@ -187,11 +202,14 @@ def simulate(u_grid: np.ndarray, v0: np.ndarray, dead_time_s: float, dt_s: float
     return signal.lfilter(b, a, x, axis=0) + v0
 
 
-def step_response_t63(wn_rad_s: float, zeta: float, dt_s: float = 1e-3) -> tuple[float, float]:
-    """(time to 63.2 % of the final value, overshoot fraction) of the second-order step."""
+def step_response_t63(wn_rad_s: float, zeta: float, tau3_s: float | None = None,
+                      dt_s: float = 1e-3) -> tuple[float, float]:
+    """(time to 63.2 % of the final value, overshoot fraction) of the second-order step (times
+    a first-order lag ``tau3_s`` when given)."""
     t_end = 20.0 / max(zeta * wn_rad_s, 0.05) if zeta < 1 else 20.0 * (2 * zeta / wn_rad_s)
+    t_end += 10.0 * (tau3_s or 0.0)
     n = int(min(max(t_end, 1.0) / dt_s, 2_000_000))
-    y = signal.lfilter(*second_order_filter(wn_rad_s, zeta, dt_s), np.ones(n))
+    y = signal.lfilter(*higher_order_filter(wn_rad_s, zeta, tau3_s, dt_s), np.ones(n))
     k = int(np.argmax(y >= ONE_TAU))
     # linear interpolation between the grid samples around the crossing (y[0] = 0 < 0.632)
     t63 = dt_s * (k - 1 + (ONE_TAU - y[k - 1]) / (y[k] - y[k - 1]))
@@ -476,16 +494,22 @@ def _fit_pass(d: _Data, lim: FitLimits, base: dict):
                       r2_per_axis=per_axis, **base)
 
     # the second-order report
-    fit.second_order, ssr2 = _fit_second_order(d, lim, theta, tau, sst, ratio, n_kept * k)
-    so = fit.second_order
-    if (so is not None and so.at_bound is None and ssr2 <= lim.second_order_gain * ssr1
-            and so.dead_time_ci_s <= lim.max_dead_time_ci_s
-            and so.dominant_time_constant_ci_s <= lim.max_lag_ci_rel * so.dominant_time_constant_s):
-        fit.model = "second-order"
-        fit.dead_time_s, fit.lag_s = so.dead_time_s, so.dominant_time_constant_s
-        fit.dead_time_ci_s, fit.lag_ci_s = so.dead_time_ci_s, so.dominant_time_constant_ci_s
-        fit.r2 = so.r2
-        fit.nrmse = math.sqrt(max(ssr2, 0.0) / sst) if sst > 0 else nan
+    # the higher orders: each is chosen over the simpler one chosen so far when it leaves at
+    # most ``second_order_gain`` of its residual, and is confident and off its bounds
+    chosen_ssr = ssr1
+    so = None
+    for name, third in (("second-order", False), ("third-order", True)):
+        so, ssr_h = _fit_second_order(d, lim, theta, tau, sst, ratio, n_kept * k, third=third, start=so)
+        setattr(fit, name.replace("-", "_"), so)
+        if (so is not None and so.at_bound is None and ssr_h <= lim.second_order_gain * chosen_ssr
+                and so.dead_time_ci_s <= lim.max_dead_time_ci_s
+                and so.dominant_time_constant_ci_s <= lim.max_lag_ci_rel * so.dominant_time_constant_s):
+            chosen_ssr = ssr_h
+            fit.model = name
+            fit.dead_time_s, fit.lag_s = so.dead_time_s, so.dominant_time_constant_s
+            fit.dead_time_ci_s, fit.lag_ci_s = so.dead_time_ci_s, so.dominant_time_constant_ci_s
+            fit.r2 = so.r2
+            fit.nrmse = math.sqrt(max(ssr_h, 0.0) / sst) if sst > 0 else nan
     return fit, res_all, (thetas, costs, best, tol)
 
 
@@ -513,57 +537,81 @@ def _judge(fit: VelocityFit, lim: FitLimits, d: _Data, thetas, costs, best, tol)
 
 
 def _fit_second_order(d: _Data, lim: FitLimits, theta1: float, tau1: float, sst: float,
-                      ratio: float, n_used: int) -> tuple[SecondOrderFit | None, float]:
-    """Dead time + second order, started from the first-order fit: a coarse dead-time grid
-    below it (a second order explains part of the apparent dead time), then joint refinement."""
+                      ratio: float, n_used: int, third: bool = False,
+                      start: SecondOrderFit | None = None) -> tuple[SecondOrderFit | None, float]:
+    """Dead time + second order (``third``: times a first-order lag ``tau3``), started from the
+    first-order fit: a coarse dead-time grid below it (higher orders explain part of the apparent
+    dead time), then joint refinement. ``start``: the second-order fit the third order starts
+    from (its dead time and below, its wn and zeta)."""
     n, k = d.v_meas.shape
     wlo, whi = lim.wn_bounds_rad_s
     zlo, zhi = lim.zeta_bounds
+    tlo, thi = lim.lag_bounds_s
+    m = 3 if third else 2
+    lo_dyn = [math.log(wlo), zlo] + ([math.log(tlo)] if third else [])
+    hi_dyn = [math.log(whi), zhi] + ([math.log(thi)] if third else [])
 
-    def res2(x, th=None):
-        theta = x[0] if th is None else th
-        off = 1 if th is None else 0
-        wn, zeta = math.exp(x[off]), x[off + 1]
-        return _residuals(d, theta, second_order_filter(wn, zeta, d.dt_s), d.v0 if th is not None else x[off + 2:])
+    def filt(x):
+        return higher_order_filter(math.exp(x[0]), x[1], math.exp(x[2]) if third else None, d.dt_s)
 
     best = None
-    for th in np.arange(max(0.0, theta1 - 0.2), theta1 + 0.021, 0.02):
-        for z0 in (0.5, 1.0):
-            x0 = np.array([math.log(min(max(2.0 / tau1, wlo * 1.01), whi * 0.99)), z0])
-            s = optimize.least_squares(res2, x0, args=(th,), bounds=([math.log(wlo), zlo], [math.log(whi), zhi]),
-                                       max_nfev=40)
-            if best is None or s.cost < best[0]:
-                best = (s.cost, th, s.x)
-    _, th, (lwn, zeta) = best
-    x0 = np.concatenate(([th, lwn, zeta], d.v0))
-    lo = np.concatenate(([0.0, math.log(wlo), zlo], np.full(k, -np.inf)))
-    hi = np.concatenate(([lim.max_dead_time_s, math.log(whi), zhi], np.full(k, np.inf)))
+    wn0 = min(max(2.0 / tau1, wlo * 1.01), whi * 0.99)
+    if third and start is not None:
+        thetas = np.arange(max(0.0, start.dead_time_s - 0.12), start.dead_time_s + 0.001, 0.02)
+        starts = [(min(max(start.wn_rad_s * f, wlo * 1.01), whi * 0.99), min(max(start.zeta, zlo * 1.01), zhi * 0.99), t3)
+                  for f, t3 in ((1.0, 0.05), (1.5, 0.3))]
+    else:
+        thetas = np.arange(max(0.0, theta1 - 0.2), theta1 + 0.021, 0.02)
+        starts = [(wn0, z0, 0.1) for z0 in (0.5, 1.0)]
+    for th in thetas:
+        for w0, z0, t3 in starts:
+            x0 = [math.log(w0), z0] + ([math.log(t3)] if third else [])
+            sr = optimize.least_squares(lambda x, th=th: _residuals(d, th, filt(x), d.v0), x0,
+                                        bounds=(lo_dyn, hi_dyn), max_nfev=40)
+            if best is None or sr.cost < best[0]:
+                best = (sr.cost, th, sr.x)
+    _, th, xd = best
+    x0 = np.concatenate(([th], xd, d.v0))
+    lo = np.concatenate(([0.0], lo_dyn, np.full(k, -np.inf)))
+    hi = np.concatenate(([lim.max_dead_time_s], hi_dyn, np.full(k, np.inf)))
     try:
-        sol = optimize.least_squares(res2, np.clip(x0, lo + 1e-9, hi - 1e-9), bounds=(lo, hi),
-                                     diff_step=np.concatenate(([1e-3 / max(th, 1e-2)], np.full(k + 2, 1e-4))),
-                                     x_scale=np.concatenate(([0.05, 0.1, 0.1], np.full(k, 0.1))))
+        sol = optimize.least_squares(lambda x: _residuals(d, x[0], filt(x[1:m + 1]), x[m + 1:]),
+                                     np.clip(x0, lo + 1e-9, hi - 1e-9), bounds=(lo, hi),
+                                     diff_step=np.concatenate(([1e-3 / max(th, 1e-2)], np.full(k + m, 1e-4))),
+                                     x_scale=np.concatenate(([0.05], np.full(m, 0.1), np.full(k, 0.1))))
     except ValueError:
         return None, math.inf
     theta, wn, zeta = float(sol.x[0]), math.exp(sol.x[1]), float(sol.x[2])
+    tau3 = math.exp(sol.x[3]) if third else None
     ssr = float(np.dot(sol.fun, sol.fun))
-    t63, overshoot = step_response_t63(wn, zeta)
+    t63, overshoot = step_response_t63(wn, zeta, tau3)
+    # this model's own residuals' colour (not the first order's, whose misfit may be the colour)
+    rho = _ar1(sol.fun.reshape(n, k)[d.w > 0])
+    ratio = (1.0 - max(rho, 0.0)) / (1.0 + max(rho, 0.0))
     cov = _jacobian_cov(sol.fun, sol.jac, ratio, n_used)
-    # the dominant time constant's interval: its gradient in (log wn, zeta), by differences
+    # the dominant time constant's interval: its gradient in the dynamics' parameters, by differences
     h = 1e-4
-    g = np.array([(step_response_t63(wn * math.exp(h), zeta)[0] - t63) / h,
-                  (step_response_t63(wn, min(zeta + h, zhi))[0] - t63) / h])
-    t63_ci = 1.96 * math.sqrt(max(float(g @ cov[1:3, 1:3] @ g), 0.0))
+    dyn = sol.x[1:m + 1]
+    g = []
+    for i in range(m):
+        x = dyn.copy()
+        x[i] += h
+        g.append((step_response_t63(math.exp(x[0]), min(x[1], zhi), math.exp(x[2]) if third else None)[0] - t63) / h)
+    g = np.array(g)
+    t63_ci = 1.96 * math.sqrt(max(float(g @ cov[1:m + 1, 1:m + 1] @ g), 0.0))
     at = None
     if wn <= wlo * 1.02 or wn >= whi * 0.98:
         at = f"wn {wn:.2f} rad/s"
     elif zeta <= zlo * 1.02 or zeta >= zhi * 0.98:
         at = f"zeta {zeta:.2f}"
+    elif third and (tau3 <= tlo * 1.02 or tau3 >= thi * 0.98):
+        at = f"tau3 {tau3:.3f} s"
     elif theta >= lim.max_dead_time_s - lim.dead_time_grid_s or theta <= 1e-3:
         at = f"dead time {theta:.3f} s"
     so = SecondOrderFit(dead_time_s=theta, wn_rad_s=wn, zeta=zeta, dominant_time_constant_s=t63,
                         overshoot=overshoot, r2=1.0 - ssr / sst if sst > 0 else math.nan,
                         dead_time_ci_s=1.96 * math.sqrt(max(cov[0, 0], 0.0)),
-                        dominant_time_constant_ci_s=t63_ci, at_bound=at)
+                        dominant_time_constant_ci_s=t63_ci, at_bound=at, tau3_s=tau3)
     return so, ssr
 
 
