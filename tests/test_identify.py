@@ -285,3 +285,61 @@ def test_profile_for_another_autopilot_or_setpoint_is_refused(tmp_path):
         from_args(_companion_args("--profile", str(path), "--setpoint", "acceleration"))
     with pytest.raises(ConfigError, match="no such file|No such file"):
         from_args(_companion_args("--profile", str(tmp_path / "missing.toml")))
+
+
+# -- PX4 ULog (pyulog) ------------------------------------------------------------------------------
+
+def write_ulog(path, topics):
+    """A minimal ULog file: ``topics`` maps a name to (format fields, rows of values); every
+    row's first value is the timestamp (us). Header, formats, subscriptions, data (ULog spec)."""
+    import struct
+    out = bytearray(b"ULog\x01\x12\x35" + bytes([1]) + struct.pack("<Q", 0))
+
+    def msg(kind, payload):
+        out.extend(struct.pack("<HB", len(payload), ord(kind)) + payload)
+
+    msg("B", bytes(16) + struct.pack("<3Q", 0, 0, 0))
+    for name, (fields, _) in topics.items():
+        msg("F", f"{name}:uint64_t timestamp;{''.join(f'{t} {n};' for t, n in fields)}".encode())
+    packers = {}
+    for i, (name, (fields, _)) in enumerate(topics.items()):
+        msg("A", struct.pack("<BH", 0, i) + name.encode())
+        count = sum(int(t.split("[")[1][:-1]) if "[" in t else 1 for t, _ in fields)
+        packers[name] = (i, struct.Struct("<Q" + "f" * count))
+    rows = sorted((row[0], name, row) for name, (_, rs) in topics.items() for row in rs)
+    for _, name, row in rows:
+        i, st = packers[name]
+        msg("D", struct.pack("<H", i) + st.pack(int(row[0]), *row[1:]))
+    path.write_bytes(bytes(out))
+
+
+@pytest.mark.parametrize("setpoint_rate_hz", [50.0, 10.0])
+def test_px4_ulog_setpoint_against_local_position(tmp_path, setpoint_rate_hz):
+    pytest.importorskip("pyulog")
+    from daif_mav.companion.flightlog import read_log
+    from daif_mav.core.identify import excitation_at, step_excitation
+
+    dead, lag, dt = 0.08, 0.3, 0.001
+    sched = step_excitation(1.0, 10.0)
+    t = np.arange(0.0, 12.0, dt)
+    u = np.array([excitation_at(sched, x - dead) if x >= dead else np.zeros(2) for x in t])
+    v = signal.lfilter(*first_order_filter(lag, dt), u, axis=0)
+    rng = np.random.default_rng(3)
+    t0_us = 30e6
+    sp_every = int(round(1.0 / setpoint_rate_hz / dt))
+    sp = [(t0_us + x * 1e6, *excitation_at(sched, x), 0.0) for x in t[::sp_every]]
+    lp = [(t0_us + x * 1e6, *(vv + rng.normal(0.0, 0.02, 2))) for x, vv in zip(t[::8], v[::8])]
+    write_ulog(tmp_path / "f.ulg", {
+        "vehicle_local_position_setpoint": ([("float", "vx"), ("float", "vy"), ("float", "vz")], sp),
+        "vehicle_local_position": ([("float", "vx"), ("float", "vy")], lp),
+    })
+    data = read_log(str(tmp_path / "f.ulg"))
+    assert data.autopilot == "px4" and data.link_one_way_s is None
+    fit = fit_velocity_loop(data.t_s, data.v_cmd, data.v_meas, t_cmd_s=data.t_cmd_s,
+                            t_cmd_uncertainty_s=data.t_cmd_uncertainty_s)
+    assert abs(fit.lag_s / lag - 1.0) < 0.15, fit.summary()
+    if setpoint_rate_hz >= 50:
+        assert fit.ok and abs(fit.dead_time_s - dead) < 0.02 and not data.notes, fit.summary()
+    else:  # logged every 100 ms: said, and in the dead time's interval
+        assert data.notes and data.t_cmd_uncertainty_s == pytest.approx(0.1, abs=0.01)
+        assert fit.dead_time_ci_s >= 0.045
