@@ -169,8 +169,8 @@ def human_summary(fit, data: VelocityData) -> str:
     lines.append(head)
     if not math.isnan(fit.dead_time_s):
         so = fit.second_order
-        lines.append(f"  dead time {fit.dead_time_s * 1000:.0f} ms +/- {fit.dead_time_ci_s * 1000:.0f} ms "
-                     f"({data.dead_time_includes})")
+        lines.append(f"  dead time {fit.dead_time_s * 1000:.0f} ms +/- {fit.dead_time_ci_s * 1000:.0f} ms: "
+                     f"{data.dead_time_includes}")
         lines.append(f"  lag (dominant time constant) {fit.lag_s * 1000:.0f} ms +/- "
                      f"{100 * fit.lag_ci_s / fit.lag_s:.0f} %, {fit.model} model, R^2 {fit.r2:.3f}, "
                      f"NRMSE {fit.nrmse:.3f}, residual autocorrelation {fit.residual_autocorr:.2f}")
