@@ -110,7 +110,7 @@ def read_tlog(path: str) -> VelocityData:
     hb = []        # (unix s, mode name, armed)
     pos = []       # (stamp s, vx, vy, unix s received)
     sp = []        # (unix s sent, vx, vy, commander sysid)
-    requests = {}  # (commander sysid, ts1) -> unix s sent
+    requests = {}  # ts1 of the commander's TIMESYNC requests -> unix s sent
     pairs = []     # (unix sent, unix received, remote s)
     while True:
         try:
@@ -141,10 +141,9 @@ def read_tlog(path: str) -> VelocityData:
                 sp.append((ts, math.nan, math.nan, src))  # not a velocity setpoint: a gap
         elif kind == "TIMESYNC":
             if m.tc1 == 0 and src != ap_sys:
-                requests[(src, m.ts1)] = ts
-            elif m.tc1 != 0 and src == ap_sys:
-                for key in [k for k in requests if k[1] == m.ts1][:1]:
-                    pairs.append((requests.pop(key), ts, m.tc1 / 1e9))
+                requests[m.ts1] = ts
+            elif m.tc1 != 0 and src == ap_sys and m.ts1 in requests:
+                pairs.append((requests.pop(m.ts1), ts, m.tc1 / 1e9))
     if ap_sys is None:
         raise LogError(f"--log {path}: no autopilot HEARTBEAT in the log")
     if not pos:
