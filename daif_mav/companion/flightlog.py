@@ -31,6 +31,8 @@ from daif_mav.link import modes
 #: setpoints further apart than this (autopilot s) split the log into stretches (an autopilot
 #: holds the last one meanwhile: PX4 for COM_OF_LOSS_T, ArduPilot for GUID_TIMEOUT)
 MAX_GAP_S = 1.0
+#: a longer stretch is cut to its most active part this long (the fit's cost grows with it)
+MAX_FIT_S = 120.0
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: position and acceleration ignored, velocity used
 _POS_IGNORED, _VEL_IGNORED, _ACC_IGNORED = 0x7, 0x38, 0x1C0
 
@@ -72,6 +74,14 @@ class VelocityData:
         ends = np.concatenate((cuts, [len(t)]))
         i = int(np.argmax(t[ends - 1] - t[starts]))
         a, b = starts[i], ends[i]
+        if t[b - 1] - t[a] > MAX_FIT_S:  # the most active MAX_FIT_S of it (setpoint variation)
+            var = np.concatenate(([0.0], np.cumsum(np.abs(np.diff(self.v_cmd[a:b], axis=0)).sum(axis=1))))
+            cand = np.arange(t[a], t[b - 1] - MAX_FIT_S + 1e-9, 5.0)
+            lo = np.searchsorted(t[a:b], cand)
+            hi = np.searchsorted(t[a:b], cand + MAX_FIT_S) - 1
+            j = int(np.argmax(var[hi] - var[lo]))
+            a, b = a + lo[j], a + hi[j] + 1
+            self.notes.append(f"used the most active {MAX_FIT_S:g} s of a {t[ends[i] - 1] - t[starts[i]]:.0f} s stretch")
         t0, t1 = t[a], t[b - 1] + min(max_gap_s, 0.5)
         keep = (self.t_s >= t0) & (self.t_s <= t1)
         if len(starts) > 1:
