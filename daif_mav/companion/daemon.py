@@ -576,6 +576,9 @@ class Vehicle:
     def _profile(self):
         prof = PROFILES[(self.flavour, self.cfg.setpoint)]
         changes = {}
+        identified = getattr(self.cfg, "profile_values", None)
+        if identified is not None:  # --profile FILE (validated with the options)
+            changes["lag_s"], changes["dead_time_s"] = identified["lag_s"], identified["dead_time_s"]
         if self.cfg.model_lag is not None:
             changes["lag_s"] = self.cfg.model_lag
         if self.cfg.model_dead_time is not None:
@@ -600,8 +603,10 @@ class Vehicle:
             await self._wait_ready(lambda: self.clock.synced, ready_by, "TIMESYNC replies")
             self.say(f"link delay ~{self.clock.one_way_s * 1000:.0f} ms each way (clock rate x{self.clock.rate:.2f})", "delay")
         profile = self._profile()
-        self.flight = FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude,
-                                 cfg.max_speed, cfg.max_accel)
+        if getattr(cfg, "profile_values", None) is not None:
+            self.say(f"model from --profile {cfg.profile}: dead time {profile.dead_time_s * 1000:.0f} ms, "
+                     f"lag {profile.lag_s * 1000:.0f} ms")
+        self.flight = self._make_flight(profile)
         self._mask = {"velocity": MASK_VELOCITY, "acceleration": MASK_ACCELERATION}.get(
             self.flight.kind, MASK_POS_VEL)
         if self.sink is not None:
@@ -618,8 +623,13 @@ class Vehicle:
         self._t_track0 = self._last_t_s
         self.flight.begin(self._t_track0)
         self.phase = TRACKING
-        self.say(f"tracking with {cfg.controller} ({profile.setpoint} setpoints)", "mode")
+        self.say(f"tracking with {self.flight.name} ({profile.setpoint} setpoints)", "mode")
         await self._stop.wait()
+
+    def _make_flight(self, profile) -> FlightLoop:
+        """What flies once tracking starts (a subclass may fly something else, e.g. an excitation)."""
+        cfg = self.cfg
+        return FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude, cfg.max_speed, cfg.max_accel)
 
     def _airborne(self) -> bool:
         """In the air, by EXTENDED_SYS_STATE where the autopilot sends it, else by altitude."""
@@ -841,6 +851,10 @@ class Companion:
     flight = _OfVehicle()
     metrics = _OfVehicle()
     clock = _OfVehicle()
+    flavour = _OfVehicle()
+
+    #: what flies each autopilot heard (a subclass may fly something else, e.g. an excitation)
+    vehicle_class = Vehicle
 
     @property
     def exit_reason(self) -> str:
@@ -951,8 +965,9 @@ class Companion:
         if self.is_fleet and sink is not None:
             sink = sink.vehicle(sysid) if hasattr(sink, "vehicle") else None
         truth = (lambda: self.truth(sysid)) if self.truth is not None else None
-        v = Vehicle(cfg, sysid, sink=sink, truth=truth, configured_delay_s=self.configured_delay_s,
-                    out=self.out, tag=f"vehicle {sysid}" if self.is_fleet else "companion")
+        v = self.vehicle_class(cfg, sysid, sink=sink, truth=truth,
+                               configured_delay_s=self.configured_delay_s, out=self.out,
+                               tag=f"vehicle {sysid}" if self.is_fleet else "companion")
         v.ep = VehicleLink(ep, sysid)
         if not self.is_fleet:
             ep.peer_system = sysid  # what is sent without a system goes to this one's address

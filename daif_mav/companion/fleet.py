@@ -39,7 +39,7 @@ from .flight import DONE, TAKEN_OVER, TRACKING
 #: options a fleet file may set per vehicle (and in [defaults])
 VEHICLE_KEYS = ("path", "altitude", "speed", "controller", "setpoint", "autopilot", "duration",
                 "max_speed", "max_accel", "k1", "k2", "model_lag", "model_dead_time",
-                "disturbance_rw", "settle", "telemetry_timeout", "offset", "home")
+                "disturbance_rw", "profile", "settle", "telemetry_timeout", "offset", "home")
 EARTH_RADIUS_M = 6_371_000.0
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from daif_mav.core import AxisModel, ControllerConfig, WaypointPath, make_controller
-from daif_mav.core.daif_plus import DAIFPlusConfig
+from daif_mav.core.daif_plus import model_error_config
 from daif_mav.records import StepRecord
 
 
@@ -36,8 +36,10 @@ class Profile:
     k1: float
     k2: float
     kappa_u: float
-    #: daif+: random-walk density of the hidden cause, (m/s^2)^2/s. Small: the disturbance
-    #: estimate is slow beside the loop (a real autopilot's model error must not look like one).
+    #: daif+: base random-walk density of the hidden cause, (m/s^2)^2/s. Small: at rest the
+    #: disturbance estimate is slow beside the loop (a real autopilot's model error must not
+    #: look like one); it speeds up only while the innovations say something the model cannot
+    #: explain (:func:`daif_mav.core.daif_plus.model_error_config`).
     disturbance_rw: float = 1e-4
 
     def model(self) -> AxisModel:
@@ -53,6 +55,18 @@ PROFILES = {
     ("px4", "acceleration"): Profile("acceleration", 0.0, 0.05, k1=4.0, k2=3.2, kappa_u=3.2),
     ("ardupilot", "acceleration"): Profile("acceleration", 0.0, 0.28, k1=2.5, k2=2.5, kappa_u=2.5),
 }
+
+def profile_config(controller: str, profile: Profile, limit: float,
+                   config: ControllerConfig | None = None) -> ControllerConfig:
+    """The controller configuration the companion flies with a profile: its gains (daif+: the
+    hidden cause for a model that is not the aircraft, :func:`model_error_config`) and ``limit``
+    as the command clamp."""
+    if config is None and controller == "daif+":
+        config = model_error_config(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
+                                    disturbance_rw=profile.disturbance_rw)
+    config = config or ControllerConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u)
+    return replace(config, max_command=limit)
+
 
 #: the phases of a vehicle's flight sequence (daemon.Vehicle)
 WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, TAKEN_OVER, DONE = (
@@ -287,11 +301,7 @@ class FlightLoop:
         self.profile = profile
         self.kind = profile.setpoint if controller != "onboard" else "position"
         limit = max_speed_m_s if profile.setpoint == "velocity" else max_accel_m_s2
-        if config is None and controller == "daif+":
-            config = DAIFPlusConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
-                                    disturbance_rw=profile.disturbance_rw, adapt_disturbance=False)
-        config = config or ControllerConfig(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u)
-        self.config = replace(config, max_command=limit)
+        self.config = profile_config(controller, profile, limit, config)
         self.model = profile.model()
         self.ctrl = None if controller == "onboard" else make_controller(controller, self.model, self.config)
         self.target = Target3D(path, altitude_m)

@@ -51,6 +51,8 @@ from .autopilot import Autopilot, Home, Packed
 from daif_mav.link.linkmodel import (TIMER_LEAD_S, DeliveryQueue, LinkDirection, LinkParams,
                                      SimClock)
 from .vehicle import PLANT_KINDS, VehicleBatch, VehicleParams
+from daif_mav.sim.airframes import airframe as airframe_by_name
+from daif_mav.sim.wind import CALM, Wind
 
 WIRINGS = ("shared", "per-port")
 FAULT_KINDS = ("link-down", "reboot", "takeover", "refuse-arm")
@@ -115,6 +117,9 @@ class EmulatorConfig:
     ``arm_delay_s``, ``setpoint_timeout_s`` None -> the flavour's defaults (PX4: 30 Hz, 0 s,
     COM_OF_LOSS_T 1 s; ArduPilot: nothing until SET_MESSAGE_INTERVAL, 2 s, GUID_TIMEOUT 3 s).
     ``disturbances``: :class:`sim.plants.Disturbance` windows (acceleration, m/s^2, NED).
+    ``airframe``: a preset of :mod:`sim.airframes` flies instead of ``plant`` (its dead time
+    and acceleration limit replace the flavour's); ``wind``: a :class:`sim.wind.Wind` (air
+    velocity, acting through the airframe's drag).
     ``process_noise``: q (m^2/s^3) of white acceleration noise on the body;
     ``sensor_noise``: (position m, velocity m/s) std added to position telemetry.
     ``truth_path``: CSV of the true state at ``truth_rate_hz`` (flushed each second and on stop).
@@ -151,6 +156,8 @@ class EmulatorConfig:
     signing_key: str | None = field(default=None, repr=False)
     gcs_connect: str | None = None  # a second, direct MAVLink port (PX4's 14550, Copter's SERIAL1)
     ekf_origin_s: float = 0.0  # no position estimate before (a cold-booted Copter: 30-40 s)
+    airframe: str | None = None
+    wind: Wind = CALM
     vehicles: int = 1
     wiring: str = "shared"
     spacing_m: float = 5.0
@@ -158,14 +165,15 @@ class EmulatorConfig:
     faults: list = field(default_factory=list)
 
     #: fields an aircraft of a fleet may have of its own (``per_vehicle``)
-    PER_VEHICLE_FIELDS = ("link", "vehicle", "sensor_noise", "disturbances",
+    PER_VEHICLE_FIELDS = ("link", "vehicle", "sensor_noise", "disturbances", "wind",
                           "position_rate_hz", "arm_delay_s", "setpoint_timeout_s", "ekf_origin_s")
 
     def sysids(self) -> list[int]:
         return list(range(int(self.sysid), int(self.sysid) + int(self.vehicles)))
 
     def for_vehicle(self, index: int) -> "EmulatorConfig":
-        """Aircraft ``index`` as a one-vehicle config: its system id, seed (seed + index), home
+        """Aircraft ``index`` as a one-vehicle config: its system id, seed (seed + index; its
+        turbulence's own seed too), home
         (moved by :func:`fleet_offsets`), connection (per-port wiring), overrides and faults
         (refuse-arm: an infinite arm delay)."""
         n_off, e_off = fleet_offsets(self.vehicles, self.spacing_m)[index]
@@ -176,6 +184,10 @@ class EmulatorConfig:
             over["arm_delay_s"] = math.inf
         connect = (instance_connection(self.connect, self.autopilot, index)
                    if self.wiring == "per-port" else self.connect)
+        tb = self.wind.turbulence
+        if "wind" not in over and tb is not None and tb.seed is not None:  # its own turbulence
+            over["wind"] = dataclasses.replace(
+                self.wind, turbulence=dataclasses.replace(tb, seed=tb.seed + index))
         return dataclasses.replace(
             self, sysid=sysid, seed=self.seed + index, home=Home(lat, lon, alt), connect=connect,
             vehicles=1, per_vehicle=[], faults=[f for f in self.faults if f.sysid == sysid],
@@ -195,6 +207,10 @@ class EmulatorConfig:
             raise ValueError(f"speedup must be > 0, got {self.speedup}")
         if self.plant not in PLANT_KINDS:
             raise ValueError(f"plant must be one of {', '.join(PLANT_KINDS)}, got {self.plant!r}")
+        if self.airframe is not None:
+            airframe_by_name(self.airframe)
+        elif not self.wind.calm:
+            raise ValueError("wind acts through an airframe's drag: choose an airframe")
         self.link.validate()
         if not 10 <= self.loop_rate_hz <= 2000:
             raise ValueError(f"loop_rate_hz must be between 10 and 2000, got {self.loop_rate_hz}")
@@ -233,6 +249,9 @@ class EmulatorConfig:
             for i in range(n):
                 cfg = self.for_vehicle(i)  # each aircraft's own values, checked the same way
                 cfg.link.validate()
+                if cfg.airframe is None and not cfg.wind.calm:
+                    raise ValueError(f"wind of sysid {cfg.sysid} acts through an airframe's drag: "
+                                     "choose an airframe")
                 for name in ("position_rate_hz", "setpoint_timeout_s", "ekf_origin_s"):
                     v = getattr(cfg, name)
                     if v is not None and not (v >= 0 and math.isfinite(v)):
@@ -295,11 +314,17 @@ class Emulator:
             rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(c.seed).spawn(4)]
             seeded.append((rngs, int(rngs[2].integers(2**31))))
         params = [c.vehicle or VehicleParams.for_flavour(c.autopilot) for c in cfgs]
+        if config.airframe is not None:  # the preset's dead time and acceleration limit
+            af = airframe_by_name(config.airframe)
+            params = [dataclasses.replace(p, dead_time_s=af.dead_time_s,
+                                          max_accel_m_s2=af.horizontal.max_accel_m_s2)
+                      for p in params]
         self.params = params[0]
         self.batch = VehicleBatch(params, config.plant, process_noise=config.process_noise,
                                   disturbances=[list(c.disturbances) for c in cfgs] if n > 1
                                   else list(config.disturbances),
-                                  seeds=[seed for _, seed in seeded])
+                                  seeds=[seed for _, seed in seeded], airframe=config.airframe,
+                                  wind=[c.wind for c in cfgs], step_s=1.0 / config.loop_rate_hz)
         unix_boot_s = time.time()
         self.aircraft: list[Aircraft] = []
         for c, v, ((rng_up, rng_down, _, rng_sensor), _) in zip(cfgs, self.batch.vehicles, seeded):

@@ -12,6 +12,10 @@ Loops, per tick (all in simulated time):
 * acceleration-only axes: ``a = a*`` (open loop, as PX4 and ArduPilot follow them);
 * a is clipped to ``max_accel_m_s2`` (horizontal norm and vertical separately).
 
+With an airframe preset (:mod:`sim.airframes`) the velocity references drive the preset's own
+velocity loop, body and drag in the wind instead of the first-order loop (the autopilot still
+applies the dead time, the preset's).
+
 Hold = position target at the current position, zero feed-forward. No integral action: a constant
 disturbance d leaves a position offset d * vel_lag_s / pos_gain_1_s in hold. Gravity is perfectly
 compensated; the ground is at z = 0 (down positive): on the ground the body does not move
@@ -25,7 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from daif_mav.sim.airframes import AirframePlant, airframe as airframe_by_name, substep_for
 from daif_mav.sim.plants import Disturbance, make_plant
+from daif_mav.sim.wind import CALM, Wind
 
 GRAVITY_M_S2 = 9.80665
 
@@ -129,11 +135,17 @@ class VehicleBatch:
         plant: one of :data:`PLANT_KINDS` for all.
         process_noise: q (m^2/s^3) of each body's white acceleration noise.
         disturbances: windows for every aircraft, or one sequence of them per aircraft.
-        seeds: one noise seed per aircraft.
+        seeds: one noise seed per aircraft (an airframe's turbulence too).
+        airframe: a preset name of :mod:`sim.airframes` for all (the batch axis of its
+            :class:`AirframePlant` is the fleet axis): the loops' references drive the preset's
+            velocity loop, body and drag instead of ``plant``.
+        wind: a :class:`sim.wind.Wind` for all, or one per aircraft (needs ``airframe``).
+        step_s: the caller's tick (an airframe integrates in whole substeps of it).
     """
 
     def __init__(self, params, plant: str = "double-integrator", *, process_noise: float = 0.0,
-                 disturbances=(), seeds=None):
+                 disturbances=(), seeds=None, airframe: str | None = None, wind=CALM,
+                 step_s: float = 0.004):
         params = list(params)
         n = len(params)
         if n < 1:
@@ -153,12 +165,24 @@ class VehicleBatch:
                        for row in dist]
         else:
             per_row = [[d if isinstance(d, Disturbance) else Disturbance(*d) for d in dist]] * n
+        winds = [wind] * n if isinstance(wind, Wind) else list(wind)
+        if len(winds) != n:
+            raise ValueError(f"wind: one for all or one per vehicle ({n}), got {len(winds)}")
         self.n = n
         self.params = params
         self.plant_kind = plant
-        self.plant = make_plant(plant, 3, lag_s=params[0].vel_lag_s, process_noise=process_noise,
-                                disturbances=per_row if n > 1 else per_row[0],
-                                rngs=[np.random.default_rng(s) for s in seeds], batch=n)
+        self.airframe = None if airframe is None else airframe_by_name(airframe)
+        dist = per_row if n > 1 else per_row[0]
+        if self.airframe is not None:
+            self.plant_kind = "airframe"
+            self.plant = AirframePlant(self.airframe, 3, wind=winds, seeds=seeds, disturbances=dist,
+                                       batch=n, dead_time_s=0.0, h_s=substep_for(step_s))
+        else:
+            if not all(w.calm for w in winds):
+                raise ValueError("wind acts through an airframe's drag: choose an airframe")
+            self.plant = make_plant(plant, 3, lag_s=params[0].vel_lag_s,
+                                    process_noise=process_noise, disturbances=dist,
+                                    rngs=[np.random.default_rng(s) for s in seeds], batch=n)
         self.t = 0.0
         self.yaw = np.zeros(n)
         self.yaw_rate = np.zeros(n)
@@ -264,12 +288,22 @@ class VehicleBatch:
             x[resting, 3:] = 0.0
         self.on_ground = resting
         self.accel_cmd = a
-        if self.plant_kind == "velocity-loop":  # the body is fed v_ref (open-loop axes: v + a lag)
-            u = np.where((self._closed > 0) & armed[:, None], v_ref, x[:, 3:] + a * self._lag)
-            u[resting] = 0.0
+        if self.airframe is not None:  # the preset's loops on v_ref and a_ff; falling: no thrust
+            open_loop = self._closed == 0
+            a_ff = self._a_ff
+            if _nz(falling):
+                v_ref = np.where(falling[:, None], 0.0, v_ref)
+                a_ff = np.where(falling[:, None], a, a_ff)
+                open_loop = open_loop | falling[:, None]
+            self.plant.advance(dt, v_ref, a_ff, open_loop, resting=resting)
+            self.accel_cmd = self.plant.thrust.copy()
         else:
-            u = a
-        self.plant.step(dt, u[0] if self.n == 1 else u)
+            if self.plant_kind == "velocity-loop":  # fed v_ref (open-loop axes: v + a lag)
+                u = np.where((self._closed > 0) & armed[:, None], v_ref, x[:, 3:] + a * self._lag)
+                u[resting] = 0.0
+            else:
+                u = a
+            self.plant.step(dt, u[0] if self.n == 1 else u)
         self._yaw_step(dt)
         x = self.plant.states
         down = x[:, 2] >= 0.0
@@ -314,16 +348,20 @@ class Vehicle:
     mass), ``paper-uav`` (the same plus the paper's slowly growing yaw-rate coupling of the
     horizontal axes, eq. 18), ``velocity-loop`` (the body is the offline first-order velocity
     plant with lag ``vel_lag_s``, fed v_ref directly: exact and linear, no acceleration limit).
-    Disturbances, process noise (``process_noise`` q, m^2/s^3) act on the body.
+    Disturbances, process noise (``process_noise`` q, m^2/s^3) act on the body. ``airframe``
+    (a preset name) replaces the loops' physics by the preset's, in ``wind``; ``step_s`` is the
+    caller's tick (the preset integrates in whole substeps of it).
 
     A Vehicle is a row of a :class:`VehicleBatch` (its own batch of one when built directly);
     a fleet's rows are stepped together by ``VehicleBatch.step``.
     """
 
     def __init__(self, params: VehicleParams, plant: str = "double-integrator", *,
-                 process_noise: float = 0.0, disturbances=(), seed: int = 0):
+                 process_noise: float = 0.0, disturbances=(), seed: int = 0,
+                 airframe: str | None = None, wind: Wind = CALM, step_s: float = 0.004):
         batch = VehicleBatch([params], plant, process_noise=process_noise,
-                             disturbances=list(disturbances), seeds=[seed])
+                             disturbances=list(disturbances), seeds=[seed], airframe=airframe,
+                             wind=wind, step_s=step_s)
         self._b, self.i = batch, 0
         batch.vehicles[0] = self
 
@@ -337,6 +375,7 @@ class Vehicle:
     params = property(lambda self: self._b.params[self.i])
     plant = property(lambda self: self._b.plant)
     plant_kind = property(lambda self: self._b.plant_kind)
+    airframe = property(lambda self: self._b.airframe)
     t = property(lambda self: self._b.t)
     accel_cmd = property(lambda self: self._b.accel_cmd[self.i])
     yaw_rate = property(lambda self: float(self._b.yaw_rate[self.i]))
@@ -386,6 +425,10 @@ class Vehicle:
     def params_changed(self) -> None:
         """Call after changing ``params`` (a PARAM_SET)."""
         self._b.params_changed()
+
+    def set_steady_wind(self, air_ned) -> None:
+        """The steady part of the wind from now on (an airframe's; the SITLs' wind parameters)."""
+        self._b.plant.wind.steady[self.i] = np.asarray(air_ned, dtype=float)
 
     def hold_here(self) -> None:
         self.target = Target.hold_at(self.position.copy(), self.yaw)
