@@ -93,6 +93,8 @@ def test_cli_rejects_bad_fleet_options_with_one_line(capsys):
         (["--vehicles", "2", "--wiring", "per-port", "--connect", "serial:/dev/ttyS0:57600"],
          "--wiring per-port"),
         (["--sysid", "250", "--vehicles", "9"], "--vehicles"),
+        (["--vehicles", "3", "--airframe", "nope"], "--airframe must be one of"),
+        (["--vehicles", "3", "--turbulence", "light"], "wind options need --airframe"),
     ]
     for argv, words in cases:
         assert cli_main(["sim", *argv]) == 2

@@ -96,3 +96,36 @@ def test_params_validation():
         Vehicle(VehicleParams(vel_lag_s=0.0))
     with pytest.raises(ValueError, match="plant"):
         Vehicle(VehicleParams(), "rocket")
+
+
+def test_a_fleet_flies_an_airframe_in_wind_row_for_row_as_single_vehicles():
+    """One VehicleBatch on a preset (its batch axis the fleet's): each row's bits are those of
+    the same aircraft flown alone, whatever the others do (resting, climbing, falling)."""
+    from daif_mav.sim.emulator.vehicle import VehicleBatch
+    from daif_mav.sim.wind import Gust, Turbulence, Wind, wind_from
+
+    wind = Wind(wind_from(3.0, 90.0), gusts=(Gust(0.5, 1.0, wind_from(4.0, 180.0)),),
+                turbulence=Turbulence("light"))
+    P, seeds = VehicleParams.px4(), [3, 4, 5]
+    batch = VehicleBatch([P] * 3, seeds=seeds, airframe="racer", wind=wind)
+    alone = [Vehicle(P, seed=s, airframe="racer", wind=wind) for s in seeds]
+    for fleet in (batch.vehicles, alone):
+        fleet[1].target = Target(vel=np.array([1.0, 0.0, -1.0]))   # climbs away
+        fleet[2].plant.states[fleet[2].i, 2] = -5.0                  # in the air, disarmed
+        fleet[2].on_ground = False
+    armed = [True, True, False]
+    for k in range(1, 501):
+        t = k * DT
+        batch.step(t, armed)
+        for v, a in zip(alone, armed):
+            v.step(t, a)
+    for row, v in zip(batch.vehicles, alone):
+        np.testing.assert_array_equal(row.position, v.position)
+        np.testing.assert_array_equal(row.velocity, v.velocity)
+        np.testing.assert_array_equal(row.accel_cmd, v.accel_cmd)
+    assert batch.vehicles[0].on_ground and batch.vehicles[0].position[1] == 0.0  # rested, wind or not
+    assert batch.vehicles[1].position[2] < -0.5 and not batch.vehicles[1].on_ground
+    assert batch.vehicles[2].on_ground  # fell and landed
+    assert batch.plant_kind == "airframe" and batch.vehicles[1].airframe.name == "racer"
+    with pytest.raises(ValueError, match="choose an airframe"):
+        VehicleBatch([P] * 2, wind=wind)

@@ -353,15 +353,16 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
 
 def _start_lines(emu: Emulator) -> list[str]:
     cfg = emu.config
+    body = f"airframe {cfg.airframe}{'' if cfg.wind.calm else ' in wind'}, " if cfg.airframe else ""
     if len(emu.aircraft) == 1:
         L = cfg.link
         return [f"daif-mav sim: {cfg.autopilot} sysid {cfg.sysid} on {cfg.connect} "
                 f"(bound {emu.local_address[0]}:{emu.local_address[1]}), latency up "
                 f"{L.latency_up_s:g} s down {L.latency_down_s:g} s, jitter {L.jitter_s:g} s, loss "
-                f"{L.loss_up:g}/{L.loss_down:g}, speedup {cfg.speedup:g}"
+                f"{L.loss_up:g}/{L.loss_down:g}, {body}speedup {cfg.speedup:g}"
                 f"{', signed' if cfg.signing_key else ''}"]
     lines = [f"daif-mav sim: {len(emu.aircraft)} {cfg.autopilot} vehicles, {cfg.wiring} wiring, "
-             f"speedup {cfg.speedup:g}{', signed' if cfg.signing_key else ''}"]
+             f"{body}speedup {cfg.speedup:g}{', signed' if cfg.signing_key else ''}"]
     for v in emu.layout():
         b = v["bound"]
         faults = "".join(f", {f['kind']}" + (f" at {f['at_s']:g} s" if f["kind"] != "refuse-arm"
