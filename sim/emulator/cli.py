@@ -207,7 +207,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
         spec = parse_connection(args.connect)
         if args.autopilot == "px4" and n > 10 and spec.is_listener and spec.port != 0:
             raise _usage_error("--wiring per-port: PX4 instances from 10 on share one port "
-                               "(14549), which a listening --connect cannot bind twice; use "
+                               "(instance 9's), which a listening --connect cannot bind twice; use "
                                "udpout (as PX4 does) or at most 10 vehicles")
     spacing = _num("--spacing", args.spacing, 0, 1e5)
     faults = _faults(args.fault, sysids)
