@@ -314,3 +314,20 @@ async def test_signed_fleet_each_system_signs_and_checks():
     finally:
         await emu.stop()
         await cli.close()
+
+
+async def test_one_vehicle_takes_faults_too():
+    """--vehicles 1 is the plain emulator, and its faults work the same."""
+    cli = await open_endpoint("udpin:127.0.0.1:0")
+    emu = _fleet(f"udpout:127.0.0.1:{cli.local_address[1]}", n=1, arm_delay_s=0.0,
+                 faults=[Fault(1, "refuse-arm")])
+    await emu.start()
+    try:
+        await cli.recv_match(lambda m: m.get_type() == "HEARTBEAT", 3)
+        _command(cli, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert await _acks(cli, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == {
+            1: mav.MAV_RESULT_TEMPORARILY_REJECTED}
+        assert emu.vehicle is emu.aircraft[0].vehicle and emu.counters() == emu.counters(1)
+    finally:
+        await emu.stop()
+        await cli.close()

@@ -288,7 +288,7 @@ class Emulator:
         self._signing_key = load_signing_key(config.signing_key) if config.signing_key else None
         self.flavour = fl.FLAVOURS[config.autopilot]
         n = config.vehicles
-        cfgs = [config.for_vehicle(i) for i in range(n)] if n > 1 or config.per_vehicle else [config]
+        cfgs = [config.for_vehicle(i) for i in range(n)]
         self._counters: collections.Counter = collections.Counter()  # the fleet's own
         seeded = []
         for c in cfgs:
