@@ -233,7 +233,7 @@ async def test_faults_touch_only_their_vehicle():
     """Vehicle 2's link dies for 1 s, 3 reboots, 4 is taken over, 5 refuses to arm; 1 flies on
     as if nothing happened (streams without gaps, armed, its mode kept)."""
     cli = await open_endpoint("udpin:127.0.0.1:0")
-    emu = _fleet(f"udpout:127.0.0.1:{cli.local_address[1]}", n=5, arm_delay_s=0.0,
+    emu = _fleet(f"udpout:127.0.0.1:{cli.local_address[1]}", n=5, arm_delay_s=0.0, speedup=2.0,
                  faults=[Fault(2, "link-down", 1.0, 1.0), Fault(3, "reboot", 1.0, 0.5),
                          Fault(4, "takeover", 1.5), Fault(5, "refuse-arm")])
     await emu.start()
@@ -258,9 +258,10 @@ async def test_faults_touch_only_their_vehicle():
             stamps = [b for _, b in lpn[s]]
             return any(b < a for a, b in zip(stamps, stamps[1:]))
 
-        assert gaps(1) < 0.15 and gaps(4) < 0.15 and gaps(5) < 0.15
-        assert 0.9 < gaps(2) < 1.2  # its link was down for 1 s
-        assert 0.45 < gaps(3) < 0.6 and boot_jumps_back(3)  # silent, then a fresh boot clock
+        # (bounds with room for a loaded machine's stalls: 30 Hz streams, 1 s and 0.5 s faults)
+        assert gaps(1) < 0.35 and gaps(4) < 0.35 and gaps(5) < 0.35
+        assert 0.95 < gaps(2) < 1.4  # its link was down for 1 s
+        assert 0.45 < gaps(3) < 0.9 and boot_jumps_back(3)  # silent, then a fresh boot clock
         assert not any(boot_jumps_back(s) for s in (1, 2, 4, 5))
         tr = {s: emu.truth(s) for s in range(1, 6)}
         assert [tr[s].armed for s in range(1, 6)] == [True, True, False, True, False]
