@@ -157,7 +157,6 @@ class Autopilot:
         self._next_timesync_t = t + 1.0
         self.streams: dict[int, list] = {}  # msg id -> [interval_s, next_due_t]
         self._next_stream_t = math.inf  # the earliest next_due_t of the streams
-        self.wake_t = -math.inf  # tick_after has nothing to do before (see _wake_after)
         for mid, hz in self.default_rates.items():
             self.set_rate(mid, hz)
 
@@ -169,13 +168,11 @@ class Autopilot:
         self.armed = False
         self._pending.clear()
         self.down_until_t = t + max(0.0, float(down_s))
-        self.wake_t = -math.inf
         self.counters["reboots"] += 1
 
     def take_over(self) -> None:
         """The operator switches to the hold mode (as a GCS's DO_SET_MODE would)."""
         self.counters["takeovers"] += 1
-        self.wake_t = -math.inf
         self._set_mode(self.flavour.mode(self.flavour.hold_mode))
 
     # -- helpers -------------------------------------------------------------------------------
@@ -201,7 +198,6 @@ class Autopilot:
         interval = 1.0 / min(hz, self.loop_rate_hz)
         self.streams[mid] = [interval, self.t]
         self._next_stream_t = min(self._next_stream_t, self.t)
-        self.wake_t = -math.inf
 
     def _set_mode(self, mode: fl.Mode, reason: str | None = None) -> None:
         if mode.name == self.mode.name and mode.behaviour != fl.TAKEOFF:
@@ -251,12 +247,9 @@ class Autopilot:
                     self.counters["setpoints_applied"] += 1
 
     def tick_after(self, t: float) -> None:
-        """The loop's second half, after the physics step: failsafes and telemetry. Nothing
-        happens here before ``wake_t`` unless a message came in (a fleet skips the call)."""
-        self.t = t
+        """The loop's second half, after the physics step: failsafes and telemetry."""
         if self.down_until_t is not None:
             if t < self.down_until_t:
-                self.wake_t = self.down_until_t
                 return
             self.down_until_t = None
             self._boot(t)
@@ -286,22 +279,6 @@ class Autopilot:
             if len(self._timesync_sent) > 8:  # forget requests whose replies were lost
                 del self._timesync_sent[min(self._timesync_sent)]
             self.send(timesync_request(ns))
-        self.wake_t = self._wake_after(t)
-
-    def _wake_after(self, t: float) -> float:
-        """The earliest time the next tick_after can do anything (with no message in between):
-        the next stream or TIMESYNC, the EKF origin, the setpoint timeout; every tick while
-        a takeoff, RTL or landing watches the vehicle (the conditions of :meth:`_supervise`)."""
-        b = self.mode.behaviour
-        if b in (fl.TAKEOFF, fl.RTL, fl.LAND) or self._takeoff_alt_m is not None:
-            return t
-        wake = min(self._next_stream_t - 1e-9, self._next_timesync_t)
-        if not self._origin_said:
-            wake = min(wake, self.boot_t + self.ekf_origin_s)
-        if b == fl.SETPOINTS and self.armed and (
-                self.flavour.name == "px4" or self.setpoint_active_kind in ("velocity", "accel")):
-            wake = min(wake, self.last_setpoint_t + self.setpoint_timeout_s)
-        return wake
 
     def _supervise(self, t: float) -> None:
         v, f, b = self.vehicle, self.flavour, self.mode.behaviour
@@ -346,7 +323,6 @@ class Autopilot:
     def handle(self, msg, t: float) -> None:
         """A message delivered by the uplink at simulated time t."""
         self.t = max(self.t, t)
-        self.wake_t = -math.inf  # anything may have changed: the next tick looks
         c = self.counters
         if self.down_until_t is not None:
             c["ignored.rebooting"] += 1

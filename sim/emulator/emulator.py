@@ -459,8 +459,7 @@ class Emulator:
                 ap.tick_before(t)
             batch.step(t, [ap.armed for ap in aps])  # every aircraft's physics at once
             for ap in aps:
-                if ap.wake_t <= t:  # else nothing to do (Autopilot._wake_after)
-                    ap.tick_after(t)
+                ap.tick_after(t)
             while faults and faults[0].at_s <= t:
                 self._apply(faults.pop(0), t)
             if self._truth_file is not None and self._tick_index % self._truth_every == 0:
