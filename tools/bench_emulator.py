@@ -269,6 +269,7 @@ def fleet_run(n: int, window_s: float, warmup_s: float = 4.0, latency_s: float =
     peer = ("127.0.0.1", start["vehicles"][0]["bound"][1])
     stats = {s: ([], []) for s in range(1, n + 1)}  # sysid -> (kernel rx ns, time_boot_ms)
     commanded = False
+    n_sent = 0
     t_start = time.monotonic()
     t_cpu0 = t_win0 = None
     client_cpu0 = 0.0
@@ -308,6 +309,7 @@ def fleet_run(n: int, window_s: float, warmup_s: float = 4.0, latency_s: float =
                     enc, boot_ms, 0, 0, 0, 1.0, 0, vz, 0, 0, 0, 0, 0, VEL_MASK, sysid, 1,
                     mav.MAV_FRAME_LOCAL_NED)
                 sock.sendto(frame, peer)
+                n_sent += 1
         wall = time.monotonic() - t_win0
         emu_cpu = cpu_s(proc.pid) - t_cpu0
         client_cpu = time.process_time() - client_cpu0
@@ -347,6 +349,8 @@ def fleet_run(n: int, window_s: float, warmup_s: float = 4.0, latency_s: float =
             "interval_p99_dev_ms_max": worst("interval_p99_dev_ms"),
             "late_p50_ms_max": worst("late_p50_ms"), "late_p99_ms_max": worst("late_p99_ms"),
             "ticks_late": stop.get("fleet", {}).get("ticks_late", 0),
+            "setpoints_sent": n_sent,
+            "emulator_received": stop.get("fleet", {}).get("received", 0),
             "link_up_delivered": stop.get("fleet", {}).get("link.up.delivered", 0),
             "per_vehicle": per}
 

@@ -99,15 +99,45 @@ class FrameParser:
         return out
 
 
+#: UDP: datagrams read per wake-up beyond the one asyncio hands over (it reads one per loop
+#: iteration, too few for a fleet's bursts: the rest would overflow the socket's buffer)
+UDP_DRAIN_MAX = 256
+
+
 class _Udp(asyncio.DatagramProtocol):
     def __init__(self, ep: "MavEndpoint"):
         self.ep = ep
+        self._sock = None  # a second handle on the transport's socket, to drain what waits
+
+    def connection_made(self, transport):
+        ts = transport.get_extra_info("socket")
+        if ts is not None:
+            self._sock = socket.fromfd(ts.fileno(), ts.family, ts.type)
+            self._sock.setblocking(False)
 
     def datagram_received(self, data, addr):
-        self.ep._on_bytes(time.monotonic_ns(), data, addr, self.ep._udp_parser)
+        ep = self.ep
+        ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser)
+        sock = self._sock
+        for _ in range(UDP_DRAIN_MAX if sock is not None else 0):
+            if ep._closed:
+                return
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable reported on a udpout socket
+                ep.counters["rx_errors"] += 1
+                return
+            ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser)
 
     def error_received(self, exc):
         self.ep.counters["tx_errors"] += 1
+
+    def connection_lost(self, exc):
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
 
 
 class _Tcp(asyncio.Protocol):
@@ -390,6 +420,18 @@ class MavEndpoint:
         if self.tlog is not None:
             self.tlog.write(frame)
         return True
+
+    def set_socket_buffers(self, size_bytes: int) -> None:
+        """UDP: ask the kernel for ``size_bytes`` receive and send buffers (capped by its
+        rmem_max / wmem_max), for bursts of many systems' datagrams; no-op otherwise."""
+        sock = self._transport.get_extra_info("socket") if self._transport is not None else None
+        if sock is None:
+            return
+        for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, opt, int(size_bytes))
+            except OSError:
+                self.counters["socket_buffer_refused"] += 1
 
     # -- signing hook ----------------------------------------------------------------------
     def setup_signing(self, secret_key: bytes, *, link_id: int = 0, sign_outgoing: bool = True,

@@ -54,6 +54,10 @@ from .vehicle import PLANT_KINDS, VehicleBatch, VehicleParams
 
 WIRINGS = ("shared", "per-port")
 FAULT_KINDS = ("link-down", "reboot", "takeover", "refuse-arm")
+#: the most wall time one main-loop wake-up spends catching up on late ticks before it lets
+#: the event loop read the sockets (the rest follows at once)
+TICK_BUDGET_S = 0.02
+FLEET_SOCKET_BUFFER_BYTES = 1 << 22
 REBOOT_DOWN_S = 3.0  # a reboot's silence when none is given (PX4 SITL is back in ~2-3 s)
 #: per-port wiring: how far each instance's port moves (PX4 -i: +1; ArduPilot -I: +10)
 INSTANCE_PORT_STEP = {"px4": 1, "ardupilot": 10}
@@ -370,6 +374,10 @@ class Emulator:
                 if ep is not None:
                     await ep.close()
             raise
+        if fleet:  # a fleet's telemetry leaves in bursts (every vehicle's ATTITUDE at once)
+            for ep in self.endpoints + [self.gcs_endpoint]:
+                if ep is not None:
+                    ep.set_socket_buffers(FLEET_SOCKET_BUFFER_BYTES)
         if self._signing_key is not None:
             for ep in self.endpoints + [self.gcs_endpoint]:
                 if ep is not None:
@@ -453,7 +461,8 @@ class Emulator:
         now = self.clock.now() + TIMER_LEAD_S * self.clock.speedup
         n = 0
         aps, batch, faults = self._autopilots, self.batch, self._faults
-        while self._tick_index * self._dt <= now and n < 1000:
+        budget_end = time.monotonic() + TICK_BUDGET_S  # behind: catch up, but let input in
+        while self._tick_index * self._dt <= now and (n == 0 or time.monotonic() < budget_end):
             t = self._tick_index * self._dt
             for ap in aps:
                 ap.tick_before(t)
