@@ -177,6 +177,7 @@ class VehicleBatch:
         self._has_yaw = np.zeros(n, dtype=bool)
         self._rate_t = np.zeros(n)            # yaw-rate target where no yaw target (else 0)
         self._open_rows = 0                   # rows with an open-loop axis
+        self._open = [False] * n              # per row: has an open-loop axis
         self._attitude_t = None               # time of the (roll, pitch) arrays below
         self._roll = self._pitch = np.zeros(n)
         self.params_changed()
@@ -202,15 +203,19 @@ class VehicleBatch:
     def set_target(self, i: int, tg: "Target") -> None:
         """Row i now tracks ``tg`` (NaN entries unused)."""
         self.targets[i] = tg
-        pos, vel, acc = (np.asarray(a, dtype=float) for a in (tg.pos, tg.vel, tg.acc))
-        has_pos, has_vel, has_acc = pos == pos, vel == vel, acc == acc
-        self._kp[i] = np.where(has_pos, self._gain[i], 0.0)
-        self._p_ref[i] = np.where(has_pos, pos, 0.0)
-        self._v_ff[i] = np.where(has_vel, vel, 0.0)
-        self._a_ff[i] = np.where(has_acc, acc, 0.0)
-        was_open = not self._closed[i].all()
-        self._closed[i] = ~(has_acc & ~has_pos & ~has_vel)
-        self._open_rows += int(not self._closed[i].all()) - int(was_open)
+        pos, vel, acc = (np.asarray(a, dtype=float).tolist() for a in (tg.pos, tg.vel, tg.acc))
+        gain = self._gain[i]
+        # plain floats: a setpoint a vehicle at 50 Hz, three numbers each
+        self._kp[i] = [gain if x == x else 0.0 for x in pos]
+        self._p_ref[i] = [x if x == x else 0.0 for x in pos]
+        self._v_ff[i] = [x if x == x else 0.0 for x in vel]
+        self._a_ff[i] = [x if x == x else 0.0 for x in acc]
+        closed = [not (a == a and p != p and v != v) for p, v, a in zip(pos, vel, acc)]
+        was_open = self._open[i]
+        self._open[i] = not all(closed)
+        if self._open[i] or was_open:
+            self._closed[i] = closed
+            self._open_rows += int(self._open[i]) - int(was_open)
         climb = tg.climb_limit_m_s
         self._up[i] = self.params[i].max_speed_up_m_s if climb is None else climb
         self._down[i] = self.params[i].max_speed_down_m_s if climb is None else climb
