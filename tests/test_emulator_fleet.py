@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import math
 import socket
 import time
 
@@ -109,7 +108,8 @@ async def test_shared_wiring_every_sysid_streams_and_routing_by_target():
     emu = _fleet(f"udpout:127.0.0.1:{port}", arm_delay_s=0.0)
     await emu.start()
     try:
-        seen = await _gather(cli, 0.5)
+        await emu.wait_for(lambda e: e.now() > 1.0, 10)  # simulated time, whatever the load
+        seen = await _gather(cli, 0.05)
         lpn = collections.Counter(m.get_srcSystem() for m, _ in seen
                                   if m.get_type() == "LOCAL_POSITION_NED")
         assert set(lpn) == {1, 2, 3} and min(lpn.values()) > 10, lpn
@@ -289,8 +289,9 @@ def test_fleet_cli_prints_which_sysid_is_where(tmp_path, capsys):
     assert stop["vehicles"]["5"]["reboots"] == 1 and "reboots" not in stop["vehicles"]["4"]
     rows = truth.read_text().splitlines()
     assert rows[0].startswith("sysid,t_s,x_m")
-    assert {r.split(",")[0] for r in rows[1:]} == {"4", "5", "6"}
-    assert math.isclose(len(rows) - 1, 3 * 50, rel_tol=0.1)
+    per = collections.Counter(r.split(",")[0] for r in rows[1:])
+    assert set(per) == {"4", "5", "6"} and len(set(per.values())) == 1  # a row each per instant
+    assert per["4"] >= 50  # 50 Hz for 1 simulated s (a loaded machine may overshoot the end)
 
 
 async def test_signed_fleet_each_system_signs_and_checks():
