@@ -99,8 +99,8 @@ class FrameParser:
         return out
 
 
-#: UDP: datagrams read per wake-up beyond the one asyncio hands over (it reads one per loop
-#: iteration, too few for a fleet's bursts: the rest would overflow the socket's buffer)
+#: UDP, ``udp_drain``: datagrams read per wake-up beyond the one asyncio hands over (it reads
+#: one per loop iteration, too few for a fleet's bursts: the rest overflow the socket's buffer)
 UDP_DRAIN_MAX = 256
 
 
@@ -119,7 +119,7 @@ class _Udp(asyncio.DatagramProtocol):
         ep = self.ep
         ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser)
         sock = self._sock
-        for _ in range(UDP_DRAIN_MAX if sock is not None else 0):
+        for _ in range(ep.udp_drain if sock is not None else 0):
             if ep._closed:
                 return
             try:
@@ -184,8 +184,9 @@ class MavEndpoint:
     def __init__(self, spec: ConnectionSpec, *, source_system: int = 255,
                  source_component: int = 190, on_message: Callable[[Received], None] | None = None,
                  queue_size: int = 10000, tlog: TlogWriter | str | None = None,
-                 on_batch_end: Callable[[], None] | None = None):
+                 on_batch_end: Callable[[], None] | None = None, udp_drain: int = 0):
         self.spec = spec
+        self.udp_drain = int(udp_drain)
         self.mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self.counters: collections.Counter = collections.Counter()
         self.on_message = on_message
@@ -508,14 +509,18 @@ async def open_endpoint(spec: ConnectionSpec | str, *, source_system: int = 255,
                         on_message: Callable[[Received], None] | None = None,
                         queue_size: int = 10000,
                         tlog: TlogWriter | str | None = None,
-                        on_batch_end: Callable[[], None] | None = None) -> MavEndpoint:
+                        on_batch_end: Callable[[], None] | None = None,
+                        udp_drain: int = 0) -> MavEndpoint:
     """Open a :class:`MavEndpoint` for a spec or connection string (port 0 binds a free port;
     read it from ``.local_address``). Raises ``ValueError`` for a bad string, ``OSError`` if the
     socket cannot be opened. A TCP client that cannot connect yet keeps retrying every second.
+    ``udp_drain``: UDP, read up to that many more waiting datagrams per wake-up (0: one per
+    event-loop iteration, asyncio's way; a fleet's bursts need more, see UDP_DRAIN_MAX).
     """
     if isinstance(spec, str):
         spec = parse_connection(spec)
     ep = MavEndpoint(spec, source_system=source_system, source_component=source_component,
-                     on_message=on_message, queue_size=queue_size, tlog=tlog, on_batch_end=on_batch_end)
+                     on_message=on_message, queue_size=queue_size, tlog=tlog, on_batch_end=on_batch_end,
+                     udp_drain=udp_drain)
     await ep._open()
     return ep

@@ -43,7 +43,7 @@ from functools import partial
 import numpy as np
 
 from daif_mav.link import Received, mavlink, open_endpoint, parse_connection
-from daif_mav.link.endpoint import encode_message
+from daif_mav.link.endpoint import UDP_DRAIN_MAX, encode_message
 from daif_mav.link.signing import load_signing_key
 
 from . import flavours as fl
@@ -348,6 +348,7 @@ class Emulator:
         cfg = self.config
         fleet = len(self.aircraft) > 1
         first = self.aircraft[0]
+        drain = UDP_DRAIN_MAX if fleet else 0  # a fleet's setpoints come in bursts
         try:
             if cfg.wiring == "per-port" and fleet:
                 for ac in self.aircraft:
@@ -355,12 +356,12 @@ class Emulator:
                             else _with_suffix(cfg.tlog_path, f".{ac.sysid}"))
                     ac.endpoint = await open_endpoint(
                         ac.config.connect, source_system=ac.sysid, source_component=cfg.compid,
-                        on_message=partial(self._on_rx, only=ac), tlog=tlog)
+                        on_message=partial(self._on_rx, only=ac), tlog=tlog, udp_drain=drain)
                     self.endpoints.append(ac.endpoint)
             else:
                 ep = await open_endpoint(cfg.connect, source_system=cfg.sysid,
                                          source_component=cfg.compid, on_message=self._on_rx,
-                                         tlog=cfg.tlog_path)
+                                         tlog=cfg.tlog_path, udp_drain=drain)
                 self.endpoints.append(ep)
                 for ac in self.aircraft:
                     ac.endpoint = ep
