@@ -14,7 +14,8 @@
    vehicle (all armed, OFFBOARD, flying). Per vehicle over the window: LOCAL_POSITION_NED rate
    received, interval jitter (std and p99 |interval - 20 ms|), lateness (arrival, stamped by the
    kernel, minus time_boot_ms, minus its minimum: how late the emulator delivers, p50 / p99),
-   setpoints applied per telemetry sample; the emulator's CPU (% of one core) and its late
+   setpoints it applied (whole run); the emulator's CPU (% of one core; and per simulated
+   second it produced, which is what it needs when the machine starves it) and its late
    main-loop ticks.
 
     python tools/bench_emulator.py [--cpu-s 10] [--flight-s 30] [--json]
@@ -336,12 +337,19 @@ def fleet_run(n: int, window_s: float, warmup_s: float = 4.0, latency_s: float =
                     "late_p99_ms": round(float(np.percentile(late, 99)), 2),
                     "setpoints_applied": applied})
 
+    boots = [b for _, b in stats.values() if b]
+    sim_s = (max(max(b) for b in boots) - min(min(b) for b in boots)) / 1e3 if boots else 0.0
+
     def worst(key, fn=max):
         vals = [p[key] for p in per if key in p]
         return fn(vals) if vals else None
 
     return {"vehicles": n, "window_s": round(wall, 2),
             "emulator_cpu_percent_of_one_core": round(100 * emu_cpu / wall, 1),
+            # what it needs: CPU per simulated second it produced (a starved emulator falls
+            # behind the clock and produces fewer than the window's wall seconds)
+            "emulator_cpu_percent_per_sim_s": round(100 * emu_cpu / sim_s, 1) if sim_s else None,
+            "sim_s_produced": round(sim_s, 2),
             "client_cpu_percent_of_one_core": round(100 * client_cpu / wall, 1),
             "lpn_rate_hz_min": worst("rate_hz", min), "lpn_rate_hz_mean":
                 round(float(np.mean([p["rate_hz"] for p in per])), 2),
@@ -406,7 +414,8 @@ def main(argv=None) -> int:
               f"a {s['path_length_m']} m path")
     for f in res.get("fleet", []):
         print(f"fleet of {f['vehicles']:3d}: emulator CPU {f['emulator_cpu_percent_of_one_core']:5.1f} % "
-              f"of one core; LOCAL_POSITION_NED per vehicle min {f['lpn_rate_hz_min']} Hz (mean "
+              f"of one core ({f['emulator_cpu_percent_per_sim_s']} % per simulated s, "
+              f"{f['sim_s_produced']} of {f['window_s']} s produced); LOCAL_POSITION_NED per vehicle min {f['lpn_rate_hz_min']} Hz (mean "
               f"{f['lpn_rate_hz_mean']}), interval std <= {f['interval_std_ms_max']} ms, p99 "
               f"|dev| <= {f['interval_p99_dev_ms_max']} ms, late p50 <= {f['late_p50_ms_max']} ms "
               f"p99 <= {f['late_p99_ms_max']} ms; {f['ticks_late']} late ticks; client CPU "
