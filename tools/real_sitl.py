@@ -242,7 +242,8 @@ def main() -> int:
     p.add_argument("--takeover-after", type=float, default=None,
                    help="the operator switches to RTL this many seconds after tracking starts")
     p.add_argument("--interrupt-after", type=float, default=None, help="Ctrl-C the companion after this many s of tracking")
-    p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S: ArduCopter SIM_WIND_* step at AT_S of tracking")
+    p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S: ArduCopter SIM_WIND_* step at AT_S of tracking "
+                   "(the speed asked for at every altitude: SIM_WIND_T 1, SIM_WIND_TC 0.1)")
     p.add_argument("--operator-flies", action="store_true",
                    help="the companion runs without --arm: the operator's client arms, takes off and hands over")
     p.add_argument("--start-delay", type=float, default=1.5, help="companion starts this long after SITL (s)")
@@ -310,6 +311,11 @@ def main() -> int:
         if args.wind:
             speed, direction, at = (float(v) for v in args.wind.split(","))
             actions.append((at, "wind"))
+            # the wind asked for, as a step: SITL's default SIM_WIND_T scales the speed by
+            # sqrt(altitude / 60 m) below 60 m (6 m/s is ~1.7 m/s at 5 m) and SIM_WIND_TC slews
+            # it in over seconds
+            operator.param_set("SIM_WIND_T", 1)
+            operator.param_set("SIM_WIND_TC", 0.1)
         actions.sort()
         deadline = time.time() + 400 + args.duration
         while companion.poll() is None and time.time() < deadline:
