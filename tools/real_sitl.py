@@ -17,6 +17,8 @@ operator's client) in a private network namespace: it re-executes itself under `
     python tools/real_sitl.py --autopilot ardupilot --controller daif --duration 30
     python tools/real_sitl.py --autopilot px4 --takeover-after 8
     python tools/real_sitl.py --autopilot ardupilot --wind 6,90,15   # 6 m/s from 90 deg at +15 s
+    python tools/real_sitl.py --autopilot px4 --identify             # `daif-mav identify` live, then from the logs
+    python tools/real_sitl.py --autopilot ardupilot --identify-logs  # a companion flight, identified from its logs
 """
 
 from __future__ import annotations
@@ -141,21 +143,38 @@ class Operator:
     def fly(self, autopilot: str, companion_log: Path) -> dict:
         """The operator's flow: once the companion waits for the operator, arm (retried until
         the autopilot is ready), take off, and hand over in GUIDED / OFFBOARD."""
-        self._stop = True  # this client now reads its own ACKs
-        self.thread.join(1.0)
+        self.stop_watching()  # this client now reads its own ACKs
         deadline = time.time() + 180
         while "waiting for the operator" not in companion_log.read_text(errors="replace"):
             if time.time() > deadline:
                 return {"error": "the companion never waited for the operator"}
             time.sleep(0.2)
+        steps = self.arm(autopilot, deadline)
+        time.sleep(3.0)  # armed on the ground: the companion must not fly yet
+        steps["phase_on_ground"] = companion_log.read_text(errors="replace").count("tracking with")
+        steps.update(self.take_off(autopilot))
+        return steps
+
+    def stop_watching(self) -> None:
+        """Stop the HEARTBEAT watcher: the caller reads the connection from now on."""
+        self._stop = True
+        self.thread.join(1.0)
+
+    def arm(self, autopilot: str, deadline: float) -> dict:
+        """GUIDED first on ArduCopter, then arm, retried until the autopilot accepts (or the
+        ``deadline``, a time.time())."""
         steps = {}
         if autopilot == "ardupilot":
             steps["guided"] = self.ack(176, 1, 4)
         while self.ack(400, 1) != 0 and time.time() < deadline:  # MAV_CMD_COMPONENT_ARM_DISARM
             time.sleep(1.0)
         steps["armed_s"] = time.time()
-        time.sleep(3.0)  # armed on the ground: the companion must not fly yet
-        steps["phase_on_ground"] = companion_log.read_text(errors="replace").count("tracking with")
+        return steps
+
+    def take_off(self, autopilot: str) -> dict:
+        """ArduCopter: NAV_TAKEOFF to 5 m in GUIDED. PX4: NAV_TAKEOFF to its default altitude,
+        then OFFBOARD (setpoints must already stream: the caller's job)."""
+        steps = {}
         if autopilot == "ardupilot":
             steps["takeoff"] = self.ack(22, 0, 0, 0, 0, 0, 0, 5.0)  # MAV_CMD_NAV_TAKEOFF, relative
         else:
@@ -223,11 +242,17 @@ def main() -> int:
     p.add_argument("--takeover-after", type=float, default=None,
                    help="the operator switches to RTL this many seconds after tracking starts")
     p.add_argument("--interrupt-after", type=float, default=None, help="Ctrl-C the companion after this many s of tracking")
-    p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S: ArduCopter SIM_WIND_* step at AT_S of tracking")
+    p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S: ArduCopter SIM_WIND_* step at AT_S of tracking "
+                   "(the speed asked for at every altitude: SIM_WIND_T 1, SIM_WIND_TC 0.1)")
     p.add_argument("--operator-flies", action="store_true",
                    help="the companion runs without --arm: the operator's client arms, takes off and hands over")
     p.add_argument("--start-delay", type=float, default=1.5, help="companion starts this long after SITL (s)")
     p.add_argument("--out", default=None, help="keep SITL/proxy/companion logs, tlog and metrics here")
+    p.add_argument("--identify", action="store_true",
+                   help="run `daif-mav identify` (a <= 10 s step excitation) instead of the companion, "
+                        "then identify again from its tlog and from the autopilot's own log (.bin / .ulg)")
+    p.add_argument("--identify-logs", action="store_true",
+                   help="after the companion's flight, identify from its tlog and the autopilot's own log")
     p.add_argument("companion_args", nargs="*", help="more `daif-mav companion` options (after --)")
     args = p.parse_args()
     reexec_in_private_netns()
@@ -260,11 +285,17 @@ def main() -> int:
         start("proxy", daif + ["proxy", f"udpout:127.0.0.1:{port}", links["autopilot"],
                                "--latency", str(args.latency), "--jitter", str(args.jitter)])
         time.sleep(max(0.0, args.start_delay - (time.time() - t_boot)))
-        companion_cmd = daif + ["companion", "--connect", f"udpin:127.0.0.1:{port}",
-                                *([] if args.operator_flies else ["--arm"]),
-                                "--controller", args.controller, "--duration", str(args.duration),
-                                "--metrics", str(out / "metrics.json"), "--tlog", str(out / "flight.tlog"),
-                                "--quiet", *args.companion_args]
+        if args.identify:
+            companion_cmd = daif + ["identify", "--connect", f"udpin:127.0.0.1:{port}",
+                                    *([] if args.operator_flies else ["--arm"]), "--json",
+                                    "--out", str(out / "profile.toml"), "--tlog", str(out / "flight.tlog"),
+                                    "--quiet", *args.companion_args]
+        else:
+            companion_cmd = daif + ["companion", "--connect", f"udpin:127.0.0.1:{port}",
+                                    *([] if args.operator_flies else ["--arm"]),
+                                    "--controller", args.controller, "--duration", str(args.duration),
+                                    "--metrics", str(out / "metrics.json"), "--tlog", str(out / "flight.tlog"),
+                                    "--quiet", *args.companion_args]
         result["companion_started_s"] = round(time.time() - t_boot, 2)
         companion = start("companion", companion_cmd)
         operator = Operator(links["operator"])
@@ -280,6 +311,11 @@ def main() -> int:
         if args.wind:
             speed, direction, at = (float(v) for v in args.wind.split(","))
             actions.append((at, "wind"))
+            # the wind asked for, as a step: SITL's default SIM_WIND_T scales the speed by
+            # sqrt(altitude / 60 m) below 60 m (6 m/s is ~1.7 m/s at 5 m) and SIM_WIND_TC slews
+            # it in over seconds
+            operator.param_set("SIM_WIND_T", 1)
+            operator.param_set("SIM_WIND_TC", 0.1)
         actions.sort()
         deadline = time.time() + 400 + args.duration
         while companion.poll() is None and time.time() < deadline:
@@ -321,25 +357,66 @@ def main() -> int:
                 result["stop_after_notice_s"] = tl["last_setpoint_unix_s"] - tl["takeover_heartbeat_unix_s"]
                 if result.get("takeover_at_autopilot_unix_s"):
                     result["stop_after_change_s"] = tl["last_setpoint_unix_s"] - result["takeover_at_autopilot_unix_s"]
+        if args.identify or args.identify_logs:
+            result["identify"] = identify_results(out, run_dir, args.identify, daif)
         result["final_modes"] = [m for _, m in operator.modes[-3:]]
         result["out"] = str(out)
     finally:
         if operator is not None:
             operator.close()
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-        for proc in procs:
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-        for fh in logs:
-            fh.close()
+        stop_processes(procs, logs)
     text = json.dumps(result, indent=2)
     (out / "result.json").write_text(text)
     print(text)
     return 0
+
+
+def stop_processes(procs: list, logs: list) -> None:
+    """SIGTERM the process groups started (newest first), SIGKILL what is left after 10 s,
+    close the log files."""
+    for proc in reversed(procs):
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+    for proc in procs:
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+    for fh in logs:
+        fh.close()
+
+
+def _json_in(text: str):
+    """The JSON document `daif-mav identify --json` printed (amid the companion's log lines)."""
+    start, end = text.find("\n{"), text.rfind("}")
+    if start < 0 or end < start:
+        return None
+    try:
+        return json.loads(text[start:end + 1])
+    except ValueError:
+        return None
+
+
+def identify_results(out: Path, run_dir: Path, live: bool, daif: list[str]) -> dict:
+    """`daif-mav identify`'s answers: live (from the companion's log), from the flight's tlog and
+    from the autopilot's own newest log (ArduPilot logs/*.BIN, PX4 **/*.ulg under its run dir)."""
+    res = {}
+    if live:
+        res["live"] = _json_in((out / "companion.log").read_text(errors="replace"))
+    logs = {"tlog": out / "flight.tlog"}
+    own = sorted([*run_dir.rglob("*.BIN"), *run_dir.rglob("*.bin"), *run_dir.rglob("*.ulg")],
+                 key=lambda q: q.stat().st_mtime)
+    if own:
+        logs["autopilot_log"] = own[-1]
+    for name, path in logs.items():
+        if not path.is_file():
+            res[name] = {"error": f"no {path}"}
+            continue
+        proc = subprocess.run(daif + ["identify", "--log", str(path), "--json", "--out", str(out / f"profile-{name}.toml")],
+                              capture_output=True, text=True, timeout=300)
+        res[name] = _json_in("\n" + proc.stdout) or {"error": (proc.stderr or proc.stdout).strip()[-500:]}
+        res[name]["log"] = str(path)
+    return res
 
 
 def _opt(argv: list[str], name: str, default):

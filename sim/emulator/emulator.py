@@ -37,7 +37,7 @@ import collections
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 
 import numpy as np
@@ -51,6 +51,8 @@ from .autopilot import Autopilot, Home, Packed
 from daif_mav.link.linkmodel import (TIMER_LEAD_S, DeliveryQueue, LinkDirection, LinkParams,
                                      SimClock)
 from .vehicle import PLANT_KINDS, VehicleBatch, VehicleParams
+from daif_mav.sim.airframes import airframe as airframe_by_name
+from daif_mav.sim.wind import CALM, Wind
 
 WIRINGS = ("shared", "per-port")
 FAULT_KINDS = ("link-down", "reboot", "takeover", "refuse-arm")
@@ -119,6 +121,9 @@ class EmulatorConfig:
     ``arm_delay_s``, ``setpoint_timeout_s`` None -> the flavour's defaults (PX4: 30 Hz, 0 s,
     COM_OF_LOSS_T 1 s; ArduPilot: nothing until SET_MESSAGE_INTERVAL, 2 s, GUID_TIMEOUT 3 s).
     ``disturbances``: :class:`sim.plants.Disturbance` windows (acceleration, m/s^2, NED).
+    ``airframe``: a preset of :mod:`sim.airframes` flies instead of ``plant`` (its dead time
+    and acceleration limit replace the flavour's); ``wind``: a :class:`sim.wind.Wind` (air
+    velocity, acting through the airframe's drag).
     ``process_noise``: q (m^2/s^3) of white acceleration noise on the body;
     ``sensor_noise``: (position m, velocity m/s) std added to position telemetry.
     ``truth_path``: CSV of the true state at ``truth_rate_hz`` (flushed each second and on stop).
@@ -155,6 +160,8 @@ class EmulatorConfig:
     signing_key: str | None = field(default=None, repr=False)
     gcs_connect: str | None = None  # a second, direct MAVLink port (PX4's 14550, Copter's SERIAL1)
     ekf_origin_s: float = 0.0  # no position estimate before (a cold-booted Copter: 30-40 s)
+    airframe: str | None = None
+    wind: Wind = CALM
     vehicles: int = 1
     wiring: str = "shared"
     spacing_m: float = 5.0
@@ -199,6 +206,12 @@ class EmulatorConfig:
             raise ValueError(f"speedup must be > 0, got {self.speedup}")
         if self.plant not in PLANT_KINDS:
             raise ValueError(f"plant must be one of {', '.join(PLANT_KINDS)}, got {self.plant!r}")
+        if self.airframe is not None:
+            airframe_by_name(self.airframe)
+            if self.vehicles > 1:
+                raise ValueError("an airframe preset flies one vehicle per emulator (not a fleet yet)")
+        elif not self.wind.calm:
+            raise ValueError("wind acts through an airframe's drag: choose an airframe")
         self.link.validate()
         if not 10 <= self.loop_rate_hz <= 2000:
             raise ValueError(f"loop_rate_hz must be between 10 and 2000, got {self.loop_rate_hz}")
@@ -299,11 +312,16 @@ class Emulator:
             rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(c.seed).spawn(4)]
             seeded.append((rngs, int(rngs[2].integers(2**31))))
         params = [c.vehicle or VehicleParams.for_flavour(c.autopilot) for c in cfgs]
+        if config.airframe is not None:  # the preset's dead time and acceleration limit
+            af = airframe_by_name(config.airframe)
+            params = [replace(p, dead_time_s=af.dead_time_s,
+                              max_accel_m_s2=af.horizontal.max_accel_m_s2) for p in params]
         self.params = params[0]
         self.batch = VehicleBatch(params, config.plant, process_noise=config.process_noise,
                                   disturbances=[list(c.disturbances) for c in cfgs] if n > 1
                                   else list(config.disturbances),
-                                  seeds=[seed for _, seed in seeded])
+                                  seeds=[seed for _, seed in seeded], airframe=config.airframe,
+                                  wind=config.wind, step_s=1.0 / config.loop_rate_hz)
         unix_boot_s = time.time()
         self.aircraft: list[Aircraft] = []
         for c, v, ((rng_up, rng_down, _, rng_sensor), _) in zip(cfgs, self.batch.vehicles, seeded):

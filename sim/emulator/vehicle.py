@@ -12,6 +12,10 @@ Loops, per tick (all in simulated time):
 * acceleration-only axes: ``a = a*`` (open loop, as PX4 and ArduPilot follow them);
 * a is clipped to ``max_accel_m_s2`` (horizontal norm and vertical separately).
 
+With an airframe preset (:mod:`sim.airframes`) the velocity references drive the preset's own
+velocity loop, body and drag in the wind instead of the first-order loop (the autopilot still
+applies the dead time, the preset's).
+
 Hold = position target at the current position, zero feed-forward. No integral action: a constant
 disturbance d leaves a position offset d * vel_lag_s / pos_gain_1_s in hold. Gravity is perfectly
 compensated; the ground is at z = 0 (down positive): on the ground the body does not move
@@ -25,7 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from daif_mav.sim.airframes import AirframePlant, airframe as airframe_by_name, substep_for
 from daif_mav.sim.plants import Disturbance, make_plant
+from daif_mav.sim.wind import CALM, Wind
 
 GRAVITY_M_S2 = 9.80665
 
@@ -130,10 +136,13 @@ class VehicleBatch:
         process_noise: q (m^2/s^3) of each body's white acceleration noise.
         disturbances: windows for every aircraft, or one sequence of them per aircraft.
         seeds: one noise seed per aircraft.
+        airframe, wind, step_s: an airframe preset's physics instead of the loops' (one
+            aircraft only, for now), in ``wind``, integrated in whole substeps of ``step_s``.
     """
 
     def __init__(self, params, plant: str = "double-integrator", *, process_noise: float = 0.0,
-                 disturbances=(), seeds=None):
+                 disturbances=(), seeds=None, airframe: str | None = None, wind: Wind = CALM,
+                 step_s: float = 0.004):
         params = list(params)
         n = len(params)
         if n < 1:
@@ -156,9 +165,21 @@ class VehicleBatch:
         self.n = n
         self.params = params
         self.plant_kind = plant
-        self.plant = make_plant(plant, 3, lag_s=params[0].vel_lag_s, process_noise=process_noise,
-                                disturbances=per_row if n > 1 else per_row[0],
-                                rngs=[np.random.default_rng(s) for s in seeds], batch=n)
+        self.airframe = None if airframe is None else airframe_by_name(airframe)
+        if self.airframe is not None:
+            if n > 1:
+                raise ValueError("an airframe preset flies one vehicle per batch (not a fleet yet)")
+            self.plant_kind = "airframe"
+            self.plant = AirframePlant(self.airframe, 3, wind=wind, seeds=seeds,
+                                       disturbances=per_row[0], dead_time_s=0.0,
+                                       h_s=substep_for(step_s))
+        else:
+            if not wind.calm:
+                raise ValueError("wind acts through an airframe's drag: choose an airframe")
+            self.plant = make_plant(plant, 3, lag_s=params[0].vel_lag_s,
+                                    process_noise=process_noise,
+                                    disturbances=per_row if n > 1 else per_row[0],
+                                    rngs=[np.random.default_rng(s) for s in seeds], batch=n)
         self.t = 0.0
         self.yaw = np.zeros(n)
         self.yaw_rate = np.zeros(n)
@@ -269,12 +290,22 @@ class VehicleBatch:
             x[resting, 3:] = 0.0
         self.on_ground = resting
         self.accel_cmd = a
-        if self.plant_kind == "velocity-loop":  # the body is fed v_ref (open-loop axes: v + a lag)
-            u = np.where((self._closed > 0) & armed[:, None], v_ref, x[:, 3:] + a * self._lag)
-            u[resting] = 0.0
+        if self.airframe is not None:  # the preset's loops and body (one vehicle)
+            pl = self.plant
+            if resting[0]:
+                pl.idle(dt)
+            elif not armed[0]:  # no thrust: gravity and drag
+                pl.advance(dt, np.zeros(3), np.array([0.0, 0.0, GRAVITY_M_S2]), np.ones(3, dtype=bool))
+            else:
+                pl.advance(dt, v_ref[0], self._a_ff[0], self._closed[0] == 0.0)
+            self.accel_cmd = pl.thrust.copy()
         else:
-            u = a
-        self.plant.step(dt, u[0] if self.n == 1 else u)
+            if self.plant_kind == "velocity-loop":  # fed v_ref (open-loop axes: v + a lag)
+                u = np.where((self._closed > 0) & armed[:, None], v_ref, x[:, 3:] + a * self._lag)
+                u[resting] = 0.0
+            else:
+                u = a
+            self.plant.step(dt, u[0] if self.n == 1 else u)
         self._yaw_step(dt)
         x = self.plant.states
         down = x[:, 2] >= 0.0
@@ -319,16 +350,20 @@ class Vehicle:
     mass), ``paper-uav`` (the same plus the paper's slowly growing yaw-rate coupling of the
     horizontal axes, eq. 18), ``velocity-loop`` (the body is the offline first-order velocity
     plant with lag ``vel_lag_s``, fed v_ref directly: exact and linear, no acceleration limit).
-    Disturbances, process noise (``process_noise`` q, m^2/s^3) act on the body.
+    Disturbances, process noise (``process_noise`` q, m^2/s^3) act on the body. ``airframe``
+    (a preset name) replaces the loops' physics by the preset's, in ``wind``; ``step_s`` is the
+    caller's tick (the preset integrates in whole substeps of it).
 
     A Vehicle is a row of a :class:`VehicleBatch` (its own batch of one when built directly);
     a fleet's rows are stepped together by ``VehicleBatch.step``.
     """
 
     def __init__(self, params: VehicleParams, plant: str = "double-integrator", *,
-                 process_noise: float = 0.0, disturbances=(), seed: int = 0):
+                 process_noise: float = 0.0, disturbances=(), seed: int = 0,
+                 airframe: str | None = None, wind: Wind = CALM, step_s: float = 0.004):
         batch = VehicleBatch([params], plant, process_noise=process_noise,
-                             disturbances=list(disturbances), seeds=[seed])
+                             disturbances=list(disturbances), seeds=[seed], airframe=airframe,
+                             wind=wind, step_s=step_s)
         self._b, self.i = batch, 0
         batch.vehicles[0] = self
 
@@ -342,6 +377,7 @@ class Vehicle:
     params = property(lambda self: self._b.params[self.i])
     plant = property(lambda self: self._b.plant)
     plant_kind = property(lambda self: self._b.plant_kind)
+    airframe = property(lambda self: self._b.airframe)
     t = property(lambda self: self._b.t)
     accel_cmd = property(lambda self: self._b.accel_cmd[self.i])
     yaw_rate = property(lambda self: float(self._b.yaw_rate[self.i]))
@@ -391,6 +427,10 @@ class Vehicle:
     def params_changed(self) -> None:
         """Call after changing ``params`` (a PARAM_SET)."""
         self._b.params_changed()
+
+    def set_steady_wind(self, air_ned) -> None:
+        """The steady part of the wind from now on (an airframe's; the SITLs' wind parameters)."""
+        self.plant.wind.steady[:] = np.asarray(air_ned, dtype=float)
 
     def hold_here(self) -> None:
         self.target = Target.hold_at(self.position.copy(), self.yaw)
