@@ -209,7 +209,8 @@ class EmulatorConfig:
         if self.airframe is not None:
             airframe_by_name(self.airframe)
             if self.vehicles > 1:
-                raise ValueError("an airframe preset flies one vehicle per emulator (not a fleet yet)")
+                raise ValueError("--airframe: a preset flies one vehicle per emulator, not with "
+                                 "--vehicles > 1 (yet)")
         elif not self.wind.calm:
             raise ValueError("wind acts through an airframe's drag: choose an airframe")
         self.link.validate()
