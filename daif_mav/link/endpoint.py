@@ -99,15 +99,45 @@ class FrameParser:
         return out
 
 
+#: UDP, ``udp_drain``: datagrams read per wake-up beyond the one asyncio hands over (it reads
+#: one per loop iteration, too few for a fleet's bursts: the rest overflow the socket's buffer)
+UDP_DRAIN_MAX = 256
+
+
 class _Udp(asyncio.DatagramProtocol):
     def __init__(self, ep: "MavEndpoint"):
         self.ep = ep
+        self._sock = None  # a second handle on the transport's socket, to drain what waits
+
+    def connection_made(self, transport):
+        ts = transport.get_extra_info("socket")
+        if ts is not None:
+            self._sock = socket.fromfd(ts.fileno(), ts.family, ts.type)
+            self._sock.setblocking(False)
 
     def datagram_received(self, data, addr):
-        self.ep._on_bytes(time.monotonic_ns(), data, addr, self.ep._udp_parser)
+        ep = self.ep
+        ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser)
+        sock = self._sock
+        for _ in range(ep.udp_drain if sock is not None else 0):
+            if ep._closed:
+                return
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable reported on a udpout socket
+                ep.counters["rx_errors"] += 1
+                return
+            ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser)
 
     def error_received(self, exc):
         self.ep.counters["tx_errors"] += 1
+
+    def connection_lost(self, exc):
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
 
 
 class _Tcp(asyncio.Protocol):
@@ -154,8 +184,9 @@ class MavEndpoint:
     def __init__(self, spec: ConnectionSpec, *, source_system: int = 255,
                  source_component: int = 190, on_message: Callable[[Received], None] | None = None,
                  queue_size: int = 10000, tlog: TlogWriter | str | None = None,
-                 on_batch_end: Callable[[], None] | None = None):
+                 on_batch_end: Callable[[], None] | None = None, udp_drain: int = 0):
         self.spec = spec
+        self.udp_drain = int(udp_drain)
         self.mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self.counters: collections.Counter = collections.Counter()
         self.on_message = on_message
@@ -407,6 +438,18 @@ class MavEndpoint:
             self.tlog.write(frame)
         return True
 
+    def set_socket_buffers(self, size_bytes: int) -> None:
+        """UDP: ask the kernel for ``size_bytes`` receive and send buffers (capped by its
+        rmem_max / wmem_max), for bursts of many systems' datagrams; no-op otherwise."""
+        sock = self._transport.get_extra_info("socket") if self._transport is not None else None
+        if sock is None:
+            return
+        for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, opt, int(size_bytes))
+            except OSError:
+                self.counters["socket_buffer_refused"] += 1
+
     # -- signing hook ----------------------------------------------------------------------
     def setup_signing(self, secret_key: bytes, *, link_id: int = 0, sign_outgoing: bool = True,
                       timestamp: int | None = None,
@@ -482,14 +525,18 @@ async def open_endpoint(spec: ConnectionSpec | str, *, source_system: int = 255,
                         on_message: Callable[[Received], None] | None = None,
                         queue_size: int = 10000,
                         tlog: TlogWriter | str | None = None,
-                        on_batch_end: Callable[[], None] | None = None) -> MavEndpoint:
+                        on_batch_end: Callable[[], None] | None = None,
+                        udp_drain: int = 0) -> MavEndpoint:
     """Open a :class:`MavEndpoint` for a spec or connection string (port 0 binds a free port;
     read it from ``.local_address``). Raises ``ValueError`` for a bad string, ``OSError`` if the
     socket cannot be opened. A TCP client that cannot connect yet keeps retrying every second.
+    ``udp_drain``: UDP, read up to that many more waiting datagrams per wake-up (0: one per
+    event-loop iteration, asyncio's way; a fleet's bursts need more, see UDP_DRAIN_MAX).
     """
     if isinstance(spec, str):
         spec = parse_connection(spec)
     ep = MavEndpoint(spec, source_system=source_system, source_component=source_component,
-                     on_message=on_message, queue_size=queue_size, tlog=tlog, on_batch_end=on_batch_end)
+                     on_message=on_message, queue_size=queue_size, tlog=tlog, on_batch_end=on_batch_end,
+                     udp_drain=udp_drain)
     await ep._open()
     return ep
