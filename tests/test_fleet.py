@@ -221,26 +221,3 @@ def test_workers_refuse_what_needs_one_process():
     r = subprocess.run([sys.executable, "-m", "daif_mav", "companion", "--fleet", "--workers", "2",
                         "--rrd", "x.rrd"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "--workers" in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
-
-
-def test_a_fleet_reader_takes_what_is_queued_and_steps_once_on_the_newest():
-    """drain_max > 1: the datagrams queued at a wake-up are all read, each handed over, and
-    on_batch_end runs once after them (a companion that fell behind skips stale samples)."""
-    import socket
-    from daif_mav.link import mavlink as mav, open_endpoint
-
-    async def main():
-        seen, ends = [], []
-        ep = await open_endpoint("udpin://127.0.0.1:0", on_message=lambda rx: seen.append(rx.msg.time_boot_ms),
-                                 on_batch_end=lambda: ends.append(len(seen)))
-        ep.drain_max = 64
-        enc = mav.MAVLink(None, srcSystem=1, srcComponent=1)
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-            for ms in range(1000, 1100, 20):  # queued before the loop runs
-                tx.sendto(mav.MAVLink_local_position_ned_message(ms, 0, 0, 0, 0, 0, 0).pack(enc), ep.local_address)
-            await asyncio.sleep(0.2)
-        await ep.close()
-        return seen, ends
-
-    seen, ends = asyncio.run(main())
-    assert seen == [1000, 1020, 1040, 1060, 1080] and ends == [5]

@@ -64,9 +64,6 @@ SILENT_AUTOPILOT_S = 5.0
 HORIZON_JUMP_S = 0.05
 #: a fleet's UDP receive buffer (the kernel caps it at net.core.rmem_max): 50 vehicles' bursts
 FLEET_RCVBUF_BYTES = 4 << 20
-#: a fleet's reader takes up to this many queued datagrams per wake-up, then steps each vehicle
-#: once on its newest sample: a companion that fell behind skips stale samples, not fresh ones
-FLEET_DRAIN_DATAGRAMS = 64
 #: a fleet asks for HEARTBEAT at most this often (Hz): a takeover is seen within 0.1 s, and
 #: the link does not carry as many HEARTBEATs as positions
 FLEET_HEARTBEAT_HZ = 10.0
@@ -873,7 +870,6 @@ class Companion:
                 self.endpoints[i] = ep
                 if self.is_fleet:
                     ep.set_receive_buffer(FLEET_RCVBUF_BYTES)
-                    ep.drain_max = FLEET_DRAIN_DATAGRAMS
                 if cfg.signing_key:  # sign everything sent; unsigned / replayed input is dropped, counted
                     key = load_signing_key(cfg.signing_key)
                     ep.setup_signing(key, sign_outgoing=True)

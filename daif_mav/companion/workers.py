@@ -130,7 +130,6 @@ def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: sock
                 loop.remove_reader(pipe.fileno())
                 return
             buf.extend(chunk)
-            touched = set()
             for msg in frames():
                 i, rx_ns, alen = _HEADER.unpack_from(msg)
                 o = _HEADER.size
@@ -142,10 +141,7 @@ def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: sock
                     now = time.monotonic_ns()
                     hops.append((now - rx_ns) / 1e6)
                     ep = eps[i]
-                    if ep._on_bytes(now, msg[o + alen:], (host, port), ep._udp_parser, batch_end=False):
-                        touched.add(i)
-            for i in touched:  # each vehicle steps once, on its newest sample of the chunk
-                eps[i]._batch_end()
+                    ep._on_bytes(now, msg[o + alen:], (host, port), ep._udp_parser)
 
         pipe.setblocking(False)
         loop.add_reader(pipe.fileno(), readable)

@@ -104,27 +104,7 @@ class _Udp(asyncio.DatagramProtocol):
         self.ep = ep
 
     def datagram_received(self, data, addr):
-        ep = self.ep
-        if ep.drain_max <= 1:
-            ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser)
-            return
-        # a fleet's burst: what else is queued now is read too (the socket is non-blocking),
-        # each datagram handed over as it is read, and on_batch_end once, after the last
-        got = ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser, batch_end=False)
-        sock = ep._sock
-        for _ in range(ep.drain_max - 1):
-            if sock is None:
-                break
-            try:
-                data, addr = sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                ep.counters["rx_errors"] += 1
-                break
-            got = ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser, batch_end=False) or got
-        if got:
-            ep._batch_end()
+        self.ep._on_bytes(time.monotonic_ns(), data, addr, self.ep._udp_parser)
 
     def error_received(self, exc):
         self.ep.counters["tx_errors"] += 1
@@ -184,7 +164,6 @@ class MavEndpoint:
         self.tlog = TlogWriter(tlog) if isinstance(tlog, str) else tlog
         self._udp_parser = FrameParser(self.mav.signing, self.counters, datagram=True)
         self._transport = None  # UDP transport
-        self._sock: socket.socket | None = None  # udpin: its socket
         self._tcp: list[_Tcp] = []
         self._server: asyncio.base_events.Server | None = None
         self._reconnect_task: asyncio.Task | None = None
@@ -195,10 +174,6 @@ class MavEndpoint:
         self.peer_system: int | None = None  # udpin: send where this system's frames come from
         self._system_peers: dict[int, tuple] = {}  # sysid -> (address, last rx_ns)
         self.local_address: tuple | None = None  # bound (host, port)
-        #: UDP: datagrams read per wake-up (1: one, as asyncio hands them; more: what is queued
-        #: is read at once and ``on_batch_end`` runs once after them, so a receiver that fell
-        #: behind acts on the newest of each system's samples instead of on every stale one)
-        self.drain_max = 1
         self.connected = asyncio.Event()
         self._closed = False
 
@@ -207,15 +182,8 @@ class MavEndpoint:
         loop = asyncio.get_running_loop()
         spec = self.spec
         if spec.kind == "udpin":
-            sock = socket.socket(_family(spec.host), socket.SOCK_DGRAM)
-            try:
-                sock.bind((spec.host, spec.port))
-            except OSError:
-                sock.close()
-                raise
-            sock.setblocking(False)
-            self._transport, _ = await loop.create_datagram_endpoint(lambda: _Udp(self), sock=sock)
-            self._sock = sock  # the reader may take more queued datagrams itself (drain_max)
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Udp(self), local_addr=(spec.host, spec.port), family=_family(spec.host))
         elif spec.kind == "udpout":
             infos = await loop.getaddrinfo(spec.host, spec.port, type=socket.SOCK_DGRAM)
             if not infos:
@@ -293,7 +261,7 @@ class MavEndpoint:
             self.connected.clear()
 
     # -- receiving -------------------------------------------------------------------------
-    def _on_bytes(self, rx_ns: int, data: bytes, addr, parser: FrameParser, batch_end: bool = True) -> bool:
+    def _on_bytes(self, rx_ns: int, data: bytes, addr, parser: FrameParser) -> None:
         c = self.counters
         c["rx_chunks"] += 1
         c["rx_bytes"] += len(data)
@@ -331,16 +299,11 @@ class MavEndpoint:
                     q.get_nowait()
                     c["rx_queue_overflow"] += 1
                 q.put_nowait(rx)
-        if msgs and batch_end:
-            self._batch_end()
-        return bool(msgs)
-
-    def _batch_end(self) -> None:
-        if self.on_batch_end is not None:
+        if msgs and self.on_batch_end is not None:
             try:
                 self.on_batch_end()
             except Exception:
-                self.counters["rx_callback_errors"] += 1
+                c["rx_callback_errors"] += 1
 
     async def recv(self, timeout_s: float | None = None) -> Received:
         """The next received message (raises ``asyncio.TimeoutError`` after ``timeout_s``)."""
