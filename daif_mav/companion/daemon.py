@@ -73,6 +73,16 @@ class CompanionError(Exception):
     """The flight cannot go on (no autopilot, arming refused for too long...): one-line reason."""
 
 
+def say(out, cfg: CompanionConfig, sink, tag: str, text: str, kind: str, level: str, t_s: float) -> None:
+    """An event line ``[tag] text`` (clearing a live status line first), and on the dashboard."""
+    if sys.stderr.isatty() and not cfg.quiet:
+        out.write("\r\033[K")
+    out.write(f"[{tag}] {text}\n")
+    out.flush()
+    if sink is not None:
+        sink.log_event(Event(t_s, kind, text, level))
+
+
 class VehicleLink:
     """What one vehicle's unit sends through: the shared endpoint, addressed to its autopilot
     (on a shared port each system's frames go back to the address its own come from)."""
@@ -201,13 +211,8 @@ class Vehicle:
 
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
-        if sys.stderr.isatty() and not self.cfg.quiet:
-            self.out.write("\r\033[K")
-        self.out.write(f"[{self.tag}] {text}\n")
-        self.out.flush()
-        if self.sink is not None:
-            t = self._last_t_s if self._last_t_s is not None else 0.0
-            self.sink.log_event(Event(t, kind, text, level))
+        say(self.out, self.cfg, self.sink, self.tag, text, kind, level,
+            self._last_t_s if self._last_t_s is not None else 0.0)
 
     # -- MAVLink helpers -------------------------------------------------------------------
     def _send(self, msg) -> None:
@@ -896,12 +901,7 @@ class Companion:
 
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
-        if sys.stderr.isatty() and not self.cfg.quiet:
-            self.out.write("\r\033[K")
-        self.out.write(f"[companion] {text}\n")
-        self.out.flush()
-        if self.sink is not None:
-            self.sink.log_event(Event(0.0, kind, text, level))
+        say(self.out, self.cfg, self.sink, "companion", text, kind, level, 0.0)
 
     # -- the reader --------------------------------------------------------------------------
     def _on_message(self, i: int, rx) -> None:
