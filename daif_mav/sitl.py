@@ -24,19 +24,21 @@ class Flight:
     emulators: dict = field(default_factory=dict)   # system id -> emulator
 
 
-async def fly_sitl(cfg: CompanionConfig, emulator_config, sink=None, during=None) -> Flight:
+async def fly_sitl(cfg: CompanionConfig, emulator_config, sink=None, during=None,
+                   companion_class=Companion) -> Flight:
     """Fly ``cfg`` (its ``connect`` is replaced by a free loopback port) against an emulator
     built from ``emulator_config`` (an ``EmulatorConfig`` whose ``connect`` is filled in).
 
     ``during(companion, emulator)``, if given, is a coroutine run alongside the flight (to change
     the link mid-flight, say). Ground truth and the configured latency go to the dashboard.
+    ``companion_class``: what to build instead of :class:`Companion` (same arguments).
     """
     side = (lambda companion, emus: during(companion, next(iter(emus.values())))) if during else None
-    return await fly_emulated(cfg, [emulator_config], sink=sink, during=side)
+    return await fly_emulated(cfg, [emulator_config], sink=sink, during=side, companion_class=companion_class)
 
 
 async def fly_emulated(cfg: CompanionConfig, emulator_configs: list, wiring: str = "shared",
-                       sink=None, during=None) -> Flight:
+                       sink=None, during=None, companion_class=Companion) -> Flight:
     """Fly ``cfg`` against one in-process emulator per config (each its own vehicle, link
     model and system id). ``wiring``: ``shared`` - every emulator sends to one companion port
     (a MAVLink router's view); ``per-port`` - each to a port of its own. ``cfg.connect`` is
@@ -49,7 +51,7 @@ async def fly_emulated(cfg: CompanionConfig, emulator_configs: list, wiring: str
     cfg.connect = " ".join(["udpin://127.0.0.1:0"] * n_ports)
     link = emulator_configs[0].link
     emus: dict = {}
-    companion = Companion(cfg, sink=sink, truth=lambda sysid: emus[sysid].truth(),
+    companion = companion_class(cfg, sink=sink, truth=lambda sysid: emus[sysid].truth(),
                           configured_delay_s=link.latency_up_s + link.latency_down_s)
     task = asyncio.create_task(fly(companion))
     while len(companion.endpoints) < n_ports or None in companion.endpoints:

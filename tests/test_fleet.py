@@ -221,3 +221,23 @@ def test_workers_refuse_what_needs_one_process():
     r = subprocess.run([sys.executable, "-m", "daif_mav", "companion", "--fleet", "--workers", "2",
                         "--rrd", "x.rrd"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "--workers" in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
+
+
+def test_a_vehicle_class_flies_something_else():
+    """Companion(vehicle_class=...): each vehicle built by it (identification flies an excitation)."""
+    made = []
+
+    class Marked(Vehicle):
+        def _make_flight(self, profile):
+            made.append(self.target_sysid)
+            return super()._make_flight(profile)
+
+    from daif_mav.companion import Companion
+    cfg = CompanionConfig(fleet=True, arm=True, duration=3.0, quiet=True, settle=1.0).validate()
+
+    def build(cfg, sink=None, truth=None, configured_delay_s=None):
+        return Companion(cfg, sink=sink, truth=truth, configured_delay_s=configured_delay_s, vehicle_class=Marked)
+
+    f = asyncio.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(2, 2.0), companion_class=build), 60))
+    assert sorted(made) == [1, 2] and all(isinstance(v, Marked) for v in f.companion.vehicles.values())
+    assert f.metrics["fleet"]["tracked"] == 2

@@ -605,8 +605,7 @@ class Vehicle:
             await self._wait_ready(lambda: self.clock.synced, ready_by, "TIMESYNC replies")
             self.say(f"link delay ~{self.clock.one_way_s * 1000:.0f} ms each way (clock rate x{self.clock.rate:.2f})", "delay")
         profile = self._profile()
-        self.flight = FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude,
-                                 cfg.max_speed, cfg.max_accel)
+        self.flight = self._make_flight(profile)
         self._mask = {"velocity": MASK_VELOCITY, "acceleration": MASK_ACCELERATION}.get(
             self.flight.kind, MASK_POS_VEL)
         if self.sink is not None:
@@ -623,8 +622,13 @@ class Vehicle:
         self._t_track0 = self._last_t_s
         self.flight.begin(self._t_track0)
         self.phase = TRACKING
-        self.say(f"tracking with {cfg.controller} ({profile.setpoint} setpoints)", "mode")
+        self.say(f"tracking with {self.flight.name} ({profile.setpoint} setpoints)", "mode")
         await self._stop.wait()
+
+    def _make_flight(self, profile) -> FlightLoop:
+        """What flies once tracking starts (a subclass may fly something else, e.g. an excitation)."""
+        cfg = self.cfg
+        return FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude, cfg.max_speed, cfg.max_accel)
 
     def _airborne(self) -> bool:
         """In the air, by EXTENDED_SYS_STATE where the autopilot sends it, else by altitude."""
@@ -804,12 +808,15 @@ class Companion:
         fleet: a :class:`FleetSpec` (default: from ``config.fleet_file`` when ``--fleet``).
         endpoint_factory: ``await factory(connection, **open_endpoint options)`` instead of
             :func:`open_endpoint` (a ``--workers`` shard's endpoints, fed by its parent).
+        vehicle_class: builds each vehicle (a :class:`Vehicle` subclass, or a callable with its
+            arguments: a vehicle that flies something else than the path).
     """
 
     def __init__(self, config: CompanionConfig, sink=None, truth=None,
                  configured_delay_s: float | None = None, out=None, fleet: FleetSpec | None = None,
-                 endpoint_factory=None):
+                 endpoint_factory=None, vehicle_class=None):
         self.cfg = config
+        self.vehicle_class = vehicle_class or Vehicle
         self._open_endpoint = endpoint_factory or open_endpoint
         self.sink = sink
         self.truth = truth
@@ -951,8 +958,8 @@ class Companion:
         if self.is_fleet and sink is not None:
             sink = sink.vehicle(sysid) if hasattr(sink, "vehicle") else None
         truth = (lambda: self.truth(sysid)) if self.truth is not None else None
-        v = Vehicle(cfg, sysid, sink=sink, truth=truth, configured_delay_s=self.configured_delay_s,
-                    out=self.out, tag=f"vehicle {sysid}" if self.is_fleet else "companion")
+        v = self.vehicle_class(cfg, sysid, sink=sink, truth=truth, configured_delay_s=self.configured_delay_s,
+                               out=self.out, tag=f"vehicle {sysid}" if self.is_fleet else "companion")
         v.ep = VehicleLink(ep, sysid)
         if not self.is_fleet:
             ep.peer_system = sysid  # what is sent without a system goes to this one's address
