@@ -43,7 +43,7 @@ from functools import partial
 import numpy as np
 
 from daif_mav.link import Received, mavlink, open_endpoint, parse_connection
-from daif_mav.link.endpoint import encode_message
+from daif_mav.link.endpoint import UDP_DRAIN_MAX, encode_message
 from daif_mav.link.signing import load_signing_key
 
 from . import flavours as fl
@@ -54,6 +54,10 @@ from .vehicle import PLANT_KINDS, VehicleBatch, VehicleParams
 
 WIRINGS = ("shared", "per-port")
 FAULT_KINDS = ("link-down", "reboot", "takeover", "refuse-arm")
+#: the most wall time one main-loop wake-up spends catching up on late ticks before it lets
+#: the event loop read the sockets (the rest follows at once)
+TICK_BUDGET_S = 0.02
+FLEET_SOCKET_BUFFER_BYTES = 1 << 22
 REBOOT_DOWN_S = 3.0  # a reboot's silence when none is given (PX4 SITL is back in ~2-3 s)
 #: per-port wiring: how far each instance's port moves (PX4 -i: +1; ArduPilot -I: +10)
 INSTANCE_PORT_STEP = {"px4": 1, "ardupilot": 10}
@@ -288,7 +292,7 @@ class Emulator:
         self._signing_key = load_signing_key(config.signing_key) if config.signing_key else None
         self.flavour = fl.FLAVOURS[config.autopilot]
         n = config.vehicles
-        cfgs = [config.for_vehicle(i) for i in range(n)] if n > 1 or config.per_vehicle else [config]
+        cfgs = [config.for_vehicle(i) for i in range(n)]
         self._counters: collections.Counter = collections.Counter()  # the fleet's own
         seeded = []
         for c in cfgs:
@@ -344,6 +348,7 @@ class Emulator:
         cfg = self.config
         fleet = len(self.aircraft) > 1
         first = self.aircraft[0]
+        drain = UDP_DRAIN_MAX if fleet else 0  # a fleet's setpoints come in bursts
         try:
             if cfg.wiring == "per-port" and fleet:
                 for ac in self.aircraft:
@@ -351,12 +356,12 @@ class Emulator:
                             else _with_suffix(cfg.tlog_path, f".{ac.sysid}"))
                     ac.endpoint = await open_endpoint(
                         ac.config.connect, source_system=ac.sysid, source_component=cfg.compid,
-                        on_message=partial(self._on_rx, only=ac), tlog=tlog)
+                        on_message=partial(self._on_rx, only=ac), tlog=tlog, udp_drain=drain)
                     self.endpoints.append(ac.endpoint)
             else:
                 ep = await open_endpoint(cfg.connect, source_system=cfg.sysid,
                                          source_component=cfg.compid, on_message=self._on_rx,
-                                         tlog=cfg.tlog_path)
+                                         tlog=cfg.tlog_path, udp_drain=drain)
                 self.endpoints.append(ep)
                 for ac in self.aircraft:
                     ac.endpoint = ep
@@ -370,6 +375,10 @@ class Emulator:
                 if ep is not None:
                     await ep.close()
             raise
+        if fleet:  # a fleet's telemetry leaves in bursts (every vehicle's ATTITUDE at once)
+            for ep in self.endpoints + [self.gcs_endpoint]:
+                if ep is not None:
+                    ep.set_socket_buffers(FLEET_SOCKET_BUFFER_BYTES)
         if self._signing_key is not None:
             for ep in self.endpoints + [self.gcs_endpoint]:
                 if ep is not None:
@@ -453,7 +462,8 @@ class Emulator:
         now = self.clock.now() + TIMER_LEAD_S * self.clock.speedup
         n = 0
         aps, batch, faults = self._autopilots, self.batch, self._faults
-        while self._tick_index * self._dt <= now and n < 1000:
+        budget_end = time.monotonic() + TICK_BUDGET_S  # behind: catch up, but let input in
+        while self._tick_index * self._dt <= now and (n == 0 or time.monotonic() < budget_end):
             t = self._tick_index * self._dt
             for ap in aps:
                 ap.tick_before(t)
