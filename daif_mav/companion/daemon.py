@@ -45,6 +45,7 @@ import numpy as np
 
 from daif_mav.link import RemoteClock, TlogWriter, mavlink as mav, open_endpoint, timesync_reply
 from daif_mav.link import modes
+from daif_mav.link.endpoint import UDP_DRAIN_MAX
 from daif_mav.link.fastpack import SET_POSITION_TARGET_LOCAL_NED
 from daif_mav.link.signing import key_id, load_signing_key
 from daif_mav.records import Event
@@ -875,10 +876,13 @@ class Companion:
         try:
             for i, spec in enumerate(expand_connection(cfg.connect)):
                 self.endpoints.append(None)  # a datagram may come before open_endpoint returns
+                # a fleet drains what waits at each wake-up (each datagram still handed over, and
+                # its vehicle stepped, as it is read): its bursts would overflow the socket
+                drain = {"udp_drain": UDP_DRAIN_MAX} if self.is_fleet else {}
                 ep = await self._open_endpoint(spec, source_system=cfg.sysid,
-                                         source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
-                                         on_message=functools.partial(self._on_message, i),
-                                         on_batch_end=self._on_batch_end)
+                                               source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
+                                               on_message=functools.partial(self._on_message, i),
+                                               on_batch_end=self._on_batch_end, **drain)
                 self.endpoints[i] = ep
                 if self.is_fleet:
                     ep.set_receive_buffer(FLEET_RCVBUF_BYTES)
