@@ -31,7 +31,8 @@ async def fly_sitl(cfg: CompanionConfig, emulator_config, sink=None, during=None
 
     ``during(companion, emulator)``, if given, is a coroutine run alongside the flight (to change
     the link mid-flight, say). Ground truth and the configured latency go to the dashboard.
-    ``companion_class``: a :class:`Companion` subclass to fly instead (e.g. identification's).
+    ``companion_class``: what to build instead of :class:`Companion` (same arguments; e.g.
+    identification's).
     """
     side = (lambda companion, emus: during(companion, next(iter(emus.values())))) if during else None
     return await fly_emulated(cfg, [emulator_config], sink=sink, during=side,

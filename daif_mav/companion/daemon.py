@@ -45,6 +45,7 @@ import numpy as np
 
 from daif_mav.link import RemoteClock, TlogWriter, mavlink as mav, open_endpoint, timesync_reply
 from daif_mav.link import modes
+from daif_mav.link.endpoint import UDP_DRAIN_MAX
 from daif_mav.link.fastpack import SET_POSITION_TARGET_LOCAL_NED
 from daif_mav.link.signing import key_id, load_signing_key
 from daif_mav.records import Event
@@ -71,6 +72,16 @@ FLEET_HEARTBEAT_HZ = 10.0
 
 class CompanionError(Exception):
     """The flight cannot go on (no autopilot, arming refused for too long...): one-line reason."""
+
+
+def say(out, cfg: CompanionConfig, sink, tag: str, text: str, kind: str, level: str, t_s: float) -> None:
+    """An event line ``[tag] text`` (clearing a live status line first), and on the dashboard."""
+    if sys.stderr.isatty() and not cfg.quiet:
+        out.write("\r\033[K")
+    out.write(f"[{tag}] {text}\n")
+    out.flush()
+    if sink is not None:
+        sink.log_event(Event(t_s, kind, text, level))
 
 
 class VehicleLink:
@@ -201,13 +212,8 @@ class Vehicle:
 
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
-        if sys.stderr.isatty() and not self.cfg.quiet:
-            self.out.write("\r\033[K")
-        self.out.write(f"[{self.tag}] {text}\n")
-        self.out.flush()
-        if self.sink is not None:
-            t = self._last_t_s if self._last_t_s is not None else 0.0
-            self.sink.log_event(Event(t, kind, text, level))
+        say(self.out, self.cfg, self.sink, self.tag, text, kind, level,
+            self._last_t_s if self._last_t_s is not None else 0.0)
 
     # -- MAVLink helpers -------------------------------------------------------------------
     def _send(self, msg) -> None:
@@ -809,12 +815,15 @@ class Companion:
         fleet: a :class:`FleetSpec` (default: from ``config.fleet_file`` when ``--fleet``).
         endpoint_factory: ``await factory(connection, **open_endpoint options)`` instead of
             :func:`open_endpoint` (a ``--workers`` shard's endpoints, fed by its parent).
+        vehicle_class: builds each vehicle (a :class:`Vehicle` subclass, or a callable with its
+            arguments: a vehicle that flies something else than the path).
     """
 
     def __init__(self, config: CompanionConfig, sink=None, truth=None,
                  configured_delay_s: float | None = None, out=None, fleet: FleetSpec | None = None,
-                 endpoint_factory=None):
+                 endpoint_factory=None, vehicle_class=None):
         self.cfg = config
+        self.vehicle_class = vehicle_class or Vehicle
         self._open_endpoint = endpoint_factory or open_endpoint
         self.sink = sink
         self.truth = truth
@@ -853,9 +862,6 @@ class Companion:
     clock = _OfVehicle()
     flavour = _OfVehicle()
 
-    #: what flies each autopilot heard (a subclass may fly something else, e.g. an excitation)
-    vehicle_class = Vehicle
-
     @property
     def exit_reason(self) -> str:
         v = self.vehicle
@@ -877,10 +883,13 @@ class Companion:
         try:
             for i, spec in enumerate(expand_connection(cfg.connect)):
                 self.endpoints.append(None)  # a datagram may come before open_endpoint returns
+                # a fleet drains what waits at each wake-up (each datagram still handed over, and
+                # its vehicle stepped, as it is read): its bursts would overflow the socket
+                drain = {"udp_drain": UDP_DRAIN_MAX} if self.is_fleet else {}
                 ep = await self._open_endpoint(spec, source_system=cfg.sysid,
-                                         source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
-                                         on_message=functools.partial(self._on_message, i),
-                                         on_batch_end=self._on_batch_end)
+                                               source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER, tlog=self.tlog,
+                                               on_message=functools.partial(self._on_message, i),
+                                               on_batch_end=self._on_batch_end, **drain)
                 self.endpoints[i] = ep
                 if self.is_fleet:
                     ep.set_receive_buffer(FLEET_RCVBUF_BYTES)
@@ -910,12 +919,7 @@ class Companion:
 
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
-        if sys.stderr.isatty() and not self.cfg.quiet:
-            self.out.write("\r\033[K")
-        self.out.write(f"[companion] {text}\n")
-        self.out.flush()
-        if self.sink is not None:
-            self.sink.log_event(Event(0.0, kind, text, level))
+        say(self.out, self.cfg, self.sink, "companion", text, kind, level, 0.0)
 
     # -- the reader --------------------------------------------------------------------------
     def _on_message(self, i: int, rx) -> None:
@@ -965,9 +969,8 @@ class Companion:
         if self.is_fleet and sink is not None:
             sink = sink.vehicle(sysid) if hasattr(sink, "vehicle") else None
         truth = (lambda: self.truth(sysid)) if self.truth is not None else None
-        v = self.vehicle_class(cfg, sysid, sink=sink, truth=truth,
-                               configured_delay_s=self.configured_delay_s, out=self.out,
-                               tag=f"vehicle {sysid}" if self.is_fleet else "companion")
+        v = self.vehicle_class(cfg, sysid, sink=sink, truth=truth, configured_delay_s=self.configured_delay_s,
+                               out=self.out, tag=f"vehicle {sysid}" if self.is_fleet else "companion")
         v.ep = VehicleLink(ep, sysid)
         if not self.is_fleet:
             ep.peer_system = sysid  # what is sent without a system goes to this one's address

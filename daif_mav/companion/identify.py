@@ -113,10 +113,9 @@ class IdentifyingCompanion(Companion):
     def __init__(self, config, *args, step_speed_m_s: float = 1.0, duration_s: float = MAX_EXCITATION_S, **kw):
         config.duration = duration_s
         config.settle = 0.0
-        super().__init__(config, *args, **kw)
-        schedule = step_excitation(min(step_speed_m_s, config.max_speed), duration_s)
-        self.schedule = schedule
-        self.vehicle_class = functools.partial(IdentifyingVehicle, schedule=schedule)
+        self.schedule = step_excitation(min(step_speed_m_s, config.max_speed), duration_s)
+        super().__init__(config, *args, vehicle_class=functools.partial(IdentifyingVehicle, schedule=self.schedule),
+                         **kw)
 
     @property
     def excitation(self) -> ExcitationLoop | None:
