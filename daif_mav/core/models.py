@@ -28,6 +28,16 @@ def as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndar
     return arr
 
 
+def any_true(mask: np.ndarray) -> bool:
+    """``mask.any()`` for a boolean array, at a third of its cost on the small arrays of a step."""
+    return np.count_nonzero(mask) > 0
+
+
+def all_true(mask: np.ndarray) -> bool:
+    """``mask.all()`` for a boolean array (see :func:`any_true`)."""
+    return np.count_nonzero(mask) == mask.size
+
+
 def check_finite(name: str, value: float) -> float:
     value = float(value)
     if not math.isfinite(value):
@@ -116,6 +126,16 @@ def _series_g2(x):
     return 0.5 - x * (1.0 / 6.0 - x * (1.0 / 24.0 - x * (1.0 / 120.0 - x / 720.0)))
 
 
+def _is_one(e) -> bool:
+    """e is the float 1.0 (lam = 0): multiplying by it is the identity, bit for bit."""
+    return isinstance(e, float) and e == 1.0
+
+
+def _scale_velocity(x: np.ndarray, k: int, e) -> np.ndarray:
+    """[p, e v] of x = [p, v] (x itself when e is 1.0)."""
+    return x if _is_one(e) else np.concatenate((x[..., :k], e * x[..., k:]), axis=-1)
+
+
 class AxisModel(LTIModel):
     """k independent axes, each p' = v, v' = -lam v + b u (closed-form exponentials).
 
@@ -166,16 +186,16 @@ class AxisModel(LTIModel):
     def _gains_array(self, dt: np.ndarray):
         """``_gains`` elementwise: each element takes the branch its own lam*dt selects."""
         lam = self.lam
-        if lam == 0.0:  # the series at x = 0, exactly
-            return 1.0, dt * 1.0, dt * dt * 0.5
+        if lam == 0.0:  # the series at x = 0, exactly (dt * 1.0 is dt)
+            return 1.0, dt, dt * dt * 0.5
         x = lam * dt
         small = np.abs(x) < 1e-2
         e = np.exp(-x)
-        if not small.any():
+        if not any_true(small):
             g1 = -np.expm1(-x) / lam
             return e, g1, (dt - g1) / lam
         g1, g2 = dt * _series_g1(x), dt * dt * _series_g2(x)
-        if small.all():
+        if all_true(small):
             return e, g1, g2
         g1x = -np.expm1(-x) / lam
         return e, np.where(small, g1, g1x), np.where(small, g2, (dt - g1x) / lam)
@@ -206,14 +226,19 @@ class AxisModel(LTIModel):
                              + [e * v + g1 * bu for v, bu in zip(vs, bus)]])
         bu = u if b == 1.0 else b * u
         v = x[..., k:]
-        return np.concatenate((x[..., :k] + g1 * v + g2 * bu, e * v + g1 * bu), axis=-1)
+        # [p + g1 v, e v + g1 bu] as one product g1 [v, bu] on [p, e v], then p's + g2 bu
+        # (the same operations on the same numbers as term by term: the same bits)
+        out = _scale_velocity(x, k, e) + g1 * np.concatenate((v, bu), axis=-1)
+        out[..., :k] += g2 * bu
+        return out
 
     def free(self, x: np.ndarray, dt) -> np.ndarray:
         e, g1, _ = self.gains(dt)
         k = self.n_axes
         out = x.copy()
         out[..., :k] += g1 * x[..., k:]
-        out[..., k:] *= e
+        if not _is_one(e):
+            out[..., k:] *= e
         return out
 
     def shift(self, x: np.ndarray, z0: np.ndarray, z1: np.ndarray, dt) -> np.ndarray:
@@ -228,7 +253,8 @@ class AxisModel(LTIModel):
                              + [e * v + zi for v, zi in zip(dv, z[k:])]])
         out = x - z0
         out[..., :k] += g1 * out[..., k:]
-        out[..., k:] *= e
+        if not _is_one(e):
+            out[..., k:] *= e
         out += z1
         return out
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .models import LTIModel
+from .models import LTIModel, all_true, any_true
 
 
 class CommandLine:
@@ -41,6 +41,15 @@ class CommandLine:
         self._cap = 64
         self.clear()
 
+    def _allocate(self, t: np.ndarray, u: np.ndarray, z: np.ndarray) -> None:
+        """Install the buffers (B, cap, ...) and their flat views (B * cap, ...): entry j of
+        row r is flat entry ``_base[r] + j`` (one ``take`` per lookup instead of a 2-D gather)."""
+        self._t, self._u, self._z = t, u, z
+        self._cap = t.shape[1]
+        rows = t.shape[0] * t.shape[1]
+        self._tf, self._uf, self._zf = (a.reshape((rows,) + a.shape[2:]) for a in (t, u, z))
+        self._base = self._rows * self._cap
+
     def __len__(self) -> int:
         return self._n
 
@@ -52,9 +61,8 @@ class CommandLine:
     def clear(self) -> None:
         """Forget every command (the next push or reset starts a new history)."""
         B, cap = self.B, self._cap
-        self._t = np.full((B, cap), np.inf)
-        self._u = np.zeros((B, cap, self.m))
-        self._z = np.zeros((B, cap, self._n_shadow))
+        self._allocate(np.full((B, cap), np.inf), np.zeros((B, cap, self.m)),
+                       np.zeros((B, cap, self._n_shadow)))
         self._n = 0
         self._hint = np.zeros(B, dtype=np.int64)
         self._forget = None
@@ -88,21 +96,31 @@ class CommandLine:
                     self._too_old(t0)
             self._hint[0] = j
             return j
-        if (t >= T[:, last]).all():
+        if all_true(t >= T[:, last]):
             return last
-        rows = self._rows
-        j = np.minimum(self._hint + 1, last)  # on a lockstep loop: one entry on since the last lookup
+        return self._find_rows(t, last)
+
+    def _find_rows(self, t, last: int) -> np.ndarray:
+        """``_find`` for a batch: each row's answer walks from one entry on from its last one
+        (on a lockstep loop every row moves on by one entry per lookup), then, if a row is still
+        not there after four moves, a bisection per row."""
+        T, tf, base = self._t, self._tf, self._base
+        j = np.minimum(self._hint + 1, last)
+        moved_back = False
         for _ in range(4):
-            fwd = T[rows, j + 1] <= t     # T is padded with inf past the newest command
-            back = T[rows, j] > t
-            if not (fwd.any() or back.any()):
-                if j.min() < 0:
+            i = base + j
+            fwd = tf.take(i + 1) <= t     # T is padded with inf past the newest command
+            back = tf.take(i) > t
+            any_back = any_true(back)
+            if not (any_back or any_true(fwd)):
+                if moved_back and j.min() < 0:
                     self._too_old(float(np.min(t)))
                 self._hint = j
                 return j
+            moved_back = moved_back or any_back
             j = j + fwd - back
         j = np.array([int(np.searchsorted(T[r, :last + 1], tr, side="right")) - 1
-                      for r, tr in zip(rows, np.broadcast_to(t, (self.B,)))])
+                      for r, tr in zip(self._rows, np.broadcast_to(t, (self.B,)))])
         if j.min() < 0:
             self._too_old(float(np.min(t)))
         self._hint = j
@@ -112,19 +130,20 @@ class CommandLine:
         raise ValueError(f"time {t:.6f} s is older than the command history "
                          f"(starts at {self.start:.6f} s)")
 
-    def _take(self, arr: np.ndarray, j) -> np.ndarray:
-        return arr[:, j] if isinstance(j, int) else arr[self._rows, j]
+    def _take(self, flat: np.ndarray, j) -> np.ndarray:
+        """Entry j (an int, or one per row) of every row of a buffer given by its flat view."""
+        return flat[j::self._cap] if isinstance(j, int) else flat.take(self._base + j, axis=0)
 
     def _since(self, t, j):
         """t - (activation time of entry j) per row; a float for one flight asked at a float
         time (the float fast path of the models' closed forms)."""
         if self.B == 1 and not isinstance(t, np.ndarray) and isinstance(j, int):
             return t - float(self._t[0, j])
-        return t - self._take(self._t, j)
+        return t - self._take(self._tf, j)
 
     def command_at(self, t) -> np.ndarray:
         """The command acting at time t, (B, m)."""
-        return self._take(self._u, self._find(t))
+        return self._take(self._uf, self._find(t))
 
     def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
         """Command u (B, m) acts from t_act on, until the next push."""
@@ -136,7 +155,7 @@ class CommandLine:
             overtaking = t_act <= self._t[0, self._n - 1]
         else:
             over = t_act <= self._t[:, self._n - 1]
-            overtaking = bool(over.any())
+            overtaking = any_true(over)
         if overtaking:
             over = np.ones(1, dtype=bool) if over is None else over
             z_act = self._overtake(np.broadcast_to(np.asarray(t_act, dtype=float), (self.B,)), over, z_act)
@@ -174,11 +193,12 @@ class CommandLine:
             keep = max(0, min(need))
         if keep < self._cap // 4:  # not enough to drop: grow
             self._cap *= 2
-        for name, fill in (("_t", np.inf), ("_u", 0.0), ("_z", 0.0)):
-            old = getattr(self, name)
+        bufs = []
+        for old, fill in ((self._t, np.inf), (self._u, 0.0), (self._z, 0.0)):
             new = np.full((self.B, self._cap) + old.shape[2:], fill)
             new[:, :n - keep] = old[:, keep:n]
-            setattr(self, name, new)
+            bufs.append(new)
+        self._allocate(*bufs)
         self._n = n - keep
         self._hint = np.clip(self._hint - keep, 0, max(self._n - 1, 0))
 
@@ -204,11 +224,11 @@ class CommandLine:
                     return
                 cur, j = max(cur, end), j + 1
         while True:
-            nxt = self._take(self._t, j + 1)
+            nxt = self._take(self._tf, j + 1)
             end = np.minimum(nxt, t1)
             dur = end - cur
-            yield cur, np.where(dur > 1e-12, dur, 0.0), self._take(self._u, j)
-            if (nxt >= t1).all():
+            yield cur, np.where(dur > 1e-12, dur, 0.0), self._take(self._uf, j)
+            if all_true(nxt >= t1):
                 return
             cur = np.maximum(cur, end)
             j = np.where(nxt < t1, j + 1, j)
@@ -241,7 +261,7 @@ class DelayPredictor(CommandLine):
     def _shadow(self, t) -> np.ndarray:
         """z(t) per row, (B, n)."""
         j = self._find(t)
-        return self.model.propagate(self._take(self._z, j), self._take(self._u, j), self._since(t, j))
+        return self.model.propagate(self._take(self._zf, j), self._take(self._uf, j), self._since(t, j))
 
     def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
         """``z_act`` is ``_shadow(t_act)`` if the caller has it (else computed here)."""
