@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daif_mav.core.models import AxisModel, check_dt, check_finite
+from daif_mav.core.models import AxisModel, any_true, check_dt, check_finite
 from daif_mav.core.predictor import CommandLine
 
 
@@ -102,6 +102,9 @@ class Plant:
                 if len(d.accel) != k:
                     raise ValueError(f"disturbance accel must have {k} entries, got {d.accel}")
                 self._d_start[r, w], self._d_end[r, w], self._d_acc[r, w] = d.start_s, d.end_s, d.accel
+        # [first start, last end] over all windows: a step outside it needs no window test
+        self._d_span = (float(self._d_start.min()), float(self._d_end.max())) if W else (np.inf, -np.inf)
+        self._d_bound = float(np.abs(self._d_acc).sum(axis=1).max()) if W else 0.0   # of |sum of windows|
         self._disturbances = value
 
     @property
@@ -124,14 +127,15 @@ class Plant:
     def last_input(self) -> np.ndarray:
         return self._last_input[0] if self.B == 1 else self._last_input
 
-    def _external(self, t, x: np.ndarray) -> np.ndarray | None:
+    def _external(self, t, x: np.ndarray, windows: bool = True) -> np.ndarray | None:
         """(B, k) acceleration at time t (a float or (B,)) from the disturbances and the yaw
-        coupling; None when there is none."""
+        coupling; None when there is none. ``windows=False``: t lies outside every disturbance
+        window (the caller knows it from ``_d_span``)."""
         acc = None
-        if self._d_start.shape[1]:
+        if windows and self._d_start.shape[1]:
             tc = t[:, None] if isinstance(t, np.ndarray) else t
             on = (self._d_start <= tc) & (tc < self._d_end)
-            if on.any():
+            if any_true(on):
                 acc = np.sum(on[:, :, None] * self._d_acc, axis=1)
         if self.yaw_accel and self.n_axes >= 2:
             k = self.n_axes
@@ -160,10 +164,28 @@ class Plant:
             return None
         if self._noise_i >= len(self._noise_block):  # draw in blocks: one generator call per 1024 steps
             self._noise_block = np.stack([g.standard_normal((1024, self.n_axes)) for g in self.rngs], axis=1)
+            self._noise_block_max = float(np.abs(self._noise_block).max())
             self._noise_i = 0
         w = self._noise_block[self._noise_i]
         self._noise_i += 1
-        return w * math.sqrt(self.process_noise / dt)
+        scale = math.sqrt(self.process_noise / dt)
+        self._noise_max = self._noise_block_max * scale
+        return w * scale
+
+    def _inert(self, piece, u_act: np.ndarray, t_max: float, noise_max: float) -> bool:
+        """Whether stepping this piece would give the state its own bits back, so it can be
+        skipped. A piece of zero length in every row has e = 1 and g1 = g2 = 0: p + 0 v + 0 w = p
+        and v + 0 w = v exactly, unless an entry of the state is zero (-0 + 0 = +0) or the input
+        w (the command plus the external acceleration / b) is not finite. So: skipped when no state
+        entry is zero, every state and command entry is below 1e100, and the external
+        acceleration's bound keeps w far from overflow; otherwise stepped like any other piece.
+        (A lockstep loop has one such piece most steps: an activation within 1e-12 s of a step's
+        start or end.)"""
+        if (piece != 0.0) if isinstance(piece, float) else any_true(piece):
+            return False
+        x, b = self._x, self.model.b
+        return (np.count_nonzero(x) == x.size and np.abs(x).max() < 1e100 and np.abs(u_act).max() < 1e100
+                and self._d_bound + noise_max < 1e300 * b and abs(self.yaw_accel) * t_max < 1e200 * b)
 
     def step(self, dt: float, u: np.ndarray | None = None) -> np.ndarray:
         """Advance dt seconds. ``u`` (if given) is accepted now, as ``command(u)`` would."""
@@ -174,15 +196,21 @@ class Plant:
             return self.state
         model = self.model
         noise = self._noise(dt)
-        t0 = self.t
-        for start, piece, u_act in self._inputs.pieces(t0, t0 + dt, self._float_times):
-            acc = self._external(start, self._x)
+        t0, t1 = self.t, self.t + dt
+        windows = self._d_span[0] <= t1 and t0 < self._d_span[1]   # a window may be on in [t0, t1]
+        noise_max, t_max = (0.0 if noise is None else self._noise_max), max(abs(t0), abs(t1))
+        for start, piece, u_act in self._inputs.pieces(t0, t1, self._float_times):
+            if self._inert(piece, u_act, t_max, noise_max):
+                self._last_input = u_act
+                continue
+            acc = self._external(start, self._x, windows)
             if noise is not None:
                 acc = noise if acc is None else acc + noise
             # an acceleration d on v' = -lam v + b u is the input u + d / b
-            self._x = model.propagate(self._x, u_act if acc is None else u_act + acc / model.b, piece)
+            w = u_act if acc is None else u_act + (acc if model.b == 1.0 else acc / model.b)
+            self._x = model.propagate(self._x, w, piece)
             self._last_input = u_act
-        self.t = t0 + dt
+        self.t = t1
         return self.state
 
 

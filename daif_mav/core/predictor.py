@@ -223,15 +223,17 @@ class CommandLine:
                 if nxt >= t1:
                     return
                 cur, j = max(cur, end), j + 1
+        i = self._base + j   # flat indices: row r's entry j is i[r]
         while True:
-            nxt = self._take(self._tf, j + 1)
+            nxt = self._tf.take(i + 1)
             end = np.minimum(nxt, t1)
             dur = end - cur
-            yield cur, np.where(dur > 1e-12, dur, 0.0), self._take(self._uf, j)
-            if all_true(nxt >= t1):
+            yield cur, np.where(dur > 1e-12, dur, 0.0), self._uf.take(i, axis=0)
+            more = nxt < t1
+            if not any_true(more):
                 return
             cur = np.maximum(cur, end)
-            j = np.where(nxt < t1, j + 1, j)
+            i = i + more
 
 
 class DelayPredictor(CommandLine):
