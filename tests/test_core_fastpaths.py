@@ -89,3 +89,16 @@ def test_plant_steps_a_zero_length_piece_that_would_flip_a_signed_zero(batch, mo
         p.step(1e-3)
     assert np.all(np.signbit(slow.state) == np.signbit(fast.state))
     assert not np.any(np.signbit(slow.state))
+
+
+def test_gains_without_lag_are_the_series_at_zero():
+    """lam = 0 skips the series: e^0 = 1, g1 = dt * 1, g2 = dt^2 * 0.5, the same bits."""
+    from daif_mav.core.models import _series_g1, _series_g2
+    m = AxisModel(2, 0.0)
+    for dt in (1e-3, 0.0123456789, -0.37, 0.0):
+        want = (np.exp(-0.0 * dt), dt * _series_g1(0.0 * dt), dt * dt * _series_g2(0.0 * dt))
+        assert _bits(m.gains(dt)) == _bits(want)
+        arr = np.array([dt, 2 * dt])
+        got = [np.broadcast_to(g, (2, 1)) for g in m.gains(arr)]
+        col = arr[:, None]
+        assert _bits(got) == _bits([np.exp(-0.0 * col), col * _series_g1(0.0 * col), col * col * _series_g2(0.0 * col)])

@@ -176,6 +176,8 @@ class AxisModel(LTIModel):
 
     def _gains(self, dt: float) -> tuple[float, float, float]:
         lam = self.lam
+        if lam == 0.0:  # the series at x = 0, exactly: e^0 = 1, dt * 1.0 = dt, dt^2 * 0.5
+            return 1.0, dt, dt * dt * 0.5
         x = lam * dt
         if abs(x) < 1e-2:  # series: no cancellation for small lam*dt (exact when lam = 0)
             return math.exp(-x), dt * _series_g1(x), dt * dt * _series_g2(x)
@@ -220,10 +222,13 @@ class AxisModel(LTIModel):
         e, g1, g2 = self.gains(dt)
         k, b = self.n_axes, self.b
         if self._one_row(x, dt):
-            xs, bus = x[0].tolist(), [b * ui for ui in u[0].tolist()]
+            xs, bus = x[0].tolist(), u[0].tolist()
+            if b != 1.0:
+                bus = [b * w for w in bus]
             vs = xs[k:]
-            return np.array([[p + g1 * v + g2 * bu for p, v, bu in zip(xs[:k], vs, bus)]
-                             + [e * v + g1 * bu for v, bu in zip(vs, bus)]])
+            out = [p + g1 * v + g2 * bu for p, v, bu in zip(xs, vs, bus)]   # zip stops at k
+            out += [e * v + g1 * bu for v, bu in zip(vs, bus)]
+            return np.array(out)[None]
         bu = u if b == 1.0 else b * u
         v = x[..., k:]
         # [p + g1 v, e v + g1 bu] as one product g1 [v, bu] on [p, e v], then p's + g2 bu
@@ -249,8 +254,9 @@ class AxisModel(LTIModel):
             d = [a - c for a, c in zip(x[0].tolist(), z0[0].tolist())]
             z = z1[0].tolist()
             dv = d[k:]
-            return np.array([[p + g1 * v + zi for p, v, zi in zip(d[:k], dv, z[:k])]
-                             + [e * v + zi for v, zi in zip(dv, z[k:])]])
+            out = [p + g1 * v + zi for p, v, zi in zip(d, dv, z)]   # zip stops at k
+            out += [e * v + zi for v, zi in zip(dv, z[k:])]
+            return np.array(out)[None]
         out = x - z0
         out[..., :k] += g1 * out[..., k:]
         if not _is_one(e):

@@ -84,11 +84,11 @@ class CommandLine:
         last, T = self._n - 1, self._t
         if last < 0:
             raise ValueError("no commands: call reset() or push() first")
-        if self.B == 1:
+        if self.B == 1:   # one row: its flat view is the row
             t0 = float(t) if not isinstance(t, np.ndarray) else float(t[0])
-            if t0 >= T[0, last]:
+            row = self._tf
+            if t0 >= row[last]:
                 return last
-            row = T[0]
             j = min(int(self._hint[0]) + 1, last)   # one entry on from the last answer, usually
             if not (row[j] <= t0 < row[j + 1]):
                 j = int(np.searchsorted(row[:last + 1], t0, side="right")) - 1
@@ -138,7 +138,7 @@ class CommandLine:
         """t - (activation time of entry j) per row; a float for one flight asked at a float
         time (the float fast path of the models' closed forms)."""
         if self.B == 1 and not isinstance(t, np.ndarray) and isinstance(j, int):
-            return t - float(self._t[0, j])
+            return t - float(self._tf[j])
         return t - self._take(self._tf, j)
 
     def command_at(self, t) -> np.ndarray:
@@ -152,7 +152,7 @@ class CommandLine:
             return
         if self.B == 1 and not isinstance(t_act, np.ndarray):   # one flight: a float compare
             over = None
-            overtaking = t_act <= self._t[0, self._n - 1]
+            overtaking = t_act <= self._tf[self._n - 1]
         else:
             over = t_act <= self._t[:, self._n - 1]
             overtaking = any_true(over)
