@@ -54,7 +54,7 @@ from scipy.linalg import expm
 
 from .controllers import ControllerConfig, DAIFController, Internals, Target
 from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term
-from .models import AxisModel
+from .models import AxisModel, all_true, any_true
 
 
 @dataclass(frozen=True)
@@ -174,6 +174,7 @@ class DAIFPlusController(DAIFController):
         self.pi_obs = np.tile(self.prec.obs, (B, 1))
         self._var_state = 1.0 / self.pi_state
         self._var_obs = 1.0 / self.pi_obs
+        self._set_nominal_nu()
         self._delays = _InferredDelay(self) if self.config.infer_delay else _CallerDelay(self)
 
     # -- the joint quadratic F(x, d) = 1/2 z^T H z - r^T z ------------------------------------
@@ -225,15 +226,16 @@ class DAIFPlusController(DAIFController):
         batch."""
         k, ps, po = self.model.n_axes, self.pi_state, self.pi_obs
         g2, g1 = accel_gains(self.model, dt)
-        ps_p, ps_v, po_p = ps[:, :k], ps[:, k:], po[:, :k]
-        if self.model.measure == "pv":
-            po_v, y_v = po[:, k:], y[:, k:]
-        else:
-            po_v, y_v = 0.0, 0.0
-        A, Bv = ps_p + po_p, ps_v + po_v                   # the (p, p) and (v, v) entries
+        ps_p, ps_v = ps[:, :k], ps[:, k:]
+        if self.model.measure == "pv":   # [p, v] at once: the same elementwise sums as per half
+            S, R = ps + po, ps * mu0 + po * y
+            A, Bv, r0, r1 = S[:, :k], S[:, k:], R[:, :k], R[:, k:]   # the (p, p), (v, v) entries
+        else:                            # positions only: no sensory term on the velocities
+            po_p = po[:, :k]
+            A, Bv = ps_p + po_p, ps_v + 0.0
+            r0 = ps_p * mu0[:, :k] + po_p * y[:, :k]
+            r1 = ps_v * mu0[:, k:] + 0.0
         c1, c2 = -ps_p * g2, -ps_v * g1                    # the (p, d) and (v, d) entries
-        r0 = ps_p * mu0[:, :k] + po_p * y[:, :k]
-        r1 = ps_v * mu0[:, k:] + po_v * y_v
         r2 = (c1 * mu0[:, :k] + c2 * mu0[:, k:]) + pi_d * d_prev
         D = g2 * g2 * ps_p + g1 * g1 * ps_v + pi_d         # the (d, d) entry
         d = (r2 - c1 * r0 / A - c2 * r1 / Bv) / (D - c1 * c1 / A - c2 * c2 / Bv)
@@ -242,8 +244,8 @@ class DAIFPlusController(DAIFController):
         # the flow's e^{-K H dt} is below 1e-15 and lands on z* within the step
         kx, kd = self.config.kappa_x, self.config.kappa_d
         s = math.sqrt(kx * kd)
-        low = np.minimum(np.minimum(kx * A - s * np.abs(c1), kx * Bv - s * np.abs(c2)),
-                         kd * D - s * (np.abs(c1) + np.abs(c2))).min(axis=1)
+        a1, a2 = np.abs(c1), np.abs(c2)
+        low = np.minimum(np.minimum(kx * A - s * a1, kx * Bv - s * a2), kd * D - s * (a1 + a2)).min(axis=1)
         return x, d, low * dt < 36.0
 
     def _adapt_disturbance(self, y: np.ndarray, mu0: np.ndarray, d_prev: np.ndarray, dt: float) -> None:
@@ -254,9 +256,9 @@ class DAIFPlusController(DAIFController):
         cfg, k = self.config, self.model.n_axes
         _, g1 = accel_gains(self.model, dt)
         nu = y[:, k:] - mu0[:, k:] - g1 * d_prev
-        nominal = (4.0 / 3.0) * np.mean(1.0 / self.pi_obs[:, k:], axis=1)
         w = 1.0 - _exp(-dt / cfg.disturbance_adapt_time_s)
-        self.rw_ratio = self.rw_ratio + w * (np.sum(nu * nu, axis=1) / (k * nominal) - self.rw_ratio)
+        energy = np.add.reduce(nu * nu, axis=1)   # np.sum's reduction, without its wrapper
+        self.rw_ratio = self.rw_ratio + w * (energy / (k * self._nominal_nu) - self.rw_ratio)
         self.rw_factor = np.minimum(np.maximum(self.rw_ratio, 1.0) ** cfg.disturbance_adapt_power,
                                     cfg.disturbance_rw_max_factor)
 
@@ -272,18 +274,26 @@ class DAIFPlusController(DAIFController):
                                 self.prec.state / b, self.prec.state * b)
         self.pi_obs = np.clip(1.0 / np.maximum(self._var_obs, 1e-300),
                               self.prec.obs / b, self.prec.obs * b)
+        self._set_nominal_nu()
+
+    def _set_nominal_nu(self) -> None:
+        """The velocity innovation's variance at rest, 4/3 of the sensory one (B,): it changes
+        only with ``pi_obs``, so it is kept rather than recomputed every step."""
+        k = self.model.n_axes
+        self._nominal_nu = ((4.0 / 3.0) * np.mean(1.0 / self.pi_obs[:, k:], axis=1)
+                            if self.model.measure == "pv" else None)
 
     def _belief(self, mu0: np.ndarray, y: np.ndarray, d_prev: np.ndarray, dt):
         """(x, d, the state prior mu0 + G d, Pi_d): the joint belief over state and hidden cause
         after a step dt from the one-step prediction mu0 (eq. 15-16 with the hidden cause)."""
         cfg, model = self.config, self.model
-        if not (dt > 0.0 if not isinstance(dt, np.ndarray) else (dt > 0.0).all()):
+        if not (dt > 0.0 if not isinstance(dt, np.ndarray) else all_true(dt > 0.0)):
             return self.belief, d_prev, mu0, None
         if cfg.adapt_disturbance and model.measure == "pv":
             self._adapt_disturbance(y, mu0, d_prev, dt)
         pi_d = 1.0 / (cfg.disturbance_rw * self.rw_factor * dt)          # (B,)
         x, d, slow = self._joint_optimum(mu0, y, d_prev, dt, pi_d[:, None])
-        if not cfg.closed_form and slow.any():                          # exact flow step
+        if not cfg.closed_form and any_true(slow):                      # exact flow step
             E = self._hessian(float(np.ravel(dt)[0]), self.pi_state, self.pi_obs, self.rw_factor)[3]
             if E is not None:
                 z_star = np.concatenate([x, d], axis=1)
