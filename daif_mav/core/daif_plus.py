@@ -50,11 +50,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 from .controllers import ControllerConfig, DAIFController, Internals, Target
 from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term
-from .models import AxisModel, all_true, any_true
+from .models import AxisModel, all_true, any_true, expm
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
+
+
+def expm(a: np.ndarray) -> np.ndarray:
+    """The matrix exponential (scipy.linalg.expm), imported on first use: importing scipy.linalg
+    costs ~0.2 s of every start, and the closed forms the controllers step never need it."""
+    from scipy.linalg import expm as scipy_expm
+    return scipy_expm(a)
 
 
 def as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
