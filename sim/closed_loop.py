@@ -154,11 +154,11 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
     delay = np.array([sc.delay_s for sc in scs], dtype=float)
     assumed_list = [sc.delay_s if sc.assumed_delay_s is None else sc.assumed_delay_s for sc in scs]
     assumed = np.array(assumed_list, dtype=float)
-    t_run = np.zeros(B)
     noise = _ObsNoise([np.random.default_rng(s) for s in seeds], n_steps, model.p,
                       math.sqrt(sc0.obs_noise_var), chunk_steps)
     every = max(1, int(sc0.record_every))
     target, C, it = path.state, model.C, ctrl.internals
+    CT = C.T
     has_belief = isinstance(ctrl, (DAIFController, AIFController))  # the active-inference controllers
 
     # disturbance windows per run: [first onset, last end + 5 s]
@@ -178,9 +178,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
         for i in range(n_steps):
             t = i * dt
             x_true = plant._x
-            y = x_true @ C.T + noise.at(i)
-            t_run[:] = t
-            u = ctrl.step(t_run.copy(), y, t + assumed, target, check=False)
+            y = x_true @ CT + noise.at(i)
+            u = ctrl.step(np.full(B, t), y, t + assumed, target, check=False)
             if i % every == 0:   # metrics of the record at t (the state before the step)
                 settled = t >= sc0.settle_s
                 inwin = (t >= win0) & (t <= win1)
@@ -212,7 +211,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                     n_rec_of += alive
             plant.command(u, t + delay)
             plant.step(dt)
-            acc["e"] += np.sum(u * u, axis=1) * dt
+            acc["e"] += np.add.reduce(u * u, axis=1) * dt   # np.sum's reduction, without its wrapper
             if i % 50 == 0:
                 s = plant._x
                 lim = sc0.diverge_m + path.speed_mps * t

@@ -96,6 +96,7 @@ class PILaw:
                  max_command: float | None = None, feedforward: bool = True, batch: int = 1):
         self.k, self.input_kind = n_axes, input_kind
         self.k1, self.k2 = float(k1), float(k2)
+        self._neg_gains = np.repeat([-self.k1, -self.k2], n_axes)
         self.max_command = max_command
         self.feedforward = feedforward
         self.integral = np.zeros((batch, n_axes))
@@ -116,7 +117,10 @@ class PILaw:
         k = self.k
         e_p = e[:, :k]
         if self.input_kind == "acceleration":
-            cmd = -self.k1 * e_p - self.k2 * e[:, k:]
+            # -k1 e_p - k2 e_v as (-k1 e_p) + (-k2 e_v): one product with [-k1, -k2] per axis (a - b
+            # is a + (-b) and -(k2 e_v) is (-k2) e_v exactly: the same bits)
+            weighted = e * self._neg_gains
+            cmd = weighted[:, :k] + weighted[:, k:]
             integral = None
         else:
             integral = self.integral + e_p * _col(dt)

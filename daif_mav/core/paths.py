@@ -51,7 +51,7 @@ class WaypointPath:
     def state(self, t) -> np.ndarray:
         """Target [position, velocity] at time t: (2k,) for a float, (B, 2k) for times (B,)."""
         if isinstance(t, np.ndarray):
-            if self._line is not None and (t > self.t0_s).all():
+            if self._line is not None and np.count_nonzero(t > self.t0_s) == t.size:
                 start, vel = self._line
                 k = self.n_axes
                 out = np.empty((len(t), 2 * k))

@@ -189,7 +189,7 @@ class CommandLine:
         if self._forget is not None:
             T = self._t
             need = [int(np.searchsorted(T[r, :n], tf, side="right")) - 1
-                    for r, tf in zip(self._rows, np.broadcast_to(self._forget, (self.B,)))]
+                    for r, tf in zip(self._rows, np.broadcast_to(self._forget - self.keep_s, (self.B,)))]
             keep = max(0, min(need))
         if keep < self._cap // 4:  # not enough to drop: grow
             self._cap *= 2
@@ -204,7 +204,7 @@ class CommandLine:
 
     def forget_before(self, t) -> None:
         """History older than what lookups at or after ``t - keep_s`` need may go."""
-        self._forget = t - self.keep_s
+        self._forget = t   # minus keep_s when room is made (rarely): no arithmetic per step
 
     def pieces(self, t0: float, t1: float, floats: bool = False):
         """Yield (start, duration, command) per row covering [t0, t1], split at activations:
@@ -263,7 +263,10 @@ class DelayPredictor(CommandLine):
     def _shadow(self, t) -> np.ndarray:
         """z(t) per row, (B, n)."""
         j = self._find(t)
-        return self.model.propagate(self._take(self._zf, j), self._take(self._uf, j), self._since(t, j))
+        if isinstance(j, int):
+            return self.model.propagate(self._take(self._zf, j), self._take(self._uf, j), self._since(t, j))
+        i = self._base + j   # one flat index for the three buffers
+        return self.model.propagate(self._zf.take(i, axis=0), self._uf.take(i, axis=0), t - self._tf.take(i))
 
     def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
         """``z_act`` is ``_shadow(t_act)`` if the caller has it (else computed here)."""
