@@ -111,6 +111,13 @@ def _times_G(model: AxisModel, d: np.ndarray, h) -> np.ndarray:
     return np.concatenate((g2 * d, g1 * d), axis=-1)
 
 
+def _per_axis(g2, g1, k: int) -> np.ndarray:
+    """[g2 (k times), g1 (k times)]: (B, 2k) from (B, 1) columns, one (2k,) row from floats."""
+    if isinstance(g2, np.ndarray):
+        return np.concatenate((g2, g1), axis=1).repeat(k, axis=1)
+    return np.repeat([g2, g1], k)
+
+
 def _matvec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
     """M v per row: M (N, N) shared by the rows or (B, N, N) one per row; v (B, N). Elementwise
     with a per-row sum (no BLAS kernel chosen by the batch size): a row's bits do not depend on
@@ -224,27 +231,27 @@ class DAIFPlusController(DAIFController):
         Schur complement on d, elementwise: no matrix inverse, the same for one flight or a
         batch."""
         k, ps, po = self.model.n_axes, self.pi_state, self.pi_obs
-        g2, g1 = accel_gains(self.model, dt)
-        ps_p, ps_v = ps[:, :k], ps[:, k:]
-        if self.model.measure == "pv":   # [p, v] at once: the same elementwise sums as per half
-            S, R = ps + po, ps * mu0 + po * y
-            A, Bv, r0, r1 = S[:, :k], S[:, k:], R[:, :k], R[:, k:]   # the (p, p), (v, v) entries
-        else:                            # positions only: no sensory term on the velocities
+        # the p and v entries side by side, (B, 2k): the same elementwise operations as per half
+        G = _per_axis(*accel_gains(self.model, dt), k)    # [g2 .. g2, g1 .. g1]
+        if self.model.measure == "pv":
+            S, R = ps + po, ps * mu0 + po * y             # the (p, p), (v, v) entries; r0, r1
+        else:                                             # positions only: no sensory term on v
             po_p = po[:, :k]
-            A, Bv = ps_p + po_p, ps_v + 0.0
-            r0 = ps_p * mu0[:, :k] + po_p * y[:, :k]
-            r1 = ps_v * mu0[:, k:] + 0.0
-        c1, c2 = -ps_p * g2, -ps_v * g1                    # the (p, d) and (v, d) entries
-        r2 = (c1 * mu0[:, :k] + c2 * mu0[:, k:]) + pi_d * d_prev
-        D = g2 * g2 * ps_p + g1 * g1 * ps_v + pi_d         # the (d, d) entry
-        d = (r2 - c1 * r0 / A - c2 * r1 / Bv) / (D - c1 * c1 / A - c2 * c2 / Bv)
-        x = np.concatenate(((r0 - c1 * d) / A, (r1 - c2 * d) / Bv), axis=1)
+            S = np.concatenate((ps[:, :k] + po_p, ps[:, k:] + 0.0), axis=1)
+            R = np.concatenate((ps[:, :k] * mu0[:, :k] + po_p * y, ps[:, k:] * mu0[:, k:] + 0.0), axis=1)
+        c = -ps * G                                       # the (p, d) and (v, d) entries c1, c2
+        cm, gg = c * mu0, G * G * ps
+        r2 = (cm[:, :k] + cm[:, k:]) + pi_d * d_prev
+        D = gg[:, :k] + gg[:, k:] + pi_d                  # the (d, d) entry
+        q, qq = c * R / S, c * c / S
+        d = (r2 - q[:, :k] - q[:, k:]) / (D - qq[:, :k] - qq[:, k:])   # Schur complement on d
+        x = (R - c * np.concatenate((d, d), axis=1)) / S
         # Gershgorin's bound on the smallest eigenvalue of K^1/2 H K^1/2, per row: above 36 / dt
         # the flow's e^{-K H dt} is below 1e-15 and lands on z* within the step
         kx, kd = self.config.kappa_x, self.config.kappa_d
         s = math.sqrt(kx * kd)
-        a1, a2 = np.abs(c1), np.abs(c2)
-        low = np.minimum(np.minimum(kx * A - s * a1, kx * Bv - s * a2), kd * D - s * (a1 + a2)).min(axis=1)
+        a = np.abs(c)
+        low = np.minimum((kx * S - s * a).min(axis=1), (kd * D - s * (a[:, :k] + a[:, k:])).min(axis=1))
         return x, d, low * dt < 36.0
 
     def _adapt_disturbance(self, y: np.ndarray, mu0: np.ndarray, d_prev: np.ndarray, dt: float) -> None:
