@@ -105,9 +105,10 @@ def accel_gains(model: AxisModel, h) -> tuple:
     return g2, g1
 
 
-def _times_G(model: AxisModel, d: np.ndarray, h) -> np.ndarray:
-    """G(h) d = [g2 d, g1 d] per row: the state response to the accelerations d over h."""
-    g2, g1 = accel_gains(model, h)
+def _times_G(gains: tuple, d: np.ndarray) -> np.ndarray:
+    """G(h) d = [g2 d, g1 d] per row (``gains`` = ``accel_gains(model, h)``): the state
+    response to the accelerations d over h."""
+    g2, g1 = gains
     return np.concatenate((g2 * d, g1 * d), axis=-1)
 
 
@@ -182,6 +183,18 @@ class DAIFPlusController(DAIFController):
         self._var_obs = 1.0 / self.pi_obs
         self._set_nominal_nu()
         self._delays = _InferredDelay(self) if self.config.infer_delay else _CallerDelay(self)
+        self._gains_memo = ((None, None), (None, None))
+
+    def _accel_gains(self, h) -> tuple:
+        """``accel_gains(model, h)``, computed once per step and horizon: a step asks for the
+        gains of its dt three times. Remembered by identity for the last two arrays (or floats)
+        asked for; the arrays are the step's own (dt, the horizon), never changed in place."""
+        for key, gains in self._gains_memo:
+            if key is h:
+                return gains
+        gains = accel_gains(self.model, h)
+        self._gains_memo = ((h, gains), self._gains_memo[0])
+        return gains
 
     # -- the joint quadratic F(x, d) = 1/2 z^T H z - r^T z ------------------------------------
     def _G(self, h: float) -> np.ndarray:
@@ -232,7 +245,7 @@ class DAIFPlusController(DAIFController):
         batch."""
         k, ps, po = self.model.n_axes, self.pi_state, self.pi_obs
         # the p and v entries side by side, (B, 2k): the same elementwise operations as per half
-        G = _per_axis(*accel_gains(self.model, dt), k)    # [g2 .. g2, g1 .. g1]
+        G = _per_axis(*self._accel_gains(dt), k)          # [g2 .. g2, g1 .. g1]
         if self.model.measure == "pv":
             S, R = ps + po, ps * mu0 + po * y             # the (p, p), (v, v) entries; r0, r1
         else:                                             # positions only: no sensory term on v
@@ -260,7 +273,7 @@ class DAIFPlusController(DAIFController):
         disturbance is moving, so its random-walk variance is inflated by ratio**power (bounded):
         fast inference when d jumps, a smooth estimate (little command noise) when it does not."""
         cfg, k = self.config, self.model.n_axes
-        _, g1 = accel_gains(self.model, dt)
+        _, g1 = self._accel_gains(dt)
         nu = y[:, k:] - mu0[:, k:] - g1 * d_prev
         w = 1.0 - _exp(-dt / cfg.disturbance_adapt_time_s)
         energy = np.add.reduce(nu * nu, axis=1)   # np.sum's reduction, without its wrapper
@@ -307,7 +320,7 @@ class DAIFPlusController(DAIFController):
                 x, d = z[:, :model.n], z[:, model.n:]
         if self.max_disturbance is not None:
             d = np.clip(d, -self.max_disturbance, self.max_disturbance)
-        mu_hat = mu0 + _times_G(model, d, dt)
+        mu_hat = mu0 + _times_G(self._accel_gains(dt), d)
         if cfg.adapt_precision:
             self._adapt(x - mu_hat, y - x @ model.C.T, dt)
         return x, d, mu_hat, pi_d
@@ -327,7 +340,7 @@ class DAIFPlusController(DAIFController):
             mu0 = model.shift(self.belief, z_prev, z_s, dt)                # eq. 10, one step
             x, d, mu_hat, pi_d = self._belief(mu0, y, d_prev, dt)
         t_act, z_act = delays.act(t_s, t_act, h)
-        x_pred = model.shift(x, z_s, z_act, h) + _times_G(model, d, h)     # eq. 10 + hidden cause
+        x_pred = model.shift(x, z_s, z_act, h) + _times_G(self._accel_gains(h), d)  # eq. 10 + hidden cause
         x_tgt = target(t_act)
         psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act
         offset = -d / model.b if cfg.disturbance_feedforward else None      # inside the clamp
