@@ -102,3 +102,14 @@ def test_gains_without_lag_are_the_series_at_zero():
         got = [np.broadcast_to(g, (2, 1)) for g in m.gains(arr)]
         col = arr[:, None]
         assert _bits(got) == _bits([np.exp(-0.0 * col), col * _series_g1(0.0 * col), col * col * _series_g2(0.0 * col)])
+
+
+def test_free_energy_terms_with_the_remembered_log_dets_are_the_computed_ones():
+    from daif_mav.core.free_energy import Precisions, gaussian_term
+    prec = Precisions(np.array([1e3, 2e3, 3.3e3, 0.7]), np.array([5.0, 1e-2]), np.array([9.0]))
+    rng = np.random.default_rng(6)
+    for shape in ((4,), (7, 4)):
+        eps = rng.normal(0, 1, shape)
+        assert _bits(gaussian_term(eps, prec.state, prec.log_det("state", shape))) == \
+            _bits(gaussian_term(eps, prec.state))
+        assert prec.log_det("state", shape) is prec.log_det("state", shape)   # computed once

@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .controllers import ControllerConfig, DAIFController, Internals, Target
-from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term
+from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term, log_det_term
 from .models import AxisModel, all_true, any_true, expm
 
 
@@ -184,6 +184,7 @@ class DAIFPlusController(DAIFController):
         self._set_nominal_nu()
         self._delays = _InferredDelay(self) if self.config.infer_delay else _CallerDelay(self)
         self._gains_memo = ((None, None), (None, None))
+        self._log_dets = ()
 
     def _accel_gains(self, h) -> tuple:
         """``accel_gains(model, h)``, computed once per step and horizon: a step asks for the
@@ -360,13 +361,24 @@ class DAIFPlusController(DAIFController):
         return u
 
     def _free_energy(self, it: PlusInternals) -> FreeEnergyTerms:
-        state = gaussian_term(it.belief - it.prior, it.pi_state)
+        state = gaussian_term(it.belief - it.prior, it.pi_state, self._log_det(it.pi_state))
         if it._pi_d is not None:
             d = it.disturbance
             pi_d = it._pi_d if np.ndim(it._pi_d) == 0 else np.asarray(it._pi_d)[:, None]
             state = state + gaussian_term(d - it._d_prev, np.broadcast_to(pi_d, d.shape))
-        return FreeEnergyTerms(state, gaussian_term(it.y - it.belief @ self.model.C.T, it.pi_obs),
-                               gaussian_term(it.command - it.a_bar, self.prec.control))
+        eps_o, eps_a = it.y - it.belief @ self.model.C.T, it.command - it.a_bar
+        return FreeEnergyTerms(state, gaussian_term(eps_o, it.pi_obs, self._log_det(it.pi_obs)),
+                               gaussian_term(eps_a, self.prec.control, self.prec.log_det("control", eps_a.shape)))
+
+    def _log_det(self, precision: np.ndarray):
+        """``log_det_term`` of the controller's own pi_state or pi_obs, remembered by identity for
+        the last two asked for (they are replaced, never changed in place, when they adapt)."""
+        for held, value in self._log_dets:
+            if held is precision:
+                return value
+        value = log_det_term(precision, precision.shape)
+        self._log_dets = (self._log_dets + ((precision, value),))[-2:]
+        return value
 
 
 class _CallerDelay:

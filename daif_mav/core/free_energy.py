@@ -29,21 +29,40 @@ class Precisions:
     obs: np.ndarray
     control: np.ndarray
 
+    def log_det(self, name: str, shape: tuple):
+        """``log_det_term`` of the precision ``name`` ("state", "obs", "control") for errors of
+        ``shape``, computed once per shape (the precisions of a controller do not change)."""
+        memo = self.__dict__.setdefault("_log_dets", {})
+        key = (name, shape)
+        if key not in memo:
+            memo[key] = log_det_term(getattr(self, name), shape)
+        return memo[key]
+
     @classmethod
     def from_variances(cls, n: int, p: int, m: int, state_var=1e-3, obs_var=1e-3, control_var=1e-3):
         return cls(1.0 / _vector("state_var", state_var, n), 1.0 / _vector("obs_var", obs_var, p),
                    1.0 / _vector("control_var", control_var, m))
 
 
-def gaussian_term(eps: np.ndarray, precision: np.ndarray):
+def log_det_term(precision: np.ndarray, shape: tuple):
+    """ln|Pi| of a diagonal precision as :func:`gaussian_term` computes it for errors of
+    ``shape``: a float for (d,), one per row (B,) for (B, d). A caller whose precision does not
+    change computes it once (:meth:`Precisions.log_det`): the same expression, the same bits."""
+    if len(shape) == 1:
+        return float(np.sum(np.log(precision)))
+    return np.sum(np.log(np.broadcast_to(precision, shape)), axis=-1)
+
+
+def gaussian_term(eps: np.ndarray, precision: np.ndarray, log_det=None):
     """One term of the VFE: 1/2 (eps^T Pi eps - ln|Pi| + d ln 2 pi); a float for one error
-    vector (d,), an array (B,) for a batch (B, d) (``precision`` (d,) or (B, d))."""
+    vector (d,), an array (B,) for a batch (B, d) (``precision`` (d,) or (B, d)). ``log_det``:
+    ``log_det_term(precision, eps.shape)`` if the caller has it."""
+    if log_det is None:
+        log_det = log_det_term(precision, eps.shape)
     if eps.ndim == 1:
-        return 0.5 * (float(eps @ (precision * eps)) - float(np.sum(np.log(precision)))
-                      + eps.size * LOG_2PI)
+        return 0.5 * (float(eps @ (precision * eps)) - log_det + eps.size * LOG_2PI)
     precision = np.broadcast_to(precision, eps.shape)
-    return 0.5 * (np.sum(eps * eps * precision, axis=-1) - np.sum(np.log(precision), axis=-1)
-                  + eps.shape[-1] * LOG_2PI)
+    return 0.5 * (np.sum(eps * eps * precision, axis=-1) - log_det + eps.shape[-1] * LOG_2PI)
 
 
 @dataclass(frozen=True)
@@ -61,9 +80,13 @@ class FreeEnergyTerms:
 
 def daif_free_energy(x, mu_hat, y, C, u, a_bar, prec: Precisions) -> FreeEnergyTerms:
     """D-AIF's VFE (eq. 15): eps_mu = x - mu_hat, eps_o = y - C x, eps_a = u - a_bar."""
-    return FreeEnergyTerms(gaussian_term(x - mu_hat, prec.state),
-                           gaussian_term(y - x @ C.T, prec.obs),
-                           gaussian_term(u - a_bar, prec.control))
+    return FreeEnergyTerms(_term(x - mu_hat, prec, "state"), _term(y - x @ C.T, prec, "obs"),
+                           _term(u - a_bar, prec, "control"))
+
+
+def _term(eps: np.ndarray, prec: Precisions, name: str):
+    """gaussian_term of eps under one of ``prec``'s precisions (its ln|Pi| computed once)."""
+    return gaussian_term(eps, getattr(prec, name), prec.log_det(name, eps.shape))
 
 
 def daif_gradients(x, mu_hat, y, C, u, a_bar, prec: Precisions) -> tuple[np.ndarray, np.ndarray]:
@@ -76,8 +99,7 @@ def aifc_free_energy(x, x_target, y, C, prec: Precisions) -> FreeEnergyTerms:
     """AIFC's VFE at the equilibrium eq. 7 solves for (section III): the target is the state
     prior's mean, eps_mu = x - x_target; the model-based prediction error of eq. 4
     (x' - A x - B u) is not in it."""
-    return FreeEnergyTerms(gaussian_term(x - x_target, prec.state),
-                           gaussian_term(y - x @ C.T, prec.obs), 0.0)
+    return FreeEnergyTerms(_term(x - x_target, prec, "state"), _term(y - x @ C.T, prec, "obs"), 0.0)
 
 
 def aifc_gradient(x, x_target, y, C, prec: Precisions) -> np.ndarray:
