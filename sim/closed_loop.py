@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
-from daif_mav.core.models import AxisModel, check_dt
+from daif_mav.core.models import AxisModel, any_true, check_dt
 
 from .plants import Disturbance, make_plant
 
@@ -187,7 +187,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                 if settled or record:
                     along = path.along_track(x_true[:, :k], t)
                 if has_belief and (settled or record):
-                    spe = np.sqrt(np.sum(it.eps_obs ** 2, axis=1))
+                    spe = np.sqrt(np.add.reduce(it.eps_obs ** 2, axis=1))
                     fe = it.free_energy.total
                 if settled:
                     acc["d2"] += D * D
@@ -199,7 +199,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                         acc["fe"] += fe
                         if spe_series is not None:
                             spe_series.append((t, spe))
-                if inwin.any():
+                if any_true(inwin):
                     acc["peak"] = np.where(inwin, np.maximum(acc["peak"], np.abs(D)), acc["peak"])
                     acc["win"] |= inwin
                 if record:

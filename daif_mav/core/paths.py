@@ -44,8 +44,16 @@ class WaypointPath:
         self._cum = np.concatenate([[0.0], np.cumsum(lengths)])
         self.length_m = float(self._cum[-1])
         self._line = (pts[0], self._tangents[0] * self.speed_mps) if extend and len(pts) == 2 else None
+        # per segment, the norm of its horizontal direction; for an endless line, its start and
+        # unit horizontal direction (the constants of along_track and cross_track)
+        self._norms2 = [float(np.linalg.norm(d[:2])) for d in self._tangents]
+        if self._line is not None:
+            (a0, a1), (d0, d1) = self.points[0, :2], self._tangents[0, :2] / np.hypot(*self._tangents[0, :2])
+            self._frame = (a0, a1, d0, d1)
 
     def _segment(self, s: float) -> int:
+        if len(self._tangents) == 1:
+            return 0
         return int(min(max(np.searchsorted(self._cum, s, side="right") - 1, 0), len(self._tangents) - 1))
 
     def state(self, t) -> np.ndarray:
@@ -89,7 +97,7 @@ class WaypointPath:
         single = P.ndim == 1
         P = np.atleast_2d(P)[:, :2]
         if self._line is not None:  # endless straight line: D = d x (p - a), the paper's formula
-            (a0, a1), (d0, d1) = self.points[0, :2], self._tangents[0, :2] / np.hypot(*self._tangents[0, :2])
+            a0, a1, d0, d1 = self._frame
             D = d0 * (P[:, 1] - a1) - d1 * (P[:, 0] - a0)
             return float(D[0]) if single else D
         best = np.full(len(P), np.inf)
@@ -122,7 +130,7 @@ class WaypointPath:
         P = np.asarray(p, dtype=float)
         rel = P[..., :2] - target[:2]
         d2 = self._tangents[i][:2]
-        n = float(np.linalg.norm(d2))
+        n = self._norms2[i]
         out = (rel[..., 0] * d2[0] + rel[..., 1] * d2[1]) / n if n > 0 else np.zeros(rel.shape[:-1])
         return float(out) if P.ndim == 1 else out
 
