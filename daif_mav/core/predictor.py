@@ -187,18 +187,22 @@ class CommandLine:
         n = self._n
         keep = 0
         if self._forget is not None:
-            T = self._t
-            need = [int(np.searchsorted(T[r, :n], tf, side="right")) - 1
-                    for r, tf in zip(self._rows, np.broadcast_to(self._forget - self.keep_s, (self.B,)))]
-            keep = max(0, min(need))
+            # per row, the entry acting at the forget time: the number of activations <= it, - 1
+            # (the rows are sorted: a bisection's answer, for all rows at once)
+            tf = np.broadcast_to(self._forget - self.keep_s, (self.B,))
+            keep = max(0, int(np.count_nonzero(self._t[:, :n] <= tf[:, None], axis=1).min()) - 1)
+        fills = ((self._t, np.inf), (self._u, 0.0), (self._z, 0.0))
         if keep < self._cap // 4:  # not enough to drop: grow
-            self._cap *= 2
-        bufs = []
-        for old, fill in ((self._t, np.inf), (self._u, 0.0), (self._z, 0.0)):
-            new = np.full((self.B, self._cap) + old.shape[2:], fill)
-            new[:, :n - keep] = old[:, keep:n]
-            bufs.append(new)
-        self._allocate(*bufs)
+            bufs = []
+            for old, fill in fills:
+                new = np.full((self.B, 2 * self._cap) + old.shape[2:], fill)
+                new[:, :n - keep] = old[:, keep:n]
+                bufs.append(new)
+            self._allocate(*bufs)
+        else:                      # drop in place: the kept entries move to the front
+            for buf, fill in fills:
+                buf[:, :n - keep] = buf[:, keep:n].copy()
+                buf[:, n - keep:n] = fill
         self._n = n - keep
         self._hint = np.clip(self._hint - keep, 0, max(self._n - 1, 0))
 
