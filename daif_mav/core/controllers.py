@@ -230,7 +230,7 @@ class Controller:
             want = self.model.p if self._single else (self.B, self.model.p)
             got = y.shape[1:] if self._single else y.shape
             raise ValueError(f"measurement must have {want} entries, got shape {got}")
-        if not math.isfinite(y.sum()):  # one sum catches NaN and Inf
+        if not math.isfinite(np.add.reduce(y, axis=None)):  # one sum (y.sum()) catches NaN and Inf
             raise ValueError("measurement contains NaN or Inf")
         if isinstance(t_s, np.ndarray) or isinstance(t_act, np.ndarray):
             finite, ahead = bool(np.isfinite(t_s).all()), bool(np.all(t_act >= t_s))

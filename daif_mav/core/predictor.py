@@ -162,10 +162,15 @@ class CommandLine:
         if self._n == self._cap - 1:   # one spare slot: the inf that ends every row
             self._make_room()
         i = self._n
-        self._t[:, i] = t_act
-        self._u[:, i] = u
-        if z_act is not None:
-            self._z[:, i] = z_act
+        if self.B == 1 and not isinstance(t_act, np.ndarray):   # one flight: the flat views are the row
+            self._tf[i], self._uf[i] = t_act, u
+            if z_act is not None:
+                self._zf[i] = z_act
+        else:
+            self._t[:, i] = t_act
+            self._u[:, i] = u
+            if z_act is not None:
+                self._z[:, i] = z_act
         self._n = i + 1
 
     def _overtake(self, t_act: np.ndarray, over: np.ndarray, z_act):
