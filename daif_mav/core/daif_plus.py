@@ -265,7 +265,8 @@ class DAIFPlusController(DAIFController):
         kx, kd = self.config.kappa_x, self.config.kappa_d
         s = math.sqrt(kx * kd)
         a = np.abs(c)
-        low = np.minimum((kx * S - s * a).min(axis=1), (kd * D - s * (a[:, :k] + a[:, k:])).min(axis=1))
+        row_min = np.minimum.reduce   # ndarray.min's reduction, without its wrapper
+        low = np.minimum(row_min(kx * S - s * a, axis=1), row_min(kd * D - s * (a[:, :k] + a[:, k:]), axis=1))
         return x, d, low * dt < 36.0
 
     def _adapt_disturbance(self, y: np.ndarray, mu0: np.ndarray, d_prev: np.ndarray, dt: float) -> None:
