@@ -131,14 +131,14 @@ def _cli_with_path(tmp_path, *argv):
 
 
 def test_a_subcommand_that_cannot_import_fails_loudly(tmp_path):
-    """A broken import (a user's folder shadowing scipy) is reported by the subcommand that
+    """A broken import (a user's folder shadowing numpy) is reported by the subcommand that
     needs it, never silently dropped (`invalid choice: 'paper'`)."""
-    (tmp_path / "scipy").mkdir()
-    (tmp_path / "scipy" / "__init__.py").write_text("raise ImportError('a user folder called scipy')\n")
+    (tmp_path / "numpy").mkdir()
+    (tmp_path / "numpy" / "__init__.py").write_text("raise ImportError('a user folder called numpy')\n")
     proc = _cli_with_path(tmp_path, "paper", "--out", str(tmp_path / "out"))  # its options too
     assert proc.returncode == 1, proc.stderr
     assert "daif-mav paper: cannot import daif_mav.sim.paper" in proc.stderr, proc.stderr
-    assert "a user folder called scipy" in proc.stderr and "invalid choice" not in proc.stderr
+    assert "a user folder called numpy" in proc.stderr and "invalid choice" not in proc.stderr
 
 
 def test_a_user_folder_named_sim_changes_nothing(tmp_path):
