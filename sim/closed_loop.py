@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
-from daif_mav.core.models import AxisModel, check_dt
+from daif_mav.core.models import AxisModel, any_true, check_dt
 
 from .airframes import AirframePlant, airframe, substep_for
 from .plants import Disturbance, make_plant
@@ -177,11 +177,11 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
     assumed = np.array(assumed_list, dtype=float)
     if sc0.model_dead_time_s:   # the horizon also spans the autopilot's modelled dead time
         assumed = assumed + sc0.model_dead_time_s
-    t_run = np.zeros(B)
     noise = _ObsNoise([np.random.default_rng(s) for s in seeds], n_steps, model.p,
                       math.sqrt(sc0.obs_noise_var), chunk_steps)
     every = max(1, int(sc0.record_every))
     target, C, it = path.state, model.C, ctrl.internals
+    CT = C.T
     has_belief = isinstance(ctrl, (DAIFController, AIFController))  # the active-inference controllers
 
     # disturbance windows per run: [first onset, last end + 5 s] (wind: its event window)
@@ -201,9 +201,8 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
         for i in range(n_steps):
             t = i * dt
             x_true = plant._x
-            y = x_true @ C.T + noise.at(i)
-            t_run[:] = t
-            u = ctrl.step(t_run.copy(), y, t + assumed, target, check=False)
+            y = x_true @ CT + noise.at(i)
+            u = ctrl.step(np.full(B, t), y, t + assumed, target, check=False)
             if i % every == 0:   # metrics of the record at t (the state before the step)
                 settled = t >= sc0.settle_s
                 inwin = (t >= win0) & (t <= win1)
@@ -211,7 +210,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                 if settled or record:
                     along = path.along_track(x_true[:, :k], t)
                 if has_belief and (settled or record):
-                    spe = np.sqrt(np.sum(it.eps_obs ** 2, axis=1))
+                    spe = np.sqrt(np.add.reduce(it.eps_obs ** 2, axis=1))
                     fe = it.free_energy.total
                 if settled:
                     acc["d2"] += D * D
@@ -223,7 +222,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                         acc["fe"] += fe
                         if spe_series is not None:
                             spe_series.append((t, spe))
-                if inwin.any():
+                if any_true(inwin):
                     acc["peak"] = np.where(inwin, np.maximum(acc["peak"], np.abs(D)), acc["peak"])
                     acc["win"] |= inwin
                 if record:
@@ -235,7 +234,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                     n_rec_of += alive
             plant.command(u, t + delay)
             plant.step(dt)
-            acc["e"] += np.sum(u * u, axis=1) * dt
+            acc["e"] += np.add.reduce(u * u, axis=1) * dt   # np.sum's reduction, without its wrapper
             if i % 50 == 0:
                 s = plant._x
                 lim = sc0.diverge_m + path.speed_mps * t

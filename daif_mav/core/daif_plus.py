@@ -50,11 +50,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 from .controllers import ControllerConfig, DAIFController, Internals, Target, _col
-from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term
-from .models import AxisModel
+from .free_energy import FreeEnergyTerms, control_flow_step, gaussian_term, log_det_term
+from .models import AxisModel, all_true, any_true, expm
 
 
 @dataclass(frozen=True)
@@ -131,10 +130,18 @@ def accel_gains(model: AxisModel, h) -> tuple:
     return g2, g1
 
 
-def _times_G(model: AxisModel, d: np.ndarray, h) -> np.ndarray:
-    """G(h) d = [g2 d, g1 d] per row: the state response to the accelerations d over h."""
-    g2, g1 = accel_gains(model, h)
+def _times_G(gains: tuple, d: np.ndarray) -> np.ndarray:
+    """G(h) d = [g2 d, g1 d] per row (``gains`` = ``accel_gains(model, h)``): the state
+    response to the accelerations d over h."""
+    g2, g1 = gains
     return np.concatenate((g2 * d, g1 * d), axis=-1)
+
+
+def _per_axis(g2, g1, k: int) -> np.ndarray:
+    """[g2 (k times), g1 (k times)]: (B, 2k) from (B, 1) columns, one (2k,) row from floats."""
+    if isinstance(g2, np.ndarray):
+        return np.concatenate((g2, g1), axis=1).repeat(k, axis=1)
+    return np.repeat([g2, g1], k)
 
 
 def _matvec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -199,9 +206,23 @@ class DAIFPlusController(DAIFController):
         self.pi_obs = np.tile(self.prec.obs, (B, 1))
         self._var_state = 1.0 / self.pi_state
         self._var_obs = 1.0 / self.pi_obs
+        self._set_nominal_nu()
         self._gate = (_ExplainedGate(self) if self.config.disturbance_adapt_rule == "explained"
                       else _VarianceGate(self))
         self._delays = _InferredDelay(self) if self.config.infer_delay else _CallerDelay(self)
+        self._gains_memo = ((None, None), (None, None))
+        self._log_dets = ()
+
+    def _accel_gains(self, h) -> tuple:
+        """``accel_gains(model, h)``, computed once per step and horizon: a step asks for the
+        gains of its dt three times. Remembered by identity for the last two arrays (or floats)
+        asked for; the arrays are the step's own (dt, the horizon), never changed in place."""
+        for key, gains in self._gains_memo:
+            if key is h:
+                return gains
+        gains = accel_gains(self.model, h)
+        self._gains_memo = ((h, gains), self._gains_memo[0])
+        return gains
 
     # -- the joint quadratic F(x, d) = 1/2 z^T H z - r^T z ------------------------------------
     def _G(self, h: float) -> np.ndarray:
@@ -253,26 +274,28 @@ class DAIFPlusController(DAIFController):
         Schur complement on d, elementwise: no matrix inverse, the same for one flight or a
         batch."""
         k, ps, po = self.model.n_axes, self.pi_state, self.pi_obs
-        g2, g1 = accel_gains(self.model, dt)
-        ps_p, ps_v, po_p = ps[:, :k], ps[:, k:], po[:, :k]
+        # the p and v entries side by side, (B, 2k): the same elementwise operations as per half
+        G = _per_axis(*self._accel_gains(dt), k)          # [g2 .. g2, g1 .. g1]
         if self.model.measure == "pv":
-            po_v, y_v = po[:, k:], y[:, k:]
-        else:
-            po_v, y_v = 0.0, 0.0
-        A, Bv = ps_p + po_p, ps_v + po_v                   # the (p, p) and (v, v) entries
-        c1, c2 = -ps_p * g2, -ps_v * g1                    # the (p, d) and (v, d) entries
-        r0 = ps_p * mu0[:, :k] + po_p * y[:, :k]
-        r1 = ps_v * mu0[:, k:] + po_v * y_v
-        r2 = (c1 * mu0[:, :k] + c2 * mu0[:, k:]) + pi_d * d_prev
-        D = g2 * g2 * ps_p + g1 * g1 * ps_v + pi_d         # the (d, d) entry
-        d = (r2 - c1 * r0 / A - c2 * r1 / Bv) / (D - c1 * c1 / A - c2 * c2 / Bv)
-        x = np.concatenate(((r0 - c1 * d) / A, (r1 - c2 * d) / Bv), axis=1)
+            S, R = ps + po, ps * mu0 + po * y             # the (p, p), (v, v) entries; r0, r1
+        else:                                             # positions only: no sensory term on v
+            po_p = po[:, :k]
+            S = np.concatenate((ps[:, :k] + po_p, ps[:, k:] + 0.0), axis=1)
+            R = np.concatenate((ps[:, :k] * mu0[:, :k] + po_p * y, ps[:, k:] * mu0[:, k:] + 0.0), axis=1)
+        c = -ps * G                                       # the (p, d) and (v, d) entries c1, c2
+        cm, gg = c * mu0, G * G * ps
+        r2 = (cm[:, :k] + cm[:, k:]) + pi_d * d_prev
+        D = gg[:, :k] + gg[:, k:] + pi_d                  # the (d, d) entry
+        q, qq = c * R / S, c * c / S
+        d = (r2 - q[:, :k] - q[:, k:]) / (D - qq[:, :k] - qq[:, k:])   # Schur complement on d
+        x = (R - c * np.concatenate((d, d), axis=1)) / S
         # Gershgorin's bound on the smallest eigenvalue of K^1/2 H K^1/2, per row: above 36 / dt
         # the flow's e^{-K H dt} is below 1e-15 and lands on z* within the step
         kx, kd = self.config.kappa_x, self.config.kappa_d
         s = math.sqrt(kx * kd)
-        low = np.minimum(np.minimum(kx * A - s * np.abs(c1), kx * Bv - s * np.abs(c2)),
-                         kd * D - s * (np.abs(c1) + np.abs(c2))).min(axis=1)
+        a = np.abs(c)
+        row_min = np.minimum.reduce   # ndarray.min's reduction, without its wrapper
+        low = np.minimum(row_min(kx * S - s * a, axis=1), row_min(kd * D - s * (a[:, :k] + a[:, k:]), axis=1))
         return x, d, low * dt < 36.0
 
     def _adapt(self, eps_state: np.ndarray, eps_obs: np.ndarray, dt: float) -> None:
@@ -287,19 +310,27 @@ class DAIFPlusController(DAIFController):
                                 self.prec.state / b, self.prec.state * b)
         self.pi_obs = np.clip(1.0 / np.maximum(self._var_obs, 1e-300),
                               self.prec.obs / b, self.prec.obs * b)
+        self._set_nominal_nu()
+
+    def _set_nominal_nu(self) -> None:
+        """The velocity innovation's variance at rest, 4/3 of the sensory one (B,): it changes
+        only with ``pi_obs``, so it is kept rather than recomputed every step."""
+        k = self.model.n_axes
+        self._nominal_nu = ((4.0 / 3.0) * np.mean(1.0 / self.pi_obs[:, k:], axis=1)
+                            if self.model.measure == "pv" else None)
 
     def _belief(self, mu0: np.ndarray, y: np.ndarray, d_prev: np.ndarray, dt):
         """(x, d, the state prior mu0 + G d, Pi_d): the joint belief over state and hidden cause
         after a step dt from the one-step prediction mu0 (eq. 15-16 with the hidden cause)."""
         cfg, model = self.config, self.model
-        if not (dt > 0.0 if not isinstance(dt, np.ndarray) else (dt > 0.0).all()):
+        if not (dt > 0.0 if not isinstance(dt, np.ndarray) else all_true(dt > 0.0)):
             return self.belief, d_prev, mu0, None
         if cfg.adapt_disturbance and model.measure == "pv":
             self.rw_axes = self._gate.factors(y, mu0, d_prev, dt)
             self.rw_factor = self.rw_axes.max(axis=1)
         pi_d = 1.0 / (cfg.disturbance_rw * self.rw_axes * _col(dt))      # (B, k)
         x, d, slow = self._joint_optimum(mu0, y, d_prev, dt, pi_d)
-        if not cfg.closed_form and slow.any():                          # exact flow step
+        if not cfg.closed_form and any_true(slow):                          # exact flow step
             E = self._hessian(float(np.ravel(dt)[0]), self.pi_state, self.pi_obs, self.rw_axes)[3]
             if E is not None:
                 z_star = np.concatenate([x, d], axis=1)
@@ -307,7 +338,7 @@ class DAIFPlusController(DAIFController):
                 x, d = z[:, :model.n], z[:, model.n:]
         if self.max_disturbance is not None:
             d = np.clip(d, -self.max_disturbance, self.max_disturbance)
-        mu_hat = mu0 + _times_G(model, d, dt)
+        mu_hat = mu0 + _times_G(self._accel_gains(dt), d)
         if cfg.adapt_precision:
             self._adapt(x - mu_hat, y - x @ model.C.T, dt)
         return x, d, mu_hat, pi_d
@@ -328,7 +359,7 @@ class DAIFPlusController(DAIFController):
             mu0 = model.shift(self.belief, z_prev, z_s, dt)                # eq. 10, one step
             x, d, mu_hat, pi_d = self._belief(mu0, y, d_prev, dt)
         t_act, z_act = delays.act(t_s, t_act, h)
-        x_pred = model.shift(x, z_s, z_act, h) + _times_G(model, d, h)     # eq. 10 + hidden cause
+        x_pred = model.shift(x, z_s, z_act, h) + _times_G(self._accel_gains(h), d)  # eq. 10 + hidden cause
         x_tgt = target(t_act)
         psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act
         offset = -d / model.b if cfg.disturbance_feedforward else None      # inside the clamp
@@ -348,12 +379,23 @@ class DAIFPlusController(DAIFController):
         return u
 
     def _free_energy(self, it: PlusInternals) -> FreeEnergyTerms:
-        state = gaussian_term(it.belief - it.prior, it.pi_state)
+        state = gaussian_term(it.belief - it.prior, it.pi_state, self._log_det(it.pi_state))
         if it._pi_d is not None:
             d = it.disturbance
             state = state + gaussian_term(d - it._d_prev, np.broadcast_to(it._pi_d, d.shape))
-        return FreeEnergyTerms(state, gaussian_term(it.y - it.belief @ self.model.C.T, it.pi_obs),
-                               gaussian_term(it.command - it.a_bar, self.prec.control))
+        eps_o, eps_a = it.y - it.belief @ self.model.C.T, it.command - it.a_bar
+        return FreeEnergyTerms(state, gaussian_term(eps_o, it.pi_obs, self._log_det(it.pi_obs)),
+                               gaussian_term(eps_a, self.prec.control, self.prec.log_det("control", eps_a.shape)))
+
+    def _log_det(self, precision: np.ndarray):
+        """``log_det_term`` of the controller's own pi_state or pi_obs, remembered by identity for
+        the last two asked for (they are replaced, never changed in place, when they adapt)."""
+        for held, value in self._log_dets:
+            if held is precision:
+                return value
+        value = log_det_term(precision, precision.shape)
+        self._log_dets = (self._log_dets + ((precision, value),))[-2:]
+        return value
 
 
 class _VarianceGate:
@@ -369,11 +411,11 @@ class _VarianceGate:
     def factors(self, y, mu0, d_prev, dt) -> np.ndarray:
         ctrl = self.ctrl
         cfg, k = ctrl.config, ctrl.model.n_axes
-        _, g1 = accel_gains(ctrl.model, dt)
+        _, g1 = ctrl._accel_gains(dt)
         nu = y[:, k:] - mu0[:, k:] - g1 * d_prev
-        nominal = (4.0 / 3.0) * np.mean(1.0 / ctrl.pi_obs[:, k:], axis=1)
         w = 1.0 - _exp(-dt / cfg.disturbance_adapt_time_s)
-        self.ratio = self.ratio + w * (np.sum(nu * nu, axis=1) / (k * nominal) - self.ratio)
+        energy = np.add.reduce(nu * nu, axis=1)   # np.sum's reduction, without its wrapper
+        self.ratio = self.ratio + w * (energy / (k * ctrl._nominal_nu) - self.ratio)
         f = np.minimum(np.maximum(self.ratio, 1.0) ** cfg.disturbance_adapt_power,
                        cfg.disturbance_rw_max_factor)
         return np.repeat(f[:, None], k, axis=1)
@@ -413,7 +455,7 @@ class _ExplainedGate:
     def factors(self, y, mu0, d_prev, dt) -> np.ndarray:
         ctrl = self.ctrl
         cfg, k = ctrl.config, ctrl.model.n_axes
-        _, g1 = accel_gains(ctrl.model, dt)
+        _, g1 = ctrl._accel_gains(dt)
         nu = y[:, k:] - mu0[:, k:] - g1 * d_prev
         dt_col = _col(dt)
         wb = 1.0 - _exp(-dt_col / cfg.disturbance_bias_time_s)
