@@ -79,7 +79,7 @@ def test_an_ordinary_flight_log_is_enough(tmp_path):
     tlog = str(tmp_path / "flight.tlog")
     cfg = CompanionConfig(controller="daif", arm=True, duration=25.0, quiet=True, tlog=tlog).validate()
     vehicle = VehicleParams.ardupilot()
-    emu = EmulatorConfig(autopilot="ardupilot", speedup=8.0, seed=2, link=LinkParams(latency_up_s=0.15, latency_down_s=0.15),
+    emu = EmulatorConfig(autopilot="ardupilot", speedup=4.0, seed=2, link=LinkParams(latency_up_s=0.15, latency_down_s=0.15),
                          sensor_noise=(0.02, 0.02), arm_delay_s=1.0, disturbances=[Disturbance(20.0, 22.0, (-1.0, 1.0, 0.0))])
     asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu), 90))
     data = read_tlog(tlog)
