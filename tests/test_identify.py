@@ -343,3 +343,29 @@ def test_px4_ulog_setpoint_against_local_position(tmp_path, setpoint_rate_hz):
     else:  # logged every 100 ms: said, and in the dead time's interval
         assert data.notes and data.t_cmd_uncertainty_s == pytest.approx(0.1, abs=0.01)
         assert fit.dead_time_ci_s >= 0.045
+
+
+def test_window_takes_the_longest_stretch_of_usable_setpoints():
+    from daif_mav.companion.flightlog import VelocityData
+    t_all = np.concatenate((np.arange(0.0, 3.0, 0.02), np.arange(5.0, 12.0, 0.02), np.arange(12.0, 14.0, 0.02)))
+    bad = (t_all >= 12.0)  # e.g. position setpoints: they end the stretch though no gap is there
+    bad[:10] = True
+    good = ~bad
+    t_meas = np.arange(0.0, 14.0, 0.02)
+    data = VelocityData(t_meas, np.zeros((len(t_meas), 2)), t_all[good], np.zeros((good.sum(), 2)), "test")
+    w = data.window(bad)
+    assert w.t_cmd_s[0] == pytest.approx(5.0) and w.t_cmd_s[-1] == pytest.approx(11.98)
+    assert w.t_s[0] >= 5.0 and w.t_s[-1] <= 12.5
+    assert "longest of 2 stretches" in w.notes[0]  # the unusable ones at the ends split nothing
+
+
+def test_profile_toml_round_trips(tmp_path):
+    import tomllib
+    from daif_mav.companion.profile_file import write_profile
+    doc = {"setpoint": "velocity", "autopilot": "px4", "dead_time_s": 0.05, "lag_s": 0.25, "note": None,
+           "fit": {"model": "first-order", "r2": 0.99, "source": 'tlog "a\\b".tlog', "r2_per_axis": [0.9, 1.0],
+                   "second_order": {"zeta": 0.7, "at_bound": None}}}
+    write_profile(str(tmp_path / "p.toml"), doc, comment="two\nlines")
+    back = tomllib.loads((tmp_path / "p.toml").read_text())
+    assert back["fit"]["source"] == 'tlog "a\\b".tlog' and back["fit"]["second_order"] == {"zeta": 0.7}
+    assert "note" not in back and load_profile(str(tmp_path / "p.toml"))["lag_s"] == 0.25
