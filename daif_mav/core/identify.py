@@ -5,12 +5,14 @@ followed by a first-order lag ``tau`` (``Profile``, :class:`daif_mav.core.AxisMo
 
     v(t) + tau v'(t) = v_cmd(t - theta)
 
-:func:`fit_velocity_loop` fits that model (and, as a report, a second-order one,
-``v'' + 2 zeta wn v' + wn^2 v = wn^2 v_cmd(t - theta)``) to setpoints and measured velocities by
-least squares on the simulated response:
+:func:`fit_velocity_loop` fits that model, a second-order one
+(``v'' + 2 zeta wn v' + wn^2 v = wn^2 v_cmd(t - theta)``) and a third-order one (that second
+order times a first-order lag ``tau3``) to setpoints and measured velocities by least squares on
+the simulated response:
 
 * the response is simulated on a uniform grid (``dt_s``) by the exact zero-order-hold
-  discretisation of the lag (``scipy.signal.lfilter``), the input delayed by the dead time with a
+  discretisation of the model (``scipy.signal.lfilter``; each setpoint averaged over the grid
+  cells it covers), the input delayed by the dead time with a
   linear interpolation between grid samples (a fractional dead time moves the fit smoothly);
 * the higher orders (second, and second times a first-order lag: third) start from the
   first-order fit and are chosen when they explain the data clearly better;
@@ -21,6 +23,8 @@ least squares on the simulated response:
 * quality: R^2 and NRMSE of the velocity, the residuals' lag-1 autocorrelation (whiteness);
 * confidence: 95 % intervals from the Jacobian, inflated for coloured residuals (AR(1)
   effective sample count), and for the dead time the wider of that and the profile interval;
+* seconds whose residual stands far above the rest (a gust, a saturated manoeuvre: not caused
+  by the setpoints) are left out and the fit made again;
 * the fit is refused (``refused`` says why) when the data do not support it: too short, too
   little excitation, a parameter at its bound, a poor R^2, an ambiguous dead time, or intervals
   wider than the limits.
