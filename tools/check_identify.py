@@ -6,6 +6,8 @@ from that flight's tlog, and from the tlog of an ordinary `daif` flight along th
 
     python tools/check_identify.py                 # the default vehicles x latencies
     python tools/check_identify.py --speedup 2 --json
+    python tools/check_identify.py --airframes all   # the airframe presets (sim.airframes), when present:
+                                                     # truth = each preset's dead time and dominant time constant
 """
 
 from __future__ import annotations
@@ -41,38 +43,56 @@ def _fit(data):
     return fit
 
 
-def _row(fit, vehicle, span_s):
-    return {"ok": fit.ok, "refused": fit.refused, "span_s": round(span_s, 2),
+def _row(fit, truth, span_s):
+    dead, lag = truth
+    return {"ok": fit.ok, "refused": fit.refused, "model": fit.model, "span_s": round(span_s, 2),
             "dead_time_s": round(fit.dead_time_s, 4), "lag_s": round(fit.lag_s, 4),
-            "dead_time_error_ms": round(1000 * (fit.dead_time_s - vehicle.dead_time_s), 1),
-            "lag_error_pct": round(100 * (fit.lag_s / vehicle.vel_lag_s - 1), 1),
+            "dead_time_error_ms": round(1000 * (fit.dead_time_s - dead), 1),
+            "lag_error_pct": round(100 * (fit.lag_s / lag - 1), 1),
             "dead_time_ci_ms": round(1000 * fit.dead_time_ci_s, 1), "r2": round(fit.r2, 4)}
 
 
-async def one(name, latency_s, speedup, tmp: Path) -> dict:
-    autopilot, vehicle = VEHICLES[name]
+def _presets():
+    try:
+        from daif_mav.sim import airframes
+    except ImportError:
+        raise SystemExit("check_identify: --airframes needs the airframe presets (daif_mav.sim.airframes)") from None
+    return airframes
+
+
+def _airframe(name):
+    return _presets().airframe(name)
+
+
+async def one(name, latency_s, speedup, tmp: Path, preset: bool = False) -> dict:
     link = LinkParams(latency_up_s=latency_s, latency_down_s=latency_s)
+    if preset:
+        af = _airframe(name)
+        autopilot, spec, truth = af.autopilot, {"airframe": name}, (af.dead_time_s, af.dominant_time_constant_s())
+    else:
+        autopilot, vehicle = VEHICLES[name]
+        spec, truth = {"vehicle": vehicle}, (vehicle.dead_time_s, vehicle.vel_lag_s)
 
     def emu(**kw):
-        return EmulatorConfig(autopilot=autopilot, speedup=speedup, seed=1, vehicle=vehicle, link=link,
-                              sensor_noise=(0.02, 0.02), arm_delay_s=1.0, **kw)
+        return EmulatorConfig(autopilot=autopilot, speedup=speedup, seed=1, link=link,
+                              sensor_noise=(0.02, 0.02), arm_delay_s=1.0, **spec, **kw)
 
-    out = {"vehicle": name, "autopilot": autopilot, "true_dead_time_s": vehicle.dead_time_s,
-           "true_lag_s": vehicle.vel_lag_s, "latency_s": latency_s}
+    out = {"vehicle": name, "autopilot": autopilot, "true_dead_time_s": truth[0],
+           "true_lag_s": truth[1], "latency_s": latency_s}
     tlog = tmp / f"{name}-{latency_s}-live.tlog"
     cfg = CompanionConfig(arm=True, quiet=True, tlog=str(tlog)).validate()
     flight, data = await identify_sitl(cfg, emu())
     fit = _fit(data)
-    out["live"] = _row(fit, vehicle, data.t_s[-1] - data.t_s[0])
+    out["live"] = _row(fit, truth, data.t_s[-1] - data.t_s[0])
     out["live"]["link_one_way_s"] = round(data.link_one_way_s, 4)
     d = read_tlog(str(tlog))
-    out["live_tlog"] = _row(_fit(d), vehicle, d.t_s[-1] - d.t_s[0])
+    out["live_tlog"] = _row(_fit(d), truth, d.t_s[-1] - d.t_s[0])
     tlog = tmp / f"{name}-{latency_s}-flight.tlog"
     cfg = CompanionConfig(controller="daif", arm=True, duration=30.0, quiet=True, tlog=str(tlog)).validate()
-    await fly_sitl(cfg, emu(disturbances=[Disturbance(25.0, 27.0, (-1.0, 1.0, 0.0))]))
+    await fly_sitl(cfg, emu(disturbances=[Disturbance(25.0, 27.0, (-1.0, 1.0, 0.0))]))  # a side gust
     d = read_tlog(str(tlog))
     fit = _fit(d)
-    out["flight_tlog"] = _row(fit, vehicle, d.t_s[-1] - d.t_s[0])
+    out["flight_tlog"] = _row(fit, truth, d.t_s[-1] - d.t_s[0])
     out["flight_tlog"]["excluded_s"] = round(fit.excluded_s, 1)
     return out
 
@@ -80,15 +100,23 @@ async def one(name, latency_s, speedup, tmp: Path) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--vehicles", default=",".join(VEHICLES), help=f"comma-separated from {', '.join(VEHICLES)}")
+    p.add_argument("--airframes", default=None,
+                   help="comma-separated airframe presets (or 'all') instead of --vehicles")
     p.add_argument("--latencies", default="0.05,0.15,0.3", help="link latency each way, s (comma-separated)")
     p.add_argument("--speedup", type=float, default=4.0)
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.vehicles.split(","):
+        if args.airframes:
+            names = args.airframes.split(",")
+            if names == ["all"]:
+                names = list(_presets().AIRFRAMES)
+        else:
+            names = args.vehicles.split(",")
+        for name in names:
             for lat in (float(x) for x in args.latencies.split(",")):
-                rows.append(asyncio.run(one(name, lat, args.speedup, Path(tmp))))
+                rows.append(asyncio.run(one(name, lat, args.speedup, Path(tmp), preset=bool(args.airframes))))
     head = f"{'vehicle':<10}{'latency':>8}  " + "".join(f"{k:>24}" for k in ("live (<=10 s)", "live tlog", "flight tlog"))
     print(head)
     print(f"{'':<10}{'s':>8}  " + "".join(f"{'dead ms / lag %':>24}" for _ in range(3)))
