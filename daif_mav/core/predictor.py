@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .models import LTIModel
+from .models import LTIModel, all_true, any_true
 
 
 class CommandLine:
@@ -41,6 +41,15 @@ class CommandLine:
         self._cap = 64
         self.clear()
 
+    def _allocate(self, t: np.ndarray, u: np.ndarray, z: np.ndarray) -> None:
+        """Install the buffers (B, cap, ...) and their flat views (B * cap, ...): entry j of
+        row r is flat entry ``_base[r] + j`` (one ``take`` per lookup instead of a 2-D gather)."""
+        self._t, self._u, self._z = t, u, z
+        self._cap = t.shape[1]
+        rows = t.shape[0] * t.shape[1]
+        self._tf, self._uf, self._zf = (a.reshape((rows,) + a.shape[2:]) for a in (t, u, z))
+        self._base = self._rows * self._cap
+
     def __len__(self) -> int:
         return self._n
 
@@ -52,9 +61,8 @@ class CommandLine:
     def clear(self) -> None:
         """Forget every command (the next push or reset starts a new history)."""
         B, cap = self.B, self._cap
-        self._t = np.full((B, cap), np.inf)
-        self._u = np.zeros((B, cap, self.m))
-        self._z = np.zeros((B, cap, self._n_shadow))
+        self._allocate(np.full((B, cap), np.inf), np.zeros((B, cap, self.m)),
+                       np.zeros((B, cap, self._n_shadow)))
         self._n = 0
         self._hint = np.zeros(B, dtype=np.int64)
         self._forget = None
@@ -76,11 +84,11 @@ class CommandLine:
         last, T = self._n - 1, self._t
         if last < 0:
             raise ValueError("no commands: call reset() or push() first")
-        if self.B == 1:
+        if self.B == 1:   # one row: its flat view is the row
             t0 = float(t) if not isinstance(t, np.ndarray) else float(t[0])
-            if t0 >= T[0, last]:
+            row = self._tf
+            if t0 >= row[last]:
                 return last
-            row = T[0]
             j = min(int(self._hint[0]) + 1, last)   # one entry on from the last answer, usually
             if not (row[j] <= t0 < row[j + 1]):
                 j = int(np.searchsorted(row[:last + 1], t0, side="right")) - 1
@@ -88,21 +96,31 @@ class CommandLine:
                     self._too_old(t0)
             self._hint[0] = j
             return j
-        if (t >= T[:, last]).all():
+        if all_true(t >= T[:, last]):
             return last
-        rows = self._rows
-        j = np.minimum(self._hint + 1, last)  # on a lockstep loop: one entry on since the last lookup
+        return self._find_rows(t, last)
+
+    def _find_rows(self, t, last: int) -> np.ndarray:
+        """``_find`` for a batch: each row's answer walks from one entry on from its last one
+        (on a lockstep loop every row moves on by one entry per lookup), then, if a row is still
+        not there after four moves, a bisection per row."""
+        T, tf, base = self._t, self._tf, self._base
+        j = np.minimum(self._hint + 1, last)
+        moved_back = False
         for _ in range(4):
-            fwd = T[rows, j + 1] <= t     # T is padded with inf past the newest command
-            back = T[rows, j] > t
-            if not (fwd.any() or back.any()):
-                if j.min() < 0:
+            i = base + j
+            fwd = tf.take(i + 1) <= t     # T is padded with inf past the newest command
+            back = tf.take(i) > t
+            any_back = any_true(back)
+            if not (any_back or any_true(fwd)):
+                if moved_back and j.min() < 0:
                     self._too_old(float(np.min(t)))
                 self._hint = j
                 return j
+            moved_back = moved_back or any_back
             j = j + fwd - back
         j = np.array([int(np.searchsorted(T[r, :last + 1], tr, side="right")) - 1
-                      for r, tr in zip(rows, np.broadcast_to(t, (self.B,)))])
+                      for r, tr in zip(self._rows, np.broadcast_to(t, (self.B,)))])
         if j.min() < 0:
             self._too_old(float(np.min(t)))
         self._hint = j
@@ -112,19 +130,20 @@ class CommandLine:
         raise ValueError(f"time {t:.6f} s is older than the command history "
                          f"(starts at {self.start:.6f} s)")
 
-    def _take(self, arr: np.ndarray, j) -> np.ndarray:
-        return arr[:, j] if isinstance(j, int) else arr[self._rows, j]
+    def _take(self, flat: np.ndarray, j) -> np.ndarray:
+        """Entry j (an int, or one per row) of every row of a buffer given by its flat view."""
+        return flat[j::self._cap] if isinstance(j, int) else flat.take(self._base + j, axis=0)
 
     def _since(self, t, j):
         """t - (activation time of entry j) per row; a float for one flight asked at a float
         time (the float fast path of the models' closed forms)."""
         if self.B == 1 and not isinstance(t, np.ndarray) and isinstance(j, int):
-            return t - float(self._t[0, j])
-        return t - self._take(self._t, j)
+            return t - float(self._tf[j])
+        return t - self._take(self._tf, j)
 
     def command_at(self, t) -> np.ndarray:
         """The command acting at time t, (B, m)."""
-        return self._take(self._u, self._find(t))
+        return self._take(self._uf, self._find(t))
 
     def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
         """Command u (B, m) acts from t_act on, until the next push."""
@@ -133,20 +152,25 @@ class CommandLine:
             return
         if self.B == 1 and not isinstance(t_act, np.ndarray):   # one flight: a float compare
             over = None
-            overtaking = t_act <= self._t[0, self._n - 1]
+            overtaking = t_act <= self._tf[self._n - 1]
         else:
             over = t_act <= self._t[:, self._n - 1]
-            overtaking = bool(over.any())
+            overtaking = any_true(over)
         if overtaking:
             over = np.ones(1, dtype=bool) if over is None else over
             z_act = self._overtake(np.broadcast_to(np.asarray(t_act, dtype=float), (self.B,)), over, z_act)
         if self._n == self._cap - 1:   # one spare slot: the inf that ends every row
             self._make_room()
         i = self._n
-        self._t[:, i] = t_act
-        self._u[:, i] = u
-        if z_act is not None:
-            self._z[:, i] = z_act
+        if self.B == 1 and not isinstance(t_act, np.ndarray):   # one flight: the flat views are the row
+            self._tf[i], self._uf[i] = t_act, u
+            if z_act is not None:
+                self._zf[i] = z_act
+        else:
+            self._t[:, i] = t_act
+            self._u[:, i] = u
+            if z_act is not None:
+                self._z[:, i] = z_act
         self._n = i + 1
 
     def _overtake(self, t_act: np.ndarray, over: np.ndarray, z_act):
@@ -168,23 +192,28 @@ class CommandLine:
         n = self._n
         keep = 0
         if self._forget is not None:
-            T = self._t
-            need = [int(np.searchsorted(T[r, :n], tf, side="right")) - 1
-                    for r, tf in zip(self._rows, np.broadcast_to(self._forget, (self.B,)))]
-            keep = max(0, min(need))
+            # per row, the entry acting at the forget time: the number of activations <= it, - 1
+            # (the rows are sorted: a bisection's answer, for all rows at once)
+            tf = np.broadcast_to(self._forget - self.keep_s, (self.B,))
+            keep = max(0, int(np.count_nonzero(self._t[:, :n] <= tf[:, None], axis=1).min()) - 1)
+        fills = ((self._t, np.inf), (self._u, 0.0), (self._z, 0.0))
         if keep < self._cap // 4:  # not enough to drop: grow
-            self._cap *= 2
-        for name, fill in (("_t", np.inf), ("_u", 0.0), ("_z", 0.0)):
-            old = getattr(self, name)
-            new = np.full((self.B, self._cap) + old.shape[2:], fill)
-            new[:, :n - keep] = old[:, keep:n]
-            setattr(self, name, new)
+            bufs = []
+            for old, fill in fills:
+                new = np.full((self.B, 2 * self._cap) + old.shape[2:], fill)
+                new[:, :n - keep] = old[:, keep:n]
+                bufs.append(new)
+            self._allocate(*bufs)
+        else:                      # drop in place: the kept entries move to the front
+            for buf, fill in fills:
+                buf[:, :n - keep] = buf[:, keep:n].copy()
+                buf[:, n - keep:n] = fill
         self._n = n - keep
         self._hint = np.clip(self._hint - keep, 0, max(self._n - 1, 0))
 
     def forget_before(self, t) -> None:
         """History older than what lookups at or after ``t - keep_s`` need may go."""
-        self._forget = t - self.keep_s
+        self._forget = t   # minus keep_s when room is made (rarely): no arithmetic per step
 
     def pieces(self, t0: float, t1: float, floats: bool = False):
         """Yield (start, duration, command) per row covering [t0, t1], split at activations:
@@ -203,15 +232,17 @@ class CommandLine:
                 if nxt >= t1:
                     return
                 cur, j = max(cur, end), j + 1
+        i = self._base + j   # flat indices: row r's entry j is i[r]
         while True:
-            nxt = self._take(self._t, j + 1)
+            nxt = self._tf.take(i + 1)
             end = np.minimum(nxt, t1)
             dur = end - cur
-            yield cur, np.where(dur > 1e-12, dur, 0.0), self._take(self._u, j)
-            if (nxt >= t1).all():
+            yield cur, np.where(dur > 1e-12, dur, 0.0), self._uf.take(i, axis=0)
+            more = nxt < t1
+            if not any_true(more):
                 return
             cur = np.maximum(cur, end)
-            j = np.where(nxt < t1, j + 1, j)
+            i = i + more
 
 
 class DelayPredictor(CommandLine):
@@ -241,7 +272,10 @@ class DelayPredictor(CommandLine):
     def _shadow(self, t) -> np.ndarray:
         """z(t) per row, (B, n)."""
         j = self._find(t)
-        return self.model.propagate(self._take(self._z, j), self._take(self._u, j), self._since(t, j))
+        if isinstance(j, int):
+            return self.model.propagate(self._take(self._zf, j), self._take(self._uf, j), self._since(t, j))
+        i = self._base + j   # one flat index for the three buffers
+        return self.model.propagate(self._zf.take(i, axis=0), self._uf.take(i, axis=0), t - self._tf.take(i))
 
     def _push(self, t_act, u: np.ndarray, z_act: np.ndarray | None = None) -> None:
         """``z_act`` is ``_shadow(t_act)`` if the caller has it (else computed here)."""
