@@ -104,6 +104,18 @@ home = [0, 40]
     assert FleetSpec.load(CompanionConfig(fleet=True).validate()).config_for(7).path_offset is None
 
 
+def test_fleet_file_gives_a_vehicle_its_identified_profile(tmp_path):
+    """``profile`` per vehicle: each aircraft flown with the model `daif-mav identify` wrote."""
+    prof = tmp_path / "v2.toml"
+    prof.write_text('setpoint = "velocity"\nautopilot = "px4"\ndead_time_s = 0.12\nlag_s = 0.55\n')
+    spec = _spec(tmp_path, f"[vehicles.2]\nprofile = '{prof}'\n")
+    assert spec.config_for(1).profile_values is None
+    assert (spec.config_for(2).profile_values["dead_time_s"], spec.config_for(2).profile_values["lag_s"]) == (0.12, 0.55)
+    with pytest.raises(ConfigError, match="vehicles.3.profile") as e:
+        _spec(tmp_path, f"[vehicles.3]\nprofile = '{tmp_path / 'none.toml'}'\n").config_for(3)
+    assert "\n" not in str(e.value)
+
+
 @pytest.mark.parametrize("text,needle", [
     ("[vehicles.2]\naltitude = -5\n", "vehicles.2.altitude must be a number >= 0"),
     ("[vehicles.2]\nwingspan = 3\n", "unknown key vehicles.2.wingspan"),
