@@ -10,7 +10,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
+
+
+def expm(a: np.ndarray) -> np.ndarray:
+    """The matrix exponential (scipy.linalg.expm), imported on first use: importing scipy.linalg
+    costs ~0.2 s of every start, and the closed forms the controllers step never need it."""
+    from scipy.linalg import expm as scipy_expm
+    return scipy_expm(a)
 
 
 def as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndarray:
@@ -26,6 +32,16 @@ def as_matrix(name: str, value, shape: tuple[int | None, int | None]) -> np.ndar
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} contains NaN or Inf")
     return arr
+
+
+def any_true(mask: np.ndarray) -> bool:
+    """``mask.any()`` for a boolean array, at a third of its cost on the small arrays of a step."""
+    return np.count_nonzero(mask) > 0
+
+
+def all_true(mask: np.ndarray) -> bool:
+    """``mask.all()`` for a boolean array (see :func:`any_true`)."""
+    return np.count_nonzero(mask) == mask.size
 
 
 def check_finite(name: str, value: float) -> float:
@@ -116,6 +132,16 @@ def _series_g2(x):
     return 0.5 - x * (1.0 / 6.0 - x * (1.0 / 24.0 - x * (1.0 / 120.0 - x / 720.0)))
 
 
+def _is_one(e) -> bool:
+    """e is the float 1.0 (lam = 0): multiplying by it is the identity, bit for bit."""
+    return isinstance(e, float) and e == 1.0
+
+
+def _scale_velocity(x: np.ndarray, k: int, e) -> np.ndarray:
+    """[p, e v] of x = [p, v] (x itself when e is 1.0)."""
+    return x if _is_one(e) else np.concatenate((x[..., :k], e * x[..., k:]), axis=-1)
+
+
 class AxisModel(LTIModel):
     """k independent axes, each p' = v, v' = -lam v + b u (closed-form exponentials).
 
@@ -156,6 +182,8 @@ class AxisModel(LTIModel):
 
     def _gains(self, dt: float) -> tuple[float, float, float]:
         lam = self.lam
+        if lam == 0.0:  # the series at x = 0, exactly: e^0 = 1, dt * 1.0 = dt, dt^2 * 0.5
+            return 1.0, dt, dt * dt * 0.5
         x = lam * dt
         if abs(x) < 1e-2:  # series: no cancellation for small lam*dt (exact when lam = 0)
             return math.exp(-x), dt * _series_g1(x), dt * dt * _series_g2(x)
@@ -166,16 +194,16 @@ class AxisModel(LTIModel):
     def _gains_array(self, dt: np.ndarray):
         """``_gains`` elementwise: each element takes the branch its own lam*dt selects."""
         lam = self.lam
-        if lam == 0.0:  # the series at x = 0, exactly
-            return 1.0, dt * 1.0, dt * dt * 0.5
+        if lam == 0.0:  # the series at x = 0, exactly (dt * 1.0 is dt)
+            return 1.0, dt, dt * dt * 0.5
         x = lam * dt
         small = np.abs(x) < 1e-2
         e = np.exp(-x)
-        if not small.any():
+        if not any_true(small):
             g1 = -np.expm1(-x) / lam
             return e, g1, (dt - g1) / lam
         g1, g2 = dt * _series_g1(x), dt * dt * _series_g2(x)
-        if small.all():
+        if all_true(small):
             return e, g1, g2
         g1x = -np.expm1(-x) / lam
         return e, np.where(small, g1, g1x), np.where(small, g2, (dt - g1x) / lam)
@@ -200,20 +228,28 @@ class AxisModel(LTIModel):
         e, g1, g2 = self.gains(dt)
         k, b = self.n_axes, self.b
         if self._one_row(x, dt):
-            xs, bus = x[0].tolist(), [b * ui for ui in u[0].tolist()]
+            xs, bus = x[0].tolist(), u[0].tolist()
+            if b != 1.0:
+                bus = [b * w for w in bus]
             vs = xs[k:]
-            return np.array([[p + g1 * v + g2 * bu for p, v, bu in zip(xs[:k], vs, bus)]
-                             + [e * v + g1 * bu for v, bu in zip(vs, bus)]])
+            out = [p + g1 * v + g2 * bu for p, v, bu in zip(xs, vs, bus)]   # zip stops at k
+            out += [e * v + g1 * bu for v, bu in zip(vs, bus)]
+            return np.array(out)[None]
         bu = u if b == 1.0 else b * u
         v = x[..., k:]
-        return np.concatenate((x[..., :k] + g1 * v + g2 * bu, e * v + g1 * bu), axis=-1)
+        # [p + g1 v, e v + g1 bu] as one product g1 [v, bu] on [p, e v], then p's + g2 bu
+        # (the same operations on the same numbers as term by term: the same bits)
+        out = _scale_velocity(x, k, e) + g1 * np.concatenate((v, bu), axis=-1)
+        out[..., :k] += g2 * bu
+        return out
 
     def free(self, x: np.ndarray, dt) -> np.ndarray:
         e, g1, _ = self.gains(dt)
         k = self.n_axes
         out = x.copy()
         out[..., :k] += g1 * x[..., k:]
-        out[..., k:] *= e
+        if not _is_one(e):
+            out[..., k:] *= e
         return out
 
     def shift(self, x: np.ndarray, z0: np.ndarray, z1: np.ndarray, dt) -> np.ndarray:
@@ -224,11 +260,13 @@ class AxisModel(LTIModel):
             d = [a - c for a, c in zip(x[0].tolist(), z0[0].tolist())]
             z = z1[0].tolist()
             dv = d[k:]
-            return np.array([[p + g1 * v + zi for p, v, zi in zip(d[:k], dv, z[:k])]
-                             + [e * v + zi for v, zi in zip(dv, z[k:])]])
+            out = [p + g1 * v + zi for p, v, zi in zip(d, dv, z)]   # zip stops at k
+            out += [e * v + zi for v, zi in zip(dv, z[k:])]
+            return np.array(out)[None]
         out = x - z0
         out[..., :k] += g1 * out[..., k:]
-        out[..., k:] *= e
+        if not _is_one(e):
+            out[..., k:] *= e
         out += z1
         return out
 
