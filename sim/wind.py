@@ -25,7 +25,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, solve_continuous_lyapunov
 
 FT_M = 0.3048
 KT_M_S = 0.514444
@@ -120,6 +119,7 @@ class Wind:
 def _second_order(T: float, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(1 + sqrt(3) T s) / (1 + T s)^2 in state space, driven by unit white noise, exactly
     discretised over h: (Ad, chol(Qd), C scaled to unit stationary variance, chol(P))."""
+    from scipy.linalg import expm, solve_continuous_lyapunov   # on first use: 0.2 s off every start
     A = np.array([[0.0, 1.0], [-1.0 / T ** 2, -2.0 / T]])
     Bm = np.array([[0.0], [1.0 / T ** 2]])
     C = np.array([1.0, math.sqrt(3.0) * T])
