@@ -104,9 +104,7 @@ async def test_mavsdk_offboard_velocity_flight(tmp_path, latency_s):
     vmax = max(float(r["vx_m_s"]) for r in offboard)
     assert vmax == pytest.approx(2.0, abs=0.1)
     last = rows[-1]
-    # written at SIGTERM, a telemetry interval or more after MAVSDK saw |v| < 0.2: still braking
-    # (CI saw 0.201 once); a vehicle that kept flying would be at ~1-2 m/s
-    assert abs(float(last["vx_m_s"])) < 0.3 and abs(float(last["vy_m_s"])) < 0.3
+    assert abs(float(last["vx_m_s"])) < 0.2 and abs(float(last["vy_m_s"])) < 0.2
 
 
 async def test_mavsdk_ardupilot_flavour_guided_flight():
