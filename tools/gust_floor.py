@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
-    print(f"| airframe | delay each way (s) | first correction acts (s) | floor: deviation by then (m) |")
+    print("| airframe | delay each way (s) | first correction acts (s) | floor: deviation by then (m) |")
     print("|---|---|---|---|")
     for r in rows:
         print(f"| {r['airframe']} | {r['delay_each_way_s']:g} | {r['first_correction_s']:.3f} | {r['floor_m']:.3f} |")
