@@ -39,13 +39,22 @@ async def _gather(cli, seconds, want=None):
     return [(rx.msg, rx.rx_ns) for rx in await collect(cli, seconds, want)]
 
 
-async def _acks(cli, cmd, n, timeout_s=10.0):
-    """{sysid: result} of the first ``n`` COMMAND_ACKs of ``cmd``."""
+async def _acks(cli, cmd, n, timeout_s=10.0, resend=None, resend_s=1.0):
+    """{sysid: result} of the first ``n`` COMMAND_ACKs of ``cmd``. With ``resend`` (a callable
+    that sends the command again), it is retransmitted every ``resend_s`` until all are in, as a
+    GCS does (MAVLink's command protocol): a datagram lost on a loaded host is not a failure."""
     got = {}
     deadline = time.monotonic() + timeout_s
     while len(got) < n:
-        rx = await cli.recv_match(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd,
-                                  max(0.0, deadline - time.monotonic()))
+        wait = max(0.0, deadline - time.monotonic())
+        try:
+            rx = await cli.recv_match(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd,
+                                      wait if resend is None else min(wait, resend_s))
+        except asyncio.TimeoutError:
+            if resend is None or time.monotonic() >= deadline:
+                raise
+            resend()
+            continue
         got[rx.msg.get_srcSystem()] = rx.msg.result
     return got
 
@@ -129,8 +138,10 @@ async def test_shared_wiring_every_sysid_streams_and_routing_by_target():
         await emu.wait_for(lambda e: e.counters(3).get("setpoints_valid", 0) == 5, 3)
         assert emu.counters(1).get("setpoints_received", 0) == 0
         assert emu.counters(2).get("setpoints_received", 0) == 0
-        _command(cli, 0, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HEARTBEAT, 5e5)
-        assert set(await _acks(cli, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 3)) == {1, 2, 3}
+        def interval():
+            _command(cli, 0, mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HEARTBEAT, 5e5)
+        interval()
+        assert set(await _acks(cli, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 3, resend=interval)) == {1, 2, 3}
         _command(cli, 9, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)  # not in the fleet: dropped
         await emu.wait_for(lambda e: e.counters().get("routed.unknown_target", 0) == 1, 3)
     finally:

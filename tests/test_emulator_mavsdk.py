@@ -33,6 +33,21 @@ async def poll(fn, pred, timeout_s: float, every_s: float = 0.05):
         await asyncio.sleep(every_s)
 
 
+async def poll_held(fn, pred, hold_s: float, timeout_s: float, every_s: float = 0.05):
+    """Like ``poll``, but ``pred`` must hold on every sample for ``hold_s`` running: a braking
+    aircraft's speed passes through zero before Hold pulls it back to the hold point."""
+    deadline, since = time.monotonic() + timeout_s, None
+    while True:
+        value = await fn()
+        now = time.monotonic()
+        since = (since or now) if pred(value) else None
+        if since is not None and now - since >= hold_s:
+            return value
+        if now > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s; last value {value}")
+        await asyncio.sleep(every_s)
+
+
 def read_truth(path):
     with open(path) as f:
         return [row for row in csv.DictReader(f)]
@@ -85,9 +100,9 @@ async def test_mavsdk_offboard_velocity_flight(tmp_path, latency_s):
 
             await off.stop()  # MAVSDK switches to Hold
             await poll(tel.flight_mode, lambda m: m == FlightMode.HOLD, 5)
-            await poll(tel.position_velocity_ned,
-                       lambda v: abs(v.velocity.north_m_s) < 0.2 and abs(v.velocity.east_m_s) < 0.2,
-                       6)
+            await poll_held(tel.position_velocity_ned,
+                            lambda v: abs(v.velocity.north_m_s) < 0.2 and abs(v.velocity.east_m_s) < 0.2,
+                            1.0, 10)
             assert await tel.armed()
     finally:
         proc.send_signal(signal.SIGTERM)

@@ -225,7 +225,7 @@ def test_no_setpoint_leaves_unbounded_whatever_the_controller_says(tmp_path):
                               tlog=str(tmp_path / "f.tlog")).validate()
         op = await _operator()
         try:
-            return await asyncio.wait_for(fly_sitl(cfg, _emulator("px4", op), during=hostile), 80)
+            return await asyncio.wait_for(fly_sitl(cfg, _emulator("px4", op, speedup=2.0), during=hostile), 80)
         finally:
             await op.close()
 
