@@ -29,6 +29,20 @@ def _fly(n, wiring, duration_s=8.0, speedup=2.0, **cfg):
     return asyncio.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(n, speedup), wiring), 90))
 
 
+def test_streams_are_set_though_the_autopilots_stream_unasked():
+    """PX4 streams position, ATTITUDE (100 Hz) and HEARTBEAT (1 Hz) before anyone asks, so a
+    fleet companion often has a position before its sequence starts: it still sets the rates it
+    flies on (HEARTBEAT at 10 Hz, ATTITUDE off), read back from each autopilot's stream table."""
+    from daif_mav.companion.daemon import FLEET_HEARTBEAT_HZ
+    from daif_mav.link import mavlink as mav
+
+    f = _fly(3, "shared", duration_s=2.0)
+    for sysid, emu in f.emulators.items():
+        streams = emu.aircraft[0].autopilot.streams
+        assert streams[mav.MAVLINK_MSG_ID_HEARTBEAT][0] == pytest.approx(1.0 / FLEET_HEARTBEAT_HZ), sysid
+        assert mav.MAVLINK_MSG_ID_ATTITUDE not in streams, sysid
+
+
 @pytest.mark.parametrize("wiring,n", [("shared", 3), ("per-port", 2)])
 def test_every_vehicle_flies_its_own_flight_and_gets_its_own_setpoints(wiring, n):
     f = _fly(n, wiring)

@@ -682,9 +682,13 @@ class Vehicle:
     async def _wait_ready(self, predicate, deadline: float, what: str, request=None) -> None:
         """Wait for ``predicate`` until ``deadline`` (monotonic s) while the autopilot keeps
         talking: silent for SILENT_AUTOPILOT_S is an error at once. Every 10 s says what the
-        autopilot reports it waits for; ``request()`` is repeated every 5 s."""
-        next_request = time.monotonic()
-        next_say = next_request + 10.0
+        autopilot reports it waits for; ``request()`` is sent at once, whether or not
+        ``predicate`` already holds (PX4 streams position unasked, at its own rate), and repeated
+        every 5 s while waiting."""
+        if request is not None:
+            request()
+        next_request = time.monotonic() + 5.0
+        next_say = time.monotonic() + 10.0
         while not predicate():
             now = time.monotonic()
             self._check_alive(f"waiting for {what}")
