@@ -57,7 +57,10 @@ def test_takes_off_and_tracks_the_line(autopilot, setpoint):
 
 @pytest.mark.parametrize("latency_s", [0.1, 0.3, 0.5])
 def test_daif_beats_aifc_and_pi_at_each_latency(latency_s):
-    rms = {c: flight(controller=c, latency_s=latency_s, duration_s=25.0).metrics["rms_cross_track_m"]
+    # at 0.1 s daif leads pi by ~10 % (0.078 vs 0.084 m): at 8x a loaded host's stalls are 8x as
+    # long in the flight's time and cost daif's prediction that margin, so that case runs at 4x
+    speedup = 4.0 if latency_s < 0.2 else 8.0
+    rms = {c: flight(controller=c, latency_s=latency_s, duration_s=25.0, speedup=speedup).metrics["rms_cross_track_m"]
            for c in ("daif", "aifc", "pi")}
     assert rms["daif"] < rms["aifc"] and rms["daif"] < rms["pi"], rms
 
