@@ -1,9 +1,13 @@
 #!/usr/bin/env python3
 """Benchmark of the pure core: one controller step (2 axes, position + velocity state) with 5
-and with 500 commands in flight, and the whole `daif-mav paper` run.
+and with 500 commands in flight, and the whole `daif-mav paper` run; with ``--fleet``, what
+stepping a fleet's vehicles as one batch would save: B vehicles' samples (each on its own
+clock: per-row times) stepped by one controller of batch B, against B controllers of batch 1
+stepped one after another (what the fleet companion does), per vehicle-sample.
 
     python tools/bench_core.py            # table
     python tools/bench_core.py --json     # JSON on stdout
+    python tools/bench_core.py --no-paper --fleet 1,4,16,50
 """
 
 from __future__ import annotations
@@ -46,6 +50,35 @@ def step_times_us(name: str, in_flight: int, steps: int = 10000, dt: float = 1e-
             "median_us": float(np.median(out)), "p99_us": float(np.percentile(out, 99))}
 
 
+def fleet_step_us(name: str, vehicles: int, steps: int = 2000, dt: float = 0.02,
+                  delay_s: float = 0.35) -> dict:
+    """Per vehicle-sample: B = ``vehicles`` samples stepped as one batch, and one by one by B
+    controllers of batch 1 (50 Hz telemetry, ``delay_s`` horizon, per-vehicle clock offsets)."""
+    model = double_integrator(2)
+    target = paper_line().state
+    rng = np.random.default_rng(0)
+    offset = rng.uniform(0.0, dt, vehicles)         # the vehicles' samples are not simultaneous
+    ys = rng.normal(0, 0.03, (steps, vehicles, 4)) + np.array([-3.0, -3.0, 0.0, 0.0])
+    batch = make_controller(name, model, batch=vehicles)
+    singles = [make_controller(name, model) for _ in range(vehicles)]
+    clock = time.perf_counter_ns
+    t_batch, t_single = np.empty(steps), np.empty(steps)
+    for i in range(steps):
+        t = i * dt + offset
+        t0 = clock()
+        batch.step(t, ys[i], t + delay_s, target)
+        t1 = clock()
+        for v, ctrl in enumerate(singles):
+            ctrl.step(float(t[v]), ys[i, v], float(t[v]) + delay_s, target)
+        t2 = clock()
+        t_batch[i], t_single[i] = t1 - t0, t2 - t1
+    warm = steps // 10
+    per_batch = float(np.median(t_batch[warm:])) / 1e3 / vehicles
+    per_single = float(np.median(t_single[warm:])) / 1e3 / vehicles
+    return {"controller": name, "vehicles": vehicles, "batched_us_per_vehicle": per_batch,
+            "one_by_one_us_per_vehicle": per_single, "saved_us_per_vehicle": per_single - per_batch}
+
+
 def paper_run_s(repeats: int = 1) -> float:
     import subprocess
     import tempfile
@@ -64,7 +97,16 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print JSON only")
     ap.add_argument("--repeats", type=int, default=3, help="repeat each measurement, report the median")
     ap.add_argument("--no-paper", action="store_true", help="skip timing the whole paper run")
+    ap.add_argument("--fleet", help="vehicle counts (e.g. 1,4,16,50): batched vs one-by-one steps")
     args = ap.parse_args()
+    counts = []
+    if args.fleet:
+        try:
+            counts = [int(v) for v in args.fleet.split(",")]
+        except ValueError:
+            counts = [0]
+        if min(counts) < 1:
+            ap.error(f"--fleet must be vehicle counts >= 1 separated by commas, got {args.fleet!r}")
     rows = []
     for name in CONTROLLERS:
         for n in (5, 500):
@@ -78,6 +120,14 @@ def main() -> int:
     result["daif_ratio_500_vs_5"] = daif[500]["median_us"] / daif[5]["median_us"]
     if not args.no_paper:
         result["paper_run_s"] = paper_run_s(args.repeats)
+    if counts:
+        result["fleet"] = []
+        for n in counts:
+            reps = [fleet_step_us("daif", n) for _ in range(args.repeats)]
+            row = dict(reps[0])
+            for key in ("batched_us_per_vehicle", "one_by_one_us_per_vehicle", "saved_us_per_vehicle"):
+                row[key] = statistics.median(r[key] for r in reps)
+            result["fleet"].append(row)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -87,6 +137,11 @@ def main() -> int:
     print(f"\nD-AIF step median, 500 vs 5 commands in flight: x{result['daif_ratio_500_vs_5']:.2f}")
     if "paper_run_s" in result:
         print(f"daif-mav paper (all controllers, all delays): {result['paper_run_s']:.1f} s wall")
+    if "fleet" in result:
+        print(f"\n{'vehicles':>8} {'batched us/veh':>15} {'one by one us/veh':>18} {'saved us/veh':>13}")
+        for r in result["fleet"]:
+            print(f"{r['vehicles']:>8} {r['batched_us_per_vehicle']:>15.1f} "
+                  f"{r['one_by_one_us_per_vehicle']:>18.1f} {r['saved_us_per_vehicle']:>13.1f}")
     print(json.dumps(result))
     return 0
 
