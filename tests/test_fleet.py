@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import math
 import subprocess
 import sys
 import types
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from daif_mav.companion import CompanionConfig, ConfigError, FleetSpec
-from daif_mav.companion.fleet import (SeparationWatch, close_pairs, expand_connection, fleet_document,
+from daif_mav.companion.fleet import (RELEASE_AFTER_S, SeparationWatch, close_pairs, expand_connection, fleet_document,
                                       fleet_status_line, home_from_global, ne_of, vehicle_documents)
 from daif_mav.companion.daemon import Vehicle
 from daif_mav.sitl import fault_isolation, fleet_emulators, fly_emulated
@@ -173,7 +174,7 @@ def test_fleet_options_are_checked(argv, needle):
 
 def _fake(sysid, pos, phase="tracking", home=None):
     v = Vehicle(CompanionConfig(quiet=True).validate(), sysid, out=io.StringIO())
-    v.phase, v.predicted_ned, v.home_lat_lon = phase, np.array(pos, dtype=float), home
+    v.phase, v.stop_point_ned, v.home_lat_lon = phase, np.array(pos, dtype=float), home
     return v
 
 
@@ -184,18 +185,65 @@ def test_separation_watch_common_frame_warns_and_holds_the_higher_id():
     h2 = (47.0, 8.0)
     h3 = (47.0, 8.0 - np.degrees(8.0 / (6_371_000.0 * np.cos(np.radians(47.0)))))
     vs = {1: _fake(1, [100, 100, -5]), 2: _fake(2, [0, 0, -5], home=h2), 3: _fake(3, [0, 10, -5], home=h3)}
-    watch.check(vs)
+    watch.check(vs, now_s=0.0)
     assert watch.active == {(2, 3)} and watch.warnings == 1
-    assert [s for s, v in vs.items() if v.held] == [3]
+    assert [s for s, v in vs.items() if v.held] == [3]  # neither moves: the higher id holds
     assert "vehicles 2 and 3" in said[0] and "vehicle 3 holds" in said[0]
     assert watch.min_distance_m == pytest.approx(2.0, abs=0.01)
-    vs[3].predicted_ned = np.array([0.0, 30.0, -5.0])
-    watch.check(vs)
-    assert not watch.active and not vs[3].held and "apart again" in said[-1]
+    vs[3].stop_point_ned = np.array([0.0, 30.0, -5.0])
+    watch.check(vs, now_s=0.5)  # apart, but held until apart for RELEASE_AFTER_S
+    assert not watch.active and vs[3].held and "apart again" in said[-1]
+    watch.check(vs, now_s=0.5 + RELEASE_AFTER_S)
+    assert not vs[3].held
+    # the one closing on the other holds, whichever its id: here 2 flies east towards 3
+    vs[3].stop_point_ned = np.array([0.0, 10.0, -5.0])
+    vs[2].velocity_ned = np.array([0.0, 2.0, 0.0])
+    watch.check(vs, now_s=10.0)
+    assert [s for s, v in vs.items() if v.held] == [2] and "vehicle 2 holds" in said[-1], said[-1]
+    vs[3].velocity_ned = np.array([0.0, -1.0, 0.0])  # both closing: both hold
+    watch.check(vs, now_s=10.1)
+    assert [s for s, v in vs.items() if v.held] == [2, 3]
     # the fleet file's home wins over the autopilot's
+    vs[3].stop_point_ned = np.array([0.0, 30.0, -5.0])
+    watch.check(vs, now_s=20.0)
     spec = types.SimpleNamespace(homes_ne={3: (0.0, -27.0)})  # 3 m east of 2
-    watch.check(vs, spec)
-    assert watch.active == {(2, 3)} and watch.warnings == 2
+    watch.check(vs, spec, now_s=20.1)
+    assert watch.active == {(2, 3)} and watch.warnings == 3
+
+
+def _converging_flight(tmp_path, hold: bool):
+    """Vehicles 1 and 2 (homes 10 m apart) told to fly the same line in the common frame (2's
+    path moved 10 m west): the closest true distance between them over the flight, and the
+    fleet document."""
+    fleet_file = tmp_path / "fleet.toml"
+    fleet_file.write_text("[vehicles.2]\noffset = [0, -10]\n")
+    closest = [math.inf]
+
+    async def watch(companion, emus):
+        e1, e2 = emus[1], emus[2]
+        while True:  # the truths, in the common frame (2's home is 10 m east of 1's)
+            p1, p2 = e1.truth().position, e2.truth().position + np.array([0.0, 10.0, 0.0])
+            if -p1[2] > 2.0 and -p2[2] > 2.0:
+                closest[0] = min(closest[0], float(np.linalg.norm(p1[:2] - p2[:2])))
+            await asyncio.sleep(0.01)  # a sampler of the truths (not a wait for an event)
+
+    cfg = CompanionConfig(fleet=True, arm=True, duration=10.0, quiet=True, settle=0.0, fleet_file=str(fleet_file),
+                          min_separation=3.0, separation_hold=hold).validate()
+    f = asyncio.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(2, 2.0), during=watch), 90))
+    return closest[0], f.metrics
+
+
+def test_separation_hold_flown_keeps_converging_vehicles_apart(tmp_path):
+    """Flown, not only unit-tested: without the hold the two close to well under a metre (the
+    watch only warns); with it, vehicle 2 holds whenever their predicted positions come within
+    3 m, and the true distance never falls far below it."""
+    free, doc_free = _converging_flight(tmp_path, hold=False)
+    held, doc_held = _converging_flight(tmp_path, hold=True)
+    assert doc_free["fleet"]["separation_warnings"] >= 1 and free < 1.0, (free, doc_free["fleet"])
+    assert doc_held["fleet"]["separation_warnings"] >= 1, doc_held["fleet"]
+    assert held > 2.0, (held, doc_held["fleet"])
+    v1 = next(v for v in doc_held["vehicles"] if v["sysid"] == 1)
+    assert v1["rms_cross_track_m"] < BOUND_M, v1  # the lower id flew on
 
 
 def test_close_pairs_and_flat_earth():

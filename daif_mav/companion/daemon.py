@@ -166,8 +166,12 @@ class Vehicle:
         self._home_amsl_m: float | None = None
         self.home_lat_lon: tuple[float, float] | None = None  # HOME_POSITION (or GLOBAL_POSITION_INT - local)
         self._home_from_position = True  # until a HOME_POSITION comes
-        self.predicted_ned: np.ndarray | None = None  # the controller's delay-horizon position
+        #: where the vehicle comes to rest if told to stop now (the separation watch's position):
+        #: the controller's delay-horizon prediction plus its velocity over the model's lag
+        self.stop_point_ned: np.ndarray | None = None
+        self.velocity_ned: np.ndarray | None = None  # its velocity then (predicted, else measured)
         self.held = False              # the separation watch holds this vehicle (zero velocity)
+        self._was_held = False
         self.on_map = False            # placed at its home on a fleet's dashboard map
         self._failsafe = False
         self.exit_reason = ""
@@ -480,6 +484,9 @@ class Vehicle:
         else:
             age, horizon = self._horizon(t_s)
         t_act = t_s + horizon + fl.profile.dead_time_s
+        if self._was_held and not self.held:  # released: the commands in flight were stops, not
+            fl.reset()                        # the controller's; restart it from the measurement
+        self._was_held = self.held
         try:
             cmd = fl.command_state(t_s, y, t_act)
         except ValueError as exc:  # a sample the controller cannot use: drop, restart it
@@ -494,7 +501,12 @@ class Vehicle:
         self.metrics.control_setpoints += 1
         latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
         rec = fl.record()  # bookkeeping after the setpoint is out
-        self.predicted_ned = rec.predicted[:3] if rec.predicted is not None else y[:3]
+        if rec.predicted is not None and not self.held:
+            self.velocity_ned = rec.predicted[3:6]
+            self.stop_point_ned = rec.predicted[:3] + self._braking(rec.predicted[3:6], fl.profile.lag_s)
+        else:  # held (the controller's prediction assumes its own commands went out) or onboard
+            self.velocity_ned = y[3:6]
+            self.stop_point_ned = y[:3] + y[3:6] * (t_act - t_s) + self._braking(y[3:6], fl.profile.lag_s)
         rec.loop_latency_ms = latency_ms
         rec.telemetry_age_s = age
         rec.configured_delay_s = self.configured_delay_s
@@ -512,6 +524,15 @@ class Vehicle:
             self.sink.log_step(rec)
         if cfg.duration is not None and t_track >= cfg.duration:
             self.stop(f"flew {cfg.duration:g} s")
+
+    def _braking(self, velocity: np.ndarray, lag_s: float) -> np.ndarray:
+        """How far the vehicle goes after a stop starts to act: along its velocity v, the larger
+        of v x ``lag_s`` (the velocity loop's lag) and v^2 / (2 --max-accel) (an autopilot brakes
+        at a bounded deceleration: ArduCopter and PX4 default to 2.5-3 m/s^2)."""
+        speed = float(np.linalg.norm(velocity))
+        if speed == 0.0:
+            return np.zeros(3)
+        return velocity * (max(lag_s, speed / (2.0 * self.cfg.max_accel)))
 
     def _horizon(self, t_s: float) -> tuple[float, float]:
         """(telemetry age, horizon) of a sample, autopilot seconds: age + uplink delay, never

@@ -25,6 +25,7 @@ fleet file replaces the rule for it.
 from __future__ import annotations
 
 import math
+import time
 import tomllib
 from dataclasses import replace
 from pathlib import Path
@@ -213,43 +214,81 @@ def close_pairs(positions: np.ndarray, min_m: float) -> list[tuple[int, int, flo
     return [(int(a), int(b), float(d[a, b])) for a, b in zip(i, j)]
 
 
+#: a vehicle of a close pair moving towards the other faster than this is held (m/s)
+CLOSING_M_S = 0.1
+#: a held vehicle is released once its pairs have been apart this long (s): a hold takes the
+#: uplink, the dead time and the lag to act, and a release at the first sample apart would let it
+#: accelerate back into the conflict before the stop had taken hold
+RELEASE_AFTER_S = 1.0
+
+
+def _closing_m_s(velocity, towards) -> float:
+    """Speed along ``towards`` (a vector; 0 when it or the velocity is unknown or zero)."""
+    norm = float(np.linalg.norm(towards))
+    if velocity is None or norm == 0.0:
+        return 0.0
+    return float(np.dot(velocity, towards)) / norm
+
+
 class SeparationWatch:
-    """Warns when two tracking vehicles' predicted positions (each controller's delay-horizon
-    prediction, in the fleet's common frame) come within ``min_m``; with ``hold``, the higher
-    system id of each such pair holds (zero velocity) until the pair is ``min_m`` apart again
-    (the lower flies on, so the conflict clears).
+    """Warns when two tracking vehicles' predicted stopping points (``Vehicle.stop_point_ned``:
+    each controller's delay-horizon prediction plus its velocity over the model's lag, where the
+    vehicle would come to rest if told to stop now; in the fleet's common frame) come within
+    ``min_m``; with ``hold``, each vehicle of such a pair that is closing on the other (its
+    velocity towards the other's stopping point above CLOSING_M_S) holds (zero velocity), and
+    when neither is, the higher system id does, until the pair is ``min_m`` apart again; the
+    other flies on, so the conflict clears. A hold acts only once it has crossed the uplink and
+    the autopilot's loop: judging by where the vehicles would stop, not where they will be, and
+    stopping whichever closes (a held vehicle in the lower's way would otherwise be flown into),
+    is what keeps a fast closing pair apart.
 
     Common frame: each vehicle's local position plus its home, from the fleet file's ``home``,
     else from HOME_POSITION (or GLOBAL_POSITION_INT minus the local position) relative to the
     home of the lowest system id that has one; a vehicle without either counts as at the origin.
     """
 
-    def __init__(self, min_m: float, hold: bool, say):
+    def __init__(self, min_m: float, hold: bool, say, release_after_s: float = RELEASE_AFTER_S):
         self.min_m, self.hold, self.say = float(min_m), bool(hold), say
+        self.release_after_s = float(release_after_s)
+        self._apart_since: dict[int, float] = {}  # held vehicle -> when its conflicts cleared
         self.active: set[tuple[int, int]] = set()
         self.warnings = 0
         self.held: set[int] = set()
         self.min_distance_m: float | None = None
 
-    def check(self, vehicles: dict, fleet: FleetSpec | None = None) -> None:
-        ids = [s for s, v in vehicles.items() if v.phase == TRACKING and v.predicted_ned is not None]
+    def check(self, vehicles: dict, fleet: FleetSpec | None = None, now_s: float | None = None) -> None:
+        ids = [s for s, v in vehicles.items() if v.phase == TRACKING and v.stop_point_ned is not None]
         homes = homes_ne(vehicles, fleet)
-        pos = np.array([[vehicles[s].predicted_ned[0] + homes[s][0], vehicles[s].predicted_ned[1] + homes[s][1],
-                         vehicles[s].predicted_ned[2]] for s in ids]).reshape(-1, 3)
-        now = set()
+        pos = np.array([[vehicles[s].stop_point_ned[0] + homes[s][0], vehicles[s].stop_point_ned[1] + homes[s][1],
+                         vehicles[s].stop_point_ned[2]] for s in ids]).reshape(-1, 3)
+        now, held = set(), set()
         for i, j, dist in close_pairs(pos, self.min_m):
             pair = (min(ids[i], ids[j]), max(ids[i], ids[j]))
             now.add(pair)
+            closing = [s for s, other in ((ids[i], pos[j] - pos[i]), (ids[j], pos[i] - pos[j]))
+                       if _closing_m_s(vehicles[s].velocity_ned, other) > CLOSING_M_S]
+            stop = sorted(closing or [pair[1]])
+            held.update(stop)
             self.min_distance_m = dist if self.min_distance_m is None else min(self.min_distance_m, dist)
             if pair not in self.active:
                 self.warnings += 1
-                act = f": vehicle {pair[1]} holds" if self.hold else ""
+                act = (f": vehicle{'s' * (len(stop) > 1)} {' and '.join(map(str, stop))} "
+                       f"hold{'s' * (len(stop) == 1)}") if self.hold else ""
                 self.say(f"separation: vehicles {pair[0]} and {pair[1]} predicted {dist:.1f} m apart "
                          f"(< --min-separation {self.min_m:g} m){act}", "separation", "WARN")
         for pair in self.active - now:
             self.say(f"separation: vehicles {pair[0]} and {pair[1]} apart again", "separation")
         self.active = now
-        held = {b for _, b in now} if self.hold else set()
+        held = held if self.hold else set()
+        now_s = time.monotonic() if now_s is None else now_s
+        keep = set()
+        for s in self.held - held:  # its conflicts cleared: released once apart for release_after_s
+            if now_s - self._apart_since.setdefault(s, now_s) < self.release_after_s:
+                keep.add(s)
+        for s in list(self._apart_since):  # in conflict again, or released: the clock stops
+            if s in held or s not in keep:
+                del self._apart_since[s]
+        held |= keep
         for s, v in vehicles.items():
             v.held = s in held
         self.held = held
