@@ -8,6 +8,11 @@ stepped one after another (what the fleet companion does), per vehicle-sample.
     python tools/bench_core.py            # table
     python tools/bench_core.py --json     # JSON on stdout
     python tools/bench_core.py --no-paper --fleet 1,4,16,50
+    python tools/bench_core.py --no-paper --idle-ms 0,1,10   # the step after the CPU idled
+
+``--idle-ms``: the D-AIF step's median when each step follows an idle gap (a sleep) of that
+many ms, as in a companion at 1000 / 100 Hz telemetry: what the machine charges for cold caches
+and a sleeping core, which no code path avoids.
 """
 
 from __future__ import annotations
@@ -79,6 +84,23 @@ def fleet_step_us(name: str, vehicles: int, steps: int = 2000, dt: float = 0.02,
             "one_by_one_us_per_vehicle": per_single, "saved_us_per_vehicle": per_single - per_batch}
 
 
+def idle_step_us(idle_ms: float, steps: int = 400) -> float:
+    """Median D-AIF step (2 axes, 300 ms horizon) when each follows ``idle_ms`` of sleep."""
+    model = double_integrator(2)
+    ctrl = make_controller("daif", model)
+    target = paper_line().state
+    y = np.array([-3.0, -3.0, 0.0, 0.0])
+    out = np.empty(steps)
+    for i in range(steps):
+        t = i * 0.01
+        t0 = time.perf_counter_ns()
+        ctrl.step(t, y, t + 0.3, target)
+        out[i] = time.perf_counter_ns() - t0
+        if idle_ms > 0:
+            time.sleep(idle_ms / 1e3)
+    return float(np.median(out[steps // 4:])) / 1e3
+
+
 def paper_run_s(repeats: int = 1) -> float:
     import subprocess
     import tempfile
@@ -98,7 +120,16 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="repeat each measurement, report the median")
     ap.add_argument("--no-paper", action="store_true", help="skip timing the whole paper run")
     ap.add_argument("--fleet", help="vehicle counts (e.g. 1,4,16,50): batched vs one-by-one steps")
+    ap.add_argument("--idle-ms", help="idle gaps before each step, ms (e.g. 0,1,10): the cold-CPU cost")
     args = ap.parse_args()
+    idles = []
+    if args.idle_ms:
+        try:
+            idles = [float(v) for v in args.idle_ms.split(",")]
+        except ValueError:
+            idles = [-1.0]
+        if min(idles) < 0:
+            ap.error(f"--idle-ms must be gaps >= 0 ms separated by commas, got {args.idle_ms!r}")
     counts = []
     if args.fleet:
         try:
@@ -120,6 +151,9 @@ def main() -> int:
     result["daif_ratio_500_vs_5"] = daif[500]["median_us"] / daif[5]["median_us"]
     if not args.no_paper:
         result["paper_run_s"] = paper_run_s(args.repeats)
+    if idles:
+        result["idle"] = [{"idle_ms": ms, "daif_step_median_us": statistics.median(
+            idle_step_us(ms) for _ in range(args.repeats))} for ms in idles]
     if counts:
         result["fleet"] = []
         for n in counts:
@@ -137,6 +171,10 @@ def main() -> int:
     print(f"\nD-AIF step median, 500 vs 5 commands in flight: x{result['daif_ratio_500_vs_5']:.2f}")
     if "paper_run_s" in result:
         print(f"daif-mav paper (all controllers, all delays): {result['paper_run_s']:.1f} s wall")
+    if "idle" in result:
+        print(f"\n{'idle ms':>8} {'D-AIF step median us':>21}")
+        for r in result["idle"]:
+            print(f"{r['idle_ms']:>8g} {r['daif_step_median_us']:>21.1f}")
     if "fleet" in result:
         print(f"\n{'vehicles':>8} {'batched us/veh':>15} {'one by one us/veh':>18} {'saved us/veh':>13}")
         for r in result["fleet"]:
