@@ -167,7 +167,7 @@ class Vehicle:
         self.home_lat_lon: tuple[float, float] | None = None  # HOME_POSITION (or GLOBAL_POSITION_INT - local)
         self._home_from_position = True  # until a HOME_POSITION comes
         #: where the vehicle comes to rest if told to stop now (the separation watch's position):
-        #: the controller's delay-horizon prediction plus its velocity over the model's lag
+        #: the controller's delay-horizon prediction plus its braking (:meth:`_braking`)
         self.stop_point_ned: np.ndarray | None = None
         self.velocity_ned: np.ndarray | None = None  # its velocity then (predicted, else measured)
         self.held = False              # the separation watch holds this vehicle (zero velocity)

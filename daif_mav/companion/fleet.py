@@ -232,8 +232,8 @@ def _closing_m_s(velocity, towards) -> float:
 
 class SeparationWatch:
     """Warns when two tracking vehicles' predicted stopping points (``Vehicle.stop_point_ned``:
-    each controller's delay-horizon prediction plus its velocity over the model's lag, where the
-    vehicle would come to rest if told to stop now; in the fleet's common frame) come within
+    each controller's delay-horizon prediction plus its braking distance, where the vehicle
+    would come to rest if told to stop now; in the fleet's common frame) come within
     ``min_m``; with ``hold``, each vehicle of such a pair that is closing on the other (its
     velocity towards the other's stopping point above CLOSING_M_S) holds (zero velocity), and
     when neither is, the higher system id does, until the pair is ``min_m`` apart again; the
