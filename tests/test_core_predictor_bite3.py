@@ -1,0 +1,107 @@
+"""The command buffer's lookups as behaviour (issue 12, mutation round 3): every lookup of a batch,
+whatever the rows' clocks and the order of the questions, answers what a plain list says acts then
+(exact activation instants included); a too-old time raises rather than reading another row's
+history; a full buffer that is pruned right after an overtaking command still ends every window
+with the newest command."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from daif_mav.core.predictor import CommandLine
+
+from test_core_predictor_bite2 import Reference
+
+
+def _rows_on_their_own_clocks(B: int, n: int, seed: int):
+    """B rows of n activations each, rows offset and spaced differently (some far apart)."""
+    rng = np.random.default_rng(seed)
+    starts = np.array([0.0, 3.0, 0.05, 40.0][:B])
+    steps = rng.uniform(0.005, 0.03, (n, B))
+    steps[0] = 0.0
+    return starts + np.cumsum(steps, axis=0), rng.normal(size=(n, B, 1))   # (n, B), (n, B, 1)
+
+
+@pytest.mark.parametrize("n", [12, 63])     # 63: the first buffer full up to its spare slot
+def test_batch_lookups_in_any_order_answer_what_acts_then(n):
+    B = 3
+    T, U = _rows_on_their_own_clocks(B, n, seed=n)
+    line = CommandLine(1, batch=B)
+    line.reset(T[0], U[0])
+    refs = [Reference(T[0, r], U[0, r]) for r in range(B)]
+    for i in range(1, n):
+        line._push(T[i], U[i])
+        for r in range(B):
+            refs[r].push(T[i, r], U[i, r])
+    rng = np.random.default_rng(7)
+    # exact activation instants (the new command acts from its instant on), instants in between,
+    # and jumps far from the last answer (past the walk from the hint, to the bisection)
+    for q in range(300):
+        kind = q % 3
+        idx = rng.integers(0, n, B)
+        if kind == 0:
+            t = T[idx, np.arange(B)]
+        elif kind == 1:
+            nxt = np.where(idx + 1 < n, T[np.minimum(idx + 1, n - 1), np.arange(B)], T[idx, np.arange(B)] + 0.1)
+            t = T[idx, np.arange(B)] + rng.uniform(0.0, 1.0, B) * (nxt - T[idx, np.arange(B)])
+        else:
+            t = np.where(rng.random(B) < 0.5, T[0], T[-1]) + rng.uniform(0.0, 1e-3, B)
+        got = line.command_at(t)
+        for r in range(B):
+            assert got[r].tolist() == refs[r].command_at(t[r]).tolist(), (q, r, t[r])
+
+
+def test_batch_lookup_at_an_activation_instant_just_past_the_last_answer():
+    line = CommandLine(1, batch=2)
+    line.reset(np.zeros(2), np.zeros((2, 1)))
+    for k in range(1, 5):
+        line._push(np.full(2, 0.1 * k), np.full((2, 1), float(k)))
+    assert line.command_at(np.array([0.05, 0.05]))[:, 0].tolist() == [0.0, 0.0]
+    t = np.array([line._t[0, 2], line._t[1, 2]])               # exactly the third activation
+    assert line.command_at(t)[:, 0].tolist() == [2.0, 2.0]    # acts from its instant on
+
+
+def test_a_too_old_row_raises_when_its_neighbour_holds_a_full_history_before_it():
+    """Row 1's time is older than its own history; row 0's (full) history ends before that time.
+    The lookup must raise for row 1, not answer from the slots that sit beside its history."""
+    n = 63
+    line = CommandLine(1, batch=2)
+    T = np.stack([0.01 * np.arange(n), 10.0 + 0.01 * np.arange(n)], axis=1)
+    line.reset(T[0], np.zeros((2, 1)))
+    for i in range(1, n):
+        line._push(T[i], np.full((2, 1), float(i)))
+    assert len(line) == n
+    with pytest.raises(ValueError, match=r"older than the command history"):
+        line.command_at(np.array([0.025, 5.0]))
+    # the same lookups, each row on its own, answer and raise as they should
+    assert line.command_at(np.array([0.025, 10.025]))[:, 0].tolist() == [2.0, 2.0]
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+@pytest.mark.parametrize("phase", [0, 1, 2])
+def test_every_window_ends_with_the_newest_command_through_pruning_and_overtaking(batch, phase):
+    """A long run with the history pruned behind it and a command overtaking its predecessor
+    every third step (in each phase, so that one overtakes when the buffer is full and is pruned
+    in place): every window from the last lookup to now splits as the plain list says, the
+    newest command acting to the window's end."""
+    line = CommandLine(1, batch=batch, keep_s=0.02)
+    ref = Reference(0.0, [0.0])
+    line.reset(0.0)
+    t_prev = 0.0
+    for i in range(1, 400):
+        t = 0.01 * i
+        t_act = t + (0.05 if (i + phase) % 3 == 0 else 0.035)     # the next one overtakes a 0.05
+        u = float(i)
+        line._push(t_act if batch == 1 else np.full(batch, t_act), np.full((batch, 1), u))
+        ref.push(t_act, [u])
+        line.forget_before(t)
+        t_end = t_act + 0.03                                       # past the newest activation
+        got = [(float(np.ravel(d)[0]), float(c[0, 0])) for _, d, c in line.pieces(t_prev, t_end, batch == 1)]
+        got = [(d, c) for d, c in got if d > 0.0]
+        want = [(d, float(c[0])) for d, c in ref.pieces(t_prev, t_end)]
+        assert [c for _, c in got] == [c for _, c in want], i
+        np.testing.assert_allclose([d for d, _ in got], [d for d, _ in want], rtol=0, atol=1e-12)
+        assert line.command_at(t_end if batch == 1 else np.full(batch, t_end))[0, 0] == u
+        t_prev = t
+    assert len(line) < 64                                          # pruned, never grown
