@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from daif_mav.core import AxisModel, ControllerConfig, first_order_velocity, make_controller
+from daif_mav.core import AxisModel, ControllerConfig, PILaw, first_order_velocity, make_controller
 from daif_mav.core.daif_plus import DAIFPlusConfig
 
 
@@ -65,3 +65,26 @@ def test_integer_measurements_fly_as_the_floats_they_are(name):
         u_float = as_float.step(t, np.array(y, dtype=float), t + 0.1, target)
         assert np.array_equal(u_int, u_float)
         assert as_int.internals.y.dtype == np.float64 and as_int.internals.y.tolist() == [float(v) for v in y]
+
+
+@pytest.mark.parametrize("field, value", [("disturbance_bias_z", -1.0), ("disturbance_calm_time_s", float("nan")),
+                                          ("delay_max_s", float("inf")), ("disturbance_flip_window_s", -4.0)])
+def test_a_subclass_configs_numbers_are_checked_after_its_flags_too(field, value):
+    """Every numeric field is finite and >= 0, also those that follow a flag or a None default."""
+    with pytest.raises(ValueError, match=rf"^{field} must be a finite number >= 0, got {value!r}$"):
+        DAIFPlusConfig(**{field: value})
+
+
+def test_the_pi_laws_no_saturation_mask_is_shared_read_only():
+    """Before any command nothing is saturated; the all-False mask a step hands out cannot be
+    written into (it is the one every unsaturated step returns); the counts are integers."""
+    law = PILaw(1, "acceleration", k1=1.0, k2=0.0, max_command=2.0, batch=2)
+    assert law.saturated.dtype == bool and law.saturated.tolist() == [False, False]
+    law(np.zeros((2, 2)), np.zeros((2, 2)), 0.1)
+    mask = law.saturated
+    with pytest.raises(ValueError, match="read-only"):
+        mask[:] = True
+    law(np.array([[-1.0, 0.0], [-5.0, 0.0]]), np.zeros((2, 2)), 0.1)
+    law(np.zeros((2, 2)), np.zeros((2, 2)), 0.1)
+    assert law.saturated.tolist() == [False, False]
+    assert np.issubdtype(law.saturations.dtype, np.integer) and law.saturations.tolist() == [0, 1]

@@ -105,3 +105,46 @@ def test_every_window_ends_with_the_newest_command_through_pruning_and_overtakin
         assert line.command_at(t_end if batch == 1 else np.full(batch, t_end))[0, 0] == u
         t_prev = t
     assert len(line) < 64                                          # pruned, never grown
+
+
+def test_a_batch_stepped_on_one_clock_keeps_each_rows_own_history():
+    """Rows whose activations differ, pushed and asked mostly at common (float) instants: each
+    row's shadow model is the row's own, as if it were alone."""
+    from daif_mav.core import DelayPredictor, first_order_velocity
+
+    model = first_order_velocity(2, 0.4)
+    starts = np.array([0.0, 0.07])
+    batch = DelayPredictor(model, batch=2)
+    alone = [DelayPredictor(model) for _ in range(2)]
+    rng = np.random.default_rng(5)
+    u0 = rng.normal(size=(2, 2))
+    batch.reset(starts, u0)
+    for r in range(2):
+        alone[r].reset(float(starts[r]), u0[r])
+    for i in range(1, 30):
+        # every fifth push on each row's own clock, the others at one instant for all
+        t_act = 0.1 + 0.01 * i + (starts / 10 if i % 5 == 0 else 0.0)
+        u = rng.normal(size=(2, 2))
+        batch.push(t_act, u)
+        for r in range(2):
+            alone[r].push(float(np.broadcast_to(t_act, (2,))[r]), u[r])
+        t_act = float(np.max(t_act))
+        for t in (t_act, t_act + 0.004):
+            got = batch.shadow(t)
+            for r in range(2):
+                np.testing.assert_allclose(got[r], alone[r].shadow(t), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_a_history_never_forgotten_grows_and_keeps_every_command(batch):
+    """Without forget_before nothing may go: 300 commands (several buffer sizes) all still act
+    when they did, the very first one included."""
+    line = CommandLine(1, batch=batch)
+    line.reset(0.0 if batch == 1 else np.zeros(batch), np.full((batch, 1), -1.0))
+    for i in range(1, 300):
+        line._push(0.01 * i if batch == 1 else np.full(batch, 0.01 * i), np.full((batch, 1), float(i)))
+    assert len(line) == 300 and line.start == 0.0
+    for i in (0, 1, 63, 64, 150, 299):
+        t = 0.01 * i + 0.002
+        got = line.command_at(t if batch == 1 else np.full(batch, t))
+        assert got[:, 0].tolist() == [-1.0 if i == 0 else float(i)] * batch

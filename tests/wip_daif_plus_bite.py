@@ -1,0 +1,230 @@
+"""daif+ as behaviour (issue 12, mutation round 3): each step against the generative model written
+out independently: the joint (x, d) belief is the minimum of F(x, d) (solved as a linear system
+here) or its exact flow step (scipy's expm), the prediction adds the hidden cause's response in
+closed form, the control prior cancels it inside the clamp, the VFE is its three Gaussian terms,
+the precisions adapt as their EWMA rules say, and the disturbance stays within what the command
+limit can cancel."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from daif_mav.core import AxisModel, PILaw, make_controller
+from daif_mav.core.daif_plus import DAIFPlusConfig, DAIFPlusController
+
+LOG_2PI = math.log(2.0 * math.pi)
+SLOW = dict(kappa_x=0.5, kappa_d=30.0)       # flows that do not converge within a step
+
+
+def accel_response(lag_s: float, h: float) -> tuple[float, float]:
+    """(position, velocity) after h of p' = v, v' = -v / lag + 1 from rest (a unit acceleration)."""
+    if lag_s == 0.0:
+        return 0.5 * h * h, h
+    lam = 1.0 / lag_s
+    v = (1.0 - math.exp(-lam * h)) / lam
+    return (h - v) / lam, v
+
+
+def G_of(k: int, lag_s: float, h: float) -> np.ndarray:
+    g2, g1 = accel_response(lag_s, h)
+    return np.vstack([g2 * np.eye(k), g1 * np.eye(k)])
+
+
+def joint_system(mu0, y, d_prev, C, pi_s, pi_o, pi_d, G):
+    """H z = r for the minimum of F = 1/2|x - mu0 - G d|^2_Ps + 1/2|y - C x|^2_Po + 1/2|d - d_prev|^2_Pd."""
+    Ps, Po, Pd = np.diag(pi_s), np.diag(pi_o), np.diag(pi_d)
+    H = np.block([[Ps + C.T @ Po @ C, -Ps @ G], [-G.T @ Ps, G.T @ Ps @ G + Pd]])
+    r = np.concatenate([Ps @ mu0 + C.T @ Po @ y, -G.T @ Ps @ mu0 + Pd @ d_prev])
+    return H, r
+
+
+def _target(state):
+    state = np.asarray(state, dtype=float)
+    return lambda t: state if np.ndim(t) == 0 else np.broadcast_to(state, (len(t), len(state))).copy()
+
+
+def _two_steps(ctrl, y0, y1, dt=0.01, h=0.1, target=None):
+    """A first step from y0 at 0, then one at dt from y1; returns what the test needs of both."""
+    target = target or _target([1.0, -0.5, 0.2, 0.1])
+    ctrl.step(0.0, y0, h, target)
+    before = dict(x=ctrl.belief[0].copy(), d=ctrl.d[0].copy(), u=ctrl.u[0].copy(),
+                  integral=ctrl.law.integral[0].copy())
+    mu0 = ctrl.predictor.predict(before["x"], 0.0, dt)               # eq. 10 over the step
+    ctrl.step(dt, y1, dt + h, target)
+    return before, mu0
+
+
+CASES = [(0.0, "pv"), (0.4, "pv"), (0.4, "p"), (0.0, "p")]
+
+
+@pytest.mark.parametrize("lag_s, measure", CASES)
+def test_closed_form_belief_is_the_minimum_of_the_joint_free_energy(lag_s, measure):
+    model = AxisModel(2, lag_s, measure=measure)
+    cfg = DAIFPlusConfig(closed_form=True, adapt_disturbance=False, disturbance_rw=50.0,
+                         state_var=2e-3, obs_var=5e-4)
+    ctrl = DAIFPlusController(model, cfg)
+    y0 = np.array([0.1, -0.2, 0.3, 0.05])[:model.p]
+    y1 = np.array([0.13, -0.18, 0.9, -0.4])[:model.p]
+    dt = 0.01
+    _, mu0 = _two_steps(ctrl, y0, y1, dt)
+    G = G_of(2, lag_s, dt)
+    H, r = joint_system(mu0, y1, np.zeros(2), model.C, np.full(4, 1 / 2e-3), np.full(model.p, 1 / 5e-4),
+                        np.full(2, 1.0 / (50.0 * dt)), G)
+    z = np.linalg.solve(H, r)
+    it = ctrl.internals
+    np.testing.assert_allclose(it.belief, z[:4], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(it.disturbance, z[4:], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(it.prior, mu0 + G @ z[4:], rtol=1e-9, atol=1e-12)   # the state prior
+    assert np.abs(z[4:]).max() > (1.0 if measure == "pv" else 1e-4)   # a disturbance was inferred
+
+
+@pytest.mark.parametrize("lag_s, measure", CASES)
+def test_the_flow_step_is_exact_from_the_last_belief(lag_s, measure):
+    model = AxisModel(2, lag_s, measure=measure)
+    cfg = DAIFPlusConfig(adapt_disturbance=False, disturbance_rw=50.0, **SLOW)
+    ctrl = DAIFPlusController(model, cfg)
+    y0 = np.array([0.1, -0.2, 0.3, 0.05])[:model.p]
+    y1 = np.array([0.13, -0.18, 0.9, -0.4])[:model.p]
+    dt = 0.01
+    before, mu0 = _two_steps(ctrl, y0, y1, dt)
+    G = G_of(2, lag_s, dt)
+    H, r = joint_system(mu0, y1, before["d"], model.C, ctrl.prec.state, ctrl.prec.obs,
+                        np.full(2, 1.0 / (50.0 * dt)), G)
+    z_star = np.linalg.solve(H, r)
+    K = np.concatenate([np.full(4, SLOW["kappa_x"]), np.full(2, SLOW["kappa_d"])])
+    z = z_star + expm(-(K[:, None] * H) * dt) @ (np.concatenate([before["x"], before["d"]]) - z_star)
+    it = ctrl.internals
+    np.testing.assert_allclose(it.belief, z[:4], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(it.disturbance, z[4:], rtol=1e-9, atol=1e-12)
+    assert not np.allclose(z, z_star, rtol=1e-3)                      # not converged: the flow shows
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_a_batch_of_flows_steps_each_row_exactly(batch):
+    """Rows with their own measurements, each slow flow stepped as the row alone would be."""
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_disturbance=False, disturbance_rw=50.0, **SLOW)
+    bat = DAIFPlusController(model, cfg, batch=batch)
+    rng = np.random.default_rng(2)
+    ys = rng.normal(scale=0.3, size=(3, batch, 4))
+    alone = [DAIFPlusController(model, cfg) for _ in range(batch)]
+    target = _target([1.0, -0.5, 0.2, 0.1])
+    for i in range(3):
+        t = 0.01 * i
+        ub = bat.step(np.full(batch, t), ys[i], np.full(batch, t + 0.1), target)
+        for r in range(batch):
+            np.testing.assert_allclose(ub[r], alone[r].step(t, ys[i, r], t + 0.1, target), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(bat.d[r], alone[r].d[0], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.4])
+@pytest.mark.parametrize("feedforward", [True, False])
+def test_prediction_adds_the_hidden_cause_and_the_prior_cancels_it(lag_s, feedforward):
+    model = AxisModel(2, lag_s)
+    cfg = DAIFPlusConfig(closed_form=True, adapt_disturbance=False, disturbance_rw=50.0, k1=3.0, k2=4.0,
+                         disturbance_feedforward=feedforward)
+    ctrl = DAIFPlusController(model, cfg)
+    tgt = np.array([1.0, -0.5, 0.2, 0.1])
+    before, _ = _two_steps(ctrl, np.array([0.1, -0.2, 0.3, 0.05]), np.array([0.13, -0.18, 0.9, -0.4]),
+                           0.01, 0.1, _target(tgt))
+    it = ctrl.internals
+    x, d, h = it.belief, it.disturbance, 0.1
+    assert it.horizon_s == pytest.approx(h)
+    pred = ctrl.predictor.predict(x, 0.01, 0.01 + h) + G_of(2, lag_s, h) @ d   # eq. 10 + G(h) d
+    np.testing.assert_allclose(it.predicted, pred, rtol=1e-9, atol=1e-12)
+    e = pred - tgt
+    offset = -d / model.b if feedforward else np.zeros(2)
+    if lag_s == 0.0:
+        a_bar = -3.0 * e[:2] - 4.0 * e[2:] + offset
+    else:
+        a_bar = tgt[2:] - 4.0 * e[:2] - 3.0 * (before["integral"] + e[:2] * 0.01) + offset
+    np.testing.assert_allclose(it.a_bar, a_bar, rtol=1e-9, atol=1e-9)
+    assert np.abs(d).max() > 1.0
+
+
+def test_the_cancellation_stays_inside_the_command_limit():
+    model = AxisModel(2, 0.0)
+    cfg = DAIFPlusConfig(closed_form=True, adapt_disturbance=False, disturbance_rw=1e4, max_command=3.0)
+    ctrl = DAIFPlusController(model, cfg)
+    _two_steps(ctrl, np.zeros(4), np.array([0.0, 0.0, 2.0, -2.0]), 0.01, 0.1, _target(np.zeros(4)))
+    assert np.linalg.norm(ctrl.internals.a_bar) == pytest.approx(3.0)
+    assert ctrl.internals.saturated
+
+
+@pytest.mark.parametrize("lag_s, max_disturbance, bound", [(0.4, None, 2.0 * 2.5), (0.0, None, 2.0),
+                                                            (0.4, 0.7, 0.7)])
+def test_the_disturbance_stays_within_what_the_command_limit_can_cancel(lag_s, max_disturbance, bound):
+    model = AxisModel(2, lag_s)
+    cfg = DAIFPlusConfig(closed_form=True, adapt_disturbance=False, disturbance_rw=1e6, max_command=2.0,
+                         max_disturbance=max_disturbance)
+    ctrl = DAIFPlusController(model, cfg)
+    assert ctrl.max_disturbance == pytest.approx(bound)
+    _two_steps(ctrl, np.zeros(4), np.array([0.0, 0.0, 50.0, -50.0]), 0.01, 0.1, _target(np.zeros(4)))
+    np.testing.assert_allclose(ctrl.internals.disturbance, [bound, -bound], rtol=1e-12)
+    free = DAIFPlusController(model, DAIFPlusConfig(closed_form=True, adapt_disturbance=False, disturbance_rw=1e6))
+    assert free.max_disturbance is None
+    _two_steps(free, np.zeros(4), np.array([0.0, 0.0, 50.0, -50.0]), 0.01, 0.1, _target(np.zeros(4)))
+    assert np.abs(free.internals.disturbance).min() > 10 * bound
+
+
+def test_free_energy_is_its_three_gaussian_terms_plus_the_hidden_cause():
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_disturbance=False, disturbance_rw=50.0, state_var=2e-3, obs_var=5e-4,
+                         control_var=4e-3, **SLOW)
+    ctrl = DAIFPlusController(model, cfg)
+    before, _ = _two_steps(ctrl, np.array([0.1, -0.2, 0.3, 0.05]), np.array([0.13, -0.18, 0.9, -0.4]))
+    it = ctrl.internals
+
+    def term(eps, var):
+        var = np.broadcast_to(var, eps.shape)
+        return 0.5 * (np.sum(eps * eps / var) + np.sum(np.log(var)) + eps.size * LOG_2PI)
+
+    state = term(it.belief - it.prior, 2e-3) + term(it.disturbance - before["d"], 50.0 * 0.01)
+    sensory = term(it.y - it.belief, 5e-4)
+    control = term(it.command - it.a_bar, 4e-3)
+    fe = it.free_energy
+    assert fe.state == pytest.approx(state, rel=1e-9) and fe.sensory == pytest.approx(sensory, rel=1e-9)
+    assert fe.control == pytest.approx(control, rel=1e-9)
+    assert it.as_dict()["free_energy"] == pytest.approx(state + sensory + control, rel=1e-9)
+    # the first step has no hidden-cause term (no step, no random walk yet)
+    first = DAIFPlusController(model, cfg)
+    first.step(0.0, np.array([0.1, -0.2, 0.3, 0.05]), 0.1, _target(np.zeros(4)))
+    f1 = first.internals.free_energy
+    assert f1.state == pytest.approx(term(first.internals.belief - first.internals.prior, 2e-3), rel=1e-12)
+
+
+def test_adaptive_precisions_follow_the_ewma_of_their_errors_within_bounds():
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_precision=True, adapt_disturbance=False, adapt_time_s=0.05, precision_bound=3.0,
+                         closed_form=True)
+    ctrl = DAIFPlusController(model, cfg)
+    P_s, P_o = ctrl.prec.state.copy(), ctrl.prec.obs.copy()
+    _two_steps(ctrl, np.array([0.1, -0.2, 0.3, 0.05]), np.array([0.1003, -0.2, 0.9, -0.4]), 0.01)
+    it = ctrl.internals
+    w = 1.0 - math.exp(-0.01 / 0.05)
+    var_s = 1.0 / P_s + w * ((it.belief - it.prior) ** 2 - 1.0 / P_s)
+    var_o = 1.0 / P_o + w * ((it.y - it.belief) ** 2 - 1.0 / P_o)
+    np.testing.assert_allclose(it.pi_state, np.clip(1.0 / var_s, P_s / 3.0, P_s * 3.0), rtol=1e-9)
+    np.testing.assert_allclose(it.pi_obs, np.clip(1.0 / var_o, P_o / 3.0, P_o * 3.0), rtol=1e-9)
+    assert (it.pi_obs < P_o).any() and (it.pi_obs > P_o).any()          # some learned down, some up
+    assert (it.pi_obs == P_o / 3.0).any() or (it.pi_obs == P_o * 3.0).any()  # and one at a bound
+
+
+def test_the_variance_gate_inflates_by_the_innovation_ratio_to_the_power():
+    """rw factor = min(max(ratio, 1)^power, max factor), ratio = EWMA of |nu|^2 / (k * 4/3 var_o),
+    nu = y_v - (mu0_v + g1 d_prev): from rest, one step."""
+    model = AxisModel(2, 0.0)
+    for power, cap in ((2.0, 100.0), (1.5, 4.0), (3.0, 1e9)):
+        cfg = DAIFPlusConfig(disturbance_adapt_power=power, disturbance_rw_max_factor=cap,
+                             disturbance_adapt_time_s=0.03, closed_form=True)
+        ctrl = DAIFPlusController(model, cfg)
+        _, mu0 = _two_steps(ctrl, np.zeros(4), np.array([0.0, 0.0, 0.2, -0.1]), 0.01, 0.1, _target(np.zeros(4)))
+        nu = np.array([0.2, -0.1]) - mu0[2:]
+        w = 1.0 - math.exp(-0.01 / 0.03)
+        ratio = 1.0 + w * (nu @ nu / (2 * (4.0 / 3.0) * 1e-3) - 1.0)
+        assert ctrl.internals.rw_factor == pytest.approx(min(max(ratio, 1.0) ** power, cap), rel=1e-9)
+        assert ctrl.rw_axes[0].tolist() == [ctrl.internals.rw_factor] * 2
