@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from daif_mav.core import DelayPredictor, first_order_velocity
 from daif_mav.core.predictor import CommandLine
 
 from test_core_predictor_bite2 import Reference
@@ -108,10 +109,9 @@ def test_every_window_ends_with_the_newest_command_through_pruning_and_overtakin
 
 
 def test_a_batch_stepped_on_one_clock_keeps_each_rows_own_history():
-    """Rows whose activations differ, pushed and asked mostly at common (float) instants: each
-    row's shadow model is the row's own, as if it were alone."""
-    from daif_mav.core import DelayPredictor, first_order_velocity
-
+    """Rows whose activations differ, pushed and asked mostly at common (float) instants, some
+    overtaking one row's newest command and not the other's: each row's commands and shadow
+    model are the row's own, as if it were alone."""
     model = first_order_velocity(2, 0.4)
     starts = np.array([0.0, 0.07])
     batch = DelayPredictor(model, batch=2)
@@ -122,17 +122,21 @@ def test_a_batch_stepped_on_one_clock_keeps_each_rows_own_history():
     for r in range(2):
         alone[r].reset(float(starts[r]), u0[r])
     for i in range(1, 30):
-        # every fifth push on each row's own clock, the others at one instant for all
+        # every fifth push on each row's own clock (row 1 0.007 s later), the others at one
+        # instant for all; the one after overtakes row 1's newest command, not row 0's
         t_act = 0.1 + 0.01 * i + (starts / 10 if i % 5 == 0 else 0.0)
+        if i % 5 == 1:
+            t_act = 0.1 + 0.01 * (i - 1) + 0.003
         u = rng.normal(size=(2, 2))
         batch.push(t_act, u)
         for r in range(2):
             alone[r].push(float(np.broadcast_to(t_act, (2,))[r]), u[r])
         t_act = float(np.max(t_act))
         for t in (t_act, t_act + 0.004):
-            got = batch.shadow(t)
+            got, cmd = batch.shadow(t), batch.command_at(t)
             for r in range(2):
                 np.testing.assert_allclose(got[r], alone[r].shadow(t), rtol=0, atol=1e-15)
+                assert cmd[r].tolist() == alone[r].command_at(t).tolist()
 
 
 @pytest.mark.parametrize("batch", [1, 3])
@@ -148,3 +152,36 @@ def test_a_history_never_forgotten_grows_and_keeps_every_command(batch):
         t = 0.01 * i + 0.002
         got = line.command_at(t if batch == 1 else np.full(batch, t))
         assert got[:, 0].tolist() == [-1.0 if i == 0 else float(i)] * batch
+
+
+def test_one_flight_lookup_at_an_activation_instant_just_past_the_last_answer():
+    line = CommandLine(1)
+    line.reset(0.0, np.zeros((1, 1)))
+    for k in range(1, 5):
+        line._push(0.1 * k, np.full((1, 1), float(k)))
+    assert line.command_at(0.05)[0, 0] == 0.0
+    assert line.command_at(float(line._t[0, 2]))[0, 0] == 2.0   # acts from its instant on
+    assert line.command_at(float(line._t[0, 3]))[0, 0] == 3.0
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_a_lookup_before_any_command_says_what_to_do(batch):
+    with pytest.raises(ValueError, match=r"^no commands: call reset\(\) or push\(\) first$"):
+        CommandLine(1, batch=batch).command_at(0.0)
+
+
+@pytest.mark.parametrize("n", [40, 63])
+def test_lockstep_rows_answer_from_any_last_answer_to_any_instant(n):
+    """Rows on one clock (a sweep, a fleet): from every last answer to every next instant (exact
+    activation instants and instants in between), each row gets the command acting then."""
+    B = 2
+    line = CommandLine(1, batch=B)
+    T = 0.01 * np.arange(n)
+    line.reset(np.zeros(B), np.array([[0.0], [-0.0]]))
+    for i in range(1, n):
+        line._push(np.full(B, T[i]), np.array([[float(i)], [-float(i)]]))
+    for a0 in range(n):
+        for a1 in range(n):
+            line.command_at(np.full(B, T[a0] + 0.005))
+            t1 = T[a1] + (0.005 if (a0 + a1) % 2 else 0.0)
+            assert line.command_at(np.full(B, t1))[:, 0].tolist() == [float(a1), -float(a1)], (a0, a1)
