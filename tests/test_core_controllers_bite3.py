@@ -88,3 +88,13 @@ def test_the_pi_laws_no_saturation_mask_is_shared_read_only():
     law(np.zeros((2, 2)), np.zeros((2, 2)), 0.1)
     assert law.saturated.tolist() == [False, False]
     assert np.issubdtype(law.saturations.dtype, np.integer) and law.saturations.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize("name", ["daif", "aifc", "pi", "smith", "ppd", "daif+"])
+def test_internals_before_the_first_step_are_empty_not_missing(name):
+    """A dashboard may read a controller's internals before it has stepped (daif+'s used to raise
+    AttributeError: its subclass' __slots__ hid the base fields from Internals.__init__)."""
+    it = make_controller(name, AxisModel(2, 0.4)).internals
+    assert it.belief is None and it.command is None and it.free_energy is None and it.eps_obs is None
+    d = it.as_dict()
+    assert {"t_s", "belief", "command", "free_energy"} <= set(d) and all(v is None for v in d.values())

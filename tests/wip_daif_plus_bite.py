@@ -228,3 +228,36 @@ def test_the_variance_gate_inflates_by_the_innovation_ratio_to_the_power():
         ratio = 1.0 + w * (nu @ nu / (2 * (4.0 / 3.0) * 1e-3) - 1.0)
         assert ctrl.internals.rw_factor == pytest.approx(min(max(ratio, 1.0) ** power, cap), rel=1e-9)
         assert ctrl.rw_axes[0].tolist() == [ctrl.internals.rw_factor] * 2
+
+
+def test_internals_as_a_dict_hold_the_public_fields_only():
+    ctrl = DAIFPlusController(AxisModel(2, 0.4))
+    fresh = ctrl.internals.as_dict()
+    assert all(v is None for v in fresh.values())                       # nothing computed yet
+    ctrl.step(0.0, np.zeros(4), 0.1, _target(np.ones(4)))
+    d = ctrl.internals.as_dict()
+    public = {"t_s", "t_act", "y", "belief", "prior", "predicted", "target", "error", "a_bar", "command",
+              "saturated", "disturbance", "pi_obs", "pi_state", "horizon_s", "rw_factor", "free_energy"}
+    assert set(d) == public == set(fresh)
+    assert d["free_energy"] == pytest.approx(ctrl.internals.free_energy.total)
+    assert d["disturbance"].tolist() == [0.0, 0.0] and d["horizon_s"] == pytest.approx(0.1)
+
+
+def test_adaptive_precisions_of_a_batch_on_its_own_clocks_are_the_rows_alone():
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_precision=True, adapt_time_s=0.05, precision_bound=3.0)
+    B = 3
+    bat = DAIFPlusController(model, cfg, batch=B)
+    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    rng = np.random.default_rng(8)
+    t = np.zeros(B)
+    target = _target([1.0, -0.5, 0.2, 0.1])
+    for i in range(4):
+        ys = rng.normal(scale=0.05, size=(B, 4))
+        bat.step(t, ys, t + 0.1, target)
+        for r in range(B):
+            alone[r].step(float(t[r]), ys[r], float(t[r]) + 0.1, target)
+            np.testing.assert_allclose(bat.pi_obs[r], alone[r].pi_obs[0], rtol=1e-12)
+            np.testing.assert_allclose(bat.pi_state[r], alone[r].pi_state[0], rtol=1e-12)
+        t = t + np.array([0.01, 0.02, 0.005])
+    assert not np.allclose(bat.pi_obs[0], bat.pi_obs[1])

@@ -158,8 +158,9 @@ class Internals:
                  "a_bar", "command", "saturated", "_fe", "_C")
 
     def __init__(self):
-        for name in self.__slots__:
-            setattr(self, name, None)
+        for cls in type(self).__mro__:   # a subclass's slots and these (``__slots__`` is the class's own)
+            for name in getattr(cls, "__slots__", ()):
+                setattr(self, name, None)
 
     @property
     def free_energy(self) -> FreeEnergyTerms | None:
