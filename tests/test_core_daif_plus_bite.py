@@ -14,7 +14,7 @@ import pytest
 from scipy.linalg import expm
 
 from daif_mav.core import AxisModel, PILaw, make_controller
-from daif_mav.core.daif_plus import DAIFPlusConfig, DAIFPlusController
+from daif_mav.core.daif_plus import DAIFPlusConfig, DAIFPlusController, DelayBank
 
 LOG_2PI = math.log(2.0 * math.pi)
 SLOW = dict(kappa_x=0.5, kappa_d=30.0)       # flows that do not converge within a step
@@ -261,3 +261,125 @@ def test_adaptive_precisions_of_a_batch_on_its_own_clocks_are_the_rows_alone():
             np.testing.assert_allclose(bat.pi_state[r], alone[r].pi_state[0], rtol=1e-12)
         t = t + np.array([0.01, 0.02, 0.005])
     assert not np.allclose(bat.pi_obs[0], bat.pi_obs[1])
+
+
+def _explained_gate(**changes):
+    cfg = DAIFPlusConfig(**{"disturbance_adapt_rule": "explained", "disturbance_rw": 1e-2,
+                            "disturbance_adapt_power": 2.0, "disturbance_rw_max_factor": 1e4,
+                            "disturbance_bias_time_s": 0.1, "disturbance_bias_z": 2.0,
+                            "disturbance_model_error": 0.5, **changes})
+    ctrl = DAIFPlusController(AxisModel(2, 0.4), cfg)
+    ctrl.step(0.0, np.array([0.0, 0.0, 0.1, -0.2]), 0.5, _target(np.zeros(4)))   # builds the belief
+    return ctrl, ctrl._gate
+
+
+@pytest.mark.parametrize("cap", [None, 0.01])
+def test_the_explained_gate_scores_the_innovation_mean_against_noise_and_model_error(cap):
+    """From rest, one step: z = |mean nu| / sqrt(var wb / (2 - wb) + (e |dv|)^2) with mean = wb nu,
+    nu = y_v - (mu0_v + g1 d_prev), var = 4/3 of the sensory variance, dv = wb |mu0_v - x_v|;
+    factor = min(max(z / z0, 1)^power, max factor[, cap / (horizon + lag)^4 / rw])."""
+    ctrl, gate = _explained_gate(disturbance_rw_cap=cap)
+    dt, lag = 0.02, 0.4
+    x_v = ctrl.belief[0, 2:].copy()
+    mu0 = np.array([[0.0, 0.0, 0.15, -0.1]])
+    d_prev = np.array([[0.5, -2.0]])
+    y = np.array([[0.0, 0.0, 0.4, -0.3]])
+    f = gate.factors(y, mu0, d_prev, dt)
+    g1 = accel_response(lag, dt)[1]
+    nu = y[0, 2:] - mu0[0, 2:] - g1 * d_prev[0]
+    wb = 1.0 - math.exp(-dt / 0.1)
+    var = (4.0 / 3.0) * 1e-3
+    explained = 0.5 * wb * np.abs(mu0[0, 2:] - x_v)
+    z = np.abs(wb * nu) / np.sqrt(var * wb / (2.0 - wb) + explained ** 2)
+    want = np.minimum(np.maximum(z / 2.0, 1.0) ** 2.0, 1e4)
+    if cap is not None:
+        want = np.minimum(want, max(cap / (0.5 + lag) ** 4 / 1e-2, 1.0))
+    assert z.max() > 2.0                                               # one axis above z0
+    np.testing.assert_allclose(f[0], want, rtol=1e-9)
+    np.testing.assert_allclose(gate.mean[0], wb * nu, rtol=1e-12)
+    # the calm axis learns the innovation's and d's calm variances, the other keeps them
+    calm = z < 2.0
+    assert calm.any() and not calm.all()
+    wv = 1.0 - math.exp(-dt / 5.0)
+    np.testing.assert_allclose(gate.var[0], np.where(calm, var + wv * (nu * nu - var), var), rtol=1e-12)
+    np.testing.assert_allclose(gate.d_var[0], np.where(calm, wv * d_prev[0] ** 2, 0.0), rtol=1e-12)
+
+
+def test_the_explained_gates_cap_follows_the_axis_scale():
+    ctrl, gate = _explained_gate(disturbance_rw_cap=0.05, disturbance_rw_max_factor=1e9)
+    gate.cap_scale[0] = [0.25, 1.0]
+    f = gate.factors(np.array([[0.0, 0.0, 3.0, 3.0]]), np.zeros((1, 4)), np.zeros((1, 2)), 0.02)
+    cap = 0.05 / (0.5 + 0.4) ** 4 / 1e-2
+    np.testing.assert_allclose(f[0], [max(0.25 * cap, 1.0), cap], rtol=1e-12)
+
+
+def test_an_axis_cap_is_quartered_on_the_third_sign_flip_not_before():
+    ctrl, gate = _explained_gate()
+    for i, s in enumerate([1, -1, 1]):                 # significant from the start: two flips
+        gate._watch_flips(np.array([[0.0, 2.0 * s]]), 10.0 + 0.5 * i)
+    assert gate.cap_scale.tolist() == [[1.0, 1.0]]
+    gate._watch_flips(np.array([[0.0, -2.0]]), 11.5)   # the third
+    assert gate.cap_scale.tolist() == [[1.0, 0.25]]
+    gate._watch_flips(np.array([[1e-4, -2.0]]), 12.0)  # insignificant wander and no flip: nothing
+    assert gate.cap_scale.tolist() == [[1.0, 0.25]]
+
+
+def _flips(gate, seq):
+    for t, d in seq:
+        gate._watch_flips(np.array(d, dtype=float), t)
+    return gate.cap_scale.tolist()
+
+
+def test_only_significant_sign_flips_within_the_window_count():
+    _, gate = _explained_gate()
+    # wander below 3 sd (d_var 0: below 1e-3 m/s^2) flipping sign: no flips
+    assert _flips(gate, [(10.0 + 0.1 * i, [[0.0, 1e-4 * (-1) ** i]]) for i in range(6)]) == [[1.0, 1.0]]
+    # a significant d falling back into the wander and coming back with the same sign: no flip
+    assert _flips(gate, [(11.0 + 0.1 * i, [[0.0, -2.0 if i % 2 else 1e-4]]) for i in range(6)]) == [[1.0, 1.0]]
+    # three flips spanning exactly the window still count; six quarter the cap twice
+    _, gate = _explained_gate()
+    assert _flips(gate, [(10.0, [[2.0, 0.0]]), (10.0, [[-2.0, 0.0]]), (12.0, [[2.0, 0.0]]),
+                         (14.0, [[-2.0, 0.0]])]) == [[0.25, 1.0]]
+    assert _flips(gate, [(14.5, [[2.0, 0.0]]), (15.0, [[-2.0, 0.0]]), (15.5, [[2.0, 0.0]])]) == [[0.0625, 1.0]]
+
+
+def test_each_row_and_axis_counts_its_own_flips():
+    cfg = DAIFPlusConfig(disturbance_adapt_rule="explained")
+    ctrl = DAIFPlusController(AxisModel(2, 0.4), cfg, batch=2)
+    ctrl.step(np.zeros(2), np.zeros((2, 4)), np.full(2, 0.5), _target(np.zeros(4)))
+    gate = ctrl._gate
+    seq = [(10.0, [[0.0, 2.0], [0.0, 2.0]]), (10.5, [[0.0, -2.0], [0.0, -2.0]]), (11.0, [[0.0, 2.0], [0.0, 2.0]])]
+    assert _flips(gate, seq) == [[1.0, 1.0], [1.0, 1.0]]          # two flips each: none quartered
+    assert _flips(gate, [(11.5, [[0.0, -2.0], [0.0, 2.0]])]) == [[1.0, 0.25], [1.0, 1.0]]
+
+
+@pytest.mark.parametrize("delay_max_s", [None, 0.08])
+def test_the_delay_banks_hypotheses_are_the_whole_step_lags_up_to_the_largest(delay_max_s):
+    cfg = DAIFPlusConfig(delay_max_s=delay_max_s)
+    bank = DelayBank(AxisModel(1, 0.0), np.array([1e3]), 0.01, [0.1, 0.02, 0.5], cfg)
+    top = [25, 5, 125] if delay_max_s is None else [8, 8, 8]   # ceil(max(2.5 h0, 0.05) / dt) or ceil(0.08 / dt)
+    for r, m in enumerate(top):
+        assert np.flatnonzero(np.isfinite(bank.pen[:, r])).tolist() == list(range(1, m + 1))
+    assert bank.M == max(top) + 1
+    assert bank.lag.tolist() == [min(10, top[0]), min(2, top[1]), min(50, top[2])]   # the prior, within
+    np.testing.assert_allclose(bank.horizon_s, 0.01 * bank.lag, rtol=1e-12)
+
+
+@pytest.mark.parametrize("true_lag", ["smallest", "largest"])
+def test_the_delay_bank_finds_the_lag_that_explains_the_velocities(true_lag):
+    """Velocities that follow the commands m steps late, exactly: after the warm-up the bank's lag
+    is m, from either end of its hypotheses (its ring holds the largest lag's command)."""
+    dt = 0.01
+    cfg = DAIFPlusConfig(delay_max_s=0.06, delay_warmup_s=0.05, delay_score_time_s=0.02)
+    bank = DelayBank(AxisModel(1, 0.0), np.array([1e3]), dt, [0.03], cfg)
+    m = 1 if true_lag == "smallest" else 6
+    rng = np.random.default_rng(4)
+    u = rng.normal(size=200)
+    v = np.zeros(201)
+    for i in range(1, 201):
+        v[i] = v[i - 1] + dt * (u[i - 1 - m] if i - 1 - m >= 0 else 0.0)
+    bank.U[0] = u[0]
+    for i in range(1, 200):
+        bank.advance(dt, np.array([[0.0, v[i]]]), np.array([[0.0, v[i - 1]]]), np.zeros((1, 1)))
+        bank.push(np.array([[u[i]]]))
+    assert bank.lag.tolist() == [m] and bank.horizon_s[0] == pytest.approx(m * dt)
