@@ -383,3 +383,59 @@ def test_the_delay_bank_finds_the_lag_that_explains_the_velocities(true_lag):
         bank.advance(dt, np.array([[0.0, v[i]]]), np.array([[0.0, v[i - 1]]]), np.zeros((1, 1)))
         bank.push(np.array([[u[i]]]))
     assert bank.lag.tolist() == [m] and bank.horizon_s[0] == pytest.approx(m * dt)
+
+
+def test_with_delay_inference_each_row_acts_at_its_own_inferred_horizon():
+    """Before the bank has evidence, each row's horizon is its own prior (the caller's delay, in
+    whole steps); the command is for t_s + that horizon, and the target is asked for then."""
+    cfg = DAIFPlusConfig(infer_delay=True, delay_warmup_s=1.0)
+    ctrl = DAIFPlusController(AxisModel(2, 0.0), cfg, batch=2)
+    asked = []
+
+    def target(t):
+        asked.append(np.array(t, dtype=float).copy())
+        return np.zeros((2, 4))
+
+    dt, h0 = 0.01, np.array([0.03, 0.05])
+    for i in range(3):
+        t = np.full(2, i * dt)
+        ctrl.step(t, np.zeros((2, 4)), t + h0, target)
+    it = ctrl.internals
+    np.testing.assert_allclose(it.horizon_s, h0, rtol=1e-12)
+    np.testing.assert_allclose(it.t_act, 2 * dt + h0, rtol=1e-12)
+    np.testing.assert_allclose(asked[-1], 2 * dt + h0, rtol=1e-12)
+    one = DAIFPlusController(AxisModel(2, 0.0), cfg)
+    for i in range(3):
+        one.step(i * dt, np.zeros(4), i * dt + 0.04, lambda t: np.zeros(4))
+    assert isinstance(one.internals.horizon_s, float) and one.internals.horizon_s == pytest.approx(0.04)
+    assert one.internals.t_act == pytest.approx(2 * dt + 0.04)
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.4])
+def test_delay_inference_at_the_callers_delay_flies_as_the_caller_delay(lag_s):
+    """While the bank's lag is the caller's delay (in the warm-up), its shadow sequence at whole
+    steps is the predictor's: the same commands as daif+ with the caller's delay."""
+    base = dict(adapt_disturbance=False, disturbance_rw=4e3, delay_warmup_s=10.0)
+    inferred = DAIFPlusController(AxisModel(2, lag_s), DAIFPlusConfig(infer_delay=True, **base))
+    caller = DAIFPlusController(AxisModel(2, lag_s), DAIFPlusConfig(**base))
+    rng = np.random.default_rng(1)
+    target = _target([1.0, -0.5, 0.0, 0.0])
+    for i in range(40):
+        t, y = 0.01 * i, rng.normal(scale=0.05, size=4)
+        u_inf, u_call = inferred.step(t, y, t + 0.05, target), caller.step(t, y, t + 0.05, target)
+        np.testing.assert_allclose(u_inf, u_call, rtol=1e-11, atol=1e-11)
+
+
+def test_flips_further_apart_than_the_window_do_not_add_up_through_the_steps():
+    ctrl, gate = _explained_gate()
+    for i, s in enumerate([1, -1, 1, -1]):            # one flip every 5 s, window 4 s
+        ctrl.t_prev = 10.0 + 5.0 * i
+        ctrl.belief = np.zeros((1, 4))
+        gate.factors(np.zeros((1, 4)), np.zeros((1, 4)), np.array([[0.0, 2.0 * s]]), 0.02)
+    assert gate.cap_scale.tolist() == [[1.0, 1.0]]
+
+
+def test_a_coarse_step_still_holds_the_one_step_lag():
+    """At 0.1 s steps the default span (0.05 s) is under a step: the hypotheses are lag 1 alone."""
+    bank = DelayBank(AxisModel(1, 0.0), np.array([1e3]), 0.1, [0.01], DAIFPlusConfig())
+    assert np.flatnonzero(np.isfinite(bank.pen[:, 0])).tolist() == [1] and bank.lag.tolist() == [1]
