@@ -365,10 +365,11 @@ def test_the_delay_banks_hypotheses_are_the_whole_step_lags_up_to_the_largest(de
     np.testing.assert_allclose(bank.horizon_s, 0.01 * bank.lag, rtol=1e-12)
 
 
-@pytest.mark.parametrize("true_lag", ["smallest", "largest"])
-def test_the_delay_bank_finds_the_lag_that_explains_the_velocities(true_lag):
-    """Velocities that follow the commands m steps late, exactly: after the warm-up the bank's lag
-    is m, from either end of its hypotheses (its ring holds the largest lag's command)."""
+@pytest.mark.parametrize("true_lag, d", [("smallest", 0.0), ("largest", 0.0), ("largest", 30.0)])
+def test_the_delay_bank_finds_the_lag_that_explains_the_velocities(true_lag, d):
+    """Velocities that follow the commands m steps late (plus a known disturbance d), exactly:
+    after the warm-up the bank's lag is m, from either end of its hypotheses (its ring holds the
+    largest lag's command)."""
     dt = 0.01
     cfg = DAIFPlusConfig(delay_max_s=0.06, delay_warmup_s=0.05, delay_score_time_s=0.02)
     bank = DelayBank(AxisModel(1, 0.0), np.array([1e3]), dt, [0.03], cfg)
@@ -377,10 +378,10 @@ def test_the_delay_bank_finds_the_lag_that_explains_the_velocities(true_lag):
     u = rng.normal(size=200)
     v = np.zeros(201)
     for i in range(1, 201):
-        v[i] = v[i - 1] + dt * (u[i - 1 - m] if i - 1 - m >= 0 else 0.0)
+        v[i] = v[i - 1] + dt * ((u[i - 1 - m] if i - 1 - m >= 0 else 0.0) + d)
     bank.U[0] = u[0]
     for i in range(1, 200):
-        bank.advance(dt, np.array([[0.0, v[i]]]), np.array([[0.0, v[i - 1]]]), np.zeros((1, 1)))
+        bank.advance(dt, np.array([[0.0, v[i]]]), np.array([[0.0, v[i - 1]]]), np.full((1, 1), d))
         bank.push(np.array([[u[i]]]))
     assert bank.lag.tolist() == [m] and bank.horizon_s[0] == pytest.approx(m * dt)
 
@@ -439,3 +440,11 @@ def test_a_coarse_step_still_holds_the_one_step_lag():
     """At 0.1 s steps the default span (0.05 s) is under a step: the hypotheses are lag 1 alone."""
     bank = DelayBank(AxisModel(1, 0.0), np.array([1e3]), 0.1, [0.01], DAIFPlusConfig())
     assert np.flatnonzero(np.isfinite(bank.pen[:, 0])).tolist() == [1] and bank.lag.tolist() == [1]
+
+
+def test_delay_inference_refuses_a_step_half_as_long_again():
+    bank = DelayBank(AxisModel(1, 0.0), np.array([1e3]), 0.01, [0.03], DAIFPlusConfig())
+    y = np.zeros((1, 2))
+    bank.advance(0.01 + 5e-6, y, y, np.zeros((1, 1)))            # within the tolerance
+    with pytest.raises(ValueError, match=r"infer_delay needs a uniform step: got 0.015 s after 0.01 s"):
+        bank.advance(0.015, y, y, np.zeros((1, 1)))
