@@ -448,3 +448,18 @@ def test_delay_inference_refuses_a_step_half_as_long_again():
     bank.advance(0.01 + 5e-6, y, y, np.zeros((1, 1)))            # within the tolerance
     with pytest.raises(ValueError, match=r"infer_delay needs a uniform step: got 0.015 s after 0.01 s"):
         bank.advance(0.015, y, y, np.zeros((1, 1)))
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_the_delay_scores_move_every_nth_step(every):
+    cfg = DAIFPlusConfig(delay_score_every=every, delay_score_time_s=0.05)
+    bank = DelayBank(AxisModel(1, 0.0), np.array([1e3]), 0.01, [0.03], cfg)
+    rng = np.random.default_rng(6)
+    moved = []
+    for i in range(1, 10):
+        before = bank.S.copy()
+        bank.advance(0.01, rng.normal(size=(1, 2)), rng.normal(size=(1, 2)), np.zeros((1, 1)))
+        bank.push(rng.normal(size=(1, 1)))
+        moved.append(not np.array_equal(bank.S, before))
+    assert moved == [i % every == 0 for i in range(1, 10)]
+    assert bank.lam == pytest.approx(math.exp(-every * 0.01 / 0.05))   # the memory per scoring
