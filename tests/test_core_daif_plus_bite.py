@@ -409,7 +409,8 @@ def test_with_delay_inference_each_row_acts_at_its_own_inferred_horizon():
     for i in range(3):
         one.step(i * dt, np.zeros(4), i * dt + 0.04, lambda t: np.zeros(4))
     assert isinstance(one.internals.horizon_s, float) and one.internals.horizon_s == pytest.approx(0.04)
-    assert one.internals.t_act == pytest.approx(2 * dt + 0.04)
+    assert np.ndim(one.internals.t_act) == 0 and one.internals.t_act == pytest.approx(2 * dt + 0.04)
+    assert one.internals.predicted.shape == (4,) and one.internals.command.shape == (2,)
 
 
 @pytest.mark.parametrize("lag_s", [0.0, 0.4])
