@@ -464,3 +464,28 @@ def test_the_delay_scores_move_every_nth_step(every):
         moved.append(not np.array_equal(bank.S, before))
     assert moved == [i % every == 0 for i in range(1, 10)]
     assert bank.lam == pytest.approx(math.exp(-every * 0.01 / 0.05))   # the memory per scoring
+
+
+def test_a_batch_with_one_slow_and_one_converged_flow_steps_each_as_alone():
+    """The variance gate inflates row 1's random walk (a velocity jump) and not row 0's: row 1's
+    d-flow is then slow (stepped by e^{-K H dt}), row 0's lands on its optimum within the step."""
+    model = AxisModel(2, 0.0)
+    cfg = DAIFPlusConfig(disturbance_rw=1.0, kappa_d=50.0, disturbance_rw_max_factor=100.0)
+    bat = DAIFPlusController(model, cfg, batch=2)
+    alone = [DAIFPlusController(model, cfg) for _ in range(2)]
+    target = _target(np.zeros(4))
+    ys = [np.zeros((2, 4)), np.array([[0.0, 0.0, 0.01, 0.0], [0.0, 0.0, 3.0, -3.0]]),
+          np.array([[0.0, 0.0, 0.0, 0.01], [0.0, 0.0, 3.5, -2.5]])]
+    for i, y in enumerate(ys):
+        t = 0.01 * i
+        ub = bat.step(np.full(2, t), y, np.full(2, t + 0.1), target)
+        for r in range(2):
+            np.testing.assert_allclose(ub[r], alone[r].step(t, y[r], t + 0.1, target), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(bat.d[r], alone[r].d[0], rtol=1e-12, atol=1e-12)
+    assert bat.rw_factor[1] > 10 * bat.rw_factor[0]
+    # row 1's flow did not converge in the step: the closed form differs from it
+    closed = DAIFPlusController(model, DAIFPlusConfig(disturbance_rw=1.0, kappa_d=50.0, disturbance_rw_max_factor=100.0,
+                                                      closed_form=True))
+    for i, y in enumerate(ys):
+        closed.step(0.01 * i, y[1], 0.01 * i + 0.1, target)
+    assert not np.allclose(closed.d[0], bat.d[1], rtol=1e-3)
