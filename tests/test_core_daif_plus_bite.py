@@ -489,3 +489,22 @@ def test_a_batch_with_one_slow_and_one_converged_flow_steps_each_as_alone():
     for i, y in enumerate(ys):
         closed.step(0.01 * i, y[1], 0.01 * i + 0.1, target)
     assert not np.allclose(closed.d[0], bat.d[1], rtol=1e-3)
+
+
+@pytest.mark.parametrize("kappa_d, converged", [(34.0, False), (35.2, True)])
+def test_a_flow_slower_than_the_bound_but_converged_to_rounding_lands_on_the_optimum(kappa_d, converged):
+    """d's rate just under 36 / dt: e^{-K H dt} is about 1e-15 relative: below it the step is the
+    joint optimum itself, above it the exact flow step (both agree with the optimum to 1e-14)."""
+    model = AxisModel(2, 0.0)
+    cfg = DAIFPlusConfig(disturbance_rw=1.0, kappa_d=kappa_d, adapt_disturbance=False)
+    flow = DAIFPlusController(model, cfg)
+    closed = DAIFPlusController(model, DAIFPlusConfig(disturbance_rw=1.0, kappa_d=kappa_d,
+                                                      adapt_disturbance=False, closed_form=True))
+    ys = [np.zeros(4), np.array([0.0, 0.0, 0.3, -0.2])]
+    for i, y in enumerate(ys):
+        for c in (flow, closed):
+            c.step(0.01 * i, y, 0.01 * i + 0.1, _target(np.zeros(4)))
+    E = flow._hessian(0.01, flow.prec.state, flow.prec.obs)[3]
+    assert (E is None) == converged
+    np.testing.assert_allclose(flow.d, closed.d, rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(flow.belief, closed.belief, rtol=1e-13, atol=1e-14)
