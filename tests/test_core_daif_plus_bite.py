@@ -61,19 +61,27 @@ def _two_steps(ctrl, y0, y1, dt=0.01, h=0.1, target=None):
 CASES = [(0.0, "pv"), (0.4, "pv"), (0.4, "p"), (0.0, "p")]
 
 
-@pytest.mark.parametrize("lag_s, measure", CASES)
-def test_closed_form_belief_is_the_minimum_of_the_joint_free_energy(lag_s, measure):
+def _joint_step(lag_s, measure, cfg, dt=0.01):
+    """Two steps of daif+ on ``cfg``; (controller, the first step's state, H, r of F(x, d) at the
+    second step, G(dt), the one-step prior mu0)."""
     model = AxisModel(2, lag_s, measure=measure)
-    cfg = DAIFPlusConfig(closed_form=True, adapt_disturbance=False, disturbance_rw=50.0,
-                         state_var=2e-3, obs_var=5e-4)
     ctrl = DAIFPlusController(model, cfg)
     y0 = np.array([0.1, -0.2, 0.3, 0.05])[:model.p]
     y1 = np.array([0.13, -0.18, 0.9, -0.4])[:model.p]
-    dt = 0.01
-    _, mu0 = _two_steps(ctrl, y0, y1, dt)
+    before, mu0 = _two_steps(ctrl, y0, y1, dt)
     G = G_of(2, lag_s, dt)
-    H, r = joint_system(mu0, y1, np.zeros(2), model.C, np.full(4, 1 / 2e-3), np.full(model.p, 1 / 5e-4),
-                        np.full(2, 1.0 / (50.0 * dt)), G)
+    H, r = joint_system(mu0, y1, before["d"], model.C, ctrl.prec.state, ctrl.prec.obs,
+                        np.full(2, 1.0 / (cfg.disturbance_rw * dt)), G)
+    return ctrl, before, H, r, G, mu0
+
+
+@pytest.mark.parametrize("lag_s, measure", CASES)
+def test_closed_form_belief_is_the_minimum_of_the_joint_free_energy(lag_s, measure):
+    cfg = DAIFPlusConfig(closed_form=True, adapt_disturbance=False, disturbance_rw=50.0,
+                         state_var=2e-3, obs_var=5e-4)
+    ctrl, before, H, r, G, mu0 = _joint_step(lag_s, measure, cfg)
+    assert before["d"].tolist() == [0.0, 0.0]
+    assert ctrl.prec.state.tolist() == [500.0] * 4 and ctrl.prec.obs.tolist() == [2000.0] * len(ctrl.prec.obs)
     z = np.linalg.solve(H, r)
     it = ctrl.internals
     np.testing.assert_allclose(it.belief, z[:4], rtol=1e-9, atol=1e-12)
@@ -84,16 +92,9 @@ def test_closed_form_belief_is_the_minimum_of_the_joint_free_energy(lag_s, measu
 
 @pytest.mark.parametrize("lag_s, measure", CASES)
 def test_the_flow_step_is_exact_from_the_last_belief(lag_s, measure):
-    model = AxisModel(2, lag_s, measure=measure)
     cfg = DAIFPlusConfig(adapt_disturbance=False, disturbance_rw=50.0, **SLOW)
-    ctrl = DAIFPlusController(model, cfg)
-    y0 = np.array([0.1, -0.2, 0.3, 0.05])[:model.p]
-    y1 = np.array([0.13, -0.18, 0.9, -0.4])[:model.p]
+    ctrl, before, H, r, G, mu0 = _joint_step(lag_s, measure, cfg)
     dt = 0.01
-    before, mu0 = _two_steps(ctrl, y0, y1, dt)
-    G = G_of(2, lag_s, dt)
-    H, r = joint_system(mu0, y1, before["d"], model.C, ctrl.prec.state, ctrl.prec.obs,
-                        np.full(2, 1.0 / (50.0 * dt)), G)
     z_star = np.linalg.solve(H, r)
     K = np.concatenate([np.full(4, SLOW["kappa_x"]), np.full(2, SLOW["kappa_d"])])
     z = z_star + expm(-(K[:, None] * H) * dt) @ (np.concatenate([before["x"], before["d"]]) - z_star)
