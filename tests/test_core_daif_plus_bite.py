@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from daif_mav.core import AxisModel, PILaw, make_controller
+from daif_mav.core import AxisModel, PILaw, gaussian_term, make_controller
 from daif_mav.core.daif_plus import DAIFPlusConfig, DAIFPlusController, DelayBank
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -509,3 +509,40 @@ def test_a_flow_slower_than_the_bound_but_converged_to_rounding_lands_on_the_opt
     assert (E is None) == converged
     np.testing.assert_allclose(flow.d, closed.d, rtol=1e-13, atol=1e-14)
     np.testing.assert_allclose(flow.belief, closed.belief, rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_a_repeated_sample_time_keeps_the_belief(batch):
+    """A second measurement at the same instant (dt = 0): no step, the belief and d stay."""
+    ctrl = DAIFPlusController(AxisModel(2, 0.4), DAIFPlusConfig(), batch=batch)
+    target = _target(np.zeros(4))
+    t = (lambda v: v) if batch == 1 else (lambda v: np.full(batch, v))
+    y = np.array([0.1, 0.0, 0.5, -0.3]) if batch == 1 else np.tile([0.1, 0.0, 0.5, -0.3], (batch, 1))
+    ctrl.step(t(0.0), y * 0, t(0.1), target)
+    ctrl.step(t(0.01), y, t(0.11), target)
+    belief, d = ctrl.belief.copy(), ctrl.d.copy()
+    ctrl.step(t(0.01), 2 * y, t(0.11), target)
+    assert np.array_equal(ctrl.belief, belief) and np.array_equal(ctrl.d, d)
+    assert ctrl.internals.free_energy is not None
+
+
+def test_the_hidden_causes_free_energy_term_is_its_random_walk_step():
+    model = AxisModel(2, 0.0)
+    cfg = DAIFPlusConfig(adapt_disturbance=False, disturbance_rw=50.0, closed_form=True)
+    ctrl = DAIFPlusController(model, cfg)
+    target = _target(np.zeros(4))
+    for i, y in enumerate([np.zeros(4), np.array([0.0, 0.0, 0.3, -0.2]), np.array([0.0, 0.0, 0.5, -0.1])]):
+        d_prev = ctrl.d[0].copy()
+        ctrl.step(0.01 * i, y, 0.01 * i + 0.1, target)
+    it = ctrl.internals
+    assert np.abs(d_prev).min() > 0.1                                  # a d to step from
+    dd = it.disturbance - d_prev
+    var = 50.0 * 0.01
+    term = 0.5 * (dd @ dd / var + 2 * math.log(var) + 2 * LOG_2PI)
+    base = gaussian_term(it.belief - it.prior, ctrl.pi_state[0])
+    assert it.free_energy.state == pytest.approx(base + term, rel=1e-9)
+
+
+def test_a_one_step_prior_delay_is_the_one_step_lag():
+    bank = DelayBank(AxisModel(1, 0.0), np.array([1e3]), 0.01, [0.01, 0.004], DAIFPlusConfig())
+    assert bank.lag.tolist() == [1, 1]
