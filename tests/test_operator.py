@@ -79,7 +79,8 @@ def test_operator_mode_change_is_a_takeover(tmp_path, autopilot, mode):
 
         cfg = CompanionConfig(arm=True, duration=30.0, quiet=True, tlog=str(tmp_path / "f.tlog")).validate()
         try:
-            f = await asyncio.wait_for(fly_sitl(cfg, _emulator(autopilot, op), during=operator), 80)
+            # 2x: at 4x a host's 0.25 s stall is PX4's 1 s offboard-loss Hold before the operator acts
+            f = await asyncio.wait_for(fly_sitl(cfg, _emulator(autopilot, op, speedup=2.0), during=operator), 80)
         finally:
             await op.close()
         return f, took
@@ -111,7 +112,7 @@ def test_operator_disarm_is_a_takeover(tmp_path):
 
         cfg = CompanionConfig(arm=True, duration=30.0, quiet=True).validate()
         try:
-            return await asyncio.wait_for(fly_sitl(cfg, _emulator("px4", op), during=operator), 80)
+            return await asyncio.wait_for(fly_sitl(cfg, _emulator("px4", op, speedup=2.0), during=operator), 80)
         finally:
             await op.close()
 
