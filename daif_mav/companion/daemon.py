@@ -528,7 +528,9 @@ class Vehicle:
     def _braking(self, velocity: np.ndarray, lag_s: float) -> np.ndarray:
         """How far the vehicle goes after a stop starts to act: along its velocity v, the larger
         of v x ``lag_s`` (the velocity loop's lag) and v^2 / (2 --max-accel) (an autopilot brakes
-        at a bounded deceleration: ArduCopter and PX4 default to 2.5-3 m/s^2)."""
+        at a bounded deceleration: ArduCopter's WPNAV_ACCEL defaults to 2.5 m/s^2, PX4's
+        MPC_ACC_HOR to 3; PX4's OFFBOARD velocity control may brake harder, so the default 2.5
+        errs long)."""
         speed = float(np.linalg.norm(velocity))
         if speed == 0.0:
             return np.zeros(3)
