@@ -501,12 +501,8 @@ class Vehicle:
         self.metrics.control_setpoints += 1
         latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
         rec = fl.record()  # bookkeeping after the setpoint is out
-        if rec.predicted is not None and not self.held:
-            self.velocity_ned = rec.predicted[3:6]
-            self.stop_point_ned = rec.predicted[:3] + self._braking(rec.predicted[3:6], fl.profile.lag_s)
-        else:  # held (the controller's prediction assumes its own commands went out) or onboard
-            self.velocity_ned = y[3:6]
-            self.stop_point_ned = y[:3] + y[3:6] * (t_act - t_s) + self._braking(y[3:6], fl.profile.lag_s)
+        if cfg.min_separation:  # only the separation watch reads the stopping point
+            self._update_stop_point(rec.predicted, y, t_act - t_s, fl.profile.lag_s)
         rec.loop_latency_ms = latency_ms
         rec.telemetry_age_s = age
         rec.configured_delay_s = self.configured_delay_s
@@ -524,6 +520,17 @@ class Vehicle:
             self.sink.log_step(rec)
         if cfg.duration is not None and t_track >= cfg.duration:
             self.stop(f"flew {cfg.duration:g} s")
+
+    def _update_stop_point(self, predicted, y: np.ndarray, horizon_s: float, lag_s: float) -> None:
+        """``stop_point_ned`` and ``velocity_ned`` from the controller's delay-horizon prediction,
+        or, while held (that prediction assumes the controller's own commands went out) or with
+        no prediction (onboard), from the measurement carried over the horizon."""
+        if predicted is not None and not self.held:
+            self.velocity_ned = predicted[3:6]
+            self.stop_point_ned = predicted[:3] + self._braking(predicted[3:6], lag_s)
+        else:
+            self.velocity_ned = y[3:6]
+            self.stop_point_ned = y[:3] + y[3:6] * horizon_s + self._braking(y[3:6], lag_s)
 
     def _braking(self, velocity: np.ndarray, lag_s: float) -> np.ndarray:
         """How far the vehicle goes after a stop starts to act: along its velocity v, the larger
