@@ -12,12 +12,27 @@ autopilot's own loop (its integral) is all that fights the wind.
 
     python tools/gust_floor.py                       # 6 m/s from the side, 0.1/0.3/0.5 s each way
     python tools/gust_floor.py --wind 6 --delays 0.1,0.2 --json
+
+On a real autopilot (``--tlog``) the floor is taken from a measured flight instead of a preset,
+and it counts what the autopilot does to every command: ArduCopter (GUIDED) passes a velocity or
+acceleration setpoint through a jerk-limited shaper (PSC_JERK_XY, 5 m/s^3 by default) before its
+own position and velocity loops see it, so by t - t_c after the first correction arrives no
+command sequence can have moved the shaper's output by more than J (t - t_c)^3 / 6. The flight
+must hold its setpoint against the wind (the companion's feed-forward alone: ``--controller ppd``
+with ``--k2 0``), which measures the autopilot's own response e(t); any controller's peak is then
+at least max_t (|e(t)| - J (t - t_c)^3 / 6), under generous assumptions: the gust seen in the
+first sample that shows it, no computing time, no dead time on board, and the autopilot's loops
+following the shaped target exactly (superposition on a linear loop).
+
+    python tools/real_sitl.py --autopilot ardupilot --controller ppd --wind 6,135,8 --out held -- --k2 0
+    python tools/gust_floor.py --tlog held/flight.tlog --latency 0.15 --jerk 5
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import numpy as np
@@ -56,12 +71,85 @@ def floors(wind_m_s: float, delays_s: list[float]) -> list[dict]:
     return rows
 
 
+def held_response(tlog: str, onset_m_s: float = 0.1) -> dict:
+    """The cross-track deviation after a wind step in a flight that held its setpoint: the
+    vehicle-time samples of LOCAL_POSITION_NED (time_boot_ms), the path's direction taken from
+    the setpoints' velocity (the path's, when they hold), the onset where the velocity across it first departs by more
+    than ``onset_m_s`` from its mean over the 2 s before."""
+    from pymavlink import mavutil
+
+    if not os.path.isfile(tlog):
+        raise ValueError(f"{tlog}: no such file")
+    log = mavutil.mavlink_connection(tlog)
+    rows, sent = [], []
+    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "SET_POSITION_TARGET_LOCAL_NED"])) is not None:
+        if m.get_type() == "LOCAL_POSITION_NED":
+            rows.append((m.time_boot_ms / 1000.0, m.x, m.y, m.vx, m.vy))
+        else:
+            sent.append((m.vx, m.vy))
+    if len(rows) < 200:
+        raise ValueError(f"{tlog}: {len(rows)} LOCAL_POSITION_NED samples, too few for a flight")
+    a = np.array(sorted(set(rows)))
+    t, p, v = a[:, 0], a[:, 1:3], a[:, 3:5]
+    tangent = np.median(np.array(sent), axis=0) if sent else np.zeros(2)
+    if np.linalg.norm(tangent) < 0.2:
+        raise ValueError(f"{tlog}: no path flown (the setpoints' median speed is below 0.2 m/s)")
+    tangent /= np.linalg.norm(tangent)
+    normal = np.array([-tangent[1], tangent[0]])
+    v_cross, p_cross = v @ normal, p @ normal
+    for i in range(len(t)):
+        before = (t < t[i]) & (t >= t[i] - 2.0)
+        if t[i] - t[0] < 2.0 or before.sum() < 20:
+            continue
+        base = float(np.mean(v_cross[before]))
+        if abs(v_cross[i] - base) > onset_m_s:
+            break
+    else:
+        raise ValueError(f"{tlog}: no wind step found (the cross velocity never departs by {onset_m_s} m/s)")
+    i_seen, i_on = i, i - 1
+    e = p_cross - p_cross[i_on] - base * (t - t[i_on])   # the drift before the step removed
+    return {"t_s": t - t[i_on], "deviation_m": e, "seen_s": float(t[i_seen] - t[i_on])}
+
+
+def shaped_floor(held: dict, latency_s: float, jerk_m_s3: float) -> dict:
+    """max_t (|e(t)| - J (t - t_c)^3 / 6): the peak no controller beats through a jerk-limited
+    setpoint shaper, t_c = the first sample showing the gust + the round trip."""
+    t, e = held["t_s"], np.abs(held["deviation_m"])
+    t_c = held["seen_s"] + 2.0 * latency_s
+    after = t >= 0.0
+    reach = jerk_m_s3 * np.maximum(t - t_c, 0.0) ** 3 / 6.0
+    bound = np.where(after, e - reach, -np.inf)
+    i = int(np.argmax(bound))
+    return {"latency_each_way_s": latency_s, "jerk_m_s3": jerk_m_s3, "first_correction_s": round(t_c, 3),
+            "held_peak_m": round(float(e[after].max()), 4), "floor_m": round(float(bound[i]), 4),
+            "floor_at_s": round(float(t[i]), 3)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--wind", type=float, default=6.0, help="wind step, m/s (default 6)")
     p.add_argument("--delays", default="0.1,0.3,0.5", help="link delays each way, s (default 0.1,0.3,0.5)")
     p.add_argument("--json", action="store_true", help="print JSON only")
+    p.add_argument("--tlog", default=None, help="a real flight that held its setpoint through a wind step: "
+                   "the floor through the autopilot's setpoint shaper (see above)")
+    p.add_argument("--latency", type=float, default=0.15, help="with --tlog: link delay each way, s (default 0.15)")
+    p.add_argument("--jerk", type=float, default=5.0,
+                   help="with --tlog: the shaper's jerk limit, m/s^3 (ArduCopter PSC_JERK_XY, default 5)")
     args = p.parse_args(argv)
+    if args.tlog is not None:
+        if not (0 <= args.latency < 5 and args.jerk > 0):
+            print("gust_floor: --latency must be in [0, 5) s and --jerk > 0", file=sys.stderr)
+            return 2
+        try:
+            row = shaped_floor(held_response(args.tlog), args.latency, args.jerk)
+        except (OSError, ValueError) as exc:
+            print(f"gust_floor: {exc}", file=sys.stderr)
+            return 2
+        if not args.json:
+            print(f"held setpoint: peak {row['held_peak_m']:.3f} m; first correction acts {row['first_correction_s']:.3f} s "
+                  f"after the step; floor {row['floor_m']:.3f} m (at {row['floor_at_s']:.2f} s)")
+        print(json.dumps(row))
+        return 0
     try:
         delays = [float(x) for x in args.delays.split(",")]
         if not delays or any(not 0 <= d < 5 for d in delays):
