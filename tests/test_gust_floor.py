@@ -78,3 +78,19 @@ def test_cli_prints_json_and_refuses_a_flight_without_a_gust(tmp_path, capsys):
     assert gust_floor.main(["--tlog", str(tmp_path / "missing.tlog")]) == 2
     assert "missing.tlog" in capsys.readouterr().err
     assert gust_floor.main(["--tlog", str(path), "--jerk", "0"]) == 2
+
+
+@pytest.mark.parametrize("preset,each_way_s", [("racer", 0.5), ("arducopter", 0.1)])
+def test_no_controller_flown_offline_beats_the_shaped_floor(preset, each_way_s):
+    """The bound through the preset's shaper holds for every controller flown against it (the
+    sweeps' 6 m/s side step): on the racer at 0.5 s it is within 10 % of `daif`'s peak, so a
+    bound that is not one (the shaper's reach left out, or counted against the controller) fails."""
+    from daif_mav.sim.closed_loop import airframe_scenario, simulate_batch
+    from daif_mav.sim.sweep import WIND_CASES
+
+    row = next(r for r in gust_floor.floors(6.0, [each_way_s]) if r["airframe"] == preset)
+    assert row["shaped_floor_m"] >= row["floor_m"]
+    for controller in ("ppd", "daif", "daif+"):
+        m = simulate_batch([airframe_scenario(controller, preset, 2 * each_way_s, wind=WIND_CASES["step"],
+                                              duration_s=18.0)])[0]
+        assert m["disturbance_peak_m"] >= row["shaped_floor_m"], (controller, m["disturbance_peak_m"], row)

@@ -60,14 +60,21 @@ def held_setpoint_deviation(name: str, wind_m_s: float, horizon_s: float, t0_s: 
 
 
 def floors(wind_m_s: float, delays_s: list[float]) -> list[dict]:
+    """Per preset and delay: ``floor_m``, the deviation when the first correction can act, and
+    ``shaped_floor_m``, the same bound counting the preset's setpoint shaper (its jerk limit J:
+    max_t deviation(t) - J (t - t_first)^3 / 6, as :func:`shaped_floor` for a real flight)."""
     rows = []
     for name, af in AIRFRAMES.items():
         worst = max(delays_s)
-        dev = held_setpoint_deviation(name, wind_m_s, 2 * worst + af.dead_time_s + 0.1)
+        dev = held_setpoint_deviation(name, wind_m_s, 2 * worst + af.dead_time_s + 4.0)
+        t = np.arange(len(dev)) * H_MAX_S
+        jerk = af.horizontal.max_jerk_m_s3
         for d in delays_s:
             t_first = 2 * d + af.dead_time_s
+            reach = jerk * np.maximum(t - t_first, 0.0) ** 3 / 6.0
             rows.append({"airframe": name, "delay_each_way_s": d, "first_correction_s": t_first,
-                         "floor_m": float(dev[int(round(t_first / H_MAX_S))])})
+                         "floor_m": float(dev[int(round(t_first / H_MAX_S))]),
+                         "shaped_floor_m": float(np.max(dev - reach))})
     return rows
 
 
@@ -161,10 +168,11 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
-    print("| airframe | delay each way (s) | first correction acts (s) | floor: deviation by then (m) |")
-    print("|---|---|---|---|")
+    print("| airframe | delay each way (s) | first correction acts (s) | floor: deviation by then (m) | through the shaper (m) |")
+    print("|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['airframe']} | {r['delay_each_way_s']:g} | {r['first_correction_s']:.3f} | {r['floor_m']:.3f} |")
+        print(f"| {r['airframe']} | {r['delay_each_way_s']:g} | {r['first_correction_s']:.3f} | {r['floor_m']:.3f} "
+              f"| {r['shaped_floor_m']:.3f} |")
     print(json.dumps(rows))
     return 0
 
