@@ -13,8 +13,9 @@ Per axis group (horizontal: north, east; vertical: down), every ``h`` (<= 4 ms) 
 
 1. setpoint shaper: a_ref = clip(v_ref - v_s, +-a_max) / tau_shape; the shaped acceleration a_s
    moves towards a_ref at most j_max (jerk limit), v_s' = a_s;
-2. velocity loop: a_des = ff a_s + kp (v_s - v) + ki int(v_s - v) (integral bounded by a_max),
-   clipped to a_max (horizontal: in norm, and to the tilt limit);
+2. velocity loop: a_des = ff a_s + kp (v_s - v) + ki int(v_s - v) (integral bounded by the
+   loop's limit), clipped to it (``max_loop_accel_m_s2``, by default the shaper's a_max;
+   horizontal: in norm, and to the tilt limit);
 3. horizontal: the tilt theta = atan(a_des / g) per axis follows a first-order lag tau_att at most
    tilt_rate_max fast, thrust gives g tan(theta); vertical: the thrust acceleration follows
    a_des with the lag tau_att;
@@ -61,6 +62,16 @@ class AxisLoop:
     drag_lin_1_s: float      # linear drag (rotor drag), 1/s
     drag_quad_1_m: float = 0.0   # quadratic (body) drag, 1/m
     ff: float = 1.0          # feed-forward of the shaped acceleration
+    #: the loop output's limit (the shaper's is ``max_accel_m_s2``); None: the same. ArduCopter
+    #: limits only its setpoint shaper to WPNAV_ACCEL and its loop's output to the lean angle
+    #: (AC_PosControl: the shaper's accel_max, then the total limited by angle_max), so in a
+    #: steady wind it keeps authority beyond what the drag takes. The horizontal one is never
+    #: above the tilt limit.
+    max_loop_accel_m_s2: float | None = None
+
+    @property
+    def loop_accel_m_s2(self) -> float:
+        return self.max_accel_m_s2 if self.max_loop_accel_m_s2 is None else self.max_loop_accel_m_s2
 
 
 @dataclass(frozen=True)
@@ -153,10 +164,13 @@ class AirframePlant(StateView):
         self.att_gain = 1.0 - np.exp(-self.h / col("tau_att_s"))
         self.jerk_h = col("max_jerk_m_s3") * self.h
         self.drag_lin, self.drag_quad = col("drag_lin_1_s"), col("drag_quad_1_m")
-        self.amax_h = min(airframe.horizontal.max_accel_m_s2, GRAVITY_M_S2 * math.tan(airframe.max_tilt_rad))
+        tilt_accel = GRAVITY_M_S2 * math.tan(airframe.max_tilt_rad)
+        self.amax_h = min(airframe.horizontal.max_accel_m_s2, tilt_accel)        # the shapers'
         self.amax_z = airframe.vertical.max_accel_m_s2
+        self.loop_h = min(airframe.horizontal.loop_accel_m_s2, tilt_accel)       # the loops' outputs
+        self.loop_z = airframe.vertical.loop_accel_m_s2
         self.tilt_rate_h = airframe.max_tilt_rate_rad_s * self.h
-        self.ilim = np.array([self.amax_h] * 2 + [self.amax_z])[:k] / np.maximum(self.ki, 1e-12)
+        self.ilim = np.array([self.loop_h] * 2 + [self.loop_z])[:k] / np.maximum(self.ki, 1e-12)
         self.max_tilt = airframe.max_tilt_rad
         self.rest()
         self._inputs = CommandLine(k, self.B)
@@ -263,7 +277,7 @@ class AirframePlant(StateView):
             a_des = np.where(open_loop, np.nan_to_num(a_ff), a_des)
             self.v_s = np.where(open_loop, v, self.v_s)
             self.integ = np.where(open_loop, 0.0, self.integ)
-        a_des = _clip_h(a_des, self.amax_h, self.amax_z, k)
+        a_des = _clip_h(a_des, self.loop_h, self.loop_z, k)
         # 3. attitude (tilt per horizontal axis) and thrust lags
         tilt_des = np.arctan(a_des[:, :2] * (1.0 / GRAVITY_M_S2))
         rate = self.tilt_rate_h
@@ -351,16 +365,20 @@ def trim(plant: AirframePlant, velocity) -> None:
 _register(Airframe(
     "arducopter", "ardupilot",
     "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED, fitted "
-    "(tools/fit_airframe.py) to what tools/step_response.py --wind 6,135 measured on it: loop "
-    "gains, attitude lag and drag to its response to a 6 m/s wind step at zero velocity (RMS "
-    "residual 0.074 m/s; SITL: 0.66-0.79 m/s peak ground speed 0.62 s after the step, back under "
-    "10 % after 4.7-5.5 s), then dead time, shaper and feed-forward to its velocity steps (0.031 "
-    "m/s; SITL 1 m/s steps: 5 % at 0.22 s, 63 % at 0.72 s, 10-90 % in 0.93 s, no overshoot; "
-    "vertical 0.18 / 0.77 / 0.76 s, 8.7 % overshoot). A slow setpoint shaper (jerk 5 m/s^3, "
-    "2.5 m/s^2) in front of a lightly damped PI loop.",
+    "(tools/fit_airframe.py --replay) to what tools/step_response.py --wind 6,135 measured on it "
+    "and to six companion flights through its 6 m/s side step at 150 ms each way (ppd, daif+ and "
+    "variants), their setpoints replayed at the autopilot: RMS residual 0.037 m/s on the velocity "
+    "steps (SITL 1 m/s steps: 5 % at 0.22 s, 63 % at 0.72 s, 10-90 % in 0.93 s, no overshoot), "
+    "0.076 m/s on the wind step at zero velocity (SITL: 0.66-0.79 m/s peak ground speed 0.62 s "
+    "after the step) and 0.066 m on the flights' cross-track over the 3 s after the step. A slow "
+    "setpoint shaper (jerk 5 m/s^3, 2.5 m/s^2: PSC_JERK_XY, WPNAV_ACCEL) in front of a lightly "
+    "damped PI loop whose output only the 30 deg lean angle limits (AC_PosControl), so in the "
+    "wind it keeps authority beyond the drag's share: with the shaper's 2.5 m/s^2 as the loop's "
+    "limit too, the flights' replay was off by 0.57 m RMS.",
     dead_time_s=0.093,
-    horizontal=AxisLoop(kp_1_s=1.114, ki_1_s2=3.199, tau_att_s=0.0155, tau_shape_s=0.279, max_accel_m_s2=2.5,
-                        max_jerk_m_s3=5.0, drag_lin_1_s=0.299, drag_quad_1_m=0.0085, ff=0.964),
+    horizontal=AxisLoop(kp_1_s=1.1645, ki_1_s2=3.3681, tau_att_s=0.0569, tau_shape_s=0.3618, max_accel_m_s2=2.5,
+                        max_jerk_m_s3=5.0, drag_lin_1_s=0.2117, drag_quad_1_m=0.0216, ff=0.9605,
+                        max_loop_accel_m_s2=GRAVITY_M_S2 * math.tan(math.radians(30.0))),
     vertical=AxisLoop(kp_1_s=0.809, ki_1_s2=2.516, tau_att_s=0.115, tau_shape_s=0.326, max_accel_m_s2=2.5,
                       max_jerk_m_s3=5.0, drag_lin_1_s=0.1),
     max_tilt_rad=math.radians(30.0), max_tilt_rate_rad_s=math.radians(90.0)))

@@ -24,8 +24,10 @@ def test_documented_dead_time_and_time_constant_are_the_step_response(name):
     assert np.all(v[t < af.dead_time_s - 1e-9] == 0.0)   # nothing before the dead time
     t63 = t[np.argmax(v >= 1 - math.exp(-1))]
     assert t63 - af.dead_time_s == pytest.approx(af.dominant_time_constant_s(), abs=0.005)
-    # unequal axes: the vertical loop is not the horizontal one
-    assert abs(af.dominant_time_constant_s("vertical") / af.dominant_time_constant_s() - 1) > 0.03
+    # unequal axes: the vertical loop's step is not the horizontal one's, in its time constant or
+    # in its overshoot (real ArduCopter SITL: 0.50 / 0.59 s, 0.25 / 8.65 %)
+    h, z = af.figures(), af.figures("vertical")
+    assert abs(z["tau63_s"] / h["tau63_s"] - 1) > 0.03 or abs(z["overshoot_pct"] - h["overshoot_pct"]) > 3.0
 
 
 def test_overshoot_where_documented():
@@ -46,13 +48,38 @@ def test_acceleration_jerk_and_tilt_rate_limits_hold_on_a_large_step(name):
         a_s.append(pl.a_s[0].copy())
         thrust.append(pl.thrust[0].copy())
     tilt, a_s, thrust = map(np.array, (tilt, a_s, thrust))
-    amax = min(af.horizontal.max_accel_m_s2, GRAVITY_M_S2 * math.tan(af.max_tilt_rad))
+    # the loop's output within its limit (and the lean angle's), the shaper within its own
+    amax = min(af.horizontal.loop_accel_m_s2, GRAVITY_M_S2 * math.tan(af.max_tilt_rad))
     assert np.max(np.hypot(thrust[:, 0], thrust[:, 1])) <= amax * (1 + 1e-9)
-    assert np.max(np.abs(thrust[:, 2])) <= af.vertical.max_accel_m_s2 * (1 + 1e-9)
+    assert np.max(np.abs(thrust[:, 2])) <= af.vertical.loop_accel_m_s2 * (1 + 1e-9)
+    assert np.max(np.hypot(a_s[:, 0], a_s[:, 1])) <= af.horizontal.max_accel_m_s2 * (1 + 1e-9)
     assert np.max(np.abs(np.diff(a_s[:, :2], axis=0))) / pl.h <= af.horizontal.max_jerk_m_s3 * (1 + 1e-9)
     assert np.max(np.abs(np.diff(tilt, axis=0))) / pl.h <= af.max_tilt_rate_rad_s * (1 + 1e-9)
     # the limits bite: the large step reaches them
     assert np.max(np.hypot(thrust[:, 0], thrust[:, 1])) > 0.9 * amax
+
+
+def test_arducopter_holds_a_wind_whose_drag_is_beyond_its_shapers_limit():
+    """ArduCopter limits its setpoint shaper to WPNAV_ACCEL (2.5 m/s^2) but its loop's output only
+    to the lean angle: hovering in a 9 m/s wind (drag ~3.6 m/s^2) it stops, within drag / ki of
+    where it was (the preset's integral is its position error); with the shaper's limit on the
+    loop too (the preset before it was checked against real flights) it is blown away."""
+    from dataclasses import replace
+
+    af = AIRFRAMES["arducopter"]
+    h = af.horizontal
+    assert h.max_accel_m_s2 < h.drag_lin_1_s * 9.0 + h.drag_quad_1_m * 81.0 < h.loop_accel_m_s2
+    capped = replace(af, horizontal=replace(h, max_loop_accel_m_s2=None))
+    drift = {}
+    for name, a in (("loop", af), ("capped", capped)):
+        pl = AirframePlant(a, 2, wind=Wind(steps=(WindStep(0.5, wind_from(9.0, 90.0)),)))
+        pl.command([0.0, 0.0], 0.0)
+        for _ in range(int(12.0 / pl.h)):
+            pl.step(pl.h)
+        drift[name] = (abs(float(pl.position[1])), abs(float(pl.velocity[1])))
+    offset = (h.drag_lin_1_s * 9.0 + h.drag_quad_1_m * 81.0) / h.ki_1_s2
+    assert drift["loop"][0] < 1.1 * offset and drift["loop"][1] < 0.05    # stopped
+    assert drift["capped"][0] > 5.0 and drift["capped"][1] > 0.5    # still being blown west
 
 
 def test_wind_acts_through_drag_held_within_authority_terminal_velocity_beyond():

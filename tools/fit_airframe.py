@@ -12,11 +12,20 @@ to the steps again. Without one, drag
 stays the preset's. Prints the fitted
 parameters, the RMS residual, and the preset's figures beside the measured ones.
 
+With ``--replay``, companion flights through a wind step (their tlogs, from tools/real_sitl.py
+``--wind``) join the wind stage: each flight's setpoints are replayed into the preset at the
+instants they reached the autopilot (:mod:`flight_replay`), and the cross-track deviation over
+the 3 s after the step is fitted beside the held-setpoint wind response (residuals in m and m/s
+side by side). A step response at rest says nothing of how the loop answers a controller's
+corrections while it holds the wind; these flights do.
+
     python tools/fit_airframe.py arducopter sr-ardupilot/trace.json
+    python tools/fit_airframe.py arducopter sr-ardupilot/trace.json --replay ppd/flight.tlog daif+/flight.tlog
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from dataclasses import replace
@@ -26,6 +35,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from flight_replay import read_flight, replay  # noqa: E402
 from step_response import analyse, to_autopilot_clock, wind_events  # noqa: E402
 
 from daif_mav.sim.airframes import AirframePlant, airframe, trim  # noqa: E402
@@ -108,7 +118,17 @@ def _with(af, group: str, names, x, dead: float | None = None):
     return replace(af, **{group: loop}, **({} if dead is None else {"dead_time_s": float(dead)}))
 
 
-def fit(name: str, trace: dict) -> tuple[object, dict]:
+def replay_residuals(af, flights, wind_m_s: float, wind_from_deg: float) -> np.ndarray:
+    """Real minus replayed cross-track deviation (m) of each flight over the 3 s after its
+    wind step, every 5th substep (20 ms)."""
+    out = []
+    for f in flights:
+        _, real, sim = replay(f, af, wind_m_s, wind_from_deg)
+        out.append((real - sim)[::5])
+    return np.concatenate(out)
+
+
+def fit(name: str, trace: dict, flights=(), wind_m_s: float = 6.0, wind_from_deg: float = 135.0) -> tuple[object, dict]:
     af = airframe(name)
     report = {}
     h_steps = measured_steps(trace, "ne")
@@ -137,20 +157,43 @@ def fit(name: str, trace: dict) -> tuple[object, dict]:
             rw = min((least_squares(res_w, np.clip(x, lw, hw), bounds=(lw, hw), diff_step=0.02, max_nfev=12)
                       for x in starts), key=lambda r: r.cost)
             af = _with(af, "horizontal", W, rw.x)
-            S = ("tau_shape_s", "ff")
-
-            def res_s(x):
-                trial = _with(af, "horizontal", S, x[1:], dead=x[0])
-                return np.concatenate([s - m[3] for s, m in zip(simulate(trial, h_steps, 0), h_steps)])
-            xs = [af.dead_time_s] + [getattr(af.horizontal, p) for p in S]
-            ls_, hs_ = [0.0, 0.01, 0.0], [0.5, 1.5, 1.5]
-            r = least_squares(res_s, np.clip(xs, ls_, hs_), bounds=(ls_, hs_), diff_step=0.02, max_nfev=60)
-            af = _with(af, "horizontal", S, r.x[1:], dead=r.x[0])
             report["wind"] = {**{p: round(float(v), 4) for p, v in zip(W, rw.x)},
                               "rms_residual_m_s": round(float(np.sqrt(np.mean(rw.fun ** 2))), 4)}
+            if flights:   # everything at once: the steps, the held wind and the closed-loop flights
+                J = ("kp_1_s", "ki_1_s2", "tau_att_s", "tau_shape_s", "drag_lin_1_s", "drag_quad_1_m", "ff")
+                lj = [0.0, 0.1, 0.0, 0.005, 0.01, 0.0, 0.0, 0.0]
+                hj = [0.5, 15.0, 15.0, 0.6, 1.5, 2.0, 0.2, 1.5]
+
+                def parts(x):
+                    trial = _with(af, "horizontal", J, x[1:], dead=x[0])
+                    return (np.concatenate([s - m[3] for s, m in zip(simulate(trial, h_steps, 0), h_steps)]),
+                            (simulate_winds(trial, winds) - winds[2]).ravel(),
+                            replay_residuals(trial, flights, wind_m_s, wind_from_deg))
+
+                x0 = [af.dead_time_s] + [getattr(af.horizontal, p) for p in J]
+                before = parts(x0)
+                rj = least_squares(lambda x: np.concatenate(parts(x)), np.clip(x0, lj, hj), bounds=(lj, hj),
+                                   diff_step=0.02, max_nfev=25)
+                af = _with(af, "horizontal", J, rj.x[1:], dead=rj.x[0])
+                rms = lambda r: round(float(np.sqrt(np.mean(r ** 2))), 4)  # noqa: E731
+                report["closed_loop"] = {"flights": len(flights), "dead_time_s": round(float(rj.x[0]), 4),
+                                         **{p: round(float(v), 4) for p, v in zip(J, rj.x[1:])},
+                                         "before (steps m/s, wind m/s, flights m)": [rms(r) for r in before],
+                                         "after (steps m/s, wind m/s, flights m)": [rms(r) for r in parts(rj.x)]}
+            else:   # then dead time, shaper and feed-forward from the steps again
+                S = ("tau_shape_s", "ff")
+
+                def res_s(x):
+                    trial = _with(af, "horizontal", S, x[1:], dead=x[0])
+                    return np.concatenate([s - m[3] for s, m in zip(simulate(trial, h_steps, 0), h_steps)])
+                xs = [af.dead_time_s] + [getattr(af.horizontal, p) for p in S]
+                ls_, hs_ = [0.0, 0.01, 0.0], [0.5, 1.5, 1.5]
+                r = least_squares(res_s, np.clip(xs, ls_, hs_), bounds=(ls_, hs_), diff_step=0.02, max_nfev=60)
+                af = _with(af, "horizontal", S, r.x[1:], dead=r.x[0])
+        steps_res = np.concatenate([s - m[3] for s, m in zip(simulate(af, h_steps, 0), h_steps)])
         report["horizontal"] = {"dead_time_s": round(af.dead_time_s, 4),
                                 **{p: round(float(getattr(af.horizontal, p)), 4) for p in H_PARAMS + ("ff",)},
-                                "rms_residual_m_s": round(float(np.sqrt(np.mean(r.fun ** 2))), 4)}
+                                "rms_residual_m_s": round(float(np.sqrt(np.mean(steps_res ** 2))), 4)}
     v_steps = measured_steps(trace, "d")
     if v_steps:
         x0 = [getattr(af.vertical, p) for p in H_PARAMS]
@@ -166,13 +209,31 @@ def fit(name: str, trace: dict) -> tuple[object, dict]:
     return af, report
 
 
-def fit_report(name: str, trace: dict) -> dict:
-    af, report = fit(name, trace)
+def fit_report(name: str, trace: dict, flights=(), **wind) -> dict:
+    af, report = fit(name, trace, flights, **wind)
     report["measured"] = analyse(trace)["summary"]
     return report
 
 
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("preset")
+    p.add_argument("trace", help="tools/step_response.py's trace.json")
+    p.add_argument("--replay", nargs="*", default=[], help="tlogs of companion flights through a wind step")
+    p.add_argument("--latency", type=float, default=0.15, help="their link latency each way, s (default 0.15)")
+    p.add_argument("--wind", default="6,135", help="their wind step: SPEED,FROM_DEG (default 6,135)")
+    args = p.parse_args(argv)
+    try:
+        speed, from_deg = (float(x) for x in args.wind.split(","))
+        trace = json.loads(Path(args.trace).read_text())
+        flights = [read_flight(t, args.latency) for t in args.replay]
+        airframe(args.preset)
+    except (OSError, ValueError) as exc:
+        print(f"fit_airframe: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(fit_report(args.preset, trace, flights, wind_m_s=speed, wind_from_deg=from_deg), indent=1))
+    return 0
+
+
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
-        sys.exit(__doc__)
-    print(json.dumps(fit_report(sys.argv[1], json.loads(Path(sys.argv[2]).read_text())), indent=1))
+    sys.exit(main())

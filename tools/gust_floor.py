@@ -32,13 +32,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
-from daif_mav.sim.airframes import AIRFRAMES, H_MAX_S, AirframePlant
-from daif_mav.sim.wind import Wind, WindStep, wind_from
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from flight_replay import cross_deviation, read_flight, wind_onset  # noqa: E402
+
+from daif_mav.sim.airframes import AIRFRAMES, H_MAX_S, AirframePlant  # noqa: E402
+from daif_mav.sim.wind import Wind, WindStep, wind_from  # noqa: E402
 
 
 def held_setpoint_deviation(name: str, wind_m_s: float, horizon_s: float, t0_s: float = 1.0) -> np.ndarray:
@@ -78,56 +81,28 @@ def floors(wind_m_s: float, delays_s: list[float]) -> list[dict]:
     return rows
 
 
-def held_response(tlog: str, onset_m_s: float = 0.1) -> dict:
-    """The cross-track deviation after a wind step in a flight that held its setpoint: the
-    vehicle-time samples of LOCAL_POSITION_NED (time_boot_ms), the path's direction taken from
-    the setpoints' velocity (the path's, when they hold), the onset where the velocity across it first departs by more
-    than ``onset_m_s`` from its mean over the 2 s before."""
-    from pymavlink import mavutil
-
-    if not os.path.isfile(tlog):
-        raise ValueError(f"{tlog}: no such file")
-    log = mavutil.mavlink_connection(tlog)
-    rows, sent = [], []
-    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "SET_POSITION_TARGET_LOCAL_NED"])) is not None:
-        if m.get_type() == "LOCAL_POSITION_NED":
-            rows.append((m.time_boot_ms / 1000.0, m.x, m.y, m.vx, m.vy))
-        else:
-            sent.append((m.vx, m.vy))
-    if len(rows) < 200:
-        raise ValueError(f"{tlog}: {len(rows)} LOCAL_POSITION_NED samples, too few for a flight")
-    a = np.array(sorted(set(rows)))
-    t, p, v = a[:, 0], a[:, 1:3], a[:, 3:5]
-    tangent = np.median(np.array(sent), axis=0) if sent else np.zeros(2)
-    if np.linalg.norm(tangent) < 0.2:
-        raise ValueError(f"{tlog}: no path flown (the setpoints' median speed is below 0.2 m/s)")
-    tangent /= np.linalg.norm(tangent)
-    normal = np.array([-tangent[1], tangent[0]])
-    v_cross, p_cross = v @ normal, p @ normal
-    for i in range(len(t)):
-        before = (t < t[i]) & (t >= t[i] - 2.0)
-        if t[i] - t[0] < 2.0 or before.sum() < 20:
-            continue
-        base = float(np.mean(v_cross[before]))
-        if abs(v_cross[i] - base) > onset_m_s:
-            break
-    else:
-        raise ValueError(f"{tlog}: no wind step found (the cross velocity never departs by {onset_m_s} m/s)")
-    i_seen, i_on = i, i - 1
-    e = p_cross - p_cross[i_on] - base * (t - t[i_on])   # the drift before the step removed
-    return {"t_s": t - t[i_on], "deviation_m": e, "seen_s": float(t[i_seen] - t[i_on])}
+def held_response(tlog: str, latency_s: float = 0.15) -> dict:
+    """The cross-track deviation after a wind step in a flight that held its setpoint
+    (:mod:`flight_replay`: the vehicle's samples on its clock, the onset where the velocity
+    across the path first departs, the drift before it removed)."""
+    flight = read_flight(tlog, latency_s)
+    i_on, i_seen = wind_onset(flight)
+    t = flight["t_s"]
+    return {"t_s": t - t[i_on], "deviation_m": cross_deviation(flight, i_on), "seen_s": float(t[i_seen] - t[i_on])}
 
 
-def shaped_floor(held: dict, latency_s: float, jerk_m_s3: float) -> dict:
+def shaped_floor(held: dict, latency_s: float, jerk_m_s3: float, dead_time_s: float = 0.0) -> dict:
     """max_t (|e(t)| - J (t - t_c)^3 / 6): the peak no controller beats through a jerk-limited
-    setpoint shaper, t_c = the first sample showing the gust + the round trip."""
+    setpoint shaper, t_c = the first sample showing the gust + the round trip (+ the
+    autopilot's own dead time, if given)."""
     t, e = held["t_s"], np.abs(held["deviation_m"])
-    t_c = held["seen_s"] + 2.0 * latency_s
+    t_c = held["seen_s"] + 2.0 * latency_s + dead_time_s
     after = t >= 0.0
     reach = jerk_m_s3 * np.maximum(t - t_c, 0.0) ** 3 / 6.0
     bound = np.where(after, e - reach, -np.inf)
     i = int(np.argmax(bound))
-    return {"latency_each_way_s": latency_s, "jerk_m_s3": jerk_m_s3, "first_correction_s": round(t_c, 3),
+    return {"latency_each_way_s": latency_s, "jerk_m_s3": jerk_m_s3, "dead_time_s": dead_time_s,
+            "first_correction_s": round(t_c, 3),
             "held_peak_m": round(float(e[after].max()), 4), "floor_m": round(float(bound[i]), 4),
             "floor_at_s": round(float(t[i]), 3)}
 
@@ -142,13 +117,16 @@ def main(argv=None) -> int:
     p.add_argument("--latency", type=float, default=0.15, help="with --tlog: link delay each way, s (default 0.15)")
     p.add_argument("--jerk", type=float, default=5.0,
                    help="with --tlog: the shaper's jerk limit, m/s^3 (ArduCopter PSC_JERK_XY, default 5)")
+    p.add_argument("--dead-time", type=float, default=0.0,
+                   help="with --tlog: the autopilot's dead time from a setpoint's arrival to its first effect, s "
+                        "(default 0: the floor gives it none)")
     args = p.parse_args(argv)
     if args.tlog is not None:
-        if not (0 <= args.latency < 5 and args.jerk > 0):
-            print("gust_floor: --latency must be in [0, 5) s and --jerk > 0", file=sys.stderr)
+        if not (0 <= args.latency < 5 and args.jerk > 0 and 0 <= args.dead_time < 5):
+            print("gust_floor: --latency and --dead-time must be in [0, 5) s and --jerk > 0", file=sys.stderr)
             return 2
         try:
-            row = shaped_floor(held_response(args.tlog), args.latency, args.jerk)
+            row = shaped_floor(held_response(args.tlog, args.latency), args.latency, args.jerk, args.dead_time)
         except (OSError, ValueError) as exc:
             print(f"gust_floor: {exc}", file=sys.stderr)
             return 2
