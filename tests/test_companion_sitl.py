@@ -32,7 +32,9 @@ def flight(controller="daif", latency_s=0.15, autopilot="px4", setpoint="velocit
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 @pytest.mark.parametrize("setpoint", ["velocity", "acceleration"])
 def test_takes_off_and_tracks_the_line(autopilot, setpoint):
-    f = flight(autopilot=autopilot, setpoint=setpoint)
+    # at 4x: at 8x a loaded host's 55 ms stall of the clock's TIMESYNC exchange read as 0.44 s
+    # of one-way delay (0.59 s measured against 0.15 s)
+    f = flight(autopilot=autopilot, setpoint=setpoint, speedup=4.0)
     m = f.metrics
     truth = f.emulator.truth()
     assert truth.armed and -truth.position[2] > 4.0          # airborne at the 5 m altitude
