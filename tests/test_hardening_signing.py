@@ -185,7 +185,9 @@ def _attacked_flight(tmp_path, signed: bool):
     key = KEY_HEX if signed else None
     tlog = str(tmp_path / "companion.tlog")
     cfg = CompanionConfig(arm=True, duration=14.0, quiet=True, tlog=tlog, signing_key=key).validate()
-    emu = EmulatorConfig(autopilot="px4", speedup=6.0, seed=3, arm_delay_s=1.0,
+    # at 3x: at 6x the attack's 3 ms send loop on a loaded 2-core host stalled the companion's
+    # loop long enough for its catch-up to fly 1.6 m/s east (its own setpoints, not the attacker's)
+    emu = EmulatorConfig(autopilot="px4", speedup=3.0, seed=3, arm_delay_s=1.0,
                          link=LinkParams(latency_up_s=0.05, latency_down_s=0.05), signing_key=key)
     stats = {"modes": set(), "disarmed": False}
     f = asyncio.run(asyncio.wait_for(
