@@ -185,8 +185,8 @@ def _attacked_flight(tmp_path, signed: bool):
     key = KEY_HEX if signed else None
     tlog = str(tmp_path / "companion.tlog")
     cfg = CompanionConfig(arm=True, duration=14.0, quiet=True, tlog=tlog, signing_key=key).validate()
-    # at 3x: at 6x the attack's 3 ms send loop on a loaded 2-core host stalled the companion's
-    # loop long enough for its catch-up to fly 1.6 m/s east (its own setpoints, not the attacker's)
+    # at 3x: at 6x, with the host at load 2.5 on 2 cores (the attack sends every 3 ms of wall
+    # time), one run flew 1.59 m/s east; at 3x under the same load it passed twice
     emu = EmulatorConfig(autopilot="px4", speedup=3.0, seed=3, arm_delay_s=1.0,
                          link=LinkParams(latency_up_s=0.05, latency_down_s=0.05), signing_key=key)
     stats = {"modes": set(), "disarmed": False}
