@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 from daif_mav.link import free_udp_port
+from daif_mav.sim.wind import wind_from
 
 HOME = "-35.363261,149.165230,584,353"
 
@@ -242,8 +243,9 @@ def main() -> int:
     p.add_argument("--takeover-after", type=float, default=None,
                    help="the operator switches to RTL this many seconds after tracking starts")
     p.add_argument("--interrupt-after", type=float, default=None, help="Ctrl-C the companion after this many s of tracking")
-    p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S: ArduCopter SIM_WIND_* step at AT_S of tracking "
-                   "(the speed asked for at every altitude: SIM_WIND_T 1, SIM_WIND_TC 0.1)")
+    p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S: a wind step at AT_S of tracking: ArduCopter's "
+                   "SIM_WIND_* (the speed asked for at every altitude: SIM_WIND_T 1, SIM_WIND_TC 0.1), PX4 SIH's "
+                   "SIH_WIND_N / SIH_WIND_E")
     p.add_argument("--operator-flies", action="store_true",
                    help="the companion runs without --arm: the operator's client arms, takes off and hands over")
     p.add_argument("--start-delay", type=float, default=1.5, help="companion starts this long after SITL (s)")
@@ -311,11 +313,12 @@ def main() -> int:
         if args.wind:
             speed, direction, at = (float(v) for v in args.wind.split(","))
             actions.append((at, "wind"))
-            # the wind asked for, as a step: SITL's default SIM_WIND_T scales the speed by
-            # sqrt(altitude / 60 m) below 60 m (6 m/s is ~1.7 m/s at 5 m) and SIM_WIND_TC slews
-            # it in over seconds
-            operator.param_set("SIM_WIND_T", 1)
-            operator.param_set("SIM_WIND_TC", 0.1)
+            if args.autopilot == "ardupilot":
+                # the wind asked for, as a step: SITL's default SIM_WIND_T scales the speed by
+                # sqrt(altitude / 60 m) below 60 m (6 m/s is ~1.7 m/s at 5 m) and SIM_WIND_TC
+                # slews it in over seconds
+                operator.param_set("SIM_WIND_T", 1)
+                operator.param_set("SIM_WIND_TC", 0.1)
         actions.sort()
         deadline = time.time() + 400 + args.duration
         while companion.poll() is None and time.time() < deadline:
@@ -331,9 +334,14 @@ def main() -> int:
                     operator.command(176, 1, main_mode, sub)  # MAV_CMD_DO_SET_MODE
                 elif what == "interrupt":
                     companion.send_signal(signal.SIGINT)
-                elif what == "wind":
+                elif what == "wind" and args.autopilot == "ardupilot":
                     operator.param_set("SIM_WIND_DIR", direction)
                     operator.param_set("SIM_WIND_SPD", speed)
+                    result["wind_set_at_tracking_s"] = round(time.time() - t_track, 2)
+                elif what == "wind":   # SIH: the air's velocity, NED (from FROM_DEG: blowing the other way)
+                    vn, ve, _ = wind_from(speed, direction)
+                    operator.param_set("SIH_WIND_N", vn)
+                    operator.param_set("SIH_WIND_E", ve)
                     result["wind_set_at_tracking_s"] = round(time.time() - t_track, 2)
         if companion.poll() is None:
             companion.send_signal(signal.SIGINT)
