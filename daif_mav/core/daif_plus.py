@@ -225,20 +225,23 @@ class DAIFPlusController(DAIFController):
         return gains
 
     # -- the joint quadratic F(x, d) = 1/2 z^T H z - r^T z ------------------------------------
-    def _G(self, h: float) -> np.ndarray:
+    def _G(self, h) -> np.ndarray:
+        """G(h) (n, k) for a float h, one per row (B, n, k) for per-row steps h (B,)."""
         k = self.model.n_axes
         g2, g1 = accel_gains(self.model, h)
+        if isinstance(h, np.ndarray):
+            return np.concatenate((g2[:, :, None] * np.eye(k), g1[:, :, None] * np.eye(k)), axis=1)
         return np.vstack([g2 * np.eye(k), g1 * np.eye(k)])
 
-    def _hessian(self, dt: float, pi_state: np.ndarray, pi_obs: np.ndarray, rw_factor=1.0):
+    def _hessian(self, dt, pi_state: np.ndarray, pi_obs: np.ndarray, rw_factor=1.0):
         """(G, H, H^-1, e^{-K H dt} or None, Pi_d) for a step dt and the given precisions: one H
         for precisions (n,), (p,) and a float factor, one per row for (B, n), (B, p), (B,) or
-        per axis (B, k)."""
+        per axis (B, k); ``dt`` a float, or (B,) per-row steps with per-row precisions."""
         n, k, C = self.model.n, self.model.n_axes, self.model.C
         cfg = self.config
         G = self._G(dt)
         g2, g1 = accel_gains(self.model, dt)
-        pi_d = 1.0 / (cfg.disturbance_rw * rw_factor * dt)
+        pi_d = 1.0 / (cfg.disturbance_rw * rw_factor * _col(dt))
         rows = pi_state.shape[:-1]
         H = np.zeros(rows + (n + k, n + k))
         H[..., :n, :n] = pi_state[..., :, None] * np.eye(n) + (C.T * pi_obs[..., None, :]) @ C  # C is 0/1
@@ -258,7 +261,7 @@ class DAIFPlusController(DAIFController):
             sk = np.sqrt(K)
             slow = np.linalg.eigvalsh(sk[:, None] * H * sk[None, :]).min(axis=-1) * dt < 36.0
             if np.any(slow):
-                E = expm(-(K[:, None] * H) * dt)
+                E = expm(-(K[:, None] * H) * (dt[:, None, None] if isinstance(dt, np.ndarray) else dt))
                 slow = slow & (np.abs(E).max(axis=(-2, -1)) >= 1e-15)
                 if not np.any(slow):
                     E = None
@@ -331,7 +334,9 @@ class DAIFPlusController(DAIFController):
         pi_d = 1.0 / (cfg.disturbance_rw * self.rw_axes * _col(dt))      # (B, k)
         x, d, slow = self._joint_optimum(mu0, y, d_prev, dt, pi_d)
         if not cfg.closed_form and any_true(slow):                          # exact flow step
-            E = self._hessian(float(np.ravel(dt)[0]), self.pi_state, self.pi_obs, self.rw_axes)[3]
+            # one step for the batch, or each row's own (rows on their own clocks)
+            same = not isinstance(dt, np.ndarray) or all_true(dt == dt[0])
+            E = self._hessian(float(np.ravel(dt)[0]) if same else dt, self.pi_state, self.pi_obs, self.rw_axes)[3]
             if E is not None:
                 z_star = np.concatenate([x, d], axis=1)
                 z = z_star + _matvec(E, np.concatenate([self.belief, d_prev], axis=1) - z_star)

@@ -1,0 +1,224 @@
+"""daif+ as behaviour, second pass (issue 12, mutation round 4): the exact flow step wherever
+Gershgorin's bound on its rate is loose (so that only the exact eigenvalues tell a slow flow from a
+converged one), rows on their own clocks and position-only rows as the rows alone, learned
+precisions that stop at their upper bound, the delay bank's hysteresis, warm-up, lagged plant and
+batch rows, and the explained gate's significance floor and calm-wander EWMA."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from daif_mav.core import AxisModel
+from daif_mav.core.daif_plus import DAIFPlusConfig, DAIFPlusController, DelayBank
+
+from test_core_daif_plus_bite import _explained_gate, _flips, _joint_step, _target
+
+# Flows whose smallest rate is under 36 / dt (not converged within a 10 ms step) while the rows
+# of K^1/2 H K^1/2 are dominated by one stiff block: Gershgorin's bound is far below the rate,
+# and only its off-diagonal sums (or the exact eigenvalues) say "slow".
+LOOSE_BOUND = {
+    "stiff state prior, fast d": dict(state_var=1e-5, obs_var=1e-3, disturbance_rw=1e3, kappa_d=5e3),
+    "stiff state prior, slow belief": dict(state_var=1e-5, obs_var=1e-3, disturbance_rw=1e3,
+                                           kappa_x=0.5, kappa_d=1e5),
+    "stiff senses, slow belief": dict(state_var=1e-3, obs_var=1e-5, disturbance_rw=1e3,
+                                      kappa_x=0.5, kappa_d=5e3),
+    "stiff everything, slow everything": dict(state_var=1e-5, obs_var=1e-5, disturbance_rw=1e-3,
+                                              kappa_x=0.01, kappa_d=0.01),
+    "vague precisions, stiff d": dict(state_var=100.0, obs_var=100.0, disturbance_rw=1e-3,
+                                      kappa_x=100.0, kappa_d=5.0),
+}
+
+
+@pytest.mark.parametrize("case", list(LOOSE_BOUND))
+def test_the_flow_step_is_exact_where_the_rate_bound_is_loose(case):
+    """z+ = z* + e^{-K H dt} (z - z*) from the last belief, against scipy's expm, for flows whose
+    slowest mode only the exact eigenvalues (not the diagonal of K H) reveal."""
+    cfg = DAIFPlusConfig(adapt_disturbance=False, **LOOSE_BOUND[case])
+    dt = 0.01
+    ctrl, before, H, r, G, mu0 = _joint_step(0.0, "pv", cfg, dt)
+    K = np.concatenate([np.full(4, cfg.kappa_x), np.full(2, cfg.kappa_d)])
+    KH = K[:, None] * H
+    assert np.linalg.eigvals(KH).real.min() * dt < 36.0             # slow: not converged in the step
+    z_star = np.linalg.solve(H, r)
+    z0 = np.concatenate([before["x"], before["d"]])
+    z = z_star + expm(-KH * dt) @ (z0 - z_star)
+    it = ctrl.internals
+    np.testing.assert_allclose(it.belief, z[:4], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(it.disturbance, z[4:], rtol=1e-9, atol=1e-12)
+    assert not np.allclose(z, z_star, rtol=1e-7, atol=1e-10)          # the flow shows, beyond the tolerance
+
+
+def test_rows_on_their_own_clocks_step_each_slow_flow_as_the_row_alone():
+    """Rows whose steps differ (10 ms and 20 ms), each flow too slow to converge within its step:
+    each row's e^{-K H dt} is taken over its own dt. (A bug found by mutation testing: every row
+    was stepped over row 0's dt.)"""
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_disturbance=False, disturbance_rw=50.0, kappa_x=0.5, kappa_d=30.0)
+    B = 2
+    bat = DAIFPlusController(model, cfg, batch=B)
+    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    rng = np.random.default_rng(3)
+    t, dts = np.zeros(B), np.array([0.01, 0.02])
+    target = _target([1.0, -0.5, 0.2, 0.1])
+    for _ in range(4):
+        ys = rng.normal(scale=0.3, size=(B, 4))
+        ub = bat.step(t, ys, t + 0.1, target)
+        for r in range(B):
+            np.testing.assert_allclose(ub[r], alone[r].step(float(t[r]), ys[r], float(t[r]) + 0.1, target),
+                                       rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(bat.d[r], alone[r].d[0], rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(bat.belief[r], alone[r].belief[0], rtol=1e-12, atol=1e-12)
+        t = t + dts
+
+
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_a_batch_of_position_only_flights_is_the_rows_alone(closed_form):
+    model = AxisModel(2, 0.4, measure="p")
+    cfg = DAIFPlusConfig(closed_form=closed_form, disturbance_rw=50.0)
+    B = 3
+    bat = DAIFPlusController(model, cfg, batch=B)
+    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    rng = np.random.default_rng(5)
+    target = _target([1.0, -0.5, 0.2, 0.1])
+    for i in range(4):
+        t = 0.01 * i
+        ys = rng.normal(scale=0.2, size=(B, 2))
+        ub = bat.step(np.full(B, t), ys, np.full(B, t + 0.1), target)
+        for r in range(B):
+            np.testing.assert_allclose(ub[r], alone[r].step(t, ys[r], t + 0.1, target), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(bat.belief[r], alone[r].belief[0], rtol=1e-12, atol=1e-12)
+    assert not np.allclose(bat.belief[0], bat.belief[1])
+
+
+def test_precisions_learned_from_vanishing_errors_grow_up_to_their_bound_not_beyond():
+    """At rest on a still target every prediction error is 0: each EWMA variance decays by
+    (1 - w) a step, its precision grows by 1 / (1 - w) until configured * bound holds it."""
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_precision=True, adapt_time_s=0.05, precision_bound=3.0, closed_form=True)
+    ctrl = DAIFPlusController(model, cfg)
+    P_s, P_o = ctrl.prec.state.copy(), ctrl.prec.obs.copy()
+    w = 1.0 - math.exp(-0.01 / 0.05)
+    target = _target(np.zeros(4))
+    ctrl.step(0.0, np.zeros(4), 0.1, target)
+    for n in range(1, 10):
+        ctrl.step(0.01 * n, np.zeros(4), 0.01 * n + 0.1, target)
+        grown = (1.0 - w) ** -n
+        np.testing.assert_allclose(ctrl.pi_state[0], P_s * min(grown, 3.0), rtol=1e-12)
+        np.testing.assert_allclose(ctrl.pi_obs[0], P_o * min(grown, 3.0), rtol=1e-12)
+    assert (1.0 - w) ** -9 > 3.0                                      # the bound was reached
+
+
+def _still_bank(margin: float | None = None) -> DelayBank:
+    """A bank past its warm-up whose commands and measurements are all zero: every hypothesis'
+    error is 0, each score only decays (their ratios stay)."""
+    cfg = DAIFPlusConfig(delay_warmup_s=0.0, delay_max_s=0.05,
+                         **({} if margin is None else {"delay_switch_margin": margin}))
+    return DelayBank(AxisModel(1, 0.0), np.array([1e3]), 0.01, [0.02], cfg)
+
+
+@pytest.mark.parametrize("margin, better, switches", [(None, 0.97, False), (None, 0.90, True),
+                                                      (0.0, 0.97, True), (0.2, 0.90, False)])
+def test_the_delay_bank_switches_only_to_a_lag_scoring_the_margin_better(margin, better, switches):
+    bank = _still_bank(margin)
+    assert bank.lag.tolist() == [2]
+    bank.S[:, 0] = 1.0
+    bank.S[3, 0] = better                                             # lag 3 a little better than 2
+    zero = np.zeros((1, 2))
+    bank.advance(0.01, zero, zero, np.zeros((1, 1)))
+    assert bank.lag.tolist() == ([3] if switches else [2])
+
+
+def _lagged_velocities(model: AxisModel, dt: float, lags, steps: int, seed: int):
+    """Commands (steps, B) and the velocities (steps + 1, B) of v' = -lam v + b u(t - m dt)
+    sampled every dt, each row's command acting ``lags[r]`` steps late."""
+    e, g1, _ = model.gains(dt)
+    u = np.random.default_rng(seed).normal(size=(steps, len(lags)))
+    v = np.zeros((steps + 1, len(lags)))
+    for i in range(1, steps + 1):
+        for r, m in enumerate(lags):
+            late = u[i - 1 - m, r] if i - 1 - m >= 0 else 0.0
+            v[i, r] = e * v[i - 1, r] + g1 * model.b * late
+    return u, v
+
+
+def _fly_bank(bank: DelayBank, u, v, steps: int) -> list:
+    """The bank through the flight (no disturbance); its lags after each step."""
+    B = u.shape[1]
+    bank.U[0] = u[0][:, None]
+    lags = []
+    for i in range(1, steps):
+        y = np.stack([np.zeros(B), v[i]], axis=1)
+        y_prev = np.stack([np.zeros(B), v[i - 1]], axis=1)
+        bank.advance(bank.dt, y, y_prev, np.zeros((B, 1)))
+        bank.push(u[i][:, None])
+        lags.append(bank.lag.tolist())
+    return lags
+
+
+@pytest.mark.parametrize("lag_s", [0.4, 2.0])
+def test_the_true_lag_explains_a_first_order_plant_exactly(lag_s):
+    """Velocities of a first-order plant (input gain b = 1 / lag, not 1): the hypothesis of the
+    true lag predicts each step's velocity exactly (its score stays 0 to rounding), the others
+    do not, and the bank settles on it."""
+    dt, m = 0.01, 4
+    model = AxisModel(1, lag_s)
+    assert model.b != 1.0
+    cfg = DAIFPlusConfig(delay_max_s=0.06, delay_warmup_s=0.05, delay_score_time_s=0.02)
+    bank = DelayBank(model, np.array([1e3]), dt, [0.02], cfg)
+    u, v = _lagged_velocities(model, dt, [m], 100, seed=7)
+    assert _fly_bank(bank, u, v, 100)[-1] == [m]
+    allowed = np.isfinite(bank.pen[:, 0])
+    others = allowed & (np.arange(bank.M) != m)
+    assert bank.S[m, 0] < 1e-12 * bank.S[others, 0].min()
+
+
+def test_each_row_of_a_delay_bank_finds_its_own_lag():
+    dt = 0.01
+    cfg = DAIFPlusConfig(delay_max_s=0.06, delay_warmup_s=0.05, delay_score_time_s=0.02)
+    model = AxisModel(1, 0.0)
+    bank = DelayBank(model, np.array([1e3]), dt, [0.03, 0.03, 0.03], cfg)
+    u, v = _lagged_velocities(model, dt, [1, 5, 3], 150, seed=9)
+    assert _fly_bank(bank, u, v, 150)[-1] == [1, 5, 3]
+
+
+def test_the_delay_bank_holds_the_prior_through_the_warm_up_and_switches_at_its_end():
+    """Warm-up 4 steps (1/64 s steps, exact in binary): the prior lag (3) for three steps, the
+    evidence's lag (1) from the fourth."""
+    dt = 1.0 / 64.0
+    cfg = DAIFPlusConfig(delay_max_s=6 * dt, delay_warmup_s=4 * dt, delay_score_time_s=dt / 10.0)
+    model = AxisModel(1, 0.0)
+    bank = DelayBank(model, np.array([1e3]), dt, [3 * dt], cfg)
+    u, v = _lagged_velocities(model, dt, [1], 10, seed=3)
+    lags = _fly_bank(bank, u, v, 10)
+    assert lags[:3] == [[3]] * 3 and lags[3:] == [[1]] * 6
+
+
+def test_a_small_flip_with_no_calm_wander_is_significant():
+    """With no calm wander learned (variance 0) any d beyond 1e-3 m/s^2 is significant: three
+    sign flips of 0.01 m/s^2 quarter the axis' cap."""
+    _, gate = _explained_gate()
+    assert gate.d_var.tolist() == [[0.0, 0.0]]
+    seq = [(10.0 + 0.5 * i, [[0.0, 0.01 * (-1) ** i]]) for i in range(4)]
+    assert _flips(gate, seq) == [[1.0, 0.25]]
+
+
+def test_the_calm_wander_of_d_is_an_ewma_over_the_steps():
+    """Two calm steps (the innovation exactly what d explains: z = 0): d's calm variance is the
+    EWMA of d_prev^2 with weight 1 - e^{-dt / calm time}, step after step."""
+    ctrl, gate = _explained_gate()
+    dt = 0.02
+    wv = 1.0 - math.exp(-dt / 5.0)
+    _, g1, _ = ctrl.model.gains(dt)
+    want = np.zeros(2)
+    for d_prev in ([0.5, -2.0], [1.0, 0.3], [-0.2, 0.0]):
+        d_prev = np.array([d_prev])
+        mu0 = ctrl.belief.copy()
+        y = mu0.copy()
+        y[:, 2:] += g1 * d_prev                                       # nu = 0
+        gate.factors(y, mu0, d_prev, dt)
+        want = want + wv * (d_prev[0] ** 2 - want)
+        np.testing.assert_allclose(gate.d_var[0], want, rtol=1e-12)
