@@ -222,3 +222,174 @@ def test_the_calm_wander_of_d_is_an_ewma_over_the_steps():
         gate.factors(y, mu0, d_prev, dt)
         want = want + wv * (d_prev[0] ** 2 - want)
         np.testing.assert_allclose(gate.d_var[0], want, rtol=1e-12)
+
+
+# -- the configuration ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["disturbance_rw", "kappa_d", "adapt_time_s", "delay_score_time_s",
+                                  "disturbance_adapt_time_s", "disturbance_adapt_power"])
+def test_a_rate_or_time_that_must_be_positive_is_refused_naming_it(name):
+    with pytest.raises(ValueError, match=rf"^{name} must be > 0, got 0\.0$"):
+        DAIFPlusConfig(**{name: 0.0})
+
+
+@pytest.mark.parametrize("name", ["disturbance_rw_max_factor", "precision_bound"])
+def test_a_bound_below_one_is_refused_and_one_holds_the_configured_value(name):
+    with pytest.raises(ValueError, match=rf"^{name} must be >= 1, got 0\.9$"):
+        DAIFPlusConfig(**{name: 0.9})
+    assert getattr(DAIFPlusConfig(**{name: 1.5}), name) == 1.5
+    # a bound of exactly 1: the inflation, or the learned precisions, held at the configured value
+    cfg = DAIFPlusConfig(**{name: 1.0, "adapt_precision": True, "disturbance_adapt_time_s": 0.01})
+    ctrl = DAIFPlusController(AxisModel(2, 0.4), cfg)
+    target = _target(np.zeros(4))
+    for i, y in enumerate([np.zeros(4), np.array([0.0, 0.1, 2.0, -3.0]), np.array([0.05, 0.1, 4.0, -1.0])]):
+        ctrl.step(0.01 * i, y, 0.01 * i + 0.1, target)
+    if name == "precision_bound":
+        assert ctrl.pi_obs[0].tolist() == ctrl.prec.obs.tolist()
+        assert ctrl.pi_state[0].tolist() == ctrl.prec.state.tolist()
+        assert ctrl.rw_factor[0] > 1.0
+    else:
+        assert ctrl.rw_factor[0] == 1.0 and not np.array_equal(ctrl.pi_obs[0], ctrl.prec.obs)
+
+
+def test_delay_inference_without_velocities_is_refused_saying_so():
+    with pytest.raises(ValueError, match=r"^infer_delay needs velocity measurements \(measure='pv'\)$"):
+        DAIFPlusController(AxisModel(2, 0.4, measure="p"), DAIFPlusConfig(infer_delay=True))
+
+
+# -- the variance gate's rest level ---------------------------------------------------------------
+
+def test_the_variance_gates_rest_level_is_the_learned_velocity_precision():
+    """With learned precisions the innovation's rest variance is 4/3 of the mean learned
+    velocity variance (the positions' do not enter): one gate step from a known ratio."""
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_precision=True, adapt_time_s=0.02, disturbance_adapt_time_s=0.03,
+                         disturbance_adapt_power=2.0, disturbance_rw_max_factor=1e9, closed_form=True)
+    ctrl = DAIFPlusController(model, cfg)
+    target = _target(np.zeros(4))
+    for i, y in enumerate([np.zeros(4), np.array([0.2, -0.1, 0.05, 0.0]), np.array([0.3, -0.1, 0.06, 0.01])]):
+        ctrl.step(0.01 * i, y, 0.01 * i + 0.1, target)
+    var_v = 1.0 / ctrl.pi_obs[0, 2:]
+    assert not np.allclose(1.0 / ctrl.pi_obs[0, :2], var_v, rtol=0.1)   # positions learned apart
+    gate, ratio = ctrl._gate, float(ctrl._gate.ratio[0])
+    dt, d_prev = 0.01, np.array([[0.3, -0.2]])
+    mu0 = np.array([[0.0, 0.0, 0.1, -0.05]])
+    y = np.array([[0.0, 0.0, 0.25, 0.1]])
+    f = gate.factors(y, mu0, d_prev, dt)
+    g1 = (1.0 - math.exp(-dt / 0.4)) * 0.4
+    nu = y[0, 2:] - mu0[0, 2:] - g1 * d_prev[0]
+    w = 1.0 - math.exp(-dt / 0.03)
+    want_ratio = ratio + w * (nu @ nu / (2 * (4.0 / 3.0) * var_v.mean()) - ratio)
+    assert gate.ratio[0] == pytest.approx(want_ratio, rel=1e-12)
+    assert f[0].tolist() == pytest.approx([max(want_ratio, 1.0) ** 2.0] * 2, rel=1e-12)
+
+
+def test_a_batch_learning_its_precisions_under_moving_disturbances_is_the_rows_alone():
+    """Rows whose learned velocity precisions differ, each gate inflating its own random walk."""
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_precision=True, adapt_time_s=0.05, disturbance_adapt_time_s=0.02,
+                         disturbance_rw_max_factor=1e9)
+    B = 2
+    bat = DAIFPlusController(model, cfg, batch=B)
+    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    rng = np.random.default_rng(11)
+    target = _target(np.zeros(4))
+    for i in range(5):
+        t = 0.01 * i
+        ys = rng.normal(scale=[[0.05], [0.6]], size=(B, 4))
+        ub = bat.step(np.full(B, t), ys, np.full(B, t + 0.1), target)
+        for r in range(B):
+            np.testing.assert_allclose(ub[r], alone[r].step(t, ys[r], t + 0.1, target), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(bat.rw_factor[r], alone[r].rw_factor[0], rtol=1e-12)
+            np.testing.assert_allclose(bat.d[r], alone[r].d[0], rtol=1e-12, atol=1e-12)
+    assert bat.rw_factor.min() > 1.0 and bat.rw_factor[1] > 2.0 * bat.rw_factor[0]   # inflated, each its own
+
+
+def test_a_position_only_flight_steps_without_numpy_warnings():
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ctrl = DAIFPlusController(AxisModel(2, 0.4, measure="p"), DAIFPlusConfig(adapt_precision=True))
+        for i in range(3):
+            ctrl.step(0.01 * i, np.array([0.1 * i, -0.05 * i]), 0.01 * i + 0.1, _target(np.zeros(4)))
+
+
+# -- internals, the first step, the literal Phi ---------------------------------------------------
+
+def test_a_batchs_internals_and_free_energy_are_each_rows_own():
+    model = AxisModel(2, 0.4)
+    cfg = DAIFPlusConfig(adapt_precision=True, adapt_time_s=0.05, disturbance_adapt_time_s=0.02)
+    B = 2
+    bat = DAIFPlusController(model, cfg, batch=B)
+    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    rng = np.random.default_rng(12)
+    target = _target([0.5, 0.0, 0.0, 0.0])
+    h = np.array([0.1, 0.25])
+    for i in range(4):
+        t = 0.01 * i
+        ys = rng.normal(scale=[[0.05], [0.6]], size=(B, 4))
+        bat.step(np.full(B, t), ys, t + h, target)
+        for r in range(B):
+            alone[r].step(t, ys[r], t + h[r], target)
+    it = bat.internals
+    assert it.pi_obs.shape == (B, 4) and it.rw_factor.shape == (B,) and it.horizon_s.shape == (B,)
+    for r in range(B):
+        one = alone[r].internals
+        assert isinstance(one.rw_factor, float) and isinstance(one.horizon_s, float)
+        np.testing.assert_allclose(it.pi_obs[r], one.pi_obs, rtol=1e-12)
+        np.testing.assert_allclose(it.pi_state[r], one.pi_state, rtol=1e-12)
+        assert it.rw_factor[r] == pytest.approx(one.rw_factor, rel=1e-12)
+        assert it.horizon_s[r] == pytest.approx(one.horizon_s, rel=1e-12)
+        for term in ("state", "sensory", "control"):
+            assert getattr(it.free_energy, term)[r] == pytest.approx(getattr(one.free_energy, term), rel=1e-9)
+    assert it.rw_factor[1] != pytest.approx(it.rw_factor[0], rel=1e-3)
+
+
+def test_one_flight_reports_plain_numbers_when_its_times_are_arrays():
+    ctrl = DAIFPlusController(AxisModel(2, 0.4))
+    for i in range(2):
+        t = np.array([0.01 * i])
+        ctrl.step(t, np.array([0.0, 0.0, 0.3 * i, 0.0]), t + 0.1, _target(np.zeros(4)))
+    it = ctrl.internals
+    assert isinstance(it.horizon_s, float) and it.horizon_s == pytest.approx(0.1)
+    assert isinstance(it.rw_factor, float) and it.pi_obs.shape == (4,)
+
+
+def test_the_first_step_integrates_nothing():
+    """No time has passed at the first measurement: the PI law's integral adds nothing, the
+    prior is k2 on the predicted position error (plus the target's velocity) alone."""
+    lag = 0.4
+    model = AxisModel(2, lag)
+    cfg = DAIFPlusConfig(k1=3.0, k2=4.0, adapt_disturbance=False)
+    ctrl = DAIFPlusController(model, cfg)
+    tgt = np.array([1.0, -0.5, 0.2, 0.1])
+    y = np.array([0.1, -0.2, 0.3, 0.05])
+    ctrl.step(0.0, y, 0.1, _target(tgt))
+    A = np.block([[np.zeros((2, 2)), np.eye(2)], [np.zeros((2, 2)), -np.eye(2) / lag]])
+    e = expm(A * 0.1) @ y - tgt                                      # no command yet: the free motion
+    np.testing.assert_allclose(ctrl.internals.a_bar, tgt[2:] - 4.0 * e[:2], rtol=1e-12)
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.4])
+def test_with_the_literal_phi_the_law_acts_on_the_error_taken_back_over_the_horizon(lag_s):
+    """eq. 12's Phi = e^{-A h} psi(t + h) for the PI law, with the hidden cause in psi."""
+    model = AxisModel(2, lag_s)
+    cfg = DAIFPlusConfig(closed_form=True, adapt_disturbance=False, disturbance_rw=50.0, k1=3.0, k2=4.0,
+                         phi_literal=True)
+    ctrl = DAIFPlusController(model, cfg)
+    tgt = np.array([1.0, -0.5, 0.2, 0.1])
+    target = _target(tgt)
+    ctrl.step(0.0, np.array([0.1, -0.2, 0.3, 0.05]), 0.1, target)
+    integral = ctrl.law.integral[0].copy()
+    ctrl.step(0.01, np.array([0.13, -0.18, 0.9, -0.4]), 0.11, target)
+    it = ctrl.internals
+    lam = 0.0 if lag_s == 0.0 else 1.0 / lag_s
+    A = np.block([[np.zeros((2, 2)), np.eye(2)], [np.zeros((2, 2)), -lam * np.eye(2)]])
+    phi = expm(-A * 0.1) @ (it.predicted - tgt)
+    offset = -it.disturbance / model.b
+    if lag_s == 0.0:
+        a_bar = -3.0 * phi[:2] - 4.0 * phi[2:] + offset
+    else:
+        a_bar = tgt[2:] - 4.0 * phi[:2] - 3.0 * (integral + phi[:2] * 0.01) + offset
+    np.testing.assert_allclose(it.a_bar, a_bar, rtol=1e-9, atol=1e-9)
+    assert np.abs(it.disturbance).max() > 1.0
