@@ -12,9 +12,9 @@ import math
 import numpy as np
 import pytest
 
-from daif_mav.core.identify import (FitLimits, _ar1, _Data, excitation_at, first_order_filter,
-                                    fit_velocity_loop, second_order_filter, step_excitation,
-                                    step_response_t63)
+from daif_mav.core.identify import (FitLimits, _ar1, _Data, _jacobian_cov, _undisturbed, cell_means, delayed,
+                                    excitation_at, first_order_filter, fit_velocity_loop, second_order_filter,
+                                    simulate, step_excitation, step_response_t63)
 
 from test_identify_fit import fly
 
@@ -89,7 +89,21 @@ def test_the_residual_autocorrelation_is_pooled_over_the_axes_about_each_mean():
         r = res[:, j] - res[:, j].mean()
         num, den = num + r[1:] @ r[:-1], den + r @ r
     assert _ar1(res) == pytest.approx(num / den, rel=1e-12)
+    assert _ar1(1e-3 * res) == pytest.approx(num / den, rel=1e-9)      # small residuals: the same colour
     assert _ar1(np.zeros((10, 2))) == 0.0                               # no residual: no colour
+
+
+def test_the_parameter_covariance_is_the_least_squares_one_over_the_effective_fraction():
+    """cov = (J^T J)^-1 SSR / (n - p) / (effective fraction), with at least one degree of freedom."""
+    rng = np.random.default_rng(3)
+    jac, res = rng.normal(size=(12, 3)), rng.normal(size=12)
+    want = np.linalg.inv(jac.T @ jac) * (res @ res) / (12 - 3)
+    np.testing.assert_allclose(_jacobian_cov(res, jac, 0.5, 12), want / 0.5, rtol=1e-10)
+    few = rng.normal(size=(4, 3))
+    np.testing.assert_allclose(_jacobian_cov(res[:4], few, 1.0, 4), np.linalg.inv(few.T @ few) * (res[:4] @ res[:4]),
+                               rtol=1e-10)                                # n - p = 1
+    np.testing.assert_allclose(_jacobian_cov(res[:3], few[:3], 1.0, 3), np.linalg.pinv(few[:3].T @ few[:3])
+                               * (res[:3] @ res[:3]), rtol=1e-10)       # none: divided by 1
 
 
 def test_the_model_is_read_at_the_measurement_times_by_linear_interpolation():
@@ -151,3 +165,95 @@ def test_the_summary_is_plain_numbers_of_the_fit(first_order_flight):
     refused = fit_velocity_loop(np.arange(0.0, 1.0, 0.1), np.ones(10), np.ones(10)).summary()
     assert refused["refused"].startswith("too little data") and "second_order" not in refused
     assert math.isnan(refused["dead_time_s"]) and refused["n_samples"] == 10
+
+
+# -- the data on the grid ---------------------------------------------------------------------------
+
+def test_a_setpoint_switching_inside_a_cell_blends_the_cell_by_the_time_each_held():
+    t_cmd = np.array([0.0, 0.012, 0.02, 0.031])
+    v_cmd = np.array([[1.0, 0.0], [3.0, -1.0], [-2.0, 2.0], [0.5, 0.5]])
+    grid = 0.01 * np.arange(5)
+    got = cell_means(t_cmd, v_cmd, grid, 0.01)
+    # [0, .01): the first; [.01, .02): 0.2 of it, then the second; [.02, .03): the third;
+    # [.03, .04): 0.1 of the third, then the last; after: the last
+    want = np.array([v_cmd[0], 0.2 * v_cmd[0] + 0.8 * v_cmd[1], v_cmd[2], 0.1 * v_cmd[2] + 0.9 * v_cmd[3], v_cmd[3]])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("delay_s, want", [(0.0, [0.0, 1.0, 2.0, 3.0, 4.0]), (0.02, [0.0, 0.0, 0.0, 1.0, 2.0]),
+                                           (0.0125, [0.0, 0.0, 0.75, 1.75, 2.75]),
+                                           (0.0075, [0.0, 0.25, 1.25, 2.25, 3.25])])
+def test_a_delay_shifts_by_whole_steps_and_interpolates_the_fraction(delay_s, want):
+    np.testing.assert_allclose(delayed(np.arange(5.0)[:, None], delay_s, 0.01)[:, 0], want, rtol=1e-12, atol=1e-12)
+
+
+def test_the_simulated_response_holds_through_the_dead_time_then_follows_the_lag():
+    """First order, unit gain, from rest at v0 (the setpoint held at v0 before the record): a
+    step at 0.1 s reaches the output one cell after the dead time, and 63 % of the way one lag on."""
+    dt, n = 0.005, 2000
+    v0, u1 = np.array([0.2, 0.3]), np.array([1.0, -0.5])
+    u = np.tile(v0, (n, 1))
+    u[20:] = u1
+    v = simulate(u, v0, 0.05, dt, first_order_filter(0.3, dt))
+    np.testing.assert_array_equal(v[:31], np.tile(v0, (31, 1)))          # 0.1 s + 0.05 s dead time + one cell
+    assert not np.allclose(v[31], v0)
+    np.testing.assert_allclose(v[90], v0 + (u1 - v0) * (1.0 - math.exp(-1.0)), rtol=1e-9)
+    np.testing.assert_allclose(v[-1], u1, atol=1e-9)
+
+
+def test_shuffled_data_with_gaps_fit_as_the_clean_data(first_order_flight):
+    """Unsorted measurements and setpoints, NaN rows, measurements before the first setpoint:
+    sorted, dropped and left out before the fit."""
+    sched, t, v, fit = first_order_flight
+    rng = np.random.default_rng(1)
+    order = rng.permutation(len(t))
+    t2, v2 = t[order].copy(), v[order].copy()
+    v2[5] = np.nan
+    t2 = np.append(t2, [-1.0, np.nan])
+    v2 = np.vstack([v2, [[9.0, 9.0], [0.0, 0.0]]])
+    corder = rng.permutation(len(sched[0]))
+    got = fit_velocity_loop(t2, sched[1][corder], v2, t_cmd_s=sched[0][corder])
+    assert got.ok and got.n_samples == fit.n_samples - 1
+    assert got.dead_time_s == pytest.approx(fit.dead_time_s, abs=1e-4) and got.lag_s == pytest.approx(fit.lag_s, rel=1e-3)
+
+
+def test_inputs_of_mismatched_lengths_or_axes_are_refused():
+    t = np.arange(0.0, 3.0, 0.02)
+    with pytest.raises(ValueError, match=r"^t_s/v_meas and the command times/v_cmd must have matching lengths and axes$"):
+        fit_velocity_loop(t, np.zeros((len(t), 2)), np.zeros((len(t), 3)))
+    with pytest.raises(ValueError, match="matching lengths"):
+        fit_velocity_loop(t, np.zeros(5), np.zeros(len(t)), t_cmd_s=np.arange(6.0))
+
+
+def test_a_late_setpoint_log_widens_the_dead_times_interval_in_quadrature(first_order_flight):
+    sched, t, v, fit = first_order_flight
+    late = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], t_cmd_uncertainty_s=0.02)
+    assert late.dead_time_ci_s == pytest.approx(math.hypot(fit.dead_time_ci_s, 0.475 * 0.02), rel=1e-6)
+    assert late.dead_time_s == fit.dead_time_s
+
+
+def _windows(rms_by_second, per_s=50):
+    t = np.arange(len(rms_by_second) * per_s) / per_s
+    res = np.repeat(np.asarray(rms_by_second, dtype=float), per_s)[:, None] * np.array([[1.0, 0.0]])
+    return t, res
+
+
+def test_seconds_far_above_the_median_residual_are_left_out_with_their_neighbours():
+    lim = FitLimits(disturbance_factor=4.0, disturbance_floor_m_s=0.05, max_excluded=0.5)
+    t, res = _windows([0.02] * 4 + [0.5] + [0.02] * 5)
+    w = _undisturbed(t, res, lim)
+    assert w.reshape(10, 50).mean(axis=1).tolist() == [1, 1, 1, 0, 0, 0, 1, 1, 1, 1]
+    t, res = _windows([0.5] + [0.02] * 9)                                # at the start: one neighbour
+    assert _undisturbed(t, res, lim).reshape(10, 50).mean(axis=1).tolist() == [0, 0] + [1] * 8
+    t, res = _windows([0.02] * 8 + [0.019, 0.5])                           # at the end
+    assert _undisturbed(t, res, lim).reshape(10, 50).mean(axis=1).tolist() == [1] * 8 + [0, 0]
+
+
+@pytest.mark.parametrize("rms, why", [([0.02] * 10, "all calm"), ([0.02] * 3, "under 4 windows"),
+                                      ([0.01] * 4 + [0.04] + [0.01] * 5, "under the floor"),
+                                      ([0.02] * 4 + [0.079] + [0.02] * 5, "under 4 x the median"),
+                                      ([0.5, 0.02, 0.5, 0.02, 0.5, 0.02, 0.02, 0.02], "over half")])
+def test_nothing_is_left_out_when_no_second_stands_out_or_too_many_would(rms, why):
+    t, res = _windows(rms)
+    assert _undisturbed(t, res, FitLimits(disturbance_factor=4.0, disturbance_floor_m_s=0.05,
+                                          max_excluded=0.5)) is None, why
