@@ -11,10 +11,11 @@ import math
 
 import numpy as np
 import pytest
+from scipy import signal
 
 from daif_mav.core.identify import (FitLimits, _ar1, _Data, _jacobian_cov, _undisturbed, cell_means, delayed,
-                                    excitation_at, first_order_filter, fit_velocity_loop, second_order_filter,
-                                    simulate, step_excitation, step_response_t63)
+                                    excitation_at, first_order_filter, fit_velocity_loop, higher_order_filter,
+                                    second_order_filter, simulate, step_excitation, step_response_t63)
 
 from test_identify_fit import fly
 
@@ -257,3 +258,40 @@ def test_nothing_is_left_out_when_no_second_stands_out_or_too_many_would(rms, wh
     t, res = _windows(rms)
     assert _undisturbed(t, res, FitLimits(disturbance_factor=4.0, disturbance_floor_m_s=0.05,
                                           max_excluded=0.5)) is None, why
+
+
+# -- the higher orders' closed forms ----------------------------------------------------------------
+
+def _continuous_step(wn, zeta, tau3, t):
+    num = [wn * wn]
+    den = [1.0, 2.0 * zeta * wn, wn * wn]
+    if tau3 is not None:
+        den = np.polymul(den, [tau3, 1.0])
+    return signal.step(signal.lti(num, den), T=t)[1]
+
+
+@pytest.mark.parametrize("wn, zeta, tau3", [(5.0, 0.3, None), (5.0, 0.3, 0.2), (2.0, 2.5, None), (0.5, 2.5, 0.5),
+                                            (40.0, 0.7, 0.05), (3.0, 1.0, None)])
+def test_the_t63_and_overshoot_are_the_continuous_step_responses(wn, zeta, tau3):
+    t = np.linspace(0.0, 40.0 / max(zeta * wn, 0.2) + 10 * (tau3 or 0.0), 40001)
+    y = _continuous_step(wn, zeta, tau3, t)
+    k = int(np.argmax(y >= 1.0 - math.exp(-1.0)))
+    t63 = t[k - 1] + (1.0 - math.exp(-1.0) - y[k - 1]) / (y[k] - y[k - 1]) * (t[k] - t[k - 1])
+    got_t63, got_over = step_response_t63(wn, zeta, tau3)
+    # (the third order cascades two ZOH discretisations: about half a 1 ms cell late)
+    assert got_t63 == pytest.approx(t63, rel=2e-3 if tau3 is None else 1e-2)
+    assert got_over == pytest.approx(max(0.0, y.max() - 1.0), abs=2e-3)
+
+
+@pytest.mark.parametrize("wn, zeta, tau3", [(5.0, 0.3, 0.2), (8.0, 1.7, 0.05), (5.0, 1.0, None)])
+def test_the_higher_order_filter_has_unit_gain_and_follows_the_continuous_step(wn, zeta, tau3):
+    """The second order sampled exactly; the third (two ZOH discretisations in cascade) within 1 %."""
+    dt = 0.005
+    b, a = higher_order_filter(wn, zeta, tau3, dt)
+    assert b.sum() / a.sum() == pytest.approx(1.0, abs=1e-9)              # unit DC gain
+    y = signal.lfilter(b, a, np.ones(600))
+    t = dt * np.arange(600)
+    if tau3 is None:
+        np.testing.assert_allclose(y, _continuous_step(wn, zeta, None, t), atol=1e-9)
+    else:
+        assert np.abs(y - _continuous_step(wn, zeta, tau3, t)).max() < 0.01
