@@ -273,7 +273,7 @@ def _continuous_step(wn, zeta, tau3, t):
 @pytest.mark.parametrize("wn, zeta, tau3", [(5.0, 0.3, None), (5.0, 0.3, 0.2), (2.0, 2.5, None), (0.5, 2.5, 0.5),
                                             (40.0, 0.7, 0.05), (3.0, 1.0, None)])
 def test_the_t63_and_overshoot_are_the_continuous_step_responses(wn, zeta, tau3):
-    t = np.linspace(0.0, 40.0 / max(zeta * wn, 0.2) + 10 * (tau3 or 0.0), 40001)
+    t = np.linspace(0.0, 40.0 / max(zeta * wn, 0.2) + 10 * (tau3 or 0.0), 10001)
     y = _continuous_step(wn, zeta, tau3, t)
     k = int(np.argmax(y >= 1.0 - math.exp(-1.0)))
     t63 = t[k - 1] + (1.0 - math.exp(-1.0) - y[k - 1]) / (y[k] - y[k - 1]) * (t[k] - t[k - 1])
@@ -295,3 +295,23 @@ def test_the_higher_order_filter_has_unit_gain_and_follows_the_continuous_step(w
         np.testing.assert_allclose(y, _continuous_step(wn, zeta, None, t), atol=1e-9)
     else:
         assert np.abs(y - _continuous_step(wn, zeta, tau3, t)).max() < 0.01
+
+
+def test_the_seconds_left_out_weigh_nothing_in_the_fit():
+    """Noise-free data with a gust: once its seconds are left out the fit is exact again (with
+    them it is not even confident)."""
+    sched = step_excitation(1.0, 10.0)
+    t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.0, duration_s=14.0)
+    gust = (t > 11.0) & (t < 12.5)
+    v[gust, 1] += 0.4 * np.sin(np.pi * (t[gust] - 11.0) / 1.5)
+    fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
+    assert fit.ok and 3.0 <= fit.excluded_s <= 4.5, fit.refused
+    assert fit.dead_time_s == pytest.approx(0.12, abs=1e-3) and fit.lag_s == pytest.approx(0.3, rel=5e-3)
+    assert fit.r2 > 1.0 - 1e-5
+
+
+def test_a_singular_jacobian_gives_an_infinite_covariance():
+    """A Jacobian the SVD cannot take (NaN: a model that could not be simulated): no interval."""
+    jac = np.full((10, 3), np.nan)
+    cov = _jacobian_cov(np.ones(10), jac, 1.0, 10)
+    assert cov.shape == (3, 3) and cov.dtype == float and np.isposinf(cov).all()
