@@ -315,3 +315,21 @@ def test_a_singular_jacobian_gives_an_infinite_covariance():
     jac = np.full((10, 3), np.nan)
     cov = _jacobian_cov(np.ones(10), jac, 1.0, 10)
     assert cov.shape == (3, 3) and cov.dtype == float and np.isposinf(cov).all()
+
+
+def test_an_ambiguous_dead_time_is_refused_naming_two_that_fit_a_period_apart():
+    """A square wave of period 0.4 s, noise-free, from its middle: dead times 0.4 s apart fit the
+    same; the refusal names the fit's and another, both the true one modulo the period."""
+    import re
+    t_cmd = np.arange(0.0, 20.0, 0.2)
+    v_cmd = np.where(np.arange(len(t_cmd)) % 2 == 0, 1.0, -1.0)[:, None]
+    t, v = fly((t_cmd, v_cmd), 0.15, first_order_filter(0.05, 0.001), duration_s=20.0, noise=0.0)
+    late = t >= 1.5
+    fit = fit_velocity_loop(t[late], v_cmd, v[late], t_cmd_s=t_cmd)
+    m = re.fullmatch(r"ambiguous dead time: (\d+) ms and (\d+) ms fit about as well "
+                     r"\(periodic excitation\? add steps of different lengths\)", fit.refused or "")
+    assert m, fit.refused
+    a, b = (int(x) / 1000.0 for x in m.groups())
+    assert a == pytest.approx(fit.dead_time_s, abs=1e-3) and abs(a - b) >= 0.1
+    for x in (a, b):
+        assert min(abs((x - 0.15) % 0.4), 0.4 - abs((x - 0.15) % 0.4)) < 0.005
