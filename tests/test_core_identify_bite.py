@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -25,7 +26,9 @@ def first_order_flight():
     """A noise-free first-order loop (dead time 0.12 s, lag 0.3 s) on a 1 ms grid, its fit."""
     sched = step_excitation(1.0, 10.0)
     t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.0)
-    return sched, t, v, fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                                  # a fit is silent
+        return sched, t, v, fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
 
 
 def test_noise_free_first_order_data_are_fit_exactly(first_order_flight):
@@ -325,7 +328,9 @@ def test_an_ambiguous_dead_time_is_refused_naming_two_that_fit_a_period_apart():
     v_cmd = np.where(np.arange(len(t_cmd)) % 2 == 0, 1.0, -1.0)[:, None]
     t, v = fly((t_cmd, v_cmd), 0.15, first_order_filter(0.05, 0.001), duration_s=20.0, noise=0.0)
     late = t >= 1.5
-    fit = fit_velocity_loop(t[late], v_cmd, v[late], t_cmd_s=t_cmd)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                                  # silent, the second minimum's search too
+        fit = fit_velocity_loop(t[late], v_cmd, v[late], t_cmd_s=t_cmd)
     m = re.fullmatch(r"ambiguous dead time: (\d+) ms and (\d+) ms fit about as well "
                      r"\(periodic excitation\? add steps of different lengths\)", fit.refused or "")
     assert m, fit.refused
