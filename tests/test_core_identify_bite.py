@@ -236,8 +236,8 @@ def test_a_late_setpoint_log_widens_the_dead_times_interval_in_quadrature(first_
     assert late.dead_time_s == fit.dead_time_s
 
 
-def _windows(rms_by_second, per_s=50):
-    t = np.arange(len(rms_by_second) * per_s) / per_s
+def _windows(rms_by_second, per_s=50, t0=0.0):
+    t = t0 + np.arange(len(rms_by_second) * per_s) / per_s
     res = np.repeat(np.asarray(rms_by_second, dtype=float), per_s)[:, None] * np.array([[1.0, 0.0]])
     return t, res
 
@@ -251,6 +251,15 @@ def test_seconds_far_above_the_median_residual_are_left_out_with_their_neighbour
     assert _undisturbed(t, res, lim).reshape(10, 50).mean(axis=1).tolist() == [0, 0] + [1] * 8
     t, res = _windows([0.02] * 8 + [0.019, 0.5])                           # at the end
     assert _undisturbed(t, res, lim).reshape(10, 50).mean(axis=1).tolist() == [1] * 8 + [0, 0]
+    t, res = _windows([0.02] * 3 + [0.5], t0=1000.0)                       # four windows, a late clock
+    assert _undisturbed(t, res, lim).reshape(4, 50).mean(axis=1).tolist() == [1, 1, 0, 0]
+
+
+def test_the_disturbance_windows_are_as_long_as_configured():
+    lim = FitLimits(disturbance_window_s=0.5, disturbance_factor=4.0, disturbance_floor_m_s=0.05, max_excluded=0.5)
+    t, res = _windows([0.02] * 4 + [0.5] + [0.02] * 5)                  # 1 s of 0.5: two half-second windows
+    w = _undisturbed(t, res, lim)
+    assert w.reshape(20, 25).mean(axis=1).tolist() == [1] * 7 + [0] * 4 + [1] * 9
 
 
 @pytest.mark.parametrize("rms, why", [([0.02] * 10, "all calm"), ([0.02] * 3, "under 4 windows"),
@@ -307,7 +316,7 @@ def test_the_seconds_left_out_weigh_nothing_in_the_fit():
     t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.0, duration_s=14.0)
     gust = (t > 11.0) & (t < 12.5)
     v[gust, 1] += 0.4 * np.sin(np.pi * (t[gust] - 11.0) / 1.5)
-    fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
+    fit = fit_velocity_loop(t + 500.0, sched[1], v, t_cmd_s=sched[0] + 500.0)   # a clock from 500 s
     assert fit.ok and 3.0 <= fit.excluded_s <= 4.5, fit.refused
     assert fit.dead_time_s == pytest.approx(0.12, abs=1e-3) and fit.lag_s == pytest.approx(0.3, rel=5e-3)
     assert fit.r2 > 1.0 - 1e-5
