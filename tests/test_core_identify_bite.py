@@ -251,8 +251,14 @@ def test_seconds_far_above_the_median_residual_are_left_out_with_their_neighbour
     assert _undisturbed(t, res, lim).reshape(10, 50).mean(axis=1).tolist() == [0, 0] + [1] * 8
     t, res = _windows([0.02] * 8 + [0.019, 0.5])                           # at the end
     assert _undisturbed(t, res, lim).reshape(10, 50).mean(axis=1).tolist() == [1] * 8 + [0, 0]
-    t, res = _windows([0.02] * 3 + [0.5], t0=1000.0)                       # four windows, a late clock
+    t, res = _windows([0.02] * 3 + [0.5], t0=1000.25)                      # four windows, a late clock
     assert _undisturbed(t, res, lim).reshape(4, 50).mean(axis=1).tolist() == [1, 1, 0, 0]
+    t, res = _windows([0.01] * 4 + [0.06] + [0.01] * 5, per_s=1)           # one measurement a second
+    assert _undisturbed(t, res, lim).tolist() == [1, 1, 1, 0, 0, 0, 1, 1, 1, 1]
+    # a log with a long gap: the empty seconds neither set the median nor count
+    t, res = _windows([0.06] * 8 + [0.3])
+    t = np.where(t >= 4.0, t + 14.0, t)
+    assert _undisturbed(t, res, lim).reshape(9, 50).mean(axis=1).tolist() == [1] * 7 + [0, 0]
 
 
 def test_the_disturbance_windows_are_as_long_as_configured():
@@ -263,7 +269,7 @@ def test_the_disturbance_windows_are_as_long_as_configured():
 
 
 @pytest.mark.parametrize("rms, why", [([0.02] * 10, "all calm"), ([0.02] * 3, "under 4 windows"),
-                                      ([0.01] * 4 + [0.04] + [0.01] * 5, "under the floor"),
+                                      ([0.01] * 4 + [0.045] + [0.01] * 5, "under the floor"),
                                       ([0.02] * 4 + [0.079] + [0.02] * 5, "under 4 x the median"),
                                       ([0.5, 0.02, 0.5, 0.02, 0.5, 0.02, 0.02, 0.02], "over half")])
 def test_nothing_is_left_out_when_no_second_stands_out_or_too_many_would(rms, why):
