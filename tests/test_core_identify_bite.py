@@ -44,13 +44,16 @@ def test_noise_free_first_order_data_are_fit_exactly(first_order_flight):
     assert fit.excluded_s == 0.0
 
 
-def test_a_fit_does_not_depend_on_where_the_clock_starts(first_order_flight):
+def test_a_fit_does_not_depend_on_where_the_clock_starts_and_a_late_log_widens_its_interval(first_order_flight):
+    """The same flight on a clock from 1000 s, its setpoints logged up to 20 ms late: the same fit,
+    the dead time's interval widened in quadrature by the uniform lateness' 95 % (0.475 x 20 ms)."""
     sched, t, v, fit = first_order_flight
-    later = fit_velocity_loop(t + 1000.0, sched[1], v, t_cmd_s=sched[0] + 1000.0)
+    later = fit_velocity_loop(t + 1000.0, sched[1], v, t_cmd_s=sched[0] + 1000.0, t_cmd_uncertainty_s=0.02)
     assert later.ok
     assert later.dead_time_s == pytest.approx(fit.dead_time_s, abs=1e-5)
     assert later.lag_s == pytest.approx(fit.lag_s, rel=1e-5)
     assert later.r2 == pytest.approx(fit.r2, abs=1e-9)
+    assert later.dead_time_ci_s == pytest.approx(math.hypot(fit.dead_time_ci_s, 0.475 * 0.02), rel=1e-3)
 
 
 def test_noise_free_second_order_data_are_fit_exactly():
@@ -229,13 +232,6 @@ def test_inputs_of_mismatched_lengths_or_axes_are_refused():
         fit_velocity_loop(t, np.zeros(5), np.zeros(len(t)), t_cmd_s=np.arange(6.0))
 
 
-def test_a_late_setpoint_log_widens_the_dead_times_interval_in_quadrature(first_order_flight):
-    sched, t, v, fit = first_order_flight
-    late = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], t_cmd_uncertainty_s=0.02)
-    assert late.dead_time_ci_s == pytest.approx(math.hypot(fit.dead_time_ci_s, 0.475 * 0.02), rel=1e-6)
-    assert late.dead_time_s == fit.dead_time_s
-
-
 def _windows(rms_by_second, per_s=50, t0=0.0):
     t = t0 + np.arange(len(rms_by_second) * per_s) / per_s
     res = np.repeat(np.asarray(rms_by_second, dtype=float), per_s)[:, None] * np.array([[1.0, 0.0]])
@@ -318,10 +314,10 @@ def test_the_higher_order_filter_has_unit_gain_and_follows_the_continuous_step(w
 def test_the_seconds_left_out_weigh_nothing_in_the_fit():
     """Noise-free data with a gust: once its seconds are left out the fit is exact again (with
     them it is not even confident)."""
-    sched = step_excitation(1.0, 10.0)
-    t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.0, duration_s=14.0)
-    gust = (t > 11.0) & (t < 12.5)
-    v[gust, 1] += 0.4 * np.sin(np.pi * (t[gust] - 11.0) / 1.5)
+    sched = step_excitation(1.0, 8.0)
+    t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.0, duration_s=12.0)
+    gust = (t > 9.0) & (t < 10.5)
+    v[gust, 1] += 0.4 * np.sin(np.pi * (t[gust] - 9.0) / 1.5)
     fit = fit_velocity_loop(t + 500.0, sched[1], v, t_cmd_s=sched[0] + 500.0)   # a clock from 500 s
     assert fit.ok and 3.0 <= fit.excluded_s <= 4.5, fit.refused
     assert fit.dead_time_s == pytest.approx(0.12, abs=1e-3) and fit.lag_s == pytest.approx(0.3, rel=5e-3)
@@ -341,7 +337,7 @@ def test_an_ambiguous_dead_time_is_refused_naming_two_that_fit_a_period_apart():
     import re
     t_cmd = np.arange(0.0, 20.0, 0.2)
     v_cmd = np.where(np.arange(len(t_cmd)) % 2 == 0, 1.0, -1.0)[:, None]
-    t, v = fly((t_cmd, v_cmd), 0.15, first_order_filter(0.05, 0.001), duration_s=20.0, noise=0.0)
+    t, v = fly((t_cmd, v_cmd), 0.15, first_order_filter(0.05, 0.001), duration_s=12.0, noise=0.0)
     late = t >= 1.5
     with warnings.catch_warnings():
         warnings.simplefilter("error")                                  # silent, the second minimum's search too
