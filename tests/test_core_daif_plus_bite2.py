@@ -33,6 +33,11 @@ LOOSE_BOUND = {
 }
 
 
+def _batch_and_rows(model, cfg, B: int):
+    """A batch of B flights and B single flights to fly beside its rows."""
+    return DAIFPlusController(model, cfg, batch=B), [DAIFPlusController(model, cfg) for _ in range(B)]
+
+
 @pytest.mark.parametrize("case", list(LOOSE_BOUND))
 def test_the_flow_step_is_exact_where_the_rate_bound_is_loose(case):
     """z+ = z* + e^{-K H dt} (z - z*) from the last belief, against scipy's expm, for flows whose
@@ -59,8 +64,7 @@ def test_rows_on_their_own_clocks_step_each_slow_flow_as_the_row_alone():
     model = AxisModel(2, 0.4)
     cfg = DAIFPlusConfig(adapt_disturbance=False, disturbance_rw=50.0, kappa_x=0.5, kappa_d=30.0)
     B = 2
-    bat = DAIFPlusController(model, cfg, batch=B)
-    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    bat, alone = _batch_and_rows(model, cfg, B)
     rng = np.random.default_rng(3)
     t, dts = np.zeros(B), np.array([0.01, 0.02])
     target = _target([1.0, -0.5, 0.2, 0.1])
@@ -80,8 +84,7 @@ def test_a_batch_of_position_only_flights_is_the_rows_alone(closed_form):
     model = AxisModel(2, 0.4, measure="p")
     cfg = DAIFPlusConfig(closed_form=closed_form, disturbance_rw=50.0)
     B = 3
-    bat = DAIFPlusController(model, cfg, batch=B)
-    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    bat, alone = _batch_and_rows(model, cfg, B)
     rng = np.random.default_rng(5)
     target = _target([1.0, -0.5, 0.2, 0.1])
     for i in range(4):
@@ -290,8 +293,7 @@ def test_a_batch_learning_its_precisions_under_moving_disturbances_is_the_rows_a
     cfg = DAIFPlusConfig(adapt_precision=True, adapt_time_s=0.05, disturbance_adapt_time_s=0.02,
                          disturbance_rw_max_factor=1e9)
     B = 2
-    bat = DAIFPlusController(model, cfg, batch=B)
-    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    bat, alone = _batch_and_rows(model, cfg, B)
     rng = np.random.default_rng(11)
     target = _target(np.zeros(4))
     for i in range(5):
@@ -320,8 +322,7 @@ def test_a_batchs_internals_and_free_energy_are_each_rows_own():
     model = AxisModel(2, 0.4)
     cfg = DAIFPlusConfig(adapt_precision=True, adapt_time_s=0.05, disturbance_adapt_time_s=0.02)
     B = 2
-    bat = DAIFPlusController(model, cfg, batch=B)
-    alone = [DAIFPlusController(model, cfg) for _ in range(B)]
+    bat, alone = _batch_and_rows(model, cfg, B)
     rng = np.random.default_rng(12)
     target = _target([0.5, 0.0, 0.0, 0.0])
     h = np.array([0.1, 0.25])
