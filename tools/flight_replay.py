@@ -19,6 +19,7 @@ import os
 
 import numpy as np
 
+from daif_mav.companion.flight import MASK_VELOCITY
 from daif_mav.sim.airframes import H_MAX_S, AirframePlant, trim
 from daif_mav.sim.wind import Wind, WindStep, wind_from
 
@@ -36,10 +37,11 @@ def read_flight(tlog: str, latency_s: float = 0.15) -> dict:
     while (m := log.recv_match(type=["LOCAL_POSITION_NED", "SET_POSITION_TARGET_LOCAL_NED"])) is not None:
         if m.get_type() == "LOCAL_POSITION_NED":
             rows.append((m.time_boot_ms / 1000.0, m._timestamp, m.x, m.y, m.vx, m.vy))
-        else:
+        elif m.type_mask == MASK_VELOCITY:   # the velocity setpoints (not a hold or a position)
             sent.append((m._timestamp, m.vx, m.vy))
     if len(rows) < 200 or len(sent) < 50:
-        raise ValueError(f"{tlog}: {len(rows)} LOCAL_POSITION_NED and {len(sent)} setpoints, too few for a flight")
+        raise ValueError(f"{tlog}: {len(rows)} LOCAL_POSITION_NED and {len(sent)} velocity setpoints, "
+                         "too few for a flight")
     a = np.array(sorted({r[0]: r for r in rows}.values()))
     s = np.array(sent)
     offset = float(np.median(a[:, 1] - a[:, 0] - latency_s))   # receipt = stamp + offset + downlink
