@@ -57,7 +57,8 @@ def read_flight(tlog: str, latency_s: float = 0.15) -> dict:
 def wind_onset(flight: dict, onset_m_s: float = 0.1, steady_m_s: float = 0.15) -> tuple[int, int]:
     """(the last sample before a wind step, the first that shows it). The step is found where
     the velocity across the path first departs by more than ``onset_m_s`` from its mean over
-    the 2 s before, and stays beyond for 3 samples (an estimate's glitch is not a gust), while the setpoints of those 2 s stayed within ``steady_m_s`` of their
+    the 2 s before, stays beyond for 3 samples and grows past 3 x that within 0.5 s (an
+    estimate's glitch or a slow drift is not a gust), while the setpoints of those 2 s stayed within ``steady_m_s`` of their
     median (so a manoeuvre is not taken for a gust); its onset is then walked back to the last
     sample still within the calm's noise (4 sd of those 2 s, at least 0.02 m/s) of that mean."""
     t, v_cross = flight["t_s"], flight["velocity"] @ flight["normal"]
@@ -71,7 +72,9 @@ def wind_onset(flight: dict, onset_m_s: float = 0.1, steady_m_s: float = 0.15) -
         if held.sum() < 20 or np.abs(cmd[held] - typical).max() > steady_m_s:
             continue
         base = float(np.mean(v_cross[before]))
-        if i + 3 <= len(t) and np.all(np.abs(v_cross[i:i + 3] - base) > onset_m_s):   # 3 samples on
+        soon = (t >= t[i]) & (t < t[i] + 0.5)
+        if (i + 3 <= len(t) and np.all(np.abs(v_cross[i:i + 3] - base) > onset_m_s)
+                and np.abs(v_cross[soon] - base).max() > 3.0 * onset_m_s):    # 3 samples on, and growing
             calm = max(0.02, 4.0 * float(np.std(v_cross[before])))
             j = i - 1
             while j > 0 and abs(v_cross[j] - base) > calm:
