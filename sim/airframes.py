@@ -370,11 +370,11 @@ _register(Airframe(
     "variants), their setpoints replayed at the autopilot: RMS residual 0.037 m/s on the velocity "
     "steps (SITL 1 m/s steps: 5 % at 0.22 s, 63 % at 0.72 s, 10-90 % in 0.93 s, no overshoot), "
     "0.076 m/s on the wind step at zero velocity (SITL: 0.66-0.79 m/s peak ground speed 0.62 s "
-    "after the step) and 0.066 m on the flights' cross-track over the 3 s after the step. A slow "
+    "after the step) and 0.040 m on the flights' cross-track over the 3 s after the step. A slow "
     "setpoint shaper (jerk 5 m/s^3, 2.5 m/s^2: PSC_JERK_XY, WPNAV_ACCEL) in front of a lightly "
     "damped PI loop whose output only the 30 deg lean angle limits (AC_PosControl), so in the "
     "wind it keeps authority beyond the drag's share: with the shaper's 2.5 m/s^2 as the loop's "
-    "limit too, the flights' replay was off by 0.57 m RMS.",
+    "limit too, the flights' replay was off by 0.60 m RMS.",
     dead_time_s=0.093,
     horizontal=AxisLoop(kp_1_s=1.1645, ki_1_s2=3.3681, tau_att_s=0.0569, tau_shape_s=0.3618, max_accel_m_s2=2.5,
                         max_jerk_m_s3=5.0, drag_lin_1_s=0.2117, drag_quad_1_m=0.0216, ff=0.9605,
