@@ -62,6 +62,12 @@ def held_setpoint_deviation(name: str, wind_m_s: float, horizon_s: float, t0_s: 
     return out
 
 
+def shaper_reach(t: np.ndarray, t_first: float, jerk_m_s3: float) -> np.ndarray:
+    """The most any command sequence can move a jerk-limited shaper's output by t, when the
+    first command reaches it at ``t_first``: J (t - t_first)^3 / 6."""
+    return jerk_m_s3 * np.maximum(t - t_first, 0.0) ** 3 / 6.0
+
+
 def floors(wind_m_s: float, delays_s: list[float]) -> list[dict]:
     """Per preset and delay: ``floor_m``, the deviation when the first correction can act, and
     ``shaped_floor_m``, the same bound counting the preset's setpoint shaper (its jerk limit J:
@@ -74,7 +80,7 @@ def floors(wind_m_s: float, delays_s: list[float]) -> list[dict]:
         jerk = af.horizontal.max_jerk_m_s3
         for d in delays_s:
             t_first = 2 * d + af.dead_time_s
-            reach = jerk * np.maximum(t - t_first, 0.0) ** 3 / 6.0
+            reach = shaper_reach(t, t_first, jerk)
             rows.append({"airframe": name, "delay_each_way_s": d, "first_correction_s": t_first,
                          "floor_m": float(dev[int(round(t_first / H_MAX_S))]),
                          "shaped_floor_m": float(np.max(dev - reach))})
@@ -98,8 +104,7 @@ def shaped_floor(held: dict, latency_s: float, jerk_m_s3: float, dead_time_s: fl
     t, e = held["t_s"], np.abs(held["deviation_m"])
     t_c = held["seen_s"] + 2.0 * latency_s + dead_time_s
     after = t >= 0.0
-    reach = jerk_m_s3 * np.maximum(t - t_c, 0.0) ** 3 / 6.0
-    bound = np.where(after, e - reach, -np.inf)
+    bound = np.where(after, e - shaper_reach(t, t_c, jerk_m_s3), -np.inf)
     i = int(np.argmax(bound))
     return {"latency_each_way_s": latency_s, "jerk_m_s3": jerk_m_s3, "dead_time_s": dead_time_s,
             "first_correction_s": round(t_c, 3),

@@ -334,14 +334,14 @@ def main() -> int:
                     operator.command(176, 1, main_mode, sub)  # MAV_CMD_DO_SET_MODE
                 elif what == "interrupt":
                     companion.send_signal(signal.SIGINT)
-                elif what == "wind" and args.autopilot == "ardupilot":
-                    operator.param_set("SIM_WIND_DIR", direction)
-                    operator.param_set("SIM_WIND_SPD", speed)
-                    result["wind_set_at_tracking_s"] = round(time.time() - t_track, 2)
-                elif what == "wind":   # SIH: the air's velocity, NED (from FROM_DEG: blowing the other way)
-                    vn, ve, _ = wind_from(speed, direction)
-                    operator.param_set("SIH_WIND_N", vn)
-                    operator.param_set("SIH_WIND_E", ve)
+                elif what == "wind":
+                    if args.autopilot == "ardupilot":
+                        operator.param_set("SIM_WIND_DIR", direction)
+                        operator.param_set("SIM_WIND_SPD", speed)
+                    else:   # SIH: the air's velocity, NED (from FROM_DEG: blowing the other way)
+                        vn, ve, _ = wind_from(speed, direction)
+                        operator.param_set("SIH_WIND_N", vn)
+                        operator.param_set("SIH_WIND_E", ve)
                     result["wind_set_at_tracking_s"] = round(time.time() - t_track, 2)
         if companion.poll() is None:
             companion.send_signal(signal.SIGINT)
