@@ -56,3 +56,24 @@ def test_along_track_on_a_vertical_leg_and_for_one_point():
     assert isinstance(alone, float) and alone == 0.0
     one = path.along_track(np.array([2.0, 1.0, -5.0]), 1.0)      # target at 1 m north: 1 m ahead
     assert isinstance(one, float) and one == 1.0
+
+
+def test_state_at_many_times_is_the_state_at_each_time():
+    line = line_path((2.0, -1.0), (3.0, 4.0), speed_mps=2.0, t0_s=1.5)
+    polyline = WaypointPath([(0.0, 0.0), (4.0, 0.0), (4.0, 3.0)], speed_mps=1.0, t0_s=0.5)
+    for path in (line, polyline):
+        for times in ([0.0, 1.5, 4.0], [1.5, 2.0, 9.0], [1.6, 3.0, 7.25]):   # before, at and after t0
+            t = np.array(times)
+            got = path.state(t)
+            assert got.shape == (3, 4)
+            np.testing.assert_allclose(got, [path.state(float(ti)) for ti in t], rtol=1e-14, atol=1e-14)
+    # at t0 exactly the target waits at the start: no velocity yet
+    np.testing.assert_array_equal(line.state(np.array([1.5, 2.5]))[0], [2.0, -1.0, 0.0, 0.0])
+
+
+def test_cross_track_of_a_climbing_line_is_horizontal():
+    # 12 m down for every 5 m across: the horizontal direction of the leg is not a unit vector
+    path = line_path((1.0, 2.0, -5.0), (3.0, 4.0, -12.0))
+    pts = np.column_stack((POINTS, np.full(len(POINTS), -7.0)))
+    want = [_signed_distance(p[:2], (1.0, 2.0), (4.0, 6.0), clip=False) for p in pts]
+    np.testing.assert_allclose(path.cross_track(pts), want, rtol=1e-12)
