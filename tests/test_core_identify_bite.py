@@ -321,7 +321,7 @@ def test_the_seconds_left_out_weigh_nothing_in_the_fit():
     fit = fit_velocity_loop(t + 500.0, sched[1], v, t_cmd_s=sched[0] + 500.0)   # a clock from 500 s
     assert fit.ok and 3.0 <= fit.excluded_s <= 4.5, fit.refused
     assert fit.dead_time_s == pytest.approx(0.12, abs=1e-3) and fit.lag_s == pytest.approx(0.3, rel=5e-3)
-    assert fit.r2 > 1.0 - 1e-5
+    assert fit.r2 > 1.0 - 1e-5 and min(fit.r2_per_axis) > 1.0 - 1e-5          # the gust's axis too
 
 
 def test_a_singular_jacobian_gives_an_infinite_covariance():

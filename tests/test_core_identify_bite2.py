@@ -1,0 +1,125 @@
+"""The velocity-loop fit as behaviour, continued (issue 12, mutation round 5): the excitation kept
+after the disturbed seconds, R^2 and NRMSE as the residuals' share of each axis' variance, the
+dead time between the profile's grid points, one axis and small setpoints, and a log in which nothing
+moves."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from daif_mav.core.identify import _Data, _excitation, excitation_at, first_order_filter, fit_velocity_loop, step_excitation
+
+from test_identify_fit import fly
+
+
+def test_the_excitation_is_each_axis_range_of_the_setpoint_over_the_kept_measurements():
+    """Per axis, peak to peak of the grid setpoint at the cells of the measurements kept (weight
+    > 0), the largest over the axes; an axis' offset is no excitation."""
+    dt = 0.01
+    grid = 50.0 + dt * np.arange(8)
+    u = np.array([[0.0, 5.0], [0.3, 5.0], [0.3, 5.1], [1.0, 5.1], [1.0, 5.1], [2.0, 5.1], [0.5, 5.1], [0.5, 5.1]])
+    t_meas = grid[:6] + 0.004                                             # each in its own cell
+    d = _Data(grid, u, t_meas, np.zeros((6, 2)), dt, np.zeros(2))
+    assert _excitation(d) == pytest.approx(2.0)                           # axis 0, cells 0..5
+    d.w = np.array([0.0, 1.0, 1.0, 1.0, 1.0, 0.0])                        # cells 1..4 kept
+    assert _excitation(d) == pytest.approx(0.7)
+    d.w = np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0])                        # cells 0 and 3
+    assert _excitation(d) == pytest.approx(1.0)
+    d.w = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])                        # one cell: nothing moves
+    assert _excitation(d) == 0.0
+    d.t_meas = grid[:6] + 0.006                                           # nearest cell: the next
+    d.w = np.array([0.0, 1.0, 1.0, 1.0, 0.0, 0.0])                        # cells 2..4
+    assert _excitation(d) == pytest.approx(0.7)
+
+
+@pytest.fixture(scope="module")
+def offset_flight():
+    """Noise-free, the dead time (0.13 s) half-way between the profile's grid points, one axis
+    moving about an offset of 0.5 m/s."""
+    sched = step_excitation(1.0, 10.0)
+    sched = (sched[0], sched[1] + np.array([0.0, 0.5]))
+    t, v = fly(sched, 0.13, first_order_filter(0.3, 0.001), noise=0.0)
+    return t, v, fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
+
+
+def test_a_dead_time_between_the_grid_points_is_found_by_the_finer_profile(offset_flight):
+    """The profile's fine grid (a quarter step around its best point) holds 0.13 s: its interval
+    is under a millisecond (the coarse grid's nearest points are 10 ms away)."""
+    _, _, fit = offset_flight
+    assert fit.ok and fit.model == "first-order", fit.refused
+    assert fit.dead_time_s == pytest.approx(0.13, abs=1e-3) and fit.lag_s == pytest.approx(0.3, rel=5e-3)
+    assert fit.dead_time_ci_s < 1e-3
+
+
+def test_r2_and_nrmse_are_the_residuals_share_of_the_variance_about_each_axis_mean(offset_flight):
+    """1 - R^2 = NRMSE^2 = SSR / SST, SST about each axis' own mean: the pooled R^2 is the
+    per-axis ones weighted by each axis' variance."""
+    _, v, fit = offset_flight
+    sst = ((v - v.mean(axis=0)) ** 2).sum(axis=0)
+    pooled = float(((1.0 - np.array(fit.r2_per_axis)) * sst).sum() / sst.sum())
+    assert 0.0 < 1.0 - fit.r2 < 1e-5
+    assert 1.0 - fit.r2 == pytest.approx(pooled, rel=1e-6)
+    assert fit.nrmse ** 2 == pytest.approx(1.0 - fit.r2, rel=1e-6)
+
+
+def test_one_axis_of_small_setpoints_fits_as_well():
+    """A single axis (1-D arrays), setpoints of +/- 0.12 m/s logged at 10 Hz (variance well under
+    one): fit exactly."""
+    sched = step_excitation(0.12, 10.0, axes=1)
+    t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.0, rate_hz=10.0)
+    fit = fit_velocity_loop(t, sched[1][:, 0], v[:, 0], t_cmd_s=sched[0])
+    assert fit.ok and fit.model == "first-order", fit.refused
+    assert fit.n_samples == 100 and len(fit.r2_per_axis) == 1
+    assert fit.dead_time_s == pytest.approx(0.12, abs=2e-3) and fit.lag_s == pytest.approx(0.3, rel=1e-2)
+    assert fit.r2 > 1.0 - 1e-5 and fit.r2_per_axis[0] == pytest.approx(fit.r2, abs=1e-12)
+
+
+def test_a_log_in_which_nothing_moves_is_refused_with_an_undefined_r2():
+    """The setpoints move, the vehicle does not (a log of the wrong vehicle): no variance to
+    explain, R^2 and NRMSE are NaN, and the fit is refused."""
+    sched = step_excitation(1.0, 10.0)
+    t = np.arange(0.0, 10.0, 0.02)
+    cmd = np.array([excitation_at(sched, x) for x in t])
+    fit = fit_velocity_loop(t, cmd, np.zeros((len(t), 2)))
+    assert not fit.ok
+    assert math.isnan(fit.r2) and math.isnan(fit.nrmse) and all(math.isnan(r) for r in fit.r2_per_axis)
+
+
+
+def _square_wave_fit(dead_time_s: float, half_period_s: float):
+    """Noise-free, a square wave (a periodic excitation), the measurements from 1.5 s on."""
+    t_cmd = np.arange(0.0, 20.0, half_period_s)
+    v_cmd = np.where(np.arange(len(t_cmd)) % 2 == 0, 1.0, -1.0)[:, None]
+    t, v = fly((t_cmd, v_cmd), dead_time_s, first_order_filter(0.05, 0.001), duration_s=12.0, noise=0.0)
+    late = t >= 1.5
+    return fit_velocity_loop(t[late], v_cmd, v[late], t_cmd_s=t_cmd)
+
+
+def test_an_alias_a_period_later_next_to_the_search_bound_is_named():
+    """Period 0.8 s, dead time 0.18 s: 0.98 s, a grid step from the search's end, fits as well."""
+    fit = _square_wave_fit(0.18, 0.4)
+    assert fit.refused == ("ambiguous dead time: 180 ms and 980 ms fit about as well "
+                           "(periodic excitation? add steps of different lengths)")
+
+
+def test_an_alias_at_zero_dead_time_widens_the_interval_over_both():
+    """Period 0.8 s, dead time 0.8 s: 0 s fits as well, but the search's end is no local minimum
+    to name; the profile interval spans both."""
+    fit = _square_wave_fit(0.8, 0.4)
+    assert fit.dead_time_s == pytest.approx(0.8, abs=2e-3)
+    assert fit.refused == "dead time not confident: +/- 800 ms (limit 40 ms)"
+
+
+def test_a_response_that_seems_to_lead_its_setpoints_has_a_dead_time_of_zero():
+    """Setpoint times logged 30 ms late on a 10 ms loop: the best dead time would be negative; the
+    fit stops at zero (the lag takes up the rest), and so do the higher orders (at a bound)."""
+    sched = step_excitation(1.0, 10.0)
+    t, v = fly(sched, 0.01, first_order_filter(0.3, 0.001), noise=0.0)
+    fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0] + 0.03)
+    assert fit.model == "first-order"
+    assert 0.0 <= fit.dead_time_s < 1e-6 and fit.first_order[0] == fit.dead_time_s
+    for higher in (fit.second_order, fit.third_order):
+        assert 0.0 <= higher.dead_time_s < 1e-6 and higher.at_bound is not None, higher
