@@ -123,3 +123,33 @@ def test_a_response_that_seems_to_lead_its_setpoints_has_a_dead_time_of_zero():
     assert 0.0 <= fit.dead_time_s < 1e-6 and fit.first_order[0] == fit.dead_time_s
     for higher in (fit.second_order, fit.third_order):
         assert 0.0 <= higher.dead_time_s < 1e-6 and higher.at_bound is not None, higher
+
+
+def test_the_intervals_are_the_least_squares_ones_of_the_model_sensitivities():
+    """White noise: the lag's 95 % half-width is 1.96 tau sqrt(s^2 [(J^T J)^-1]_tau) with J the
+    model's sensitivities to (theta, log tau, v0 per axis) at the fit, by differences of the
+    simulated response read at the measurement times, and s^2 = SSR / (n k - p) (over the
+    effective fraction); the dead time's is at least its own such width."""
+    from daif_mav.core.identify import cell_means, simulate
+
+    sched = step_excitation(1.0, 10.0)
+    t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.02, seed=11)
+    fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
+    assert fit.ok and fit.model == "first-order", fit.refused
+    dt = 0.005
+    grid = dt * np.arange(int(math.ceil(t[-1] / dt)) + 2)
+    u = cell_means(sched[0], sched[1], grid, dt)
+
+    def model(x):                                                        # theta, log tau, v0 x, v0 y
+        sim = simulate(u, x[2:], x[0], dt, first_order_filter(math.exp(x[1]), dt))
+        return np.stack([np.interp(t, grid, sim[:, j]) for j in range(2)], axis=1).ravel()
+
+    x = np.array([fit.dead_time_s, math.log(fit.lag_s), 0.0, 0.0])
+    steps = np.array([1e-4, 1e-4, 1e-4, 1e-4])
+    jac = np.stack([(model(x + h) - model(x - h)) / (2 * h[i]) for i, h in enumerate(np.diag(steps))], axis=1)
+    n = v.size
+    ssr = fit.nrmse ** 2 * float(((v - v.mean(axis=0)) ** 2).sum())
+    rho = max(fit.residual_autocorr, 0.0)
+    cov = np.linalg.inv(jac.T @ jac) * ssr / (n - 4) * (1.0 + rho) / (1.0 - rho)
+    assert fit.lag_ci_s == pytest.approx(1.96 * fit.lag_s * math.sqrt(cov[1, 1]), rel=0.01)
+    assert fit.dead_time_ci_s >= 0.97 * 1.96 * math.sqrt(cov[0, 0])
