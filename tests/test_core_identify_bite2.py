@@ -75,6 +75,7 @@ def test_one_axis_of_small_setpoints_fits_as_well():
     assert fit.n_samples == 100 and len(fit.r2_per_axis) == 1
     assert fit.dead_time_s == pytest.approx(0.12, abs=2e-3) and fit.lag_s == pytest.approx(0.3, rel=1e-2)
     assert fit.r2 > 1.0 - 1e-5 and fit.r2_per_axis[0] == pytest.approx(fit.r2, abs=1e-12)
+    assert fit.nrmse == pytest.approx(math.sqrt(1.0 - fit.r2), rel=1e-6)
 
 
 def test_a_log_in_which_nothing_moves_is_refused_with_an_undefined_r2():
@@ -121,6 +122,7 @@ def test_a_response_that_seems_to_lead_its_setpoints_has_a_dead_time_of_zero():
     fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0] + 0.03)
     assert fit.model == "first-order"
     assert 0.0 <= fit.dead_time_s < 1e-6 and fit.first_order[0] == fit.dead_time_s
+    assert fit.dead_time_ci_s < 1e-3                                      # no dead time below zero in the profile
     for higher in (fit.second_order, fit.third_order):
         assert 0.0 <= higher.dead_time_s < 1e-6 and higher.at_bound is not None, higher
 
