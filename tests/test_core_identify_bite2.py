@@ -10,7 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from daif_mav.core.identify import _Data, _excitation, excitation_at, first_order_filter, fit_velocity_loop, step_excitation
+from daif_mav.core.identify import (_Data, _excitation, excitation_at, first_order_filter, fit_velocity_loop,
+                                    higher_order_filter, step_excitation, step_response_t63)
 
 from test_identify_fit import fly
 
@@ -171,3 +172,24 @@ def test_a_disturbance_that_stands_out_only_once_a_bigger_one_is_left_out_is_lef
     assert fit.ok, fit.refused
     assert 5.5 <= fit.excluded_s <= 6.5                                  # 3 s around each
     assert fit.dead_time_s == pytest.approx(0.12, abs=1e-3) and fit.lag_s == pytest.approx(0.3, rel=5e-3)
+
+
+def test_noise_free_third_order_data_are_fit_by_the_third_order():
+    """A second order times a lag (wn 5, zeta 0.7, tau3 0.2 s, dead time 0.1 s): the third order
+    is chosen, started from the second order's fit, and recovers them (the cascade of two ZOH
+    discretisations against the 1 ms plant costs ~1.5 ms of dead time); the model's figures are
+    its own, the second order's stay reported beside them."""
+    sched = step_excitation(1.0, 10.0)
+    t, v = fly(sched, 0.1, higher_order_filter(5.0, 0.7, 0.2, 0.001), noise=0.0)
+    fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
+    assert fit.ok and fit.model == "third-order", fit.refused
+    to, so = fit.third_order, fit.second_order
+    assert to.dead_time_s == pytest.approx(0.1, abs=3e-3) and to.wn_rad_s == pytest.approx(5.0, rel=1e-2)
+    assert to.zeta == pytest.approx(0.7, abs=1e-2) and to.tau3_s == pytest.approx(0.2, rel=3e-2)
+    t63, overshoot = step_response_t63(5.0, 0.7, 0.2)
+    assert to.dominant_time_constant_s == pytest.approx(t63, rel=5e-3) and to.overshoot == pytest.approx(overshoot, abs=2e-3)
+    assert to.at_bound is None and to.r2 > 1.0 - 1e-5 and so.r2 < to.r2 and so.tau3_s is None
+    assert (fit.dead_time_s, fit.lag_s, fit.r2) == (to.dead_time_s, to.dominant_time_constant_s, to.r2)
+    assert (fit.dead_time_ci_s, fit.lag_ci_s) == (to.dead_time_ci_s, to.dominant_time_constant_ci_s)
+    assert to.dead_time_ci_s < 5e-3 and to.dominant_time_constant_ci_s < 0.01 * t63
+    assert fit.nrmse == pytest.approx(math.sqrt(1.0 - to.r2), rel=1e-3)
