@@ -163,11 +163,11 @@ def test_a_disturbance_that_stands_out_only_once_a_bigger_one_is_left_out_is_lef
     is pulled off and its residuals spread) and a gust of 0.15 m/s later: the first pass leaves out
     the saturation's seconds, the second the gust's as well, and the fit is exact again."""
     sched = step_excitation(1.0, 10.0)
-    t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.0, duration_s=16.0)
+    t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.0, duration_s=12.0)
     saturated = (t > 0.5) & (t < 2.6)
     v[saturated, 0] = np.minimum(v[saturated, 0], 0.2)
-    gust = (t > 12.0) & (t < 13.0)
-    v[gust, 1] += 0.15 * np.sin(np.pi * (t[gust] - 12.0))
+    gust = (t > 10.0) & (t < 11.0)
+    v[gust, 1] += 0.15 * np.sin(np.pi * (t[gust] - 10.0))
     fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
     assert fit.ok, fit.refused
     assert 5.5 <= fit.excluded_s <= 6.5                                  # 3 s around each
