@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from daif_mav.core.identify import (_Data, _excitation, excitation_at, first_order_filter, fit_velocity_loop,
+from daif_mav.core.identify import (FitLimits, _Data, _excitation, excitation_at, first_order_filter, fit_velocity_loop,
                                     higher_order_filter, step_excitation, step_response_t63)
 
 from test_identify_fit import fly
@@ -86,7 +86,7 @@ def test_a_log_in_which_nothing_moves_is_refused_with_an_undefined_r2():
     t = np.arange(0.0, 10.0, 0.02)
     cmd = np.array([excitation_at(sched, x) for x in t])
     fit = fit_velocity_loop(t, cmd, np.zeros((len(t), 2)))
-    assert not fit.ok
+    assert fit.refused == "dead time at the search bound (1 s)"             # every dead time fits as badly
     assert math.isnan(fit.r2) and math.isnan(fit.nrmse) and all(math.isnan(r) for r in fit.r2_per_axis)
 
 
@@ -187,9 +187,43 @@ def test_noise_free_third_order_data_are_fit_by_the_third_order():
     assert to.dead_time_s == pytest.approx(0.1, abs=3e-3) and to.wn_rad_s == pytest.approx(5.0, rel=1e-2)
     assert to.zeta == pytest.approx(0.7, abs=1e-2) and to.tau3_s == pytest.approx(0.2, rel=3e-2)
     t63, overshoot = step_response_t63(5.0, 0.7, 0.2)
-    assert to.dominant_time_constant_s == pytest.approx(t63, rel=5e-3) and to.overshoot == pytest.approx(overshoot, abs=2e-3)
+    assert to.dominant_time_constant_s == pytest.approx(t63, rel=5e-3)
+    assert to.overshoot == pytest.approx(overshoot, abs=2e-3)
     assert to.at_bound is None and to.r2 > 1.0 - 1e-5 and so.r2 < to.r2 and so.tau3_s is None
     assert (fit.dead_time_s, fit.lag_s, fit.r2) == (to.dead_time_s, to.dominant_time_constant_s, to.r2)
     assert (fit.dead_time_ci_s, fit.lag_ci_s) == (to.dead_time_ci_s, to.dominant_time_constant_ci_s)
     assert to.dead_time_ci_s < 5e-3 and to.dominant_time_constant_ci_s < 0.01 * t63
     assert fit.nrmse == pytest.approx(math.sqrt(1.0 - to.r2), rel=1e-3)
+
+
+def test_each_refusal_says_why_with_its_figures():
+    """The refusals as written: too little data or excitation before any fit; a poor R^2, a lag at
+    its bound, a lag interval over its limit after one."""
+    assert fit_velocity_loop(np.arange(0.0, 1.0, 0.1), np.ones(10), np.ones(10)).refused == (
+        "too little data: 10 samples over 0.9 s (needs 30 over 2 s)")
+    t = np.arange(0.0, 20.0, 0.02)
+    assert fit_velocity_loop(t, np.full((len(t), 2), 0.3), np.full((len(t), 2), 0.3)).refused == (
+        "too little excitation: the setpoint moves by at most 0.000 m/s (needs 0.2 m/s of steps or sweeps)")
+    sched = step_excitation(1.0, 10.0)
+    t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.7, seed=3)
+    assert fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0]).refused == (
+        "poor fit: R^2 0.25 below 0.8 (the model does not explain the velocity)")
+    t, v = fly(sched, 0.1, first_order_filter(30.0, 0.001), seed=4, noise=0.002)
+    assert fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], limits=FitLimits(min_r2=0.0)).refused == (
+        "lag at a bound (5.000 s, bounds 0.01-5 s)")
+    t, v = fly(sched, 0.12, first_order_filter(2.0, 0.001), noise=0.05, seed=5)
+    assert fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], limits=FitLimits(max_lag_ci_rel=0.01)).refused == (
+        "lag not confident: +/- 2 % (limit 1 %)")
+
+
+def test_a_fit_whose_only_excitation_was_left_out_is_refused():
+    """One step of the setpoint, and a gust during it: its seconds are left out, and what is left
+    does not move the setpoint."""
+    t_cmd, v_cmd = np.array([0.0, 3.0, 4.0]), np.array([[0.0], [1.0], [0.0]])
+    t, v = fly((t_cmd, v_cmd), 0.12, first_order_filter(0.3, 0.001), noise=0.01, duration_s=8.0)
+    gust = (t > 3.0) & (t < 4.5)
+    v[gust, 0] += 0.5 * np.sin(np.pi * (t[gust] - 3.0) / 1.5)
+    fit = fit_velocity_loop(t, v_cmd, v, t_cmd_s=t_cmd)
+    assert fit.excluded_s == pytest.approx(4.0, abs=0.05)                 # its seconds and their neighbours
+    assert fit.refused == ("too little excitation outside the 4.0 s left out (not explained by the setpoints: a gust, "
+                           "a saturated manoeuvre): the setpoint moves by 0.000 m/s there (needs 0.2)")
