@@ -199,8 +199,11 @@ def test_noise_free_third_order_data_are_fit_by_the_third_order():
 def test_each_refusal_says_why_with_its_figures():
     """The refusals as written: too little data or excitation before any fit; a poor R^2, a lag at
     its bound, a lag interval over its limit after one."""
-    assert fit_velocity_loop(np.arange(0.0, 1.0, 0.1), np.ones(10), np.ones(10)).refused == (
-        "too little data: 10 samples over 0.9 s (needs 30 over 2 s)")
+    short = fit_velocity_loop(np.arange(0.0, 1.0, 0.1), np.ones(10), np.ones(10))
+    assert short.refused == "too little data: 10 samples over 0.9 s (needs 30 over 2 s)"
+    assert all(math.isnan(getattr(short, k)) for k in ("dead_time_s", "lag_s", "dead_time_ci_s", "lag_ci_s", "r2",
+                                                       "nrmse", "residual_autocorr"))
+    assert short.n_effective == 0.0 and short.excluded_s == 0.0 and short.model == "first-order"
     t = np.arange(0.0, 20.0, 0.02)
     assert fit_velocity_loop(t, np.full((len(t), 2), 0.3), np.full((len(t), 2), 0.3)).refused == (
         "too little excitation: the setpoint moves by at most 0.000 m/s (needs 0.2 m/s of steps or sweeps)")
@@ -227,3 +230,17 @@ def test_a_fit_whose_only_excitation_was_left_out_is_refused():
     assert fit.excluded_s == pytest.approx(4.0, abs=0.05)                 # its seconds and their neighbours
     assert fit.refused == ("too little excitation outside the 4.0 s left out (not explained by the setpoints: a gust, "
                            "a saturated manoeuvre): the setpoint moves by 0.000 m/s there (needs 0.2)")
+
+
+def test_data_exactly_at_the_limits_are_enough():
+    """30 samples over 2 s, the setpoint moving by exactly the configured minimum: fit."""
+    t = np.linspace(0.0, 2.0, 30)
+    t_cmd, v_cmd = np.array([0.0, 0.5]), np.array([[0.0], [0.25]])
+    tt, v = fly((t_cmd, v_cmd), 0.1, first_order_filter(0.2, 0.001), noise=0.0, duration_s=2.1, rate_hz=1000.0)
+    v = np.interp(t, tt, v[:, 0])
+    moved = fit_velocity_loop(t, v_cmd[:, 0], v, t_cmd_s=t_cmd).excitation_m_s
+    fit = fit_velocity_loop(t, v_cmd[:, 0], v, t_cmd_s=t_cmd,
+                            limits=FitLimits(min_samples=30, min_span_s=2.0, min_excitation_m_s=moved))
+    assert (fit.n_samples, fit.span_s, fit.excitation_m_s) == (30, 2.0, moved)
+    assert fit.ok, fit.refused
+    assert fit.dead_time_s == pytest.approx(0.1, abs=1e-3) and fit.lag_s == pytest.approx(0.2, rel=1e-2)
