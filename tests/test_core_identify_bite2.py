@@ -244,3 +244,16 @@ def test_data_exactly_at_the_limits_are_enough():
     assert (fit.n_samples, fit.span_s, fit.excitation_m_s) == (30, 2.0, moved)
     assert fit.ok, fit.refused
     assert fit.dead_time_s == pytest.approx(0.1, abs=1e-3) and fit.lag_s == pytest.approx(0.2, rel=1e-2)
+
+
+def test_logs_without_setpoints_or_measurements_after_them_are_refused_before_any_fit():
+    t = np.arange(0.0, 10.0, 0.02)
+    no_setpoint = fit_velocity_loop(t, np.full(len(t), np.nan), np.zeros(len(t)))       # every setpoint NaN
+    assert (no_setpoint.n_samples, no_setpoint.span_s, no_setpoint.excitation_m_s) == (500, pytest.approx(9.98), 0.0)
+    assert no_setpoint.refused.startswith("too little excitation: the setpoint moves by at most 0.000 m/s")
+    late = fit_velocity_loop(t, np.ones((3, 2)), np.zeros((len(t), 2)), t_cmd_s=np.array([20.0, 21.0, 22.0]))
+    assert late.refused == "too little data: 0 samples over 0.0 s (needs 30 over 2 s)"   # all before the first
+    assert (late.n_samples, late.span_s, late.excitation_m_s, late.r2_per_axis) == (0, 0.0, 0.0, [])
+    one = fit_velocity_loop(t[:1], np.ones(1), np.zeros(1))
+    assert one.refused == "too little data: 1 samples over 0.0 s (needs 30 over 2 s)"
+    assert (one.n_samples, one.span_s, one.excitation_m_s) == (1, 0.0, 0.0)
