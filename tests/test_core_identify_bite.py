@@ -42,6 +42,8 @@ def test_noise_free_first_order_data_are_fit_exactly(first_order_flight):
     assert fit.dead_time_ci_s < 5e-3 and fit.lag_ci_s < 0.01 * fit.lag_s
     assert fit.n_samples == 500 and fit.span_s == pytest.approx(9.98) and fit.excitation_m_s == pytest.approx(2.0)
     assert fit.excluded_s == 0.0
+    # to the higher orders a first-order loop is overdamped: their damping runs to its bound
+    assert fit.second_order.at_bound == fit.third_order.at_bound == "zeta 3.00"
 
 
 def test_a_fit_does_not_depend_on_where_the_clock_starts_and_a_late_log_widens_its_interval(first_order_flight):
@@ -69,6 +71,7 @@ def test_noise_free_second_order_data_are_fit_exactly():
     assert so.dominant_time_constant_s == pytest.approx(t63, rel=5e-3) and fit.lag_s == so.dominant_time_constant_s
     assert so.overshoot == pytest.approx(overshoot, abs=5e-3) and so.at_bound is None and so.tau3_s is None
     assert so.r2 > 1.0 - 1e-5 and fit.r2 == so.r2
+    assert fit.third_order.at_bound == "tau3 0.010 s"                    # no third pole: its lag runs to its bound
 
 
 def test_the_residual_colour_sets_the_effective_sample_count():
