@@ -212,8 +212,8 @@ def test_the_simulated_response_holds_through_the_dead_time_then_follows_the_lag
 
 
 def test_shuffled_data_with_gaps_fit_as_the_clean_data(first_order_flight):
-    """Unsorted measurements and setpoints, NaN rows, measurements before the first setpoint:
-    sorted, dropped and left out before the fit."""
+    """Unsorted measurements and setpoints, NaN rows (of either), measurements before the first
+    setpoint: sorted, dropped and left out before the fit."""
     sched, t, v, fit = first_order_flight
     rng = np.random.default_rng(1)
     order = rng.permutation(len(t))
@@ -222,7 +222,9 @@ def test_shuffled_data_with_gaps_fit_as_the_clean_data(first_order_flight):
     t2 = np.append(t2, [-1.0, np.nan])
     v2 = np.vstack([v2, [[9.0, 9.0], [0.0, 0.0]]])
     corder = rng.permutation(len(sched[0]))
-    got = fit_velocity_loop(t2, sched[1][corder], v2, t_cmd_s=sched[0][corder])
+    t_cmd = np.append(sched[0][corder], [4.0, np.nan])                  # a NaN setpoint, a setpoint at no time
+    v_cmd = np.vstack([sched[1][corder], [[np.nan, 0.0], [5.0, 5.0]]])
+    got = fit_velocity_loop(t2, v_cmd, v2, t_cmd_s=t_cmd)
     assert got.ok and got.n_samples == fit.n_samples - 1
     assert got.dead_time_s == pytest.approx(fit.dead_time_s, abs=1e-4) and got.lag_s == pytest.approx(fit.lag_s, rel=1e-3)
 

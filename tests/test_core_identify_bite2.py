@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from daif_mav.core.identify import (FitLimits, _Data, _excitation, excitation_at, first_order_filter, fit_velocity_loop,
+from daif_mav.core.identify import (FitLimits, _Data, _excitation, _prepare, excitation_at, first_order_filter, fit_velocity_loop,
                                     higher_order_filter, step_excitation, step_response_t63)
 
 from test_identify_fit import fly
@@ -268,3 +268,15 @@ def test_a_higher_order_at_a_bound_names_it(dead_time_s, filt, second, third):
     fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
     assert (fit.second_order.at_bound, fit.third_order.at_bound) == (second, third)
     assert fit.model == "first-order"                                      # neither is chosen at a bound
+
+
+def test_rows_at_the_same_instant_keep_their_order_the_last_given_holds():
+    """A log read newest first, each instant twice (a superseded setpoint, then the one that
+    holds; two measurements): sorted by time, rows of one instant keep the order given."""
+    times = np.repeat(np.arange(20.0)[::-1], 2)                          # 19, 19, 18, 18, ...
+    v_cmd = np.stack([np.where(np.arange(40) % 2 == 0, -9.0, times), np.zeros(40)], axis=1)
+    v_meas = np.stack([np.arange(40.0), -np.arange(40.0)], axis=1)
+    d = _prepare(times, v_cmd, v_meas, times, 0.5)
+    np.testing.assert_array_equal(d.t_meas, np.repeat(np.arange(20.0), 2))
+    np.testing.assert_array_equal(d.v_meas[:, 0], np.arange(40.0).reshape(20, 2)[::-1].ravel())
+    np.testing.assert_array_equal(d.u_grid[::2, 0], np.arange(20.0))         # the holding one, each second
