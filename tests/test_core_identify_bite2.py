@@ -259,15 +259,18 @@ def test_logs_without_setpoints_or_measurements_after_them_are_refused_before_an
     assert (one.n_samples, one.span_s, one.excitation_m_s) == (1, 0.0, 0.0)
 
 
-@pytest.mark.parametrize("dead_time_s, filt, second, third", [
-    (0.1, first_order_filter(0.02, 0.001), "wn 60.00 rad/s", "wn 60.00 rad/s"),     # a fast first-order loop
-    (0.0, higher_order_filter(6.0, 0.5, None, 0.001), "dead time 0.000 s", "tau3 0.010 s")])
-def test_a_higher_order_at_a_bound_names_it(dead_time_s, filt, second, third):
+@pytest.mark.parametrize("dead_time_s, filt, second, third, refused", [
+    (0.1, first_order_filter(0.02, 0.001), "wn 60.00 rad/s", "wn 60.00 rad/s", None),   # a fast first-order loop
+    (0.1, first_order_filter(0.004, 0.001), "wn 60.00 rad/s", "wn 60.00 rad/s",          # faster than the lag's floor
+     "lag at a bound (0.010 s, bounds 0.01-5 s)"),
+    (0.0, higher_order_filter(6.0, 0.5, None, 0.001), "dead time 0.000 s", "tau3 0.010 s",
+     "dead time not confident: +/- 44 ms (limit 40 ms)")])
+def test_a_higher_order_at_a_bound_names_it(dead_time_s, filt, second, third, refused):
     sched = step_excitation(1.0, 10.0)
     t, v = fly(sched, dead_time_s, filt, noise=0.0)
     fit = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0])
     assert (fit.second_order.at_bound, fit.third_order.at_bound) == (second, third)
-    assert fit.model == "first-order"                                      # neither is chosen at a bound
+    assert fit.model == "first-order" and fit.refused == refused          # neither is chosen at a bound
 
 
 def test_rows_at_the_same_instant_keep_their_order_the_last_given_holds():
