@@ -283,3 +283,32 @@ def test_rows_at_the_same_instant_keep_their_order_the_last_given_holds():
     np.testing.assert_array_equal(d.t_meas, np.repeat(np.arange(20.0), 2))
     np.testing.assert_array_equal(d.v_meas[:, 0], np.arange(40.0).reshape(20, 2)[::-1].ravel())
     np.testing.assert_array_equal(d.u_grid[::2, 0], np.arange(20.0))         # the holding one, each second
+
+
+def test_the_second_orders_intervals_are_the_least_squares_ones_of_its_sensitivities():
+    """White noise on a second-order loop: the second order's dead-time half-width is 1.96 sqrt(s^2
+    [(J^T J)^-1]_theta) with J its sensitivities to (theta, log wn, zeta, v0 per axis), and its
+    dominant time constant's is 1.96 sqrt(g' C g), g the t63's gradient in (log wn, zeta)."""
+    from daif_mav.core.identify import cell_means, simulate
+
+    sched = step_excitation(1.0, 10.0)
+    t, v = fly(sched, 0.1, higher_order_filter(5.0, 0.5, None, 0.001), noise=0.02, seed=12)
+    so = fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0]).second_order
+    assert so.at_bound is None and so.wn_rad_s == pytest.approx(5.0, rel=0.02)
+    dt = 0.005
+    grid = dt * np.arange(int(math.ceil(t[-1] / dt)) + 2)
+    u = cell_means(sched[0], sched[1], grid, dt)
+
+    def model(x):                                                        # theta, log wn, zeta, v0 x, v0 y
+        sim = simulate(u, x[3:], x[0], dt, higher_order_filter(math.exp(x[1]), x[2], None, dt))
+        return np.stack([np.interp(t, grid, sim[:, j]) for j in range(2)], axis=1).ravel()
+
+    x = np.array([so.dead_time_s, math.log(so.wn_rad_s), so.zeta, 0.0, 0.0])
+    jac = np.stack([(model(x + h) - model(x - h)) / 2e-4 for h in np.eye(5) * 1e-4], axis=1)
+    ssr = (1.0 - so.r2) * float(((v - v.mean(axis=0)) ** 2).sum())
+    cov = np.linalg.inv(jac.T @ jac) * ssr / (v.size - 5)
+    assert so.dead_time_ci_s == pytest.approx(1.96 * math.sqrt(cov[0, 0]), rel=0.01)
+    h = 1e-4
+    g = np.array([step_response_t63(math.exp(x[1] + h), x[2])[0] - step_response_t63(math.exp(x[1] - h), x[2])[0],
+                  step_response_t63(so.wn_rad_s, x[2] + h)[0] - step_response_t63(so.wn_rad_s, x[2] - h)[0]]) / (2 * h)
+    assert so.dominant_time_constant_ci_s == pytest.approx(1.96 * math.sqrt(g @ cov[1:3, 1:3] @ g), rel=0.01)
