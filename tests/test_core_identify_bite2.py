@@ -214,9 +214,10 @@ def test_each_refusal_says_why_with_its_figures():
     t, v = fly(sched, 0.1, first_order_filter(30.0, 0.001), seed=4, noise=0.002)
     assert fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], limits=FitLimits(min_r2=0.0)).refused == (
         "lag at a bound (5.000 s, bounds 0.01-5 s)")
-    t, v = fly(sched, 0.12, first_order_filter(2.0, 0.001), noise=0.05, seed=5)
-    assert fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], limits=FitLimits(max_lag_ci_rel=0.01)).refused == (
+    t, v = fly(sched, 0.12, first_order_filter(2.0, 0.001), noise=0.05, seed=5)     # a 2 s lag, +/- 2.4 %
+    assert fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], limits=FitLimits(max_lag_ci_rel=0.0149)).refused == (
         "lag not confident: +/- 2 % (limit 1 %)")
+    assert fit_velocity_loop(t, sched[1], v, t_cmd_s=sched[0], limits=FitLimits(max_lag_ci_rel=0.03)).ok
 
 
 def test_a_fit_whose_only_excitation_was_left_out_is_refused():
