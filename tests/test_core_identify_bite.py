@@ -192,7 +192,9 @@ def test_a_setpoint_switching_inside_a_cell_blends_the_cell_by_the_time_each_hel
 
 @pytest.mark.parametrize("delay_s, want", [(0.0, [0.0, 1.0, 2.0, 3.0, 4.0]), (0.02, [0.0, 0.0, 0.0, 1.0, 2.0]),
                                            (0.0125, [0.0, 0.0, 0.75, 1.75, 2.75]),
-                                           (0.0075, [0.0, 0.25, 1.25, 2.25, 3.25])])
+                                           (0.0075, [0.0, 0.25, 1.25, 2.25, 3.25]),
+                                           (-0.02, [2.0, 3.0, 4.0, 4.0, 4.0]),      # an advance: the last holds
+                                           (-0.015, [1.5, 2.5, 3.5, 4.0, 4.0])])
 def test_a_delay_shifts_by_whole_steps_and_interpolates_the_fraction(delay_s, want):
     np.testing.assert_allclose(delayed(np.arange(5.0)[:, None], delay_s, 0.01)[:, 0], want, rtol=1e-12, atol=1e-12)
 
