@@ -188,6 +188,8 @@ def test_a_setpoint_switching_inside_a_cell_blends_the_cell_by_the_time_each_hel
     # [.03, .04): 0.1 of the third, then the last; after: the last
     want = np.array([v_cmd[0], 0.2 * v_cmd[0] + 0.8 * v_cmd[1], v_cmd[2], 0.1 * v_cmd[2] + 0.9 * v_cmd[3], v_cmd[3]])
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    early = cell_means(t_cmd + 0.02, v_cmd, grid, 0.01)                 # a grid from before the first setpoint
+    np.testing.assert_allclose(early[:3], [v_cmd[0]] * 3, rtol=1e-12)      # which holds there
 
 
 @pytest.mark.parametrize("delay_s, want", [(0.0, [0.0, 1.0, 2.0, 3.0, 4.0]), (0.02, [0.0, 0.0, 0.0, 1.0, 2.0]),
