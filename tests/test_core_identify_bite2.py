@@ -53,6 +53,7 @@ def test_a_dead_time_between_the_grid_points_is_found_by_the_finer_profile(offse
     assert fit.ok and fit.model == "first-order", fit.refused
     assert fit.dead_time_s == pytest.approx(0.13, abs=1e-3) and fit.lag_s == pytest.approx(0.3, rel=5e-3)
     assert fit.dead_time_ci_s < 1e-3
+    assert fit.excitation_m_s == pytest.approx(2.0)                      # per axis: the offset is no excitation
 
 
 def test_r2_and_nrmse_are_the_residuals_share_of_the_variance_about_each_axis_mean(offset_flight):
