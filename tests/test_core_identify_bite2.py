@@ -78,6 +78,7 @@ def test_one_axis_of_small_setpoints_fits_as_well():
     assert fit.dead_time_s == pytest.approx(0.12, abs=2e-3) and fit.lag_s == pytest.approx(0.3, rel=1e-2)
     assert fit.r2 > 1.0 - 1e-5 and fit.r2_per_axis[0] == pytest.approx(fit.r2, abs=1e-12)
     assert fit.nrmse == pytest.approx(math.sqrt(1.0 - fit.r2), rel=1e-6)
+    assert 0.9 < fit.second_order.r2 < 1.0 and 0.9 < fit.third_order.r2 < 1.0   # the higher orders' too
 
 
 def test_a_log_in_which_nothing_moves_is_refused_with_an_undefined_r2():
