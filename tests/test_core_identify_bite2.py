@@ -206,6 +206,10 @@ def test_each_refusal_says_why_with_its_figures():
     assert all(math.isnan(getattr(short, k)) for k in ("dead_time_s", "lag_s", "dead_time_ci_s", "lag_ci_s", "r2",
                                                        "nrmse", "residual_autocorr"))
     assert short.n_effective == 0.0 and short.excluded_s == 0.0 and short.model == "first-order"
+    assert fit_velocity_loop(np.arange(0.0, 1.0, 0.01), np.ones(100), np.ones(100)).refused == (
+        "too little data: 100 samples over 1.0 s (needs 30 over 2 s)")                   # many, but too short
+    assert fit_velocity_loop(np.arange(0.0, 20.0), np.ones(20), np.ones(20)).refused == (
+        "too little data: 20 samples over 19.0 s (needs 30 over 2 s)")                   # long, but too few
     t = np.arange(0.0, 20.0, 0.02)
     assert fit_velocity_loop(t, np.full((len(t), 2), 0.3), np.full((len(t), 2), 0.3)).refused == (
         "too little excitation: the setpoint moves by at most 0.000 m/s (needs 0.2 m/s of steps or sweeps)")
