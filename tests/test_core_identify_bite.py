@@ -55,7 +55,7 @@ def test_a_fit_does_not_depend_on_where_the_clock_starts_and_a_late_log_widens_i
     assert later.dead_time_s == pytest.approx(fit.dead_time_s, abs=1e-5)
     assert later.lag_s == pytest.approx(fit.lag_s, rel=1e-5)
     assert later.r2 == pytest.approx(fit.r2, abs=1e-9)
-    assert later.dead_time_ci_s == pytest.approx(math.hypot(fit.dead_time_ci_s, 0.475 * 0.02), rel=1e-3)
+    assert later.dead_time_ci_s == pytest.approx(math.hypot(fit.dead_time_ci_s, 0.475 * 0.02), rel=1e-5)
 
 
 def test_noise_free_second_order_data_are_fit_exactly():
