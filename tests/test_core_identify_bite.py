@@ -42,6 +42,8 @@ def test_noise_free_first_order_data_are_fit_exactly(first_order_flight):
     assert fit.dead_time_ci_s < 5e-3 and fit.lag_ci_s < 0.01 * fit.lag_s
     assert fit.n_samples == 500 and fit.span_s == pytest.approx(9.98) and fit.excitation_m_s == pytest.approx(2.0)
     assert fit.excluded_s == 0.0
+    # to the higher orders a first-order loop is overdamped: their damping runs to its bound
+    assert fit.second_order.at_bound == fit.third_order.at_bound == "zeta 3.00"
 
 
 def test_a_fit_does_not_depend_on_where_the_clock_starts_and_a_late_log_widens_its_interval(first_order_flight):
@@ -53,7 +55,7 @@ def test_a_fit_does_not_depend_on_where_the_clock_starts_and_a_late_log_widens_i
     assert later.dead_time_s == pytest.approx(fit.dead_time_s, abs=1e-5)
     assert later.lag_s == pytest.approx(fit.lag_s, rel=1e-5)
     assert later.r2 == pytest.approx(fit.r2, abs=1e-9)
-    assert later.dead_time_ci_s == pytest.approx(math.hypot(fit.dead_time_ci_s, 0.475 * 0.02), rel=1e-3)
+    assert later.dead_time_ci_s == pytest.approx(math.hypot(fit.dead_time_ci_s, 0.475 * 0.02), rel=1e-5)
 
 
 def test_noise_free_second_order_data_are_fit_exactly():
@@ -69,6 +71,7 @@ def test_noise_free_second_order_data_are_fit_exactly():
     assert so.dominant_time_constant_s == pytest.approx(t63, rel=5e-3) and fit.lag_s == so.dominant_time_constant_s
     assert so.overshoot == pytest.approx(overshoot, abs=5e-3) and so.at_bound is None and so.tau3_s is None
     assert so.r2 > 1.0 - 1e-5 and fit.r2 == so.r2
+    assert fit.third_order.at_bound == "tau3 0.010 s"                    # no third pole: its lag runs to its bound
 
 
 def test_the_residual_colour_sets_the_effective_sample_count():
@@ -185,11 +188,15 @@ def test_a_setpoint_switching_inside_a_cell_blends_the_cell_by_the_time_each_hel
     # [.03, .04): 0.1 of the third, then the last; after: the last
     want = np.array([v_cmd[0], 0.2 * v_cmd[0] + 0.8 * v_cmd[1], v_cmd[2], 0.1 * v_cmd[2] + 0.9 * v_cmd[3], v_cmd[3]])
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    early = cell_means(t_cmd + 0.02, v_cmd, grid, 0.01)                 # a grid from before the first setpoint
+    np.testing.assert_allclose(early[:3], [v_cmd[0]] * 3, rtol=1e-12)      # which holds there
 
 
 @pytest.mark.parametrize("delay_s, want", [(0.0, [0.0, 1.0, 2.0, 3.0, 4.0]), (0.02, [0.0, 0.0, 0.0, 1.0, 2.0]),
                                            (0.0125, [0.0, 0.0, 0.75, 1.75, 2.75]),
-                                           (0.0075, [0.0, 0.25, 1.25, 2.25, 3.25])])
+                                           (0.0075, [0.0, 0.25, 1.25, 2.25, 3.25]),
+                                           (-0.02, [2.0, 3.0, 4.0, 4.0, 4.0]),      # an advance: the last holds
+                                           (-0.015, [1.5, 2.5, 3.5, 4.0, 4.0])])
 def test_a_delay_shifts_by_whole_steps_and_interpolates_the_fraction(delay_s, want):
     np.testing.assert_allclose(delayed(np.arange(5.0)[:, None], delay_s, 0.01)[:, 0], want, rtol=1e-12, atol=1e-12)
 
@@ -209,8 +216,8 @@ def test_the_simulated_response_holds_through_the_dead_time_then_follows_the_lag
 
 
 def test_shuffled_data_with_gaps_fit_as_the_clean_data(first_order_flight):
-    """Unsorted measurements and setpoints, NaN rows, measurements before the first setpoint:
-    sorted, dropped and left out before the fit."""
+    """Unsorted measurements and setpoints, NaN rows (of either), measurements before the first
+    setpoint: sorted, dropped and left out before the fit."""
     sched, t, v, fit = first_order_flight
     rng = np.random.default_rng(1)
     order = rng.permutation(len(t))
@@ -219,7 +226,9 @@ def test_shuffled_data_with_gaps_fit_as_the_clean_data(first_order_flight):
     t2 = np.append(t2, [-1.0, np.nan])
     v2 = np.vstack([v2, [[9.0, 9.0], [0.0, 0.0]]])
     corder = rng.permutation(len(sched[0]))
-    got = fit_velocity_loop(t2, sched[1][corder], v2, t_cmd_s=sched[0][corder])
+    t_cmd = np.append(sched[0][corder], [4.0, np.nan])                  # a NaN setpoint, a setpoint at no time
+    v_cmd = np.vstack([sched[1][corder], [[np.nan, 0.0], [5.0, 5.0]]])
+    got = fit_velocity_loop(t2, v_cmd, v2, t_cmd_s=t_cmd)
     assert got.ok and got.n_samples == fit.n_samples - 1
     assert got.dead_time_s == pytest.approx(fit.dead_time_s, abs=1e-4) and got.lag_s == pytest.approx(fit.lag_s, rel=1e-3)
 
@@ -321,7 +330,7 @@ def test_the_seconds_left_out_weigh_nothing_in_the_fit():
     fit = fit_velocity_loop(t + 500.0, sched[1], v, t_cmd_s=sched[0] + 500.0)   # a clock from 500 s
     assert fit.ok and 3.0 <= fit.excluded_s <= 4.5, fit.refused
     assert fit.dead_time_s == pytest.approx(0.12, abs=1e-3) and fit.lag_s == pytest.approx(0.3, rel=5e-3)
-    assert fit.r2 > 1.0 - 1e-5
+    assert fit.r2 > 1.0 - 1e-5 and min(fit.r2_per_axis) > 1.0 - 1e-5          # the gust's axis too
 
 
 def test_a_singular_jacobian_gives_an_infinite_covariance():
