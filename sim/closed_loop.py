@@ -17,6 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
+from daif_mav.core.autopilot import AutopilotModel
 from daif_mav.core.models import AxisModel, any_true, check_dt
 
 from .airframes import AirframePlant, airframe, substep_for
@@ -51,6 +52,7 @@ class Scenario:
     airframe: str | None = None           # an airframe preset (sim.airframes) flies instead of `plant`
     wind: Wind = CALM                     # the air's velocity (acts through an airframe's drag)
     model_dead_time_s: float = 0.0        # the controller adds it to its horizon (the companion's profile)
+    autopilot: object | None = None       # an AutopilotParams: the controller's model is that autopilot
 
     def __post_init__(self):
         for name in ("duration_s", "delay_s", "process_noise", "obs_noise_var", "settle_s"):
@@ -164,7 +166,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
         plant = AirframePlant(airframe(sc0.airframe), k, x0=list(sc0.start) + [0.0] * k,
                               wind=[sc.wind for sc in scs], seeds=seeds, h_s=substep_for(dt),
                               disturbances=[sc.disturbances for sc in scs], batch=B)
-        model = AxisModel(k, sc0.model_lag_s)
+        model = AxisModel(k, sc0.model_lag_s) if sc0.autopilot is None else AutopilotModel(sc0.autopilot, k)
     else:
         plant = make_plant(sc0.plant, k, lag_s=sc0.plant_lag_s, x0=list(sc0.start) + [0.0] * k,
                            process_noise=sc0.process_noise, disturbances=[sc.disturbances for sc in scs],
@@ -180,7 +182,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
     noise = _ObsNoise([np.random.default_rng(s) for s in seeds], n_steps, model.p,
                       math.sqrt(sc0.obs_noise_var), chunk_steps)
     every = max(1, int(sc0.record_every))
-    target, C, it = path.state, model.C, ctrl.internals
+    target, C, it = path.state, model.C[:, :2 * k], ctrl.internals   # the plant holds [p, v]
     CT = C.T
     has_belief = isinstance(ctrl, (DAIFController, AIFController))  # the active-inference controllers
 
@@ -228,7 +230,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                 if record:
                     for name, value in (("t", t), ("x", x_true.copy()), ("y", y), ("u", u), ("D", D),
                                         ("along", along), ("pred", it.predicted),
-                                        ("b", it.belief if has_belief else None),
+                                        ("b", it.belief[:, :2 * k] if has_belief else None),
                                         ("spe", spe if has_belief else None), ("fe", fe if has_belief else None)):
                         series[name].append(value)
                     n_rec_of += alive

@@ -138,7 +138,7 @@ def test_config_accepts_zero_gains_ints_flags_and_no_bound():
 def test_construction_errors_name_the_problem():
     from daif_mav.core import LTIModel
     m = AxisModel(2, 0.0)
-    with pytest.raises(ValueError, match=r"^model must be an AxisModel \(per-axis \[position, velocity\] state\)$"):
+    with pytest.raises(ValueError, match=r"^model must be an AxisModel or an AutopilotModel \(per-axis \[position, velocity, \.\.\.\] state\)$"):
         make_controller("pi", LTIModel(m.A, m.B, m.C))
     for bad in (0, -2, 1.5):
         with pytest.raises(ValueError, match=rf"^batch must be a positive integer, got {bad!r}$"):

@@ -19,6 +19,10 @@ SETPOINTS = ("velocity", "acceleration")
 AUTOPILOTS = ("auto", "px4", "ardupilot")
 
 
+#: --model choices
+MODELS = ("auto", "autopilot", "lag")
+
+
 class ConfigError(ValueError):
     """A user mistake in an option or the config file."""
 
@@ -55,6 +59,7 @@ class CompanionConfig:
     model_lag: float | None = None
     model_dead_time: float | None = None
     disturbance_rw: float | None = None
+    model: str = "auto"
     quiet: bool = False
     path_offset: str | None = None
     fleet: bool = False
@@ -152,6 +157,8 @@ class CompanionConfig:
                 load_signing_key(self.signing_key)
             except ValueError as exc:
                 raise ConfigError(f"--signing-key: {exc}") from None
+        if self.model not in MODELS:
+            raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
         if self.viewer not in (None, "spawn", "serve"):
             raise ConfigError(f"--viewer must be spawn or serve, got {self.viewer!r}")
         self.profile_values = None  # the --profile file's validated numbers
@@ -240,6 +247,7 @@ HELP = {
     "model_lag": "override the modelled velocity-loop lag, s",
     "model_dead_time": "override the modelled autopilot dead time, s",
     "disturbance_rw": "daif+: random-walk density of the inferred disturbance, (m/s^2)^2/s (base, default 1e-4; it speeds up only while the model cannot explain the innovations)",
+    "model": "what daif, daif+ and smith predict with: autopilot (its shaper and loops, read from its parameters at start), lag (dead time + first-order lag), or auto (default: autopilot for ArduPilot velocity setpoints, lag otherwise)",
     "quiet": "no live status line",
     "path_offset": "move the path by N,E metres (the vehicle's own local frame)",
     "fleet": "fly every autopilot heard (or those of --target-sysid), each with its own controller, clock, sequence and failsafe",

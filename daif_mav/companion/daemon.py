@@ -34,6 +34,7 @@ bounded where it leaves (:func:`bound_setpoint`), whatever the controller comput
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import functools
 import json
 import math
@@ -43,6 +44,7 @@ from collections import Counter
 
 import numpy as np
 
+from daif_mav.core.autopilot import MODEL_PARAMS
 from daif_mav.link import RemoteClock, TlogWriter, mavlink as mav, open_endpoint, timesync_reply
 from daif_mav.link import modes
 from daif_mav.link.endpoint import UDP_DRAIN_MAX
@@ -53,6 +55,7 @@ from daif_mav.records import Event
 from .config import CompanionConfig
 from .fleet import (FleetSpec, SeparationWatch, expand_connection, fleet_document, fleet_status_line,
                     home_from_global, homes_ne, vehicle_documents)
+from .parameters import ParameterReader, model_from_parameters
 from .flight import (DONE, HOLDING, MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PREPARING, PROFILES,
                      TAKEN_OVER, TAKING_OFF, TRACKING, WAITING, FlightLoop, FlightMetrics, bound_values,
                      validate_sample)
@@ -160,6 +163,7 @@ class Vehicle:
         self._last_rx_ns = 0
         self._position = None          # last accepted (pos, vel)
         self._acks: dict[int, asyncio.Future] = {}
+        self.parameters = ParameterReader(sysid or 1, config.target_compid)
         self._statustext: list[str] = []
         self._t_track0: float | None = None
         self._reboot_candidates: list[float] = []  # samples on a new, earlier timeline
@@ -328,6 +332,8 @@ class Vehicle:
             self._gps = (msg.fix_type, msg.satellites_visible)
         elif mid == mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
             self._ekf_flags = msg.flags
+        elif mid == mav.MAVLINK_MSG_ID_PARAM_VALUE:
+            self.parameters.heard(msg)
         elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
             fut = self._acks.get(msg.command)
             if fut is not None and not fut.done():
@@ -483,7 +489,7 @@ class Vehicle:
             age = None
         else:
             age, horizon = self._horizon(t_s)
-        t_act = t_s + horizon + fl.profile.dead_time_s
+        t_act = t_s + horizon + fl.dead_time_s
         if self._was_held and not self.held:  # released: the commands in flight were stops, not
             fl.reset()                        # the controller's; restart it from the measurement
         self._was_held = self.held
@@ -502,7 +508,7 @@ class Vehicle:
         latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
         rec = fl.record()  # bookkeeping after the setpoint is out
         if cfg.min_separation:  # only the separation watch reads the stopping point
-            self._update_stop_point(rec.predicted, y, t_act - t_s, fl.profile.lag_s)
+            self._update_stop_point(rec.predicted, y, t_act - t_s, fl.lag_s)
         rec.loop_latency_ms = latency_ms
         rec.telemetry_age_s = age
         rec.configured_delay_s = self.configured_delay_s
@@ -627,6 +633,37 @@ class Vehicle:
             prof = replace(prof, **changes)
         return prof
 
+    def _flies_autopilot_model(self) -> bool:
+        model = self.cfg.model
+        if model == "auto":
+            model = "autopilot" if self.flavour == "ardupilot" else "lag"
+        return model == "autopilot" and self.cfg.setpoint == "velocity"
+
+    async def _autopilot_model(self, profile):
+        """The profile with the autopilot's own model (:mod:`daif_mav.core.autopilot`) built from
+        the parameters read from it (the built-in values for any it does not answer, with one
+        warning), or as it is (``--model lag``, acceleration setpoints). Recorded in the
+        metrics (``autopilot_model``); the PARAM_VALUEs are in the tlog."""
+        if not self._flies_autopilot_model():
+            self.metrics.autopilot_model = {"model": "lag", "lag_s": profile.lag_s,
+                                            "dead_time_s": profile.dead_time_s}
+            return profile
+        names = MODEL_PARAMS[self.flavour]
+        self.parameters.sysid = self.target_sysid or 1
+        timeout = max(3.0, 10.0 * (self.clock.rtt_s or 0.0) / max(self.clock.rate, 1e-3))
+        read = await self.parameters.read(self._send, names, timeout_s=timeout)
+        params, missing = model_from_parameters(self.flavour, read)
+        if missing:
+            self.say(f"could not read {', '.join(missing)} from the autopilot: built-in values for "
+                     f"{'them' if len(missing) > 1 else 'it'}", "info", "WARN")
+        if read:
+            self.say("autopilot model from its parameters: " + ", ".join(f"{n} {v:g}" for n, v in read.items()))
+        self.metrics.autopilot_model = {
+            "model": "autopilot", "autopilot": self.flavour, "parameters": read, "missing": missing,
+            "dead_time_s": params.dead_time_s, "loop_rate_hz": params.loop_rate_hz,
+            "horizontal": dataclasses.asdict(params.horizontal), "vertical": dataclasses.asdict(params.vertical)}
+        return dataclasses.replace(profile, autopilot=params)
+
     async def _sequence(self) -> None:
         cfg = self.cfg
         await self._heartbeat_seen.wait()  # the companion creates a vehicle on its first HEARTBEAT
@@ -638,7 +675,7 @@ class Vehicle:
         if cfg.fixed_delay_s is None:
             await self._wait_ready(lambda: self.clock.synced, ready_by, "TIMESYNC replies")
             self.say(f"link delay ~{self.clock.one_way_s * 1000:.0f} ms each way (clock rate x{self.clock.rate:.2f})", "delay")
-        profile = self._profile()
+        profile = await self._autopilot_model(self._profile())
         if getattr(cfg, "profile_values", None) is not None:
             self.say(f"model from --profile {cfg.profile}: dead time {profile.dead_time_s * 1000:.0f} ms, "
                      f"lag {profile.lag_s * 1000:.0f} ms")

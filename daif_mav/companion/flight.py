@@ -12,7 +12,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from daif_mav.core import AxisModel, ControllerConfig, WaypointPath, make_controller
-from daif_mav.core.daif_plus import model_error_config
+from daif_mav.core.autopilot import AUTOPILOT_DISTURBANCE_RW, AutopilotModel, AutopilotParams
+from daif_mav.core.daif_plus import DAIFPlusConfig, model_error_config
 from daif_mav.records import StepRecord
 
 
@@ -41,9 +42,25 @@ class Profile:
     #: look like one); it speeds up only while the innovations say something the model cannot
     #: explain (:func:`daif_mav.core.daif_plus.model_error_config`).
     disturbance_rw: float = 1e-4
+    #: the autopilot itself (its shaper and loops, read from its parameters): the model of the
+    #: model-based controllers (:data:`AUTOPILOT_MODEL_CONTROLLERS`) for velocity setpoints,
+    #: with the gains below; None: dead time + lag for every controller
+    autopilot: AutopilotParams | None = None
+    autopilot_k1: float = 0.0     # the autopilot's own integral takes out steady errors
+    autopilot_k2: float = 1.6
+    autopilot_disturbance_rw: float = AUTOPILOT_DISTURBANCE_RW
 
     def model(self) -> AxisModel:
         return AxisModel(3, self.lag_s if self.setpoint == "velocity" else 0.0)
+
+    def flies_autopilot(self, controller: str) -> bool:
+        """Whether ``controller`` flies this profile's autopilot model."""
+        return (self.autopilot is not None and self.setpoint == "velocity"
+                and controller in AUTOPILOT_MODEL_CONTROLLERS)
+
+
+#: the controllers whose prediction is a model's (the others extrapolate the measurement)
+AUTOPILOT_MODEL_CONTROLLERS = ("daif", "daif+", "smith")
 
 
 # Defaults per (autopilot, setpoint). ArduPilot: measured in SITL (AUTOPILOTS.md): 0.28 s dead
@@ -59,8 +76,12 @@ PROFILES = {
 def profile_config(controller: str, profile: Profile, limit: float,
                    config: ControllerConfig | None = None) -> ControllerConfig:
     """The controller configuration the companion flies with a profile: its gains (daif+: the
-    hidden cause for a model that is not the aircraft, :func:`model_error_config`) and ``limit``
-    as the command clamp."""
+    hidden cause for a model that is not the aircraft, :func:`model_error_config`; on the
+    autopilot's own model, its disturbance state) and ``limit`` as the command clamp."""
+    if config is None and profile.flies_autopilot(controller):
+        cls = DAIFPlusConfig if controller == "daif+" else ControllerConfig
+        extra = {"disturbance_rw": profile.autopilot_disturbance_rw} if controller == "daif+" else {}
+        config = cls(k1=profile.autopilot_k1, k2=profile.autopilot_k2, kappa_u=profile.kappa_u, **extra)
     if config is None and controller == "daif+":
         config = model_error_config(k1=profile.k1, k2=profile.k2, kappa_u=profile.kappa_u,
                                     disturbance_rw=profile.disturbance_rw)
@@ -236,6 +257,7 @@ class FlightMetrics:
         self.control_setpoints = 0   # setpoints the control steps sent for them
         self.frames_lost = 0         # gaps in the autopilot's MAVLink sequence numbers
         self.window_latency_max_ms = 0.0  # largest loop latency since the status line took it
+        self.autopilot_model: dict | None = None  # what the model-based controllers predict with
 
     def add(self, rec: StepRecord, t_track: float) -> None:
         if self.t_first is None:  # flight time, not the autopilot's clock (which a reboot restarts)
@@ -285,6 +307,7 @@ class FlightMetrics:
             "setpoints_per_sample": (self.control_setpoints / self.tracking_samples
                                      if self.tracking_samples else None),
             "frames_lost": self.frames_lost,
+            "autopilot_model": self.autopilot_model,
         }
 
 
@@ -302,7 +325,12 @@ class FlightLoop:
         self.kind = profile.setpoint if controller != "onboard" else "position"
         limit = max_speed_m_s if profile.setpoint == "velocity" else max_accel_m_s2
         self.config = profile_config(controller, profile, limit, config)
-        self.model = profile.model()
+        ap = profile.autopilot if profile.flies_autopilot(controller) else None
+        self.model = profile.model() if ap is None else AutopilotModel(ap, 3)
+        #: what the horizon adds beyond the link (the autopilot's own latency), and the lag the
+        #: separation watch brakes with
+        self.dead_time_s = profile.dead_time_s if ap is None else ap.dead_time_s
+        self.lag_s = profile.lag_s
         self.ctrl = None if controller == "onboard" else make_controller(controller, self.model, self.config)
         self.target = Target3D(path, altitude_m)
         self.path = path
@@ -342,7 +370,7 @@ class FlightLoop:
             return StepRecord(t_s, self.name, y, cmd, cmd[:3], "position", cross, along)
         it = self.ctrl.internals
         rec = StepRecord(t_s, self.name, y, it.target, cmd, self.kind, cross, along,
-                         belief=it.belief, predicted=it.predicted, saturated=bool(it.saturated),
+                         belief=None if it.belief is None else it.belief[:6], predicted=it.predicted, saturated=bool(it.saturated),
                          delay_estimate_s=it.t_act - t_s)
         fe = it.free_energy
         if fe is not None:

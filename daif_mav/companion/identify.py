@@ -63,6 +63,7 @@ class ExcitationLoop:
 
     def __init__(self, profile, schedule):
         self.profile = replace(profile, dead_time_s=0.0)
+        self.dead_time_s, self.lag_s = 0.0, profile.lag_s
         self.schedule = schedule
         self.target = types.SimpleNamespace(t0_s=0.0)  # the daemon moves it on a reboot
         self.samples: list = []   # (t_s, vn, ve)

@@ -39,6 +39,13 @@ from .predictor import DelayPredictor
 Target = Callable[[float], np.ndarray]
 
 
+def _predictor(model, keep_s: float, batch: int):
+    """The eq. 10 predictor of a model: its own (an autopilot model's shaper replica) or the
+    LTI command line."""
+    make = getattr(model, "predictor", None)
+    return make(batch, max(keep_s, 0.5)) if make is not None else DelayPredictor(model, keep_s, batch)
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Gains and precisions; the defaults are the paper's (section V)."""
@@ -192,8 +199,9 @@ class Controller:
     name = "base"
 
     def __init__(self, model: AxisModel, config: ControllerConfig | None = None, batch: int = 1):
-        if not isinstance(model, AxisModel):
-            raise ValueError("model must be an AxisModel (per-axis [position, velocity] state)")
+        if not (isinstance(model, AxisModel) or getattr(model, "n_axes", None) and model.n >= 2 * model.n_axes):
+            raise ValueError("model must be an AxisModel or an AutopilotModel (per-axis [position, "
+                             "velocity, ...] state)")
         if int(batch) != batch or batch < 1:
             raise ValueError(f"batch must be a positive integer, got {batch!r}")
         self.model = model
@@ -204,6 +212,8 @@ class Controller:
         self.internals = self._new_internals()
         self.internals._C = model.C
         self._C_pinv_T = np.linalg.pinv(model.C).T
+        self._pv_width = 2 * model.n_axes
+        self._pv = model.n == self._pv_width   # the state is [p, v] alone
         self._single = True
         self._setup()
         self.reset()
@@ -262,6 +272,11 @@ class Controller:
     def _step(self, t_s, y: np.ndarray, t_act, target: Target) -> np.ndarray:
         raise NotImplementedError
 
+    def _tracked(self, x: np.ndarray) -> np.ndarray:
+        """The [p, v] part of a state (an autopilot model's hidden loop states follow it)."""
+        return x if self._pv else x[:, :self._pv_width]
+
+
     def _record(self, t_s, y, t_act, belief, prior, predicted, target, error, cmd, fe) -> None:
         it = self.internals
         sat = self.law.saturated
@@ -292,7 +307,7 @@ class DAIFController(Controller):
         self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
         rate = cfg.kappa_a * self.prec.control
         self.control_rate = float(rate[0]) if np.all(rate == rate[0]) else rate
-        self.predictor = DelayPredictor(model, self.keep_s, self.B)
+        self.predictor = _predictor(model, self.keep_s, self.B)
 
     def reset(self) -> None:
         super().reset()
@@ -326,7 +341,7 @@ class DAIFController(Controller):
         h = t_act - t_s
         x_pred = model.shift(x, z_s, z_act, h)                           # eq. 10 over the horizon
         x_tgt = target(t_act)
-        psi = x_pred - x_tgt        # psi(t + tau): the error predicted at t_act
+        psi = self._tracked(x_pred) - x_tgt   # psi(t + tau): the error predicted at t_act
         a_bar = self.law(self._error(psi, h), x_tgt, dt)                 # eq. 13-14
         if self.u is None:
             u = a_bar
@@ -335,7 +350,7 @@ class DAIFController(Controller):
         pred._push(t_act, u, z_act)
         pred.forget_before(t_s)
         self.belief, self.u, self.t_prev, self._z_prev = x, u, t_s, z_s
-        self._record(t_s, y, t_act, x, mu_hat, x_pred, x_tgt, psi, u, self._free_energy)
+        self._record(t_s, y, t_act, x, mu_hat, self._tracked(x_pred), x_tgt, psi, u, self._free_energy)
         self.internals.a_bar = a_bar[0] if self._single else a_bar
         return u
 
@@ -444,7 +459,7 @@ class SmithController(Controller):
 
     def _setup(self) -> None:
         super()._setup()
-        self.predictor = DelayPredictor(self.model, self.keep_s, self.B)
+        self.predictor = _predictor(self.model, self.keep_s, self.B)
 
     def reset(self) -> None:
         super().reset()
@@ -456,7 +471,7 @@ class SmithController(Controller):
             pred.reset(t_s)
         dt = 0.0 if self.t_prev is None else t_s - self.t_prev
         x = y @ self._C_pinv_T
-        x_pred = x + pred._shadow(t_act) - pred._shadow(t_s)
+        x_pred = self._tracked(x + pred._shadow(t_act) - pred._shadow(t_s))
         x_tgt = target(t_act)
         err = x_pred - x_tgt
         cmd = self.law(err, x_tgt, dt)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from .controllers import (AIFController, Controller, ControllerConfig, DAIFController, PIController,
                           PredictivePDController, SmithController)
+from .autopilot import AutopilotDAIFPlusController, AutopilotModel
 from .daif_plus import DAIFPlusController
 from .models import AxisModel
 
@@ -20,10 +21,12 @@ CONTROLLERS: dict[str, type[Controller]] = {
 }
 
 
-def make_controller(name: str, model: AxisModel, config: ControllerConfig | None = None,
+def make_controller(name: str, model: AxisModel | AutopilotModel, config: ControllerConfig | None = None,
                     batch: int = 1) -> Controller:
     """A controller by name: one of ``daif``, ``daif+``, ``aifc``, ``pi``, ``smith``, ``ppd``;
     ``batch`` flights stepped together (see :mod:`daif_mav.core.controllers`)."""
+    if name == "daif+" and isinstance(model, AutopilotModel):   # the hidden cause is the model's d
+        return AutopilotDAIFPlusController(model, config, batch=batch)
     try:
         cls = CONTROLLERS[name]
     except KeyError:

@@ -14,6 +14,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS
 from daif_mav.link import mavlink as mav
 from daif_mav.link.fastpack import FramePacker
 from daif_mav.link.timesync import is_timesync_request, timesync_reply, timesync_request
@@ -672,6 +673,7 @@ class Autopilot:
                 w[1] = 180.0
                 air = lambda spd, frm: wind_from(spd, frm)  # noqa: E731
                 wind = [("SIM_WIND_SPD", *wind_param(0, air), real), ("SIM_WIND_DIR", *wind_param(1, air), real)]
+        model = [(name, (lambda x=value: x), None, real) for name, value in self._model_param_values().items()]
         if self.flavour.name == "px4":
             return [
                 ("COM_OF_LOSS_T", *attr(self, "setpoint_timeout_s"), real),
@@ -679,14 +681,29 @@ class Autopilot:
                 ("MPC_XY_VEL_MAX", *attr(v, "max_speed_xy_m_s"), real),
                 ("MPC_LAND_SPEED", *attr(v, "land_speed_m_s"), real),
                 ("MAV_SYS_ID", lambda: self.sysid, None, i32),
-            ] + wind
+            ] + model + wind
         return [
             ("GUID_TIMEOUT", *attr(self, "setpoint_timeout_s"), real),
             ("WPNAV_SPEED", *attr(v, "max_speed_xy_m_s", 100.0), real),
             ("LAND_SPEED", *attr(v, "land_speed_m_s", 100.0), real),
             ("PILOT_SPEED_UP", *attr(v, "max_speed_up_m_s", 100.0), real),
             ("SYSID_THISMAV", lambda: self.sysid, None, i32),
-        ] + wind
+        ] + model + wind
+
+    def _model_param_values(self) -> dict[str, float]:
+        """The parameters that define the response of the autopilot this flavour stands in for
+        (what the companion's autopilot model reads): the autopilot's defaults, with the shaper's
+        limits of the airframe preset flown, if any (read-only)."""
+        values = dict(ARDUCOPTER_PARAMS if self.flavour.name == "ardupilot" else PX4_PARAMS)
+        af = self.vehicle.airframe
+        if af is not None and self.flavour.name == "ardupilot":
+            values["PSC_JERK_XY"] = af.horizontal.max_jerk_m_s3
+            values["WPNAV_ACCEL"] = af.horizontal.max_accel_m_s2 * 100.0
+            values["PSC_JERK_Z"] = af.vertical.max_jerk_m_s3
+            values["PILOT_ACCEL_Z"] = af.vertical.max_accel_m_s2 * 100.0
+        elif af is not None:
+            values["MPC_ACC_HOR_MAX"] = af.horizontal.max_accel_m_s2
+        return values
 
     def _param_value(self, i: int):
         name, get, _, ptype = self._params[i]
