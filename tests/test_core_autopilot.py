@@ -171,3 +171,41 @@ def test_times_must_be_one_grid_for_every_row():
     ctrl = make_controller("daif", model, batch=2)
     with pytest.raises(ValueError, match="one time grid"):
         ctrl.step(np.array([0.0, 0.01]), np.zeros((2, 4)), np.array([0.3, 0.31]), lambda t: np.zeros((2, 4)))
+
+
+def test_predicted_velocity_of_a_step_is_the_models_step_response():
+    from daif_mav.core.autopilot import predict_velocity
+    t = np.arange(0.0, 4.0, 0.02)
+    v = predict_velocity(AP, np.array([0.5]), np.array([[1.0, 0.0]]), t)
+    model = AutopilotModel(AP, 2)
+    pred = model.predictor(1)
+    pred.reset(0.0)
+    pred._push(0.5 + AP.dead_time_s, np.array([[1.0, 0.0]]))
+    want = np.array([pred._shadow(x)[0, 2] for x in t])
+    np.testing.assert_allclose(v[:, 0], want, atol=1e-12)
+    assert v[0, 0] == 0.0 and 0.95 < v[-1, 0] < 1.01 and np.all(np.abs(v[:, 1]) < 1e-12)
+
+
+def test_identify_reports_how_well_the_parameter_model_predicts():
+    """The check is the prediction error: zero on the model's own response, larger on a loop
+    that is not the model (a plain first-order lag)."""
+    from daif_mav.companion.flightlog import VelocityData
+    from daif_mav.companion.identify import parameter_model_check
+    from daif_mav.core.autopilot import predict_velocity
+
+    class Fit:
+        first_order = (0.2, 0.4)
+
+    t = np.arange(0.0, 8.0, 0.02)
+    t_cmd = np.arange(0.0, 8.0, 0.02)
+    cmd = np.where((t_cmd > 1.0) & (t_cmd < 4.0), 1.0, 0.0)[:, None] * np.array([[1.0, 0.0]])
+    own = VelocityData(t, predict_velocity(AP, t_cmd, cmd, t), t_cmd, cmd, "test", "ardupilot")
+    check = parameter_model_check(own, Fit())
+    assert check["rms_error_pct_of_step"] < 0.01 and check["step_m_s"] == 1.0
+    lag = np.zeros_like(t)
+    for i in range(1, len(t)):
+        u = 1.0 if 1.2 < t[i] < 4.2 else 0.0
+        lag[i] = lag[i - 1] + (u - lag[i - 1]) * 0.02 / 0.4
+    other = VelocityData(t, np.stack([lag, 0 * lag], 1), t_cmd, cmd, "test", "ardupilot")
+    check = parameter_model_check(other, Fit())
+    assert check["rms_error_pct_of_step"] > 3.0 and check["first_order_pct_of_step"] < 2.0

@@ -243,9 +243,12 @@ def main() -> int:
     p.add_argument("--takeover-after", type=float, default=None,
                    help="the operator switches to RTL this many seconds after tracking starts")
     p.add_argument("--interrupt-after", type=float, default=None, help="Ctrl-C the companion after this many s of tracking")
-    p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S: a wind step at AT_S of tracking: ArduCopter's "
+    p.add_argument("--wind", default=None, help="SPEED,FROM_DEG,AT_S[,FOR_S]: a wind step at AT_S of tracking "
+                   "(calm again FOR_S later, if given: a gust that comes and goes): ArduCopter's "
                    "SIM_WIND_* (the speed asked for at every altitude: SIM_WIND_T 1, SIM_WIND_TC 0.1), PX4 SIH's "
                    "SIH_WIND_N / SIH_WIND_E")
+    p.add_argument("--turbulence", type=float, default=None,
+                   help="ArduCopter: SIM_WIND_TURB (m/s) from the start, with --wind's mean speed")
     p.add_argument("--operator-flies", action="store_true",
                    help="the companion runs without --arm: the operator's client arms, takes off and hands over")
     p.add_argument("--start-delay", type=float, default=1.5, help="companion starts this long after SITL (s)")
@@ -311,14 +314,18 @@ def main() -> int:
         if args.interrupt_after is not None:
             actions.append((args.interrupt_after, "interrupt"))
         if args.wind:
-            speed, direction, at = (float(v) for v in args.wind.split(","))
+            speed, direction, at, *lasting = (float(v) for v in args.wind.split(","))
             actions.append((at, "wind"))
+            if lasting:
+                actions.append((at + lasting[0], "calm"))
             if args.autopilot == "ardupilot":
                 # the wind asked for, as a step: SITL's default SIM_WIND_T scales the speed by
                 # sqrt(altitude / 60 m) below 60 m (6 m/s is ~1.7 m/s at 5 m) and SIM_WIND_TC
                 # slews it in over seconds
                 operator.param_set("SIM_WIND_T", 1)
                 operator.param_set("SIM_WIND_TC", 0.1)
+                if args.turbulence is not None:
+                    operator.param_set("SIM_WIND_TURB", args.turbulence)
         actions.sort()
         deadline = time.time() + 400 + args.duration
         while companion.poll() is None and time.time() < deadline:
@@ -334,15 +341,16 @@ def main() -> int:
                     operator.command(176, 1, main_mode, sub)  # MAV_CMD_DO_SET_MODE
                 elif what == "interrupt":
                     companion.send_signal(signal.SIGINT)
-                elif what == "wind":
+                elif what in ("wind", "calm"):
+                    spd = speed if what == "wind" else 0.0
                     if args.autopilot == "ardupilot":
                         operator.param_set("SIM_WIND_DIR", direction)
-                        operator.param_set("SIM_WIND_SPD", speed)
+                        operator.param_set("SIM_WIND_SPD", spd)
                     else:   # SIH: the air's velocity, NED (from FROM_DEG: blowing the other way)
-                        vn, ve, _ = wind_from(speed, direction)
+                        vn, ve, _ = wind_from(spd, direction)
                         operator.param_set("SIH_WIND_N", vn)
                         operator.param_set("SIH_WIND_E", ve)
-                    result["wind_set_at_tracking_s"] = round(time.time() - t_track, 2)
+                    result[f"{what}_set_at_tracking_s"] = round(time.time() - t_track, 2)
         if companion.poll() is None:
             companion.send_signal(signal.SIGINT)
             companion.wait(10)

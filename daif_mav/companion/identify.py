@@ -34,6 +34,7 @@ from dataclasses import replace
 import numpy as np
 
 from daif_mav.cli import UsageError
+from daif_mav.core.autopilot import MODEL_PARAMS, autopilot_params, predict_velocity
 from daif_mav.core.identify import FitLimits, excitation_at, fit_velocity_loop, step_excitation
 from daif_mav.records import StepRecord
 
@@ -152,6 +153,41 @@ async def identify_sitl(cfg, emulator_config, step_speed_m_s: float = 1.0, durat
     return flight, exc.data(f"live {cfg.connect}", c.flavour, c.clock.one_way_s)
 
 
+def parameter_model_check(data: VelocityData, fit, read: dict | None = None) -> dict | None:
+    """What the autopilot's parameter model (:mod:`daif_mav.core.autopilot`, from ``read``
+    over its defaults) predicts of the measured velocity for the logged setpoints, against the
+    fitted first order's prediction: the model judged by what it predicts (RMS, % of the step)."""
+    if data.autopilot not in MODEL_PARAMS or len(data.t_s) < 10:
+        return None
+    params = autopilot_params(data.autopilot, read)
+    v0 = data.v_meas[0]
+    pred = predict_velocity(params, data.t_cmd_s, data.v_cmd, data.t_s, v0)
+    step = float(np.max(np.abs(data.v_cmd - v0))) or 1.0
+    rms = float(np.sqrt(np.mean(np.sum((pred - data.v_meas) ** 2, axis=1) / 2)))
+    out = {"autopilot": data.autopilot, "parameters": read or "defaults", "step_m_s": round(step, 3),
+           "rms_error_m_s": round(rms, 4), "rms_error_pct_of_step": round(100 * rms / step, 2),
+           "first_order_pct_of_step": None}
+    theta, tau = fit.first_order
+    if math.isfinite(theta) and math.isfinite(tau) and tau > 0:
+        fo = _first_order_response(data, theta, tau, v0)
+        out["first_order_pct_of_step"] = round(100 * float(np.sqrt(np.mean(np.sum((fo - data.v_meas) ** 2, axis=1) / 2))) / step, 2)
+    return out
+
+
+def _first_order_response(data: VelocityData, dead_time_s: float, lag_s: float, v0, h: float = 0.005) -> np.ndarray:
+    """The fitted first order's velocity at the measurement times, from v0 (exact ZOH on a grid)."""
+    t = np.arange(data.t_s[0], data.t_s[-1] + h, h)
+    idx = np.searchsorted(data.t_cmd_s + dead_time_s, t, side="right") - 1
+    u = np.where(idx[:, None] >= 0, data.v_cmd[np.clip(idx, 0, None)], v0)
+    a = math.exp(-h / lag_s)
+    v = np.empty_like(u)
+    cur = np.asarray(v0, dtype=float)
+    for i in range(len(t)):
+        v[i] = cur
+        cur = a * cur + (1 - a) * u[i]
+    return np.stack([np.interp(data.t_s, t, v[:, j]) for j in range(2)], axis=1)
+
+
 def profile_document(fit, data: VelocityData, setpoint: str = "velocity") -> dict:
     """The profile TOML's content: what the companion reads, then how it was obtained."""
     s = fit.summary()
@@ -213,6 +249,7 @@ def run(args) -> int:
         raise UsageError(f"--duration must be > 0 and at most {MAX_EXCITATION_S:g} s, got {args.duration:g}")
     if not (args.step_speed > 0 and math.isfinite(args.step_speed)):
         raise UsageError(f"--step-speed must be a positive number, got {args.step_speed:g}")
+    read = None   # the model's parameters as the autopilot answered them (live)
     if args.log:
         if args.arm:
             raise UsageError("--log reads a log: --arm flies, choose one")
@@ -242,14 +279,23 @@ def run(args) -> int:
         if data is None:
             print(f"daif-mav identify: no excitation flown ({companion.exit_reason or 'stopped'})", file=sys.stderr)
             return 1
+        model_doc = companion.vehicle.metrics.autopilot_model if companion.vehicle is not None else None
+        read = (model_doc or {}).get("parameters") or None
     fit = fit_velocity_loop(data.t_s, data.v_cmd, data.v_meas, t_cmd_s=data.t_cmd_s, limits=FitLimits(),
                             t_cmd_uncertainty_s=data.t_cmd_uncertainty_s)
     doc = profile_document(fit, data)
+    check = parameter_model_check(data, fit, read)
+    if check is not None:
+        doc["fit"]["parameter_model"] = check
     if args.json:
         print(json.dumps({"ok": fit.ok, "refused": fit.refused, "profile": doc,
                           "out": args.out if fit.ok else None}, indent=2, default=str))
     else:
         print(human_summary(fit, data))
+        if check is not None:
+            print(f"  parameter model ({check['autopilot']} defaults where unread): velocity RMS error "
+                  f"{check['rms_error_m_s']:.3f} m/s = {check['rms_error_pct_of_step']:.1f} % of the "
+                  f"{check['step_m_s']:g} m/s step; the fitted first order's: {check['first_order_pct_of_step']}")
     if not fit.ok:
         if not args.json:
             print("no profile written", file=sys.stderr)

@@ -688,3 +688,30 @@ class AutopilotDAIFPlusController(DAIFController):
 #: daif+'s random walk of the disturbance on an autopilot model, (m/s^2)^2/s: a 2 m/s^2 gust
 #: is inferred within ~0.2 s at 50 Hz while 0.02 m/s of telemetry noise moves d by ~0.1 m/s^2
 AUTOPILOT_DISTURBANCE_RW = 20.0
+
+
+def predict_velocity(params: AutopilotParams, t_cmd_s: np.ndarray, v_cmd: np.ndarray, t_s: np.ndarray,
+                     v0: np.ndarray | None = None) -> np.ndarray:
+    """The horizontal velocity (len(t_s), 2) the model of ``params`` flies for the velocity
+    setpoints ``v_cmd`` (m, 2), each acting from its arrival ``t_cmd_s`` plus the autopilot's
+    dead time, from steady flight at ``v0`` (its integral holding the drag) at the first instant:
+    how :func:`daif_mav.companion.identify` judges the parameter model by what it predicts."""
+    t_cmd_s, t_s = np.asarray(t_cmd_s, dtype=float), np.asarray(t_s, dtype=float)
+    v_cmd = np.asarray(v_cmd, dtype=float).reshape(-1, 2)
+    v0 = np.zeros(2) if v0 is None else np.asarray(v0, dtype=float)
+    model = AutopilotModel(params, 2)
+    pred = model.predictor(1, keep_s=math.inf)
+    t0 = float(min(t_s[0], t_cmd_s[0] + params.dead_time_s))
+    pred.reset(t0, v0[None])
+    for t, u in zip(t_cmd_s + params.dead_time_s, v_cmd):
+        if t > t0:
+            pred._push(t, u[None])
+    x0 = np.zeros((1, model.n))
+    X0 = model.axes_view(x0)[0]
+    h = params.horizontal
+    X0[IV] = v0
+    X0[IA] = h.drag_1_s * v0                         # the thrust that holds the drag
+    if h.vel_i_1_s2 > 0:
+        X0[II] = h.drag_1_s * v0 / h.vel_i_1_s2
+    z0 = pred._shadow(t0)
+    return np.array([model.shift(x0, z0, pred._shadow(t), t - t0)[0, 2:4] for t in t_s])
