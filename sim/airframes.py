@@ -107,6 +107,17 @@ class Airframe:
         final value is the setpoint, which the loop's integral reaches)."""
         return _tau63(self, axis)
 
+    def parameters(self) -> dict[str, float]:
+        """The parameters that define its response, as its autopilot family names them (what the
+        emulator answers and the companion's autopilot model reads): the family's defaults, with
+        the setpoint shaper's limits of this preset."""
+        from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS
+        if self.autopilot == "ardupilot":
+            return {**ARDUCOPTER_PARAMS, "PSC_JERK_XY": self.horizontal.max_jerk_m_s3,
+                    "WPNAV_ACCEL": self.horizontal.max_accel_m_s2 * 100.0,
+                    "PSC_JERK_Z": self.vertical.max_jerk_m_s3, "PILOT_ACCEL_Z": self.vertical.max_accel_m_s2 * 100.0}
+        return {**PX4_PARAMS, "MPC_ACC_HOR_MAX": self.horizontal.max_accel_m_s2}
+
     def figures(self, axis: str = "horizontal") -> dict:
         """Dead time, dominant time constant, overshoot and settling of a 1 m/s step."""
         return _figures(self, axis)

@@ -11,13 +11,13 @@ that is not a multiple of the step is applied exactly.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
 
 from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
-from daif_mav.core.autopilot import AutopilotModel
+from daif_mav.core.autopilot import AutopilotModel, autopilot_params
 from daif_mav.core.models import AxisModel, any_true, check_dt
 
 from .airframes import AirframePlant, airframe, substep_for
@@ -105,7 +105,9 @@ def batch_key(sc: Scenario) -> tuple:
     """Scenarios with equal keys can share a batch (they differ only in delay, assumed delay,
     disturbances, wind and seed)."""
     path = sc.path
-    return tuple(getattr(sc, f) for f in _SHARED) + (
+    # an autopilot model steps every row on one time grid: its rows share their delays too
+    grid = (sc.autopilot, sc.delay_s, sc.assumed_delay_s) if sc.autopilot is not None else ()
+    return tuple(getattr(sc, f) for f in _SHARED) + grid + (
         tuple(map(tuple, path.points.tolist())), path.speed_mps, path.t0_s, path.extend)
 
 
@@ -297,13 +299,18 @@ def airframe_scenario(controller: str, airframe_name: str, delay_s: float, *, wi
     paper's line at 1 m/s from its start, 50 Hz control, 0.02 m / 0.02 m/s telemetry noise, 5 s
     settling (the companion's --settle), 25 s. ``delay_s`` is the link's round trip (the offline
     loop holds it all as input delay: for a linear loop the split does not matter)."""
-    from daif_mav.companion.flight import PROFILES, profile_config  # pure: no I/O
+    from daif_mav.companion.flight import PROFILES, flies_autopilot_model, profile_config  # pure: no I/O
 
     af = airframe(airframe_name)
-    profile = PROFILES[(autopilot or af.autopilot, "velocity")]
+    family = autopilot or af.autopilot
+    profile = PROFILES[(family, "velocity")]
+    if flies_autopilot_model(kw.pop("model", "auto"), family, "velocity"):   # as the companion reads it
+        profile = replace(profile, autopilot=autopilot_params(family, af.parameters() if family == af.autopilot else None))
+    ap = profile.autopilot if profile.flies_autopilot(controller) else None
     path = kw.pop("path", paper_line(1.0))
     base = dict(controller=controller, config=profile_config(controller, profile, 5.0),
-                airframe=airframe_name, model_lag_s=profile.lag_s, model_dead_time_s=profile.dead_time_s,
+                airframe=airframe_name, model_lag_s=profile.lag_s, autopilot=ap,
+                model_dead_time_s=profile.dead_time_s if ap is None else ap.dead_time_s,
                 path=path, start=tuple(path.points[0]), duration_s=25.0, dt_s=0.02, delay_s=delay_s,
                 process_noise=0.0, obs_noise_var=0.02 ** 2, disturbances=(), settle_s=5.0,
                 seed=seed, wind=wind)

@@ -183,7 +183,9 @@ def batches(spec: SweepSpec, batch_size: int) -> list[list[dict]]:
         raise SweepError(f"batch size must be >= 1, got {batch_size}")
     by_ctrl: dict[tuple, list[dict]] = {}
     for r in spec.runs():
-        by_ctrl.setdefault((r["controller"], r["airframe"]), []).append(r)
+        # a preset's runs of one delay share a batch: the companion's autopilot model steps its
+        # rows on one time grid (a run's numbers do not depend on its batch either way)
+        by_ctrl.setdefault((r["controller"], r["airframe"], r["delay_s"] if r["airframe"] else None), []).append(r)
     out = []
     for runs in by_ctrl.values():
         # similar assumed delays share a batch (daif+'s delay bank is sized by the largest);

@@ -34,6 +34,7 @@ from flight_replay import cross_deviation, read_flight, wind_onset  # noqa: E402
 from gust_floor import shaped_floor  # noqa: E402
 
 HELD = "held"   # the autopilot's own response: the path's velocity, no correction
+CALM_S = 6.0    # the calm window: the seconds before the gust (after --settle's 5 s of tracking)
 
 
 def fly(autopilot: str, controller: str, latency: float, wind: str | None, turbulence: float | None,
@@ -53,15 +54,22 @@ def fly(autopilot: str, controller: str, latency: float, wind: str | None, turbu
     return json.loads(result_file.read_text())
 
 
-def calm_rms_cross(flight: dict, t_end: float) -> float | None:
-    """RMS of the positions' residual across the line fitted to them, before ``t_end``."""
+def calm_rms(flight: dict, t0: float, t1: float, speed_m_s: float = 1.0) -> tuple[float | None, float | None]:
+    """(cross, along): the RMS residual of the positions in [t0, t1) across the line fitted to
+    them, and along it from the path's uniform motion at ``speed_m_s`` (the target's; its start
+    is not in the tlog, so a constant lag behind it is left out here: it is in the metrics'
+    whole-flight RMS along-track)."""
     t, pos = flight["t_s"], flight["position"]
-    keep = (t >= t[0] + 5.0) & (t < t_end)
+    keep = (t >= t0) & (t < t1)
     if keep.sum() < 20:
-        return None
+        return None, None
     p = pos[keep] - pos[keep].mean(axis=0)
     _, _, vt = np.linalg.svd(p, full_matrices=False)
-    return float(np.sqrt(np.mean((p @ vt[1]) ** 2)))
+    along = p @ vt[0]
+    along = along * np.sign(np.polyfit(t[keep], along, 1)[0])   # increasing along the path
+    resid = along - speed_m_s * (t[keep] - t[keep].mean())
+    resid = resid - resid.mean()
+    return float(np.sqrt(np.mean((p @ vt[1]) ** 2))), float(np.sqrt(np.mean(resid ** 2)))
 
 
 def figures(result: dict, latency: float, gust: bool) -> dict:
@@ -75,10 +83,12 @@ def figures(result: dict, latency: float, gust: bool) -> dict:
         dev = cross_deviation(flight, i_on)
         t = flight["t_s"] - flight["t_s"][i_on]
         row["gust_peak_m"] = float(np.abs(dev[(t >= 0) & (t <= 8.0)]).max())
-        row["calm_rms_cross_m"] = calm_rms_cross(flight, flight["t_s"][i_on])
+        t_on = flight["t_s"][i_on]
+        row["calm_rms_cross_m"], row["calm_rms_along_m"] = calm_rms(flight, t_on - CALM_S - 0.2, t_on - 0.2)
         row["_held"] = {"t_s": t, "deviation_m": dev, "seen_s": float(t[i_seen])}
-    else:
-        row["calm_rms_cross_m"] = calm_rms_cross(flight, np.inf)
+    else:   # the last CALM_S of the flight... of tracking: its setpoints' span
+        t_end = float(flight["t_cmd_s"][-1])
+        row["calm_rms_cross_m"], row["calm_rms_along_m"] = calm_rms(flight, t_end - 20.0, t_end)
     return row
 
 
@@ -117,19 +127,19 @@ def main(argv=None) -> int:
                   flush=True)
     table = {}
     for c, rs in rows.items():
-        table[c] = {k: median(rs, k) for k in ("gust_peak_m", "calm_rms_cross_m", "rms_cross_track_m",
-                                                "rms_along_track_m")}
+        table[c] = {k: median(rs, k) for k in ("gust_peak_m", "calm_rms_cross_m", "calm_rms_along_m",
+                                                "rms_cross_track_m", "rms_along_track_m")}
         table[c]["flights"] = len(rs)
     if gust and rows[HELD]:
         floors = [shaped_floor(r["_held"], args.latency, args.jerk)["floor_m"] for r in rows[HELD] if "_held" in r]
         table["floor_m"] = statistics.median(floors)
-    print("| controller | gust peak (m) | calm RMS cross (m) | RMS cross (m) | RMS along (m) |")
-    print("|---|---|---|---|---|")
+    print("| controller | gust peak (m) | calm RMS cross (m) | calm RMS along (m) | RMS cross (m) | RMS along (m) |")
+    print("|---|---|---|---|---|---|")
     fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
     for c in names:
         r = table[c]
-        print(f"| {c} | {fmt(r['gust_peak_m'])} | {fmt(r['calm_rms_cross_m'])} | {fmt(r['rms_cross_track_m'])} "
-              f"| {fmt(r['rms_along_track_m'])} |")
+        print(f"| {c} | {fmt(r['gust_peak_m'])} | {fmt(r['calm_rms_cross_m'])} | {fmt(r['calm_rms_along_m'])} "
+              f"| {fmt(r['rms_cross_track_m'])} | {fmt(r['rms_along_track_m'])} |")
     if "floor_m" in table:
         print(f"floor through the shaper: {table['floor_m']:.4f} m")
     print(json.dumps({"autopilot": args.autopilot, "latency_s": args.latency, "wind": args.wind,

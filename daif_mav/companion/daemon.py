@@ -56,6 +56,7 @@ from .config import CompanionConfig
 from .fleet import (FleetSpec, SeparationWatch, expand_connection, fleet_document, fleet_status_line,
                     home_from_global, homes_ne, vehicle_documents)
 from .parameters import ParameterReader, model_from_parameters
+from .flight import flies_autopilot_model
 from .flight import (DONE, HOLDING, MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PREPARING, PROFILES,
                      TAKEN_OVER, TAKING_OFF, TRACKING, WAITING, FlightLoop, FlightMetrics, bound_values,
                      validate_sample)
@@ -633,18 +634,12 @@ class Vehicle:
             prof = replace(prof, **changes)
         return prof
 
-    def _flies_autopilot_model(self) -> bool:
-        model = self.cfg.model
-        if model == "auto":
-            model = "autopilot" if self.flavour == "ardupilot" else "lag"
-        return model == "autopilot" and self.cfg.setpoint == "velocity"
-
     async def _autopilot_model(self, profile):
         """The profile with the autopilot's own model (:mod:`daif_mav.core.autopilot`) built from
         the parameters read from it (the built-in values for any it does not answer, with one
         warning), or as it is (``--model lag``, acceleration setpoints). Recorded in the
         metrics (``autopilot_model``); the PARAM_VALUEs are in the tlog."""
-        if not self._flies_autopilot_model():
+        if not flies_autopilot_model(self.cfg.model, self.flavour, self.cfg.setpoint):
             self.metrics.autopilot_model = {"model": "lag", "lag_s": profile.lag_s,
                                             "dead_time_s": profile.dead_time_s}
             return profile

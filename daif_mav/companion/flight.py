@@ -63,6 +63,14 @@ class Profile:
 AUTOPILOT_MODEL_CONTROLLERS = ("daif", "daif+", "smith")
 
 
+def flies_autopilot_model(model: str, autopilot: str, setpoint: str) -> bool:
+    """``--model``: ``autopilot``, ``lag``, or ``auto`` = the autopilot's model where it was
+    validated on the real autopilot (ArduPilot, velocity setpoints), dead time + lag elsewhere."""
+    if model == "auto":
+        model = "autopilot" if autopilot == "ardupilot" else "lag"
+    return model == "autopilot" and setpoint == "velocity"
+
+
 # Defaults per (autopilot, setpoint). ArduPilot: measured in SITL (AUTOPILOTS.md): 0.28 s dead
 # time, 0.4 s lag. PX4: the emulator's PX4 flavour (0.05 s, 0.25 s). Gains chosen on the
 # offline simulator (README "Flying it"): stable with margin up to 1 s of total delay.
@@ -327,6 +335,8 @@ class FlightLoop:
         self.config = profile_config(controller, profile, limit, config)
         ap = profile.autopilot if profile.flies_autopilot(controller) else None
         self.model = profile.model() if ap is None else AutopilotModel(ap, 3)
+        if ap is not None:
+            self.model.warm_up()    # the compiled kernels now, not on the first sample in flight
         #: what the horizon adds beyond the link (the autopilot's own latency), and the lag the
         #: separation watch brakes with
         self.dead_time_s = profile.dead_time_s if ap is None else ap.dead_time_s

@@ -307,6 +307,28 @@ class AutopilotModel(LTIModel):
                           - loop.drag_1_s * X[:, IV, j])
         return out
 
+    def steady(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x with the loops as in steady flight at its velocity: the achieved acceleration and
+        the integral holding the drag, no position-target error, no disturbance; the command
+        that holds it there, (B, k)): where a flight's belief and shaper replica begin."""
+        x = np.array(x, dtype=float)
+        X = self.axes_view(x)
+        v = X[:, IV, :].copy()
+        X[:, IE:, :] = 0.0
+        for j, loop in enumerate(self.loops):
+            X[:, IA, j] = loop.drag_1_s * v[:, j]
+            if loop.vel_i_1_s2 > 0:
+                X[:, II, j] = loop.drag_1_s * v[:, j] / loop.vel_i_1_s2
+        return x, v
+
+    def warm_up(self) -> None:
+        """Run the compiled kernels once (loaded from numba's disk cache, or compiled on the very
+        first run): before a flight, never on its first telemetry sample."""
+        _expm_small(np.eye(2))
+        pred = self.predictor(1)
+        pred.reset(0.0)
+        pred._shadow(2 * self.h_s)
+
     def command_gain(self) -> np.ndarray:
         """(k,) acceleration per m/s of velocity-setpoint offset as the loop first answers it
         (the shaper's gain through the feed-forward plus the velocity P): the feed-forward of a
@@ -652,9 +674,7 @@ class AutopilotDAIFPlusController(DAIFController):
         k = model.k
         delta, pi_d = np.zeros((self.B, k)), None
         if self.t_prev is None:
-            if pred.start > np.min(t_s):
-                pred.reset(t_s)
-            x, dt = y @ self._C_pinv_T, 0.0
+            x, dt = self._start(t_s, y), 0.0
             z_s = pred._shadow(t_s)
             mu_hat = x
         else:
@@ -707,11 +727,7 @@ def predict_velocity(params: AutopilotParams, t_cmd_s: np.ndarray, v_cmd: np.nda
         if t > t0:
             pred._push(t, u[None])
     x0 = np.zeros((1, model.n))
-    X0 = model.axes_view(x0)[0]
-    h = params.horizontal
-    X0[IV] = v0
-    X0[IA] = h.drag_1_s * v0                         # the thrust that holds the drag
-    if h.vel_i_1_s2 > 0:
-        X0[II] = h.drag_1_s * v0 / h.vel_i_1_s2
+    model.axes_view(x0)[0, IV] = v0
+    x0, _ = model.steady(x0)
     z0 = pred._shadow(t0)
     return np.array([model.shift(x0, z0, pred._shadow(t), t - t0)[0, 2:4] for t in t_s])

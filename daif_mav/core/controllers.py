@@ -272,6 +272,23 @@ class Controller:
     def _step(self, t_s, y: np.ndarray, t_act, target: Target) -> np.ndarray:
         raise NotImplementedError
 
+    def _start(self, t_s, y: np.ndarray) -> np.ndarray:
+        """The first belief from a measurement, and the predictor's history begun there (a
+        model that says what holds the vehicle in steady flight, the autopilot's, starts its
+        loops and shaper at the measured velocity rather than at rest)."""
+        x = y @ self._C_pinv_T
+        steady = getattr(self.model, "steady", None)
+        u0 = None
+        if steady is not None:
+            x, u0 = steady(x)
+        pred = self.predictor
+        if pred.start > np.min(t_s):
+            if u0 is None:
+                pred.reset(t_s)
+            else:
+                pred.reset(t_s, u0)
+        return x
+
     def _tracked(self, x: np.ndarray) -> np.ndarray:
         """The [p, v] part of a state (an autopilot model's hidden loop states follow it)."""
         return x if self._pv else x[:, :self._pv_width]
@@ -322,9 +339,7 @@ class DAIFController(Controller):
     def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
         pred, model = self.predictor, self.model
         if self.t_prev is None:
-            if pred.start > np.min(t_s):
-                pred.reset(t_s)
-            x, dt = y @ self._C_pinv_T, 0.0
+            x, dt = self._start(t_s, y), 0.0
             z_s = pred._shadow(t_s)
             mu_hat = x
         else:
@@ -467,10 +482,8 @@ class SmithController(Controller):
 
     def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
         pred = self.predictor
-        if self.t_prev is None and pred.start > np.min(t_s):
-            pred.reset(t_s)
+        x = self._start(t_s, y) if self.t_prev is None else y @ self._C_pinv_T
         dt = 0.0 if self.t_prev is None else t_s - self.t_prev
-        x = y @ self._C_pinv_T
         x_pred = self._tracked(x + pred._shadow(t_act) - pred._shadow(t_s))
         x_tgt = target(t_act)
         err = x_pred - x_tgt

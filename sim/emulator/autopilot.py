@@ -692,18 +692,12 @@ class Autopilot:
 
     def _model_param_values(self) -> dict[str, float]:
         """The parameters that define the response of the autopilot this flavour stands in for
-        (what the companion's autopilot model reads): the autopilot's defaults, with the shaper's
-        limits of the airframe preset flown, if any (read-only)."""
-        values = dict(ARDUCOPTER_PARAMS if self.flavour.name == "ardupilot" else PX4_PARAMS)
+        (what the companion's autopilot model reads; read-only): its airframe preset's
+        (:meth:`Airframe.parameters`), else the autopilot's defaults."""
         af = self.vehicle.airframe
-        if af is not None and self.flavour.name == "ardupilot":
-            values["PSC_JERK_XY"] = af.horizontal.max_jerk_m_s3
-            values["WPNAV_ACCEL"] = af.horizontal.max_accel_m_s2 * 100.0
-            values["PSC_JERK_Z"] = af.vertical.max_jerk_m_s3
-            values["PILOT_ACCEL_Z"] = af.vertical.max_accel_m_s2 * 100.0
-        elif af is not None:
-            values["MPC_ACC_HOR_MAX"] = af.horizontal.max_accel_m_s2
-        return values
+        if af is not None and af.autopilot == self.flavour.name:
+            return af.parameters()
+        return dict(ARDUCOPTER_PARAMS if self.flavour.name == "ardupilot" else PX4_PARAMS)
 
     def _param_value(self, i: int):
         name, get, _, ptype = self._params[i]
