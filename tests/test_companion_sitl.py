@@ -53,7 +53,14 @@ def test_takes_off_and_tracks_the_line(autopilot, setpoint):
     # modelled dead time, never shorter than the link's 2 x 150 ms + dead time. (Each wall ms the
     # loop takes is `speedup` simulated ms of age, hence the upper margin on a busy machine.)
     assert f.companion.clock.one_way_s == pytest.approx(0.15, abs=0.03)
-    dead = 0.05 if autopilot == "px4" else 0.28
+    # the dead time of the model flown: the autopilot's own (ArduPilot velocity: its parameter
+    # model's 0.09 s) or the profile's (PX4 0.05 s, ArduPilot acceleration 0.28 s)
+    model = m["autopilot_model"]
+    dead = model["dead_time_s"]
+    assert model["model"] == ("autopilot" if (autopilot, setpoint) == ("ardupilot", "velocity") else "lag")
+    assert dead == {"px4": 0.05, "ardupilot": 0.28 if setpoint == "acceleration" else 0.09}[autopilot]
+    if model["model"] == "autopilot":   # read over the parameter protocol from the emulator
+        assert model["parameters"]["PSC_JERK_XY"] == 5.0 and model["missing"] == []
     assert 0.30 + dead - 0.02 <= m["delay_estimate_s"] <= 0.30 + dead + 0.12
 
 

@@ -627,8 +627,8 @@ class Vehicle:
         if self.cfg.model_dead_time is not None:
             changes["dead_time_s"] = self.cfg.model_dead_time
         for name in ("k1", "k2", "disturbance_rw"):
-            if getattr(self.cfg, name) is not None:
-                changes[name] = getattr(self.cfg, name)
+            if getattr(self.cfg, name) is not None:   # on either model
+                changes[name] = changes[f"autopilot_{name}"] = getattr(self.cfg, name)
         if changes:
             from dataclasses import replace
             prof = replace(prof, **changes)
@@ -639,7 +639,12 @@ class Vehicle:
         the parameters read from it (the built-in values for any it does not answer, with one
         warning), or as it is (``--model lag``, acceleration setpoints). Recorded in the
         metrics (``autopilot_model``); the PARAM_VALUEs are in the tlog."""
-        if not flies_autopilot_model(self.cfg.model, self.flavour, self.cfg.setpoint):
+        cfg = self.cfg
+        model = cfg.model
+        if model == "auto" and (getattr(cfg, "profile_values", None) is not None or cfg.model_lag is not None
+                                or cfg.model_dead_time is not None):
+            model = "lag"   # an identified or given lag and dead time: the user's model
+        if not flies_autopilot_model(model, self.flavour, cfg.setpoint):
             self.metrics.autopilot_model = {"model": "lag", "lag_s": profile.lag_s,
                                             "dead_time_s": profile.dead_time_s}
             return profile
