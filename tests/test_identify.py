@@ -78,7 +78,9 @@ def test_an_ordinary_flight_log_is_enough(tmp_path):
     from daif_mav.sim.plants import Disturbance
 
     tlog = str(tmp_path / "flight.tlog")
-    cfg = CompanionConfig(controller="daif", arm=True, duration=25.0, quiet=True, tlog=tlog).validate()
+    # the lag model, as the identified profile would be flown (the emulator's ArduPilot flavour is a
+    # dead time + first-order lag, not ArduCopter's shaper and loops)
+    cfg = CompanionConfig(controller="daif", arm=True, duration=25.0, quiet=True, tlog=tlog, model="lag").validate()
     vehicle = VehicleParams.ardupilot()
     emu = EmulatorConfig(autopilot="ardupilot", speedup=4.0, seed=2, link=LinkParams(latency_up_s=0.15, latency_down_s=0.15),
                          sensor_noise=(0.02, 0.02), arm_delay_s=1.0, disturbances=[Disturbance(20.0, 22.0, (-1.0, 1.0, 0.0))])

@@ -77,7 +77,11 @@ def figures(result: dict, latency: float, gust: bool) -> dict:
     m = result.get("metrics") or {}
     row = {"exit_status": result.get("exit_status"), "rms_cross_track_m": m.get("rms_cross_track_m"),
            "rms_along_track_m": m.get("rms_along_track_m"), "out": result["out"]}
-    flight = read_flight(str(tlog), latency)
+    try:
+        flight = read_flight(str(tlog), latency)
+    except ValueError as exc:   # `onboard` streams positions, not velocities: the metrics only
+        row["note"] = str(exc)
+        return row
     if gust:
         i_on, i_seen = wind_onset(flight)
         dev = cross_deviation(flight, i_on)

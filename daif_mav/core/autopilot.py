@@ -508,27 +508,27 @@ def _expm_small(M):   # pragma: no cover (compiled)
     E = np.eye(n)
     term = np.eye(n)
     for k in range(1, 30):
-        nxt = np.zeros((n, n))
-        for i in range(n):
-            for j in range(n):
-                acc = 0.0
-                for m in range(n):
-                    acc += term[i, m] * X[m, j]
-                nxt[i, j] = acc / k
-        term = nxt
+        term = _matmul(term, X) / k
         E += term
         if np.max(np.abs(term)) < 1e-17 * np.max(np.abs(E)):
             break
     for _ in range(s):
-        sq = np.zeros((n, n))
-        for i in range(n):
-            for j in range(n):
-                acc = 0.0
-                for m in range(n):
-                    acc += E[i, m] * E[m, j]
-                sq[i, j] = acc
-        E = sq
+        E = _matmul(E, E)
     return E
+
+
+@njit(cache=True)
+def _matmul(a, b):   # pragma: no cover (compiled)
+    """a @ b in plain loops (see :func:`_expm_small`)."""
+    n, m, p = a.shape[0], a.shape[1], b.shape[1]
+    out = np.zeros((n, p))
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for r in range(m):
+                acc += a[i, r] * b[r, j]
+            out[i, j] = acc
+    return out
 
 
 @njit(cache=True)
