@@ -134,3 +134,40 @@ def test_identify_real_arducopter_live_and_from_its_own_log(tmp_path):
     # the link's 150 ms each way is not in the dead time: live and the autopilot's own log agree
     assert abs(ident["live"]["profile"]["fit"]["first_order_dead_time_s"]
                - ident["autopilot_log"]["profile"]["fit"]["first_order_dead_time_s"]) < 0.03
+
+
+def _gust_figures(r: dict) -> dict:
+    sys.path.insert(0, str(TOOL.parent))
+    import gust_flights
+    return gust_flights.figures(r, 0.15, gust=True)
+
+
+def test_arducopter_reads_its_model_and_daif_plus_rejects_a_gust_no_worse_than_ppd(tmp_path):
+    """Issue 20 on real ArduCopter: the companion reads the parameters of its autopilot model,
+    and through a 6 m/s wind from the east for 5 s across the 45 deg line `daif+` (on that
+    model) peaks no higher than `ppd`, with a calm flight before the gust (measured: 0.306 vs
+    0.310 m, calm 0.0011 m; README "The autopilot in the model")."""
+    peaks = {}
+    for controller in ("daif+", "ppd"):
+        r = fly("ardupilot", "--controller", controller, "--duration", "25", "--wind", "6,90,12,5",
+                tmp_path=tmp_path / controller)
+        assert r["exit_status"] == 0, r["companion_log"][-2000:]
+        assert_bounded(r)
+        fig = _gust_figures(r)
+        peaks[controller] = fig["gust_peak_m"]
+        if controller == "daif+":
+            model = r["metrics"]["autopilot_model"]
+            assert model["model"] == "autopilot" and model["missing"] == [], model
+            assert model["parameters"]["PSC_JERK_XY"] > 0 and "autopilot model from its parameters" in r["companion_log"]
+            assert fig["calm_rms_cross_m"] < 0.005, fig
+    assert peaks["daif+"] <= peaks["ppd"] * 1.02, peaks
+
+
+def test_arducopter_turbulence_is_flown_bounded(tmp_path):
+    """SIM_WIND_TURB 2 on a 4 m/s mean wind: `daif+` on the autopilot model stays on the line
+    (every setpoint bounded, RMS cross-track well under a metre)."""
+    r = fly("ardupilot", "--controller", "daif+", "--duration", "30", "--wind", "4,90,0", "--turbulence", "2",
+            tmp_path=tmp_path)
+    assert r["exit_status"] == 0, r["companion_log"][-2000:]
+    assert_bounded(r)
+    assert r["metrics"]["rms_cross_track_m"] < 0.3, r["metrics"]

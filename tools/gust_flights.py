@@ -83,7 +83,12 @@ def figures(result: dict, latency: float, gust: bool) -> dict:
         row["note"] = str(exc)
         return row
     if gust:
-        i_on, i_seen = wind_onset(flight)
+        try:
+            i_on, i_seen = wind_onset(flight)
+        except ValueError as exc:   # the controller never held still before the gust (it oscillates)
+            row["note"] = str(exc)
+            row["gust_peak_m"] = m.get("max_cross_track_m")   # the flight's largest cross-track, then
+            return row
         dev = cross_deviation(flight, i_on)
         t = flight["t_s"] - flight["t_s"][i_on]
         row["gust_peak_m"] = float(np.abs(dev[(t >= 0) & (t <= 8.0)]).max())
