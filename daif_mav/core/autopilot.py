@@ -26,6 +26,7 @@ shaper's output. x(t1) = e^{A (t1 - t0)} (x(t0) - z(t0)) + z(t1) holds as before
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field, fields, replace
 
@@ -372,6 +373,7 @@ class ShapedPredictor:
         B, k, n = self.B, self.model.k, self.model.n
         self._t0 = math.inf        # time of tick 0
         self._cmds: list[tuple[float, np.ndarray]] = []   # (t_act, u (B, k)), oldest first
+        self._acts: list[float] = []                      # their t_act, for a bisection
         cap = 512
         self._Z, self._VS, self._AS = np.zeros((cap, B, n)), np.zeros((cap, B, k)), np.zeros((cap, B, k))
         self._count = 0            # ticks held: 0 .. count - 1
@@ -392,7 +394,7 @@ class ShapedPredictor:
         B, k = self.B, self.model.k
         u = np.zeros((B, k)) if u is None else np.broadcast_to(np.asarray(u, dtype=float), (B, k)).copy()
         self._t0 = t
-        self._cmds = [(t, u)]
+        self._cmds, self._acts = [(t, u)], [t]
         self._VS[0] = u
         self._count = 1
 
@@ -407,15 +409,14 @@ class ShapedPredictor:
             return
         if need + 1 > len(self._Z):
             self._grow(need + 1)
-        model = self.model
-        cmds = self._cmds
-        j = 0
+        cmds, acts = self._cmds, self._acts
+        h, t0 = self.model.h_s, self._t0
         i = self._count - 1                       # the last tick held: step on from it
         while i < need:
-            while j + 1 < len(cmds) and self._tick_of(cmds[j + 1][0]) <= i:
-                j += 1                            # the command acting at tick i's start
-            stop = need if j + 1 >= len(cmds) else min(need, max(self._tick_of(cmds[j + 1][0]), i + 1))
-            _run_ticks(self._Z, self._VS, self._AS, i, stop - i, cmds[j][1], *model._kernel)
+            # the command acting at tick i's start: the last whose first tick is at or before i
+            j = bisect.bisect_right(acts, t0 + (i + 1e-9) * h) - 1
+            stop = need if j + 1 >= len(cmds) else min(need, max(self._tick_of(acts[j + 1]), i + 1))
+            _run_ticks(self._Z, self._VS, self._AS, i, stop - i, cmds[j][1], *self.model._kernel)
             i = stop
         self._count = need + 1
 
@@ -462,7 +463,9 @@ class ShapedPredictor:
             self.reset(t_act, None)
         while len(self._cmds) > 1 and self._cmds[-1][0] >= t_act:
             self._cmds.pop()          # overtaken: never acts
+            self._acts.pop()
         self._cmds.append((t_act, u))
+        self._acts.append(t_act)
         # ticks whose inputs came after t_act's tick were computed with an older command: rewind
         self._count = min(self._count, max(self._tick_of(t_act), 0) + 1)
 
@@ -480,6 +483,7 @@ class ShapedPredictor:
             self._t0 += drop * self.model.h_s
         while len(self._cmds) > 1 and self._cmds[1][0] <= self._t0:
             self._cmds.pop(0)
+            self._acts.pop(0)
 
     def predict(self, x0: np.ndarray, t0, t1) -> np.ndarray:
         """x(t1) from x(t0) and the commands in flight (eq. 10)."""
