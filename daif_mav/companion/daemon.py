@@ -44,7 +44,7 @@ from collections import Counter
 import numpy as np
 
 from daif_mav.link import RemoteClock, TlogWriter, mavlink as mav, open_endpoint, timesync_reply
-from daif_mav.link import modes
+from daif_mav.link import modes, timebase
 from daif_mav.link.endpoint import UDP_DRAIN_MAX
 from daif_mav.link.fastpack import SET_POSITION_TARGET_LOCAL_NED
 from daif_mav.link.signing import key_id, load_signing_key
@@ -176,6 +176,7 @@ class Vehicle:
         self._failsafe = False
         self.exit_reason = ""
         self.error: str | None = None  # why the flight could not go on (a fleet carries on)
+        self._virtual_clock = False    # a lockstep loop's clock (host figures: CPU time)
 
     # -- public ----------------------------------------------------------------------------
     def stop(self, reason: str = "stop requested") -> None:
@@ -192,6 +193,7 @@ class Vehicle:
         returns its metrics document. A :class:`CompanionError` (not ready, refused) is raised
         after the hold."""
         self._fault = asyncio.get_running_loop().create_future()
+        self._virtual_clock = timebase.is_virtual()
         tasks = [asyncio.create_task(self._sequence(), name=f"{self.tag} sequence"),
                  asyncio.create_task(self._controller(), name=f"{self.tag} controller"),
                  asyncio.create_task(self._stop.wait())]
@@ -224,7 +226,7 @@ class Vehicle:
         self.ep.send(msg)
 
     def _remote_ms(self) -> int:
-        return max(0, int(self.clock.to_remote_s(time.monotonic_ns()) * 1000)) & 0xFFFFFFFF
+        return max(0, int(self.clock.to_remote_s(timebase.monotonic_ns()) * 1000)) & 0xFFFFFFFF
 
     def _send_setpoint(self, mask: int, values: np.ndarray) -> None:
         """Bound (finite, --max-speed / --max-accel) and send one setpoint; never after a takeover."""
@@ -280,10 +282,10 @@ class Vehicle:
         """Repeat a command until it is accepted or ``timeout_s`` passes: a lossy link drops
         commands and acks, and PX4 denies OFFBOARD until it has seen setpoints streaming.
         Returns the last result (None: never answered)."""
-        deadline = time.monotonic() + timeout_s
+        deadline = timebase.monotonic() + timeout_s
         while True:
             result = await self.command(command, *params)
-            if result == mav.MAV_RESULT_ACCEPTED or time.monotonic() > deadline:
+            if result == mav.MAV_RESULT_ACCEPTED or timebase.monotonic() > deadline:
                 return result
             await asyncio.sleep(0.2)
 
@@ -312,7 +314,7 @@ class Vehicle:
             self._on_position(msg, rx.rx_ns)
         elif mid == mav.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0:  # the autopilot's own request: answer it
-                self._send(timesync_reply(msg, time.monotonic_ns()))
+                self._send(timesync_reply(msg, timebase.monotonic_ns()))
             elif self.clock.add(msg.ts1, msg.tc1, rx.rx_ns):
                 self.counters["clock_resets"] = self.clock.resets
         elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
@@ -346,7 +348,7 @@ class Vehicle:
         if (self.target_sysid is None or msg.get_srcSystem() != self.target_sysid
                 or msg.get_srcComponent() != self.cfg.target_compid):
             return False
-        seq, last, now = msg.get_seq(), self._last_seq, time.monotonic_ns()
+        seq, last, now = msg.get_seq(), self._last_seq, timebase.monotonic_ns()
         if last is not None and now - self._last_seq_ns < 1_000_000_000 and 0 < (last - seq) % 256 < 128:
             self.counters["reordered_heartbeats"] += msg.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT
             return True
@@ -369,7 +371,7 @@ class Vehicle:
             self.flavour = modes.flavour_of(msg.autopilot) or "px4"
         mode = modes.mode_name(self.flavour, msg.custom_mode) if msg.base_mode & 1 else "?"
         armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-        self._last_heartbeat_ns = time.monotonic_ns()
+        self._last_heartbeat_ns = timebase.monotonic_ns()
         if mode != self.mode:
             if self._heartbeat_seen.is_set():
                 self.say(f"mode {self.mode} -> {mode}", "mode")
@@ -475,6 +477,7 @@ class Vehicle:
                 raise
 
     def _control_step(self) -> None:
+        cpu0_ns = time.thread_time_ns() if self._virtual_clock else None
         cfg = self.cfg
         t_s, y, rx_ns = self._sample
         fl = self.flight
@@ -499,7 +502,10 @@ class Vehicle:
         else:
             self._send_setpoint(self._mask, cmd)
         self.metrics.control_setpoints += 1
-        latency_ms = (time.monotonic_ns() - rx_ns) / 1e6
+        if cpu0_ns is None:
+            latency_ms = (timebase.monotonic_ns() - rx_ns) / 1e6
+        else:  # lockstep: the clock stands still during a step; its host figure is its CPU time
+            latency_ms = (time.thread_time_ns() - cpu0_ns) / 1e6
         rec = fl.record()  # bookkeeping after the setpoint is out
         if cfg.min_separation:  # only the separation watch reads the stopping point
             self._update_stop_point(rec.predicted, y, t_act - t_s, fl.profile.lag_s)
@@ -548,7 +554,7 @@ class Vehicle:
         less than the measured round trip (a sample cannot be younger than the downlink, nor a
         command faster than the uplink). A jump of the horizon is an event."""
         clock = self.clock
-        age = max(0.0, clock.to_remote_s(time.monotonic_ns()) - t_s)
+        age = max(0.0, clock.to_remote_s(timebase.monotonic_ns()) - t_s)
         rtt = clock.rate * (clock.rtt_s or 0.0)
         horizon = age + (clock.one_way_s or 0.0)
         if horizon < rtt:
@@ -603,9 +609,9 @@ class Vehicle:
 
     # -- the flight ------------------------------------------------------------------------
     async def _wait(self, predicate, timeout_s: float, what: str) -> None:
-        deadline = time.monotonic() + timeout_s
+        deadline = timebase.monotonic() + timeout_s
         while not predicate():
-            if time.monotonic() > deadline:
+            if timebase.monotonic() > deadline:
                 raise CompanionError(f"timed out after {timeout_s:g} s waiting for {what}")
             await asyncio.sleep(0.02)
 
@@ -632,7 +638,7 @@ class Vehicle:
         await self._heartbeat_seen.wait()  # the companion creates a vehicle on its first HEARTBEAT
         self.say(f"autopilot: system {self.target_sysid}, {self.flavour}, mode {self.mode}")
         self.phase = PREPARING
-        ready_by = time.monotonic() + cfg.ready_timeout
+        ready_by = timebase.monotonic() + cfg.ready_timeout
         await self._wait_ready(lambda: self._position is not None, ready_by, "a position estimate (LOCAL_POSITION_NED)",
                                request=self._request_streams)
         if cfg.fixed_delay_s is None:
@@ -706,7 +712,7 @@ class Vehicle:
         return "; ".join(parts) or "nothing said"
 
     def _check_alive(self, doing: str) -> None:
-        if (time.monotonic_ns() - self._last_heartbeat_ns) / 1e9 > SILENT_AUTOPILOT_S:
+        if (timebase.monotonic_ns() - self._last_heartbeat_ns) / 1e9 > SILENT_AUTOPILOT_S:
             raise CompanionError(f"the autopilot went silent (no HEARTBEAT for {SILENT_AUTOPILOT_S:g} s) while {doing}")
 
     async def _wait_ready(self, predicate, deadline: float, what: str, request=None) -> None:
@@ -717,10 +723,10 @@ class Vehicle:
         every 5 s while waiting."""
         if request is not None:
             request()
-        next_request = time.monotonic() + 5.0
-        next_say = time.monotonic() + 10.0
+        next_request = timebase.monotonic() + 5.0
+        next_say = timebase.monotonic() + 10.0
         while not predicate():
-            now = time.monotonic()
+            now = timebase.monotonic()
             self._check_alive(f"waiting for {what}")
             if now > deadline:
                 raise CompanionError(f"autopilot not ready after --ready-timeout {self.cfg.ready_timeout:g} s: "
@@ -750,7 +756,7 @@ class Vehicle:
                 break
             reason = self._statustext[-1] if len(self._statustext) > shown else f"result {result}"
             shown = len(self._statustext)
-            if time.monotonic() > ready_by:
+            if timebase.monotonic() > ready_by:
                 raise CompanionError(f"arming refused until --ready-timeout {cfg.ready_timeout:g} s (last: {reason})")
             self._check_alive("arming")
             self.say(f"arming refused ({reason}); retrying", "arm", "WARN")
@@ -911,7 +917,7 @@ class Companion:
 
     async def run(self) -> dict:
         cfg = self.cfg
-        self._cpu0, self._wall0 = time.process_time(), time.monotonic()
+        self._cpu0, self._wall0 = time.process_time(), timebase.monotonic()
         if cfg.tlog:
             self.tlog = TlogWriter(cfg.tlog)
         try:
@@ -948,7 +954,7 @@ class Companion:
             v = self.vehicle
             return v.document() if v is not None else FlightMetrics(self.cfg.settle).document(self.cfg.controller)
         cpu_s = time.process_time() - self._cpu0 if self._cpu0 is not None else 0.0
-        wall_s = time.monotonic() - self._wall0 if self._wall0 is not None else 0.0
+        wall_s = timebase.monotonic() - self._wall0 if self._wall0 is not None else 0.0
         return fleet_document(vehicle_documents(self.vehicles), cpu_s, wall_s, self.separation)
 
     # -- logging ---------------------------------------------------------------------------
@@ -1034,7 +1040,7 @@ class Companion:
         cfg = self.cfg
         next_hb, tick = 0.0, 0
         while True:
-            now_ns = time.monotonic_ns()
+            now_ns = timebase.monotonic_ns()
             rate = 1.0
             for v in list(self.vehicles.values()):
                 rate = max(rate, v.clock.rate)
@@ -1044,8 +1050,8 @@ class Companion:
                     except Exception:  # one vehicle's failing check must not stop the others'
                         self.counters["health_errors"] += 1
             peers = self._peers()
-            if time.monotonic() >= next_hb:
-                next_hb = time.monotonic() + 1.0
+            if timebase.monotonic() >= next_hb:
+                next_hb = timebase.monotonic() + 1.0
                 hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
                                                    0, 0, mav.MAV_STATE_ACTIVE, 3)
                 with_peers = {id(ep) for ep, _, _ in peers}
@@ -1100,7 +1106,7 @@ class Companion:
         who = "autopilots" if self.is_fleet else "an autopilot"
         self.say(f"waiting for {who} on {cfg.connect}"
                  + (f" (systems {', '.join(map(str, wanted))})" if wanted and self.is_fleet else ""))
-        deadline = time.monotonic() + cfg.connect_timeout
+        deadline = timebase.monotonic() + cfg.connect_timeout
         self._changed.clear()
         if not self.vehicles and not await self._until(self._changed, cfg.connect_timeout):
             if self._stop.is_set():
@@ -1112,7 +1118,7 @@ class Companion:
         missing_said = False
         while True:
             missing = [s for s in (wanted or ()) if s not in self.vehicles] if self.is_fleet else []
-            if missing and not missing_said and time.monotonic() > deadline:
+            if missing and not missing_said and timebase.monotonic() > deadline:
                 missing_said = True
                 self.say(f"no HEARTBEAT from system{'s' if len(missing) > 1 else ''} "
                          f"{', '.join(map(str, missing))} within --connect-timeout {cfg.connect_timeout:g} s: "
@@ -1123,7 +1129,7 @@ class Companion:
             self._changed.clear()
             waits = running + [asyncio.ensure_future(self._changed.wait()),
                                asyncio.ensure_future(self._stop.wait())]
-            timeout = max(0.0, deadline - time.monotonic()) if missing and not missing_said else None
+            timeout = max(0.0, deadline - timebase.monotonic()) if missing and not missing_said else None
             done, _ = await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
             for w in waits[-2:]:
                 w.cancel()

@@ -25,14 +25,13 @@ fleet file replaces the rule for it.
 from __future__ import annotations
 
 import math
-import time
 import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from daif_mav.link import parse_connection
+from daif_mav.link import parse_connection, timebase
 
 from .config import CompanionConfig, ConfigError, build_path, parse_offset
 from .flight import DONE, TAKEN_OVER, TRACKING
@@ -280,7 +279,7 @@ class SeparationWatch:
             self.say(f"separation: vehicles {pair[0]} and {pair[1]} apart again", "separation")
         self.active = now
         held = held if self.hold else set()
-        now_s = time.monotonic() if now_s is None else now_s
+        now_s = timebase.monotonic() if now_s is None else now_s
         keep = set()
         for s in self.held - held:  # its conflicts cleared: released once apart for release_after_s
             if now_s - self._apart_since.setdefault(s, now_s) < self.release_after_s:

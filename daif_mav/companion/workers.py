@@ -32,13 +32,13 @@ import socket
 import struct
 import sys
 import tempfile
-import time
+import time  # host CPU figures only
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from daif_mav.link import parse_connection
+from daif_mav.link import parse_connection, timebase
 from daif_mav.link.endpoint import MavEndpoint
 
 from .config import CompanionConfig, ConfigError
@@ -138,7 +138,7 @@ def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: sock
                     addresses[key] = tuple(json.loads(key))
                 host, port = addresses[key]
                 if i < len(eps):
-                    now = time.monotonic_ns()
+                    now = timebase.monotonic_ns()
                     hops.append((now - rx_ns) / 1e6)
                     ep = eps[i]
                     ep._on_bytes(now, msg[o + alen:], (host, port), ep._udp_parser)
@@ -178,7 +178,7 @@ def check(cfg: CompanionConfig) -> None:
 def run_sharded(cfg: CompanionConfig) -> dict:
     """Fly ``cfg`` with ``cfg.workers`` worker processes; the merged fleet document."""
     check(cfg)
-    t0, cpu0 = time.monotonic(), time.process_time()
+    t0, cpu0 = timebase.monotonic(), time.process_time()
     socks = []
     for text in expand_connection(cfg.connect):
         spec = parse_connection(text)
@@ -240,7 +240,7 @@ def run_sharded(cfg: CompanionConfig) -> dict:
                         data, addr = sock.recvfrom(65535)
                     except BlockingIOError:
                         break
-                    rx_ns = time.monotonic_ns()
+                    rx_ns = timebase.monotonic_ns()
                     sysid = source_system(data)
                     if sysid is None:
                         counters["not_mavlink"] += 1
@@ -292,7 +292,7 @@ def run_sharded(cfg: CompanionConfig) -> dict:
     if not docs:
         from .daemon import CompanionError
         raise CompanionError(errors[0] if errors else "no vehicle flown")
-    doc = fleet_document(docs, cpu_s, time.monotonic() - t0, workers=cfg.workers)
+    doc = fleet_document(docs, cpu_s, timebase.monotonic() - t0, workers=cfg.workers)
     if hops:
         counters["hop_ms_p50"], counters["hop_ms_p99"] = (float(v) for v in np.percentile(hops, [50, 99]))
     doc["fleet"]["link"] = counters

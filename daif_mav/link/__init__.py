@@ -21,7 +21,7 @@ queue_size=10000, tlog=None, on_batch_end=None) -> MavEndpoint``
     delay in between); ``send_packed(packer, *fields) -> bool`` (a ``FramePacker``: the same
     bytes without a message object); ``await recv(timeout_s)``, ``await recv_match(pred, timeout_s)``,
     ``async for rx in ep`` -> ``Received(msg, rx_ns, source)`` where ``rx_ns`` is
-    ``time.monotonic_ns()`` at datagram/bytes arrival; or ``on_message(Received)`` callback
+    ``timebase.monotonic_ns()`` (the loop's clock) at datagram/bytes arrival; or ``on_message(Received)`` callback
     (no queue), then ``on_batch_end()`` once per datagram / stream chunk. ``mav`` (the bare
     pymavlink ``MAVLink`` encoder: ids, seq, signing),
     ``counters`` (Counter: rx_chunks, rx_bytes, rx_messages, tx_messages, tx_no_peer,

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import socket
-import time
 from typing import Callable, NamedTuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -13,6 +12,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from .connection import ConnectionSpec, parse_connection
 from .fastpack import FramePacker, decode_datagram
 from .signing import SigningMAVLink
+from . import timebase
 from .tlog import TlogWriter
 
 #: udpin: a system's address changes only after the known one is this silent (wall s)
@@ -22,7 +22,7 @@ _SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z, MAVLink signing time
 
 
 class Received(NamedTuple):
-    """A parsed message, ``rx_ns`` = ``time.monotonic_ns()`` when its bytes arrived."""
+    """A parsed message, ``rx_ns`` = ``timebase.monotonic_ns()`` when its bytes arrived."""
 
     msg: mavlink.MAVLink_message
     rx_ns: int
@@ -117,7 +117,7 @@ class _Udp(asyncio.DatagramProtocol):
 
     def datagram_received(self, data, addr):
         ep = self.ep
-        ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser)
+        ep._on_bytes(timebase.monotonic_ns(), data, addr, ep._udp_parser)
         sock = self._sock
         for _ in range(ep.udp_drain if sock is not None else 0):
             if ep._closed:
@@ -129,7 +129,7 @@ class _Udp(asyncio.DatagramProtocol):
             except OSError:  # e.g. ICMP port unreachable reported on a udpout socket
                 ep.counters["rx_errors"] += 1
                 return
-            ep._on_bytes(time.monotonic_ns(), data, addr, ep._udp_parser)
+            ep._on_bytes(timebase.monotonic_ns(), data, addr, ep._udp_parser)
 
     def error_received(self, exc):
         self.ep.counters["tx_errors"] += 1
@@ -153,7 +153,7 @@ class _Tcp(asyncio.Protocol):
         self.ep._tcp_up(self)
 
     def data_received(self, data):
-        self.ep._on_bytes(time.monotonic_ns(), data, self.addr, self.parser)
+        self.ep._on_bytes(timebase.monotonic_ns(), data, self.addr, self.parser)
 
     def connection_lost(self, exc):
         self.ep._tcp_down(self)
@@ -275,7 +275,7 @@ class MavEndpoint:
                 self.counters["rx_errors"] += 1
                 return
             if data:
-                self._on_bytes(time.monotonic_ns(), data, None, self._serial_parser)
+                self._on_bytes(timebase.monotonic_ns(), data, None, self._serial_parser)
 
         loop.add_reader(self._serial.fileno(), readable)
 
@@ -466,7 +466,7 @@ class MavEndpoint:
         s.sign_outgoing = bool(sign_outgoing)
         s.allow_unsigned_callback = allow_unsigned
         if timestamp is None:
-            timestamp = int((time.time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
+            timestamp = int((timebase.unix_ns() / 1e9 - _SIGNING_EPOCH_UNIX_S) * 1e5)
         s.timestamp = max(s.timestamp, int(timestamp))
 
     # -- closing ---------------------------------------------------------------------------

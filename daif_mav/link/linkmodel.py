@@ -7,33 +7,42 @@ import collections
 import heapq
 import itertools
 import logging
-import time
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
+from . import timebase
+
 
 #: Timers are set this much (wall s) before an item is due: epoll wakes up to 1 ms late (it
 #: rounds timeouts up to whole ms), so this centres the delivery error on zero (+-0.5 ms).
 TIMER_LEAD_S = 0.0005
+#: (a lockstep loop has no such error: its timers fire at their instant, with no lead)
 
 
 class SimClock:
     """Simulated seconds since boot, running ``speedup`` times as fast as the monotonic clock
-    (the clock of ``asyncio`` loop.time() and of ``Received.rx_ns``)."""
+    (the clock of ``asyncio`` loop.time() and of ``Received.rx_ns``: :mod:`timebase`'s, the host's
+    or a lockstep loop's). ``lead_s``: how early (loop s) timers are set, :data:`TIMER_LEAD_S`
+    on the host's clock, 0 on a lockstep loop's; ``slack_s``: how early an item counts as due."""
 
     def __init__(self, speedup: float = 1.0, start_mono_s: float | None = None):
         if not speedup > 0:
             raise ValueError(f"speedup must be > 0, got {speedup}")
         self.speedup = float(speedup)
-        self.start_mono_s = time.monotonic() if start_mono_s is None else start_mono_s
+        self.start_mono_s = timebase.monotonic() if start_mono_s is None else start_mono_s
+        virtual = timebase.is_virtual()
+        self.lead_s = 0.0 if virtual else TIMER_LEAD_S
+        #: what counts as due (loop s ahead of now): the timer lead, or on a lockstep loop 1 us,
+        #: the float error between a timer's instant and the simulated time computed from it
+        self.slack_s = 1e-6 if virtual else TIMER_LEAD_S
 
     def now(self) -> float:
-        return (time.monotonic() - self.start_mono_s) * self.speedup
+        return (timebase.monotonic() - self.start_mono_s) * self.speedup
 
     def from_mono_ns(self, mono_ns: int) -> float:
-        """Simulated time of a ``time.monotonic_ns()`` reading."""
+        """Simulated time of a :func:`timebase.monotonic_ns` reading."""
         return (mono_ns * 1e-9 - self.start_mono_s) * self.speedup
 
     def to_mono_s(self, sim_t: float) -> float:
@@ -87,11 +96,11 @@ class DeliveryQueue:
         if self._timer is not None:
             self._timer.cancel()
         self._timer_t = t
-        self._timer = self._loop.call_at(self.clock.to_mono_s(t) - TIMER_LEAD_S, self._fire)
+        self._timer = self._loop.call_at(self.clock.to_mono_s(t) - self.clock.lead_s, self._fire)
 
     def _fire(self) -> None:
         self._timer = None
-        due = max(self._timer_t or 0.0, self.clock.now() + TIMER_LEAD_S * self.clock.speedup)
+        due = max(self._timer_t or 0.0, self.clock.now() + self.clock.slack_s * self.clock.speedup)
         self._timer_t = None
         heap = self._heap
         while heap and heap[0][0] <= due:

@@ -36,20 +36,18 @@ import asyncio
 import collections
 import dataclasses
 import math
-import time
 from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
 
-from daif_mav.link import Received, mavlink, open_endpoint, parse_connection
+from daif_mav.link import Received, mavlink, open_endpoint, parse_connection, timebase
 from daif_mav.link.endpoint import UDP_DRAIN_MAX, encode_message
 from daif_mav.link.signing import load_signing_key
 
 from . import flavours as fl
 from .autopilot import Autopilot, Home, Packed
-from daif_mav.link.linkmodel import (TIMER_LEAD_S, DeliveryQueue, LinkDirection, LinkParams,
-                                     SimClock)
+from daif_mav.link.linkmodel import DeliveryQueue, LinkDirection, LinkParams, SimClock
 from .vehicle import PLANT_KINDS, VehicleBatch, VehicleParams
 from daif_mav.sim.airframes import airframe as airframe_by_name
 from daif_mav.sim.wind import CALM, Wind
@@ -329,7 +327,7 @@ class Emulator:
                                   else list(config.disturbances),
                                   seeds=[seed for _, seed in seeded], airframe=config.airframe,
                                   wind=[c.wind for c in cfgs], step_s=1.0 / config.loop_rate_hz)
-        unix_boot_s = time.time()
+        unix_boot_s = timebase.unix_ns() / 1e9
         self.aircraft: list[Aircraft] = []
         for c, v, ((rng_up, rng_down, _, rng_sensor), _) in zip(cfgs, self.batch.vehicles, seeded):
             counters = self._counters if n == 1 else collections.Counter()
@@ -484,11 +482,13 @@ class Emulator:
     def _on_tick(self) -> None:
         if not self._running:
             return
-        now = self.clock.now() + TIMER_LEAD_S * self.clock.speedup
+        lead = self.clock.lead_s
+        now = self.clock.now() + self.clock.slack_s * self.clock.speedup
         n = 0
         aps, batch, faults = self._autopilots, self.batch, self._faults
-        budget_end = time.monotonic() + TICK_BUDGET_S  # behind: catch up, but let input in
-        while self._tick_index * self._dt <= now and (n == 0 or time.monotonic() < budget_end):
+        # behind: catch up, but let input in (the loop's clock: a lockstep tick is never late)
+        budget_end = timebase.monotonic() + TICK_BUDGET_S
+        while self._tick_index * self._dt <= now and (n == 0 or timebase.monotonic() < budget_end):
             t = self._tick_index * self._dt
             for ap in aps:
                 ap.tick_before(t)
@@ -507,7 +507,7 @@ class Emulator:
             self._check_waiters()
         loop = asyncio.get_running_loop()
         self._tick_handle = loop.call_at(
-            self.clock.to_mono_s(self._tick_index * self._dt) - TIMER_LEAD_S, self._on_tick)
+            self.clock.to_mono_s(self._tick_index * self._dt) - lead, self._on_tick)
 
     def _apply(self, fault: Fault, t: float) -> None:
         ap = self.by_sysid[fault.sysid].autopilot
