@@ -8,6 +8,9 @@ same flight with every controller (files ``flight-<controller>.rrd/.tlog``). ``-
 flies a fleet: ``daif-mav sim --vehicles N`` in its own process (every vehicle on one port, as
 behind a MAVLink router, homes a grid apart) and ``companion --fleet``; the same files, with
 ``summary.json`` the fleet's metrics document and every vehicle on one dashboard map.
+``--lockstep``: emulator and companion on one simulated clock (:mod:`daif_mav.link.lockstep`):
+as fast as the CPU allows, and the same seed gives a byte-identical ``flight.tlog`` and the
+same ``summary.json`` except its ``host_*`` figures (and ``loop_latency_*``: a step's CPU time).
 """
 
 from __future__ import annotations
@@ -93,7 +96,7 @@ async def fly_one(controller: str, args, out: Path, tag: str) -> tuple[dict, Tra
         # the companion knows the autopilot family (as a HEARTBEAT says), never the airframe
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
-    emu_cfg = EmulatorConfig(autopilot=args.autopilot, speedup=args.speedup, seed=args.seed,
+    emu_cfg = EmulatorConfig(autopilot=args.autopilot, speedup=args.speedup or 1.0, seed=args.seed,
                              link=LinkParams(latency_up_s=args.latency, latency_down_s=args.latency),
                              sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
                              disturbances=[GUST] if args.gust else [], airframe=args.airframe,
@@ -127,7 +130,8 @@ def plot(traces: dict, path: Path) -> None:
 
 
 async def fly_fleet(args, out: Path) -> tuple[dict, TraceSink]:
-    """``--vehicles N``: the fleet emulator in its own process, the fleet companion here."""
+    """``--vehicles N``: the fleet emulator in its own process, the fleet companion here
+    (``--lockstep``: both here, on the lockstep loop)."""
     import subprocess
 
     from daif_mav.companion import Companion
@@ -143,7 +147,7 @@ async def fly_fleet(args, out: Path) -> tuple[dict, TraceSink]:
     except ImportError:
         pass
     sink = TraceSink(inner)
-    port = free_udp_port()
+    port = 0 if args.lockstep else free_udp_port()
     try:
         cfg = CompanionConfig(connect=f"udpin://127.0.0.1:{port}", fleet=True, controller=args.controller,
                               setpoint=args.setpoint, arm=True, duration=args.duration,
@@ -151,9 +155,23 @@ async def fly_fleet(args, out: Path) -> tuple[dict, TraceSink]:
                               connect_timeout=60.0).validate()
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
+    if args.lockstep:
+        from daif_mav.sitl import fly_emulated
+        from daif_mav.sim.emulator.emulator import EmulatorConfig
+        from daif_mav.link.linkmodel import LinkParams
+
+        emu_cfg = EmulatorConfig(vehicles=args.vehicles, autopilot=args.autopilot, seed=args.seed,
+                                 link=LinkParams(latency_up_s=args.latency, latency_down_s=args.latency),
+                                 sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
+                                 disturbances=[GUST] if args.gust else [], airframe=args.airframe,
+                                 wind=args.wind_field)
+        flight = await fly_emulated(cfg, [emu_cfg], sink=sink)
+        doc = flight.metrics
+        doc["fleet"].update(configured_latency_s=args.latency, autopilot=args.autopilot, setpoint=args.setpoint)
+        return doc, sink
     cmd = [sys.executable, "-m", "daif_mav", "sim", "--vehicles", str(args.vehicles), "--connect",
            f"udpout:127.0.0.1:{port}", "--autopilot", args.autopilot, "--latency", str(args.latency),
-           "--speedup", str(args.speedup), "--seed", str(args.seed), "--arm-delay", "1",
+           "--speedup", str(args.speedup or 1.0), "--seed", str(args.seed), "--arm-delay", "1",
            "--sensor-noise", "0.02,0.02", "--quiet"]
     if args.gust:
         g = GUST
@@ -195,15 +213,34 @@ def plot_fleet(trace: TraceSink, path: Path) -> None:
     plt.close(fig)
 
 
+def _pace(args) -> str:
+    return "lockstep" if args.lockstep else f"speedup x{args.speedup or 1.0:g}"
+
+
+def _host_figures(doc: dict, t0: float, sim0: float) -> None:
+    """The run's host figures (they differ run to run; everything else of a lockstep run does
+    not): wall seconds, and with ``--lockstep`` simulated seconds per wall second."""
+    wall = time.perf_counter() - t0
+    doc["host_wall_s"] = wall
+    sim = _sim_s() - sim0
+    if sim > 0:
+        doc["host_sim_s_per_wall_s"] = sim / wall
+
+
+def _sim_s() -> float:
+    """Simulated seconds flown so far on a lockstep loop (0 on a real one)."""
+    return getattr(getattr(asyncio.get_running_loop(), "clock", None), "elapsed_s", 0.0)
+
+
 async def demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.vehicles > 1:
         print(f"flying a fleet of {args.vehicles} ({args.controller}, {args.setpoint} setpoints, {args.autopilot}, "
-              f"{args.latency * 1000:.0f} ms each way, speedup x{args.speedup:g})...", file=sys.stderr)
-        t0 = time.perf_counter()
+              f"{args.latency * 1000:.0f} ms each way, {_pace(args)})...", file=sys.stderr)
+        t0, sim0 = time.perf_counter(), _sim_s()
         doc, trace = await fly_fleet(args, out)
-        doc["fleet"]["demo_wall_s"] = time.perf_counter() - t0
+        _host_figures(doc["fleet"], t0, sim0)
         (out / "summary.json").write_text(json.dumps(doc, indent=2))
         plot_fleet(trace, out / "trajectory.png")
         print(fleet_table(doc))
@@ -214,10 +251,10 @@ async def demo(args) -> int:
     for name in controllers:
         tag = f"-{name}" if args.compare else ""
         print(f"flying {name} ({args.setpoint} setpoints, {args.autopilot}, "
-              f"{args.latency * 1000:.0f} ms each way, speedup x{args.speedup:g})...", file=sys.stderr)
-        t0 = time.perf_counter()
+              f"{args.latency * 1000:.0f} ms each way, {_pace(args)})...", file=sys.stderr)
+        t0, sim0 = time.perf_counter(), _sim_s()
         doc, trace = await fly_one(name, args, out, tag)
-        doc["wall_s"] = time.perf_counter() - t0
+        _host_figures(doc, t0, sim0)
         docs.append(doc)
         traces[name] = trace
     (out / "summary.json").write_text(json.dumps({"runs": docs}, indent=2))
@@ -240,9 +277,13 @@ def run(args) -> int:
         args.autopilot = AIRFRAMES[args.airframe].autopilot if args.airframe else "px4"
     if args.autopilot not in ("px4", "ardupilot"):
         raise UsageError(f"--autopilot must be px4 or ardupilot, got {args.autopilot!r}")
+    if args.lockstep and args.speedup is not None:
+        raise UsageError("--speedup and --lockstep exclude each other (lockstep runs as fast as the CPU allows)")
+    if args.lockstep and args.viewer is not None:
+        raise UsageError("--viewer shows a flight as it happens: not with --lockstep (open flight.rrd after)")
     for name in ("duration", "speedup"):
         v = getattr(args, name)
-        if not v > 0:
+        if v is not None and not v > 0:
             raise UsageError(f"--{name} must be > 0, got {v}")
     if not 0 <= args.latency < 5:
         raise UsageError(f"--latency must be between 0 and 5 s, got {args.latency}")
@@ -253,6 +294,9 @@ def run(args) -> int:
     if args.viewer not in (None, "spawn", "serve"):
         raise UsageError(f"--viewer must be spawn or serve, got {args.viewer!r}")
     try:
+        if args.lockstep:
+            from daif_mav.link import lockstep
+            return lockstep.run(demo(args))
         return asyncio.run(demo(args))
     except KeyboardInterrupt:
         return 0
@@ -264,7 +308,10 @@ def register(sub) -> None:
     p.add_argument("--out", default="daif-demo", help="output folder (default ./daif-demo)")
     p.add_argument("--duration", type=float, default=30.0, help="seconds of tracking, flight time (default 30)")
     p.add_argument("--latency", type=float, default=0.15, help="emulated link latency each way, s (default 0.15)")
-    p.add_argument("--speedup", type=float, default=1.0, help="simulated time runs K times wall time (default 1)")
+    p.add_argument("--speedup", type=float, default=None, help="simulated time runs K times wall time (default 1)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated time: the flight runs as fast as the CPU allows, the same for the same --seed "
+                        "(byte-identical flight.tlog)")
     p.add_argument("--controller", default="daif", help="daif (default), aifc, pi, smith, onboard")
     p.add_argument("--compare", action="store_true", help="fly every controller and compare them")
     p.add_argument("--setpoint", default="velocity", help="velocity (default) or acceleration")

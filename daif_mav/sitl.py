@@ -2,6 +2,8 @@
 
 Used by ``daif-mav demo`` and the SITL tests. The companion binds free UDP ports first, the
 emulators then send to them (as PX4 SITL sends to 14540), so flights can run side by side.
+Run on a :class:`daif_mav.link.lockstep.LockstepLoop` (``lockstep.run(fly_sitl(...))``) a
+flight is in lockstep: simulated time, in-process UDP, the same flight for the same seed.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ async def fly_emulated(cfg: CompanionConfig, emulator_configs: list, wiring: str
     cfg.connect = " ".join(["udpin://127.0.0.1:0"] * n_ports)
     link = emulator_configs[0].link
     emus: dict = {}
-    companion = companion_class(cfg, sink=sink, truth=lambda sysid: emus[sysid].truth(),
+    owner: dict = {}  # system id -> the emulator flying it (a fleet emulator flies several)
+    companion = companion_class(cfg, sink=sink, truth=lambda sysid: owner[sysid].truth(sysid),
                                 configured_delay_s=link.latency_up_s + link.latency_down_s)
     task = asyncio.create_task(fly(companion))
     while len(companion.endpoints) < n_ports or None in companion.endpoints:
@@ -66,6 +69,7 @@ async def fly_emulated(cfg: CompanionConfig, emulator_configs: list, wiring: str
         ecfg.connect = f"udpout:127.0.0.1:{companion.endpoints[k % n_ports].local_address[1]}"
         emu = Emulator(ecfg)
         emus[ecfg.sysid] = emu
+        owner.update((sysid, emu) for sysid in ecfg.sysids())
         await emu.start()
     side = asyncio.create_task(during(companion, emus)) if during is not None else None
     try:
