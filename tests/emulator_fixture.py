@@ -1,10 +1,11 @@
-"""The emulator tests' shared fixture: an emulator sending to a fresh udpin client."""
+"""The emulator tests' shared fixture: an emulator sending to a fresh udpin client; and
+:func:`lockstep_test`, which runs an ``async def`` test on a lockstep loop."""
 
 import asyncio
 import contextlib
-import time
+import functools
 
-from daif_mav.link import open_endpoint
+from daif_mav.link import lockstep, open_endpoint, timebase
 from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
 
 
@@ -25,10 +26,11 @@ async def running(wait_heartbeat: bool = False, **cfg):
 
 
 async def collect(cli, seconds: float, want=None):
-    """Every message received within ``seconds`` wall time (optionally only types in want)."""
+    """Every message received within ``seconds`` of the loop's time (wall time, or simulated on a
+    lockstep loop; optionally only types in want)."""
     out = []
-    deadline = time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
+    deadline = timebase.monotonic() + seconds
+    while (left := deadline - timebase.monotonic()) > 0:
         try:
             rx = await cli.recv(left)
         except asyncio.TimeoutError:
@@ -36,3 +38,20 @@ async def collect(cli, seconds: float, want=None):
         if want is None or rx.msg.get_type() in want:
             out.append(rx)
     return out
+
+
+#: a lockstep test's guard, simulated seconds (pytest-timeout guards the wall time)
+LOCKSTEP_GUARD_S = 600.0
+
+
+def lockstep_test(fn):
+    """``async def test_...`` run on a fresh :class:`daif_mav.link.lockstep.LockstepLoop`: its
+    clock is simulated (it jumps to the next timer when nothing is left to run), its UDP
+    in-process, so the test's result does not depend on how busy the host is. Fixtures are the
+    test's own (the wrapper has its signature)."""
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        return lockstep.run(asyncio.wait_for(fn(*args, **kwargs), LOCKSTEP_GUARD_S))
+
+    return run

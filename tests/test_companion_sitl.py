@@ -1,7 +1,6 @@
-"""Companion + emulator on loopback: real UDP sockets, real MAVLink bytes.
-
-Flights run at a speedup (simulated time K times wall time); the companion follows the
-emulator's clock through TIMESYNC, so delays and durations below are simulated seconds.
+"""Companion + emulator on loopback, in lockstep: real MAVLink bytes through the endpoints, on
+one simulated clock (:mod:`daif_mav.link.lockstep`), so a flight is the same however busy the
+host is. Delays and durations below are simulated seconds.
 """
 
 import asyncio
@@ -10,6 +9,7 @@ import numpy as np
 import pytest
 
 from daif_mav.companion import CompanionConfig
+from daif_mav.link import lockstep
 from daif_mav.sitl import fly_sitl
 from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
@@ -19,22 +19,20 @@ GUST = Disturbance(20.0, 22.0, (-1.0, 1.0, 0.0))  # across the paper's line, dur
 
 
 def flight(controller="daif", latency_s=0.15, autopilot="px4", setpoint="velocity",
-           duration_s=20.0, speedup=8.0, during=None, seed=1, gust=True, **companion):
+           duration_s=20.0, speedup=1.0, during=None, seed=1, gust=True, **companion):
     cfg = CompanionConfig(controller=controller, setpoint=setpoint, arm=True, duration=duration_s,
                           quiet=True, autopilot="auto", **companion).validate()
     emu = EmulatorConfig(autopilot=autopilot, speedup=speedup, seed=seed,
                          link=LinkParams(latency_up_s=latency_s, latency_down_s=latency_s),
                          sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
                          disturbances=[GUST] if gust else [])
-    return asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=during), 60.0))
+    return lockstep.run(asyncio.wait_for(fly_sitl(cfg, emu, during=during), 120.0))
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 @pytest.mark.parametrize("setpoint", ["velocity", "acceleration"])
 def test_takes_off_and_tracks_the_line(autopilot, setpoint):
-    # at 4x: at 8x a loaded host's 55 ms stall of the clock's TIMESYNC exchange read as 0.44 s
-    # of one-way delay (0.59 s measured against 0.15 s)
-    f = flight(autopilot=autopilot, setpoint=setpoint, speedup=4.0)
+    f = flight(autopilot=autopilot, setpoint=setpoint)
     m = f.metrics
     truth = f.emulator.truth()
     assert truth.armed and -truth.position[2] > 4.0          # airborne at the 5 m altitude
@@ -50,19 +48,18 @@ def test_takes_off_and_tracks_the_line(autopilot, setpoint):
     assert m["telemetry_rejected"] == 0
     assert m["setpoints_sent"] >= m["telemetry_received"] * 0.5
     # the link delay is measured (150 ms each way); the horizon is telemetry age + uplink + the
-    # modelled dead time, never shorter than the link's 2 x 150 ms + dead time. (Each wall ms the
-    # loop takes is `speedup` simulated ms of age, hence the upper margin on a busy machine.)
-    assert f.companion.clock.one_way_s == pytest.approx(0.15, abs=0.03)
+    # modelled dead time, never shorter than the link's 2 x 150 ms + dead time. (In lockstep a
+    # busy host adds no age: the margins are the telemetry's and the autopilot loop's periods.)
+    assert f.companion.clock.one_way_s == pytest.approx(0.15, abs=0.01)
     dead = 0.05 if autopilot == "px4" else 0.28
-    assert 0.30 + dead - 0.02 <= m["delay_estimate_s"] <= 0.30 + dead + 0.12
+    assert 0.30 + dead - 0.02 <= m["delay_estimate_s"] <= 0.30 + dead + 0.05
 
 
 @pytest.mark.parametrize("latency_s", [0.1, 0.3, 0.5])
 def test_daif_beats_aifc_and_pi_at_each_latency(latency_s):
-    # at 0.1 s daif leads pi by ~10 % (0.078 vs 0.084 m): at 8x a loaded host's stalls are 8x as
-    # long in the flight's time and cost daif's prediction that margin, so that case runs at 4x
-    speedup = 4.0 if latency_s < 0.2 else 8.0
-    rms = {c: flight(controller=c, latency_s=latency_s, duration_s=25.0, speedup=speedup).metrics["rms_cross_track_m"]
+    # in lockstep a host's stalls are no time of the flight's: daif's lead over pi at 0.1 s
+    # (~10 %) is the same on a busy machine
+    rms = {c: flight(controller=c, latency_s=latency_s, duration_s=25.0).metrics["rms_cross_track_m"]
            for c in ("daif", "aifc", "pi")}
     assert rms["daif"] < rms["aifc"] and rms["daif"] < rms["pi"], rms
 
@@ -83,7 +80,7 @@ def test_delay_estimate_follows_a_step_in_link_latency():
             samples.append((emu.now() - t_step, companion.clock.one_way_s))
             await asyncio.sleep(0.01)
 
-    f = flight(latency_s=0.1, duration_s=14.0, during=step_latency, speedup=4.0)
+    f = flight(latency_s=0.1, duration_s=14.0, during=step_latency)
     after = [(t, d) for t, d in samples if d is not None and t >= 0]
     settled = [d for t, d in after if t >= 2.0]
     assert settled and all(abs(d - 0.4) < 0.06 for d in settled), [(round(t, 2), round(d, 3)) for t, d in after if t >= 2.0 and abs(d - 0.4) >= 0.04]
@@ -111,7 +108,7 @@ def test_telemetry_blackout_holds_then_recovers():
             events.append(("lit", companion.vehicle.failsafe))
             await asyncio.sleep(0.02)
 
-    f = flight(duration_s=16.0, during=blackout, speedup=4.0, gust=False)
+    f = flight(duration_s=16.0, during=blackout, gust=False)
     dark = [fs for kind, fs in events if kind == "dark"]
     lit = [fs for kind, fs in events if kind == "lit"]
     assert any(dark), "the companion never noticed the blackout"
