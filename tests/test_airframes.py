@@ -15,6 +15,7 @@ from daif_mav.sim.closed_loop import airframe_scenario, simulate_batch
 from daif_mav.sim.wind import Gust, Turbulence, Wind, WindField, WindStep, wind_from
 
 import test_emulator_autopilot as ea
+from emulator_fixture import lockstep_test
 
 
 @pytest.mark.parametrize("name", list(AIRFRAMES))
@@ -156,6 +157,7 @@ def test_airframe_runs_do_not_depend_on_their_batch():
 
 
 @pytest.mark.timeout(60)
+@lockstep_test
 async def test_emulator_flies_the_preset_over_mavlink():
     """A velocity step over real MAVLink on loopback: the racer overshoots as documented."""
     async with ea.running(autopilot="px4", airframe="racer", speedup=4) as (emu, cli):
@@ -220,6 +222,7 @@ def test_sim_cli_builds_the_airframe_and_its_wind():
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("autopilot, params", [("ardupilot", (("SIM_WIND_DIR", 90.0), ("SIM_WIND_SPD", 5.0))),
                                                ("px4", (("SIH_WIND_N", 0.0), ("SIH_WIND_E", 5.0)))])
+@lockstep_test
 async def test_the_sitls_wind_parameters_set_the_emulators_wind(autopilot, params):
     from daif_mav.link import mavlink as mav
     async with ea.running(autopilot=autopilot, airframe="racer", speedup=4) as (emu, cli):

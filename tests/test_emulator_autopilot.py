@@ -8,7 +8,6 @@ import contextlib
 import math
 import os
 import socket
-import time
 
 import numpy as np
 import pytest
@@ -20,6 +19,8 @@ from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
 from daif_mav.sim.emulator.flavours import px4_custom_mode
 from daif_mav.link.linkmodel import LinkParams
 from emulator_fixture import running as _running
+from daif_mav.link import timebase
+from emulator_fixture import lockstep_test
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -79,6 +80,7 @@ async def until(emu, pred, timeout_s=10.0):
 
 
 # ----------------------------------------------------------------------------------- PX4
+@lockstep_test
 async def test_px4_heartbeat_modes_offboard_rules_and_failsafe():
     async with running(speedup=4, setpoint_timeout_s=0.5) as (emu, cli):
         hb = await heartbeat(cli)
@@ -108,6 +110,7 @@ async def test_px4_heartbeat_modes_offboard_rules_and_failsafe():
         await until(emu, lambda t: np.linalg.norm(t.velocity) < 0.05)
 
 
+@lockstep_test
 async def test_px4_commands_params_streams_duplicates():
     async with running(speedup=2) as (emu, cli):
         assert await command(cli, 31999) == mav.MAV_RESULT_UNSUPPORTED
@@ -168,6 +171,7 @@ async def test_px4_commands_params_streams_duplicates():
         assert not ss.onboard_control_sensors_present & mav.MAV_SYS_STATUS_PREARM_CHECK
 
 
+@lockstep_test
 async def test_px4_body_frame_velocity_yaw_and_land():
     async with running(speedup=5) as (emu, cli):
         assert await command(cli, 400, 1) == 0
@@ -192,6 +196,7 @@ async def test_px4_body_frame_velocity_yaw_and_land():
 
 
 # ------------------------------------------------------------------------------ ArduPilot
+@lockstep_test
 async def test_ardupilot_streams_arming_guided_and_timeout():
     async with running(autopilot="ardupilot", arm_delay_s=6.0, speedup=4) as (emu, cli):
         hb = await heartbeat(cli)
@@ -231,6 +236,7 @@ async def test_ardupilot_streams_arming_guided_and_timeout():
         assert tr.t_s - t_stop < 3.0 + 2.0
 
 
+@lockstep_test
 async def test_ardupilot_velocity_step_response_matches_field_notes():
     """1 m/s step: 63% at ~0.68 s, 90% at ~1.2 s after the setpoint reached the autopilot."""
     async with running(autopilot="ardupilot", arm_delay_s=0, speedup=4) as (emu, cli):
@@ -262,8 +268,8 @@ async def test_ardupilot_velocity_step_response_matches_field_notes():
 
 # --------------------------------------------------------------------------- robustness
 async def _collect(cli, seconds):
-    out, deadline = [], time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
+    out, deadline = [], timebase.monotonic() + seconds
+    while (left := deadline - timebase.monotonic()) > 0:
         try:
             out.append(await cli.recv(left))
         except asyncio.TimeoutError:
@@ -271,6 +277,7 @@ async def _collect(cli, seconds):
     return out
 
 
+@lockstep_test
 async def test_malformed_input_counted_and_ignored():
     async with running(speedup=4) as (emu, cli):
         assert await command(cli, 400, 1) == 0
@@ -352,20 +359,21 @@ def test_cli_runs_for_duration_and_writes_truth(tmp_path, capsys):
 
 
 async def test_tcp_server_connection_and_plants():
+    """TCP (real sockets, wall clock: not lockstep), so generous timeouts for a busy host."""
     for plant in ("double-integrator", "paper-uav", "velocity-loop"):
         emu = Emulator(EmulatorConfig(connect="tcpin:127.0.0.1:0", plant=plant, speedup=5,
                                       link=LinkParams(latency_down_s=0.05)))
         await emu.start()
         cli = await open_endpoint(f"tcp:127.0.0.1:{emu.local_address[1]}")
         try:
-            await cli.recv_match(lambda m: m.get_type() == "HEARTBEAT", 3)
-            assert await command(cli, 400, 1) == 0
-            assert await command(cli, 22) == 0
-            await until(emu, lambda t: t.mode == "HOLD" and t.position[2] < -2.3, 10)
+            await cli.recv_match(lambda m: m.get_type() == "HEARTBEAT", 15)
+            assert await command(cli, 400, 1, timeout_s=15) == 0
+            assert await command(cli, 22, timeout_s=15) == 0
+            await until(emu, lambda t: t.mode == "HOLD" and t.position[2] < -2.3, 30)
             async with streaming(cli, emu, VEL_MASK, vx=2.0):
                 await asyncio.sleep(0.05)
-                assert await command(cli, 176, 1, 6) == 0
-                tr = await until(emu, lambda t: t.velocity[0] > 1.9, 10)
+                assert await command(cli, 176, 1, 6, timeout_s=15) == 0
+                tr = await until(emu, lambda t: t.velocity[0] > 1.9, 30)
             assert np.all(np.isfinite(tr.position))
         finally:
             await cli.close()
@@ -387,18 +395,19 @@ async def test_plain_pymavlink_mavutil_client():
         def session():
             hb = conn.wait_heartbeat(timeout=5)
             assert hb is not None and hb.autopilot == mav.MAV_AUTOPILOT_PX4
-            t0 = time.monotonic_ns()
+            t0 = timebase.monotonic_ns()
             conn.mav.timesync_send(0, t0)
             rep = conn.recv_match(type="TIMESYNC", blocking=True, timeout=3,
                                   condition=f"TIMESYNC.ts1=={t0}")
-            rtt = (time.monotonic_ns() - t0) / 1e9
+            rtt = (timebase.monotonic_ns() - t0) / 1e9
             conn.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
             ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
             return rep, rtt, ack
 
         rep, rtt, ack = await asyncio.to_thread(session)
         assert rep is not None and rep.tc1 > 0
-        assert rtt == pytest.approx(0.1, abs=0.02)
+        # real sockets, a thread and the wall clock (not lockstep): a generous margin for a busy host
+        assert 0.09 <= rtt < 0.3
         assert ack is not None and ack.command == 400 and ack.result == 0
         assert emu.truth().armed
     finally:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import socket
-import time
 
 import numpy as np
 import pytest
@@ -24,6 +23,8 @@ from daif_mav.link.linkmodel import LinkParams
 from daif_mav.link.timesync import timesync_request
 from emulator_fixture import collect
 from daif_mav.sim.emulator import Emulator, EmulatorConfig, Fault, fleet_offsets, instance_connection
+from daif_mav.link import timebase
+from emulator_fixture import lockstep_test
 
 pytestmark = pytest.mark.timeout(60)
 VEL_MASK = 0x09C7
@@ -44,14 +45,14 @@ async def _acks(cli, cmd, n, timeout_s=10.0, resend=None, resend_s=1.0):
     that sends the command again), it is retransmitted every ``resend_s`` until all are in, as a
     GCS does (MAVLink's command protocol): a datagram lost on a loaded host is not a failure."""
     got = {}
-    deadline = time.monotonic() + timeout_s
+    deadline = timebase.monotonic() + timeout_s
     while len(got) < n:
-        wait = max(0.0, deadline - time.monotonic())
+        wait = max(0.0, deadline - timebase.monotonic())
         try:
             rx = await cli.recv_match(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd,
                                       wait if resend is None else min(wait, resend_s))
         except asyncio.TimeoutError:
-            if resend is None or time.monotonic() >= deadline:
+            if resend is None or timebase.monotonic() >= deadline:
                 raise
             resend()
             continue
@@ -111,6 +112,7 @@ def test_cli_rejects_bad_fleet_options_with_one_line(capsys):
 
 
 # ------------------------------------------------------------------------------ wirings
+@lockstep_test
 async def test_shared_wiring_every_sysid_streams_and_routing_by_target():
     """One endpoint: each aircraft's own sysid and sequence; a command or setpoint for S
     reaches S only; target 0 reaches all. An independent pymavlink client sees all three."""
@@ -147,13 +149,17 @@ async def test_shared_wiring_every_sysid_streams_and_routing_by_target():
     finally:
         await emu.stop()
         await cli.close()
-    # pymavlink's own connection as the client: every system's HEARTBEAT
+
+
+async def test_shared_wiring_heard_by_a_plain_pymavlink_client():
+    """Real sockets, wall clock (not lockstep): pymavlink's own connection as the client hears
+    every system's HEARTBEAT (generous margin: 5 s of wall time for the first of each)."""
     conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=254)
     emu = _fleet(f"udpout:127.0.0.1:{conn.port.getsockname()[1]}")
     await emu.start()
     try:
-        systems, deadline = set(), time.monotonic() + 5
-        while systems != {1, 2, 3} and time.monotonic() < deadline:
+        systems, deadline = set(), timebase.monotonic() + 5
+        while systems != {1, 2, 3} and timebase.monotonic() < deadline:
             m = conn.recv_match(type="HEARTBEAT", blocking=False)
             if m is None:
                 await asyncio.sleep(0.01)
@@ -191,6 +197,7 @@ def _free_udp_ports(step: int, n: int) -> int:
 
 
 @pytest.mark.parametrize("autopilot,step", [("px4", 1), ("ardupilot", 10)])
+@lockstep_test
 async def test_per_port_wiring_follows_the_instance_convention(autopilot, step):
     """Instance i on the --connect port + i (PX4) or + 10 i (ArduPilot -I); each port carries
     its own sysid only, and a command on a port reaches that port's vehicle."""
@@ -229,7 +236,7 @@ async def test_per_vehicle_latency_differs_measurably():
         await cli.recv_match(lambda m: m.get_type() == "HEARTBEAT", 3)
         rtts = collections.defaultdict(list)
         for _ in range(8):
-            ts1 = time.monotonic_ns()
+            ts1 = timebase.monotonic_ns()
             cli.send(timesync_request(ts1))  # no target field: reaches both
             for m, rx_ns in await _gather(cli, 0.25, {"TIMESYNC"}):
                 if m.tc1 != 0 and m.ts1 == ts1:
@@ -243,6 +250,7 @@ async def test_per_vehicle_latency_differs_measurably():
 
 
 # --------------------------------------------------------------------------------- faults
+@lockstep_test
 async def test_faults_touch_only_their_vehicle():
     """Vehicle 2's link dies for 1 s, 3 reboots, 4 is taken over, 5 refuses to arm; 1 flies on
     as if nothing happened (streams without gaps, armed, its mode kept)."""
@@ -308,6 +316,7 @@ def test_fleet_cli_prints_which_sysid_is_where(tmp_path, capsys):
     assert per["4"] >= 10  # 50 Hz (--duration is the clock's: a starved loop writes fewer)
 
 
+@lockstep_test
 async def test_signed_fleet_each_system_signs_and_checks():
     """--signing-key on a shared endpoint: every aircraft's frames are signed (its own stream),
     a signed setpoint reaches its aircraft, an unsigned one is refused."""
@@ -332,6 +341,7 @@ async def test_signed_fleet_each_system_signs_and_checks():
         await cli.close()
 
 
+@lockstep_test
 async def test_one_vehicle_takes_faults_too():
     """--vehicles 1 is the plain emulator, and its faults work the same."""
     cli = await open_endpoint("udpin:127.0.0.1:0")

@@ -11,6 +11,7 @@ import pytest
 from daif_mav.link import mavlink as mav
 from emulator_fixture import running as _running
 from test_emulator_autopilot import command, heartbeat, setpoint, streaming, until
+from emulator_fixture import lockstep_test
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -28,6 +29,7 @@ async def armed_guided(cli, emu):
     assert await command(cli, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
 
 
+@lockstep_test
 async def test_ardupilot_request_data_stream_sets_group_rates_px4_ignores_it():
     for autopilot, want in (("ardupilot", True), ("px4", False)):
         async with running(autopilot=autopilot, speedup=5.0, position_rate_hz=0.0) as (emu, cli):
@@ -44,6 +46,7 @@ async def test_ardupilot_request_data_stream_sets_group_rates_px4_ignores_it():
                 assert mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED not in emu.autopilot.streams
 
 
+@lockstep_test
 async def test_empty_mission_is_answered():
     for autopilot, count in (("ardupilot", 1), ("px4", 0)):  # Copter's item 0 is home
         async with running(autopilot=autopilot, speedup=5.0) as (emu, cli):
@@ -56,6 +59,7 @@ async def test_empty_mission_is_answered():
                 assert item.seq == 0 and item.x == round(emu.config.home.lat_deg * 1e7)
 
 
+@lockstep_test
 async def test_mavftp_is_refused_at_once():
     async with running(autopilot="ardupilot", speedup=5.0) as (emu, cli):
         req = bytearray(251)
@@ -68,6 +72,7 @@ async def test_mavftp_is_refused_at_once():
         assert int.from_bytes(p[0:2], "little") == 8 and p[3] == 129 and p[5] == 4 and p[12] != 0
 
 
+@lockstep_test
 async def test_rtl_stays_rtl_until_landed_and_disarmed():
     async with running(autopilot="px4", speedup=20.0) as (emu, cli):
         assert await command(cli, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
@@ -80,6 +85,7 @@ async def test_rtl_stays_rtl_until_landed_and_disarmed():
         assert modes == {"RTL"}, modes  # PX4 lands inside RTL: never reported as LAND
 
 
+@lockstep_test
 async def test_sys_status_reports_no_fence_breach():
     """As the real Copter SITL: fence present and healthy but not enabled; pre-arm healthy once armable."""
     async with running(autopilot="ardupilot", speedup=5.0, arm_delay_s=0.0) as (emu, cli):
@@ -94,6 +100,7 @@ async def test_sys_status_reports_no_fence_breach():
 
 
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+@lockstep_test
 async def test_force_bit_as_the_autopilots_treat_it(autopilot):
     """With accelerations ignored the bit is moot (MAVProxy's `velocity`); with accelerations
     in use the setpoint is refused (Copter's handler; PX4's mavlink_receiver). Speedup 4: PX4's
@@ -118,6 +125,7 @@ async def test_force_bit_as_the_autopilots_treat_it(autopilot):
         await emu.wait_for(lambda e: e.counters().get("ignored.setpoint_force", 0) > refused, 2)
 
 
+@lockstep_test
 async def test_ardupilot_guided_on_the_ground_ignores_setpoints_until_takeoff():
     """Real Copter: armed in GUIDED on the ground, vx = 1, vz = -1 did not move it for 4 s."""
     async with running(autopilot="ardupilot", speedup=10.0, arm_delay_s=0.0) as (emu, cli):
@@ -132,6 +140,7 @@ async def test_ardupilot_guided_on_the_ground_ignores_setpoints_until_takeoff():
         await until(emu, lambda tr: -tr.position[2] > 2.7, 20)
 
 
+@lockstep_test
 async def test_px4_offboard_on_the_ground_lifts_off_only_on_a_climb():
     """Real PX4 SIH: armed in OFFBOARD, vx = 2, vz = 0 did not move it; vz = -1.5 lifted off."""
     async with running(autopilot="px4", speedup=4.0) as (emu, cli):
@@ -146,6 +155,7 @@ async def test_px4_offboard_on_the_ground_lifts_off_only_on_a_climb():
             await until(emu, lambda tr: -tr.position[2] > 1.0, 10)
 
 
+@lockstep_test
 async def test_gcs_port_beside_the_link():
     """A second, direct port hears the autopilot and commands it (the operator's MAVProxy)."""
     from daif_mav.link import open_endpoint

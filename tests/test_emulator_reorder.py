@@ -11,6 +11,7 @@ import pytest
 
 from daif_mav.link import mavlink as mav
 from emulator_fixture import running
+from emulator_fixture import lockstep_test
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -34,6 +35,7 @@ async def target(cli, pred):
     return rx.msg
 
 
+@lockstep_test
 async def test_ardupilot_flavour_acts_on_setpoints_in_arrival_order():
     async with running(wait_heartbeat=True, autopilot="ardupilot", arm_delay_s=0, speedup=4) as (emu, cli):
         assert await command(cli, 511, 85, 20000) == mav.MAV_RESULT_ACCEPTED  # as both real ones
@@ -60,6 +62,7 @@ async def test_ardupilot_flavour_acts_on_setpoints_in_arrival_order():
         await target(cli, lambda m: abs(m.vx - 0.4) < 1e-6)
 
 
+@lockstep_test
 async def test_px4_flavour_reports_target_only_when_asked():
     async with running(wait_heartbeat=True, autopilot="px4", speedup=4) as (emu, cli):
         assert await command(cli, 511, 85, 100000) == mav.MAV_RESULT_ACCEPTED

@@ -407,8 +407,9 @@ async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool,
     try:
         waits = [asyncio.ensure_future(stop.wait())]
         if duration is not None:
+            emu.end_s = duration
             waits.append(asyncio.ensure_future(
-                emu.wait_for(lambda e: e.now() >= duration, timeout_s=None)))
+                emu.wait_for(lambda e: e.ticked_s >= duration, timeout_s=None)))
         done, pending = await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
         for p in pending:
             p.cancel()
@@ -416,7 +417,7 @@ async def _run(cfg: EmulatorConfig, duration: float | None, quiet: bool,
         await emu.stop()
     summary = _summary(emu.counters())
     if not quiet:
-        print(f"daif-mav sim: stopped at t={emu.now():.1f} s {json.dumps(summary)}",
+        print(f"daif-mav sim: stopped at t={max(0.0, emu.ticked_s):.1f} s {json.dumps(summary)}",
               file=sys.stderr, flush=True)
     if as_json:
         per = {str(ac.sysid): _summary(emu.counters(ac.sysid)) for ac in emu.aircraft}

@@ -357,6 +357,9 @@ class Emulator:
         self._last_truth_flush = 0.0
         self._running = False
         self.stopped = asyncio.Event()
+        #: no main-loop tick after this simulated time (a run of ``duration_s``: a late wake-up
+        #: catching up does not fly past the end)
+        self.end_s = math.inf
 
     @property
     def uplink(self) -> LinkDirection | None:
@@ -458,8 +461,9 @@ class Emulator:
         try:
             waits = []
             if duration_s is not None:
+                self.end_s = duration_s
                 waits.append(asyncio.ensure_future(
-                    self.wait_for(lambda e: e.now() >= duration_s, timeout_s=None)))
+                    self.wait_for(lambda e: e.ticked_s >= duration_s, timeout_s=None)))
             if stop_event is not None:
                 waits.append(asyncio.ensure_future(stop_event.wait()))
             if waits:
@@ -488,6 +492,7 @@ class Emulator:
         aps, batch, faults = self._autopilots, self.batch, self._faults
         # behind: catch up, but let input in (the loop's clock: a lockstep tick is never late)
         budget_end = timebase.monotonic() + TICK_BUDGET_S
+        now = min(now, self.end_s)
         while self._tick_index * self._dt <= now and (n == 0 or timebase.monotonic() < budget_end):
             t = self._tick_index * self._dt
             for ap in aps:
@@ -594,6 +599,12 @@ class Emulator:
             self.gcs_endpoint.send_bytes(frame)
 
     # -- observation ---------------------------------------------------------------------------
+    @property
+    def ticked_s(self) -> float:
+        """Simulated time of the last main-loop tick run (behind :meth:`now` while a busy host
+        keeps the loop catching up)."""
+        return (self._tick_index - 1) * self._dt
+
     def now(self) -> float:
         """Simulated time now (s since boot)."""
         return self.clock.now() if self.clock is not None else 0.0
