@@ -582,6 +582,9 @@ def spec_from_args(args) -> tuple[SweepSpec, dict]:
 
 def _cmd(args) -> int:
     from daif_mav.cli import UsageError
+    if args.companion:
+        from .companion_sweep import run as companion_sweep
+        return companion_sweep(args)
     try:
         spec, opts = spec_from_args(args)
         if opts["workers"] is not None and opts["workers"] < 1:
@@ -641,6 +644,10 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, help="local processes (default: all cores)")
     p.add_argument("--batch-size", type=int, help="runs stepped together per task (default: auto, <= 512)")
     p.add_argument("--dask", metavar="ADDRESS", help="run on an existing Dask scheduler, e.g. tcp://host:8786")
+    p.add_argument("--companion", action="store_true",
+                   help="whole companion flights against the emulator, in lockstep: controllers x --delays "
+                        "(one-way link latencies, default 0.05,0.1,0.2,0.3,0.5) x --seeds (default 10), "
+                        "--duration s of tracking (default 30), on --workers processes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     # let "--mismatch -0.5,0,1" read as a value, not as an option (argparse only knows "-0.5")
