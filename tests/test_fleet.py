@@ -20,6 +20,7 @@ from daif_mav.companion.fleet import (RELEASE_AFTER_S, SeparationWatch, close_pa
                                       fleet_status_line, home_from_global, ne_of, vehicle_documents)
 from daif_mav.companion.daemon import Vehicle
 from daif_mav.sitl import fault_isolation, fleet_emulators, fly_emulated
+from daif_mav.link import lockstep
 
 pytestmark = pytest.mark.timeout(120)
 BOUND_M = 0.35  # the single-vehicle bound (test_companion_sitl: velocity setpoints, 150 ms)
@@ -27,7 +28,7 @@ BOUND_M = 0.35  # the single-vehicle bound (test_companion_sitl: velocity setpoi
 
 def _fly(n, wiring, duration_s=8.0, speedup=2.0, **cfg):
     cfg = CompanionConfig(fleet=True, arm=True, duration=duration_s, quiet=True, settle=3.0, **cfg).validate()
-    return asyncio.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(n, speedup), wiring), 90))
+    return lockstep.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(n, speedup), wiring), 90))
 
 
 def test_streams_are_set_though_the_autopilots_stream_unasked():
@@ -71,7 +72,7 @@ def test_fault_isolation_one_link_dark_one_reboot_one_takeover():
     """The smaller version of tools/bench_fleet.py --faults: 4 vehicles, faults on 1-3; the
     fourth flies on as in the clean run (its RMS within 25 % here: two short runs on a loaded
     CI machine; the tool measures the 10 % of the issue on 10 vehicles)."""
-    r = asyncio.run(asyncio.wait_for(fault_isolation(4, duration_s=14.0, speedup=2.0), 110))
+    r = lockstep.run(asyncio.wait_for(fault_isolation(4, duration_s=14.0, speedup=2.0), 110))
     assert set(r["injected"]) == {1, 2, 3}, r
     fv = r["faulted_vehicles"]
     assert fv[1]["operator_takeover"] is not None       # PX4's own failsafe after the outage
@@ -229,7 +230,7 @@ def _converging_flight(tmp_path, hold: bool):
 
     cfg = CompanionConfig(fleet=True, arm=True, duration=10.0, quiet=True, settle=0.0, fleet_file=str(fleet_file),
                           min_separation=3.0, separation_hold=hold).validate()
-    f = asyncio.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(2, 2.0), during=watch), 90))
+    f = lockstep.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(2, 2.0), during=watch), 90))
     return closest[0], f.metrics
 
 
@@ -312,6 +313,6 @@ def test_a_vehicle_class_flies_something_else():
     def build(cfg, sink=None, truth=None, configured_delay_s=None):
         return Companion(cfg, sink=sink, truth=truth, configured_delay_s=configured_delay_s, vehicle_class=Marked)
 
-    f = asyncio.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(2, 2.0), companion_class=build), 60))
+    f = lockstep.run(asyncio.wait_for(fly_emulated(cfg, fleet_emulators(2, 2.0), companion_class=build), 60))
     assert sorted(made) == [1, 2] and all(isinstance(v, Marked) for v in f.companion.vehicles.values())
     assert f.metrics["fleet"]["tracked"] == 2

@@ -12,6 +12,7 @@ from daif_mav.sitl import fly_sitl
 from hostile import spy_when_ready
 from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
+from daif_mav.link import lockstep
 
 
 def test_lossy_jittery_link_stays_bounded_and_the_delay_estimate_right():
@@ -34,7 +35,7 @@ def test_lossy_jittery_link_stays_bounded_and_the_delay_estimate_right():
     emu = EmulatorConfig(autopilot="px4", speedup=6.0, seed=11, arm_delay_s=1.0, sensor_noise=(0.02, 0.02),
                          link=LinkParams(latency_up_s=0.2, latency_down_s=0.2, jitter_s=0.05,
                                          loss_up=0.3, loss_down=0.3))
-    f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=watch), 60.0))
+    f = lockstep.run(asyncio.wait_for(fly_sitl(cfg, emu, during=watch), 60.0))
     m, c = f.metrics, f.emulator.counters()
     state["spy"].check()
     assert m["duration_s"] >= 24.5
@@ -81,7 +82,7 @@ def test_a_second_autopilot_on_the_port_does_not_confuse_the_companion():
     cfg = CompanionConfig(arm=True, duration=15.0, quiet=True).validate()
     emu = EmulatorConfig(autopilot="px4", speedup=6.0, seed=2, arm_delay_s=1.0,
                          link=LinkParams(latency_up_s=0.1, latency_down_s=0.1))
-    f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=second), 60.0))
+    f = lockstep.run(asyncio.wait_for(fly_sitl(cfg, emu, during=second), 60.0))
     m = f.metrics
     state["spy"].check()
     assert f.companion.vehicle.target_sysid == 1

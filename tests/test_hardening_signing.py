@@ -23,6 +23,7 @@ from daif_mav.link.signing import SigningKeyError, load_signing_key
 from daif_mav.sitl import fly_sitl
 from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
+from daif_mav.link import lockstep
 
 KEY_HEX = "a1" * 32
 OTHER_KEY = bytes(range(32))
@@ -190,7 +191,7 @@ def _attacked_flight(tmp_path, signed: bool):
     emu = EmulatorConfig(autopilot="px4", speedup=3.0, seed=3, arm_delay_s=1.0,
                          link=LinkParams(latency_up_s=0.05, latency_down_s=0.05), signing_key=key)
     stats = {"modes": set(), "disarmed": False}
-    f = asyncio.run(asyncio.wait_for(
+    f = lockstep.run(asyncio.wait_for(
         fly_sitl(cfg, emu, during=lambda c, e: _attack(c, e, tlog, stats)), 60.0))
     return f, stats
 
@@ -230,5 +231,5 @@ def test_a_wrong_key_says_so_in_one_line():
                           signing_key="c3" * 32).validate()
     emu = EmulatorConfig(autopilot="px4", speedup=4.0, signing_key=KEY_HEX)
     with pytest.raises(CompanionError, match=r"frames refused by signing") as exc:
-        asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu), 30.0))
+        lockstep.run(asyncio.wait_for(fly_sitl(cfg, emu), 30.0))
     assert "\n" not in str(exc.value) and "c3c3" not in str(exc.value)

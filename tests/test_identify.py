@@ -29,6 +29,7 @@ from daif_mav.link.linkmodel import LinkParams
 from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.sim.emulator.vehicle import VehicleParams
 from daif_mav.sitl import fly_sitl
+from daif_mav.link import lockstep
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -49,7 +50,7 @@ def identify_flight(vehicle, latency_s, autopilot="px4", speedup=2.0, tlog=None,
 ])
 def test_live_identification_recovers_the_autopilot_dead_time_without_the_link(tmp_path, autopilot, vehicle, latency_s):
     tlog = str(tmp_path / "live.tlog")
-    f, data = asyncio.run(asyncio.wait_for(identify_flight(vehicle, latency_s, autopilot, tlog=tlog), 90))
+    f, data = lockstep.run(asyncio.wait_for(identify_flight(vehicle, latency_s, autopilot, tlog=tlog), 90))
     fit = fit_velocity_loop(data.t_s, data.v_cmd, data.v_meas, t_cmd_s=data.t_cmd_s)
     assert fit.ok, fit.refused
     span = data.t_s[-1] - data.t_s[0]
@@ -82,7 +83,7 @@ def test_an_ordinary_flight_log_is_enough(tmp_path):
     vehicle = VehicleParams.ardupilot()
     emu = EmulatorConfig(autopilot="ardupilot", speedup=4.0, seed=2, link=LinkParams(latency_up_s=0.15, latency_down_s=0.15),
                          sensor_noise=(0.02, 0.02), arm_delay_s=1.0, disturbances=[Disturbance(20.0, 22.0, (-1.0, 1.0, 0.0))])
-    asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu), 90))
+    lockstep.run(asyncio.wait_for(fly_sitl(cfg, emu), 90))
     data = read_tlog(tlog)
     fit = fit_velocity_loop(data.t_s, data.v_cmd, data.v_meas, t_cmd_s=data.t_cmd_s)
     assert fit.ok, fit.refused
@@ -109,7 +110,7 @@ def test_operator_mode_change_aborts_the_excitation_at_once(tmp_path):
         finally:
             await op.close()
 
-    f, data = asyncio.run(run())
+    f, data = lockstep.run(run())
     assert data is None  # nothing to fit: no profile
     assert f.metrics["operator_takeover"]["reason"] == "mode changed to LOITER"
     assert f.metrics["operator_takeover"]["flight_time_s"] < 4.0

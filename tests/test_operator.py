@@ -23,6 +23,7 @@ from daif_mav.link import modes, open_endpoint
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.sitl import fly_sitl
 from daif_mav.sim.emulator.emulator import EmulatorConfig
+from daif_mav.link import lockstep
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -85,7 +86,7 @@ def test_operator_mode_change_is_a_takeover(tmp_path, autopilot, mode):
             await op.close()
         return f, took
 
-    f, took = asyncio.run(main())
+    f, took = lockstep.run(main())
     m = f.metrics
     assert m["operator_takeover"] is not None, m
     assert m["operator_takeover"]["reason"] == f"mode changed to {mode}", m["operator_takeover"]
@@ -116,7 +117,7 @@ def test_operator_disarm_is_a_takeover(tmp_path):
         finally:
             await op.close()
 
-    f = asyncio.run(main())
+    f = lockstep.run(main())
     assert f.metrics["operator_takeover"]["reason"] == "disarmed", f.metrics
     assert not f.emulator.truth().armed
 
@@ -148,7 +149,7 @@ def test_without_arm_it_tracks_only_once_the_operator_has_it_airborne():
         finally:
             await op.close()
 
-    f, log = asyncio.run(main())
+    f, log = lockstep.run(main())
     assert log["phase_on_ground"] == "preparing" and log["setpoints_on_ground"] == 0, log
     assert log["alt_at_start"] > 0.5, log
     assert f.metrics["operator_takeover"] is None and f.metrics["duration_s"] > 7.5, f.metrics
@@ -167,7 +168,7 @@ def test_cold_boot_is_waited_for_beyond_the_connect_timeout():
         finally:
             await op.close()
 
-    f = asyncio.run(main())
+    f = lockstep.run(main())
     assert f.metrics["duration_s"] > 5.5 and f.metrics["operator_takeover"] is None, f.metrics
     assert f.metrics["rms_cross_track_m"] < 0.35, f.metrics
 
@@ -182,7 +183,7 @@ def test_not_ready_in_time_says_what_the_autopilot_waits_for():
             await op.close()
 
     with pytest.raises(CompanionError, match=r"not ready after --ready-timeout 1 s: still waiting for a position estimate"):
-        asyncio.run(main())
+        lockstep.run(main())
 
 
 @pytest.mark.parametrize("mask,values,limit", [
@@ -230,7 +231,7 @@ def test_no_setpoint_leaves_unbounded_whatever_the_controller_says(tmp_path):
         finally:
             await op.close()
 
-    f = asyncio.run(main())
+    f = lockstep.run(main())
     m = f.metrics
     assert m["setpoints_clamped"] > 50 and m["setpoints_nonfinite"] > 50, m
     log = mavutil.mavlink_connection(str(tmp_path / "f.tlog"))
@@ -251,8 +252,9 @@ def test_horizon_never_below_the_round_trip_and_jumps_are_events(monkeypatch):
     from daif_mav.companion.daemon import Vehicle
 
     now = _time.monotonic_ns()
-    monkeypatch.setattr(daemon, "time", types.SimpleNamespace(monotonic_ns=lambda: now,
-                                                              monotonic=lambda: now / 1e9))
+    monkeypatch.setattr(daemon, "timebase", types.SimpleNamespace(monotonic_ns=lambda: now,
+                                                                  monotonic=lambda: now / 1e9,
+                                                                  is_virtual=lambda: False))
     out = io.StringIO()
     c = Vehicle(CompanionConfig(quiet=True).validate(), out=out)
     off = 5_000_000_000
@@ -288,7 +290,7 @@ def test_operator_mode_change_while_the_companion_is_still_arming_is_a_takeover(
             await op.close()
         return f
 
-    f = asyncio.run(main())
+    f = lockstep.run(main())
     assert f.metrics["operator_takeover"]["reason"] == "mode changed to LOITER", f.metrics
     assert f.metrics["operator_takeover"]["flight_time_s"] is None
     refused = f.emulator.counters()["arm_refused"]

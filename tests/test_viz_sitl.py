@@ -10,6 +10,7 @@ import pytest
 from daif_mav.viz import RerunSink
 from daif_mav.viz import rerun_api as rx
 from daif_mav.viz.dashboard import Layout
+from daif_mav.link import lockstep
 
 sitl = pytest.importorskip("daif_mav.sitl", reason="waits for the companion's SITL harness "
                            "(issue 4: daif_mav/sitl.py fly_sitl)")
@@ -46,7 +47,7 @@ def test_sitl_flight_recording_has_every_entity(tmp_path):
             await asyncio.sleep(0.05)
         companion.stop("test time bound")
 
-    flight = asyncio.run(asyncio.wait_for(sitl.fly_sitl(cfg, emu, sink=sink, during=bound), 40.0))
+    flight = lockstep.run(asyncio.wait_for(sitl.fly_sitl(cfg, emu, sink=sink, during=bound), 40.0))
     sink.close()  # the companion closes it too; idempotent
     m = flight.metrics
     n = len(sink.records)
