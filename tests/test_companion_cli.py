@@ -79,6 +79,7 @@ def test_no_autopilot_is_a_clear_error():
     assert "no autopilot HEARTBEAT" in proc.stderr and "Traceback" not in proc.stderr
 
 
+@pytest.mark.wallclock
 def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
     """A companion process flying the emulator gets SIGTERM mid-flight: it commands Hold,
     writes its metrics and a readable tlog, and exits 0."""
@@ -90,7 +91,7 @@ def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
             sys.executable, "-m", "daif_mav", "companion", "--connect", f"udpin://127.0.0.1:{port}",
             "--arm", "--quiet", "--tlog", str(tlog), "--metrics", str(metrics),
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
-        emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}", speedup=4.0,
+        emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}", speedup=2.0,
                                       link=LinkParams(latency_up_s=0.05, latency_down_s=0.05)))
         await emu.start()
         try:
@@ -121,7 +122,10 @@ def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
     while (m := log.recv_match()) is not None:
         types.append(m.get_type())
     assert "LOCAL_POSITION_NED" in types and "SET_POSITION_TARGET_LOCAL_NED" in types
-    assert "COMMAND_LONG" in types[-40:]  # the hold command is in the log, near its end
+    # the hold command is in the log after the last setpoint (however much telemetry a busy host
+    # lets in while the companion waits for its answer)
+    last = {t: i for i, t in enumerate(types)}
+    assert "COMMAND_LONG" in last and last["COMMAND_LONG"] > last["SET_POSITION_TARGET_LOCAL_NED"]
 
 
 def _cli_with_path(tmp_path, *argv):

@@ -344,6 +344,7 @@ def test_cli_rejects_bad_values_with_one_line(capsys):
         assert words in err and "\n" not in err, err
 
 
+@pytest.mark.wallclock
 def test_cli_runs_for_duration_and_writes_truth(tmp_path, capsys):
     truth = tmp_path / "truth.csv"
     tlog = tmp_path / "link.tlog"
@@ -358,6 +359,7 @@ def test_cli_runs_for_duration_and_writes_truth(tmp_path, capsys):
     assert os.path.exists(tlog)
 
 
+@pytest.mark.wallclock
 async def test_tcp_server_connection_and_plants():
     """TCP (real sockets, wall clock: not lockstep), so generous timeouts for a busy host."""
     for plant in ("double-integrator", "paper-uav", "velocity-loop"):
@@ -380,6 +382,7 @@ async def test_tcp_server_connection_and_plants():
             await emu.stop()
 
 
+@pytest.mark.wallclock
 async def test_plain_pymavlink_mavutil_client():
     """pymavlink's own mavutil connection (as MAVProxy uses) talks to the emulator."""
     from pymavlink import mavutil

@@ -151,6 +151,7 @@ async def test_shared_wiring_every_sysid_streams_and_routing_by_target():
         await cli.close()
 
 
+@pytest.mark.wallclock
 async def test_shared_wiring_heard_by_a_plain_pymavlink_client():
     """Real sockets, wall clock (not lockstep): pymavlink's own connection as the client hears
     every system's HEARTBEAT (generous margin: 5 s of wall time for the first of each)."""
@@ -295,6 +296,7 @@ async def test_faults_touch_only_their_vehicle():
         await cli.close()
 
 
+@pytest.mark.wallclock
 def test_fleet_cli_prints_which_sysid_is_where(tmp_path, capsys):
     truth = tmp_path / "truth.csv"
     rc = cli_main(["sim", "--vehicles", "3", "--sysid", "4", "--connect", "udpin:127.0.0.1:0",

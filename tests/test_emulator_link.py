@@ -16,7 +16,7 @@ from daif_mav.link.linkmodel import LinkDirection, LinkParams, SimClock
 
 # timing: these measure the link model to the millisecond, so README runs them on their own,
 # after the parallel run (a second test process on a 2-core machine delays both event loops)
-pytestmark = [pytest.mark.timeout(60), pytest.mark.timing]
+pytestmark = [pytest.mark.timeout(60), pytest.mark.timing, pytest.mark.wallclock]
 
 
 

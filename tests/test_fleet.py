@@ -270,6 +270,7 @@ def test_fleet_status_line_fits_80_columns_and_document_shape():
     assert doc["fleet"]["rms_cross_track_m"] == pytest.approx(0.1234)
 
 
+@pytest.mark.wallclock
 def test_workers_shard_the_fleet_behind_one_port(tmp_path):
     from daif_mav.link import free_udp_port
     port = free_udp_port()

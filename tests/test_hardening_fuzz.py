@@ -12,6 +12,7 @@ import asyncio
 import collections
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, Phase, given, settings, strategies as st
 
 from daif_mav.companion import CompanionConfig
@@ -46,6 +47,7 @@ def test_parser_decodes_or_counts_every_datagram(datagrams, signed):
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(to_companion=st.lists(datagram(sysid=1, compid=1, other_sysid=7), min_size=60, max_size=60),
        to_emulator=st.lists(datagram(sysid=245, compid=191, other_sysid=9), min_size=60, max_size=60))
+@pytest.mark.wallclock
 def test_flooded_flight_keeps_tracking(to_companion, to_emulator):
     speedup = 5.0
     state = {}

@@ -6,12 +6,15 @@ import io
 import sys
 
 import numpy as np
+import pytest
 from pymavlink import mavutil
 
 from daif_mav.companion import Companion, CompanionConfig
 from daif_mav.link import free_udp_port
 from hostile import spy_when_ready
 from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
+
+pytestmark = pytest.mark.wallclock  # real sockets / processes: not lockstep
 
 SPEEDUP = 4.0
 
