@@ -101,8 +101,11 @@ async def fly_one(controller: str, args, out: Path, tag: str) -> tuple[dict, Tra
                              sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
                              disturbances=[GUST] if args.gust else [], airframe=args.airframe,
                              wind=args.wind_field)
+    t0, cpu0 = time.perf_counter(), time.process_time()
     flight = await fly_sitl(cfg, emu_cfg, sink)
     doc = flight.metrics
+    # the flight alone (not the dashboard writer's start, nor the plot): wall and this process's CPU
+    doc.update(host_flight_wall_s=time.perf_counter() - t0, host_flight_cpu_s=time.process_time() - cpu0)
     doc.update(configured_latency_s=args.latency, autopilot=args.autopilot, setpoint=args.setpoint)
     return doc, sink
 
