@@ -150,3 +150,39 @@ def test_nothing_on_the_flight_path_reads_the_host_clock(monkeypatch, tmp_path):
     flight = _flight(str(tmp_path / "spy.tlog"), duration_s=4.0)
     assert flight.metrics["telemetry_received"] > 100  # a flight did run
     assert readers == {}
+
+
+# -- the commands ----------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, words", [
+    (["demo", "--lockstep", "--speedup", "2"], "--speedup and --lockstep exclude each other"),
+    (["demo", "--lockstep", "--viewer", "spawn"], "not with --lockstep"),
+    (["sweep", "--companion", "--mismatch", "0.5", "--out", "x"], "--mismatch is for the batched sweep"),
+    (["sweep", "--companion", "--delays", "0.1,abc", "--out", "x"], "--delays must be comma-separated numbers"),
+    (["sweep", "--companion", "--seeds", "0", "--out", "x"], "--seeds must be a count >= 1"),
+    (["sweep", "--companion", "--controllers", "daif,nope", "--out", "x"], "--controllers must be from"),
+])
+def test_bad_lockstep_options_are_one_line_errors(argv, words, capsys):
+    from daif_mav.cli import main
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and "\n" not in err, err
+
+
+def test_companion_sweep_flies_the_grid_in_parallel_processes(tmp_path, capsys):
+    """2 controllers x 1 latency x 2 seeds of 7 s (5 s of settling), on 2 processes: a row per flight, the table,
+    and the same seed the same figures in a process of its own (lockstep)."""
+    from daif_mav.cli import main
+    from daif_mav.sim.companion_sweep import Run, fly
+
+    assert main(["sweep", "--companion", "--controllers", "daif,pi", "--delays", "0.2", "--seeds", "2",
+                 "--duration", "7", "--workers", "2", "--no-progress", "--out", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "200 ms each way" in text and "4 companion flights" in text and "0 failed" in text, text
+    doc = json.loads((tmp_path / "companion_sweep.json").read_text())
+    rows = {(r["controller"], r["seed"]): r for r in doc["runs"]}
+    assert set(rows) == {("daif", 0), ("daif", 1), ("pi", 0), ("pi", 1)}
+    assert all(r["error"] is None and r["rms_cross_track_m"] is not None for r in rows.values())
+    assert rows[("daif", 0)]["rms_cross_track_m"] != rows[("daif", 1)]["rms_cross_track_m"]
+    again = fly(Run("daif", 0.2, 1, 7.0))
+    assert again == rows[("daif", 1)]
+    assert doc["host_sim_s_per_wall_s"] > 0
