@@ -288,7 +288,9 @@ def test_workers_shard_the_fleet_behind_one_port(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads((tmp_path / "m.json").read_text())
     assert [v["sysid"] for v in doc["vehicles"]] == [1, 2, 3]
-    assert all(v["rms_cross_track_m"] < BOUND_M and v["setpoints_per_sample"] >= 0.99 for v in doc["vehicles"]), doc
+    # processes on the wall clock (not lockstep): what is tested is the sharding, so the tracking
+    # bound is generous (a host at load 8 stalled the shards 30-40 ms: 0.25-0.4 m at 2x)
+    assert all(v["rms_cross_track_m"] < 3 * BOUND_M and v["setpoints_per_sample"] >= 0.99 for v in doc["vehicles"]), doc
     fl = doc["fleet"]
     assert fl["workers"] == 2 and fl["tracked"] == 3 and fl["link"]["forwarded"] > 1000, fl
 
