@@ -80,6 +80,7 @@ def test_no_autopilot_is_a_clear_error():
 
 
 @pytest.mark.wallclock
+@pytest.mark.timeout(300)  # wall timeouts generous for a busy host
 def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
     """A companion process flying the emulator gets SIGTERM mid-flight: it commands Hold,
     writes its metrics and a readable tlog, and exits 0."""
@@ -95,14 +96,14 @@ def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
                                       link=LinkParams(latency_up_s=0.05, latency_down_s=0.05)))
         await emu.start()
         try:
-            await emu.wait_for(lambda e: e.truth().mode == "OFFBOARD", timeout_s=40)
+            await emu.wait_for(lambda e: e.truth().mode == "OFFBOARD", timeout_s=120)
             t_offboard = emu.now()
-            await emu.wait_for(lambda e: e.now() > t_offboard + 3.0, timeout_s=10)
+            await emu.wait_for(lambda e: e.now() > t_offboard + 3.0, timeout_s=30)
             comp.send_signal(signal.SIGTERM)
             t_term = emu.now()
-            out, err = await asyncio.wait_for(comp.communicate(), 20)
+            out, err = await asyncio.wait_for(comp.communicate(), 60)
             # Hold comes from the companion's command, well before PX4's offboard-loss failsafe
-            await emu.wait_for(lambda e: e.truth().mode == "HOLD", timeout_s=5)
+            await emu.wait_for(lambda e: e.truth().mode == "HOLD", timeout_s=15)
             return comp.returncode, out.decode(), err.decode(), emu.now() - t_term, emu.counters()
         finally:
             if comp.returncode is None:

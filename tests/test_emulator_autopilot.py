@@ -360,10 +360,11 @@ def test_cli_runs_for_duration_and_writes_truth(tmp_path, capsys):
 
 
 @pytest.mark.wallclock
+@pytest.mark.timeout(300)
 async def test_tcp_server_connection_and_plants():
     """TCP (real sockets, wall clock: not lockstep), so generous timeouts for a busy host."""
     for plant in ("double-integrator", "paper-uav", "velocity-loop"):
-        emu = Emulator(EmulatorConfig(connect="tcpin:127.0.0.1:0", plant=plant, speedup=5,
+        emu = Emulator(EmulatorConfig(connect="tcpin:127.0.0.1:0", plant=plant, speedup=2,
                                       link=LinkParams(latency_down_s=0.05)))
         await emu.start()
         cli = await open_endpoint(f"tcp:127.0.0.1:{emu.local_address[1]}")

@@ -48,6 +48,7 @@ def test_parser_decodes_or_counts_every_datagram(datagrams, signed):
 @given(to_companion=st.lists(datagram(sysid=1, compid=1, other_sysid=7), min_size=60, max_size=60),
        to_emulator=st.lists(datagram(sysid=245, compid=191, other_sysid=9), min_size=60, max_size=60))
 @pytest.mark.wallclock
+@pytest.mark.timeout(600)
 def test_flooded_flight_keeps_tracking(to_companion, to_emulator):
     speedup = 5.0
     state = {}
@@ -65,7 +66,7 @@ def test_flooded_flight_keeps_tracking(to_companion, to_emulator):
     cfg = CompanionConfig(arm=True, duration=12.0, quiet=True).validate()
     emu = EmulatorConfig(autopilot="px4", speedup=speedup, seed=5, arm_delay_s=1.0,
                          link=LinkParams(latency_up_s=0.05, latency_down_s=0.05))
-    f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=attack), 60.0))
+    f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=attack), 180.0))  # wall: generous
     m, ec, cc = f.metrics, f.emulator.counters(), f.companion.ep.counters
     sent = [fl.sent for fl in state["floods"]]
     print("flood sent", sent, "companion", dict(cc), dict(f.companion.counters), "emulator",  # -s

@@ -14,7 +14,8 @@ from daif_mav.link import free_udp_port
 from hostile import spy_when_ready
 from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
 
-pytestmark = pytest.mark.wallclock  # real sockets / processes: not lockstep
+# real sockets / processes: not lockstep; wall timeouts generous for a busy host (load 10 seen)
+pytestmark = [pytest.mark.wallclock, pytest.mark.timeout(300)]
 
 SPEEDUP = 4.0
 
@@ -85,18 +86,18 @@ async def test_companion_sigkilled_the_emulator_holds_and_the_tlog_is_readable(t
                                   arm_delay_s=1.0))
     await emu.start()
     try:
-        await emu.wait_for(lambda e: e.truth().mode == "OFFBOARD", 40)
+        await emu.wait_for(lambda e: e.truth().mode == "OFFBOARD", 120)
         t_off = emu.now()
-        await emu.wait_for(lambda e: e.now() > t_off + 4.0, 10)
+        await emu.wait_for(lambda e: e.now() > t_off + 4.0, 30)
         await _kill(proc)
         t_kill = emu.now()
-        await emu.wait_for(lambda e: e.truth().mode != "OFFBOARD", 5)
+        await emu.wait_for(lambda e: e.truth().mode != "OFFBOARD", 15)
         t_failsafe = emu.now()
         tr = emu.truth()
         assert tr.mode == "HOLD" and tr.armed
         assert emu.counters()["failsafe.offboard_loss"] >= 1
         assert 0.9 <= t_failsafe - t_kill <= 1.2                # COM_OF_LOSS_T = 1 s
-        await emu.wait_for(lambda e: e.now() > t_failsafe + 3.0, 5)
+        await emu.wait_for(lambda e: e.now() > t_failsafe + 3.0, 15)
         tr = emu.truth()
         assert tr.mode == "HOLD" and not tr.on_ground and -tr.position[2] > 4.0
         assert np.linalg.norm(tr.velocity) < 0.3               # holding position
