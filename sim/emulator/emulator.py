@@ -9,7 +9,8 @@ In-process use (tests, ``daif-mav demo``)::
     await emu.wait_for(lambda e: e.truth().position[2] < -2.0, timeout_s=10)
     await emu.stop()
 
-Time: simulated seconds since boot, ``speedup`` times wall time. Latencies, durations, the
+Time: simulated seconds since boot, ``speedup`` times the loop's clock (:mod:`daif_mav.link.timebase`:
+wall time, or on a :class:`daif_mav.link.lockstep.LockstepLoop` its simulated clock). Latencies, durations, the
 setpoint timeout and the arm delay are simulated seconds; so is every MAVLink timestamp sent.
 
 A fleet (``vehicles=N``): system ids ``sysid .. sysid+N-1``, each aircraft with its own autopilot
