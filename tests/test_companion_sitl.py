@@ -15,6 +15,9 @@ from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.sim.plants import Disturbance
 
+# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
+pytestmark = pytest.mark.timeout(600)
+
 GUST = Disturbance(20.0, 22.0, (-1.0, 1.0, 0.0))  # across the paper's line, during tracking
 
 

@@ -14,6 +14,9 @@ from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.link import lockstep
 
+# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
+pytestmark = pytest.mark.timeout(600)
+
 
 def test_lossy_jittery_link_stays_bounded_and_the_delay_estimate_right():
     """30% loss, +-50 ms jitter each way, 200 ms latency. Bound (RMS cross-track after the 5 s

@@ -25,6 +25,9 @@ from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.link import lockstep
 
+# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
+pytestmark = pytest.mark.timeout(600)
+
 KEY_HEX = "a1" * 32
 OTHER_KEY = bytes(range(32))
 

@@ -31,7 +31,8 @@ from daif_mav.sim.emulator.vehicle import VehicleParams
 from daif_mav.sitl import fly_sitl
 from daif_mav.link import lockstep
 
-pytestmark = pytest.mark.timeout(120)
+# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
+pytestmark = pytest.mark.timeout(600)
 
 
 def identify_flight(vehicle, latency_s, autopilot="px4", speedup=2.0, tlog=None, during=None, gcs=None):

@@ -95,6 +95,9 @@ _SCRIPT = """
 import json, sys
 sys.path.insert(0, {tests!r})
 from test_lockstep import _flight
+
+# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
+pytestmark = pytest.mark.timeout(600)
 f = _flight(sys.argv[1])
 print(json.dumps(f.metrics))
 """

@@ -25,7 +25,8 @@ from daif_mav.sitl import fly_sitl
 from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.link import lockstep
 
-pytestmark = pytest.mark.timeout(90)
+# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
+pytestmark = pytest.mark.timeout(600)
 
 
 async def _operator():

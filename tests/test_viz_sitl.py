@@ -12,6 +12,9 @@ from daif_mav.viz import rerun_api as rx
 from daif_mav.viz.dashboard import Layout
 from daif_mav.link import lockstep
 
+# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
+pytestmark = pytest.mark.timeout(600)
+
 sitl = pytest.importorskip("daif_mav.sitl", reason="waits for the companion's SITL harness "
                            "(issue 4: daif_mav/sitl.py fly_sitl)")
 CompanionConfig = pytest.importorskip("daif_mav.companion").CompanionConfig
