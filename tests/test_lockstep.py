@@ -20,6 +20,9 @@ from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.sim.plants import Disturbance
 from daif_mav.sitl import fly_sitl
 
+# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
+pytestmark = pytest.mark.timeout(600)
+
 #: a document's host figures: the only keys two runs of one seed may differ in
 HOST_WORDS = ("latency", "cpu", "host")
 
@@ -95,9 +98,6 @@ _SCRIPT = """
 import json, sys
 sys.path.insert(0, {tests!r})
 from test_lockstep import _flight
-
-# lockstep flights are CPU-bound: on a host at load 10 a flight's wall time grows, not its result
-pytestmark = pytest.mark.timeout(600)
 f = _flight(sys.argv[1])
 print(json.dumps(f.metrics))
 """
