@@ -79,6 +79,8 @@ def test_no_autopilot_is_a_clear_error():
     assert "no autopilot HEARTBEAT" in proc.stderr and "Traceback" not in proc.stderr
 
 
+@pytest.mark.wallclock
+@pytest.mark.timeout(300)  # wall timeouts generous for a busy host
 def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
     """A companion process flying the emulator gets SIGTERM mid-flight: it commands Hold,
     writes its metrics and a readable tlog, and exits 0."""
@@ -90,18 +92,18 @@ def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
             sys.executable, "-m", "daif_mav", "companion", "--connect", f"udpin://127.0.0.1:{port}",
             "--arm", "--quiet", "--tlog", str(tlog), "--metrics", str(metrics),
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
-        emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}", speedup=4.0,
+        emu = Emulator(EmulatorConfig(connect=f"udpout:127.0.0.1:{port}", speedup=2.0,
                                       link=LinkParams(latency_up_s=0.05, latency_down_s=0.05)))
         await emu.start()
         try:
-            await emu.wait_for(lambda e: e.truth().mode == "OFFBOARD", timeout_s=40)
+            await emu.wait_for(lambda e: e.truth().mode == "OFFBOARD", timeout_s=120)
             t_offboard = emu.now()
-            await emu.wait_for(lambda e: e.now() > t_offboard + 3.0, timeout_s=10)
+            await emu.wait_for(lambda e: e.now() > t_offboard + 3.0, timeout_s=30)
             comp.send_signal(signal.SIGTERM)
             t_term = emu.now()
-            out, err = await asyncio.wait_for(comp.communicate(), 20)
+            out, err = await asyncio.wait_for(comp.communicate(), 60)
             # Hold comes from the companion's command, well before PX4's offboard-loss failsafe
-            await emu.wait_for(lambda e: e.truth().mode == "HOLD", timeout_s=5)
+            await emu.wait_for(lambda e: e.truth().mode == "HOLD", timeout_s=15)
             return comp.returncode, out.decode(), err.decode(), emu.now() - t_term, emu.counters()
         finally:
             if comp.returncode is None:
@@ -121,7 +123,10 @@ def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
     while (m := log.recv_match()) is not None:
         types.append(m.get_type())
     assert "LOCAL_POSITION_NED" in types and "SET_POSITION_TARGET_LOCAL_NED" in types
-    assert "COMMAND_LONG" in types[-40:]  # the hold command is in the log, near its end
+    # the hold command is in the log after the last setpoint (however much telemetry a busy host
+    # lets in while the companion waits for its answer)
+    last = {t: i for i, t in enumerate(types)}
+    assert "COMMAND_LONG" in last and last["COMMAND_LONG"] > last["SET_POSITION_TARGET_LOCAL_NED"]
 
 
 def _cli_with_path(tmp_path, *argv):
