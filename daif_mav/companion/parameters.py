@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 
 from daif_mav.core.autopilot import MODEL_PARAMS, AutopilotParams, autopilot_params
-from daif_mav.link import mavlink as mav
+from daif_mav.link import mavlink as mav, timebase
 
 
 def _name(param_id) -> str:
@@ -39,19 +38,19 @@ class ParameterReader:
     async def read(self, send, names, timeout_s: float = 3.0, retry_s: float = 0.5) -> dict[str, float]:
         """The values of ``names`` heard within ``timeout_s`` (those missing are left out): every
         missing one is requested again each ``retry_s`` (a lossy link drops requests and replies)."""
-        deadline = time.monotonic() + timeout_s
+        deadline = timebase.monotonic() + timeout_s
         names = list(names)
         while True:
             missing = [n for n in names if n not in self.values]
             if not missing:
                 break
-            left = deadline - time.monotonic()
+            left = deadline - timebase.monotonic()
             if left <= 0:
                 break
             for name in missing:
                 send(mav.MAVLink_param_request_read_message(self.sysid, self.compid, name.encode(), -1))
-            until = time.monotonic() + min(retry_s, left)
-            while any(n not in self.values for n in missing) and (wait := until - time.monotonic()) > 0:
+            until = timebase.monotonic() + min(retry_s, left)
+            while any(n not in self.values for n in missing) and (wait := until - timebase.monotonic()) > 0:
                 self._changed.clear()
                 try:
                     await asyncio.wait_for(self._changed.wait(), wait)
