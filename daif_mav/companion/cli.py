@@ -1,7 +1,8 @@
 """`daif-mav companion`: fly an autopilot over MAVLink with D-AIF (or a baseline).
 
 Exit status: 0 flew to the end (--duration, Ctrl-C, SIGTERM); 1 the flight could not go on (no
-autopilot, not ready in time, refused); 2 a usage error; 3 the operator took over (mode change,
+autopilot, not ready in time, refused); 2 a usage error (a bad option or plan, a path starting
+farther than --max-approach); 3 the operator took over (mode change,
 disarm, landing): the companion stopped streaming and sent nothing more. With --fleet: 1 if any
 vehicle's flight could not go on, else 3 if an operator took any over, else 0.
 """
@@ -15,7 +16,7 @@ import sys
 from daif_mav.cli import UsageError
 
 from .config import ConfigError, add_arguments, from_args
-from .daemon import EXIT_TAKEOVER, Companion, CompanionError, fleet_table, summary_table
+from .daemon import EXIT_TAKEOVER, Companion, CompanionError, PathRefused, fleet_table, summary_table
 
 
 def make_sink(cfg, app_id: str = "daif-mav"):
@@ -54,7 +55,7 @@ def run(args) -> int:
         else:
             companion = Companion(cfg, sink=make_sink(cfg))
             doc = asyncio.run(fly(companion))
-    except ConfigError as exc:
+    except (ConfigError, PathRefused) as exc:
         raise UsageError(str(exc)) from None
     except CompanionError as exc:
         print(f"daif-mav companion: {exc}", file=sys.stderr)

@@ -63,6 +63,11 @@ class CompanionConfig:
     min_separation: float | None = None
     separation_hold: bool = False
     workers: int = 1
+    approach_speed: float = 2.0
+    max_approach: float = 500.0
+    end_action: str = "plan"
+    acceptance: float = 1.0
+    fence: str = "auto"
     signing_key: str | None = field(default=None, repr=False)  # never shown: key material
 
     # -- derived ---------------------------------------------------------------------------
@@ -70,7 +75,14 @@ class CompanionConfig:
     def fixed_delay_s(self) -> float | None:
         return None if self.delay == "auto" else float(self.delay)
 
+    @property
+    def is_mission(self) -> bool:
+        """``--path`` is a mission: ``autopilot``, a QGroundControl .plan or a QGC WPL file."""
+        return self.path == "autopilot" or mission_file(self.path)
+
     def make_path(self) -> WaypointPath:
+        if self.is_mission:
+            raise ValueError(f"{self.path}: a mission's path is built in flight, from the autopilot's origin")
         path = build_path(self.path, self.speed)
         if self.path_offset:
             path = shift_path(path, parse_offset(self.path_offset))
@@ -166,11 +178,53 @@ class CompanionConfig:
             if self.setpoint != self.profile_values["setpoint"]:
                 raise ConfigError(f"--profile {self.profile}: identified with {self.profile_values['setpoint']} "
                                   f"setpoints, but --setpoint is {self.setpoint}")
+        self.mission = None  # the --path plan file's Mission (lat/lon), parsed here
+        for name in ("approach_speed", "max_approach", "acceptance"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"--{name.replace('_', '-')} must be a positive number, got {v!r}")
+        if self.end_action not in END_ACTIONS:
+            raise ConfigError(f"--end-action must be one of {', '.join(END_ACTIONS)}, got {self.end_action!r}")
+        if self.fence not in FENCES:
+            raise ConfigError(f"--fence must be one of {', '.join(FENCES)}, got {self.fence!r}")
+        if self.is_mission:
+            if self.fleet:
+                raise ConfigError("--path: a mission flies one vehicle (no --fleet)")
+            if self.path != "autopilot":
+                from daif_mav.core.mission import MissionError, load_mission
+                try:
+                    self.mission = load_mission(self.path, Path(self.path).read_text())
+                except OSError as exc:
+                    raise ConfigError(f"--path {self.path}: {exc.strerror}") from None
+                except MissionError as exc:
+                    raise ConfigError(f"--path: {exc}") from None
+            elif self.fence == "plan":
+                raise ConfigError("--fence plan: --path autopilot has no plan (use --fence autopilot)")
+            return self
+        if self.fence == "plan":
+            raise ConfigError(f"--fence plan: --path {self.path} is not a plan (use --fence autopilot)")
         try:
             self.make_path()
         except (OSError, ValueError) as exc:
             raise ConfigError(f"--path: {exc}") from None
         return self
+
+
+END_ACTIONS = ("plan", "hold", "land", "rtl")
+FENCES = ("auto", "plan", "autopilot", "none")
+
+
+def mission_file(spec: str) -> bool:
+    """A QGroundControl .plan (JSON) or QGC WPL file, by its start."""
+    p = Path(spec)
+    if not p.is_file():
+        return False
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(64).lstrip()
+    except OSError:
+        return False
+    return head.startswith(b"{") or head.startswith(b"QGC WPL")
 
 
 def parse_offset(text) -> tuple[float, float]:
@@ -205,7 +259,8 @@ def build_path(spec: str, speed_mps: float) -> WaypointPath:
         return line_path((n0, e0), (n1 - n0, e1 - e0), speed_mps)
     path = Path(spec)
     if not path.is_file():
-        raise ValueError(f"{spec!r} is not 'paper', 'line:N0,E0,N1,E1' or a waypoint file")
+        raise ValueError(f"{spec!r} is not 'paper', 'line:N0,E0,N1,E1', 'autopilot' or a waypoint, .plan or "
+                         ".waypoints file")
     return WaypointPath.from_file(path, speed_mps)
 
 
@@ -213,7 +268,7 @@ HELP = {
     "connect": "MAVLink connection: udpin://0.0.0.0:14540, udp://:14540, 127.0.0.1:14550 (UDP, listening), udpout:HOST:PORT, tcp:HOST:5760, /dev/ttyACM0, /dev/ttyUSB0,57600, COM3, serial:/dev/ttyUSB0:921600; a fleet: a port range udpin://0.0.0.0:14541-14550 (one port per vehicle) or several separated by spaces",
     "controller": "daif (default), aifc, pi, smith, or onboard (the autopilot tracks streamed target position+velocity)",
     "setpoint": "send velocity (default) or acceleration setpoints",
-    "path": "'paper' (the paper's line, default), 'line:N0,E0,N1,E1', or a waypoint file (lines 'north,east[,down]' in m)",
+    "path": "'paper' (the paper's line, default), 'line:N0,E0,N1,E1', a waypoint file (lines 'north,east[,down]' in m from home), a mission in lat/lon: a QGroundControl .plan or QGC WPL 110 .waypoints file, or 'autopilot' (the mission uploaded to the autopilot, downloaded at start)",
     "altitude": "flight altitude above home in m (default 5)",
     "speed": "speed of the target point along the path in m/s (default 1)",
     "delay": "predictor horizon: 'auto' (measured with TIMESYNC + telemetry timestamps, default) or a fixed total delay in s",
@@ -248,6 +303,11 @@ HELP = {
     "min_separation": "warn when two vehicles' predicted positions (common frame) come within this many metres",
     "separation_hold": "with --min-separation: the higher system id of each close pair holds (zero velocity) until they are apart",
     "workers": "with --fleet: shard the vehicles over K processes behind one link (default 1)",
+    "approach_speed": "a path that starts more than 2 m from the vehicle is approached first, straight, at this speed in m/s (default 2); then the target sets off",
+    "max_approach": "refuse a path whose start is farther than this from the vehicle, m (default 500)",
+    "end_action": "at the end of a mission (or of --duration): plan (the mission's last item: RTL, LAND, else hold; default), hold, land or rtl",
+    "acceptance": "a mission waypoint's acceptance radius when the plan gives none, m (default 1): corners are turned within half of it",
+    "fence": "geofence as a hard limit: auto (the plan's, or with --path autopilot the autopilot's; default), plan, autopilot (download mission type 1) or none",
     "signing_key": "MAVLink 2 signing: 64 hex digits or a key file with mode 0600; unsigned or replayed telemetry is ignored (counted)",
 }
 

@@ -51,6 +51,7 @@ from daif_mav.link.signing import key_id, load_signing_key
 from daif_mav.records import Event
 
 from .config import CompanionConfig
+from .mission import MissionFlight
 from .fleet import (FleetSpec, SeparationWatch, expand_connection, fleet_document, fleet_status_line,
                     home_from_global, homes_ne, vehicle_documents)
 from .flight import (DONE, HOLDING, MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, PREPARING, PROFILES,
@@ -72,6 +73,11 @@ FLEET_HEARTBEAT_HZ = 10.0
 
 class CompanionError(Exception):
     """The flight cannot go on (no autopilot, arming refused for too long...): one-line reason."""
+
+
+class PathRefused(CompanionError):
+    """The path or mission cannot be flown from here (its start too far, a bad downloaded
+    mission): a usage error, exit status 2."""
 
 
 def say(out, cfg: CompanionConfig, sink, tag: str, text: str, kind: str, level: str, t_s: float) -> None:
@@ -167,7 +173,7 @@ class Vehicle:
         self.home_lat_lon: tuple[float, float] | None = None  # HOME_POSITION (or GLOBAL_POSITION_INT - local)
         self._home_from_position = True  # until a HOME_POSITION comes
         #: where the vehicle comes to rest if told to stop now (the separation watch's position):
-        #: the controller's delay-horizon prediction plus its braking (:meth:`_braking`)
+        #: the controller's delay-horizon prediction plus its braking (:meth:`predicted_stop`)
         self.stop_point_ned: np.ndarray | None = None
         self.velocity_ned: np.ndarray | None = None  # its velocity then (predicted, else measured)
         self.held = False              # the separation watch holds this vehicle (zero velocity)
@@ -176,6 +182,8 @@ class Vehicle:
         self._failsafe = False
         self.exit_reason = ""
         self.error: str | None = None  # why the flight could not go on (a fleet carries on)
+        #: the mission side of the flight (--path plan / autopilot, --fence, approach, end action)
+        self.mission = MissionFlight(self)
 
     # -- public ----------------------------------------------------------------------------
     def stop(self, reason: str = "stop requested") -> None:
@@ -212,7 +220,9 @@ class Vehicle:
 
     def document(self) -> dict:
         """The metrics document of this vehicle (``--metrics``; one entry of a fleet's)."""
-        return self.metrics.document(self.flight.name if self.flight is not None else self.cfg.controller)
+        doc = self.metrics.document(self.flight.name if self.flight is not None else self.cfg.controller)
+        doc.update(self.mission.document())
+        return doc
 
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
@@ -322,6 +332,7 @@ class Vehicle:
         elif mid == mav.MAVLINK_MSG_ID_HOME_POSITION:
             self.home_lat_lon = (msg.latitude / 1e7, msg.longitude / 1e7)
             self._home_from_position = False
+            self.mission.on_message(msg)
         elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             self._on_landed_state(msg.landed_state)
         elif mid == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
@@ -332,6 +343,8 @@ class Vehicle:
             fut = self._acks.get(msg.command)
             if fut is not None and not fut.done():
                 fut.set_result(msg.result)
+        elif self.mission.on_message(msg):
+            pass
         elif mid == mav.MAVLINK_MSG_ID_STATUSTEXT:
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             text = text.rstrip("\x00")
@@ -484,9 +497,10 @@ class Vehicle:
         else:
             age, horizon = self._horizon(t_s)
         t_act = t_s + horizon + fl.profile.dead_time_s
-        if self._was_held and not self.held:  # released: the commands in flight were stops, not
-            fl.reset()                        # the controller's; restart it from the measurement
-        self._was_held = self.held
+        holding = self.held or self.mission.fence_holding
+        if self._was_held and not holding:  # released: the commands in flight were stops, not
+            fl.reset()                      # the controller's; restart it from the measurement
+        self._was_held = holding
         try:
             cmd = fl.command_state(t_s, y, t_act)
         except ValueError as exc:  # a sample the controller cannot use: drop, restart it
@@ -494,7 +508,8 @@ class Vehicle:
             self.counters[f"controller: {exc}"] += 1
             fl.reset()
             return
-        if self.held:  # the separation watch: stay put until the pair is apart again
+        fenced = self.mission.fence_blocks(t_s, y, cmd, t_act - t_s)
+        if self.held or fenced:  # the separation watch / the fence: stay put until clear again
             self._send_stop()
         else:
             self._send_setpoint(self._mask, cmd)
@@ -503,6 +518,11 @@ class Vehicle:
         rec = fl.record()  # bookkeeping after the setpoint is out
         if cfg.min_separation:  # only the separation watch reads the stopping point
             self._update_stop_point(rec.predicted, y, t_act - t_s, fl.profile.lag_s)
+        if self.mission.active and t_s - self._t_track0 < 0:  # approaching: not the path's metrics
+            self.mission.approach_step(rec)
+            if self.sink is not None:
+                self.sink.log_step(rec)
+            return
         rec.loop_latency_ms = latency_ms
         rec.telemetry_age_s = age
         rec.configured_delay_s = self.configured_delay_s
@@ -518,30 +538,35 @@ class Vehicle:
         self.metrics.add(rec, t_track)
         if self.sink is not None:
             self.sink.log_step(rec)
+        self.mission.step(t_track, y)
         if cfg.duration is not None and t_track >= cfg.duration:
+            self.mission.duration_ended()
             self.stop(f"flew {cfg.duration:g} s")
 
     def _update_stop_point(self, predicted, y: np.ndarray, horizon_s: float, lag_s: float) -> None:
         """``stop_point_ned`` and ``velocity_ned`` from the controller's delay-horizon prediction,
         or, while held (that prediction assumes the controller's own commands went out) or with
         no prediction (onboard), from the measurement carried over the horizon."""
-        if predicted is not None and not self.held:
-            self.velocity_ned = predicted[3:6]
-            self.stop_point_ned = predicted[:3] + self._braking(predicted[3:6], lag_s)
-        else:
-            self.velocity_ned = y[3:6]
-            self.stop_point_ned = y[:3] + y[3:6] * horizon_s + self._braking(y[3:6], lag_s)
+        self.stop_point_ned, self.velocity_ned = self.predicted_stop(predicted, y, horizon_s, lag_s)
 
-    def _braking(self, velocity: np.ndarray, lag_s: float) -> np.ndarray:
-        """How far the vehicle goes after a stop starts to act: along its velocity v, the larger
-        of v x ``lag_s`` (the velocity loop's lag) and v^2 / (2 --max-accel) (an autopilot brakes
-        at a bounded deceleration: ArduCopter's WPNAV_ACCEL defaults to 2.5 m/s^2, PX4's
-        MPC_ACC_HOR to 3; PX4's OFFBOARD velocity control may brake harder, so the default 2.5
-        errs long)."""
-        speed = float(np.linalg.norm(velocity))
-        if speed == 0.0:
-            return np.zeros(3)
-        return velocity * (max(lag_s, speed / (2.0 * self.cfg.max_accel)))
+    def predicted_stop(self, predicted, y: np.ndarray, horizon_s: float, lag_s: float,
+                       velocity=None) -> tuple[np.ndarray, np.ndarray]:
+        """(stopping point, velocity then): where the vehicle comes to rest if a stop acts at
+        the delay horizon, the one prediction the separation watch and the fence share. The
+        position and velocity at the horizon come from the controller's prediction, or, while
+        held (that prediction assumes the controller's own commands went out) or with no
+        prediction (onboard), from the measurement carried over the horizon; ``velocity``
+        (default: that one) is the velocity braked from, :func:`daif_mav.core.fence.stopping_point`
+        at --max-accel (an autopilot brakes at a bounded deceleration: ArduCopter's WPNAV_ACCEL
+        defaults to 2.5 m/s^2, PX4's MPC_ACC_HOR to 3; PX4's OFFBOARD velocity control may brake
+        harder, so the default 2.5 errs long)."""
+        from daif_mav.core.fence import stopping_point
+        if predicted is not None and not (self.held or self.mission.fence_holding):
+            pos, vel = predicted[:3], predicted[3:6]
+        else:
+            pos, vel = y[:3] + y[3:6] * horizon_s, y[3:6]
+        v = vel if velocity is None else velocity
+        return stopping_point(pos, v, lag_s, self.cfg.max_accel), vel
 
     def _horizon(self, t_s: float) -> tuple[float, float]:
         """(telemetry age, horizon) of a sample, autopilot seconds: age + uplink delay, never
@@ -638,11 +663,13 @@ class Vehicle:
         if cfg.fixed_delay_s is None:
             await self._wait_ready(lambda: self.clock.synced, ready_by, "TIMESYNC replies")
             self.say(f"link delay ~{self.clock.one_way_s * 1000:.0f} ms each way (clock rate x{self.clock.rate:.2f})", "delay")
+        await self.mission.prepare(ready_by)
         profile = self._profile()
         if getattr(cfg, "profile_values", None) is not None:
             self.say(f"model from --profile {cfg.profile}: dead time {profile.dead_time_s * 1000:.0f} ms, "
                      f"lag {profile.lag_s * 1000:.0f} ms")
         self.flight = self._make_flight(profile)
+        self.mission.check_start()
         self._mask = {"velocity": MASK_VELOCITY, "acceleration": MASK_ACCELERATION}.get(
             self.flight.kind, MASK_POS_VEL)
         if self.sink is not None:
@@ -658,6 +685,7 @@ class Vehicle:
         self._expected_modes = {want}
         self._t_track0 = self._last_t_s
         self.flight.begin(self._t_track0)
+        self._t_track0 += self.mission.begin()  # an approach first: flight time starts after it
         self.phase = TRACKING
         self.say(f"tracking with {self.flight.name} ({profile.setpoint} setpoints)", "mode")
         await self._stop.wait()
@@ -665,7 +693,8 @@ class Vehicle:
     def _make_flight(self, profile) -> FlightLoop:
         """What flies once tracking starts (a subclass may fly something else, e.g. an excitation)."""
         cfg = self.cfg
-        return FlightLoop(cfg.controller, profile, cfg.make_path(), cfg.altitude, cfg.max_speed, cfg.max_accel)
+        path = self.mission.path if self.mission.path is not None else cfg.make_path()
+        return FlightLoop(cfg.controller, profile, path, cfg.altitude, cfg.max_speed, cfg.max_accel)
 
     def _airborne(self) -> bool:
         """In the air, by EXTENDED_SYS_STATE where the autopilot sends it, else by altitude."""
@@ -790,7 +819,9 @@ class Vehicle:
         self._controlling = False  # no control step from here on
         was_flying = self.phase in (TRACKING, TAKING_OFF, HOLDING)  # not after a takeover
         self._in_command = False
-        if self.ep is not None and self.flavour is not None and was_flying:
+        if self.ep is not None and self.flavour is not None and was_flying and await self.mission.end_action():
+            pass  # the mission's end action (land, RTL) was sent instead of a hold
+        elif self.ep is not None and self.flavour is not None and was_flying:
             self.phase = HOLDING
             self._send_stop()
             try:  # best effort: a hold mode so the autopilot does not run its own failsafe

@@ -411,8 +411,10 @@ def mission_path(mission: LocalMission, start=None, accel_m_s2: float = 1.0):
         if start is None or not wps:
             raise MissionError(f"{mission.source}: a mission path needs at least two waypoints")
         wps = [Waypoint(np.asarray(start, dtype=float), wps[0].speed_mps, 0.0, wps[0].acceptance_m, "start")] + wps
-    return SmoothPath([w.ned for w in wps], [w.speed_mps for w in wps[1:]], accel_m_s2,
+    path = SmoothPath([w.ned for w in wps], [w.speed_mps for w in wps[1:]], accel_m_s2,
                       holds_s=[w.hold_s for w in wps], acceptance_m=[w.acceptance_m for w in wps])
+    path.waypoints = wps
+    return path
 
 
 class MissionProgress:
@@ -422,14 +424,14 @@ class MissionProgress:
     ``("current", i)`` when the target sets off for waypoint i, ``("reached", i, distance)``
     the first time the vehicle is within waypoint i's acceptance radius. Per leg: RMS and max
     cross-track of the samples whose nearest path point is on its straight part; per corner:
-    the overshoot, how far the vehicle went past the waypoint along the incoming leg (0 if it
-    never did), and the closest approach to every waypoint.
+    the overshoot, how far the vehicle went beyond the outgoing leg's line on the outside of the
+    turn while near the corner (0 if it never did), and the closest approach to every waypoint.
     """
 
-    def __init__(self, path, waypoints: list[Waypoint]):
-        self.path, self.waypoints = path, waypoints
+    def __init__(self, path):
+        self.path, self.waypoints = path, path.waypoints
         n = len(path.points)
-        self.current = 0
+        self.current = -1  # the first update says the first waypoint
         self.closest = [math.inf] * n
         self.reached = [False] * n
         self.overshoot = [0.0] * n
@@ -438,6 +440,12 @@ class MissionProgress:
         self._max = [0.0] * (n - 1)
         seg = np.diff(path.points, axis=0)
         self._u = [s[:2] / np.linalg.norm(s[:2]) if np.linalg.norm(s[:2]) > 0 else np.zeros(2) for s in seg]
+        # per corner: the turn's sense (+1 left, -1 right, 0 straight on or a U-turn)
+        self._turn = [0.0] * n
+        for i in range(1, n - 1):
+            a, b = self._u[i - 1], self._u[i]
+            c = float(a[0] * b[1] - a[1] * b[0])
+            self._turn[i] = 0.0 if abs(c) < 1e-9 else math.copysign(1.0, c)
         self.done = False
 
     def update(self, t: float, pos) -> list:
@@ -450,7 +458,7 @@ class MissionProgress:
             self.current = cur
             events.append(("current", cur))
         p = np.asarray(pos, dtype=float)
-        for i in (max(cur - 1, 0), cur):
+        for i in sorted({max(cur - 1, 0), cur}):
             d = float(np.linalg.norm(p - P.points[i])) if P.n_axes == 3 else float(np.linalg.norm(p[:2] - P.points[i]))
             if d < self.closest[i]:
                 self.closest[i] = d
@@ -464,11 +472,17 @@ class MissionProgress:
                 self._count[leg] += 1
                 self._max[leg] = max(self._max[leg], abs(cross))
                 break
-        # corner overshoot: past waypoint i along leg i-1's direction, while near the corner
+        # corner overshoot: how far beyond the outgoing leg's line, on the outside of the turn
         for i in range(1, len(P.points) - 1):
+            sigma = self._turn[i]
+            if sigma == 0.0:
+                continue
             if abs(s - P.corner_s[i]) < 0.5 * min(P.corner_s[i] - P.corner_s[i - 1], P.corner_s[i + 1] - P.corner_s[i]):
-                past = float((p[:2] - P.points[i][:2]) @ self._u[i - 1])
-                self.overshoot[i] = max(self.overshoot[i], past)
+                u = self._u[i]
+                r = p[:2] - P.points[i][:2]
+                beyond = -sigma * float(u[0] * r[1] - u[1] * r[0])
+                if beyond > self.overshoot[i]:
+                    self.overshoot[i] = beyond
         if t >= P.duration_s and not self.done:
             self.done = True
         return events
@@ -486,5 +500,5 @@ class MissionProgress:
                 "closest_m": self.closest[i] if math.isfinite(self.closest[i]) else None,
                 "reached": self.reached[i], "corner_overshoot_m": self.overshoot[i]}
                for i in range(len(self.path.points))]
-        return {"legs": legs, "waypoints": wps, "current": self.current + 1, "complete": self.done,
+        return {"legs": legs, "waypoints": wps, "current": max(self.current, 0) + 1, "complete": self.done,
                 "all_reached": all(self.reached)}

@@ -346,12 +346,30 @@ class SmoothPath:
     def __call__(self, t: float) -> np.ndarray:
         return self.state(t)
 
+    #: the nearest point is looked for this many grid steps around the last one first
+    NEAR_WINDOW = 200
+
     def nearest(self, p) -> tuple[float, float]:
         """(signed horizontal distance to the path, left of travel positive; arc length of the
-        nearest point) of one point."""
+        nearest point) of one point. Searched near the last answer first (a flight moves
+        along), the whole path when the best there is at the window's edge."""
         q = np.asarray(p, dtype=float)[:2]
-        A = self._grid_p[:-1, :2]
-        B = self._grid_p[1:, :2]
+        key = (float(q[0]), float(q[1]))
+        if key == getattr(self, "_last_key", None):
+            return self._last_near
+        m = len(self._grid_s) - 1
+        k0 = getattr(self, "_hint", 0)
+        lo, hi = max(0, k0 - self.NEAR_WINDOW), min(m, k0 + self.NEAR_WINDOW)
+        res = self._nearest_in(q, lo, hi)
+        if (res[2] == lo and lo > 0) or (res[2] == hi - 1 and hi < m):
+            res = self._nearest_in(q, 0, m)
+        self._hint = res[2]
+        self._last_key, self._last_near = key, (res[0], res[1])
+        return self._last_near
+
+    def _nearest_in(self, q, lo: int, hi: int):
+        A = self._grid_p[lo:hi, :2]
+        B = self._grid_p[lo + 1:hi + 1, :2]
         AB = B - A
         L2 = np.einsum("ij,ij->i", AB, AB)
         L2[L2 == 0] = 1e-18
@@ -362,8 +380,8 @@ class SmoothPath:
         ab = AB[k]
         cross = ab[0] * (q[1] - A[k, 1]) - ab[1] * (q[0] - A[k, 0])
         dist = math.sqrt(d2[k])
-        s = float(self._grid_s[k] + t[k] * (self._grid_s[k + 1] - self._grid_s[k]))
-        return (dist if cross >= 0 else -dist), s
+        s = float(self._grid_s[lo + k] + t[k] * (self._grid_s[lo + k + 1] - self._grid_s[lo + k]))
+        return (dist if cross >= 0 else -dist), s, lo + k
 
     def cross_track(self, p):
         """Signed horizontal distance to the (smoothed) path: a float, or (N,) for (N, k)."""

@@ -138,6 +138,8 @@ class Autopilot:
             fl.POSITION_TARGET_LOCAL_NED: self.position_target,
         }
         self._params = self._param_table()
+        self._generators[mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN] = self.gps_global_origin
+        self.missions = MissionStore(self)  # the mission, fence and rally lists (persist over reboots)
 
     def _boot(self, t: float) -> None:
         """The state of a fresh boot at simulated time t (parameters persist)."""
@@ -354,12 +356,9 @@ class Autopilot:
             c["gcs_heartbeats"] += 1
         elif mtype == "REQUEST_DATA_STREAM":
             self._request_data_stream(msg)
-        elif mtype == "MISSION_REQUEST_LIST":
+        elif mtype in MissionStore.HANDLED:
             if self._for_us(msg):
-                self._mission_count(msg)
-        elif mtype in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
-            if self._for_us(msg):
-                self._mission_item(msg)
+                self.missions.handle(msg)
         elif mtype == "FILE_TRANSFER_PROTOCOL":
             self._ftp_refuse(msg)
         else:
@@ -384,25 +383,6 @@ class Autopilot:
             for mid in mids:
                 self.set_rate(mid, hz)
         self.counters["data_stream_requests"] += 1
-
-    def _mission_count(self, msg) -> None:
-        """An empty mission. ArduPilot's item 0 is always home (count 1); PX4's list is empty."""
-        mtype = getattr(msg, "mission_type", 0)
-        count = 1 if self.flavour.name == "ardupilot" and mtype == mav.MAV_MISSION_TYPE_MISSION else 0
-        self.send(mav.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                    count, mtype))
-
-    def _mission_item(self, msg) -> None:
-        mtype = getattr(msg, "mission_type", 0)
-        if self.flavour.name != "ardupilot" or msg.seq != 0 or mtype != mav.MAV_MISSION_TYPE_MISSION:
-            self.send(mav.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                      mav.MAV_MISSION_INVALID_SEQUENCE, mtype))
-            return
-        h = self.home
-        self.send(mav.MAVLink_mission_item_int_message(
-            msg.get_srcSystem(), msg.get_srcComponent(), 0, mav.MAV_FRAME_GLOBAL,
-            mav.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, int(round(h.lat_deg * 1e7)),
-            int(round(h.lon_deg * 1e7)), h.alt_m, mtype))
 
     def _ftp_refuse(self, msg) -> None:
         """MAVFTP is not served: every request gets a NAK (UnknownCommand), so a GCS falls back
@@ -806,6 +786,12 @@ class Autopilot:
             0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
             int((self.t - self.boot_t) * 1e6))
 
+    def gps_global_origin(self):
+        """GPS_GLOBAL_ORIGIN: the EKF origin, here the home (the local frame's origin)."""
+        h = self.home
+        return mav.MAVLink_gps_global_origin_message(int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)),
+                                                     int(round(h.alt_m * 1000)), int((self.t - self.boot_t) * 1e6))
+
     def landed_state(self) -> int:
         R, b = mav, self.mode.behaviour
         if self.vehicle.on_ground:
@@ -829,3 +815,120 @@ class Autopilot:
         sw = (major << 24) | (minor << 16) | (patch << 8) | 255  # FIRMWARE_VERSION_TYPE_OFFICIAL
         return R.MAVLink_autopilot_version_message(caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                                    0, 0, 0xDA1F0000 + self.sysid, [0] * 18)
+
+
+class MissionStore:
+    """The autopilot's side of the MAVLink mission protocol, for the mission (type 0), the fence
+    (type 1) and the rally points (type 2): download (MISSION_REQUEST_LIST -> MISSION_COUNT,
+    MISSION_REQUEST_INT / MISSION_REQUEST -> MISSION_ITEM_INT / MISSION_ITEM), upload
+    (MISSION_COUNT -> a request per item -> MISSION_ACK) and MISSION_CLEAR_ALL.
+
+    Flavours: ArduPilot's mission has home as item 0 (an upload's item 0 is taken as home and
+    answered with the home; a download starts with it) and it asks for items with MISSION_REQUEST;
+    PX4 has no home item and asks with MISSION_REQUEST_INT. An upload re-asks for the item it
+    waits for when another comes (or a repeat after the last ACK is answered with the ACK again),
+    so a lossy link only slows it down. Items are kept as MISSION_ITEM_INT fields
+    (:meth:`items`)."""
+
+    HANDLED = ("MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_COUNT",
+               "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_CLEAR_ALL", "MISSION_ACK", "MISSION_SET_CURRENT")
+
+    def __init__(self, autopilot: "Autopilot"):
+        self.ap = autopilot
+        self.lists: dict[int, list] = {0: [], 1: [], 2: []}  # type -> [item tuples]
+        self._upload: dict | None = None   # {"type", "count", "items", "peer"}
+        self._done: tuple | None = None     # (type, count) of the last completed upload
+
+    @property
+    def _ardupilot(self) -> bool:
+        return self.ap.flavour.name == "ardupilot"
+
+    def items(self, mission_type: int = 0) -> list:
+        """The stored items of a list as (frame, command, p1, p2, p3, p4, x, y, z) tuples
+        (x, y: degrees x 1e7), without ArduPilot's home item."""
+        return list(self.lists[mission_type])
+
+    def set_items(self, mission_type: int, items: list) -> None:
+        """Preload a list (the emulator's --fence, tests)."""
+        self.lists[mission_type] = [tuple(it) for it in items]
+
+    def _home_item(self) -> tuple:
+        h = self.ap.home
+        return (mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, 0.0, 0.0, 0.0, 0.0,
+                int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)), float(h.alt_m))
+
+    def _served(self, mtype: int) -> list:
+        items = self.lists.get(mtype, [])
+        return [self._home_item()] + items if self._ardupilot and mtype == 0 else items
+
+    def _ack(self, msg, result: int, mtype: int) -> None:
+        self.ap.send(mav.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result, mtype))
+
+    def _request(self, msg, seq: int, mtype: int) -> None:
+        cls = mav.MAVLink_mission_request_message if self._ardupilot else mav.MAVLink_mission_request_int_message
+        self.ap.send(cls(msg.get_srcSystem(), msg.get_srcComponent(), seq, mtype))
+
+    def handle(self, msg) -> None:
+        c = self.ap.counters
+        t = msg.get_type()
+        mtype = getattr(msg, "mission_type", 0)
+        if mtype not in self.lists and t not in ("MISSION_ACK", "MISSION_SET_CURRENT"):
+            c["mission.bad_type"] += 1
+            self._ack(msg, mav.MAV_MISSION_UNSUPPORTED, mtype)
+            return
+        c[f"mission.{t}"] += 1
+        if t == "MISSION_REQUEST_LIST":
+            self.ap.send(mav.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                           len(self._served(mtype)), mtype))
+        elif t in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            served = self._served(mtype)
+            if not 0 <= msg.seq < len(served):
+                self._ack(msg, mav.MAV_MISSION_INVALID_SEQUENCE, mtype)
+                return
+            frame, cmd, p1, p2, p3, p4, x, y, z = served[msg.seq]
+            if t == "MISSION_REQUEST_INT":
+                self.ap.send(mav.MAVLink_mission_item_int_message(
+                    msg.get_srcSystem(), msg.get_srcComponent(), msg.seq, frame, cmd, 0, 1, p1, p2, p3, p4,
+                    x, y, z, mtype))
+            else:
+                self.ap.send(mav.MAVLink_mission_item_message(
+                    msg.get_srcSystem(), msg.get_srcComponent(), msg.seq, frame, cmd, 0, 1, p1, p2, p3, p4,
+                    x / 1e7, y / 1e7, z, mtype))
+        elif t == "MISSION_COUNT":
+            if msg.count == 0:
+                self.lists[mtype] = []
+                self._upload = None
+                self._done = (mtype, 0)
+                self._ack(msg, mav.MAV_MISSION_ACCEPTED, mtype)
+                return
+            self._upload = {"type": mtype, "count": msg.count, "items": [], "peer": msg.get_srcSystem()}
+            self._request(msg, 0, mtype)
+        elif t in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            up = self._upload
+            if up is None or up["type"] != mtype:
+                if self._done is not None and self._done[0] == mtype and msg.seq == self._done[1] - 1:
+                    self._ack(msg, mav.MAV_MISSION_ACCEPTED, mtype)  # our ACK was lost: again
+                else:
+                    c["mission.item_unexpected"] += 1
+                return
+            want = len(up["items"])
+            if msg.seq != want:
+                self._request(msg, want, mtype)  # a repeat or a gap: ask for the one we wait for
+                return
+            x, y = (msg.x, msg.y) if t == "MISSION_ITEM_INT" else (int(round(msg.x * 1e7)), int(round(msg.y * 1e7)))
+            up["items"].append((msg.frame, msg.command, msg.param1, msg.param2, msg.param3, msg.param4,
+                                x, y, msg.z))
+            if len(up["items"]) < up["count"]:
+                self._request(msg, len(up["items"]), mtype)
+                return
+            items = up["items"][1:] if self._ardupilot and mtype == 0 else up["items"]
+            self.lists[mtype] = items
+            self._upload = None
+            self._done = (mtype, up["count"])
+            c[f"mission.uploaded.{mtype}"] += 1
+            self._ack(msg, mav.MAV_MISSION_ACCEPTED, mtype)
+        elif t == "MISSION_CLEAR_ALL":
+            types = list(self.lists) if mtype == mav.MAV_MISSION_TYPE_ALL else [mtype]
+            for k in types:
+                self.lists[k] = []
+            self._ack(msg, mav.MAV_MISSION_ACCEPTED, mtype)
