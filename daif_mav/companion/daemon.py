@@ -518,7 +518,7 @@ class Vehicle:
         rec = fl.record()  # bookkeeping after the setpoint is out
         if cfg.min_separation:  # only the separation watch reads the stopping point
             self._update_stop_point(rec.predicted, y, t_act - t_s, fl.profile.lag_s)
-        if self.mission.active and t_s - self._t_track0 < 0:  # approaching: not the path's metrics
+        if self.mission.approaching(t_s):  # approaching the path (or rejoining it): not its metrics
             self.mission.approach_step(rec)
             if self.sink is not None:
                 self.sink.log_step(rec)

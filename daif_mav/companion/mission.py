@@ -37,6 +37,15 @@ PATH_ACCEL_SHARE = 0.4
 #: after the target reached the mission's end, how long (s) the vehicle has to reach the last
 #: waypoint before the mission counts as complete anyway
 COMPLETE_GRACE_S = 10.0
+#: a fence hold is released once the target is this far inside (m) and the straight way to it
+#: clears the exclusion circles by as much: no release on the boundary itself
+RELEASE_MARGIN_M = 1.0
+#: ... and once the path stays that far inside over the next this many seconds, and the hold
+#: lasted at least FENCE_MIN_HOLD_S (autopilot s): no release just before the path leaves again
+FENCE_LOOKAHEAD_S = 3.0
+FENCE_MIN_HOLD_S = 1.0
+#: fence holds and releases are said at most this often (s of wall time); all are counted
+FENCE_SAY_EVERY_S = 5.0
 #: how long (s) the origin (GPS_GLOBAL_ORIGIN / HOME_POSITION) may take to come
 ORIGIN_TIMEOUT_S = 30.0
 
@@ -63,6 +72,10 @@ class MissionFlight:
         self._end_wanted: str | None = None
         self._complete_said = False
         self._lag_s = 0.0
+        self._skip_until_t_s = -math.inf  # autopilot time: approaching (no path metrics) until then
+        self.rejoins = 0
+        self._fence_said = -math.inf
+        self._held_since = -math.inf
 
     # -- messages ----------------------------------------------------------------------------
     def on_message(self, msg) -> bool:
@@ -231,12 +244,18 @@ class MissionFlight:
         fl.path = ap
         fl.target.path = ap
         self.approach_s = ap.approach_s
+        self._skip_until_t_s = v._last_t_s + ap.approach_s
         self.active = True
         self.approach = {"distance_m": d, "speed_mps": cfg.approach_speed, "duration_s": ap.approach_s,
                          "saturations": 0}
         self._say(f"approaching the path's start: {d:.1f} m at {cfg.approach_speed:g} m/s "
                   f"({ap.approach_s:.1f} s), then the target sets off")
         return ap.approach_s
+
+    def approaching(self, t_s: float) -> bool:
+        """An approach (to the start, or a rejoin after a fence hold) is flown at time t_s: the
+        path's metrics and progress wait for its end."""
+        return t_s < self._skip_until_t_s
 
     def approach_step(self, rec) -> None:
         if self.approach is not None and rec.saturated:
@@ -265,23 +284,51 @@ class MissionFlight:
         ok = fence.allows(here[:2], stop[:2])
         if self.fence_holding:
             self.fence_stats["held_steps"] += 1
+            if t_s - self._held_since < FENCE_MIN_HOLD_S:
+                return True
             target = fl.target(t_s)
+            ahead = [fl.target(t_s + dt) for dt in np.linspace(0.5, FENCE_LOOKAHEAD_S, 6)]
             tgt_stop, _ = v.predicted_stop(None, target, 0.0, lag)
             now_stop, _ = v.predicted_stop(predicted, y, horizon_s, lag)
-            if ok and fence.contains(target[:2]) and fence.allows(now_stop[:2], tgt_stop[:2]):
+            if all(fence.clearance_m(x[:2]) >= RELEASE_MARGIN_M for x in [target] + ahead) \
+                    and fence.allows(now_stop[:2], tgt_stop[:2], RELEASE_MARGIN_M) \
+                    and fence.allows(y[:2], target[:2], RELEASE_MARGIN_M):
                 self.fence_holding = False
-                self._say("fence: the path is back inside: resuming")
-                return False
-            return True
+                self._rejoin(t_s, y)
+            return True  # this step still a stop: the controller restarts on the next one
         if not ok:
             self.fence_holding = True
+            self._held_since = t_s
             self.fence_stats["holds"] += 1
             where = y[:3]
-            self._say(f"fence: the predicted stopping point ({stop[0]:.1f}, {stop[1]:.1f}) leaves the fence: "
-                      f"holding at N {where[0]:.1f} E {where[1]:.1f}", "WARN")
-            self._statustext("fence: holding at the boundary")
+            if time.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
+                self._fence_said = time.monotonic()
+                self._say(f"fence: the predicted stopping point ({stop[0]:.1f}, {stop[1]:.1f}) leaves the fence: "
+                          f"holding at N {where[0]:.1f} E {where[1]:.1f} (hold {self.fence_stats['holds']})", "WARN")
+                self._statustext("fence: holding at the boundary")
             return True
         return False
+
+    def _rejoin(self, t_s: float, y: np.ndarray) -> None:
+        """Released from a fence hold: fly straight to where the target is now at
+        --approach-speed (it waits there), then the path goes on: no dash at the clamp."""
+        v, cfg, fl = self.v, self.cfg, self.v.flight
+        path = fl.path
+        tau = t_s - fl.target.t0_s
+        k = path.n_axes
+        here = y[:k]
+        d = float(np.linalg.norm(path.state(tau)[:k] - here))
+        if d <= APPROACH_MIN_M:
+            if time.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
+                self._say("fence: the path is back inside: resuming")
+            return
+        ap = ApproachedPath(path, here, cfg.approach_speed, PATH_ACCEL_SHARE * cfg.max_accel, at_s=tau)
+        fl.path = ap
+        fl.target.path = ap
+        v._t_track0 += ap.approach_s  # flight time (and the mission's) waits for the rejoin
+        self._skip_until_t_s = t_s + ap.approach_s
+        self.rejoins += 1
+        self._say(f"fence: the path is back inside: rejoining it, {d:.1f} m at {cfg.approach_speed:g} m/s")
 
     def step(self, t_track: float, y: np.ndarray) -> None:
         """After a control step: progress, the current item, the end of the mission."""
@@ -366,5 +413,5 @@ class MissionFlight:
         if self.approach is not None:
             out["approach"] = dict(self.approach)
         if self.fence is not None:
-            out["fence"] = dict(self.fence_stats, zones=len(self.fence.zones))
+            out["fence"] = dict(self.fence_stats, zones=len(self.fence.zones), rejoins=self.rejoins)
         return out

@@ -147,8 +147,10 @@ class Circle:
     def contains(self, p) -> bool:
         return math.hypot(p[0] - self.center[0], p[1] - self.center[1]) <= self.radius_m
 
-    def crosses(self, a, b) -> bool:
-        """Does the segment a-b cross the circle?"""
+    def crosses(self, a, b, margin_m: float = 0.0) -> bool:
+        """Does the segment a-b cross the circle (grown by ``margin_m``)?"""
+        if margin_m:
+            return Circle(self.center, self.radius_m + margin_m, self.inclusion).crosses(a, b)
         ca, cb = self.contains(a), self.contains(b)
         if ca != cb:
             return True
@@ -182,17 +184,45 @@ class Fence:
             return False
         return not any(z.contains(p) for z in self.exclusions)
 
-    def allows(self, a, b) -> bool:
-        """May the vehicle run straight from a to b (north, east): b inside, and the run
-        crosses no exclusion zone and leaves no inclusion zone it is in (for the inclusion zones
-        any one holding the whole run will do)."""
+    def allows(self, a, b, margin_m: float = 0.0) -> bool:
+        """May the vehicle run straight from a to b (north, east)? b inside, the run crossing no
+        exclusion zone (exclusion circles grown by ``margin_m``) and leaving no inclusion zone
+        it is in (any one inclusion zone holding the whole run will do). From a point already
+        past a boundary (a vehicle that stopped a little beyond it), only a run back is allowed:
+        out of an exclusion circle, away from its centre; out of an exclusion polygon, to a point
+        outside it; back into an inclusion zone, to a point inside one."""
         a, b = (float(a[0]), float(a[1])), (float(b[0]), float(b[1]))
-        if any(z.contains(b) or z.crosses(a, b) for z in self.exclusions):
-            return False
+        for z in self.exclusions:
+            if isinstance(z, Circle):
+                grown = Circle(z.center, z.radius_m + margin_m, False) if margin_m else z
+                if grown.contains(a):
+                    c = z.center
+                    outward = (b[0] - a[0]) * (a[0] - c[0]) + (b[1] - a[1]) * (a[1] - c[1]) >= 0
+                    if not outward or z.contains(b):
+                        return False
+                elif grown.contains(b) or grown.crosses(a, b):
+                    return False
+            elif z.contains(a):
+                if z.contains(b):
+                    return False
+            elif z.contains(b) or z.crosses(a, b):
+                return False
         if not self.inclusions:
             return True
+        if not any(z.contains(a) for z in self.inclusions):
+            return any(z.contains(b) for z in self.inclusions)
         return any(z.contains(a) and z.contains(b) and not z.crosses(a, b) if isinstance(z, Polygon)
                    else z.contains(a) and z.contains(b) for z in self.inclusions)
+
+    def clearance_m(self, p) -> float:
+        """How far (m) p is inside the fence: the distance to the nearest boundary (0 outside)."""
+        if not self.contains(p):
+            return 0.0
+        ds = [z.distance(p) for z in self.exclusions]
+        inside = [z.distance(p) for z in self.inclusions if z.contains(p)]
+        if inside:
+            ds.append(max(inside))
+        return min(ds) if ds else math.inf
 
     def breach_m(self, p) -> float:
         """How far (m) p is past the fence: 0 inside, else the distance back to the nearest

@@ -404,15 +404,18 @@ class SmoothPath:
 
 
 class ApproachedPath:
-    """``path`` after an approach: the target first flies straight from ``start`` (the
-    vehicle's position) to the path's start at ``speed_mps`` (from rest to rest, at
-    ``accel_m_s2``), then ``path`` begins. The errors (``cross_track``, ``along_track``) are the
-    path's; ``approach_s`` is how long the approach takes."""
+    """``path`` with an approach: until path time ``at_s`` the target flies ``path``; then it
+    flies straight from ``start`` (the vehicle's position) to where ``path`` is at ``at_s``, at
+    ``speed_mps`` (from rest to rest, at ``accel_m_s2``); then ``path`` goes on from there, its
+    time shifted by the approach's duration ``approach_s``. ``at_s = 0``: the approach to the
+    path's start before it begins; later: a rejoin (after a hold). The errors (``cross_track``,
+    ``along_track``) are the path's."""
 
-    def __init__(self, path, start, speed_mps: float, accel_m_s2: float):
+    def __init__(self, path, start, speed_mps: float, accel_m_s2: float, at_s: float = 0.0):
         self.path = path
         k = path.n_axes
-        begin = path.state(path.t0_s)[:k]
+        self.at_s = float(at_s)
+        begin = path.state(path.t0_s + self.at_s)[:k]
         start = np.asarray(start, dtype=float)[:k]
         self.approach = SmoothPath([start, begin], speed_mps, accel_m_s2)
         self.approach_s = self.approach.duration_s
@@ -423,9 +426,11 @@ class ApproachedPath:
     def state(self, t) -> np.ndarray:
         if isinstance(t, np.ndarray):
             return np.stack([self.state(float(ti)) for ti in t])
-        if t < self.approach_s:
-            return self.approach.state(t)
-        return self.path.state(t - self.approach_s)
+        if t < self.at_s:
+            return self.path.state(self.path.t0_s + t)
+        if t < self.at_s + self.approach_s:
+            return self.approach.state(t - self.at_s)
+        return self.path.state(self.path.t0_s + t - self.approach_s)
 
     def __call__(self, t: float) -> np.ndarray:
         return self.state(t)
@@ -434,4 +439,4 @@ class ApproachedPath:
         return self.path.cross_track(p)
 
     def along_track(self, p, t: float):
-        return self.path.along_track(p, t - self.approach_s)
+        return self.path.along_track(p, t if t < self.at_s else max(self.at_s, t - self.approach_s))
