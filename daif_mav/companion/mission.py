@@ -43,6 +43,8 @@ RELEASE_MARGIN_M = 1.0
 #: ... and once the path stays that far inside over the next this many seconds, and the hold
 #: lasted at least FENCE_MIN_HOLD_S (autopilot s): no release just before the path leaves again
 FENCE_LOOKAHEAD_S = 3.0
+#: how far ahead along the path (s) a fence hold looks for a point to rejoin it at
+REJOIN_SEARCH_S = 60.0
 FENCE_MIN_HOLD_S = 1.0
 #: fence holds and releases are said at most this often (s of wall time); all are counted
 FENCE_SAY_EVERY_S = 5.0
@@ -286,15 +288,10 @@ class MissionFlight:
             self.fence_stats["held_steps"] += 1
             if t_s - self._held_since < FENCE_MIN_HOLD_S:
                 return True
-            target = fl.target(t_s)
-            ahead = [fl.target(t_s + dt) for dt in np.linspace(0.5, FENCE_LOOKAHEAD_S, 6)]
-            tgt_stop, _ = v.predicted_stop(None, target, 0.0, lag)
-            now_stop, _ = v.predicted_stop(predicted, y, horizon_s, lag)
-            if all(fence.clearance_m(x[:2]) >= RELEASE_MARGIN_M for x in [target] + ahead) \
-                    and fence.allows(now_stop[:2], tgt_stop[:2], RELEASE_MARGIN_M) \
-                    and fence.allows(y[:2], target[:2], RELEASE_MARGIN_M):
+            join = self._join_point(t_s, y, predicted, horizon_s, lag)
+            if join is not None:
                 self.fence_holding = False
-                self._rejoin(t_s, y)
+                self._rejoin(t_s, y, join)
             return True  # this step still a stop: the controller restarts on the next one
         if not ok:
             self.fence_holding = True
@@ -309,23 +306,45 @@ class MissionFlight:
             return True
         return False
 
-    def _rejoin(self, t_s: float, y: np.ndarray) -> None:
-        """Released from a fence hold: fly straight to where the target is now at
-        --approach-speed (it waits there), then the path goes on: no dash at the clamp."""
+    def _join_point(self, t_s: float, y, predicted, horizon_s: float, lag: float) -> float | None:
+        """The first autopilot time from now (within REJOIN_SEARCH_S) at which the target is
+        back inside the fence, stays inside over the next FENCE_LOOKAHEAD_S, and can be reached
+        straight from the vehicle without touching the fence: None while there is none."""
+        fence, v, fl = self.fence, self.v, self.v.flight
+        m = min(RELEASE_MARGIN_M, 0.5 * fence.clearance_m(y[:2]))
+        now_stop, _ = v.predicted_stop(predicted, y, horizon_s, lag)
+        for dt in np.arange(0.0, REJOIN_SEARCH_S, 0.5):
+            target = fl.target(t_s + dt)
+            if fence.clearance_m(target[:2]) < RELEASE_MARGIN_M:
+                continue
+            if not fence.allows(y[:2], target[:2], m) or not fence.allows(now_stop[:2], target[:2], m):
+                continue
+            ahead = [fl.target(t_s + dt + a) for a in np.linspace(0.5, FENCE_LOOKAHEAD_S, 6)]
+            if all(fence.clearance_m(x[:2]) >= RELEASE_MARGIN_M for x in ahead):
+                return t_s + dt
+        return None
+
+    def _rejoin(self, t_s: float, y: np.ndarray, join_t_s: float) -> None:
+        """Released from a fence hold: fly straight to where the target is at ``join_t_s``
+        (skipping the path between) at --approach-speed, it waiting there, then the path goes
+        on: no dash at the clamp."""
         v, cfg, fl = self.v, self.cfg, self.v.flight
         path = fl.path
         tau = t_s - fl.target.t0_s
+        join = join_t_s - fl.target.t0_s
         k = path.n_axes
         here = y[:k]
-        d = float(np.linalg.norm(path.state(tau)[:k] - here))
-        if d <= APPROACH_MIN_M:
+        d = float(np.linalg.norm(path.state(join)[:k] - here))
+        if d <= APPROACH_MIN_M and join == tau:
             if time.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
                 self._say("fence: the path is back inside: resuming")
             return
-        ap = ApproachedPath(path, here, cfg.approach_speed, PATH_ACCEL_SHARE * cfg.max_accel, at_s=tau)
+        ap = ApproachedPath(path, here, cfg.approach_speed, PATH_ACCEL_SHARE * cfg.max_accel, at_s=tau,
+                            join_s=join)
         fl.path = ap
         fl.target.path = ap
-        v._t_track0 += ap.approach_s  # flight time (and the mission's) waits for the rejoin
+        # flight time (and the mission's) waits for the rejoin, then goes on from the join point
+        v._t_track0 += ap.approach_s - (join - tau)
         self._skip_until_t_s = t_s + ap.approach_s
         self.rejoins += 1
         self._say(f"fence: the path is back inside: rejoining it, {d:.1f} m at {cfg.approach_speed:g} m/s")
@@ -335,7 +354,7 @@ class MissionFlight:
         pr = self.progress
         if pr is None or self._complete_said:
             return
-        for ev in pr.update(t_track, y[:3]):
+        for ev in pr.update(t_track, y[:3], scored=not self.fence_holding):
             n = len(self.path.points)
             if ev[0] == "current":
                 i = ev[1]

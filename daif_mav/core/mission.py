@@ -448,7 +448,7 @@ class MissionProgress:
             self._turn[i] = 0.0 if abs(c) < 1e-9 else math.copysign(1.0, c)
         self.done = False
 
-    def update(self, t: float, pos) -> list:
+    def update(self, t: float, pos, scored: bool = True) -> list:
         P = self.path
         events = []
         times = P.point_times_s
@@ -466,8 +466,10 @@ class MissionProgress:
                 self.reached[i] = True
                 events.append(("reached", i, d))
         cross, s = P.nearest(p)
+        s_target = P.s_at(t)[0]
         for leg, (a, b) in enumerate(P.straight_s):
-            if a is not None and a <= s <= b:
+            # scored: the vehicle's nearest point and the target both on the leg's straight part
+            if scored and a is not None and a <= s <= b and a <= s_target <= b:
                 self._sq[leg] += cross * cross
                 self._count[leg] += 1
                 self._max[leg] = max(self._max[leg], abs(cross))

@@ -407,15 +407,20 @@ class ApproachedPath:
     """``path`` with an approach: until path time ``at_s`` the target flies ``path``; then it
     flies straight from ``start`` (the vehicle's position) to where ``path`` is at ``at_s``, at
     ``speed_mps`` (from rest to rest, at ``accel_m_s2``); then ``path`` goes on from there, its
-    time shifted by the approach's duration ``approach_s``. ``at_s = 0``: the approach to the
-    path's start before it begins; later: a rejoin (after a hold). The errors (``cross_track``,
+    time shifted by the approach's duration ``approach_s`` (with ``join_s`` > ``at_s``: the
+    approach goes to where the path is at ``join_s``, and the path between is skipped).
+    ``at_s = 0``: the approach to the path's start before it begins; later: a rejoin (after a
+    hold). The errors (``cross_track``,
     ``along_track``) are the path's."""
 
-    def __init__(self, path, start, speed_mps: float, accel_m_s2: float, at_s: float = 0.0):
+    def __init__(self, path, start, speed_mps: float, accel_m_s2: float, at_s: float = 0.0,
+                 join_s: float | None = None):
         self.path = path
         k = path.n_axes
         self.at_s = float(at_s)
-        begin = path.state(path.t0_s + self.at_s)[:k]
+        #: the path time the approach joins it at (default at_s; later: the part between skipped)
+        self.join_s = self.at_s if join_s is None else float(join_s)
+        begin = path.state(path.t0_s + self.join_s)[:k]
         start = np.asarray(start, dtype=float)[:k]
         self.approach = SmoothPath([start, begin], speed_mps, accel_m_s2)
         self.approach_s = self.approach.duration_s
@@ -430,7 +435,7 @@ class ApproachedPath:
             return self.path.state(self.path.t0_s + t)
         if t < self.at_s + self.approach_s:
             return self.approach.state(t - self.at_s)
-        return self.path.state(self.path.t0_s + t - self.approach_s)
+        return self.path.state(self.path.t0_s + t - self.approach_s - self.at_s + self.join_s)
 
     def __call__(self, t: float) -> np.ndarray:
         return self.state(t)
@@ -439,4 +444,5 @@ class ApproachedPath:
         return self.path.cross_track(p)
 
     def along_track(self, p, t: float):
-        return self.path.along_track(p, t if t < self.at_s else max(self.at_s, t - self.approach_s))
+        return self.path.along_track(p, t if t < self.at_s else
+                                     max(self.join_s, t - self.approach_s - self.at_s + self.join_s))
