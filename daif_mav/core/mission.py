@@ -122,8 +122,9 @@ class Mission:
                 raise MissionError(f"{it.where}: {command_name(it.command)} has no coordinates (lat/lon)")
             if it.command == DO_CHANGE_SPEED:
                 continue
-            if it.command in (NAV_RETURN_TO_LAUNCH,):
-                continue
+            if it.command in (NAV_RETURN_TO_LAUNCH,) or (it.command in POSITION_OPTIONAL and not it.has_position
+                                                          and it.command != NAV_TAKEOFF):
+                continue  # in place: no frame, no altitude needed
             if it.frame in (FRAME_TERRAIN, FRAME_TERRAIN_INT):
                 raise MissionError(f"{it.where}: altitude frame {FRAME_NAMES[it.frame]} ({it.frame}) "
                                    "is not flown (the companion has no terrain data)")
@@ -177,11 +178,8 @@ class Mission:
                 if math.hypot(pos[0], pos[1]) > MAX_MISSION_RANGE_M:
                     raise MissionError(f"{it.where}: {math.hypot(pos[0], pos[1]) / 1000:.0f} km from the "
                                        f"autopilot's origin (more than {MAX_MISSION_RANGE_M / 1000:g} km)")
-            elif wps:
-                pos = wps[-1].ned.copy()
-                pos[2] = -(alt_amsl - alt0)
             else:
-                pos = None  # where the vehicle is when the mission starts
+                pos = None  # in place: where the vehicle is then
             hold = 0.0
             accept = acceptance_m
             if it.command == NAV_WAYPOINT:
@@ -194,8 +192,11 @@ class Mission:
                 end = "land"
             elif it.command == NAV_LOITER_UNLIM:
                 end = "hold"
-            if pos is None:
-                continue  # a loiter / land in place before any waypoint: nothing to fly to
+            if pos is None:  # a loiter or land in place: a hold at the last waypoint, or the end
+                if wps and hold:
+                    w = wps[-1]
+                    wps[-1] = Waypoint(w.ned, w.speed_mps, w.hold_s + hold, w.acceptance_m, w.where)
+                continue
             if wps and np.linalg.norm(pos - wps[-1].ned) < 1e-6:
                 wps[-1] = Waypoint(wps[-1].ned, wps[-1].speed_mps, wps[-1].hold_s + hold,
                                    min(wps[-1].acceptance_m, accept), wps[-1].where)

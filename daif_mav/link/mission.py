@@ -176,3 +176,21 @@ class MissionClient:
                 last[0] = (lambda m=msg: self.send(m))
         finally:
             self._queue = None
+
+
+def plan_items(mission, home: tuple[float, float, float] | None = None, ardupilot: bool = False):
+    """A :class:`daif_mav.core.mission.Mission` as the lists to upload: (mission items, fence
+    items) as RawItem with seq 0.. (ArduPilot: the mission's item 0 is ``home``)."""
+    from daif_mav.core.mission import fence_to_items
+    items = []
+    if ardupilot:
+        la, lo, al = home if home is not None else (0.0, 0.0, 0.0)
+        items.append(RawItem(0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 0.0, 0.0), la, lo, al))
+    for it in mission.items:
+        items.append(RawItem(len(items), it.frame, it.command,
+                             tuple(0.0 if not math.isfinite(p) else float(p) for p in it.params),
+                             it.lat if math.isfinite(it.lat) else 0.0, it.lon if math.isfinite(it.lon) else 0.0,
+                             it.alt if math.isfinite(it.alt) else 0.0))
+    fence = [RawItem(k, mav.MAV_FRAME_GLOBAL, cmd, (p1, 0.0, 0.0, 0.0), la, lo, 0.0)
+             for k, (cmd, p1, la, lo) in enumerate(fence_to_items(mission.fence))]
+    return items, fence

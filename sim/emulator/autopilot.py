@@ -932,3 +932,14 @@ class MissionStore:
             for k in types:
                 self.lists[k] = []
             self._ack(msg, mav.MAV_MISSION_ACCEPTED, mtype)
+
+
+def preload_mission(autopilot: Autopilot, mission) -> None:
+    """Put a parsed mission (:class:`daif_mav.core.mission.Mission`) and its fence on the
+    autopilot, as if a GCS had uploaded them."""
+    from daif_mav.link.mission import plan_items
+    items, fence = plan_items(mission)
+    for mtype, lst in ((0, items), (1, fence)):
+        autopilot.missions.set_items(mtype, [
+            (it.frame, it.command, *it.params, int(round(it.lat * 1e7)), int(round(it.lon * 1e7)), it.alt)
+            for it in lst])
