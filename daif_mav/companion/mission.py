@@ -252,6 +252,10 @@ class MissionFlight:
                          "saturations": 0}
         self._say(f"approaching the path's start: {d:.1f} m at {cfg.approach_speed:g} m/s "
                   f"({ap.approach_s:.1f} s), then the target sets off")
+        if self.progress is not None:  # the approach flies to the first waypoint
+            n = len(self.path.points)
+            v._send(mav.MAVLink_mission_current_message(0, n, mav.MISSION_STATE_ACTIVE))
+            self._statustext(f"mission: to waypoint 1/{n} (approach)")
         return ap.approach_s
 
     def approaching(self, t_s: float) -> bool:
