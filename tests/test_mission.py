@@ -162,7 +162,7 @@ async def test_upload_and_download_over_a_lossy_link(autopilot):
 
 
 # -- flights -------------------------------------------------------------------------------------
-def fly(path, autopilot="px4", during=None, speedup=6.0, **kw):
+def fly(path, autopilot="px4", during=None, speedup=2.0, **kw):
     from daif_mav.companion import CompanionConfig
     from daif_mav.link.linkmodel import LinkParams
     from daif_mav.sim.emulator.emulator import EmulatorConfig
@@ -202,11 +202,25 @@ def test_plan_and_autopilot_mission_fly_the_same_track():
 
     f2, track2 = fly("autopilot", during=upload)
     check_mission(f2.metrics)
-    # the same track: each flown point of the second flight against the first's track
-    ref = SmoothPath(track1[::5][np.r_[True, np.any(np.diff(track1[::5], axis=0) != 0, axis=1)]], 1.0)
-    flying = track2[-track2[:, 2] > 9.0]
-    d = np.array([ref.nearest(p)[0] for p in flying[::10]])
-    assert math.sqrt(np.mean(d ** 2)) < 0.05
+    # the same track: each flight's offset from the planned path as a function of the distance
+    # along it (the samples near the plan, between its ends), the second against the first
+    loc = mission.to_local(HOME)
+    planned = mission_path(loc, accel_m_s2=1.0)
+
+    def offsets(track):
+        pts = []
+        for p in track[::2]:
+            cross, s_near = planned.nearest(p, near_last=False)
+            if abs(cross) < 2.0 and 0.5 < s_near < planned.length_m - 0.5:
+                pts.append((s_near, cross))
+        pts = np.array(sorted(pts))
+        return pts[:, 0], pts[:, 1]
+
+    s1, c1 = offsets(track1)
+    s2, c2 = offsets(track2)
+    assert s2.max() - s2.min() > 0.9 * planned.length_m
+    diff = c2 - np.interp(s2, s1, c1)
+    assert math.sqrt(np.mean(diff ** 2)) < 0.05
 
 
 def test_fenced_plan_holds_at_the_boundaries_and_finishes_the_inside_legs():

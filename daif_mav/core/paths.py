@@ -349,11 +349,15 @@ class SmoothPath:
     #: the nearest point is looked for this many grid steps around the last one first
     NEAR_WINDOW = 200
 
-    def nearest(self, p) -> tuple[float, float]:
+    def nearest(self, p, near_last: bool = True) -> tuple[float, float]:
         """(signed horizontal distance to the path, left of travel positive; arc length of the
         nearest point) of one point. Searched near the last answer first (a flight moves
-        along), the whole path when the best there is at the window's edge."""
+        along), the whole path when the best there is at the window's edge; ``near_last``
+        False: the whole path."""
         q = np.asarray(p, dtype=float)[:2]
+        if not near_last:
+            res = self._nearest_in(q, 0, len(self._grid_s) - 1)
+            return res[0], res[1]
         key = (float(q[0]), float(q[1]))
         if key == getattr(self, "_last_key", None):
             return self._last_near
