@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "sweep": "daif_mav.sim.sweep",
     "proxy": "daif_mav.link.proxy",
     "identify": "daif_mav.companion.identify",
+    "mission": "daif_mav.companion.mission_cli",
 }
 
 

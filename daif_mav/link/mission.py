@@ -180,12 +180,17 @@ class MissionClient:
 
 def plan_items(mission, home: tuple[float, float, float] | None = None, ardupilot: bool = False):
     """A :class:`daif_mav.core.mission.Mission` as the lists to upload: (mission items, fence
-    items) as RawItem with seq 0.. (ArduPilot: the mission's item 0 is ``home``)."""
+    items) as RawItem with seq 0.. (ArduPilot: the mission's item 0 is ``home``). A plan's
+    hoverSpeed, which QGroundControl keeps in the file only, goes first as a DO_CHANGE_SPEED,
+    so the autopilot's copy flies at the plan's speeds."""
     from daif_mav.core.mission import fence_to_items
     items = []
     if ardupilot:
         la, lo, al = home if home is not None else (0.0, 0.0, 0.0)
         items.append(RawItem(0, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 0.0, 0.0), la, lo, al))
+    if mission.hover_speed_mps:  # the plan's speed (a QGC plan's hoverSpeed) as its first item
+        items.append(RawItem(len(items), mav.MAV_FRAME_MISSION, mav.MAV_CMD_DO_CHANGE_SPEED,
+                             (1.0, float(mission.hover_speed_mps), -1.0, 0.0), 0.0, 0.0, 0.0))
     for it in mission.items:
         items.append(RawItem(len(items), it.frame, it.command,
                              tuple(0.0 if not math.isfinite(p) else float(p) for p in it.params),
