@@ -19,6 +19,8 @@ operator's client) in a private network namespace: it re-executes itself under `
     python tools/real_sitl.py --autopilot ardupilot --wind 6,90,15   # 6 m/s from 90 deg at +15 s
     python tools/real_sitl.py --autopilot px4 --identify             # `daif-mav identify` live, then from the logs
     python tools/real_sitl.py --autopilot ardupilot --identify-logs  # a companion flight, identified from its logs
+    python tools/real_sitl.py --autopilot ardupilot --duration 300 -- --path examples/mission-ardupilot-sitl.plan
+    python tools/real_sitl.py --autopilot ardupilot --duration 300 --upload examples/mission-ardupilot-sitl.plan -- --path autopilot
 """
 
 from __future__ import annotations
@@ -88,8 +90,10 @@ def px4_lock():
 
 # where each SITL serves MAVLink: the companion's port (behind the proxy) and the operator's
 LINKS = {
-    "ardupilot": {"autopilot": "tcp:127.0.0.1:5760", "operator": "tcp:127.0.0.1:5762", "rtl": ("RTL", 6, 0)},
-    "px4": {"autopilot": "udpin:127.0.0.1:14540", "operator": "udpin:127.0.0.1:14550", "rtl": ("RTL", 4, 5)},
+    "ardupilot": {"autopilot": "tcp:127.0.0.1:5760", "operator": "tcp:127.0.0.1:5762", "rtl": ("RTL", 6, 0),
+                  "upload": "tcp:127.0.0.1:5763"},
+    "px4": {"autopilot": "udpin:127.0.0.1:14540", "operator": "udpin:127.0.0.1:14550", "rtl": ("RTL", 4, 5),
+            "upload": "udpin:127.0.0.1:14550"},
 }
 
 
@@ -255,6 +259,9 @@ def main() -> int:
                         "then identify again from its tlog and from the autopilot's own log (.bin / .ulg)")
     p.add_argument("--identify-logs", action="store_true",
                    help="after the companion's flight, identify from its tlog and the autopilot's own log")
+    p.add_argument("--upload", default=None, metavar="PLAN",
+                   help="before the companion starts, upload this QGC plan's mission and fence to the SITL "
+                        "(`daif-mav mission upload`, on a GCS port): fly it with `-- --path autopilot`")
     p.add_argument("companion_args", nargs="*", help="more `daif-mav companion` options (after --)")
     args = p.parse_args()
     reexec_in_private_netns()
@@ -298,6 +305,10 @@ def main() -> int:
                                     "--controller", args.controller, "--duration", str(args.duration),
                                     "--metrics", str(out / "metrics.json"), "--tlog", str(out / "flight.tlog"),
                                     "--quiet", *args.companion_args]
+        if args.upload:
+            up = subprocess.run(daif + ["mission", "upload", args.upload, "--connect", links["upload"],
+                                        "--timeout", "90"], capture_output=True, text=True, timeout=180)
+            result["upload"] = {"exit_status": up.returncode, "output": (up.stdout + up.stderr).strip()}
         result["companion_started_s"] = round(time.time() - t_boot, 2)
         companion = start("companion", companion_cmd)
         operator = Operator(links["operator"])

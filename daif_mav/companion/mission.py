@@ -315,7 +315,8 @@ class MissionFlight:
         back inside the fence, stays inside over the next FENCE_LOOKAHEAD_S, and can be reached
         straight from the vehicle without touching the fence: None while there is none."""
         fence, v, fl = self.fence, self.v, self.v.flight
-        m = min(RELEASE_MARGIN_M, 0.5 * fence.clearance_m(y[:2]))
+        # the way there keeps clear of every boundary, never closer than the vehicle already is
+        m = min(RELEASE_MARGIN_M, 0.9 * fence.clearance_m(y[:2]))
         now_stop, _ = v.predicted_stop(predicted, y, horizon_s, lag)
         for dt in np.arange(0.0, REJOIN_SEARCH_S, 0.5):
             target = fl.target(t_s + dt)
