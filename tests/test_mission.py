@@ -16,7 +16,8 @@ import pytest
 
 from daif_mav.core.fence import Circle, Fence, Polygon, stopping_point
 from daif_mav.core.geodesy import geodetic_to_ned, ned_to_geodetic
-from daif_mav.core.mission import MissionError, load_mission, mission_path, parse_plan, parse_wpl
+from daif_mav.core.mission import (MissionError, load_mission, mission_path, parse_plan, parse_wpl,
+                                   track_difference_m)
 from daif_mav.core.paths import SmoothPath
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -205,23 +206,9 @@ def test_plan_and_autopilot_mission_fly_the_same_track():
     check_mission(f2.metrics)
     # the same track: each flight's offset from the planned path as a function of the distance
     # along it (the samples near the plan, between its ends), the second against the first
-    loc = mission.to_local(HOME)
-    planned = mission_path(loc, accel_m_s2=1.0)
-
-    def offsets(track):
-        pts = []
-        for p in track[::2]:
-            cross, s_near = planned.nearest(p, near_last=False)
-            if abs(cross) < 2.0 and 0.5 < s_near < planned.length_m - 0.5:
-                pts.append((s_near, cross))
-        pts = np.array(sorted(pts))
-        return pts[:, 0], pts[:, 1]
-
-    s1, c1 = offsets(track1)
-    s2, c2 = offsets(track2)
-    assert s2.max() - s2.min() > 0.9 * planned.length_m
-    diff = c2 - np.interp(s2, s1, c1)
-    assert math.sqrt(np.mean(diff ** 2)) < 0.05
+    planned = mission_path(mission.to_local(HOME), accel_m_s2=1.0)
+    rms, covered = track_difference_m(planned, track1[::2], track2[::2])
+    assert covered > 0.9 and rms < 0.05
 
 
 @pytest.mark.timing  # flights: run on their own (README's test command), as the other timing checks

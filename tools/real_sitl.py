@@ -91,7 +91,7 @@ def px4_lock():
 # where each SITL serves MAVLink: the companion's port (behind the proxy) and the operator's
 LINKS = {
     "ardupilot": {"autopilot": "tcp:127.0.0.1:5760", "operator": "tcp:127.0.0.1:5762", "rtl": ("RTL", 6, 0),
-                  "upload": "tcp:127.0.0.1:5763"},
+                  "upload": "tcp:127.0.0.1:5762"},  # before the operator connects there
     "px4": {"autopilot": "udpin:127.0.0.1:14540", "operator": "udpin:127.0.0.1:14550", "rtl": ("RTL", 4, 5),
             "upload": "udpin:127.0.0.1:14550"},
 }
@@ -305,12 +305,13 @@ def main() -> int:
                                     "--controller", args.controller, "--duration", str(args.duration),
                                     "--metrics", str(out / "metrics.json"), "--tlog", str(out / "flight.tlog"),
                                     "--quiet", *args.companion_args]
-        if args.upload:
+        result["companion_started_s"] = round(time.time() - t_boot, 2)
+        companion = start("companion", companion_cmd)
+        if args.upload:  # SITL runs once the proxy connects for the companion; the companion asks
+            # for the mission only once the autopilot has a position estimate, long after this
             up = subprocess.run(daif + ["mission", "upload", args.upload, "--connect", links["upload"],
                                         "--timeout", "90"], capture_output=True, text=True, timeout=180)
             result["upload"] = {"exit_status": up.returncode, "output": (up.stdout + up.stderr).strip()}
-        result["companion_started_s"] = round(time.time() - t_boot, 2)
-        companion = start("companion", companion_cmd)
         operator = Operator(links["operator"])
         if args.operator_flies:
             result["operator"] = operator.fly(args.autopilot, out / "companion.log")

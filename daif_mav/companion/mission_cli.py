@@ -20,11 +20,29 @@ async def _transfer(args) -> int:
     from daif_mav.link import mavlink as mav, modes, open_endpoint
     from daif_mav.link.mission import FENCE, MISSION, MissionClient, MissionTransferError, plan_items
 
-    ep = await open_endpoint(args.connect, source_system=args.sysid, source_component=mav.MAV_COMP_ID_MISSIONPLANNER)
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + args.timeout
+    while True:  # a TCP port that a booting SITL closes and reopens: connect again
+        try:
+            ep = await open_endpoint(args.connect, source_system=args.sysid,
+                                     source_component=mav.MAV_COMP_ID_MISSIONPLANNER)
+        except OSError:
+            if loop.time() > deadline:
+                raise
+            await asyncio.sleep(1.0)
+            continue
+        try:
+            hb = await ep.recv_match(lambda m: m.get_type() == "HEARTBEAT" and m.autopilot != mav.MAV_AUTOPILOT_INVALID
+                                     and (args.target_sysid is None or m.get_srcSystem() == args.target_sysid),
+                                     min(5.0, max(0.1, deadline - loop.time())))
+            break
+        except asyncio.TimeoutError:
+            await ep.close()
+            if loop.time() > deadline:
+                print(f"daif-mav mission: no autopilot HEARTBEAT on {args.connect} within {args.timeout:g} s",
+                      file=sys.stderr)
+                return 1
     try:
-        hb = await ep.recv_match(lambda m: m.get_type() == "HEARTBEAT" and m.autopilot != mav.MAV_AUTOPILOT_INVALID
-                                 and (args.target_sysid is None or m.get_srcSystem() == args.target_sysid),
-                                 args.timeout)
         sysid = hb.msg.get_srcSystem()
         flavour = modes.flavour_of(hb.msg.autopilot) or "px4"
         client = MissionClient(ep.send, sysid, hb.msg.get_srcComponent(), timeout_s=lambda: args.request_timeout,
@@ -72,7 +90,8 @@ async def _transfer(args) -> int:
         print(f"daif-mav mission: {exc}", file=sys.stderr)
         return 1
     except asyncio.TimeoutError:
-        print(f"daif-mav mission: no autopilot HEARTBEAT on {args.connect} within {args.timeout:g} s", file=sys.stderr)
+        print(f"daif-mav mission: the autopilot on {args.connect} did not answer (HOME_POSITION) within "
+              f"{args.timeout:g} s", file=sys.stderr)
         return 1
     finally:
         await ep.close()

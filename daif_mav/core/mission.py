@@ -505,3 +505,25 @@ class MissionProgress:
                for i in range(len(self.path.points))]
         return {"legs": legs, "waypoints": wps, "current": max(self.current, 0) + 1, "complete": self.done,
                 "all_reached": all(self.reached)}
+
+
+def track_offsets(path, track, near_m: float = 2.0, ends_m: float = 0.5):
+    """A flown track's signed offset from ``path`` (a SmoothPath) against the distance along
+    it: (s, offset) arrays sorted by s, of the samples within ``near_m`` of the path and more
+    than ``ends_m`` from its ends (not the takeoff, the approach or the return)."""
+    pts = []
+    for p in np.asarray(track, dtype=float):
+        cross, s = path.nearest(p, near_last=False)
+        if abs(cross) < near_m and ends_m < s < path.length_m - ends_m:
+            pts.append((s, cross))
+    pts = np.array(sorted(pts)).reshape(-1, 2)
+    return pts[:, 0], pts[:, 1]
+
+
+def track_difference_m(path, track_a, track_b) -> tuple[float, float]:
+    """(RMS difference of two tracks' offsets from ``path`` at the same distance along it, m;
+    the share of the path track_b covers)."""
+    sa, ca = track_offsets(path, track_a)
+    sb, cb = track_offsets(path, track_b)
+    diff = cb - np.interp(sb, sa, ca)
+    return float(np.sqrt(np.mean(diff ** 2))), float((sb.max() - sb.min()) / path.length_m)
