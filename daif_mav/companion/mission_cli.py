@@ -17,11 +17,27 @@ from daif_mav.cli import UsageError
 
 
 async def _transfer(args) -> int:
+    """The transfer; again from a fresh connection when the link drops under it (a booting SITL
+    closes its TCP ports once), until --timeout."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + args.timeout
+    while True:
+        rc = await _session(args, deadline)
+        if rc is not None:
+            return rc
+        if loop.time() > deadline:
+            print(f"daif-mav mission: {getattr(args, 'last_error', None) or f'the link to {args.connect} kept dropping'}",
+                  file=sys.stderr)
+            return 1
+        await asyncio.sleep(1.0)
+
+
+async def _session(args, deadline: float) -> int | None:
+    """One connection's transfer: its exit status, or None when the link dropped under it."""
     from daif_mav.link import mavlink as mav, modes, open_endpoint
     from daif_mav.link.mission import FENCE, MISSION, MissionClient, MissionTransferError, plan_items
 
     loop = asyncio.get_running_loop()
-    deadline = loop.time() + args.timeout
     while True:  # a TCP port that a booting SITL closes and reopens: connect again
         try:
             ep = await open_endpoint(args.connect, source_system=args.sysid,
@@ -48,24 +64,28 @@ async def _transfer(args) -> int:
         client = MissionClient(ep.send, sysid, hb.msg.get_srcComponent(), timeout_s=lambda: args.request_timeout,
                                retries=args.retries)
 
+        dropped = []
+
         async def pump():
             while True:
-                try:
-                    rx = await ep.recv(1.0)
-                    if rx is not None:
-                        client.feed(rx.msg)
-                except asyncio.TimeoutError:
-                    continue
+                rx = await ep.recv()
+                if rx is None:  # the endpoint closed: the remote end dropped the link
+                    dropped.append(True)
+                    return
+                client.feed(rx.msg)
 
         task = asyncio.create_task(pump())
         try:
             if args.action == "upload":
-                home = None
-                if flavour == "ardupilot":  # its item 0 is home: send the home it has
+                home = args.mission.planned_home
+                if flavour == "ardupilot" and home is None:  # item 0 is home: the one it has, if it says
                     ep.send(mav.MAVLink_command_long_message(sysid, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0,
                                                              float(mav.MAVLINK_MSG_ID_HOME_POSITION), 0, 0, 0, 0, 0, 0))
-                    rx = await ep.recv_match(lambda m: m.get_type() == "HOME_POSITION", args.timeout)
-                    home = (rx.msg.latitude / 1e7, rx.msg.longitude / 1e7, rx.msg.altitude / 1000.0)
+                    try:
+                        rx = await ep.recv_match(lambda m: m.get_type() == "HOME_POSITION", 3.0)
+                        home = (rx.msg.latitude / 1e7, rx.msg.longitude / 1e7, rx.msg.altitude / 1000.0)
+                    except asyncio.TimeoutError:
+                        home = (0.0, 0.0, 0.0)  # ArduPilot keeps its own home whatever item 0 says
                 items, fence = plan_items(args.mission, home, ardupilot=flavour == "ardupilot")
                 await client.upload(items, MISSION)
                 await client.upload(fence, FENCE)
@@ -87,11 +107,12 @@ async def _transfer(args) -> int:
             await asyncio.gather(task, return_exceptions=True)
         return 0
     except MissionTransferError as exc:
+        # a dropped link, or a refusal from an autopilot still booting (ArduPilot answers NO_SPACE
+        # for its first seconds): again, until --timeout
+        args.last_error = str(exc)
+        if dropped or asyncio.get_running_loop().time() < deadline:
+            return None
         print(f"daif-mav mission: {exc}", file=sys.stderr)
-        return 1
-    except asyncio.TimeoutError:
-        print(f"daif-mav mission: the autopilot on {args.connect} did not answer (HOME_POSITION) within "
-              f"{args.timeout:g} s", file=sys.stderr)
         return 1
     finally:
         await ep.close()

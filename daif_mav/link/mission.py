@@ -163,6 +163,8 @@ class MissionClient:
                     if t == "MISSION_ACK":
                         if msg.type == mav.MAV_MISSION_ACCEPTED and (len(sent) == len(items)):
                             return ("done", None)
+                        if msg.type == mav.MAV_MISSION_INVALID_SEQUENCE:
+                            return None  # a repeated item (its request crossed our repeat): go on
                         if msg.type != mav.MAV_MISSION_ACCEPTED:
                             raise MissionTransferError(f"{name} upload refused (MISSION_ACK {msg.type})")
                     return None
@@ -172,8 +174,7 @@ class MissionClient:
                     return
                 msg = item_message(ts, tc, items[seq], mission_type)
                 sent.add(seq)
-                self.send(msg)
-                last[0] = (lambda m=msg: self.send(m))
+                last[0] = (lambda m=msg: self.send(m))  # sent by the next _expect (and repeated)
         finally:
             self._queue = None
 
