@@ -234,6 +234,8 @@ class MissionFlight:
         self.active = self.path is not None
         if not hasattr(path, "state") or not hasattr(fl, "target") or v._position is None:
             return 0.0
+        if cfg.fleet:  # a fleet's paths start where its file or spacing puts them: no approach
+            return 0.0
         k = path.n_axes
         here = v._position[0].copy()
         if k == 2:
