@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 
 import numpy as np
 
@@ -27,7 +26,7 @@ from daif_mav.core.fence import Fence
 from daif_mav.core.mission import (MissionError, MissionItem, MissionProgress, from_items, fence_from_items,
                                    mission_path)
 from daif_mav.core.paths import ApproachedPath
-from daif_mav.link import mavlink as mav
+from daif_mav.link import mavlink as mav, timebase
 from daif_mav.link.mission import FENCE, MISSION, MissionClient, MissionTransferError, is_mission_message
 
 #: a path starting farther than this from the vehicle (m) is approached first
@@ -120,7 +119,7 @@ class MissionFlight:
         autopilot_fence = self._wants_autopilot_fence()
         if not cfg.is_mission and not autopilot_fence:
             return
-        await self._wait_origin(min(ready_by, time.monotonic() + ORIGIN_TIMEOUT_S))
+        await self._wait_origin(min(ready_by, timebase.monotonic() + ORIGIN_TIMEOUT_S))
         origin = self.origin or self.home
         home_alt = self.home[2] if self.home is not None else origin[2]
         self._say(f"local origin {origin[0]:.7f}, {origin[1]:.7f}, {origin[2]:.1f} m AMSL "
@@ -174,8 +173,8 @@ class MissionFlight:
             if self.origin is not None:
                 return True
             if self.home is not None:
-                t_home[0] = t_home[0] or time.monotonic()
-                return time.monotonic() - t_home[0] > 1.0
+                t_home[0] = t_home[0] or timebase.monotonic()
+                return timebase.monotonic() - t_home[0] > 1.0
             return False
 
         from .daemon import CompanionError
@@ -286,7 +285,7 @@ class MissionFlight:
             vel_cmd = base + np.asarray(cmd[:3], dtype=float) * max(self._lag_s, 0.1)
         else:
             vel_cmd = np.asarray(cmd[3:6], dtype=float)
-        lag = fl.profile.lag_s
+        lag = fl.lag_s
         stop, _ = v.predicted_stop(predicted, y, horizon_s, lag, velocity=vel_cmd)
         here, _ = v.predicted_stop(predicted, y, horizon_s, lag, velocity=np.zeros(3))
         ok = fence.allows(here[:2], stop[:2])
@@ -304,8 +303,8 @@ class MissionFlight:
             self._held_since = t_s
             self.fence_stats["holds"] += 1
             where = y[:3]
-            if time.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
-                self._fence_said = time.monotonic()
+            if timebase.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
+                self._fence_said = timebase.monotonic()
                 self._say(f"fence: the predicted stopping point ({stop[0]:.1f}, {stop[1]:.1f}) leaves the fence: "
                           f"holding at N {where[0]:.1f} E {where[1]:.1f} (hold {self.fence_stats['holds']})", "WARN")
                 self._statustext("fence: holding at the boundary")
@@ -343,7 +342,7 @@ class MissionFlight:
         here = y[:k]
         d = float(np.linalg.norm(path.state(join)[:k] - here))
         if d <= APPROACH_MIN_M and join == tau:
-            if time.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
+            if timebase.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
                 self._say("fence: the path is back inside: resuming")
             return
         ap = ApproachedPath(path, here, cfg.approach_speed, PATH_ACCEL_SHARE * cfg.max_accel, at_s=tau,
