@@ -37,6 +37,9 @@ def read(tlog: str):
 
 
 def main() -> int:
+    if len(sys.argv) != 4:
+        print("usage: python tools/compare_tracks.py PLAN first.tlog second.tlog", file=sys.stderr)
+        return 2
     plan, a, b = sys.argv[1:4]
     track_a, origin = read(a)
     track_b, _ = read(b)
