@@ -119,14 +119,17 @@ def test_sigterm_sends_hold_and_leaves_complete_logs(tmp_path):
     assert doc["telemetry_received"] > 50 and doc["setpoints_sent"] > 20
     assert "rms_cross_track_m" in out  # the summary table
     log = mavutil.mavlink_connection(str(tlog))
-    types = []
+    msgs = []
     while (m := log.recv_match()) is not None:
-        types.append(m.get_type())
+        msgs.append(m)
+    types = [m.get_type() for m in msgs]
     assert "LOCAL_POSITION_NED" in types and "SET_POSITION_TARGET_LOCAL_NED" in types
-    # the hold command is in the log after the last setpoint (however much telemetry a busy host
-    # lets in while the companion waits for its answer)
-    last = {t: i for i, t in enumerate(types)}
-    assert "COMMAND_LONG" in last and last["COMMAND_LONG"] > last["SET_POSITION_TARGET_LOCAL_NED"]
+    # the hold command (the last DO_SET_MODE) is in the log, and after it the companion sent no motion: at
+    # most the zero-velocity stream that keeps PX4 in OFFBOARD until Hold takes over
+    holds = [i for i, m in enumerate(msgs) if m.get_type() == "COMMAND_LONG" and m.command == 176]
+    assert holds, "no DO_SET_MODE in the tlog"
+    after = [m for m in msgs[holds[-1]:] if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert all(m.vx == m.vy == m.vz == 0.0 for m in after), after[:3]
 
 
 def _cli_with_path(tmp_path, *argv):

@@ -293,7 +293,6 @@ class Controller:
         """The [p, v] part of a state (an autopilot model's hidden loop states follow it)."""
         return x if self._pv else x[:, :self._pv_width]
 
-
     def _record(self, t_s, y, t_act, belief, prior, predicted, target, error, cmd, fe) -> None:
         it = self.internals
         sat = self.law.saturated
