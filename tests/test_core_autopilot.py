@@ -1,7 +1,6 @@
 """The autopilot as a generative model (daif_mav.core.autopilot): its shaper replica, the exact
 eq. 10 prediction over it, the parameter mapping, and daif+ on it."""
 
-import dataclasses
 import math
 
 import numpy as np

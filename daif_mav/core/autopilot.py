@@ -193,10 +193,9 @@ class AutopilotModel(LTIModel):
             raise ValueError(f"an autopilot model has 2 (north, east) or 3 (NED) axes, got {n_axes}")
         k = int(n_axes)
         self.params, self.n_axes, self.k = params, k, k
-        self.loops = [params.horizontal] * 2 + [params.vertical]
-        self.loops = self.loops[:k]
+        self.loops = ([params.horizontal] * 2 + [params.vertical])[:k]   # one per axis
         self.h_s = 1.0 / params.loop_rate_hz
-        self._groups = [(np.arange(min(2, k)), params.horizontal)] + ([(np.array([2]), params.vertical)] if k == 3 else [])
+        groups = [(np.arange(min(2, k)), params.horizontal)] + ([(np.array([2]), params.vertical)] if k == 3 else [])
         n = N_STATES * k
         A = np.zeros((n, n))
         B = np.zeros((n, k))  # the linear part's matrices against (v_s) only, for LTIModel's checks
@@ -212,19 +211,19 @@ class AutopilotModel(LTIModel):
         self.b = 1.0
         # per group: the axis matrices and their exact ZOH at the loop tick
         self._axis = []
-        for axes, loop in self._groups:
+        for axes, loop in groups:
             Aj, Bj = loop.matrices()
             blk = np.zeros((N_STATES + 2, N_STATES + 2))
             blk[:N_STATES, :N_STATES], blk[:N_STATES, N_STATES:] = Aj, Bj
             e = expm(blk * self.h_s)
             self._axis.append((axes, Aj, e[:N_STATES, :N_STATES], e[:N_STATES, N_STATES:], loop))
         self._free_memo: dict = {}
-        groups = [(int(axes[0]), len(axes)) for axes, *_ in self._axis]
+        kernel_groups = [(int(axes[0]), len(axes)) for axes, *_ in self._axis]
         loops = [loop for *_, loop in self._axis]
         self._kernel = (
             np.stack([self._axis[0 if j < 2 else 1][2] for j in range(k)]),
             np.stack([self._axis[0 if j < 2 else 1][3] for j in range(k)]),
-            np.array(groups, dtype=np.int64),
+            np.array(kernel_groups, dtype=np.int64),
             np.array([lp.kpa_1_s if lp.shaped else 0.0 for lp in loops]),
             np.array([lp.jerk_max_m_s3 or 0.0 for lp in loops]),
             np.array([lp.accel_max_m_s2 for lp in loops]),
