@@ -125,7 +125,7 @@ async def test_loss_20_percent_each_direction():
         await cli.recv_match(lambda m: m.get_type() == "HEARTBEAT", 3)
         for i in range(n_up):
             cli.send(timesync_request(i + 1))
-            if i % 10 == 0:
+            if i % 5 == 0:   # paced: a burst of 10 overflowed the emulator's socket buffer once in CI
                 await asyncio.sleep(0.001)
         got = await collect(cli, 1.0)
         c = emu.counters()
