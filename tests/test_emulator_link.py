@@ -117,6 +117,13 @@ async def test_asymmetric_latency_split_and_speedup_timestamps():
         assert time.monotonic() - t0 < 2
 
 
+async def _offered_up(emu, n: int, timeout_s: float = 2.0) -> None:
+    """Wait (bounded) until the emulator's link has been offered n uplink frames."""
+    deadline = time.monotonic() + timeout_s
+    while emu.counters().get("link.up.offered", 0) < n and time.monotonic() < deadline:
+        await asyncio.sleep(0.002)
+
+
 async def test_loss_20_percent_each_direction():
     """Delivered fraction 0.8 within 4 binomial standard deviations (p(miss) < 1e-4)."""
     n_up = 1500
@@ -125,8 +132,8 @@ async def test_loss_20_percent_each_direction():
         await cli.recv_match(lambda m: m.get_type() == "HEARTBEAT", 3)
         for i in range(n_up):
             cli.send(timesync_request(i + 1))
-            if i % 5 == 0:   # paced: a burst of 10 overflowed the emulator's socket buffer once in CI
-                await asyncio.sleep(0.001)
+            if i % 50 == 49:  # paced by the emulator: the next 50 once it has read these
+                await _offered_up(emu, i + 1)
         got = await collect(cli, 1.0)
         c = emu.counters()
     for d in ("up", "down"):
@@ -135,7 +142,7 @@ async def test_loss_20_percent_each_direction():
         sigma = math.sqrt(0.2 * 0.8 / n)
         assert abs(frac - 0.8) < 4 * sigma, f"{d}: delivered {frac:.3f} of {n}"
         assert c[f"link.{d}.dropped"] + c[f"link.{d}.delivered"] == n
-    assert c["link.up.offered"] >= 1000  # a loaded kernel may drop some of the bursts
+    assert c["link.up.offered"] >= 0.95 * n_up  # loopback under load may still lose a few
     assert c["link.down.offered"] > 2000
     # the client gets what the link delivered (nothing more; loopback may lose a few under load)
     assert 0.8 * c["link.down.delivered"] - 100 <= len(got) <= c["link.down.delivered"]
