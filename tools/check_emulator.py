@@ -27,12 +27,11 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import real_sitl  # noqa: E402  (the SITL launch recipe for a binary you built)
+from daif_mav import real_sitl  # the SITL launch recipe for a binary you built
 
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from daif_mav.link import free_udp_port  # noqa: E402
+from daif_mav.link import free_udp_port
 
 M = mavutil.mavlink
 VEL_MASK = 0x0DC7

@@ -39,10 +39,9 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from real_sitl import arducopter_command, px4_command, px4_lock, reexec_in_private_netns  # noqa: E402
+from daif_mav.real_sitl import arducopter_command, px4_command, px4_lock, reexec_in_private_netns
 
-from daif_mav.link import free_udp_port  # noqa: E402
+from daif_mav.link import free_udp_port
 
 VEL_MASK = 0x0DC7  # velocity only, yaw and yaw rate ignored
 POSITION_TARGET_LOCAL_NED, LOCAL_POSITION_NED = 85, 32

@@ -28,10 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from flight_replay import cross_deviation, read_flight, wind_onset  # noqa: E402
-from gust_floor import shaped_floor  # noqa: E402
+from gust_floor import shaped_floor  # a sibling tool (this script's folder is on sys.path)
+
+from daif_mav.calibration.replay import cross_deviation, read_flight, wind_onset
 
 HELD = "held"   # the autopilot's own response: the path's velocity, no correction
 CALM_S = 6.0    # the calm window: the seconds before the gust (after --settle's 5 s of tracking)
@@ -40,7 +39,7 @@ CALM_S = 6.0    # the calm window: the seconds before the gust (after --settle's
 def fly(autopilot: str, controller: str, latency: float, wind: str | None, turbulence: float | None,
         duration: float, out: Path, extra: list[str]) -> dict:
     ctrl, more = (("ppd", ["--k2", "0"]) if controller == HELD else (controller, []))
-    argv = [sys.executable, str(HERE / "real_sitl.py"), "--autopilot", autopilot, "--controller", ctrl,
+    argv = [sys.executable, "-m", "daif_mav.real_sitl", "--autopilot", autopilot, "--controller", ctrl,
             "--latency", str(latency), "--duration", str(duration), "--out", str(out)]
     if wind:
         argv += ["--wind", wind]
@@ -50,7 +49,7 @@ def fly(autopilot: str, controller: str, latency: float, wind: str | None, turbu
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=duration + 600)
     result_file = out / "result.json"
     if not result_file.is_file():
-        raise RuntimeError(f"{controller}: real_sitl.py wrote no result ({proc.stderr[-400:]})")
+        raise RuntimeError(f"{controller}: daif_mav.real_sitl wrote no result ({proc.stderr[-400:]})")
     return json.loads(result_file.read_text())
 
 

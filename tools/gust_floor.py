@@ -33,15 +33,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from flight_replay import cross_deviation, read_flight, wind_onset  # noqa: E402
+from daif_mav.calibration.replay import cross_deviation, read_flight, wind_onset
 
-from daif_mav.sim.airframes import AIRFRAMES, H_MAX_S, AirframePlant  # noqa: E402
-from daif_mav.sim.wind import Wind, WindStep, wind_from  # noqa: E402
+from daif_mav.sim.airframes import AIRFRAMES, H_MAX_S, AirframePlant
+from daif_mav.sim.wind import Wind, WindStep, wind_from
 
 
 def held_setpoint_deviation(name: str, wind_m_s: float, horizon_s: float, t0_s: float = 1.0) -> np.ndarray:

@@ -109,7 +109,24 @@ def read_log(path: str) -> VelocityData:
 
 # -- tlog ------------------------------------------------------------------------------------------
 
-def read_tlog(path: str) -> VelocityData:
+@dataclass
+class TlogFrames:
+    """What a tlog holds for identification and calibration, each frame with the log's own
+    (this machine's, wall) time of sending or receipt. ``autopilot``: the system id of the
+    first autopilot HEARTBEAT (None without one); the frames listed are those after it (all of
+    them without one)."""
+
+    autopilot: int | None
+    flavour: str | None
+    heartbeats: list      # (wall s, mode name, armed), the autopilot's
+    positions: np.ndarray  # (n, 7) LOCAL_POSITION_NED: time_boot s, wall s received, x, y, vx, vy, source
+    setpoints: np.ndarray  # (m, 6) SET_POSITION_TARGET_LOCAL_NED: wall s sent, vx, vy, type_mask, target, source
+    timesync: list        # (wall s sent, wall s answered, the autopilot's s): the commander's round trips
+
+
+def read_tlog_frames(path: str) -> TlogFrames:
+    """The tlog reader: HEARTBEAT, LOCAL_POSITION_NED, SET_POSITION_TARGET_LOCAL_NED and the
+    TIMESYNC round trips a commander started. A truncated or corrupt record ends the log."""
     from pymavlink import mavutil
 
     try:
@@ -118,8 +135,8 @@ def read_tlog(path: str) -> VelocityData:
         raise LogError(f"--log {path}: {exc.strerror or exc}") from None
     ap_sys = flavour = None
     hb = []        # (unix s, mode name, armed)
-    pos = []       # (stamp s, vx, vy, unix s received)
-    sp = []        # (unix s sent, vx, vy, commander sysid)
+    pos = []       # (stamp s, unix s received, x, y, vx, vy, source)
+    sp = []        # (unix s sent, vx, vy, type_mask, target, source)
     requests = {}  # ts1 of the commander's TIMESYNC requests -> unix s sent
     pairs = []     # (unix sent, unix received, remote s)
     while True:
@@ -136,32 +153,102 @@ def read_tlog(path: str) -> VelocityData:
             if ap_sys is None and m.autopilot != mavutil.mavlink.MAV_AUTOPILOT_INVALID and m.type != mavutil.mavlink.MAV_TYPE_GCS:
                 ap_sys = src
                 flavour = modes.flavour_of(m.autopilot)
+                pos.clear(), sp.clear(), requests.clear(), pairs.clear()   # the frames after it
             if src == ap_sys and m.get_srcComponent() == 1 and flavour is not None:
                 hb.append((ts, modes.mode_name(flavour, m.custom_mode),
                            bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)))
-        elif ap_sys is None:
-            continue
-        elif kind == "LOCAL_POSITION_NED" and src == ap_sys:
-            pos.append((m.time_boot_ms / 1000.0, m.vx, m.vy, ts))
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and m.target_system == ap_sys and src != ap_sys:
-            mask = m.type_mask
-            if (mask & _POS_IGNORED) == _POS_IGNORED and not mask & _VEL_IGNORED and (mask & _ACC_IGNORED) == _ACC_IGNORED:
-                sp.append((ts, m.vx, m.vy, src))
-            else:
-                sp.append((ts, math.nan, math.nan, src))  # not a velocity setpoint: a gap
+        elif kind == "LOCAL_POSITION_NED":
+            pos.append((m.time_boot_ms / 1000.0, ts, m.x, m.y, m.vx, m.vy, src))
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            sp.append((ts, m.vx, m.vy, m.type_mask, m.target_system, src))
         elif kind == "TIMESYNC":
             if m.tc1 == 0 and src != ap_sys:
                 requests[m.ts1] = ts
             elif m.tc1 != 0 and src == ap_sys and m.ts1 in requests:
                 pairs.append((requests.pop(m.ts1), ts, m.tc1 / 1e9))
+    return TlogFrames(ap_sys, flavour, hb, np.array(pos, dtype=float).reshape(-1, 7),
+                      np.array(sp, dtype=float).reshape(-1, 6), pairs)
+
+
+@dataclass
+class AutopilotClock:
+    """The autopilot's clock as a map from this machine's (wall) time: ``t_ap = rate * t +
+    offset``, or, from telemetry with a ``window_s``, per instant by the least delayed sample
+    within that window of it (a SITL under load whose clock rate wanders). The one mapping of the
+    autopilot's clock onto commands: identification (``read_tlog``), the step responses and the
+    flight replays of :mod:`daif_mav.calibration` use it.
+
+    ``one_way_s``: the uplink's delay when the map knows it (TIMESYNC's half round trip, or the
+    link's known latency): a command's arrival at the autopilot is :meth:`arrival`."""
+
+    rate: float = 1.0
+    offset: float = 0.0
+    one_way_s: float | None = None
+    includes: str = "the autopilot only (the link's delay, from the log's TIMESYNC, kept apart)"
+    _recv: np.ndarray | None = None
+    _lag: np.ndarray | None = None
+    _window_s: float | None = None
+
+    @classmethod
+    def from_timesync(cls, pairs) -> "AutopilotClock":
+        """From TIMESYNC round trips (sent, answered, the autopilot's time): the remote time at
+        the round trip's midpoint; the uplink half the median round trip."""
+        A = np.array(pairs, dtype=float)
+        mid, rtt, remote = (A[:, 0] + A[:, 1]) / 2, A[:, 1] - A[:, 0], A[:, 2]
+        rate = _slope(mid, remote)
+        return cls(rate, float(np.median(remote - rate * mid)), rate * float(np.median(rtt)) / 2.0)
+
+    @classmethod
+    def from_telemetry(cls, recv_s, stamp_s, downlink_s: float | None = None,
+                       window_s: float | None = None) -> "AutopilotClock":
+        """From the autopilot's samples (received at ``recv_s``, stamped ``stamp_s``): the lower
+        envelope of their lag (the least delayed sample stands for no delay), plus the link's
+        ``downlink_s`` when it is known (then it is also the uplink's, :attr:`one_way_s`)."""
+        recv_s, stamp_s = np.asarray(recv_s, dtype=float), np.asarray(stamp_s, dtype=float)
+        known = downlink_s is not None
+        includes = ("the autopilot only (the link's known delay kept apart)" if known
+                    else "the autopilot and the link's round trip (no TIMESYNC in the log)")
+        if window_s is not None:
+            return cls(1.0, float(downlink_s or 0.0), downlink_s, includes, recv_s, recv_s - stamp_s, window_s)
+        rate = _slope(recv_s, stamp_s)
+        offset = float(np.max(stamp_s - rate * recv_s)) + rate * float(downlink_s or 0.0)
+        return cls(rate, offset, downlink_s, includes)
+
+    def __call__(self, t_s):
+        """This machine's time(s) on the autopilot's clock."""
+        t_s = np.asarray(t_s, dtype=float)
+        if self._window_s is None:
+            return self.rate * t_s + self.offset
+        out = np.empty(t_s.shape)
+        flat = out.reshape(-1)
+        for k, t in enumerate(t_s.reshape(-1)):
+            near = np.abs(self._recv - t) <= self._window_s
+            flat[k] = t - float(np.min(self._lag[near] if near.any() else self._lag)) + self.offset
+        return out
+
+    def arrival(self, sent_s):
+        """When commands sent at ``sent_s`` reached the autopilot, on its clock (without a known
+        uplink: when they left, on its clock)."""
+        return self(sent_s) + (self.one_way_s or 0.0)
+
+
+def read_tlog(path: str) -> VelocityData:
+    frames = read_tlog_frames(path)
+    ap_sys, flavour = frames.autopilot, frames.flavour
     if ap_sys is None:
         raise LogError(f"--log {path}: no autopilot HEARTBEAT in the log")
-    if not pos:
+    pos = frames.positions[frames.positions[:, 6] == ap_sys]
+    sp = frames.setpoints[(frames.setpoints[:, 4] == ap_sys) & (frames.setpoints[:, 5] != ap_sys)]
+    if not len(pos):
         raise LogError(f"--log {path}: no LOCAL_POSITION_NED from the autopilot (system {ap_sys})")
-    if not sp:
+    if not len(sp):
         raise LogError(f"--log {path}: no SET_POSITION_TARGET_LOCAL_NED sent to the autopilot")
-    P = np.array(pos)
-    S = np.array([s[:3] for s in sp])
+    P = pos[:, [0, 4, 5, 1]]   # (stamp s, vx, vy, unix s received)
+    S = sp[:, :3].copy()
+    mask = sp[:, 3].astype(int)
+    velocity = ((mask & _POS_IGNORED) == _POS_IGNORED) & (mask & _VEL_IGNORED == 0) & ((mask & _ACC_IGNORED) == _ACC_IGNORED)
+    S[~velocity, 1:] = math.nan   # not a velocity setpoint: a gap
+    hb = frames.heartbeats
     want = modes.SETPOINT_MODE.get(flavour or "px4")
     notes = []
     # the setpoints that count: sent while the autopilot was armed in OFFBOARD / GUIDED
@@ -173,27 +260,18 @@ def read_tlog(path: str) -> VelocityData:
         in_mode = (j >= 0) & ok_hb[np.clip(j, 0, None)]
         S[~in_mode, 1:] = math.nan
     # the autopilot's clock against the log's (wall) clock
-    if len(pairs) >= 3:
-        A = np.array(pairs)
-        mid, rtt, remote = (A[:, 0] + A[:, 1]) / 2, A[:, 1] - A[:, 0], A[:, 2]
-        rate = _slope(mid, remote)
-        offset = float(np.median(remote - rate * mid))
-        one_way = rate * float(np.median(rtt)) / 2.0
-        t_cmd = rate * S[:, 0] + offset + one_way
-        includes = "the autopilot only (the link's delay, from the log's TIMESYNC, kept apart)"
+    if len(frames.timesync) >= 3:
+        clock = AutopilotClock.from_timesync(frames.timesync)
     else:
         # telemetry: stamp = remote(received) - downlink; the lower envelope of the lag
-        rate = _slope(P[:, 3], P[:, 0])
-        offset = float(np.max(P[:, 0] - rate * P[:, 3]))
-        one_way = None
-        t_cmd = rate * S[:, 0] + offset
-        includes = "the autopilot and the link's round trip (no TIMESYNC in the log)"
+        clock = AutopilotClock.from_telemetry(P[:, 3], P[:, 0])
         notes.append("no TIMESYNC round trips in the log: the dead time includes the link's delay both ways")
+    t_cmd = clock.arrival(S[:, 0])
     good = np.isfinite(S[:, 1])
     if not good.any():
         raise LogError(f"--log {path}: no velocity setpoints while the autopilot was armed in {want}")
-    data = VelocityData(P[:, 0], P[:, 1:3], t_cmd[good], S[good, 1:3], f"tlog {path}", flavour, one_way,
-                        includes, notes)
+    data = VelocityData(P[:, 0], P[:, 1:3], t_cmd[good], S[good, 1:3], f"tlog {path}", flavour, clock.one_way_s,
+                        clock.includes, notes)
     return data.window(~good)
 
 
