@@ -7,7 +7,10 @@ a wind step across the paper's 45 deg line that comes and goes; the autopilot's 
 its tlog: the gust peak (the cross-track deviation from the wind's onset, the drift before it
 removed: ``tools/gust_floor.py``'s definition), the calm RMS cross-track (the residual to the
 line fitted to the positions before the gust, from 5 s of tracking on) and, from the metrics,
-the RMS along-track of the whole flight. Medians over ``--repeats``; JSON at the end.
+the RMS along-track of the whole flight. Medians over ``--repeats``; JSON at the end. The floor
+is given twice: with no dead time on board (the most generous bound) and with the autopilot's own
+dead time (its model's, the arducopter preset's fitted 0.093 s: the bound the emulator's preset
+floors use).
 
     python tools/gust_flights.py --autopilot ardupilot --latency 0.15 --repeats 3
     python tools/gust_flights.py --autopilot ardupilot --controllers daif+,ppd --wind 6,90,12,5
@@ -32,6 +35,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from flight_replay import cross_deviation, read_flight, wind_onset  # noqa: E402
 from gust_floor import shaped_floor  # noqa: E402
+
+from daif_mav.core.autopilot import autopilot_params  # noqa: E402
 
 HELD = "held"   # the autopilot's own response: the path's velocity, no correction
 CALM_S = 6.0    # the calm window: the seconds before the gust (after --settle's 5 s of tracking)
@@ -117,6 +122,9 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=30.0)
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--jerk", type=float, default=5.0, help="the shaper's jerk limit for the floor (PSC_JERK_XY)")
+    p.add_argument("--dead-time", type=float, default=None,
+                   help="the autopilot's own dead time for the second floor, s (default: its model's, "
+                        "daif_mav.core.autopilot.autopilot_params(AUTOPILOT).dead_time_s)")
     p.add_argument("--out", default=None)
     p.add_argument("companion_args", nargs="*", help="more companion options for every controller (after --)")
     args = p.parse_args(argv)
@@ -142,6 +150,10 @@ def main(argv=None) -> int:
     if gust and rows[HELD]:
         floors = [shaped_floor(r["_held"], args.latency, args.jerk)["floor_m"] for r in rows[HELD] if "_held" in r]
         table["floor_m"] = statistics.median(floors)
+        dead = autopilot_params(args.autopilot).dead_time_s if args.dead_time is None else args.dead_time
+        table["floor_dead_time_s"] = dead
+        table["floor_with_dead_time_m"] = statistics.median(
+            shaped_floor(r["_held"], args.latency, args.jerk, dead)["floor_m"] for r in rows[HELD] if "_held" in r)
     print("| controller | gust peak (m) | calm RMS cross (m) | calm RMS along (m) | RMS cross (m) | RMS along (m) |")
     print("|---|---|---|---|---|---|")
     fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
@@ -150,7 +162,12 @@ def main(argv=None) -> int:
         print(f"| {c} | {fmt(r['gust_peak_m'])} | {fmt(r['calm_rms_cross_m'])} | {fmt(r['calm_rms_along_m'])} "
               f"| {fmt(r['rms_cross_track_m'])} | {fmt(r['rms_along_track_m'])} |")
     if "floor_m" in table:
-        print(f"floor through the shaper: {table['floor_m']:.4f} m")
+        print(f"floor through the shaper: {table['floor_m']:.4f} m with no dead time on board, "
+              f"{table['floor_with_dead_time_m']:.4f} m with the autopilot's {table['floor_dead_time_s']:.3f} s")
+        for c in names:
+            if c != HELD and table[c]["gust_peak_m"] is not None:
+                print(f"  {c}: {table[c]['gust_peak_m'] / table['floor_m']:.2f} x the first, "
+                      f"{table[c]['gust_peak_m'] / table['floor_with_dead_time_m']:.2f} x the second")
     print(json.dumps({"autopilot": args.autopilot, "latency_s": args.latency, "wind": args.wind,
                       "turbulence": args.turbulence, "repeats": args.repeats, "table": table}))
     return 0

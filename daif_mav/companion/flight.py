@@ -47,7 +47,7 @@ class Profile:
     #: with the gains below; None: dead time + lag for every controller
     autopilot: AutopilotParams | None = None
     autopilot_k1: float = 0.0     # the autopilot's own integral takes out steady errors
-    autopilot_k2: float = 1.6
+    autopilot_k2: float = 2.0     # chosen on real ArduCopter SITL gust flights (docs: tools/gust_flights.py)
     autopilot_disturbance_rw: float = AUTOPILOT_DISTURBANCE_RW
 
     def model(self) -> AxisModel:
