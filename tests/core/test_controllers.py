@@ -1,14 +1,9 @@
-"""The controllers as behaviour (issue 12, mutation round 2): the PI law's closed forms, clamp
-and anti-windup per row; each controller's first and second steps against closed forms; reset;
-the one-flight vs batch shapes of commands and internals; and the validation messages.
-
-The controllers as behaviour (issue 12, mutation round 3): a long flight keeps a bounded
-command history; the saturation flags of a batch are a boolean row mask; measurements given as
-integers fly and are recorded as the floats they are.
-
-Behaviour of D-AIF's two flows, checked step by step against their closed forms (issue 12's
-surviving mutants: `u = a_bar` in place of eq. 15's control flow, and a belief without eq. 10's
-prior, both left every earlier test green)."""
+"""The controllers (daif_mav.core.controllers) as behaviour: the PI law's closed forms, clamp and
+anti-windup per row; each controller's first and second steps against closed forms; D-AIF's two
+flows step by step against theirs (eq. 15's control flow towards its prior mean, eq. 10's prior in
+the belief); reset; the one-flight vs batch shapes of commands and internals; a long flight's
+bounded command history; a batch's saturation flags as a row mask; integer measurements; and the
+validation messages. (That a batch row is the row flown alone: test_batch_equivalence.py.)"""
 
 from __future__ import annotations
 

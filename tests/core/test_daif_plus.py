@@ -1,17 +1,15 @@
-"""daif+: the disturbance as a hidden cause (inference, prediction, free energy, targets).
+"""daif+ (daif_mav.core.daif_plus): the disturbance as a hidden cause.
 
-daif+ as behaviour (issue 12, mutation round 3): each step against the generative model written
-out independently: the joint (x, d) belief is the minimum of F(x, d) (solved as a linear system
-here) or its exact flow step (scipy's expm), the prediction adds the hidden cause's response in
-closed form, the control prior cancels it inside the clamp, the VFE is its three Gaussian terms,
-the precisions adapt as their EWMA rules say, and the disturbance stays within what the command
-limit can cancel.
-
-daif+ as behaviour, second pass (issue 12, mutation round 4): the exact flow step wherever
-Gershgorin's bound on its rate is loose (so that only the exact eigenvalues tell a slow flow from a
-converged one), rows on their own clocks and position-only rows as the rows alone, learned
-precisions that stop at their upper bound, the delay bank's hysteresis, warm-up, lagged plant and
-batch rows, and the explained gate's significance floor and calm-wander EWMA."""
+Inference, prediction, free energy and the issue's targets in the paper scenario; then each step
+against the generative model written out independently: the joint (x, d) belief is the minimum
+of F(x, d) (solved as a linear system here) or its exact flow step (scipy's expm, also wherever
+Gershgorin's bound on its rate is loose, so that only the exact eigenvalues tell a slow flow from
+a converged one), the prediction adds the hidden cause's response in closed form, the control
+prior cancels it inside the clamp, the VFE is its three Gaussian terms, the precisions adapt as
+their EWMA rules say and stop at their bound, and the disturbance stays within what the command
+limit can cancel; the delay bank (hypotheses, scoring, hysteresis, warm-up, per-row lags); the
+explained gate (significance floor, sign flips, calm-wander EWMA); and the refusals. (That a
+batch row is the row flown alone: test_batch_equivalence.py.)"""
 
 from __future__ import annotations
 

@@ -1,14 +1,10 @@
-"""Free-energy gradients against finite differences; exact flows; eq. 16's target independence.
-
-Free energy (daif_mav/core/free_energy.py) against independent evaluations: each VFE term
-against the Gaussian log-density written out on its covariance matrix, the exact belief and control steps against the matrix
+"""Free energy (daif_mav.core.free_energy): gradients against finite differences; eq. 16's target
+independence; each VFE term against the Gaussian log-density written out on its covariance
+matrix (one flight's 1-D vectors too); the exact belief and control steps against the matrix
 exponential of their linear flows and against many small Euler steps, for every structure of
-P = Pi_mu + C^T Pi_o C the flow distinguishes (uniform diagonal, diagonal, full), and every bad
-input against its error message (tools/mutation.py's survivors).
-
-Free energy, round 5 of tools/mutation.py: the belief and control flows of a batch on its own
-clocks against each row's closed form, and one flight's free energy (1-D vectors) against the
-Gaussian terms written out."""
+P = Pi_mu + C^T Pi_o C the flow distinguishes (uniform diagonal, diagonal, full), and for a
+batch on its own clocks against each row's closed form; and every bad input against its error
+message."""
 
 from __future__ import annotations
 

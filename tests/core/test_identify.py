@@ -1,16 +1,10 @@
 """The velocity-loop fit (daif_mav.core.identify): closed forms, recovery from seeded synthetic
-data, and refusals of data that do not support a fit.
-
-The velocity-loop fit as behaviour (issue 12, mutation round 4): noise-free data are fit exactly
-and wherever the clock starts, the residuals' colour is their pooled lag-1 autocorrelation and sets
-the effective sample count, the model is read at the measurement times by linear interpolation, the
-excitation's schedule is the documented one and bad arguments are refused, and the summary is
-plain numbers.
-
-The velocity-loop fit as behaviour, continued (issue 12, mutation round 5): the excitation kept
-after the disturbed seconds, R^2 and NRMSE as the residuals' share of each axis' variance, the
-dead time between the profile's grid points, one axis and small setpoints, and a log in which nothing
-moves."""
+data, and refusals of data that do not support a fit; noise-free data fit exactly wherever the
+clock starts; the residuals' colour (their pooled lag-1 autocorrelation) and the effective
+sample count it sets; the model read at the measurement times by linear interpolation; the
+excitation's documented schedule and what is kept after disturbed seconds; R^2 and NRMSE as the
+residuals' share of each axis' variance; the dead time between the profile's grid points; one
+axis, small setpoints, a log in which nothing moves; and a summary of plain numbers."""
 
 from __future__ import annotations
 

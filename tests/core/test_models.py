@@ -1,13 +1,9 @@
-"""Discretisation and the phi1/phi2 terms against scipy and numeric integration.
-
-Models (daif_mav/core/models.py) checked against independent evaluations: the closed-form
-ZOH gains against high-precision arithmetic on both sides of the small-lam*dt series branch, the
-generic expm path against the per-axis closed forms and numerical integration, phi2 against
-quadrature, and every bad input against its error message (tools/mutation.py's survivors).
-
-Models, round 5 of tools/mutation.py: a batch whose rows run on their own clocks gets, row by
-row, the bits one flight gets (the per-row closed forms take the branch each row's own lam*dt
-selects), and the generic LTI model steps a batch row by row as it steps one state."""
+"""Models (daif_mav.core.models): discretisation and the phi1/phi2 terms against scipy and numeric
+integration; the closed-form ZOH gains against high-precision arithmetic on both sides of the
+small-lam*dt series branch (per row of a batch on its own clocks too: each row takes the branch its
+own lam*dt selects, with the bits one flight gets); the generic expm path against the per-axis
+closed forms, and stepping a batch row by row; phi2 against quadrature; and every bad input
+against its error message."""
 
 from __future__ import annotations
 

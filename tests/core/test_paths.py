@@ -1,9 +1,6 @@
-"""Paths (daif_mav/core/paths.py): where the target is and how far off the path a point is,
-against hand-computed geometry (tools/mutation.py's survivors).
-
-Paths, round 5 of tools/mutation.py: cross-track against brute-force geometry on lines and
-polylines that are neither axis-aligned nor through the origin, a vertical leg of a 3-D path,
-and the float-for-one-point contract."""
+"""Paths (daif_mav.core.paths): where the target is and how far off the path a point is, against
+hand-computed geometry and brute force on lines and polylines that are neither axis-aligned nor
+through the origin, a vertical leg of a 3-D path, and the float-for-one-point contract."""
 
 from __future__ import annotations
 

@@ -1,14 +1,10 @@
-"""Eq. 10: the predictor equals the true future state of a noise-free LTI plant.
-
-The command buffer and eq. 10's predictor as behaviour (issue 12, mutation round 2): an
-independent list-based reference of what acts when (overtaking included), bit-for-bit batch rows
-against rows alone, the one-flight vs batch shapes, history pruning and the error messages.
-
-The command buffer's lookups as behaviour (issue 12, mutation round 3): every lookup of a batch,
-whatever the rows' clocks and the order of the questions, answers what a plain list says acts then
-(exact activation instants included); a too-old time raises rather than reading another row's
-history; a full buffer that is pruned right after an overtaking command still ends every window
-with the newest command."""
+"""The command buffer and eq. 10's predictor (daif_mav.core.predictor): the prediction equals the
+true future state of a noise-free LTI plant; an independent list-based reference of what acts
+when (overtaking included), which every lookup of a batch answers whatever the rows' clocks and
+the order of the questions (exact activation instants included); a batch's predictor rows bit
+for bit against rows alone and the reference; the one-flight vs batch shapes; a too-old time
+raises rather than reading another row's history; pruning, also right after an overtaking
+command, still ends every window with the newest command; and the error messages."""
 
 from __future__ import annotations
 

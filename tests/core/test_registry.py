@@ -1,5 +1,5 @@
-"""The controller registry (daif_mav/core/registry.py): one name, one class, the config passed
-on, and an unknown name answered with the choices (tools/mutation.py's survivors)."""
+"""The controller registry (daif_mav.core.registry): one name, one class, the config passed on,
+and an unknown name answered with the choices."""
 
 from __future__ import annotations
 
