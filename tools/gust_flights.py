@@ -34,8 +34,7 @@ import numpy as np
 from gust_floor import shaped_floor  # a sibling tool (this script's folder is on sys.path)
 
 from daif_mav.calibration.replay import cross_deviation, read_flight, wind_onset
-
-from daif_mav.core.autopilot import autopilot_params  # noqa: E402
+from daif_mav.core.autopilot import autopilot_params
 
 HELD = "held"   # the autopilot's own response: the path's velocity, no correction
 CALM_S = 6.0    # the calm window: the seconds before the gust (after --settle's 5 s of tracking)
