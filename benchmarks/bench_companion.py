@@ -24,8 +24,8 @@ more on a loaded machine) is counted in the sender's "datagram sent", and with o
 waiting the sender may get the core back only milliseconds later, though the datagram was
 delivered at once. An autopilot is another processor; the companion's loop ends at its sendto.
 
-    python tools/bench_companion.py               # table + JSON line
-    python tools/bench_companion.py --json        # JSON only
+    python benchmarks/bench_companion.py               # table + JSON line
+    python benchmarks/bench_companion.py --json        # JSON only
 """
 
 from __future__ import annotations

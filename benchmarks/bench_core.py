@@ -5,10 +5,10 @@ stepping a fleet's vehicles as one batch would save: B vehicles' samples (each o
 clock: per-row times) stepped by one controller of batch B, against B controllers of batch 1
 stepped one after another (what the fleet companion does), per vehicle-sample.
 
-    python tools/bench_core.py            # table
-    python tools/bench_core.py --json     # JSON on stdout
-    python tools/bench_core.py --no-paper --fleet 1,4,16,50
-    python tools/bench_core.py --no-paper --idle-ms 0,1,10   # the step after the CPU idled
+    python benchmarks/bench_core.py            # table
+    python benchmarks/bench_core.py --json     # JSON on stdout
+    python benchmarks/bench_core.py --no-paper --fleet 1,4,16,50
+    python benchmarks/bench_core.py --no-paper --idle-ms 0,1,10   # the step after the CPU idled
 
 ``--idle-ms``: the D-AIF step's median when each step follows an idle gap (a sleep) of that
 many ms, as in a companion at 1000 / 100 Hz telemetry: what the machine charges for cold caches

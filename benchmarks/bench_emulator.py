@@ -18,8 +18,8 @@
    second it produced, which is what it needs when the machine starves it) and its late
    main-loop ticks.
 
-    python tools/bench_emulator.py [--cpu-s 10] [--flight-s 30] [--json]
-    python tools/bench_emulator.py --fleet 1,10,50,100 [--fleet-s 10] [--json]
+    python benchmarks/bench_emulator.py [--cpu-s 10] [--flight-s 30] [--json]
+    python benchmarks/bench_emulator.py --fleet 1,10,50,100 [--fleet-s 10] [--json]
 """
 
 from __future__ import annotations

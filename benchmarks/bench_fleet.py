@@ -9,7 +9,7 @@ any vehicle), frames lost (gaps in the autopilots' MAVLink sequence numbers: on 
 datagrams the companion's socket dropped because it fell behind), the worst median predictor
 horizon (it grows when samples wait in the socket: the loop latency starts at the read), and
 whether every vehicle took off and tracked within the single-vehicle bound (RMS cross-track
-< 0.35 m after 5 s of settling, tests/test_companion_sitl.py). "keeps up": p99 <= 5 ms and
+< 0.35 m after 5 s of settling, tests/integration/test_sitl_flights.py). "keeps up": p99 <= 5 ms and
 >= 0.99 setpoints per sample for every vehicle (the issue's bar), every vehicle heard, and at
 most 1 % of the autopilots' frames lost.
 
@@ -19,8 +19,8 @@ Emulator: ``daif-mav sim --vehicles N`` (one process) when the installed emulato
 ``shared`` (every vehicle on one companion port, as behind a MAVLink router) or ``per-port``
 (one companion port per vehicle).
 
-    python tools/bench_fleet.py --vehicles 1,10,50,100          # table + JSON line
-    python tools/bench_fleet.py --vehicles 10 --faults          # fault isolation (in-process emulators)
+    python benchmarks/bench_fleet.py --vehicles 1,10,50,100          # table + JSON line
+    python benchmarks/bench_fleet.py --vehicles 10 --faults          # fault isolation (in-process emulators)
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def start_emulators(n: int, ports: list[int], args, mode: str) -> list[subproces
                                    "--seed", str(k), "--home", grid_home(k), "--connect",
                                    f"udpout:127.0.0.1:{ports[k % len(ports)]}", *common],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(n)]
-    if args.receivers == "batch":  # see tools/bench_companion.py: a woken receiver must not preempt the sender
+    if args.receivers == "batch":  # see benchmarks/bench_companion.py: a woken receiver must not preempt the sender
         for p in procs:
             os.sched_setscheduler(p.pid, os.SCHED_BATCH, os.sched_param(0))
     return procs
@@ -272,7 +272,7 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=1, help="companion --workers K (as a process; default 1: in this process)")
     p.add_argument("--receivers", default="normal", choices=("normal", "batch"),
                    help="emulator scheduling: normal (default: on a loaded machine SCHED_BATCH starves a "
-                        "50-vehicle emulator) or batch (as tools/bench_companion.py)")
+                        "50-vehicle emulator) or batch (as benchmarks/bench_companion.py)")
     p.add_argument("--faults", action="store_true", help="fault isolation instead (first --vehicles size)")
     p.add_argument("--speedup", type=float, default=1.0, help="--faults: emulator speedup (default 1)")
     p.add_argument("--json", action="store_true", help="JSON only")

@@ -1,7 +1,7 @@
 """Benchmark of `daif-mav sweep`'s engine: runs/s of the 30 s paper scenario, serial vs parallel.
 
-    python tools/bench_sweep.py                 # 1000 runs: daif, daif+ x 5 delays x 100 seeds
-    python tools/bench_sweep.py --runs 200 --json
+    python benchmarks/bench_sweep.py                 # 1000 runs: daif, daif+ x 5 delays x 100 seeds
+    python benchmarks/bench_sweep.py --runs 200 --json
 
 The issue's target: 1,000 runs in <= 60 s on this 2-core machine (the parallel figure).
 """

@@ -17,9 +17,9 @@ adds the record's construction. Measured per step:
   worker thread holding the GIL would show);
 * ``enqueue``: the ``log_step`` call alone.
 
-    python tools/bench_viz.py                 # table
-    python tools/bench_viz.py --json          # JSON on stdout
-    python tools/bench_viz.py --duration 30 --serve   # 30 s per mode, web viewer too
+    python benchmarks/bench_viz.py                 # table
+    python benchmarks/bench_viz.py --json          # JSON on stdout
+    python benchmarks/bench_viz.py --duration 30 --serve   # 30 s per mode, web viewer too
 """
 
 from __future__ import annotations

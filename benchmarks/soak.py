@@ -1,7 +1,7 @@
 """Soak: a long SITL flight on a lossy, jittery link; memory, loop latency, setpoint accounting.
 
-    python tools/soak.py                       # 600 simulated s at speedup 10 (~65 s wall)
-    python tools/soak.py --minutes 2 --json    # shorter, JSON on stdout
+    python benchmarks/soak.py                       # 600 simulated s at speedup 10 (~65 s wall)
+    python benchmarks/soak.py --minutes 2 --json    # shorter, JSON on stdout
 
 Figures: RSS of the process at the start of tracking, after the first simulated minute and at
 the end; the companion's loop latency (telemetry arrival -> setpoint sent) in the first vs the

@@ -376,7 +376,7 @@ def trim(plant: AirframePlant, velocity) -> None:
 _register(Airframe(
     "arducopter", "ardupilot",
     "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED, fitted "
-    "(tools/fit_airframe.py --replay) to what tools/step_response.py --wind 6,135 measured on it "
+    "(python -m daif_mav.calibration.fit --replay) to what python -m daif_mav.calibration.steps --wind 6,135 measured on it "
     "and to six companion flights through its 6 m/s side step at 150 ms each way (ppd, daif+ and "
     "variants), their setpoints replayed at the autopilot: RMS residual 0.037 m/s on the velocity "
     "steps (SITL 1 m/s steps: 5 % at 0.22 s, 63 % at 0.72 s, 10-90 % in 0.93 s, no overshoot), "
@@ -396,8 +396,8 @@ _register(Airframe(
 
 _register(Airframe(
     "px4-sih", "px4",
-    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD, fitted (tools/fit_airframe.py) to what "
-    "tools/step_response.py --wind 6,135 measured on it: loop gains, attitude lag and drag to its "
+    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD, fitted (python -m daif_mav.calibration.fit) to what "
+    "python -m daif_mav.calibration.steps --wind 6,135 measured on it: loop gains, attitude lag and drag to its "
     "response to a 6 m/s wind step at zero velocity (RMS residual 0.054 m/s over the 8 s up to an "
     "estimate jump; SITL: 2.07 m/s peak ground speed at 0.97 s, still drifting 0.5 m/s after 8 s), "
     "which land on PX4's default gains (MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4) and SIH's drag "

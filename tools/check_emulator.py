@@ -11,7 +11,7 @@ Probes: SYS_STATUS sensor bits; MISSION_REQUEST_LIST; REQUEST_DATA_STREAM (posit
 10 Hz); MAVFTP's first request; armed in GUIDED/OFFBOARD on the ground with horizontal (and, on
 Copter, climb) velocity setpoints for 4 s; a MAVProxy `velocity` setpoint (force bit set,
 accelerations ignored) in the air; RTL to the ground: the modes seen until disarmed. SITLs run in a
-private network namespace (see tools/real_sitl.py).
+private network namespace (see daif_mav/real_sitl.py).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ acted, for how long, and a JSON summary:
     DAIF_PX4=.../build/px4_sitl_default python tools/check_reorder.py --autopilot px4
     python tools/check_reorder.py --autopilot emulator-px4      # or emulator-ardupilot
 
-Like tools/real_sitl.py (whose SITL launchers it uses) it re-executes itself under `unshare -n`
+Like daif_mav/real_sitl.py (whose SITL launchers it uses) it re-executes itself under `unshare -n`
 so that SITL never listens on a real network.
 """
 

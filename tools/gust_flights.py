@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Gust flights on a real SITL, every controller back to back, and their figures side by side.
 
-Each flight is ``tools/real_sitl.py`` (cold boot, the companion through ``daif-mav proxy``) with
+Each flight is ``python -m daif_mav.real_sitl`` (cold boot, the companion through ``daif-mav proxy``) with
 a wind step across the paper's 45 deg line that comes and goes; the autopilot's own held setpoint
 (``ppd --k2 0``: the path's velocity only) is flown among them for the floor. Per flight, from
 its tlog: the gust peak (the cross-track deviation from the wind's onset, the drift before it
@@ -16,7 +16,7 @@ floors use).
     python tools/gust_flights.py --autopilot ardupilot --controllers daif+,ppd --wind 6,90,12,5
     python tools/gust_flights.py --autopilot ardupilot --turbulence 2 --wind 4,90,0 --duration 60
 
-Needs DAIF_ARDUCOPTER / DAIF_PX4 (see tools/real_sitl.py).
+Needs DAIF_ARDUCOPTER / DAIF_PX4 (see daif_mav/real_sitl.py).
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ at least max_t (|e(t)| - J (t - t_c)^3 / 6), under generous assumptions: the gus
 first sample that shows it, no computing time, no dead time on board, and the autopilot's loops
 following the shaped target exactly (superposition on a linear loop).
 
-    python tools/real_sitl.py --autopilot ardupilot --controller ppd --wind 6,135,8 --out held -- --k2 0
+    python -m daif_mav.real_sitl --autopilot ardupilot --controller ppd --wind 6,135,8 --out held -- --k2 0
     python tools/gust_floor.py --tlog held/flight.tlog --latency 0.15 --jerk 5
 """
 

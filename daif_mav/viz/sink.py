@@ -14,7 +14,7 @@ Threading model:
 
 The default batch of 0.5 s keeps the writer's CPU low and its wake-ups rare: with the
 dashboard on, a 100 Hz companion's loop-latency p99 stayed within 20% of it off (measured
-side by side with tools/bench_companion.py --viz: 0.73 vs 0.77 ms; with 0.2 s batches 0.95 vs
+side by side with benchmarks/bench_companion.py --viz: 0.73 vs 0.77 ms; with 0.2 s batches 0.95 vs
 0.77 ms). The live viewer lags by about half a second.
 
 ``flush()`` waits until everything enqueued so far is in rerun; ``close()`` flushes, ends the

@@ -189,7 +189,7 @@ def register(subparsers) -> None:
                "second-order velocity loops with jerk, acceleration and tilt-rate limits, drag and "
                "unequal axes (sim.airframes): " + "; ".join(
                    f"{n} ({af.autopilot}, {af.dead_time_s:g} s dead time)" for n, af in AIRFRAMES.items())
-               + "; tools/step_response.py measures their step responses.")
+               + "; python -m daif_mav.calibration.steps measures their step responses.")
     a = p.add_argument
     a("--connect", default="udpout:127.0.0.1:14540",
       help="where to talk MAVLink: udpout:HOST:PORT (default, like PX4 SITL's offboard link), "

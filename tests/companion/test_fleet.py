@@ -69,7 +69,7 @@ def test_every_vehicle_flies_its_own_flight_and_gets_its_own_setpoints(wiring, n
 
 
 def test_fault_isolation_one_link_dark_one_reboot_one_takeover():
-    """The smaller version of tools/bench_fleet.py --faults: 4 vehicles, faults on 1-3; the
+    """The smaller version of benchmarks/bench_fleet.py --faults: 4 vehicles, faults on 1-3; the
     fourth flies on as in the clean run (its RMS within 25 % here: two short runs on a loaded
     CI machine; the tool measures the 10 % of the issue on 10 vehicles)."""
     r = lockstep.run(asyncio.wait_for(fault_isolation(4, duration_s=14.0, speedup=2.0), 110))
