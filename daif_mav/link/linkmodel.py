@@ -7,12 +7,14 @@ import collections
 import heapq
 import itertools
 import logging
+import math
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from . import timebase
+from .trace import DelayTrace
 
 
 #: Timers are set this much (wall s) before an item is due: epoll wakes up to 1 ms late (it
@@ -60,6 +62,10 @@ class LinkParams:
     jitter_s: float = 0.0
     loss_up: float = 0.0
     loss_down: float = 0.0
+    #: recorded delay per direction (:class:`daif_mav.link.trace.DelayTrace`): replaces the
+    #: latency (jitter and loss still add)
+    trace_up: DelayTrace | None = None
+    trace_down: DelayTrace | None = None
 
     def validate(self) -> None:
         for name in ("latency_up_s", "latency_down_s", "jitter_s"):
@@ -131,14 +137,18 @@ class LinkDirection:
     schedules delivery at ``t_send + delay`` on a :class:`DeliveryQueue` (its own, or
     ``queue`` shared with other directions; ties keep sending order, so order is kept unless
     jitter reorders). ``outages``: (start_s, end_s) windows in which everything offered is
-    dropped (a dead link; counted ``link.<name>.outage``).
+    dropped (a dead link; counted ``link.<name>.outage``). ``trace``: a recorded delay replayed
+    instead of ``latency_s`` (:mod:`daif_mav.link.trace`; its loss bursts counted
+    ``link.<name>.trace_lost``; first-in first-out unless the trace allows reordering).
     """
 
     def __init__(self, name: str, latency_s: float, jitter_s: float, loss: float,
                  rng: np.random.Generator, clock: SimClock,
                  deliver: Callable[[object, float], None], counters: collections.Counter,
-                 queue: DeliveryQueue | None = None):
+                 queue: DeliveryQueue | None = None, trace: DelayTrace | None = None):
         self.name = name
+        self.trace = trace
+        self._last_t_deliver = -math.inf   # a FIFO trace's previous delivery
         self.latency_s, self.jitter_s, self.loss = latency_s, jitter_s, loss
         self.rng, self.clock, self.deliver, self.counters = rng, clock, deliver, counters
         self.outages: list[tuple[float, float]] = []
@@ -159,10 +169,18 @@ class LinkDirection:
         if self.loss > 0 and self.rng.random() < self.loss:
             c[dropped] += 1
             return
-        delay = self.latency_s
+        trace = self.trace
+        if trace is not None and trace.lost_at(t_send):
+            c[f"link.{self.name}.trace_lost"] += 1
+            return
+        delay = self.latency_s if trace is None else trace.delay_at(t_send)
         if self.jitter_s > 0:
             delay = max(0.0, delay + self.rng.uniform(-self.jitter_s, self.jitter_s))
         t_deliver = t_send + delay
+        if trace is not None and trace.fifo:   # a queue: never before the frame sent before it
+            t_deliver = max(t_deliver, self._last_t_deliver)
+            self._last_t_deliver = t_deliver
+            delay = t_deliver - t_send
         if delay == 0.0 and not self._in_flight:
             self._deliver(item, t_deliver)
             return

@@ -26,6 +26,7 @@ import numpy as np
 from .connection import parse_connection
 from .endpoint import open_endpoint
 from .linkmodel import LinkDirection, LinkParams, SimClock
+from .trace import bundled_traces, load_trace
 
 
 def _number(opt: str, value, lo: float, hi: float) -> float:
@@ -49,6 +50,16 @@ def add_link_arguments(p: argparse.ArgumentParser, up: str = "client->autopilot"
     a("--loss", default="0", help="loss probability per message, each direction (0..1)")
     a("--loss-up", default=None, help=f"{up} loss (overrides --loss)")
     a("--loss-down", default=None, help=f"{down} loss (overrides --loss)")
+    names = ", ".join(bundled_traces())
+    a("--trace", default=None, metavar="FILE|NAME",
+      help=f"recorded delay both ways instead of --latency: a CSV of t_s and delay_s (one-way) or rtt_s "
+           f"(halved each way), optional lost column; or a bundled trace: {names}")
+    a("--trace-up", default=None, metavar="FILE|NAME", help=f"{up} recorded delay (overrides --trace)")
+    a("--trace-down", default=None, metavar="FILE|NAME", help=f"{down} recorded delay (overrides --trace)")
+    a("--trace-stretch", default="1", help="play the traces K times slower (default 1)")
+    a("--trace-once", action="store_true", help="hold a trace's last delay instead of looping it")
+    a("--trace-reorder", action="store_true",
+      help="let a trace's delays reorder frames (default: first-in first-out, as a path's queue)")
 
 
 def link_params_from_args(args) -> LinkParams:
@@ -59,11 +70,31 @@ def link_params_from_args(args) -> LinkParams:
     def pick(opt, value, default, hi):
         return _number(opt, value, 0, hi) if value is not None else default
 
+    stretch = _number("--trace-stretch", getattr(args, "trace_stretch", "1"), 0.01, 100)
+
+    def trace(spec):
+        if spec is None:
+            return None
+        return load_trace(spec, loop=not getattr(args, "trace_once", False), stretch=stretch,
+                          fifo=not getattr(args, "trace_reorder", False))
+
+    both = getattr(args, "trace", None)
+    up_spec, down_spec = getattr(args, "trace_up", None) or both, getattr(args, "trace_down", None) or both
     return LinkParams(latency_up_s=pick("--latency-up", args.latency_up, lat, 60),
                       latency_down_s=pick("--latency-down", args.latency_down, lat, 60),
                       jitter_s=_number("--jitter", args.jitter, 0, 60),
                       loss_up=pick("--loss-up", args.loss_up, loss, 1),
-                      loss_down=pick("--loss-down", args.loss_down, loss, 1))
+                      loss_down=pick("--loss-down", args.loss_down, loss, 1),
+                      trace_up=trace(up_spec), trace_down=trace(down_spec))
+
+
+def describe_delay(latency_s: float, trace) -> str:
+    """One direction's delay for a start-up line: the latency, or the trace and its figures."""
+    if trace is None:
+        return f"{latency_s:g} s"
+    f = trace.summary()
+    return (f"trace {f['trace']} ({f['min_s']:.3f}-{f['max_s']:.3f} s, median {f['median_s']:.3f}, "
+            f"{'looped' if trace.loop else 'once'} every {f['span_s']:g} s)")
 
 
 @dataclass
@@ -89,9 +120,10 @@ class Proxy:
         rng_up, rng_down = (np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(2))
         # the far side's send_bytes is looked up at delivery: both endpoints exist by then
         up = LinkDirection("up", link.latency_up_s, link.jitter_s, link.loss_up, rng_up, clock,
-                           lambda frame, t: self.b.send_bytes(frame), self.counters)
+                           lambda frame, t: self.b.send_bytes(frame), self.counters, trace=link.trace_up)
         down = LinkDirection("down", link.latency_down_s, link.jitter_s, link.loss_down, rng_down,
-                             clock, lambda frame, t: self.a.send_bytes(frame), self.counters)
+                             clock, lambda frame, t: self.a.send_bytes(frame), self.counters,
+                             trace=link.trace_down)
         self._directions = (up, down)
         self.a = await open_endpoint(parse_connection(cfg.a),
                                      on_message=lambda rx: up.offer(rx.msg.get_msgbuf(), clock.from_mono_ns(rx.rx_ns)))
@@ -117,8 +149,8 @@ async def _serve(proxy: Proxy, duration_s: float | None) -> None:
     await proxy.start()
     L = proxy.config.link
     print(f"daif-mav proxy: {proxy.config.a} (bound {proxy.a.local_address}) <-> {proxy.config.b}; "
-          f"up {L.latency_up_s:g} s, down {L.latency_down_s:g} s, jitter {L.jitter_s:g} s, "
-          f"loss {L.loss_up:g}/{L.loss_down:g}", file=sys.stderr, flush=True)
+          f"up {describe_delay(L.latency_up_s, L.trace_up)}, down {describe_delay(L.latency_down_s, L.trace_down)}, "
+          f"jitter {L.jitter_s:g} s, loss {L.loss_up:g}/{L.loss_down:g}", file=sys.stderr, flush=True)
     try:
         await asyncio.wait_for(stop.wait(), duration_s)
     except asyncio.TimeoutError:

@@ -17,11 +17,12 @@ from daif_mav.sim.wind import INTENSITY_W20_KT, Gust, Turbulence, Wind, WindStep
 
 from .autopilot import Home
 from .emulator import FAULT_KINDS, REBOOT_DOWN_S, WIRINGS, Emulator, EmulatorConfig, Fault, instance_connection
-from daif_mav.link.proxy import add_link_arguments, link_params_from_args
+from daif_mav.link.proxy import add_link_arguments, describe_delay, link_params_from_args
 from .vehicle import PLANT_KINDS
 
 #: the link options that may give one value per vehicle (comma-separated)
-LINK_OPTIONS = ("latency", "latency_up", "latency_down", "jitter", "loss", "loss_up", "loss_down")
+LINK_OPTIONS = ("latency", "latency_up", "latency_down", "jitter", "loss", "loss_up", "loss_down",
+                "trace", "trace_up", "trace_down")
 
 
 def _usage_error(msg: str) -> Exception:
@@ -103,7 +104,9 @@ def _per_vehicle_links(args, n: int) -> list:
         lists[name] = parts
     links = []
     for i in range(n):
-        one = argparse.Namespace(**{k: v[i if len(v) > 1 else 0] for k, v in lists.items()})
+        one = argparse.Namespace(**{k: v[i if len(v) > 1 else 0] for k, v in lists.items()},
+                                 trace_stretch=args.trace_stretch, trace_once=args.trace_once,
+                                 trace_reorder=args.trace_reorder)
         try:
             links.append(link_params_from_args(one))
         except ValueError as exc:
@@ -358,7 +361,8 @@ def _start_lines(emu: Emulator) -> list[str]:
         L = cfg.link
         return [f"daif-mav sim: {cfg.autopilot} sysid {cfg.sysid} on {cfg.connect} "
                 f"(bound {emu.local_address[0]}:{emu.local_address[1]}), latency up "
-                f"{L.latency_up_s:g} s down {L.latency_down_s:g} s, jitter {L.jitter_s:g} s, loss "
+                f"{describe_delay(L.latency_up_s, L.trace_up)} down {describe_delay(L.latency_down_s, L.trace_down)}, "
+                f"jitter {L.jitter_s:g} s, loss "
                 f"{L.loss_up:g}/{L.loss_down:g}, {body}speedup {cfg.speedup:g}"
                 f"{', signed' if cfg.signing_key else ''}"]
     lines = [f"daif-mav sim: {len(emu.aircraft)} {cfg.autopilot} vehicles, {cfg.wiring} wiring, "

@@ -424,10 +424,11 @@ class Emulator:
         for ac in self.aircraft:
             L = ac.config.link
             ac.uplink = LinkDirection("up", L.latency_up_s, L.jitter_s, L.loss_up, ac.rng_up,
-                                      self.clock, ac.autopilot.handle, ac.counters, queue)
+                                      self.clock, ac.autopilot.handle, ac.counters, queue,
+                                      trace=L.trace_up)
             ac.downlink = LinkDirection("down", L.latency_down_s, L.jitter_s, L.loss_down,
                                         ac.rng_down, self.clock, partial(_transmit, ac),
-                                        ac.counters, queue)
+                                        ac.counters, queue, trace=L.trace_down)
             for f in ac.config.faults:
                 if f.kind == "link-down":
                     for link in (ac.uplink, ac.downlink):
@@ -628,6 +629,7 @@ class Emulator:
                         "home_offset_ned_m": [n_off, e_off, 0.0],
                         "latency_up_s": L.latency_up_s, "latency_down_s": L.latency_down_s,
                         "jitter_s": L.jitter_s, "loss_up": L.loss_up, "loss_down": L.loss_down,
+                        "trace_up": L.trace_up and L.trace_up.name, "trace_down": L.trace_down and L.trace_down.name,
                         "faults": [dataclasses.asdict(f) for f in c.faults]})
         return out
 
