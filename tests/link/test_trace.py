@@ -9,6 +9,7 @@ import asyncio
 import collections
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +18,9 @@ from daif_mav.link import lockstep, timebase
 from daif_mav.link.linkmodel import LinkDirection, LinkParams, SimClock
 from daif_mav.link.proxy import add_link_arguments, link_params_from_args
 from daif_mav.link.trace import DelayTrace, bundled_traces, load_trace
-from emulator_fixture import collect, running
+from tests.emulator_fixture import collect, running
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _write(tmp_path, text: str, name: str = "t.csv"):
@@ -69,7 +72,8 @@ def test_bundled_traces_load_and_are_what_their_generator_makes():
     # shaped after the published window: 106-388 ms, median ~151, p99 ~217
     assert 0.10 < rtt.min() < 0.12 and 0.14 < np.median(rtt) < 0.16 and 0.19 < np.percentile(rtt, 99) < 0.23
     assert rtt.max() == pytest.approx(0.388)
-    out = subprocess.run([sys.executable, "tools/make_link_traces.py", "--check"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, str(ROOT / "tools" / "make_link_traces.py"), "--check"],
+                         capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
 
 
