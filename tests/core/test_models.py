@@ -98,7 +98,7 @@ LAM_DT = [(1.0 / 0.4, 1e-9 * 0.4), (2.5, 4e-3), (1.0, 0.0099), (1.0, 0.009999999
 @pytest.mark.parametrize("lam, dt", LAM_DT)
 def test_axis_gains_match_high_precision_closed_forms(lam, dt):
     m = AxisModel(1, 1.0 / lam)
-    e, g1, g2 = m._gains(dt)
+    e, g1, g2 = m.gains(dt)
     e0, g10, g20 = _exact_gains(m.lam, dt)
     # the series is cut after x^4: its error is x^5/720 of g1 (1.3e-13 at x = 1e-2)
     assert e == pytest.approx(e0, rel=1e-15, abs=0)
@@ -107,10 +107,10 @@ def test_axis_gains_match_high_precision_closed_forms(lam, dt):
 
 
 def test_axis_gains_are_continuous_across_the_series_switch():
-    """Both branches of _gains agree at lam*dt = 1e-2 to the series' truncation error."""
+    """Both branches of the one-flight gains agree at lam*dt = 1e-2 to the series' truncation error."""
     m = AxisModel(2, 1.0)
-    below = m._gains(0.01 * (1 - 1e-12))
-    above = m._gains(0.01 * (1 + 1e-12))
+    below = m.gains(0.01 * (1 - 1e-12))
+    above = m.gains(0.01 * (1 + 1e-12))
     for b, a in zip(below, above):
         assert b == pytest.approx(a, rel=3e-13)
 
@@ -118,7 +118,7 @@ def test_axis_gains_are_continuous_across_the_series_switch():
 def test_double_integrator_gains_are_exact():
     m = double_integrator(3)
     for dt in (0.0, 1e-3, 0.37, 12.0):
-        assert m._gains(dt) == (1.0, dt, dt * dt / 2.0)
+        assert m.gains(dt) == (1.0, dt, dt * dt / 2.0)
 
 
 @pytest.mark.parametrize("lag_s", [0.0, 1e-3, 0.4, 7.0])
