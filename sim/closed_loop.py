@@ -19,6 +19,7 @@ import numpy as np
 from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
 from daif_mav.core.autopilot import AutopilotModel, autopilot_params
 from daif_mav.core.models import AxisModel, any_true, check_dt
+from daif_mav.core.profiles import PROFILES, flies_autopilot_model, profile_config
 
 from .airframes import AirframePlant, airframe, substep_for
 from .plants import Disturbance, make_plant
@@ -299,8 +300,6 @@ def airframe_scenario(controller: str, airframe_name: str, delay_s: float, *, wi
     paper's line at 1 m/s from its start, 50 Hz control, 0.02 m / 0.02 m/s telemetry noise, 5 s
     settling (the companion's --settle), 25 s. ``delay_s`` is the link's round trip (the offline
     loop holds it all as input delay: for a linear loop the split does not matter)."""
-    from daif_mav.companion.flight import PROFILES, flies_autopilot_model, profile_config  # pure: no I/O
-
     af = airframe(airframe_name)
     family = autopilot or af.autopilot
     profile = PROFILES[(family, "velocity")]
