@@ -6,6 +6,8 @@ import argparse
 import importlib
 import sys
 
+from daif_mav.errors import UsageError
+
 # subcommand name -> module exposing `register(subparsers)`; each registers a parser whose
 # `func(args) -> int` runs the job.
 SUBCOMMANDS = {
@@ -19,10 +21,6 @@ SUBCOMMANDS = {
     "identify": "daif_mav.companion.identify",
     "mission": "daif_mav.companion.mission_cli",
 }
-
-
-class UsageError(Exception):
-    """A user mistake: printed as one line naming the problem, exit code 2."""
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -65,10 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except UsageError as exc:
-        print(f"daif-mav {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
+    except UsageError as exc:  # only a user's mistake; any other exception is a bug: its traceback
         print(f"daif-mav {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from daif_mav.cli import UsageError
+from daif_mav.errors import UsageError
 from daif_mav.companion import CompanionConfig, ConfigError, summary_table
-from daif_mav.companion.daemon import fleet_table
+from daif_mav.companion.report import fleet_table
 from daif_mav.sitl import fly_sitl
 from daif_mav.core import CONTROLLERS
 from daif_mav.sim.plants import Disturbance

@@ -23,6 +23,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from daif_mav.errors import UsageError
+
 DEFAULT_CONTROLLERS = ("daif", "aifc", "pi", "smith")
 DEFAULT_LATENCIES = (0.05, 0.1, 0.2, 0.3, 0.5)
 DEFAULT_SEEDS = 10
@@ -161,8 +163,6 @@ def grid(args) -> tuple[list[Run], tuple, tuple]:
 
 
 def run(args) -> int:
-    from daif_mav.cli import UsageError
-
     try:
         runs, controllers, latencies = grid(args)
         workers = args.workers if args.workers is not None else (os.cpu_count() or 1)

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daif_mav.errors import UsageError
+
 from .closed_loop import RunResult, Scenario, simulate_batch
 
 PAPER_CONTROLLERS = ["daif", "aifc", "pi", "smith", "daif+"]
@@ -211,7 +213,6 @@ def print_table(metrics: list[dict]) -> None:
 
 
 def _floats(text: str, option: str) -> list[float]:
-    from daif_mav.cli import UsageError
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
@@ -222,7 +223,6 @@ def _floats(text: str, option: str) -> list[float]:
 
 
 def run(args) -> int:
-    from daif_mav.cli import UsageError
     from daif_mav.core import CONTROLLERS
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     unknown = [c for c in controllers if c not in CONTROLLERS]

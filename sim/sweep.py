@@ -35,6 +35,8 @@ from typing import Callable, Sequence
 from daif_mav.core import CONTROLLERS
 from daif_mav.core.daif_plus import infer_delay_config
 
+from daif_mav.errors import UsageError
+
 from .airframes import AIRFRAMES
 from .closed_loop import PAPER_DISTURBANCE, Scenario, airframe_scenario, simulate_batch
 from .plants import PLANTS, Disturbance
@@ -583,7 +585,6 @@ def spec_from_args(args) -> tuple[SweepSpec, dict]:
 
 
 def _cmd(args) -> int:
-    from daif_mav.cli import UsageError
     if args.companion:
         from .companion_sweep import run as companion_sweep
         return companion_sweep(args)

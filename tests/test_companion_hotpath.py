@@ -47,8 +47,8 @@ def _tracking_companion(**cfg):
     c.flavour = "px4"
     prof = PROFILES[("px4", "velocity")]
     c.flight = FlightLoop("daif", prof, c.cfg.make_path(), c.cfg.altitude, c.cfg.max_speed, c.cfg.max_accel)
-    c._mask = MASK_VELOCITY
-    c._t_track0 = 1.0
+    c.offboard.mask = MASK_VELOCITY
+    c.t_track0 = 1.0
     c.flight.begin(1.0)
     c.phase = "tracking"
     return c
@@ -63,14 +63,14 @@ def test_one_step_per_datagram_on_its_newest_sample():
     steps = []
     command = c.flight.command_state
     c.flight.command_state = lambda t_s, y, t_act: steps.append((t_s, y.copy())) or command(t_s, y, t_act)
-    c._on_position(_position(1000), 11)
-    c._on_position(_position(1020, x=1.5), 12)  # two samples read from one chunk
-    c._on_batch_end()
+    c.on_position(_position(1000), 11)
+    c.on_position(_position(1020, x=1.5), 12)  # two samples read from one chunk
+    c.on_batch_end()
     assert [t for t, _ in steps] == [1.02] and steps[0][1][0] == 1.5
-    c._on_batch_end()  # nothing new: no step
+    c.on_batch_end()  # nothing new: no step
     assert len(steps) == 1 and len(c.ep.frames) == 1 and c.metrics.setpoints == 1
-    c._on_position(_position(1040), 13)
-    c._on_batch_end()
+    c.on_position(_position(1040), 13)
+    c.on_batch_end()
     assert [t for t, _ in steps] == [1.02, 1.04] and len(c.ep.frames) == 2
     sp = c.ep.decoded()[-1]
     assert sp.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and sp.type_mask == MASK_VELOCITY
@@ -85,31 +85,31 @@ def test_one_step_per_datagram_on_its_newest_sample():
 def test_no_step_outside_tracking(why):
     c = _tracking_companion()
     if why == "failsafe":
-        c._failsafe = True
+        c.supervisor.failsafe = True
     elif why == "shutting down":
-        c._controlling = False
+        c.control.active = False
     else:
         c.phase = why
-    c._on_position(_position(1000), 1)
-    c._on_batch_end()
+    c.on_position(_position(1000), 1)
+    c.on_batch_end()
     assert c.ep.frames == [] and c.metrics.setpoints == 0
-    assert c._sample[0] == 1.0  # the sample itself is kept (freshness, position)
+    assert c.telemetry.sample[0] == 1.0  # the sample itself is kept (freshness, position)
 
 
 async def test_a_failing_step_ends_the_run_with_its_exception():
     c = _tracking_companion()
-    c._fault = asyncio.get_running_loop().create_future()
+    c.control.fault = asyncio.get_running_loop().create_future()
 
     def broken(*args):
         raise RuntimeError("controller bug")
 
     c.flight.command_state = broken
-    c._on_position(_position(1000), 1)
-    c._on_batch_end()  # does not raise into the endpoint (which would only count it)
+    c.on_position(_position(1000), 1)
+    c.on_batch_end()  # does not raise into the endpoint (which would only count it)
     with pytest.raises(RuntimeError, match="controller bug"):
-        await asyncio.wait_for(c._controller(), 1.0)
-    c._on_position(_position(1020), 2)
-    c._on_batch_end()
+        await asyncio.wait_for(c.control.failed(), 1.0)
+    c.on_position(_position(1020), 2)
+    c.on_batch_end()
     assert c.ep.frames == []  # no step after the fault
 
 
@@ -122,18 +122,18 @@ def test_a_sample_the_controller_refuses_is_dropped_and_the_controller_restarted
         raise ValueError("bad sample")
 
     c.flight.command_state = refuse
-    c._on_position(_position(1000), 1)
-    c._on_batch_end()
+    c.on_position(_position(1000), 1)
+    c.on_batch_end()
     assert c.metrics.rejected == 1 and resets == [1] and c.ep.frames == []
     assert c.counters["controller: bad sample"] == 1
 
 
 def test_setpoints_leave_bounded_and_never_after_a_takeover():
     c = _tracking_companion()
-    c._send_setpoint(MASK_VELOCITY, np.array([30.0, -40.0, 0.0]))
-    c._send_setpoint(MASK_ACCELERATION, np.array([0.0, 9.0, 12.0]))
-    c._send_setpoint(MASK_VELOCITY, np.array([math.nan, 0.0, 0.0]))
-    c._send_setpoint(MASK_POS_VEL, [1.0, 2.0, -5.0, 0.5, 0.0, 0.0])
+    c.offboard.send(MASK_VELOCITY, np.array([30.0, -40.0, 0.0]))
+    c.offboard.send(MASK_ACCELERATION, np.array([0.0, 9.0, 12.0]))
+    c.offboard.send(MASK_VELOCITY, np.array([math.nan, 0.0, 0.0]))
+    c.offboard.send(MASK_POS_VEL, [1.0, 2.0, -5.0, 0.5, 0.0, 0.0])
     vel, acc, stop, posvel = c.ep.decoded()
     assert vel.type_mask == MASK_VELOCITY and np.allclose([vel.vx, vel.vy, vel.vz], [3.0, -4.0, 0.0])
     assert acc.type_mask == MASK_ACCELERATION and np.allclose([acc.afx, acc.afy, acc.afz], [0.0, 1.5, 2.0])
@@ -141,8 +141,8 @@ def test_setpoints_leave_bounded_and_never_after_a_takeover():
     assert posvel.type_mask == MASK_POS_VEL and (posvel.x, posvel.y, posvel.z, posvel.vx) == (1.0, 2.0, -5.0, 0.5)
     assert (c.metrics.setpoints, c.metrics.setpoints_clamped, c.metrics.setpoints_nonfinite) == (4, 2, 1)
     assert [m.get_seq() for m in (vel, acc, stop, posvel)] == [0, 1, 2, 3]
-    c._take_over("test")
-    c._send_setpoint(MASK_VELOCITY, np.zeros(3))
+    c.take_over("test")
+    c.offboard.send(MASK_VELOCITY, np.zeros(3))
     assert len(c.ep.frames) == 4
 
 

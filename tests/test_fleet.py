@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 
 from daif_mav.companion import CompanionConfig, ConfigError, FleetSpec
-from daif_mav.companion.fleet import (RELEASE_AFTER_S, SeparationWatch, close_pairs, expand_connection, fleet_document,
+from daif_mav.companion.fleet import (RELEASE_AFTER_S, SeparationWatch, close_pairs, fleet_document,
                                       fleet_status_line, home_from_global, ne_of, vehicle_documents)
-from daif_mav.companion.daemon import Vehicle
+from daif_mav.companion.vehicle import Vehicle
+from daif_mav.link import expand_connection
 from daif_mav.sitl import fault_isolation, fleet_emulators, fly_emulated
 from daif_mav.link import lockstep
 
@@ -35,7 +36,7 @@ def test_streams_are_set_though_the_autopilots_stream_unasked():
     """PX4 streams position, ATTITUDE (100 Hz) and HEARTBEAT (1 Hz) before anyone asks, so a
     fleet companion often has a position before its sequence starts: it still sets the rates it
     flies on (HEARTBEAT at 10 Hz, ATTITUDE off), read back from each autopilot's stream table."""
-    from daif_mav.companion.daemon import FLEET_HEARTBEAT_HZ
+    from daif_mav.companion.commands import FLEET_HEARTBEAT_HZ
     from daif_mav.link import mavlink as mav
 
     f = _fly(3, "shared", duration_s=2.0)
@@ -260,7 +261,7 @@ def test_fleet_status_line_fits_80_columns_and_document_shape():
         v.metrics.cross.append(0.1234)
         v.metrics.received = 123456
         v.metrics.window_latency_max_ms = 123.4
-    vs[7]._failsafe = True
+    vs[7].supervisor.failsafe = True
     vs[9].phase = "done"
     line = fleet_status_line(vs)
     assert len(line) < 80 and "fleet 100:" in line and "1 fs" in line and "1 off" in line, line
@@ -306,9 +307,9 @@ def test_a_vehicle_class_flies_something_else():
     made = []
 
     class Marked(Vehicle):
-        def _make_flight(self, profile):
+        def make_flight(self, profile):
             made.append(self.target_sysid)
-            return super()._make_flight(profile)
+            return super().make_flight(profile)
 
     from daif_mav.companion import Companion
     cfg = CompanionConfig(fleet=True, arm=True, duration=3.0, quiet=True, settle=1.0).validate()

@@ -53,7 +53,7 @@ async def test_emulator_killed_and_restarted_the_companion_holds_then_yields_to_
     try:
         spy = await asyncio.wait_for(spy_when_ready(comp), 30)
         v = comp.vehicle
-        await _until(lambda: v.phase == "tracking" and v._last_t_s - v._t_track0 > 5.0,
+        await _until(lambda: v.phase == "tracking" and v.telemetry.last_t_s - v.t_track0 > 5.0,
                      30, "5 s of tracking")
         await _kill(sim)                                          # SIGKILL
         await _until(lambda: v.failsafe, 5, "the companion's no-telemetry failsafe")

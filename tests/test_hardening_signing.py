@@ -229,7 +229,7 @@ def test_with_signing_the_attacker_cannot_move_the_aircraft(tmp_path):
 
 
 def test_a_wrong_key_says_so_in_one_line():
-    from daif_mav.companion.daemon import CompanionError
+    from daif_mav.errors import CompanionError
     cfg = CompanionConfig(arm=True, duration=5.0, quiet=True, connect_timeout=1.0,
                           signing_key="c3" * 32).validate()
     emu = EmulatorConfig(autopilot="px4", speedup=4.0, signing_key=KEY_HEX)

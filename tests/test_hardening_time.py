@@ -23,6 +23,9 @@ class FlightStub:
         self.resets = 0
         self.target = self.Target()
 
+    def shift_time(self, jump_s):  # the flight loop's interface: its clock origin moves
+        self.target.t0_s += jump_s
+
     def reset(self):
         self.resets += 1
 
@@ -30,7 +33,7 @@ class FlightStub:
 def _companion():
     c = Vehicle(CompanionConfig(quiet=True).validate(), out=io.StringIO())
     c.flight = FlightStub()
-    c._t_track0 = 0.0
+    c.t_track0 = 0.0
     return c
 
 
@@ -39,10 +42,10 @@ def _feed(c, times_ms):
     out = []
     for i, ms in enumerate(times_ms):
         resets = c.flight.resets
-        before = c._sample
-        c._on_position(mav.MAVLink_local_position_ned_message(ms, 1.0, 2.0, -5.0, 0.1, 0, 0), i)
-        if c._sample is not before:
-            out.append((c._sample[0], c.flight.resets > resets))
+        before = c.telemetry.sample
+        c.on_position(mav.MAVLink_local_position_ned_message(ms, 1.0, 2.0, -5.0, 0.1, 0, 0), i)
+        if c.telemetry.sample is not before:
+            out.append((c.telemetry.sample[0], c.flight.resets > resets))
     return out
 
 
@@ -62,7 +65,7 @@ def test_the_controller_never_sees_time_step_back(steps_ms, start_ms):
 
 def test_a_reboot_resets_once_and_flight_time_carries_on():
     c = _companion()
-    c._t_track0 = c.flight.target.t0_s = 100.0
+    c.t_track0 = c.flight.target.t0_s = 100.0
     before = [100_000 + 20 * i for i in range(100)]          # 100.00 .. 101.98 s
     after = [300 + 20 * i for i in range(100)]               # the new boot: 0.3 s ..
     passed = _feed(c, before + after)
@@ -72,8 +75,8 @@ def test_a_reboot_resets_once_and_flight_time_carries_on():
     assert passed[100][1] and t_reboot == 0.34
     # flight time carries on: the first sample after the reboot is at 1.98 s of flight, as
     # the last one before it (the outage itself is not flight time)
-    assert t_reboot - c._t_track0 == pytest.approx(1.98)
-    assert c.flight.target.t0_s == pytest.approx(c._t_track0)
+    assert t_reboot - c.t_track0 == pytest.approx(1.98)
+    assert c.flight.target.t0_s == pytest.approx(c.t_track0)
 
 
 def test_one_stale_frame_does_not_reset_the_flight():

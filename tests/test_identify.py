@@ -18,7 +18,8 @@ from scipy import signal
 from daif_mav.cli import main
 from daif_mav.companion import CompanionConfig, Companion
 from daif_mav.companion.config import ConfigError, from_args
-from daif_mav.companion.daemon import Vehicle
+from daif_mav.companion.sequence import profile_for
+from daif_mav.companion.vehicle import Vehicle
 from daif_mav.companion.flightlog import read_tlog
 from daif_mav.companion.identify import identify_sitl
 from daif_mav.companion.profile_file import load_profile
@@ -254,13 +255,13 @@ def test_companion_profile_overrides_the_built_in_and_model_options_still_win(tm
     cfg = from_args(_companion_args("--profile", str(path)))
     c = Vehicle(cfg, 1)  # the unit the companion flies per autopilot
     c.flavour = "ardupilot"
-    prof = c._profile()
+    prof = profile_for(c.cfg, c.flavour)
     assert (prof.dead_time_s, prof.lag_s) == (0.2, 0.55)
     assert prof.k1 == 1.0  # the gains stay the built-in profile's
     cfg = from_args(_companion_args("--profile", str(path), "--model-lag", "0.3"))
     c = Vehicle(cfg, 1)
     c.flavour = "ardupilot"
-    assert (c._profile().dead_time_s, c._profile().lag_s) == (0.2, 0.3)
+    assert (profile_for(c.cfg, c.flavour).dead_time_s, profile_for(c.cfg, c.flavour).lag_s) == (0.2, 0.3)
 
 
 @pytest.mark.parametrize("text,needle", [

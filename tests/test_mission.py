@@ -226,7 +226,7 @@ def test_fenced_plan_holds_at_the_boundaries_and_finishes_the_inside_legs():
 
 @pytest.mark.timing  # flights: run on their own (README's test command), as the other timing checks
 def test_far_start_is_refused_and_a_30m_start_is_approached(tmp_path):
-    from daif_mav.companion.daemon import PathRefused
+    from daif_mav.errors import PathRefused
     for dist, ok in ((2000.0, False), (30.0, True)):
         pts = [ned_to_geodetic(dist, 0, 0, *HOME), ned_to_geodetic(dist + 10, 0, 0, *HOME)]
         f = tmp_path / f"start{dist:g}.plan"

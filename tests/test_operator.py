@@ -16,7 +16,7 @@ import pytest
 from pymavlink import mavutil
 
 from daif_mav.companion import CompanionConfig
-from daif_mav.companion.daemon import CompanionError
+from daif_mav.errors import CompanionError
 from daif_mav.companion.flight import MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, bound_setpoint
 from daif_mav.link import mavlink as mav
 from daif_mav.link import modes, open_endpoint
@@ -249,11 +249,11 @@ def test_horizon_never_below_the_round_trip_and_jumps_are_events(monkeypatch):
     import time as _time
     import types
 
-    from daif_mav.companion import daemon
-    from daif_mav.companion.daemon import Vehicle
+    from daif_mav.companion import control
+    from daif_mav.companion.vehicle import Vehicle
 
     now = _time.monotonic_ns()
-    monkeypatch.setattr(daemon, "timebase", types.SimpleNamespace(monotonic_ns=lambda: now,
+    monkeypatch.setattr(control, "timebase", types.SimpleNamespace(monotonic_ns=lambda: now,
                                                                   monotonic=lambda: now / 1e9,
                                                                   is_virtual=lambda: False))
     out = io.StringIO()
@@ -264,12 +264,12 @@ def test_horizon_never_below_the_round_trip_and_jumps_are_events(monkeypatch):
         ts1 = c.clock.request(t)
         assert c.clock.add(ts1, t + 150_000_000 + off, t + 300_000_000)
     t_remote_now = (now + off) / 1e9
-    age, h = c._horizon(t_remote_now - 0.17)          # a sample 170 ms old: 170 + 150 ms
+    age, h = c.control.horizon(t_remote_now - 0.17)          # a sample 170 ms old: 170 + 150 ms
     assert h == pytest.approx(0.32, abs=1e-6) and c.counters["horizon_floored"] == 0
-    age, h = c._horizon(t_remote_now + 1.0)           # "from the future": a broken fit
+    age, h = c.control.horizon(t_remote_now + 1.0)           # "from the future": a broken fit
     assert age == 0.0 and h == pytest.approx(c.clock.rtt_s) and c.counters["horizon_floored"] == 1
     assert "delay estimate jumped" not in out.getvalue()  # 300 ms floor: no change worth an event
-    age, h = c._horizon(t_remote_now - 1.0)           # 1 s old: the horizon jumps up
+    age, h = c.control.horizon(t_remote_now - 1.0)           # 1 s old: the horizon jumps up
     assert h == pytest.approx(1.15, abs=1e-6)
     assert "delay estimate jumped: horizon 320 -> 1150 ms" in out.getvalue()
 

@@ -1,7 +1,12 @@
-"""The companion daemon: D-AIF flight over MAVLink (see ``daemon`` for its tasks)."""
+"""The companion daemon: D-AIF flight over MAVLink (``daemon``: the link; ``vehicle``: one
+autopilot's flight and its parts)."""
 
 from .config import CompanionConfig, ConfigError
-from .daemon import Companion, CompanionError, Vehicle, summary_table
+from daif_mav.errors import CompanionError
+
+from .daemon import Companion
+from .report import summary_table
+from .vehicle import Vehicle
 from .fleet import FleetSpec
 from .flight import PROFILES, FlightLoop, Profile
 

@@ -10,13 +10,14 @@ vehicle's flight could not go on, else 3 if an operator took any over, else 0.
 from __future__ import annotations
 
 import asyncio
-import signal
 import sys
 
-from daif_mav.cli import UsageError
+from daif_mav.errors import CompanionError, UsageError
 
-from .config import ConfigError, add_arguments, from_args
-from .daemon import EXIT_TAKEOVER, Companion, CompanionError, PathRefused, fleet_table, summary_table
+from .config import add_arguments, from_args
+from .daemon import EXIT_TAKEOVER, Companion, fly
+from .report import fleet_table, summary_table
+from .workers import run_sharded
 
 
 def make_sink(cfg, app_id: str = "daif-mav"):
@@ -31,32 +32,17 @@ def make_sink(cfg, app_id: str = "daif-mav"):
     return RerunSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer)
 
 
-async def fly(companion: Companion) -> dict:
-    """Run a companion with Ctrl-C and SIGTERM turned into a clean stop (hold, flush, exit 0)."""
-    loop = asyncio.get_running_loop()
-    for sig, name in ((signal.SIGINT, "Ctrl-C"), (signal.SIGTERM, "SIGTERM")):
-        try:
-            loop.add_signal_handler(sig, companion.stop, name)
-        except (NotImplementedError, RuntimeError):
-            pass
-    return await companion.run()
-
-
 def run(args) -> int:
-    try:
-        cfg = from_args(args)
-    except ConfigError as exc:
-        raise UsageError(str(exc)) from None
+    cfg = from_args(args)
     try:
         if cfg.workers > 1:
-            from .workers import run_sharded
             doc = run_sharded(cfg)
             companion = None
         else:
             companion = Companion(cfg, sink=make_sink(cfg))
             doc = asyncio.run(fly(companion))
-    except (ConfigError, PathRefused) as exc:
-        raise UsageError(str(exc)) from None
+    except UsageError:
+        raise
     except CompanionError as exc:
         print(f"daif-mav companion: {exc}", file=sys.stderr)
         return 1

@@ -10,7 +10,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from daif_mav.core import CONTROLLERS, WaypointPath, line_path, paper_line
-from daif_mav.link import parse_connection
+from daif_mav.errors import UsageError
+from daif_mav.link import expand_connection, parse_connection
 from daif_mav.link.signing import load_signing_key
 
 from .profile_file import ProfileError, load_profile
@@ -23,7 +24,7 @@ AUTOPILOTS = ("auto", "px4", "ardupilot")
 MODELS = ("auto", "autopilot", "lag")
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError, ValueError):
     """A user mistake in an option or the config file."""
 
 
@@ -74,6 +75,11 @@ class CompanionConfig:
     acceptance: float = 1.0
     fence: str = "auto"
     signing_key: str | None = field(default=None, repr=False)  # never shown: key material
+    # -- set by validate(), not options (copied by dataclasses.replace) ----------------------
+    #: the --profile file's validated numbers
+    profile_values: dict | None = field(default=None, repr=False, compare=False, metadata={"derived": True})
+    #: the --path plan file's Mission (lat/lon)
+    mission: object = field(default=None, repr=False, compare=False, metadata={"derived": True})
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -106,7 +112,6 @@ class CompanionConfig:
         return tuple(int(x) for x in str(v).split(","))
 
     def validate(self) -> "CompanionConfig":
-        from .fleet import expand_connection
         try:
             for text in expand_connection(self.connect):
                 parse_connection(text)
@@ -173,7 +178,7 @@ class CompanionConfig:
             raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
         if self.viewer not in (None, "spawn", "serve"):
             raise ConfigError(f"--viewer must be spawn or serve, got {self.viewer!r}")
-        self.profile_values = None  # the --profile file's validated numbers
+        self.profile_values = None
         if self.profile is not None:
             try:
                 self.profile_values = load_profile(self.profile)
@@ -185,7 +190,7 @@ class CompanionConfig:
             if self.setpoint != self.profile_values["setpoint"]:
                 raise ConfigError(f"--profile {self.profile}: identified with {self.profile_values['setpoint']} "
                                   f"setpoints, but --setpoint is {self.setpoint}")
-        self.mission = None  # the --path plan file's Mission (lat/lon), parsed here
+        self.mission = None
         for name in ("approach_speed", "max_approach", "acceptance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -320,12 +325,17 @@ HELP = {
 }
 
 
+def option_fields() -> list:
+    """The fields of :class:`CompanionConfig` that are options (not what ``validate()`` derives)."""
+    return [f for f in fields(CompanionConfig) if not f.metadata.get("derived")]
+
+
 def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
     """One option per CompanionConfig field (``only``: just those, no --config); defaults are
     None so a config file can fill them."""
     if only is None:
         p.add_argument("--config", help="TOML file whose keys match these options (command line wins)")
-    for f in fields(CompanionConfig):
+    for f in option_fields():
         if only is not None and f.name not in only:
             continue
         flag = "--" + f.name.replace("_", "-")
@@ -339,7 +349,7 @@ def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = Non
 def from_args(args: argparse.Namespace) -> CompanionConfig:
     """Defaults < config file < command line."""
     values = {}
-    names = {f.name: f for f in fields(CompanionConfig)}
+    names = {f.name: f for f in option_fields()}
     if getattr(args, "config", None):
         try:
             data = tomllib.loads(Path(args.config).read_text())

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from daif_mav.link import parse_connection, timebase
+from daif_mav.link import timebase
 
 from .config import CompanionConfig, ConfigError, build_path, parse_offset
 from .flight import DONE, TAKEN_OVER, TRACKING
@@ -41,29 +41,6 @@ VEHICLE_KEYS = ("path", "altitude", "speed", "controller", "setpoint", "autopilo
                 "max_speed", "max_accel", "k1", "k2", "model_lag", "model_dead_time",
                 "disturbance_rw", "profile", "settle", "telemetry_timeout", "offset", "home")
 EARTH_RADIUS_M = 6_371_000.0
-
-
-def expand_connection(text: str) -> list[str]:
-    """``--connect``, one connection string per endpoint: several separated by spaces, and a UDP
-    port range ``udpin://HOST:A-B`` (one port per vehicle, as PX4's multi-instance 14540 + i)
-    is one endpoint per port."""
-    parts = text.split()
-    if len(parts) > 1:
-        return [c for p in parts for c in expand_connection(p)]
-    head, sep, ports = text.rpartition(":")
-    if sep and "-" in ports and not text.startswith(("/", "serial:", "COM")):
-        a, _, b = ports.partition("-")
-        try:
-            lo, hi = int(a), int(b)
-        except ValueError:
-            raise ValueError(f"--connect: bad port range {ports!r} in {text!r}") from None
-        if not 0 < lo <= hi < 65536 or hi - lo >= 1024:
-            raise ValueError(f"--connect: port range {ports!r} must be 1..65535, at most 1024 ports")
-        out = [f"{head}:{p}" for p in range(lo, hi + 1)]
-        if parse_connection(out[0]).kind != "udpin":
-            raise ValueError(f"--connect: a port range is for listening UDP (udpin), got {text!r}")
-        return out
-    return [text]
 
 
 def _right_of_first_leg(cfg: CompanionConfig) -> np.ndarray:

@@ -272,6 +272,10 @@ class FlightLoop:
         self.target.t0_s = t0_s
         self.reset()
 
+    def shift_time(self, jump_s: float) -> None:
+        """The autopilot's clock jumped by ``jump_s`` (a reboot): the target carries on."""
+        self.target.t0_s += jump_s
+
     def reset(self) -> None:
         if self.ctrl is not None:
             self.ctrl.reset()

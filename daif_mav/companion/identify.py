@@ -28,20 +28,20 @@ import json
 import math
 import sys
 import time
-import types
 from dataclasses import replace
 
 import numpy as np
 
-from daif_mav.cli import UsageError
 from daif_mav.core.autopilot import MODEL_PARAMS, autopilot_params, predict_velocity
 from daif_mav.core.identify import FitLimits, excitation_at, fit_velocity_loop, step_excitation
+from daif_mav.errors import CompanionError, UsageError
 from daif_mav.records import StepRecord
 
 from .config import ConfigError, add_arguments, from_args
-from .daemon import EXIT_TAKEOVER, Companion, CompanionError, Vehicle
+from .daemon import EXIT_TAKEOVER, Companion, fly
 from .flightlog import LogError, VelocityData, read_log
 from .profile_file import write_profile
+from .vehicle import Vehicle
 
 #: the longest live excitation, s
 MAX_EXCITATION_S = 10.0
@@ -66,18 +66,22 @@ class ExcitationLoop:
         self.profile = replace(profile, dead_time_s=0.0)
         self.dead_time_s, self.lag_s = 0.0, profile.lag_s
         self.schedule = schedule
-        self.target = types.SimpleNamespace(t0_s=0.0)  # the daemon moves it on a reboot
+        self.t0_s = 0.0  # autopilot time of the excitation's start
         self.samples: list = []   # (t_s, vn, ve)
         self.commands: list = []  # (t_act, vn, ve)
 
     def begin(self, t0_s: float) -> None:
-        self.target.t0_s = t0_s
+        self.t0_s = t0_s
+
+    def shift_time(self, jump_s: float) -> None:
+        """The autopilot's clock jumped (a reboot): the excitation carries on where it was."""
+        self.t0_s += jump_s
 
     def reset(self) -> None:
         pass
 
     def command_state(self, t_s: float, y: np.ndarray, t_act: float) -> np.ndarray:
-        v = excitation_at(self.schedule, t_s - self.target.t0_s)
+        v = excitation_at(self.schedule, t_s - self.t0_s)
         self._last = (t_s, y, np.array([v[0], v[1], 0.0]), t_act)
         self.samples.append((t_s, y[3], y[4]))
         self.commands.append((t_act, v[0], v[1]))
@@ -102,7 +106,7 @@ class IdentifyingVehicle(Vehicle):
         self.schedule = schedule
         self.excitation: ExcitationLoop | None = None
 
-    def _make_flight(self, profile) -> ExcitationLoop:
+    def make_flight(self, profile) -> ExcitationLoop:
         self.excitation = ExcitationLoop(profile, self.schedule)
         self.say(f"identification: steps of {np.abs(self.schedule[1]).max():g} m/s on N then E, "
                  f"{self.cfg.duration:g} s, then hold")
@@ -113,8 +117,7 @@ class IdentifyingCompanion(Companion):
     """The companion flying an excitation instead of tracking a path (one vehicle)."""
 
     def __init__(self, config, *args, step_speed_m_s: float = 1.0, duration_s: float = MAX_EXCITATION_S, **kw):
-        config.duration = duration_s
-        config.settle = 0.0
+        config = replace(config, duration=duration_s, settle=0.0)  # the caller's config unchanged
         self.schedule = step_excitation(min(step_speed_m_s, config.max_speed), duration_s)
         super().__init__(config, *args, vehicle_class=functools.partial(IdentifyingVehicle, schedule=self.schedule),
                          **kw)
@@ -128,8 +131,6 @@ class IdentifyingCompanion(Companion):
 async def identify_live(cfg, step_speed_m_s: float, duration_s: float, companion=None):
     """Fly the excitation; returns ``(VelocityData | None, companion)`` (None: no excitation
     flown: the operator took over before, or nothing was recorded)."""
-    from .cli import fly
-
     companion = companion or IdentifyingCompanion(cfg, step_speed_m_s=step_speed_m_s, duration_s=duration_s)
     doc = await fly(companion)
     exc = companion.excitation

@@ -1,4 +1,4 @@
-"""The mission side of a vehicle's flight (:class:`MissionFlight`, one per ``daemon.Vehicle``).
+"""The mission side of a vehicle's flight (:class:`MissionFlight`, one per :class:`~daif_mav.companion.vehicle.Vehicle`).
 
 * **prepare** (before the flight is built): the local frame's origin (GPS_GLOBAL_ORIGIN, else
   HOME_POSITION), the mission (the ``--path`` plan, or ``--path autopilot``: downloaded with the
@@ -26,6 +26,7 @@ from daif_mav.core.fence import Fence
 from daif_mav.core.mission import (MissionError, MissionItem, MissionProgress, from_items, fence_from_items,
                                    mission_path)
 from daif_mav.core.paths import ApproachedPath
+from daif_mav.errors import CompanionError, PathRefused
 from daif_mav.link import mavlink as mav, timebase
 from daif_mav.link.mission import FENCE, MISSION, MissionClient, MissionTransferError, is_mission_message
 
@@ -97,14 +98,14 @@ class MissionFlight:
         self.v.say(text, "mission", level)
 
     def _statustext(self, text: str) -> None:
-        self.v._send(mav.MAVLink_statustext_message(mav.MAV_SEVERITY_INFO, text.encode()[:50]))
+        self.v.send(mav.MAVLink_statustext_message(mav.MAV_SEVERITY_INFO, text.encode()[:50]))
 
     # -- before the flight -------------------------------------------------------------------
     def _client(self) -> MissionClient:
         v = self.v
         if self.client is None:
             self.client = MissionClient(
-                v._send, v.target_sysid or 1, self.cfg.target_compid,
+                v.send, v.target_sysid or 1, self.cfg.target_compid,
                 timeout_s=lambda: max(0.5, 4.0 * (v.clock.rtt_s or 0.0) / max(v.clock.rate, 1e-3)))
         return self.client
 
@@ -114,7 +115,6 @@ class MissionFlight:
     async def prepare(self, ready_by: float) -> None:
         """Origin, mission, fence and path, before the flight is built (nothing for a plain path
         without ``--fence autopilot``). Raises ``PathRefused`` for a mission that cannot be flown."""
-        from .daemon import PathRefused
         cfg, v = self.cfg, self.v
         autopilot_fence = self._wants_autopilot_fence()
         if not cfg.is_mission and not autopilot_fence:
@@ -145,7 +145,7 @@ class MissionFlight:
             return
         try:
             self.local = mission.to_local(origin, home_alt, cfg.speed, cfg.acceptance)
-            pos = v._position[0]
+            pos = v.telemetry.position[0]
             self.path = mission_path(self.local, start=pos, accel_m_s2=PATH_ACCEL_SHARE * cfg.max_accel)
         except (MissionError, ValueError) as exc:
             raise PathRefused(f"--path {cfg.path}: {exc}") from None
@@ -162,7 +162,7 @@ class MissionFlight:
 
         def request():
             for mid in (mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mav.MAVLINK_MSG_ID_HOME_POSITION):
-                v._send(mav.MAVLink_command_long_message(
+                v.send(mav.MAVLink_command_long_message(
                     v.target_sysid or 1, self.cfg.target_compid, mav.MAV_CMD_REQUEST_MESSAGE, 0,
                     float(mid), 0, 0, 0, 0, 0, 0))
 
@@ -177,12 +177,10 @@ class MissionFlight:
                 return timebase.monotonic() - t_home[0] > 1.0
             return False
 
-        from .daemon import CompanionError
         try:
-            await v._wait_ready(have, deadline, "the local origin (GPS_GLOBAL_ORIGIN or HOME_POSITION)",
-                                request=request)
+            await v.sequence.wait_ready(have, deadline, "the local origin (GPS_GLOBAL_ORIGIN or HOME_POSITION)",
+                                        request=request)
         except CompanionError as exc:
-            from .daemon import PathRefused
             raise PathRefused(f"--path {self.cfg.path}: a mission in lat/lon needs the autopilot's origin: {exc}") from None
 
     async def _download(self, mission_type: int) -> list[MissionItem]:
@@ -211,13 +209,12 @@ class MissionFlight:
 
     def check_start(self) -> None:
         """Refuse (PathRefused) a path whose start is farther than --max-approach."""
-        from .daemon import PathRefused
         v, cfg = self.v, self.cfg
         path = getattr(v.flight, "path", None)
-        if path is None or v._position is None:
+        if path is None or v.telemetry.position is None:
             return
         start = path.state(path.t0_s)[:2]
-        d = float(np.hypot(*(start - v._position[0][:2])))
+        d = float(np.hypot(*(start - v.telemetry.position[0][:2])))
         if d > cfg.max_approach:
             raise PathRefused(f"--path {cfg.path}: its start is {d:.0f} m from the vehicle, farther than "
                               f"--max-approach {cfg.max_approach:g} m")
@@ -231,12 +228,12 @@ class MissionFlight:
         self._lag_s = profile.lag_s if profile is not None else 0.0
         path = getattr(fl, "path", None)
         self.active = self.path is not None
-        if not hasattr(path, "state") or not hasattr(fl, "target") or v._position is None:
+        if not hasattr(path, "state") or not hasattr(fl, "target") or v.telemetry.position is None:
             return 0.0
         if cfg.fleet:  # a fleet's paths start where its file or spacing puts them: no approach
             return 0.0
         k = path.n_axes
-        here = v._position[0].copy()
+        here = v.telemetry.position[0].copy()
         if k == 2:
             here = here[:2]
         start = path.state(path.t0_s)[:k]
@@ -247,7 +244,7 @@ class MissionFlight:
         fl.path = ap
         fl.target.path = ap
         self.approach_s = ap.approach_s
-        self._skip_until_t_s = v._last_t_s + ap.approach_s
+        self._skip_until_t_s = v.telemetry.last_t_s + ap.approach_s
         self.active = True
         self.approach = {"distance_m": d, "speed_mps": cfg.approach_speed, "duration_s": ap.approach_s,
                          "saturations": 0}
@@ -255,7 +252,7 @@ class MissionFlight:
                   f"({ap.approach_s:.1f} s), then the target sets off")
         if self.progress is not None:  # the approach flies to the first waypoint
             n = len(self.path.points)
-            v._send(mav.MAVLink_mission_current_message(0, n, mav.MISSION_STATE_ACTIVE))
+            v.send(mav.MAVLink_mission_current_message(0, n, mav.MISSION_STATE_ACTIVE))
             self._statustext(f"mission: to waypoint 1/{n} (approach)")
         return ap.approach_s
 
@@ -350,7 +347,7 @@ class MissionFlight:
         fl.path = ap
         fl.target.path = ap
         # flight time (and the mission's) waits for the rejoin, then goes on from the join point
-        v._t_track0 += ap.approach_s - (join - tau)
+        v.t_track0 += ap.approach_s - (join - tau)
         self._skip_until_t_s = t_s + ap.approach_s
         self.rejoins += 1
         self._say(f"fence: the path is back inside: rejoining it, {d:.1f} m at {cfg.approach_speed:g} m/s")
@@ -364,7 +361,7 @@ class MissionFlight:
             n = len(self.path.points)
             if ev[0] == "current":
                 i = ev[1]
-                self.v._send(mav.MAVLink_mission_current_message(i, n, mav.MISSION_STATE_ACTIVE))
+                self.v.send(mav.MAVLink_mission_current_message(i, n, mav.MISSION_STATE_ACTIVE))
                 self._statustext(f"mission: to waypoint {i + 1}/{n}")
                 self._say(f"mission: to waypoint {i + 1}/{n} ({self.path.waypoints[i].where})")
             else:
@@ -386,7 +383,7 @@ class MissionFlight:
         self._end_wanted = self._end_action_name()
         self._say(f"mission complete at {t_track:.1f} s: {reached}/{len(doc['waypoints'])} waypoints reached, "
                   f"RMS cross-track per leg {legs} m; end action {self._end_wanted}")
-        self.v._send(mav.MAVLink_mission_current_message(len(self.path.points) - 1, len(self.path.points),
+        self.v.send(mav.MAVLink_mission_current_message(len(self.path.points) - 1, len(self.path.points),
                                                          mav.MISSION_STATE_COMPLETE))
         self._statustext(f"mission complete: {self._end_wanted}")
         self.v.stop("mission complete")
@@ -411,10 +408,10 @@ class MissionFlight:
         if action == "hold":
             self.end = {"action": "hold", "result": None, "accepted": None}
             return False  # the vehicle's hold, reported there
-        v._send_stop()
+        v.offboard.stop()
         cmd = mav.MAV_CMD_NAV_RETURN_TO_LAUNCH if action == "rtl" else mav.MAV_CMD_NAV_LAND
         try:
-            result = await asyncio.wait_for(v.command(cmd, 0, 0, 0, math.nan, math.nan, math.nan, math.nan,
+            result = await asyncio.wait_for(v.commands.command(cmd, 0, 0, 0, math.nan, math.nan, math.nan, math.nan,
                                                       retries=3), 5.0)
         except asyncio.TimeoutError:
             result = None

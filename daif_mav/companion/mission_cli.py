@@ -13,7 +13,7 @@ import asyncio
 import json
 import sys
 
-from daif_mav.cli import UsageError
+from daif_mav.errors import UsageError
 
 
 async def _transfer(args) -> int:

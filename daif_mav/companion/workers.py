@@ -38,11 +38,14 @@ from pathlib import Path
 
 import numpy as np
 
-from daif_mav.link import parse_connection, timebase
+from daif_mav.link import expand_connection, parse_connection, timebase
+from daif_mav.errors import CompanionError
 from daif_mav.link.endpoint import MavEndpoint
 
 from .config import CompanionConfig, ConfigError
-from .fleet import expand_connection, fleet_document
+from .daemon import Companion, fly
+from .fleet import fleet_document, vehicle_documents
+from .flight import Reservoir
 
 _HEADER = struct.Struct("<BqH")  # endpoint index, receive time (ns), address length
 PIPE_BUFFER_BYTES = 4 << 20
@@ -87,11 +90,6 @@ class _SocketTransport:
 def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: socket.socket, out: str,
             show: bool) -> None:
     """A worker process: a fleet companion fed by ``pipe``; its document to ``out``."""
-    from .cli import fly
-    from .daemon import Companion, CompanionError
-
-    from .flight import Reservoir
-
     eps: list[MavEndpoint] = []
     hops = Reservoir(seed=k)  # parent's read -> this worker's read, ms
 
@@ -157,7 +155,6 @@ def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: sock
         return companion
 
     companion = asyncio.run(main())
-    from .fleet import vehicle_documents
     ru = resource.getrusage(resource.RUSAGE_SELF)
     Path(out).write_text(json.dumps({"vehicles": vehicle_documents(companion.vehicles),
                                      "cpu_s": ru.ru_utime + ru.ru_stime,
@@ -290,7 +287,6 @@ def run_sharded(cfg: CompanionConfig) -> dict:
         if part["error"]:
             errors.append(part["error"])
     if not docs:
-        from .daemon import CompanionError
         raise CompanionError(errors[0] if errors else "no vehicle flown")
     doc = fleet_document(docs, cpu_s, timebase.monotonic() - t0, workers=cfg.workers)
     if hops:

@@ -60,7 +60,7 @@ trips: ``request(now_ns) -> ts1``, ``add(ts1, tc1, now_ns)``, ``to_remote_s(loca
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .connection import ConnectionSpec, free_udp_port, parse_connection
+from .connection import ConnectionSpec, expand_connection, free_udp_port, parse_connection
 from .endpoint import FrameParser, MavEndpoint, Received, open_endpoint
 from .fastpack import FramePacker
 from .clock import RemoteClock
@@ -69,7 +69,7 @@ from .timesync import (TimesyncSample, is_timesync_request, timesync_reply,
 from .tlog import TlogWriter
 
 __all__ = [
-    "mavlink", "ConnectionSpec", "free_udp_port", "parse_connection", "MavEndpoint", "Received", "FrameParser",
+    "mavlink", "ConnectionSpec", "expand_connection", "free_udp_port", "parse_connection", "MavEndpoint", "Received", "FrameParser",
     "open_endpoint", "FramePacker", "TlogWriter", "RemoteClock", "TimesyncSample", "is_timesync_request",
     "timesync_reply", "timesync_request", "timesync_sample",
 ]

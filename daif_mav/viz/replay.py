@@ -21,6 +21,8 @@ import numpy as np
 
 from daif_mav.records import Event
 
+from daif_mav.errors import UsageError
+
 from .dashboard import StepColumns
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask: a group is used when none of its bits is set
@@ -63,7 +65,6 @@ def read_tlog(path) -> TlogTrack:
     """Parse a tlog; the vehicle is the first system sending LOCAL_POSITION_NED."""
     from pymavlink import mavutil
 
-    from daif_mav.cli import UsageError
     if not Path(path).is_file():
         raise UsageError(f"{path}: no such file")
     conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
@@ -180,7 +181,6 @@ def _span_s(track: TlogTrack, wp) -> float:
 
 
 def _target_path(spec):
-    from daif_mav.cli import UsageError
     from daif_mav.core import WaypointPath, paper_line
     if spec is None:
         return None
@@ -193,8 +193,6 @@ def _target_path(spec):
 
 
 def run(args) -> int:
-    from daif_mav.cli import UsageError
-
     from .sink import sigterm_as_interrupt
     for name in ("web_port", "grpc_port"):
         port = getattr(args, name)

@@ -17,6 +17,7 @@ from daif_mav.sim.wind import INTENSITY_W20_KT, Gust, Turbulence, Wind, WindStep
 
 from .autopilot import Home
 from .emulator import FAULT_KINDS, REBOOT_DOWN_S, WIRINGS, Emulator, EmulatorConfig, Fault, instance_connection
+from daif_mav.errors import UsageError
 from daif_mav.link.proxy import add_link_arguments, link_params_from_args
 from .vehicle import PLANT_KINDS
 
@@ -24,35 +25,27 @@ from .vehicle import PLANT_KINDS
 LINK_OPTIONS = ("latency", "latency_up", "latency_down", "jitter", "loss", "loss_up", "loss_down")
 
 
-def _usage_error(msg: str) -> Exception:
-    try:
-        from daif_mav.cli import UsageError
-    except ImportError:  # pragma: no cover - cli.py always exists in this package
-        return ValueError(msg)
-    return UsageError(msg)
-
-
 def _num(opt: str, value, lo: float | None = None, hi: float | None = None,
          lo_open: bool = False) -> float:
     try:
         x = float(value)
     except (TypeError, ValueError):
-        raise _usage_error(f"{opt} must be a number, got {value!r}") from None
+        raise UsageError(f"{opt} must be a number, got {value!r}") from None
     if not math.isfinite(x):
-        raise _usage_error(f"{opt} must be finite, got {value!r}")
+        raise UsageError(f"{opt} must be finite, got {value!r}")
     if lo is not None and (x < lo or (lo_open and x == lo)):
         if hi is not None:
-            raise _usage_error(f"{opt} must be between {lo:g} and {hi:g}, got {value}")
-        raise _usage_error(f"{opt} must be {'>' if lo_open else '>='} {lo:g}, got {value}")
+            raise UsageError(f"{opt} must be between {lo:g} and {hi:g}, got {value}")
+        raise UsageError(f"{opt} must be {'>' if lo_open else '>='} {lo:g}, got {value}")
     if hi is not None and x > hi:
-        raise _usage_error(f"{opt} must be between {lo:g} and {hi:g}, got {value}")
+        raise UsageError(f"{opt} must be between {lo:g} and {hi:g}, got {value}")
     return x
 
 
 def _vector(opt: str, text: str, n_min: int, n_max: int) -> list[float]:
     parts = [p for p in text.split(",")]
     if not n_min <= len(parts) <= n_max:
-        raise _usage_error(f"{opt} needs {n_min}{'' if n_min == n_max else f'..{n_max}'} "
+        raise UsageError(f"{opt} needs {n_min}{'' if n_min == n_max else f'..{n_max}'} "
                            f"comma-separated numbers, got {text!r}")
     return [_num(opt, p) for p in parts]
 
@@ -60,7 +53,7 @@ def _vector(opt: str, text: str, n_min: int, n_max: int) -> list[float]:
 def _int(opt: str, value, lo: int, hi: int) -> int:
     x = _num(opt, value, lo, hi)
     if x != int(x):
-        raise _usage_error(f"{opt} must be an integer, got {value}")
+        raise UsageError(f"{opt} must be an integer, got {value}")
     return int(x)
 
 
@@ -69,11 +62,11 @@ def _faults(texts: list[str], sysids: list[int]) -> list[Fault]:
     for text in texts:
         parts = text.split(":")
         if len(parts) < 2 or parts[1] not in FAULT_KINDS:
-            raise _usage_error(f"--fault needs SYSID:KIND[:AT_S[:DUR_S]] with KIND one of "
+            raise UsageError(f"--fault needs SYSID:KIND[:AT_S[:DUR_S]] with KIND one of "
                                f"{', '.join(FAULT_KINDS)}, got {text!r}")
         sysid, kind = _int("--fault SYSID", parts[0], 1, 255), parts[1]
         if sysid not in sysids:
-            raise _usage_error(f"--fault {text!r}: sysid {sysid} is not one of the vehicles "
+            raise UsageError(f"--fault {text!r}: sysid {sysid} is not one of the vehicles "
                                f"({sysids[0]}..{sysids[-1]})")
         n_times = {"link-down": (2, 2), "reboot": (1, 2), "takeover": (1, 1),
                    "refuse-arm": (0, 0)}[kind]
@@ -81,7 +74,7 @@ def _faults(texts: list[str], sysids: list[int]) -> list[Fault]:
         if not n_times[0] <= len(times) <= n_times[1]:
             want = {"link-down": "AT_S:DUR_S", "reboot": "AT_S[:DUR_S]", "takeover": "AT_S",
                     "refuse-arm": "nothing"}[kind]
-            raise _usage_error(f"--fault {kind} needs SYSID:{kind}"
+            raise UsageError(f"--fault {kind} needs SYSID:{kind}"
                                f"{'' if kind == 'refuse-arm' else ':' + want}, got {text!r}")
         if kind == "reboot" and len(times) == 1:
             times.append(REBOOT_DOWN_S)
@@ -98,7 +91,7 @@ def _per_vehicle_links(args, n: int) -> list:
         parts = [None] if value is None else str(value).split(",")
         if len(parts) not in (1, n):
             opt = "--" + name.replace("_", "-")
-            raise _usage_error(f"{opt} needs one value or one per vehicle ({n}), got "
+            raise UsageError(f"{opt} needs one value or one per vehicle ({n}), got "
                                f"{len(parts)}: {value!r}")
         lists[name] = parts
     links = []
@@ -107,7 +100,7 @@ def _per_vehicle_links(args, n: int) -> list:
         try:
             links.append(link_params_from_args(one))
         except ValueError as exc:
-            raise _usage_error(str(exc)) from None
+            raise UsageError(str(exc)) from None
     return links
 
 
@@ -144,7 +137,7 @@ def wind_argv(args) -> list[str]:
 def wind_from_args(args, seed: int = 0) -> tuple[str | None, Wind]:
     """(airframe, wind) from the options, one-line errors naming the option."""
     if args.airframe is not None and args.airframe not in AIRFRAMES:
-        raise _usage_error(f"--airframe must be one of {', '.join(AIRFRAMES)}, got {args.airframe!r}")
+        raise UsageError(f"--airframe must be one of {', '.join(AIRFRAMES)}, got {args.airframe!r}")
     steady = (0.0, 0.0, 0.0)
     if args.wind_steady:
         speed, frm = _vector("--wind-steady", args.wind_steady, 2, 2)
@@ -153,24 +146,24 @@ def wind_from_args(args, seed: int = 0) -> tuple[str | None, Wind]:
     for text in args.wind_step:
         speed, frm, at = _vector("--wind-step", text, 3, 3)
         if at < 0:
-            raise _usage_error(f"--wind-step AT_S must be >= 0, got {text!r}")
+            raise UsageError(f"--wind-step AT_S must be >= 0, got {text!r}")
         steps.append(WindStep(at, wind_from(speed, frm)))
     gusts = []
     for text in args.gusts:
         speed, frm, start, dur = _vector("--gust", text, 4, 4)
         if dur <= 0:
-            raise _usage_error(f"--gust DURATION_S must be > 0, got {text!r}")
+            raise UsageError(f"--gust DURATION_S must be > 0, got {text!r}")
         gusts.append(Gust(start, dur, wind_from(speed, frm)))
     turb = None
     if args.turbulence is not None:
         if args.turbulence.lower() not in INTENSITY_W20_KT:
-            raise _usage_error(f"--turbulence must be one of {', '.join(INTENSITY_W20_KT)}, "
+            raise UsageError(f"--turbulence must be one of {', '.join(INTENSITY_W20_KT)}, "
                                f"got {args.turbulence!r}")
         turb = Turbulence(args.turbulence.lower(), _num("--turbulence-alt", args.turbulence_alt, 0, lo_open=True),
                           seed=seed)
     wind = Wind(steady, tuple(steps), tuple(gusts), turb)
     if not wind.calm and args.airframe is None:
-        raise _usage_error("wind options need --airframe (wind acts through an airframe's drag; "
+        raise UsageError("wind options need --airframe (wind acts through an airframe's drag; "
                            "--wind is an acceleration)")
     return args.airframe, wind
 
@@ -260,25 +253,25 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
             if value is not None:
                 parse_connection(value)
         except ValueError as exc:
-            raise _usage_error(f"{opt}: {exc}") from None
+            raise UsageError(f"{opt}: {exc}") from None
     if args.autopilot not in ("px4", "ardupilot"):
-        raise _usage_error(f"--autopilot must be px4 or ardupilot, got {args.autopilot!r}")
+        raise UsageError(f"--autopilot must be px4 or ardupilot, got {args.autopilot!r}")
     sysid = _num("--sysid", args.sysid, 1, 255)
     if sysid != int(sysid):
-        raise _usage_error(f"--sysid must be an integer, got {args.sysid}")
+        raise UsageError(f"--sysid must be an integer, got {args.sysid}")
     n = _int("--vehicles", args.vehicles, 1, 256 - int(sysid))
     sysids = list(range(int(sysid), int(sysid) + n))
     if args.wiring not in WIRINGS:
-        raise _usage_error(f"--wiring must be shared or per-port, got {args.wiring!r}")
+        raise UsageError(f"--wiring must be shared or per-port, got {args.wiring!r}")
     if args.wiring == "per-port" and n > 1:
         for i in (0, n - 1):
             try:
                 instance_connection(args.connect, args.autopilot, i)
             except ValueError as exc:
-                raise _usage_error(f"--wiring per-port with --connect {args.connect}: {exc}") from None
+                raise UsageError(f"--wiring per-port with --connect {args.connect}: {exc}") from None
         spec = parse_connection(args.connect)
         if args.autopilot == "px4" and n > 10 and spec.is_listener and spec.port != 0:
-            raise _usage_error("--wiring per-port: PX4 instances from 10 on share one port "
+            raise UsageError("--wiring per-port: PX4 instances from 10 on share one port "
                                "(instance 9's), which a listening --connect cannot bind twice; use "
                                "udpout (as PX4 does) or at most 10 vehicles")
     spacing = _num("--spacing", args.spacing, 0, 1e5)
@@ -286,7 +279,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
     links = _per_vehicle_links(args, n)
     link = links[0]
     if args.plant not in PLANT_KINDS:
-        raise _usage_error(f"--plant must be one of {', '.join(PLANT_KINDS)}, got {args.plant!r}")
+        raise UsageError(f"--plant must be one of {', '.join(PLANT_KINDS)}, got {args.plant!r}")
     disturbances = []
     own_disturbances: dict[int, list] = {}  # sysid -> windows of that vehicle only
     if args.wind:
@@ -295,17 +288,17 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
     for text in args.disturbance:
         parts = text.split(":")
         if len(parts) not in (3, 4):
-            raise _usage_error(f"--disturbance needs [SYSID:]START:END:AN,AE,AD, got {text!r}")
+            raise UsageError(f"--disturbance needs [SYSID:]START:END:AN,AE,AD, got {text!r}")
         into = disturbances
         if len(parts) == 4:
             who = _int("--disturbance SYSID", parts.pop(0), 1, 255)
             if who not in sysids:
-                raise _usage_error(f"--disturbance {text!r}: sysid {who} is not one of the "
+                raise UsageError(f"--disturbance {text!r}: sysid {who} is not one of the "
                                    f"vehicles ({sysids[0]}..{sysids[-1]})")
             into = own_disturbances.setdefault(who, [])
         start, end = _num("--disturbance", parts[0], 0), _num("--disturbance", parts[1], 0)
         if end <= start:
-            raise _usage_error(f"--disturbance END must be after START, got {text!r}")
+            raise UsageError(f"--disturbance END must be after START, got {text!r}")
         into.append(Disturbance(start, end, tuple(_vector("--disturbance", parts[2], 3, 3))))
     per_vehicle = []
     if n > 1 or own_disturbances:
@@ -314,15 +307,15 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
                        for i, s in enumerate(sysids)]
     sensor = _vector("--sensor-noise", args.sensor_noise, 1, 2) + [0.0]
     if min(sensor) < 0:
-        raise _usage_error(f"--sensor-noise must be >= 0, got {args.sensor_noise!r}")
+        raise UsageError(f"--sensor-noise must be >= 0, got {args.sensor_noise!r}")
     seed = _num("--seed", args.seed, 0)
     if seed != int(seed):
-        raise _usage_error(f"--seed must be a non-negative integer, got {args.seed}")
+        raise UsageError(f"--seed must be a non-negative integer, got {args.seed}")
     home = Home()
     if args.home:
         la, lo, al = _vector("--home", args.home, 3, 3)
         if not (-90 <= la <= 90 and -180 <= lo <= 180):
-            raise _usage_error(f"--home latitude/longitude out of range, got {args.home!r}")
+            raise UsageError(f"--home latitude/longitude out of range, got {args.home!r}")
         home = Home(la, lo, al)
     duration = _num("--duration", args.duration, 0, lo_open=True) if args.duration else None
     airframe, wind = wind_from_args(args, int(seed))
@@ -330,7 +323,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
         try:
             load_signing_key(args.signing_key)
         except ValueError as exc:
-            raise _usage_error(f"--signing-key: {exc}") from None
+            raise UsageError(f"--signing-key: {exc}") from None
     cfg = EmulatorConfig(
         connect=args.connect, gcs_connect=args.gcs, ekf_origin_s=_num("--ekf-origin", args.ekf_origin, 0, 3600), autopilot=args.autopilot, sysid=int(sysid),
         speedup=_num("--speedup", args.speedup, 0, 1000, lo_open=True),
@@ -347,7 +340,7 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
     try:
         cfg.validate()
     except ValueError as exc:
-        raise _usage_error(str(exc)) from None
+        raise UsageError(str(exc)) from None
     return cfg, duration
 
 
@@ -432,5 +425,5 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     except OSError as exc:
-        raise _usage_error(f"--connect {args.connect}: {exc.strerror or exc}") from None
+        raise UsageError(f"--connect {args.connect}: {exc.strerror or exc}") from None
     return 0
