@@ -10,6 +10,10 @@ class UsageError(Exception):
     Raised where input is validated; ``daif-mav`` maps only this to exit status 2."""
 
 
+class MissionError(UsageError, ValueError):
+    """A plan the companion cannot fly: one line naming the file and the item."""
+
+
 class CompanionError(Exception):
     """The flight cannot go on (no autopilot, arming refused for too long...): one-line reason."""
 

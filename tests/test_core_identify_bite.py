@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from daif_mav.core.identify import (FitLimits, _ar1, _Data, _jacobian_cov, _undisturbed, cell_means, delayed,
-                                    excitation_at, first_order_filter, fit_velocity_loop, higher_order_filter,
-                                    second_order_filter, simulate, step_excitation, step_response_t63)
+from daif_mav.core.excitation import excitation_at, step_excitation
+from daif_mav.core.identify import FitLimits, _ar1, _jacobian_cov, _undisturbed, fit_velocity_loop
+from daif_mav.core.responses import (GridData, cell_means, delayed, first_order_filter, higher_order_filter,
+                                     second_order_filter, simulate, step_response_t63)
 
 from test_identify_fit import fly
 
@@ -121,7 +122,7 @@ def test_the_model_is_read_at_the_measurement_times_by_linear_interpolation():
     grid = t0 + dt * np.arange(40)
     v_grid = np.stack([np.sin(3.0 * (grid - t0)) + (grid - t0) ** 2, np.cos(5.0 * (grid - t0))], axis=1)
     t_meas = np.array([t0, t0 + 0.0012, t0 + 0.0049, t0 + 0.0733, t0 + 0.19, grid[-1] - 0.002, grid[-2]])
-    d = _Data(grid, np.zeros((40, 2)), t_meas, np.zeros((len(t_meas), 2)), dt, np.zeros(2))
+    d = GridData(grid, np.zeros((40, 2)), t_meas, np.zeros((len(t_meas), 2)), dt, np.zeros(2))
     got = d.model_at_meas(v_grid)
     for j in range(2):
         np.testing.assert_allclose(got[:, j], np.interp(t_meas, grid, v_grid[:, j]), rtol=1e-12, atol=1e-12)

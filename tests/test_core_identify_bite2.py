@@ -10,8 +10,9 @@ import math
 import numpy as np
 import pytest
 
-from daif_mav.core.identify import (FitLimits, _Data, _excitation, _prepare, excitation_at, first_order_filter, fit_velocity_loop,
-                                    higher_order_filter, step_excitation, step_response_t63)
+from daif_mav.core.excitation import excitation_at, step_excitation
+from daif_mav.core.identify import FitLimits, _excitation, fit_velocity_loop
+from daif_mav.core.responses import GridData, first_order_filter, grid_data, higher_order_filter, step_response_t63
 
 from test_identify_fit import fly
 
@@ -23,7 +24,7 @@ def test_the_excitation_is_each_axis_range_of_the_setpoint_over_the_kept_measure
     grid = 50.0 + dt * np.arange(8)
     u = np.array([[0.0, 5.0], [0.3, 5.0], [0.3, 5.1], [1.0, 5.1], [1.0, 5.1], [2.0, 5.1], [0.5, 5.1], [0.5, 5.1]])
     t_meas = grid[:6] + 0.004                                             # each in its own cell
-    d = _Data(grid, u, t_meas, np.zeros((6, 2)), dt, np.zeros(2))
+    d = GridData(grid, u, t_meas, np.zeros((6, 2)), dt, np.zeros(2))
     assert _excitation(d) == pytest.approx(2.0)                           # axis 0, cells 0..5
     d.w = np.array([0.0, 1.0, 1.0, 1.0, 1.0, 0.0])                        # cells 1..4 kept
     assert _excitation(d) == pytest.approx(0.7)
@@ -135,7 +136,7 @@ def test_the_intervals_are_the_least_squares_ones_of_the_model_sensitivities():
     model's sensitivities to (theta, log tau, v0 per axis) at the fit, by differences of the
     simulated response read at the measurement times, and s^2 = SSR / (n k - p) (over the
     effective fraction); the dead time's is at least its own such width."""
-    from daif_mav.core.identify import cell_means, simulate
+    from daif_mav.core.responses import cell_means, simulate
 
     sched = step_excitation(1.0, 10.0)
     t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.02, seed=11)
@@ -286,7 +287,7 @@ def test_rows_at_the_same_instant_keep_their_order_the_last_given_holds():
     times = np.repeat(np.arange(20.0)[::-1], 2)                          # 19, 19, 18, 18, ...
     v_cmd = np.stack([np.where(np.arange(40) % 2 == 0, -9.0, times), np.zeros(40)], axis=1)
     v_meas = np.stack([np.arange(40.0), -np.arange(40.0)], axis=1)
-    d = _prepare(times, v_cmd, v_meas, times, 0.5)
+    d = grid_data(times, v_cmd, v_meas, times, 0.5)
     np.testing.assert_array_equal(d.t_meas, np.repeat(np.arange(20.0), 2))
     np.testing.assert_array_equal(d.v_meas[:, 0], np.arange(40.0).reshape(20, 2)[::-1].ravel())
     np.testing.assert_array_equal(d.u_grid[::2, 0], np.arange(20.0))         # the holding one, each second
@@ -296,7 +297,7 @@ def test_the_second_orders_intervals_are_the_least_squares_ones_of_its_sensitivi
     """White noise on a second-order loop: the second order's dead-time half-width is 1.96 sqrt(s^2
     [(J^T J)^-1]_theta) with J its sensitivities to (theta, log wn, zeta, v0 per axis), and its
     dominant time constant's is 1.96 sqrt(g' C g), g the t63's gradient in (log wn, zeta)."""
-    from daif_mav.core.identify import cell_means, simulate
+    from daif_mav.core.responses import cell_means, simulate
 
     sched = step_excitation(1.0, 10.0)
     t, v = fly(sched, 0.1, higher_order_filter(5.0, 0.5, None, 0.001), noise=0.02, seed=12)

@@ -23,7 +23,8 @@ from daif_mav.companion.vehicle import Vehicle
 from daif_mav.companion.flightlog import read_tlog
 from daif_mav.companion.identify import identify_sitl
 from daif_mav.companion.profile_file import load_profile
-from daif_mav.core.identify import first_order_filter, fit_velocity_loop
+from daif_mav.core.identify import fit_velocity_loop
+from daif_mav.core.responses import first_order_filter
 from daif_mav.link import TlogWriter, mavlink as mav
 from daif_mav.link import modes, open_endpoint
 from daif_mav.link.linkmodel import LinkParams
@@ -323,7 +324,7 @@ def write_ulog(path, topics):
 def test_px4_ulog_setpoint_against_local_position(tmp_path, setpoint_rate_hz):
     pytest.importorskip("pyulog")
     from daif_mav.companion.flightlog import read_log
-    from daif_mav.core.identify import excitation_at, step_excitation
+    from daif_mav.core.excitation import excitation_at, step_excitation
 
     dead, lag, dt = 0.08, 0.3, 0.001
     sched = step_excitation(1.0, 10.0)

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from daif_mav.core.identify import (ONE_TAU, FitLimits, delayed, excitation_at, first_order_filter,
-                                    fit_velocity_loop, second_order_filter, simulate,
-                                    step_excitation, step_response_t63)
+from daif_mav.core.excitation import excitation_at, step_excitation
+from daif_mav.core.identify import FitLimits, fit_velocity_loop
+from daif_mav.core.responses import (ONE_TAU, delayed, first_order_filter, second_order_filter, simulate,
+                                     step_response_t63)
 
 
 def fly(schedule, dead_time_s, filt, dt=0.001, duration_s=10.0, rate_hz=50.0, noise=0.02, seed=0):
@@ -150,7 +151,7 @@ def test_refuses_a_lag_at_its_bound():
 
 @pytest.mark.parametrize("wn,zeta", [(5.0, 0.3), (5.0, 1.0), (5.0, 2.5), (40.0, 0.7)])
 def test_second_order_filter_samples_the_closed_form_step_response(wn, zeta):
-    from daif_mav.core.identify import second_order_step
+    from daif_mav.core.responses import second_order_step
     y = signal.lfilter(*second_order_filter(wn, zeta, 0.005), np.ones(400))
     assert np.abs(y - second_order_step(wn, zeta, 0.005 * np.arange(400))).max() < 1e-9
 

@@ -16,8 +16,8 @@ import pytest
 
 from daif_mav.core.fence import Circle, Fence, Polygon, stopping_point
 from daif_mav.core.geodesy import geodetic_to_ned, ned_to_geodetic
-from daif_mav.core.mission import (MissionError, load_mission, mission_path, parse_plan, parse_wpl,
-                                   track_difference_m)
+from daif_mav.core.mission import MissionError, load_mission, mission_path, parse_plan, parse_wpl
+from daif_mav.core.mission_progress import track_difference_m
 from daif_mav.core.paths import SmoothPath
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 from pymavlink import mavutil
 
-from daif_mav.core.mission import load_mission, mission_path, track_difference_m
+from daif_mav.core.mission import load_mission, mission_path
+from daif_mav.core.mission_progress import track_difference_m
 
 
 def read(tlog: str):

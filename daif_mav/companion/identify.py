@@ -33,7 +33,8 @@ from dataclasses import replace
 import numpy as np
 
 from daif_mav.core.autopilot import MODEL_PARAMS, autopilot_params, predict_velocity
-from daif_mav.core.identify import FitLimits, excitation_at, fit_velocity_loop, step_excitation
+from daif_mav.core.excitation import excitation_at, step_excitation
+from daif_mav.core.identify import FitLimits, fit_velocity_loop
 from daif_mav.errors import CompanionError, UsageError
 from daif_mav.records import StepRecord
 

@@ -23,8 +23,9 @@ import math
 import numpy as np
 
 from daif_mav.core.fence import Fence
-from daif_mav.core.mission import (MissionError, MissionItem, MissionProgress, from_items, fence_from_items,
+from daif_mav.core.mission import (MissionError, MissionItem, from_items, fence_from_items,
                                    mission_path)
+from daif_mav.core.mission_progress import MissionProgress
 from daif_mav.core.paths import ApproachedPath
 from daif_mav.errors import CompanionError, PathRefused
 from daif_mav.link import mavlink as mav, timebase

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from daif_mav.errors import MissionError
+
 from .geodesy import geodetic_to_ned
 
 
@@ -63,7 +65,6 @@ class Polygon:
 
     def check(self) -> None:
         """A closed polygon: at least 3 distinct vertices, an area, no edge crossing another."""
-        from .mission import MissionError
         pts = [tuple(map(float, v)) for v in self.vertices]
         if pts and pts[0] == pts[-1]:
             pts = pts[:-1]  # a repeated first vertex closes it explicitly
@@ -134,7 +135,6 @@ class Circle:
     where: str = "fence circle"
 
     def check(self) -> None:
-        from .mission import MissionError
         if not (all(math.isfinite(float(c)) for c in self.center) and math.isfinite(self.radius_m)
                 and self.radius_m > 0):
             raise MissionError(f"{self.where}: needs a finite centre and a positive radius, got "
