@@ -14,8 +14,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from daif_mav.companion import CompanionConfig, Vehicle
+from daif_mav.core.profiles import PROFILES
 from daif_mav.companion.flight import (MASK_ACCELERATION, MASK_POS_VEL, MASK_VELOCITY, MAX_ABS_POSITION_M,
-                                       MAX_ABS_VELOCITY_M_S, PROFILES, FlightLoop, bound_setpoint,
+                                       MAX_ABS_VELOCITY_M_S, FlightLoop, bound_setpoint,
                                        bound_values, validate_sample)
 from daif_mav.link import mavlink as mav
 

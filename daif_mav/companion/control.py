@@ -116,7 +116,7 @@ class ControlStep:
             v.counters[f"controller: {exc}"] += 1
             fl.reset()
             return
-        fenced = mission.fence_blocks(t_s, y, cmd, t_act - t_s)
+        fenced = mission.guard is not None and mission.guard.blocks(t_s, y, cmd, t_act - t_s)
         if v.held or fenced:  # the separation watch / the fence: stay put until clear again
             v.offboard.stop()
         else:

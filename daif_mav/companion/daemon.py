@@ -27,13 +27,14 @@ from daif_mav.errors import CompanionError
 from daif_mav.link import TlogWriter, mavlink as mav, open_endpoint
 from daif_mav.link import timebase
 from daif_mav.link.connection import expand_connection
-from daif_mav.link.endpoint import UDP_DRAIN_MAX
+from daif_mav.link.transports import UDP_DRAIN_MAX
 from daif_mav.link.signing import key_id, load_signing_key
 
 from .config import CompanionConfig
-from .fleet import FleetSpec, SeparationWatch, fleet_document, fleet_status_line, homes_ne, vehicle_documents
-from .flight import DONE, WAITING, FlightMetrics
+from .fleet import FleetSpec, SeparationWatch, fleet_document, vehicle_documents
+from .flight import WAITING, FlightMetrics
 from .report import say
+from .ticker import Ticker
 from .vehicle import Forward, Vehicle, VehicleLink
 
 #: exit status of `daif-mav companion` when the operator took the vehicle over
@@ -106,7 +107,6 @@ class Companion:
         self._touched: list[Vehicle] = []  # vehicles with messages in the datagram being read
         self._stop = asyncio.Event()
         self._changed = asyncio.Event()   # a vehicle was added
-        self._status_ns = 0
         self._cpu0 = self._wall0 = None
         self._exit_reason = ""
 
@@ -163,7 +163,7 @@ class Companion:
                     ep.setup_signing(key, sign_outgoing=True)
                     if i == 0:
                         self.say(f"MAVLink 2 signing on (key id {key_id(key)})")
-            ticker = asyncio.create_task(self._ticker(), name="ticker")
+            ticker = asyncio.create_task(Ticker(self).run(), name="ticker")
             try:
                 await self._fly()
             finally:
@@ -243,76 +243,6 @@ class Companion:
         self._runs[sysid] = asyncio.get_running_loop().create_task(v.run(), name=v.tag)
         self._changed.set()
         return v
-
-    # -- the ticker --------------------------------------------------------------------------
-    def _peers(self) -> list[tuple]:
-        """``(endpoint, system to address it by, [vehicles])`` per peer address: one HEARTBEAT
-        and one TIMESYNC request each, whatever the number of vehicles behind it (a router)."""
-        groups: dict = {}
-        for sysid, v in self.vehicles.items():
-            if v.phase == DONE:
-                continue
-            ep = v.ep.ep
-            key = (id(ep), ep.address_of(sysid))
-            if key not in groups:
-                groups[key] = (ep, sysid, [])
-            groups[key][2].append(v)
-        return list(groups.values())
-
-    async def _ticker(self) -> None:
-        """20 Hz of the autopilots' clock: every vehicle's health; TIMESYNC requests at 10 Hz
-        and our HEARTBEAT at 1 Hz per peer address; the separation watch; the status line."""
-        cfg = self.cfg
-        next_hb, tick = 0.0, 0
-        while True:
-            now_ns = timebase.monotonic_ns()
-            rate = 1.0
-            for v in list(self.vehicles.values()):
-                rate = max(rate, v.clock.rate)
-                if v.phase != DONE:
-                    try:
-                        v.health(now_ns)
-                    except Exception:  # one vehicle's failing check must not stop the others'
-                        self.counters["health_errors"] += 1
-            peers = self._peers()
-            if timebase.monotonic() >= next_hb:
-                next_hb = timebase.monotonic() + 1.0
-                hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
-                                                   0, 0, mav.MAV_STATE_ACTIVE, 3)
-                with_peers = {id(ep) for ep, _, _ in peers}
-                for ep in self.endpoints:
-                    if ep is not None and id(ep) not in with_peers:
-                        ep.send(hb)  # nobody flown there yet: to whoever talks on it
-                for ep, sysid, _ in peers:
-                    ep.send(hb, system=sysid)
-                if self.is_fleet and self.sink is not None:
-                    self._place_on_map()
-            if tick % 2 == 0:
-                for ep, sysid, group in peers:
-                    ts1 = now_ns
-                    for v in group:
-                        v.clock.request(ts1)
-                    ep.send(mav.MAVLink_timesync_message(0, ts1), system=sysid)
-            tick += 1
-            if self.separation is not None:
-                self.separation.check(self.vehicles, self.fleet)
-            if sys.stderr.isatty() and not cfg.quiet and now_ns - self._status_ns > 250_000_000:
-                self._status_ns = now_ns
-                line = fleet_status_line(self.vehicles) if self.is_fleet else (
-                    self.vehicle.status_line() if self.vehicle is not None else "waiting")
-                self.out.write(f"\r\033[K{line}")
-                self.out.flush()
-            await asyncio.sleep(0.05 / min(rate, 20.0))
-
-    def _place_on_map(self) -> None:
-        """Each vehicle's local frame on the fleet map, at its home, once known."""
-        homes = None
-        for sysid, v in self.vehicles.items():
-            known = v.home_lat_lon is not None or (self.fleet is not None and sysid in self.fleet.homes_ne)
-            if known and not v.on_map and hasattr(v.sink, "set_home"):
-                homes = homes or homes_ne(self.vehicles, self.fleet)
-                v.sink.set_home(homes[sysid])
-                v.on_map = True
 
     # -- the flight ------------------------------------------------------------------------
     async def _until(self, event: asyncio.Event, timeout_s: float | None) -> bool:

@@ -13,8 +13,7 @@ import numpy as np
 
 from daif_mav.core import ControllerConfig, WaypointPath, make_controller
 from daif_mav.core.autopilot import AutopilotModel
-from daif_mav.core.profiles import (AUTOPILOT_MODEL_CONTROLLERS, PROFILES, Profile, flies_autopilot_model,
-                                    profile_config)
+from daif_mav.core.profiles import Profile, profile_config
 from daif_mav.records import StepRecord
 
 

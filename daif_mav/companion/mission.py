@@ -7,9 +7,10 @@
 * **check_start**: a path starting farther than ``--max-approach`` is refused (exit 2);
 * **begin** (tracking starts): a start more than :data:`APPROACH_MIN_M` away is approached
   first (:class:`~daif_mav.core.paths.ApproachedPath`, at ``--approach-speed``);
-* **fence_blocks** (every control step, before the setpoint leaves): the predicted stopping
-  point of the command (the vehicle's shared prediction, ``Vehicle.predicted_stop``) must stay
-  inside the fence, else the vehicle holds at the boundary until the path is back inside;
+* **guard** (every control step, before the setpoint leaves; :mod:`.fence_guard`): the
+  predicted stopping point of the command (the vehicle's shared prediction,
+  ``Vehicle.predicted_stop``) must stay inside the fence, else the vehicle holds at the
+  boundary until the path is back inside;
 * **step** (after each step): the current item (MISSION_CURRENT + STATUSTEXT to the GCS, an
   event on the dashboard), per-leg figures, the end of the mission;
 * **end_action** (the vehicle's finish): hold, land or RTL, from the plan or ``--end-action``.
@@ -31,24 +32,11 @@ from daif_mav.errors import CompanionError, PathRefused
 from daif_mav.link import mavlink as mav, timebase
 from daif_mav.link.mission import FENCE, MISSION, MissionClient, MissionTransferError, is_mission_message
 
-#: a path starting farther than this from the vehicle (m) is approached first
-APPROACH_MIN_M = 2.0
-#: the target's acceleration along a mission path and on its approach, as a share of --max-accel
-PATH_ACCEL_SHARE = 0.4
+from .fence_guard import APPROACH_MIN_M, PATH_ACCEL_SHARE, FenceGuard
+
 #: after the target reached the mission's end, how long (s) the vehicle has to reach the last
 #: waypoint before the mission counts as complete anyway
 COMPLETE_GRACE_S = 10.0
-#: a fence hold is released once the target is this far inside (m) and the straight way to it
-#: clears the exclusion circles by as much: no release on the boundary itself
-RELEASE_MARGIN_M = 1.0
-#: ... and once the path stays that far inside over the next this many seconds, and the hold
-#: lasted at least FENCE_MIN_HOLD_S (autopilot s): no release just before the path leaves again
-FENCE_LOOKAHEAD_S = 3.0
-#: how far ahead along the path (s) a fence hold looks for a point to rejoin it at
-REJOIN_SEARCH_S = 60.0
-FENCE_MIN_HOLD_S = 1.0
-#: fence holds and releases are said at most this often (s of wall time); all are counted
-FENCE_SAY_EVERY_S = 5.0
 #: how long (s) the origin (GPS_GLOBAL_ORIGIN / HOME_POSITION) may take to come
 ORIGIN_TIMEOUT_S = 30.0
 
@@ -63,22 +51,18 @@ class MissionFlight:
         self.local = None           # its LocalMission
         self.progress: MissionProgress | None = None
         self.fence: Fence | None = None
-        self.fence_holding = False
+        self.guard: FenceGuard | None = None  # holds the vehicle at the fence (with a fence)
         self.origin: tuple[float, float, float] | None = None        # GPS_GLOBAL_ORIGIN
         self.home: tuple[float, float, float] | None = None          # HOME_POSITION
         self.client: MissionClient | None = None
         self.active = False         # an approach or a mission is flown
         self.approach_s = 0.0
         self.approach = None        # {"distance_m", "speed_mps", "duration_s", "saturations"}
-        self.fence_stats = {"holds": 0, "held_steps": 0}
         self.end = None             # the end action taken: {"action", "result", "accepted"}
         self._end_wanted: str | None = None
         self._complete_said = False
-        self._lag_s = 0.0
-        self._skip_until_t_s = -math.inf  # autopilot time: approaching (no path metrics) until then
-        self.rejoins = 0
-        self._fence_said = -math.inf
-        self._held_since = -math.inf
+        self.lag_s = 0.0
+        self.skip_until_t_s = -math.inf  # autopilot time: approaching (no path metrics) until then
 
     # -- messages ----------------------------------------------------------------------------
     def on_message(self, msg) -> bool:
@@ -95,10 +79,10 @@ class MissionFlight:
             return False
         return True
 
-    def _say(self, text: str, level: str = "INFO") -> None:
+    def say(self, text: str, level: str = "INFO") -> None:
         self.v.say(text, "mission", level)
 
-    def _statustext(self, text: str) -> None:
+    def statustext(self, text: str) -> None:
         self.v.send(mav.MAVLink_statustext_message(mav.MAV_SEVERITY_INFO, text.encode()[:50]))
 
     # -- before the flight -------------------------------------------------------------------
@@ -123,7 +107,7 @@ class MissionFlight:
         await self._wait_origin(min(ready_by, timebase.monotonic() + ORIGIN_TIMEOUT_S))
         origin = self.origin or self.home
         home_alt = self.home[2] if self.home is not None else origin[2]
-        self._say(f"local origin {origin[0]:.7f}, {origin[1]:.7f}, {origin[2]:.1f} m AMSL "
+        self.say(f"local origin {origin[0]:.7f}, {origin[1]:.7f}, {origin[2]:.1f} m AMSL "
                   f"({'EKF origin' if self.origin else 'home'})")
         try:
             if cfg.path == "autopilot":
@@ -138,10 +122,11 @@ class MissionFlight:
         except (MissionTransferError, MissionError) as exc:
             raise PathRefused(f"--path {cfg.path}: {exc}") from None
         self.fence = Fence([z.to_local(*origin) for z in fence_zones]) if fence_zones else None
+        self.guard = FenceGuard(self, self.fence) if self.fence else None
         if self.fence:
             kinds = [("inclusion" if z.inclusion else "exclusion") + (" circle" if hasattr(z, "radius_m") else
                      " polygon") for z in self.fence.zones]
-            self._say(f"fence: {', '.join(kinds)} (a hard limit: the vehicle holds at it)")
+            self.say(f"fence: {', '.join(kinds)} (a hard limit: the vehicle holds at it)")
         if mission is None:
             return
         try:
@@ -154,7 +139,7 @@ class MissionFlight:
         if self.local.takeoff_alt_m is not None and self.local.takeoff_alt_m > 0:
             cfg.altitude = self.local.takeoff_alt_m  # the plan's takeoff altitude
         wps = self.local.waypoints
-        self._say(f"mission {mission.source}: {len(wps)} waypoints, {self.path.length_m:.0f} m, "
+        self.say(f"mission {mission.source}: {len(wps)} waypoints, {self.path.length_m:.0f} m, "
                   f"{self.path.duration_s:.0f} s at {', '.join(f'{s:g}' for s in sorted(set(self.path.leg_speeds)))} "
                   f"m/s, then {self._end_action_name()}")
 
@@ -194,7 +179,7 @@ class MissionFlight:
 
     async def _download_mission(self):
         items = await self._download(MISSION)
-        self._say(f"downloaded the autopilot's mission: {len(items)} items "
+        self.say(f"downloaded the autopilot's mission: {len(items)} items "
                   f"({self.client.counters['retries']} retries)")
         if not items:
             raise MissionError("the autopilot has no mission (upload one first)")
@@ -205,7 +190,7 @@ class MissionFlight:
         zones = fence_from_items(items, "autopilot fence")
         for z in zones:
             z.check()
-        self._say(f"downloaded the autopilot's fence: {len(zones)} zones")
+        self.say(f"downloaded the autopilot's fence: {len(zones)} zones")
         return zones
 
     def check_start(self) -> None:
@@ -226,7 +211,7 @@ class MissionFlight:
         duration (s, 0 without one): the flight's time (and its metrics) start after it."""
         v, cfg, fl = self.v, self.cfg, self.v.flight
         profile = getattr(fl, "profile", None)
-        self._lag_s = profile.lag_s if profile is not None else 0.0
+        self.lag_s = profile.lag_s if profile is not None else 0.0
         path = getattr(fl, "path", None)
         self.active = self.path is not None
         if not hasattr(path, "state") or not hasattr(fl, "target") or v.telemetry.position is None:
@@ -245,113 +230,31 @@ class MissionFlight:
         fl.path = ap
         fl.target.path = ap
         self.approach_s = ap.approach_s
-        self._skip_until_t_s = v.telemetry.last_t_s + ap.approach_s
+        self.skip_until_t_s = v.telemetry.last_t_s + ap.approach_s
         self.active = True
         self.approach = {"distance_m": d, "speed_mps": cfg.approach_speed, "duration_s": ap.approach_s,
                          "saturations": 0}
-        self._say(f"approaching the path's start: {d:.1f} m at {cfg.approach_speed:g} m/s "
+        self.say(f"approaching the path's start: {d:.1f} m at {cfg.approach_speed:g} m/s "
                   f"({ap.approach_s:.1f} s), then the target sets off")
         if self.progress is not None:  # the approach flies to the first waypoint
             n = len(self.path.points)
             v.send(mav.MAVLink_mission_current_message(0, n, mav.MISSION_STATE_ACTIVE))
-            self._statustext(f"mission: to waypoint 1/{n} (approach)")
+            self.statustext(f"mission: to waypoint 1/{n} (approach)")
         return ap.approach_s
 
     def approaching(self, t_s: float) -> bool:
         """An approach (to the start, or a rejoin after a fence hold) is flown at time t_s: the
         path's metrics and progress wait for its end."""
-        return t_s < self._skip_until_t_s
+        return t_s < self.skip_until_t_s
 
     def approach_step(self, rec) -> None:
         if self.approach is not None and rec.saturated:
             self.approach["saturations"] += 1
 
-    def fence_blocks(self, t_s: float, y: np.ndarray, cmd, horizon_s: float) -> bool:
-        """Would the command's predicted stopping point leave the fence? Then hold (True) until
-        the path is back inside and the way to it is clear."""
-        fence = self.fence
-        if fence is None:
-            return False
-        v = self.v
-        fl = v.flight
-        it = getattr(fl.ctrl, "internals", None) if fl.ctrl is not None else None
-        predicted = it.predicted if it is not None else None
-        if fl.kind == "velocity":
-            vel_cmd = np.asarray(cmd[:3], dtype=float)
-        elif fl.kind == "acceleration":
-            base = predicted[3:6] if predicted is not None else y[3:6]
-            vel_cmd = base + np.asarray(cmd[:3], dtype=float) * max(self._lag_s, 0.1)
-        else:
-            vel_cmd = np.asarray(cmd[3:6], dtype=float)
-        lag = fl.lag_s
-        stop, _ = v.predicted_stop(predicted, y, horizon_s, lag, velocity=vel_cmd)
-        here, _ = v.predicted_stop(predicted, y, horizon_s, lag, velocity=np.zeros(3))
-        ok = fence.allows(here[:2], stop[:2])
-        if self.fence_holding:
-            self.fence_stats["held_steps"] += 1
-            if t_s - self._held_since < FENCE_MIN_HOLD_S:
-                return True
-            join = self._join_point(t_s, y, predicted, horizon_s, lag)
-            if join is not None:
-                self.fence_holding = False
-                self._rejoin(t_s, y, join)
-            return True  # this step still a stop: the controller restarts on the next one
-        if not ok:
-            self.fence_holding = True
-            self._held_since = t_s
-            self.fence_stats["holds"] += 1
-            where = y[:3]
-            if timebase.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
-                self._fence_said = timebase.monotonic()
-                self._say(f"fence: the predicted stopping point ({stop[0]:.1f}, {stop[1]:.1f}) leaves the fence: "
-                          f"holding at N {where[0]:.1f} E {where[1]:.1f} (hold {self.fence_stats['holds']})", "WARN")
-                self._statustext("fence: holding at the boundary")
-            return True
-        return False
-
-    def _join_point(self, t_s: float, y, predicted, horizon_s: float, lag: float) -> float | None:
-        """The first autopilot time from now (within REJOIN_SEARCH_S) at which the target is
-        back inside the fence, stays inside over the next FENCE_LOOKAHEAD_S, and can be reached
-        straight from the vehicle without touching the fence: None while there is none."""
-        fence, v, fl = self.fence, self.v, self.v.flight
-        # the way there keeps clear of every boundary, never closer than the vehicle already is
-        m = min(RELEASE_MARGIN_M, 0.9 * fence.clearance_m(y[:2]))
-        now_stop, _ = v.predicted_stop(predicted, y, horizon_s, lag)
-        for dt in np.arange(0.0, REJOIN_SEARCH_S, 0.5):
-            target = fl.target(t_s + dt)
-            if fence.clearance_m(target[:2]) < RELEASE_MARGIN_M:
-                continue
-            if not fence.allows(y[:2], target[:2], m) or not fence.allows(now_stop[:2], target[:2], m):
-                continue
-            ahead = [fl.target(t_s + dt + a) for a in np.linspace(0.5, FENCE_LOOKAHEAD_S, 6)]
-            if all(fence.clearance_m(x[:2]) >= RELEASE_MARGIN_M for x in ahead):
-                return t_s + dt
-        return None
-
-    def _rejoin(self, t_s: float, y: np.ndarray, join_t_s: float) -> None:
-        """Released from a fence hold: fly straight to where the target is at ``join_t_s``
-        (skipping the path between) at --approach-speed, it waiting there, then the path goes
-        on: no dash at the clamp."""
-        v, cfg, fl = self.v, self.cfg, self.v.flight
-        path = fl.path
-        tau = t_s - fl.target.t0_s
-        join = join_t_s - fl.target.t0_s
-        k = path.n_axes
-        here = y[:k]
-        d = float(np.linalg.norm(path.state(join)[:k] - here))
-        if d <= APPROACH_MIN_M and join == tau:
-            if timebase.monotonic() - self._fence_said >= FENCE_SAY_EVERY_S:
-                self._say("fence: the path is back inside: resuming")
-            return
-        ap = ApproachedPath(path, here, cfg.approach_speed, PATH_ACCEL_SHARE * cfg.max_accel, at_s=tau,
-                            join_s=join)
-        fl.path = ap
-        fl.target.path = ap
-        # flight time (and the mission's) waits for the rejoin, then goes on from the join point
-        v.t_track0 += ap.approach_s - (join - tau)
-        self._skip_until_t_s = t_s + ap.approach_s
-        self.rejoins += 1
-        self._say(f"fence: the path is back inside: rejoining it, {d:.1f} m at {cfg.approach_speed:g} m/s")
+    @property
+    def fence_holding(self) -> bool:
+        """The fence holds the vehicle (zero velocity) until the path is back inside."""
+        return self.guard is not None and self.guard.holding
 
     def step(self, t_track: float, y: np.ndarray) -> None:
         """After a control step: progress, the current item, the end of the mission."""
@@ -363,12 +266,12 @@ class MissionFlight:
             if ev[0] == "current":
                 i = ev[1]
                 self.v.send(mav.MAVLink_mission_current_message(i, n, mav.MISSION_STATE_ACTIVE))
-                self._statustext(f"mission: to waypoint {i + 1}/{n}")
-                self._say(f"mission: to waypoint {i + 1}/{n} ({self.path.waypoints[i].where})")
+                self.statustext(f"mission: to waypoint {i + 1}/{n}")
+                self.say(f"mission: to waypoint {i + 1}/{n} ({self.path.waypoints[i].where})")
             else:
                 i, d = ev[1], ev[2]
-                self._statustext(f"mission: waypoint {i + 1}/{n} reached")
-                self._say(f"mission: waypoint {i + 1}/{n} reached (within {self.path.acceptance_m[i]:g} m)")
+                self.statustext(f"mission: waypoint {i + 1}/{n} reached")
+                self.say(f"mission: waypoint {i + 1}/{n} reached (within {self.path.acceptance_m[i]:g} m)")
         if pr.done:
             last = self.path.points[-1]
             d = float(np.linalg.norm(y[:3] - last))
@@ -382,11 +285,11 @@ class MissionFlight:
         legs = ", ".join(f"{leg['rms_cross_track_m']:.3f}" if leg["rms_cross_track_m"] is not None else "-"
                          for leg in doc["legs"])
         self._end_wanted = self._end_action_name()
-        self._say(f"mission complete at {t_track:.1f} s: {reached}/{len(doc['waypoints'])} waypoints reached, "
+        self.say(f"mission complete at {t_track:.1f} s: {reached}/{len(doc['waypoints'])} waypoints reached, "
                   f"RMS cross-track per leg {legs} m; end action {self._end_wanted}")
         self.v.send(mav.MAVLink_mission_current_message(len(self.path.points) - 1, len(self.path.points),
                                                          mav.MISSION_STATE_COMPLETE))
-        self._statustext(f"mission complete: {self._end_wanted}")
+        self.statustext(f"mission complete: {self._end_wanted}")
         self.v.stop("mission complete")
 
     def duration_ended(self) -> None:
@@ -418,7 +321,7 @@ class MissionFlight:
             result = None
         ok = result == mav.MAV_RESULT_ACCEPTED
         self.end = {"action": action, "result": result, "accepted": ok}
-        self._say(f"end action {action.upper()}: {'accepted' if ok else f'result {result}'}",
+        self.say(f"end action {action.upper()}: {'accepted' if ok else f'result {result}'}",
                   "INFO" if ok else "WARN")
         if not ok:
             return False  # not accepted: hold instead
@@ -436,5 +339,5 @@ class MissionFlight:
         if self.approach is not None:
             out["approach"] = dict(self.approach)
         if self.fence is not None:
-            out["fence"] = dict(self.fence_stats, zones=len(self.fence.zones), rejoins=self.rejoins)
+            out["fence"] = self.guard.document()
         return out

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize
 
-from .responses import (GridData, delayed, first_order_filter, grid_data, higher_order_filter, simulate, step_response_t63)
+from .responses import GridData, first_order_filter, grid_data, higher_order_filter, simulate, step_response_t63
 
 
 

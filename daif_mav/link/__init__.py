@@ -61,7 +61,8 @@ trips: ``request(now_ns) -> ts1``, ``add(ts1, tc1, now_ns)``, ``to_remote_s(loca
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .connection import ConnectionSpec, expand_connection, free_udp_port, parse_connection
-from .endpoint import FrameParser, MavEndpoint, Received, open_endpoint
+from .endpoint import MavEndpoint, open_endpoint
+from .frames import FrameParser, Received
 from .fastpack import FramePacker
 from .clock import RemoteClock
 from .timesync import (TimesyncSample, is_timesync_request, timesync_reply,

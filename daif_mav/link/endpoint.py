@@ -5,158 +5,21 @@ from __future__ import annotations
 import asyncio
 import collections
 import socket
-from typing import Callable, NamedTuple
+from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .connection import ConnectionSpec, parse_connection
-from .fastpack import FramePacker, decode_datagram
-from .signing import SigningMAVLink
 from . import timebase
+from .connection import ConnectionSpec, parse_connection
+from .fastpack import FramePacker
+from .frames import FrameParser, Received, encode_message
 from .tlog import TlogWriter
+from .transports import TcpProtocol, open_transport
 
 #: udpin: a system's address changes only after the known one is this silent (wall s)
 PEER_SWITCH_S = 1.0
 PEER_SWITCH_NS = int(PEER_SWITCH_S * 1e9)
 _SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z, MAVLink signing timestamps start here
-
-
-class Received(NamedTuple):
-    """A parsed message, ``rx_ns`` = ``timebase.monotonic_ns()`` when its bytes arrived."""
-
-    msg: mavlink.MAVLink_message
-    rx_ns: int
-    source: tuple | None  # peer address (host, port) it came from, None for serial
-
-
-def _bad_data_reason(reason: str) -> str:
-    r = reason.lower()
-    for key, name in (("crc", "bad_crc"), ("prefix", "bad_prefix"), ("length", "bad_length"),
-                      ("signature", "bad_signature"), ("incompat", "bad_flags")):
-        if key in r:
-            return name
-    return "decode_error"
-
-
-class FrameParser:
-    """Bytes in, messages out; never raises. Malformed input is counted in ``counters`` as
-    ``malformed.<reason>`` (bad_prefix, bad_crc, bad_length, bad_signature, bad_flags,
-    truncated, unknown_id, decode_error, parse_error). With a signing key, every refused frame
-    is a ``malformed.bad_signature`` and also one of ``signing.unsigned``, ``signing.bad_mac``
-    (wrong key, forged, corrupted) or ``signing.replayed`` (timestamp not newer than the
-    stream's last one, or a new stream over 60 s behind our clock).
-
-    ``datagram=True``: each ``feed`` is a whole datagram; bytes left over are a truncated frame
-    and are dropped (so they cannot swallow the next datagram). A datagram that is one plain,
-    unsigned, well-formed frame is decoded at once (:func:`decode_datagram`: the same message
-    pymavlink returns); everything else goes through pymavlink. Otherwise a byte stream.
-    """
-
-    def __init__(self, signing: mavlink.MAVLinkSigning, counters: collections.Counter,
-                 datagram: bool):
-        self.mav = SigningMAVLink(None)
-        self.mav.robust_parsing = True
-        self.mav.signing = signing  # shared with the endpoint's encoder
-        self.counters = counters
-        self.datagram = datagram
-
-    def _reset(self) -> None:
-        mav = self.mav
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-        mav.rejects.clear()
-
-    def feed(self, data: bytes) -> list:
-        if self.datagram:
-            msg = decode_datagram(data, self.mav)
-            if msg is not None:
-                return [msg]
-        counters = self.counters
-        out = []
-        try:
-            msgs = self.mav.parse_buffer(data) or ()
-        except Exception:  # pymavlink raises a few non-MAVError exceptions on odd input
-            counters["malformed.parse_error"] += 1
-            self._reset()
-            return out
-        rejects = self.mav.rejects
-        for m in msgs:
-            mid = m.get_msgId()
-            if mid == mavlink.MAVLINK_MSG_ID_BAD_DATA:
-                reason = _bad_data_reason(m.reason)
-                counters["malformed." + reason] += 1
-                if reason == "bad_signature":
-                    counters["signing." + (rejects.pop(0) if rejects else "bad_mac")] += 1
-            elif mid == mavlink.MAVLINK_MSG_ID_UNKNOWN:
-                counters["malformed.unknown_id"] += 1
-            else:
-                out.append(m)
-        rejects.clear()
-        if self.datagram and self.mav.buf_len() > 0:
-            counters["malformed.truncated"] += 1
-            self._reset()
-        return out
-
-
-#: UDP, ``udp_drain``: datagrams read per wake-up beyond the one asyncio hands over (it reads
-#: one per loop iteration, too few for a fleet's bursts: the rest overflow the socket's buffer)
-UDP_DRAIN_MAX = 256
-
-
-class _Udp(asyncio.DatagramProtocol):
-    def __init__(self, ep: "MavEndpoint"):
-        self.ep = ep
-        self._sock = None  # a second handle on the transport's socket, to drain what waits
-
-    def connection_made(self, transport):
-        ts = transport.get_extra_info("socket")
-        if ts is not None:
-            self._sock = socket.fromfd(ts.fileno(), ts.family, ts.type)
-            self._sock.setblocking(False)
-
-    def datagram_received(self, data, addr):
-        ep = self.ep
-        ep._on_bytes(timebase.monotonic_ns(), data, addr, ep._udp_parser)
-        sock = self._sock
-        for _ in range(ep.udp_drain if sock is not None else 0):
-            if ep._closed:
-                return
-            try:
-                data, addr = sock.recvfrom(65536)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:  # e.g. ICMP port unreachable reported on a udpout socket
-                ep.counters["rx_errors"] += 1
-                return
-            ep._on_bytes(timebase.monotonic_ns(), data, addr, ep._udp_parser)
-
-    def error_received(self, exc):
-        self.ep.counters["tx_errors"] += 1
-
-    def connection_lost(self, exc):
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-
-
-class _Tcp(asyncio.Protocol):
-    def __init__(self, ep: "MavEndpoint"):
-        self.ep = ep
-        self.transport = None
-        self.parser = FrameParser(ep.mav.signing, ep.counters, datagram=False)
-        self.addr = None
-
-    def connection_made(self, transport):
-        self.transport = transport
-        self.addr = transport.get_extra_info("peername")
-        self.ep._tcp_up(self)
-
-    def data_received(self, data):
-        self.ep._on_bytes(timebase.monotonic_ns(), data, self.addr, self.parser)
-
-    def connection_lost(self, exc):
-        self.ep._tcp_down(self)
 
 
 class MavEndpoint:
@@ -195,7 +58,7 @@ class MavEndpoint:
         self.tlog = TlogWriter(tlog) if isinstance(tlog, str) else tlog
         self._udp_parser = FrameParser(self.mav.signing, self.counters, datagram=True)
         self._transport = None  # UDP transport
-        self._tcp: list[_Tcp] = []
+        self._tcp: list[TcpProtocol] = []
         self._server: asyncio.base_events.Server | None = None
         self._reconnect_task: asyncio.Task | None = None
         self._serial = None
@@ -208,84 +71,13 @@ class MavEndpoint:
         self.connected = asyncio.Event()
         self._closed = False
 
-    # -- opening ---------------------------------------------------------------------------
-    async def _open(self) -> None:
-        loop = asyncio.get_running_loop()
-        spec = self.spec
-        if spec.kind == "udpin":
-            self._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Udp(self), local_addr=(spec.host, spec.port), family=_family(spec.host))
-        elif spec.kind == "udpout":
-            infos = await loop.getaddrinfo(spec.host, spec.port, type=socket.SOCK_DGRAM)
-            if not infos:
-                raise OSError(f"cannot resolve {spec.host}")
-            family, _, _, _, addr = infos[0]
-            bind = "::" if family == socket.AF_INET6 else "0.0.0.0"
-            self._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Udp(self), local_addr=(bind, 0), family=family)
-            self._target = addr[:2]
-            self.connected.set()
-        elif spec.kind == "tcpin":
-            self._server = await loop.create_server(lambda: _Tcp(self), spec.host, spec.port,
-                                                    reuse_address=True)
-            self.local_address = self._server.sockets[0].getsockname()[:2]
-            return
-        elif spec.kind == "tcpout":
-            await self._connect_tcp()
-            self._reconnect_task = loop.create_task(self._keep_tcp_connected())
-        elif spec.kind == "serial":
-            self._open_serial(loop)
-            self.local_address = (spec.host, 0)
-            self.connected.set()
-            return
-        else:
-            raise ValueError(f"unknown connection kind {spec.kind!r}")
-        if self._transport is not None:
-            self.local_address = self._transport.get_extra_info("sockname")[:2]
-
-    async def _connect_tcp(self) -> bool:
-        loop = asyncio.get_running_loop()
-        try:
-            transport, proto = await loop.create_connection(lambda: _Tcp(self), self.spec.host,
-                                                            self.spec.port)
-        except OSError:
-            self.counters["tcp_connect_failures"] += 1
-            return False
-        self.local_address = transport.get_extra_info("sockname")[:2]
-        return True
-
-    async def _keep_tcp_connected(self, retry_s: float = 1.0) -> None:
-        while not self._closed:
-            if not self._tcp:
-                await self._connect_tcp()
-            await asyncio.sleep(retry_s)
-
-    def _open_serial(self, loop) -> None:
-        try:
-            import serial  # pyserial, optional
-        except ImportError:
-            raise ValueError("serial connections need pyserial (pip install pyserial)") from None
-        self._serial = serial.Serial(self.spec.host, self.spec.baud, timeout=0, write_timeout=0)
-        self._serial_parser = FrameParser(self.mav.signing, self.counters, datagram=False)
-
-        def readable():
-            try:
-                data = self._serial.read(4096)
-            except Exception:
-                self.counters["rx_errors"] += 1
-                return
-            if data:
-                self._on_bytes(timebase.monotonic_ns(), data, None, self._serial_parser)
-
-        loop.add_reader(self._serial.fileno(), readable)
-
     # -- TCP bookkeeping ---------------------------------------------------------------------
-    def _tcp_up(self, conn: _Tcp) -> None:
+    def _tcp_up(self, conn: TcpProtocol) -> None:
         self._tcp.append(conn)
         self.peer_address = conn.addr
         self.connected.set()
 
-    def _tcp_down(self, conn: _Tcp) -> None:
+    def _tcp_down(self, conn: TcpProtocol) -> None:
         if conn in self._tcp:
             self._tcp.remove(conn)
         if not self._tcp:
@@ -507,19 +299,6 @@ class MavEndpoint:
         await self.close()
 
 
-def encode_message(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes:
-    """Pack ``msg`` with ``mav``'s ids, next sequence number and signing (an endpoint's
-    ``encode``; a second encoder lets one endpoint carry several systems, as a router does)."""
-    buf = msg.pack(mav)
-    mav.seq = (mav.seq + 1) % 256
-    mav.total_packets_sent += 1
-    return bytes(buf)
-
-
-def _family(host: str) -> int:
-    return socket.AF_INET6 if ":" in host else socket.AF_INET
-
-
 async def open_endpoint(spec: ConnectionSpec | str, *, source_system: int = 255,
                         source_component: int = 190,
                         on_message: Callable[[Received], None] | None = None,
@@ -538,5 +317,5 @@ async def open_endpoint(spec: ConnectionSpec | str, *, source_system: int = 255,
     ep = MavEndpoint(spec, source_system=source_system, source_component=source_component,
                      on_message=on_message, queue_size=queue_size, tlog=tlog, on_batch_end=on_batch_end,
                      udp_drain=udp_drain)
-    await ep._open()
+    await open_transport(ep)
     return ep

@@ -43,7 +43,8 @@ from functools import partial
 import numpy as np
 
 from daif_mav.link import Received, mavlink, open_endpoint, parse_connection, timebase
-from daif_mav.link.endpoint import UDP_DRAIN_MAX, encode_message
+from daif_mav.link.frames import encode_message
+from daif_mav.link.transports import UDP_DRAIN_MAX
 from daif_mav.link.signing import load_signing_key
 
 from . import flavours as fl
