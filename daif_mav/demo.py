@@ -23,12 +23,18 @@ from pathlib import Path
 
 import numpy as np
 
-from daif_mav.errors import UsageError
-from daif_mav.companion import CompanionConfig, ConfigError, summary_table
+from daif_mav.companion import Companion, CompanionConfig, ConfigError, summary_table
+from daif_mav.companion.daemon import fly
 from daif_mav.companion.report import fleet_table
-from daif_mav.sitl import fly_sitl
 from daif_mav.core import CONTROLLERS
+from daif_mav.errors import UsageError
+from daif_mav.link import free_udp_port, lockstep
+from daif_mav.link.linkmodel import LinkParams
+from daif_mav.sim.airframes import AIRFRAMES
+from daif_mav.sim.emulator.cli import add_wind_arguments, wind_argv, wind_from_args
+from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.sim.plants import Disturbance
+from daif_mav.sitl import fly_emulated, fly_sitl
 
 COMPARE = list(CONTROLLERS) + ["onboard"]  # every controller, and the autopilot's own loop
 # a side gust across the paper's line (NED acceleration, m/s^2), ~15 s into the tracking
@@ -78,12 +84,9 @@ class TraceSink:
 
 
 async def fly_one(controller: str, args, out: Path, tag: str) -> tuple[dict, TraceSink]:
-    from daif_mav.sim.emulator.emulator import EmulatorConfig
-    from daif_mav.link.linkmodel import LinkParams
-
     inner = None
     try:
-        from daif_mav.viz import RerunSink
+        from daif_mav.viz import RerunSink  # lazy: rerun-sdk takes seconds to load; only a dashboard needs it
         inner = RerunSink(app_id=f"daif-mav-demo-{controller}", rrd_path=str(out / f"flight{tag}.rrd"),
                           viewer=args.viewer)
     except ImportError:
@@ -137,14 +140,10 @@ async def fly_fleet(args, out: Path) -> tuple[dict, TraceSink]:
     (``--lockstep``: both here, on the lockstep loop)."""
     import subprocess
 
-    from daif_mav.companion import Companion
-    from daif_mav.companion.cli import fly
-    from daif_mav.link import free_udp_port
-    from daif_mav.sim.emulator.cli import wind_argv
 
     inner = None
     try:
-        from daif_mav.viz import FleetSink
+        from daif_mav.viz import FleetSink  # lazy: rerun-sdk takes seconds to load; only a dashboard needs it
         inner = FleetSink(app_id="daif-mav-demo-fleet", rrd_path=str(out / "flight.rrd"), viewer=args.viewer,
                           sysids=range(1, args.vehicles + 1))
     except ImportError:
@@ -159,10 +158,6 @@ async def fly_fleet(args, out: Path) -> tuple[dict, TraceSink]:
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
     if args.lockstep:
-        from daif_mav.sitl import fly_emulated
-        from daif_mav.sim.emulator.emulator import EmulatorConfig
-        from daif_mav.link.linkmodel import LinkParams
-
         emu_cfg = EmulatorConfig(vehicles=args.vehicles, autopilot=args.autopilot, seed=args.seed,
                                  link=LinkParams(latency_up_s=args.latency, latency_down_s=args.latency),
                                  sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
@@ -273,8 +268,6 @@ def run(args) -> int:
         raise UsageError(f"--controller must be one of {', '.join(names)}, got {args.controller!r}")
     if args.setpoint not in ("velocity", "acceleration"):
         raise UsageError(f"--setpoint must be velocity or acceleration, got {args.setpoint!r}")
-    from daif_mav.sim.airframes import AIRFRAMES
-    from daif_mav.sim.emulator.cli import wind_from_args
     args.airframe, args.wind_field = wind_from_args(args, args.seed)
     if args.autopilot is None:
         args.autopilot = AIRFRAMES[args.airframe].autopilot if args.airframe else "px4"
@@ -298,7 +291,6 @@ def run(args) -> int:
         raise UsageError(f"--viewer must be spawn or serve, got {args.viewer!r}")
     try:
         if args.lockstep:
-            from daif_mav.link import lockstep
             return lockstep.run(demo(args))
         return asyncio.run(demo(args))
     except KeyboardInterrupt:
@@ -327,6 +319,5 @@ def register(sub) -> None:
     p.add_argument("--vehicles", type=int, default=1,
                    help="fly a fleet of N: the emulator's --vehicles N in its own process, companion --fleet (default 1)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
-    from daif_mav.sim.emulator.cli import add_wind_arguments
     add_wind_arguments(p)
     p.set_defaults(func=run)

@@ -13,7 +13,11 @@ import math
 from dataclasses import dataclass, field
 
 from daif_mav.companion import Companion, CompanionConfig
-from daif_mav.companion.cli import fly
+from daif_mav.companion.daemon import fly
+from daif_mav.link import mavlink as mav, modes, open_endpoint
+from daif_mav.link.linkmodel import LinkParams
+from daif_mav.sim.emulator.autopilot import Home
+from daif_mav.sim.emulator.emulator import Emulator, EmulatorConfig
 
 WIRINGS = ("shared", "per-port")
 
@@ -48,8 +52,6 @@ async def fly_emulated(cfg: CompanionConfig, emulator_configs: list, wiring: str
     (a MAVLink router's view); ``per-port`` - each to a port of its own. ``cfg.connect`` is
     replaced by free loopback ports; ``during(companion, {sysid: emulator})`` runs alongside;
     ``companion_class`` as :func:`fly_sitl`'s."""
-    from daif_mav.sim.emulator.emulator import Emulator
-
     if wiring not in WIRINGS:
         raise ValueError(f"wiring must be one of {', '.join(WIRINGS)}, got {wiring!r}")
     n_ports = 1 if wiring == "shared" else len(emulator_configs)
@@ -93,10 +95,6 @@ def fleet_emulators(n: int, speedup: float = 1.0, latency_s: float = 0.15, rate_
                     seed: int = 0, spacing_m: float = 10.0, **kw) -> list:
     """``EmulatorConfig`` of ``n`` vehicles, system ids 1..n, each with its own link model and
     noise (seed + id) and its home on a grid ``spacing_m`` apart (10 per row)."""
-    from daif_mav.link.linkmodel import LinkParams
-    from daif_mav.sim.emulator.autopilot import Home
-    from daif_mav.sim.emulator.emulator import EmulatorConfig
-
     home = Home()
     out = []
     for k in range(n):
@@ -112,9 +110,6 @@ async def _inject(companion, emus: dict, faults: dict, operator, log: dict) -> N
     """Run ``faults`` ({sysid: (kind, t into tracking)}) on a flying fleet: ``link`` - both
     directions lost for LINK_OUTAGE_S; ``reboot`` - the emulator stopped and a new boot started
     (same port and system id); ``takeover`` - the operator switches it to POSCTL (GCS port)."""
-    from daif_mav.link import mavlink as mav, modes
-    from daif_mav.sim.emulator.emulator import Emulator
-
     while len(companion.vehicles) < len(emus) or any(
             v.phase != "tracking" for v in companion.vehicles.values()):
         await asyncio.sleep(0.02)
@@ -149,8 +144,6 @@ async def fly_fleet_faults(n: int, faults: dict | None, duration_s: float = 20.0
                            seed: int = 0) -> tuple[dict, dict]:
     """One fleet flight on in-process emulators, with ``faults`` (None: clean); returns the
     fleet metrics document and what was injected when."""
-    from daif_mav.link import open_endpoint
-
     operator = await open_endpoint("udpin:127.0.0.1:0", source_system=255, source_component=190)
     try:
         configs = fleet_emulators(n, speedup, latency_s, rate_hz, seed,

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS
 from daif_mav.core.models import check_dt, check_finite
 from daif_mav.core.predictor import CommandLine
 
@@ -111,7 +112,6 @@ class Airframe:
         """The parameters that define its response, as its autopilot family names them (what the
         emulator answers and the companion's autopilot model reads): the family's defaults, with
         the setpoint shaper's limits of this preset."""
-        from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS
         if self.autopilot == "ardupilot":
             return {**ARDUCOPTER_PARAMS, "PSC_JERK_XY": self.horizontal.max_jerk_m_s3,
                     "WPNAV_ACCEL": self.horizontal.max_accel_m_s2 * 100.0,

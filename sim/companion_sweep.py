@@ -23,7 +23,14 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from daif_mav.companion import CompanionConfig
+from daif_mav.core import CONTROLLERS
+from daif_mav.demo import GUST
 from daif_mav.errors import UsageError
+from daif_mav.link import lockstep
+from daif_mav.link.linkmodel import LinkParams
+from daif_mav.sim.emulator.emulator import EmulatorConfig
+from daif_mav.sitl import fly_sitl
 
 DEFAULT_CONTROLLERS = ("daif", "aifc", "pi", "smith")
 DEFAULT_LATENCIES = (0.05, 0.1, 0.2, 0.3, 0.5)
@@ -46,12 +53,6 @@ def fly(run: Run) -> dict:
     """One whole companion flight in lockstep; its row (an error is a row too, never raised)."""
     import asyncio
 
-    from daif_mav.companion import CompanionConfig
-    from daif_mav.demo import GUST
-    from daif_mav.link import lockstep
-    from daif_mav.link.linkmodel import LinkParams
-    from daif_mav.sim.emulator.emulator import EmulatorConfig
-    from daif_mav.sitl import fly_sitl
 
     row = {"controller": run.controller, "latency_s": run.latency_s, "seed": run.seed}
 
@@ -140,8 +141,6 @@ def _seeds(text: str | None) -> tuple:
 
 def grid(args) -> tuple[list[Run], tuple, tuple]:
     """The runs of ``args`` (bad values: ``ValueError``, one line)."""
-    from daif_mav.core import CONTROLLERS
-
     for name in BATCH_ONLY:
         if getattr(args, name, None) not in (None, False):
             raise ValueError(f"--{name.replace('_', '-')} is for the batched sweep, not with --companion")

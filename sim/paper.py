@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from daif_mav.core import CONTROLLERS
 from daif_mav.errors import UsageError
 
 from .closed_loop import RunResult, Scenario, simulate_batch
@@ -223,7 +224,6 @@ def _floats(text: str, option: str) -> list[float]:
 
 
 def run(args) -> int:
-    from daif_mav.core import CONTROLLERS
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown or not controllers:
@@ -243,7 +243,7 @@ def run(args) -> int:
     (out / "metrics.json").write_text(json.dumps(metrics_document(runs), indent=2))
     write_figures(runs, out, delays[0])
     if args.rrd:
-        from daif_mav.viz.paper import record_paper_runs
+        from daif_mav.viz.paper import record_paper_runs  # lazy: rerun-sdk loads only with --rrd
         record_paper_runs(runs.results, args.rrd)
     print_table(runs.metrics)
     print(f"\n{len(runs.metrics)} runs simulated in {t_sim:.1f} s, total {time.perf_counter() - t0:.1f} s; "

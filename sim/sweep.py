@@ -586,7 +586,7 @@ def spec_from_args(args) -> tuple[SweepSpec, dict]:
 
 def _cmd(args) -> int:
     if args.companion:
-        from .companion_sweep import run as companion_sweep
+        from .companion_sweep import run as companion_sweep  # lazy: the companion and emulator, only with --companion
         return companion_sweep(args)
     try:
         spec, opts = spec_from_args(args)

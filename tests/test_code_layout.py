@@ -39,6 +39,18 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
+def _says_why(lines: list[str], node) -> bool:
+    """The import's lines, or the run of imports and comments right above it, carry the marker."""
+    if any(LAZY_MARKER in line for line in lines[node.lineno - 1:node.end_lineno]):
+        return True
+    k = node.lineno - 2
+    while k >= 0 and lines[k].strip().startswith(("from ", "import ", "#")):
+        if LAZY_MARKER in lines[k]:
+            return True
+        k -= 1
+    return False
+
+
 class _Graph:
     """Every project module and the project modules each imports (module and function level)."""
 
@@ -55,11 +67,8 @@ class _Graph:
                     continue
                 targets = self._resolve(name, path, node)
                 self.edges[name].update(targets)
-                if targets and node.col_offset > 0:
-                    above = lines[node.lineno - 2] if node.lineno > 1 else ""
-                    here = " ".join(lines[node.lineno - 1:node.end_lineno])
-                    if LAZY_MARKER not in here and LAZY_MARKER not in above:
-                        self.inner.append((str(path.relative_to(ROOT)), node.lineno, sorted(targets)[0]))
+                if targets and node.col_offset > 0 and not _says_why(lines, node):
+                    self.inner.append((str(path.relative_to(ROOT)), node.lineno, sorted(targets)[0]))
 
     def _resolve(self, name: str, path: Path, node) -> set[str]:
         if isinstance(node, ast.Import):

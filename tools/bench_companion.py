@@ -56,7 +56,7 @@ async def one_run(rate_hz: float, duration_s: float, controller: str, viz: str |
     port = free_udp_port()
     sink = None
     if viz:
-        from daif_mav.viz import RerunSink
+        from daif_mav.viz import RerunSink  # lazy: rerun-sdk, only with --viz
         sink = RerunSink(app_id="bench", rrd_path=viz)
     cfg = CompanionConfig(connect=f"udpin://127.0.0.1:{port}", controller=controller, arm=True,
                           duration=duration_s, rate=rate_hz, quiet=True, settle=2.0).validate()

@@ -36,6 +36,7 @@ import time
 
 from daif_mav.companion import Companion, CompanionConfig
 from daif_mav.link import free_udp_port
+from daif_mav.sitl import fault_isolation
 
 SINGLE_VEHICLE_BOUND_M = 0.35
 HOME = (47.397742, 8.545594, 488.0)  # the emulator's default home (PX4 SITL's Zurich)
@@ -231,7 +232,6 @@ def faults_run(args) -> dict:
     from the flight's own clock (daif_mav.sitl.fault_isolation); ``--emulator fleet``: ``daif-mav
     sim --vehicles N --fault ...`` in its own process."""
     if args.emulator != "fleet":
-        from daif_mav.sitl import fault_isolation
         return asyncio.run(fault_isolation(args.vehicles_list[0], duration_s=args.duration,
                                            speedup=args.speedup, latency_s=args.latency, rate_hz=args.rate,
                                            wiring=args.wiring))

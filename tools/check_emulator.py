@@ -33,6 +33,7 @@ import real_sitl  # noqa: E402  (the SITL launch recipe for a binary you built)
 from pymavlink import mavutil  # noqa: E402
 
 from daif_mav.link import free_udp_port  # noqa: E402
+from daif_mav.link import modes  # noqa: E402
 
 M = mavutil.mavlink
 VEL_MASK = 0x0DC7
@@ -98,12 +99,10 @@ class Probe:
 
 
 def set_mode(p, name):
-    from daif_mav.link import modes
     return p.command(M.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(p.flavour, name))
 
 
 def mode_name(p, custom):
-    from daif_mav.link import modes
     return modes.mode_name(p.flavour, custom)
 
 

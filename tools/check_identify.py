@@ -24,6 +24,7 @@ from daif_mav.companion.flightlog import read_tlog
 from daif_mav.companion.identify import identify_sitl
 from daif_mav.core.identify import fit_velocity_loop
 from daif_mav.link.linkmodel import LinkParams
+from daif_mav.sim import airframes
 from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.sim.emulator.vehicle import VehicleParams
 from daif_mav.sim.plants import Disturbance
@@ -52,16 +53,8 @@ def _row(fit, truth, span_s):
             "dead_time_ci_ms": round(1000 * fit.dead_time_ci_s, 1), "r2": round(fit.r2, 4)}
 
 
-def _presets():
-    try:
-        from daif_mav.sim import airframes
-    except ImportError:
-        raise SystemExit("check_identify: --airframes needs the airframe presets (daif_mav.sim.airframes)") from None
-    return airframes
-
-
 def _airframe(name):
-    return _presets().airframe(name)
+    return airframes.airframe(name)
 
 
 async def one(name, latency_s, speedup, tmp: Path, preset: bool = False) -> dict:
@@ -111,7 +104,7 @@ def main() -> int:
         if args.airframes:
             names = args.airframes.split(",")
             if names == ["all"]:
-                names = list(_presets().AIRFRAMES)
+                names = list(airframes.AIRFRAMES)
         else:
             names = args.vehicles.split(",")
         for name in names:

@@ -16,8 +16,8 @@ smallest arrival-minus-time_boot_ms offset near each command (the least delayed 
     python tools/step_response.py --target px4 --out sr-px4                 # DAIF_PX4
     python tools/step_response.py --target emulator --airframe arducopter --out sr-emu
 
-``--fit AIRFRAME --trace DIR/trace.json`` fits that preset's velocity-loop parameters to a
-recorded trace (scipy least squares on the velocity samples) and prints them.
+``--trace DIR/trace.json`` analyses a recorded trace; fitting a preset to it is
+``tools/fit_airframe.py AIRFRAME DIR/trace.json`` (the fit builds on this analysis).
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import real_sitl  # noqa: E402  (the SITL launchers, netns and the operator's client)
 
 from daif_mav.link import free_udp_port  # noqa: E402
+from daif_mav.sim.airframes import AIRFRAMES  # noqa: E402
+from daif_mav.sim.wind import wind_from  # noqa: E402
 
 MASK_VELOCITY = 0x0DC7
 AXES = {"n": 0, "e": 1, "d": 2}
@@ -241,7 +243,6 @@ def analyse(trace: dict) -> dict:
 
 def wind_events(trace: dict) -> list[tuple[float, tuple]]:
     """Each wind change as (time on the autopilot's clock, its NED air-velocity change)."""
-    from daif_mav.sim.wind import wind_from
     if not trace.get("winds"):
         return []
     lagged = {"commands": [(t, (0.0, 0.0, 0.0)) for t, _, _ in trace["winds"]], "samples": trace["samples"]}
@@ -294,7 +295,6 @@ def start_target(args, out: Path, procs: list, logs: list) -> tuple[str, str]:
                                       cwd=cwd, env={**os.environ, **(extra_env or {})}, start_new_session=True))
 
     if args.target == "emulator":
-        from daif_mav.sim.airframes import AIRFRAMES
         if args.airframe not in AIRFRAMES:
             raise SystemExit(f"step_response: --airframe must be one of {', '.join(AIRFRAMES)}")
         family = args.autopilot or AIRFRAMES[args.airframe].autopilot
@@ -336,15 +336,10 @@ def main() -> int:
                    help="then a wind step on and off while holding zero velocity, set as the SITLs' "
                         "parameters (ArduCopter SIM_WIND_*, PX4 SIH_WIND_N/E; the emulator takes both)")
     p.add_argument("--out", default=None, help="directory for trace.json, result.json and logs")
-    p.add_argument("--fit", default=None, metavar="AIRFRAME", help="fit this preset to --trace instead of flying")
-    p.add_argument("--trace", default=None, help="a trace.json to analyse (or fit) instead of flying")
+    p.add_argument("--trace", default=None, help="a trace.json to analyse instead of flying")
     args = p.parse_args()
     if args.trace:
         trace = json.loads(Path(args.trace).read_text())
-        if args.fit:
-            from fit_airframe import fit_report  # noqa: PLC0415
-            print(json.dumps(fit_report(args.fit, trace), indent=1))
-            return 0
         result = analyse(trace)
         print_table(result)
         print(json.dumps(result))

@@ -25,9 +25,9 @@ def make_sink(cfg, app_id: str = "daif-mav"):
     --fleet one recording, each vehicle under ``vehicles/<sysid>/``."""
     if not cfg.rrd and not cfg.viewer:
         return None
-    from daif_mav.viz import RerunSink
+    from daif_mav.viz import RerunSink  # lazy: rerun-sdk takes seconds to load; only with --rrd / --viewer
     if cfg.fleet:
-        from daif_mav.viz import FleetSink
+        from daif_mav.viz import FleetSink  # lazy: as RerunSink
         return FleetSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer)
     return RerunSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer)
 

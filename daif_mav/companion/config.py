@@ -9,7 +9,8 @@ import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from daif_mav.core import CONTROLLERS, WaypointPath, line_path, paper_line
+from daif_mav.core import CONTROLLERS, line_path, paper_line, WaypointPath
+from daif_mav.core.mission import load_mission, MissionError
 from daif_mav.errors import UsageError
 from daif_mav.link import expand_connection, parse_connection
 from daif_mav.link.signing import load_signing_key
@@ -203,7 +204,6 @@ class CompanionConfig:
             if self.fleet:
                 raise ConfigError("--path: a mission flies one vehicle (no --fleet)")
             if self.path != "autopilot":
-                from daif_mav.core.mission import MissionError, load_mission
                 try:
                     self.mission = load_mission(self.path, Path(self.path).read_text())
                 except OSError as exc:

@@ -34,9 +34,10 @@ import numpy as np
 
 from daif_mav.core.autopilot import MODEL_PARAMS, autopilot_params, predict_velocity
 from daif_mav.core.excitation import excitation_at, step_excitation
-from daif_mav.core.identify import FitLimits, fit_velocity_loop
+from daif_mav.core.identify import fit_velocity_loop, FitLimits
 from daif_mav.errors import CompanionError, UsageError
 from daif_mav.records import StepRecord
+from daif_mav.sitl import fly_sitl
 
 from .config import ConfigError, add_arguments, from_args
 from .daemon import EXIT_TAKEOVER, Companion, fly
@@ -144,8 +145,6 @@ async def identify_sitl(cfg, emulator_config, step_speed_m_s: float = 1.0, durat
                         during=None):
     """Identification against the bundled emulator on loopback (:func:`daif_mav.sitl.fly_sitl`):
     ``(Flight, VelocityData | None)``."""
-    from daif_mav.sitl import fly_sitl
-
     make = functools.partial(IdentifyingCompanion, step_speed_m_s=step_speed_m_s, duration_s=duration_s)
     flight = await fly_sitl(cfg, emulator_config, during=during, companion_class=make)
     c = flight.companion

@@ -13,7 +13,11 @@ import asyncio
 import json
 import sys
 
+from daif_mav.core.fence import Circle
+from daif_mav.core.mission import fence_from_items, load_mission, MissionError, MissionItem
 from daif_mav.errors import UsageError
+from daif_mav.link import mavlink as mav, modes, open_endpoint
+from daif_mav.link.mission import FENCE, MISSION, MissionClient, MissionTransferError, plan_items
 
 
 async def _transfer(args) -> int:
@@ -34,9 +38,6 @@ async def _transfer(args) -> int:
 
 async def _session(args, deadline: float) -> int | None:
     """One connection's transfer: its exit status, or None when the link dropped under it."""
-    from daif_mav.link import mavlink as mav, modes, open_endpoint
-    from daif_mav.link.mission import FENCE, MISSION, MissionClient, MissionTransferError, plan_items
-
     loop = asyncio.get_running_loop()
     while True:  # a TCP port that a booting SITL closes and reopens: connect again
         try:
@@ -120,8 +121,6 @@ async def _session(args, deadline: float) -> int | None:
 
 def _write_plan(path: str, items, fence) -> None:
     """A QGroundControl .plan of downloaded items (fence polygons and circles included)."""
-    from daif_mav.core.mission import MissionItem, fence_from_items
-    from daif_mav.core.fence import Circle
     zones = fence_from_items([MissionItem(f.command, f.frame, f.params, f.lat, f.lon, f.alt, f"fence item {f.seq}")
                               for f in fence])
     doc = {"fileType": "Plan", "groundStation": "daif-mav", "version": 1,
@@ -141,7 +140,6 @@ def _write_plan(path: str, items, fence) -> None:
 
 def run(args) -> int:
     if args.action == "upload":
-        from daif_mav.core.mission import MissionError, load_mission
         if not args.plan:
             raise UsageError("upload needs a PLAN (.plan or .waypoints)")
         try:

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 from . import mavlink as mav
+from daif_mav.core.mission import fence_to_items
 
 MISSION, FENCE, RALLY = mav.MAV_MISSION_TYPE_MISSION, mav.MAV_MISSION_TYPE_FENCE, mav.MAV_MISSION_TYPE_RALLY
 TYPE_NAMES = {MISSION: "mission", FENCE: "fence", RALLY: "rally"}
@@ -184,7 +185,6 @@ def plan_items(mission, home: tuple[float, float, float] | None = None, ardupilo
     items) as RawItem with seq 0.. (ArduPilot: the mission's item 0 is ``home``). A plan's
     hoverSpeed, which QGroundControl keeps in the file only, goes first as a DO_CHANGE_SPEED,
     so the autopilot's copy flies at the plan's speeds."""
-    from daif_mav.core.mission import fence_to_items
     items = []
     if ardupilot:
         la, lo, al = home if home is not None else (0.0, 0.0, 0.0)

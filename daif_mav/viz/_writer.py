@@ -39,7 +39,7 @@ def main() -> int:
     except (EOFError, OSError):  # the parent gave up before configuring us
         return 1
     try:
-        from . import rerun_api as rx
+        from . import rerun_api as rx  # lazy: rerun-sdk takes seconds to load, in the writer process only
         from .blueprint import dashboard_blueprint, fleet_blueprint
         from .dashboard import Layout
         fleet = cfg.get("fleet")  # None: one vehicle; a list (maybe empty): a fleet's sysids

@@ -19,11 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
+from daif_mav.core import WaypointPath, paper_line
+from daif_mav.errors import UsageError
 from daif_mav.records import Event
 
-from daif_mav.errors import UsageError
 
 from .dashboard import StepColumns
+from .sink import (DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, RerunSink, add_viewer_args, display_available,
+                   sigterm_as_interrupt, wait_forever)
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask: a group is used when none of its bits is set
 _POS, _VEL, _ACC = 0b111, 0b111000, 0b111000000
@@ -153,7 +156,6 @@ def replay(tlog_path, rrd_path=None, viewer=None, path_spec: str | None = None,
     (after keeping a served viewer up, if it wants)."""
     import sys
 
-    from .sink import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, RerunSink
     track = read_tlog(tlog_path)
     wp = _target_path(path_spec)
     sink = RerunSink("daif-mav-replay", rrd_path=rrd_path, viewer=viewer,
@@ -181,7 +183,6 @@ def _span_s(track: TlogTrack, wp) -> float:
 
 
 def _target_path(spec):
-    from daif_mav.core import WaypointPath, paper_line
     if spec is None:
         return None
     if spec == "paper":
@@ -193,12 +194,10 @@ def _target_path(spec):
 
 
 def run(args) -> int:
-    from .sink import sigterm_as_interrupt
     for name in ("web_port", "grpc_port"):
         port = getattr(args, name)
         if not 0 < port < 65536:
             raise UsageError(f"--{name.replace('_', '-')} must be a TCP port (1-65535), got {port}")
-    from .sink import display_available
     if args.rrd is None and (args.viewer is None or (args.viewer == "spawn" and not display_available())):
         args.rrd = str(Path(args.tlog).with_suffix(".rrd"))
     with sigterm_as_interrupt():
@@ -207,7 +206,6 @@ def run(args) -> int:
 
 
 def _replay_and_serve(args) -> None:
-    from .sink import wait_forever
     sink, track = replay(args.tlog, args.rrd, args.viewer, args.path, args.web_port, args.grpc_port)
     try:
         print(f"replayed {len(track.boot_s)} positions and {len(track.sp_stamp_s)} setpoints "
@@ -219,7 +217,6 @@ def _replay_and_serve(args) -> None:
 
 
 def register(sub) -> None:
-    from .sink import add_viewer_args
     p = sub.add_parser("replay", help="show a MAVLink .tlog as the rerun dashboard",
                        description=__doc__)
     p.add_argument("tlog", help="telemetry log (.tlog)")

@@ -17,10 +17,11 @@ import numpy as np
 from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS
 from daif_mav.link import mavlink as mav
 from daif_mav.link.fastpack import FramePacker
+from daif_mav.link.mission import plan_items
 from daif_mav.link.timesync import is_timesync_request, timesync_reply, timesync_request
+from daif_mav.sim.wind import wind_from
 
 from . import flavours as fl
-from daif_mav.sim.wind import wind_from
 from .vehicle import Target, Vehicle
 
 FORCE_ARM_MAGIC = 21196
@@ -948,7 +949,6 @@ class MissionStore:
 def preload_mission(autopilot: Autopilot, mission) -> None:
     """Put a parsed mission (:class:`daif_mav.core.mission.Mission`) and its fence on the
     autopilot, as if a GCS had uploaded them."""
-    from daif_mav.link.mission import plan_items
     items, fence = plan_items(mission)
     for mtype, lst in ((0, items), (1, fence)):
         autopilot.missions.set_items(mtype, [
