@@ -28,8 +28,8 @@ def make_sink(cfg, app_id: str = "daif-mav"):
     from daif_mav.viz import RerunSink  # lazy: rerun-sdk takes seconds to load; only with --rrd / --viewer
     if cfg.fleet:
         from daif_mav.viz import FleetSink  # lazy: as RerunSink
-        return FleetSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer)
-    return RerunSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer)
+        return FleetSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer, serve_host=cfg.serve_host)
+    return RerunSink(app_id=app_id, rrd_path=cfg.rrd, viewer=cfg.viewer, serve_host=cfg.serve_host)
 
 
 def run(args) -> int:

@@ -42,6 +42,7 @@ class CompanionConfig:
     duration: float | None = None
     rrd: str | None = None
     viewer: str | None = None
+    serve_host: str = "127.0.0.1"
     tlog: str | None = None
     metrics: str | None = None
     sysid: int = 245
@@ -287,7 +288,8 @@ HELP = {
     "arm": "arm, take off and switch to OFFBOARD/GUIDED itself (default: wait for the operator to)",
     "duration": "stop tracking after this many seconds of flight time (default: until Ctrl-C)",
     "rrd": "record the rerun dashboard to this .rrd file",
-    "viewer": "rerun viewer: 'spawn' (native window, where a display exists) or 'serve' (web viewer on localhost)",
+    "viewer": "rerun viewer: 'spawn' (native window, where a display exists) or 'serve' (web viewer on --serve-host)",
+    "serve_host": "address --viewer serve listens on (default 127.0.0.1: this machine only; 0.0.0.0: every interface)",
     "tlog": "write every MAVLink message both ways to this .tlog file",
     "metrics": "write the flight's metrics to this JSON file at the end",
     "sysid": "this companion's MAVLink system id (default 245)",

@@ -46,8 +46,10 @@ def main() -> int:
         layout = Layout(cfg["prefix"], cfg["frame"])
         bp = dashboard_blueprint(cfg["prefix"], cfg["frame"]) if fleet is None else fleet_blueprint(fleet)
         rec = rx.open_stream(cfg["app_id"], recording_id=cfg["recording_id"], rrd_path=cfg["rrd_path"],
-                             spawn_port=cfg["spawn_port"], serve_grpc_port=cfg["grpc_port"], blueprint=bp)
-        url = rx.serve_web_viewer(cfg["web_port"], cfg["grpc_port"]) if cfg["grpc_port"] else None
+                             spawn_port=cfg["spawn_port"], serve_grpc_port=cfg["grpc_port"], blueprint=bp,
+                             serve_host=cfg["serve_host"])
+        url, web = (rx.serve_web_viewer(cfg["web_port"], cfg["grpc_port"], cfg["serve_host"])
+                    if cfg["grpc_port"] else (None, None))
         layouts = {None: layout}
         if fleet is None:
             layout.log_styles(rec)
@@ -88,6 +90,9 @@ def main() -> int:
             counts["last_error"] = f"{type(exc).__name__}: {exc}"
             print(f"rerun sink writer: {counts['last_error']}", file=sys.stderr)
     rx.close(rec)
+    if web is not None:  # a served web viewer stops with the recording
+        web.terminate()
+        web.wait(10)
     return 0
 
 

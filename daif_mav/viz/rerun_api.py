@@ -4,11 +4,20 @@ one file. The rest of ``daif_mav.viz`` speaks numpy arrays and plain strings.
 
 from __future__ import annotations
 
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+import rerun_cli
 
 RERUN_VERSION = rr.__version__
 TIMELINE = "flight_time"          # a duration timeline, seconds
@@ -18,10 +27,10 @@ TIMELINE = "flight_time"          # a duration timeline, seconds
 
 def open_stream(app_id: str, recording_id: str | None = None, rrd_path=None,
                 spawn_port: int | None = None, serve_grpc_port: int | None = None,
-                blueprint=None):
+                blueprint=None, serve_host: str = "127.0.0.1"):
     """A recording stream writing to every sink asked for: an .rrd file, a spawned native viewer
-    (gRPC on ``spawn_port``), a gRPC server on 127.0.0.1:``serve_grpc_port`` for the web viewer.
-    With no sink at all the data are kept in memory (and dropped on close)."""
+    (gRPC on ``spawn_port``), a gRPC server on ``serve_host``:``serve_grpc_port`` for the web
+    viewer. With no sink at all the data are kept in memory (and dropped on close)."""
     rec = rr.RecordingStream(app_id, recording_id=recording_id)
     sinks = []
     if rrd_path is not None:
@@ -30,7 +39,7 @@ def open_stream(app_id: str, recording_id: str | None = None, rrd_path=None,
         rr.spawn(port=spawn_port, connect=False, recording=rec)
         sinks.append(rr.GrpcSink(grpc_url(spawn_port)))
     if serve_grpc_port is not None:
-        sinks.append(rr.GrpcServerSink(bind_ip="127.0.0.1", port=serve_grpc_port))
+        sinks.append(rr.GrpcServerSink(bind_ip=serve_host, port=serve_grpc_port))
     if sinks:
         rec.set_sinks(*sinks, default_blueprint=blueprint)
     else:
@@ -38,14 +47,58 @@ def open_stream(app_id: str, recording_id: str | None = None, rrd_path=None,
     return rec
 
 
-def grpc_url(port: int) -> str:
-    return f"rerun+http://127.0.0.1:{port}/proxy"
+def grpc_url(port: int, host: str = "127.0.0.1") -> str:
+    return f"rerun+http://{host}:{port}/proxy"
 
 
-def serve_web_viewer(web_port: int, grpc_port: int) -> str:
-    """Serve the web viewer on localhost, connected to our gRPC server; returns its URL."""
-    rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url(grpc_port))
-    return f"http://127.0.0.1:{web_port}/?url={grpc_url(grpc_port)}"
+def _rerun_cli() -> list[str]:
+    """The rerun CLI: its binary in the rerun_cli package, else ``python -m rerun``."""
+    binary = Path(rerun_cli.__file__).parent / "rerun"
+    return [str(binary)] if binary.is_file() else [sys.executable, "-m", "rerun"]
+
+
+def _child_of_this_process() -> None:
+    """In the child before exec: SIGTERM / SIGINT as by default (the writer ignores them, and
+    ignored signals are inherited), and on Linux ended with its parent (never left serving)."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+#: how long the rerun CLI may take to start hosting the web viewer (s)
+WEB_VIEWER_START_S = 30.0
+
+
+def serve_web_viewer(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> tuple[str, subprocess.Popen]:
+    """Serve the web viewer on ``host``:``web_port``, connected to our gRPC server; returns its
+    URL and the serving process (terminate it to stop serving).
+
+    The rerun CLI serves it (``rerun --serve-web --bind``): the SDK's own ``serve_web_viewer``
+    always listens on every interface. Raises RuntimeError if it does not start (a port in use)."""
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    connect = grpc_url(grpc_port, shown)
+    proc = subprocess.Popen([*_rerun_cli(), "--serve-web", "--bind", host,
+                             "--web-viewer-port", str(web_port), connect],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, env=dict(os.environ, RUST_LOG="info"), preexec_fn=_child_of_this_process)
+    hosting = threading.Event()
+
+    def read():  # until it says it hosts the viewer; then only drained
+        for line in proc.stderr:
+            if "Hosting a web-viewer" in line:
+                hosting.set()
+
+    threading.Thread(target=read, name="rerun-web-viewer", daemon=True).start()
+    deadline = time.monotonic() + WEB_VIEWER_START_S
+    while not hosting.wait(0.05):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            proc.wait()
+            raise RuntimeError(f"the web viewer did not start on {host}:{web_port} (port in use?)")
+    return f"http://{shown}:{web_port}/?url={connect}", proc
 
 
 def flush(rec, timeout_s: float = 10.0) -> None:

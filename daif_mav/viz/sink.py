@@ -52,6 +52,8 @@ VIEWERS = (None, "spawn", "serve")
 DEFAULT_SPAWN_PORT = 9876
 DEFAULT_GRPC_PORT = 9877
 DEFAULT_WEB_PORT = 9090
+#: a served viewer listens on this machine only unless told otherwise (--serve-host)
+DEFAULT_SERVE_HOST = "127.0.0.1"
 START_TIMEOUT_S = 60.0
 
 
@@ -92,8 +94,9 @@ class RerunSink:
     """Stream StepRecords and Events to rerun without slowing the caller.
 
     ``rrd_path``: save to this file; ``viewer``: None, ``"spawn"`` (native viewer, only where a
-    display exists; otherwise says so and skips it) or ``"serve"`` (web viewer on 127.0.0.1:
-    ``web_port``, data on ``grpc_port``; its URL printed and kept in ``self.url``). All combine.
+    display exists; otherwise says so and skips it) or ``"serve"`` (web viewer on ``serve_host``
+    (default 127.0.0.1: this machine only):``web_port``, data on ``grpc_port``; its URL printed
+    and kept in ``self.url``). All combine.
     ``prefix``: entity path prefix; ``frame``: "ned" (flights) or "xy" (planar runs); ``out``:
     where notices go (default stderr). Raises RuntimeError if the writer cannot start (e.g. a
     port in use).
@@ -102,7 +105,8 @@ class RerunSink:
     def __init__(self, app_id: str = "daif-mav", rrd_path=None, viewer: str | None = None, *,
                  recording_id: str | None = None, prefix: str = "", frame: str = "ned",
                  web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT,
-                 spawn_port: int = DEFAULT_SPAWN_PORT, batch_interval_s: float = 0.5, out=None):
+                 spawn_port: int = DEFAULT_SPAWN_PORT, batch_interval_s: float = 0.5, out=None,
+                 serve_host: str = DEFAULT_SERVE_HOST):
         if viewer not in VIEWERS:
             raise ValueError(f"viewer must be 'spawn', 'serve' or None, got {viewer!r}")
         if not batch_interval_s > 0:
@@ -119,7 +123,7 @@ class RerunSink:
                        "rrd_path": None if rrd_path is None else str(rrd_path),
                        "spawn_port": spawn_port if self.viewer == "spawn" else None,
                        "grpc_port": grpc_port if self.viewer == "serve" else None,
-                       "web_port": web_port, "prefix": prefix, "frame": frame}
+                       "web_port": web_port, "prefix": prefix, "frame": frame, "serve_host": serve_host}
         self.steps_sent = 0    # rows in rerun, as of the last flush
         self.events_sent = 0
         self.errors = 0
@@ -160,7 +164,7 @@ class RerunSink:
         if not args.rrd and not args.viewer:
             return None
         return cls(app_id, rrd_path=args.rrd, viewer=args.viewer, web_port=args.web_port,
-                   grpc_port=args.grpc_port, **kw)
+                   grpc_port=args.grpc_port, serve_host=args.serve_host, **kw)
 
     # --- the caller's side: enqueue only ----------------------------------------------------
     def log_step(self, record: StepRecord) -> None:
@@ -317,6 +321,9 @@ def add_viewer_args(parser, rrd_help: str = "save the recording to this .rrd fil
                         help="web viewer HTTP port for --viewer serve (default %(default)s)")
     parser.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT,
                         help="gRPC data port for --viewer serve (default %(default)s)")
+    parser.add_argument("--serve-host", default=DEFAULT_SERVE_HOST, metavar="ADDRESS",
+                        help="address --viewer serve listens on (default %(default)s: this machine only; "
+                             "0.0.0.0: every interface, for another machine's browser)")
 
 
 @contextlib.contextmanager
