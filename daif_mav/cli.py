@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 
+from daif_mav import __version__
 from daif_mav.errors import UsageError
 
 # subcommand name -> module exposing `register(subparsers)`; each registers a parser whose
@@ -27,6 +28,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``only``, just that subcommand's module is imported (fast start, and a
     job does not depend on the others' imports)."""
     parser = argparse.ArgumentParser(prog="daif-mav", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"daif-mav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in SUBCOMMANDS.items():
         if only is not None and name != only:
@@ -56,6 +58,8 @@ def _broken(sub, name: str, module_name: str, exc: ImportError) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     chosen = argv[0] if argv and argv[0] in SUBCOMMANDS else None
+    if argv[:1] == ["--version"]:
+        chosen = ""  # no subcommand to import for the version
     parser = build_parser(chosen)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -24,10 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from daif_mav.companion import Companion, CompanionConfig, ConfigError, summary_table
+from daif_mav.companion.config import CONTROLLER_NAMES, SETPOINTS, VIEWERS
 from daif_mav.companion.daemon import fly
 from daif_mav.companion.report import fleet_table
-from daif_mav.core import CONTROLLERS
 from daif_mav.errors import UsageError
+from daif_mav.outputs import make_folder
 from daif_mav.link import free_udp_port, lockstep
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.sim.airframes import AIRFRAMES
@@ -36,7 +37,7 @@ from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.sim.plants import Disturbance
 from daif_mav.sitl import fly_emulated, fly_sitl
 
-COMPARE = list(CONTROLLERS) + ["onboard"]  # every controller, and the autopilot's own loop
+COMPARE = CONTROLLER_NAMES  # every controller, and the autopilot's own loop
 # a side gust across the paper's line (NED acceleration, m/s^2), ~15 s into the tracking
 GUST = Disturbance(25.0, 27.0, (-1.0, 1.0, 0.0))
 
@@ -231,8 +232,7 @@ def _sim_s() -> float:
 
 
 async def demo(args) -> int:
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out)  # made by run()
     if args.vehicles > 1:
         print(f"flying a fleet of {args.vehicles} ({args.controller}, {args.setpoint} setpoints, {args.autopilot}, "
               f"{args.latency * 1000:.0f} ms each way, {_pace(args)})...", file=sys.stderr)
@@ -263,9 +263,8 @@ async def demo(args) -> int:
 
 
 def run(args) -> int:
-    names = list(CONTROLLERS) + ["onboard"]
-    if args.controller not in names:
-        raise UsageError(f"--controller must be one of {', '.join(names)}, got {args.controller!r}")
+    if args.controller not in CONTROLLER_NAMES:
+        raise UsageError(f"--controller must be one of {', '.join(CONTROLLER_NAMES)}, got {args.controller!r}")
     if args.setpoint not in ("velocity", "acceleration"):
         raise UsageError(f"--setpoint must be velocity or acceleration, got {args.setpoint!r}")
     args.airframe, args.wind_field = wind_from_args(args, args.seed)
@@ -287,8 +286,9 @@ def run(args) -> int:
         raise UsageError(f"--vehicles must be between 1 and 255, got {args.vehicles}")
     if args.vehicles > 1 and args.compare:
         raise UsageError("--compare flies one vehicle per controller: not with --vehicles")
-    if args.viewer not in (None, "spawn", "serve"):
+    if args.viewer not in (None, *VIEWERS):
         raise UsageError(f"--viewer must be spawn or serve, got {args.viewer!r}")
+    make_folder("--out", args.out)
     try:
         if args.lockstep:
             return lockstep.run(demo(args))
@@ -307,12 +307,15 @@ def register(sub) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="simulated time: the flight runs as fast as the CPU allows, the same for the same --seed "
                         "(byte-identical flight.tlog)")
-    p.add_argument("--controller", default="daif", help="daif (default), aifc, pi, smith, onboard")
+    p.add_argument("--controller", default="daif", metavar="{" + ",".join(CONTROLLER_NAMES) + "}",
+                   help="the controller flown (default daif); onboard: the autopilot's own loop")
     p.add_argument("--compare", action="store_true", help="fly every controller and compare them")
-    p.add_argument("--setpoint", default="velocity", help="velocity (default) or acceleration")
-    p.add_argument("--autopilot", default=None,
+    p.add_argument("--setpoint", default="velocity", metavar="{" + ",".join(SETPOINTS) + "}",
+                   help="the setpoints sent (default velocity)")
+    p.add_argument("--autopilot", default=None, metavar="{px4,ardupilot}",
                    help="emulated autopilot flavour: px4 (default; with --airframe, the preset's family) or ardupilot")
-    p.add_argument("--viewer", default=None, help="rerun viewer: spawn or serve")
+    p.add_argument("--viewer", default=None, metavar="{" + ",".join(VIEWERS) + "}",
+                   help="rerun viewer: spawn (native window) or serve (web viewer on localhost)")
     p.add_argument("--seed", type=int, default=0, help="noise seed of the emulator (default 0)")
     p.add_argument("--no-gust", dest="gust", action="store_false",
                    help="no side gust (default: 1.4 m/s^2 across the path for 2 s, 25-27 s after boot)")

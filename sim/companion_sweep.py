@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from daif_mav.companion import CompanionConfig
-from daif_mav.core import CONTROLLERS
+from daif_mav.companion.config import CONTROLLER_NAMES
 from daif_mav.demo import GUST
 from daif_mav.errors import UsageError
 from daif_mav.link import lockstep
@@ -146,7 +146,7 @@ def grid(args) -> tuple[list[Run], tuple, tuple]:
             raise ValueError(f"--{name.replace('_', '-')} is for the batched sweep, not with --companion")
     if getattr(args, "infer_delay", False):
         raise ValueError("--infer-delay is for the batched sweep, not with --companion")
-    names = list(CONTROLLERS) + ["onboard"]
+    names = CONTROLLER_NAMES
     controllers = (tuple(c.strip() for c in args.controllers.split(",") if c.strip())
                    if args.controllers else DEFAULT_CONTROLLERS)
     bad = [c for c in controllers if c not in names]

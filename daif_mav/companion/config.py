@@ -12,17 +12,23 @@ from pathlib import Path
 from daif_mav.core import CONTROLLERS, line_path, paper_line, WaypointPath
 from daif_mav.core.mission import load_mission, MissionError
 from daif_mav.errors import UsageError
+from daif_mav.outputs import check_file
 from daif_mav.link import expand_connection, parse_connection
 from daif_mav.link.signing import load_signing_key
 
 from .profile_file import ProfileError, load_profile
 
+#: what --controller flies: every controller of the registry, and ``onboard`` (the autopilot's
+#: own loop tracks the streamed target position + velocity)
+CONTROLLER_NAMES = (*CONTROLLERS, "onboard")
 SETPOINTS = ("velocity", "acceleration")
 AUTOPILOTS = ("auto", "px4", "ardupilot")
 
 
 #: --model choices
 MODELS = ("auto", "autopilot", "lag")
+#: --viewer choices (none: no viewer)
+VIEWERS = ("spawn", "serve")
 
 
 class ConfigError(UsageError, ValueError):
@@ -119,9 +125,8 @@ class CompanionConfig:
                 parse_connection(text)
         except ValueError as exc:
             raise ConfigError(f"--connect: {exc}".replace("--connect: --connect:", "--connect:")) from None
-        names = list(CONTROLLERS) + ["onboard"]
-        if self.controller not in names:
-            raise ConfigError(f"--controller must be one of {', '.join(names)}, got {self.controller!r}")
+        if self.controller not in CONTROLLER_NAMES:
+            raise ConfigError(f"--controller must be one of {', '.join(CONTROLLER_NAMES)}, got {self.controller!r}")
         if self.setpoint not in SETPOINTS:
             raise ConfigError(f"--setpoint must be velocity or acceleration, got {self.setpoint!r}")
         if self.autopilot not in AUTOPILOTS:
@@ -178,7 +183,9 @@ class CompanionConfig:
                 raise ConfigError(f"--signing-key: {exc}") from None
         if self.model not in MODELS:
             raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
-        if self.viewer not in (None, "spawn", "serve"):
+        for name in ("metrics", "tlog", "rrd"):  # written at the end, or all along: checked now
+            check_file(f"--{name}", getattr(self, name))
+        if self.viewer not in (None, *VIEWERS):
             raise ConfigError(f"--viewer must be spawn or serve, got {self.viewer!r}")
         self.profile_values = None
         if self.profile is not None:
@@ -279,8 +286,8 @@ def build_path(spec: str, speed_mps: float) -> WaypointPath:
 
 HELP = {
     "connect": "MAVLink connection: udpin://0.0.0.0:14540, udp://:14540, 127.0.0.1:14550 (UDP, listening), udpout:HOST:PORT, tcp:HOST:5760, /dev/ttyACM0, /dev/ttyUSB0,57600, COM3, serial:/dev/ttyUSB0:921600; a fleet: a port range udpin://0.0.0.0:14541-14550 (one port per vehicle) or several separated by spaces",
-    "controller": "daif (default), aifc, pi, smith, or onboard (the autopilot tracks streamed target position+velocity)",
-    "setpoint": "send velocity (default) or acceleration setpoints",
+    "controller": "the controller flown (default daif); onboard: the autopilot's own loop tracks the streamed target position + velocity",
+    "setpoint": "the setpoints sent (default velocity)",
     "path": "'paper' (the paper's line, default), 'line:N0,E0,N1,E1', a waypoint file (lines 'north,east[,down]' in m from home), a mission in lat/lon: a QGroundControl .plan or QGC WPL 110 .waypoints file, or 'autopilot' (the mission uploaded to the autopilot, downloaded at start)",
     "altitude": "flight altitude above home in m (default 5)",
     "speed": "speed of the target point along the path in m/s (default 1)",
@@ -295,7 +302,7 @@ HELP = {
     "sysid": "this companion's MAVLink system id (default 245)",
     "target_sysid": "autopilot system id to fly (default: the first autopilot heard); with --fleet a list, e.g. 1,2,5 (default: every autopilot heard)",
     "target_compid": "autopilot component id (default 1)",
-    "autopilot": "auto (from its HEARTBEAT, default), px4 or ardupilot",
+    "autopilot": "the autopilot's family (default auto: from its HEARTBEAT)",
     "max_speed": "clamp of every velocity command, m/s (default 5)",
     "max_accel": "clamp of every acceleration command, m/s^2 (default 2.5)",
     "rate": "LOCAL_POSITION_NED rate to ask for, Hz (default 50)",
@@ -332,6 +339,12 @@ def option_fields() -> list:
     return [f for f in fields(CompanionConfig) if not f.metadata.get("derived")]
 
 
+def choices() -> dict[str, tuple]:
+    """The options with a fixed set of values (shown in --help as ``{a,b,c}``)."""
+    return {"controller": CONTROLLER_NAMES, "setpoint": SETPOINTS, "autopilot": AUTOPILOTS, "model": MODELS,
+            "viewer": VIEWERS, "end_action": END_ACTIONS, "fence": FENCES}
+
+
 def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
     """One option per CompanionConfig field (``only``: just those, no --config); defaults are
     None so a config file can fill them."""
@@ -345,7 +358,9 @@ def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = Non
             p.add_argument(flag, action="store_true", default=None, help=HELP[f.name])
         else:
             kind = {"int": int, "int | None": int, "float": float, "float | None": float}.get(str(f.type), str)
-            p.add_argument(flag, type=kind, default=None, metavar=f.name.upper(), help=HELP[f.name])
+            listed = choices().get(f.name)
+            metavar = "{" + ",".join(listed) + "}" if listed else f.name.upper()
+            p.add_argument(flag, type=kind, default=None, metavar=metavar, help=HELP[f.name])
 
 
 def from_args(args: argparse.Namespace) -> CompanionConfig:

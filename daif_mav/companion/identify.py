@@ -36,6 +36,7 @@ from daif_mav.core.autopilot import MODEL_PARAMS, autopilot_params, predict_velo
 from daif_mav.core.excitation import excitation_at, step_excitation
 from daif_mav.core.identify import fit_velocity_loop, FitLimits
 from daif_mav.errors import CompanionError, UsageError
+from daif_mav.outputs import check_file
 from daif_mav.records import StepRecord
 from daif_mav.sitl import fly_sitl
 
@@ -246,6 +247,7 @@ def human_summary(fit, data: VelocityData) -> str:
 
 
 def run(args) -> int:
+    check_file("--out", args.out)
     if args.duration is not None and not (0 < args.duration <= MAX_EXCITATION_S):
         raise UsageError(f"--duration must be > 0 and at most {MAX_EXCITATION_S:g} s, got {args.duration:g}")
     if not (args.step_speed > 0 and math.isfinite(args.step_speed)):

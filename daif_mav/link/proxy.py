@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from daif_mav.errors import UsageError
+
 from .connection import parse_connection
 from .endpoint import open_endpoint
 from .linkmodel import LinkDirection, LinkParams, SimClock
@@ -32,9 +34,9 @@ def _number(opt: str, value, lo: float, hi: float) -> float:
     try:
         x = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{opt} must be a number, got {value!r}") from None
+        raise UsageError(f"{opt} must be a number, got {value!r}") from None
     if not (math.isfinite(x) and lo <= x <= hi):
-        raise ValueError(f"{opt} must be between {lo:g} and {hi:g}, got {value}")
+        raise UsageError(f"{opt} must be between {lo:g} and {hi:g}, got {value}")
     return x
 
 
@@ -52,7 +54,7 @@ def add_link_arguments(p: argparse.ArgumentParser, up: str = "client->autopilot"
 
 
 def link_params_from_args(args) -> LinkParams:
-    """The LinkParams those options give (ValueError naming the option on a bad value)."""
+    """The LinkParams those options give (UsageError naming the option on a bad value)."""
     lat = _number("--latency", args.latency, 0, 60) if args.latency is not None else 0.0
     loss = _number("--loss", args.loss, 0, 1)
 
@@ -132,14 +134,17 @@ async def _serve(proxy: Proxy, duration_s: float | None) -> None:
 
 def run(args) -> int:
     for side in (args.a, args.b):
-        parse_connection(side)  # ValueError: one line, exit 2
+        try:
+            parse_connection(side)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     duration = _number("--duration", args.duration, 0, 1e9) if args.duration is not None else None
     seed = int(_number("--seed", args.seed, 0, 2**32 - 1))
     proxy = Proxy(ProxyConfig(args.a, args.b, link_params_from_args(args), seed))
     try:
         asyncio.run(_serve(proxy, duration))
     except OSError as exc:
-        raise ValueError(f"cannot open an endpoint: {exc.strerror or exc}") from None
+        raise UsageError(f"cannot open an endpoint: {exc.strerror or exc}") from None
     return 0
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from daif_mav.core import WaypointPath, paper_line
 from daif_mav.errors import UsageError
+from daif_mav.outputs import check_file
 from daif_mav.records import Event
 
 
@@ -194,6 +195,7 @@ def _target_path(spec):
 
 
 def run(args) -> int:
+    check_file("--rrd", args.rrd)
     for name in ("web_port", "grpc_port"):
         port = getattr(args, name)
         if not 0 < port < 65536:

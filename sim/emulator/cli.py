@@ -18,6 +18,7 @@ from daif_mav.sim.wind import INTENSITY_W20_KT, Gust, Turbulence, Wind, WindStep
 from .autopilot import Home
 from .emulator import FAULT_KINDS, REBOOT_DOWN_S, WIRINGS, Emulator, EmulatorConfig, Fault, instance_connection
 from daif_mav.errors import UsageError
+from daif_mav.outputs import check_file
 from daif_mav.link.proxy import add_link_arguments, link_params_from_args
 from .vehicle import PLANT_KINDS
 
@@ -324,6 +325,8 @@ def config_from_args(args) -> tuple[EmulatorConfig, float | None]:
             load_signing_key(args.signing_key)
         except ValueError as exc:
             raise UsageError(f"--signing-key: {exc}") from None
+    check_file("--truth", args.truth)
+    check_file("--tlog", args.tlog)
     cfg = EmulatorConfig(
         connect=args.connect, gcs_connect=args.gcs, ekf_origin_s=_num("--ekf-origin", args.ekf_origin, 0, 3600), autopilot=args.autopilot, sysid=int(sysid),
         speedup=_num("--speedup", args.speedup, 0, 1000, lo_open=True),
