@@ -199,7 +199,7 @@ def test_bad_waypoint_files_say_where(tmp_path):
 @pytest.mark.parametrize("args, kwargs, message", [
     (([0.0, 1.0, 2.0],), {}, "points must be a list of finite 2-D or 3-D points, got shape (3,)"),
     (([[0, 0, 0, 0], [1, 1, 1, 1]],), {}, "points must be a list of finite 2-D or 3-D points, got shape (2, 4)"),
-    (([[0, 0], [1, np.nan]],), {}, "points must be a list of finite 2-D or 3-D points, got shape (2, 2)"),
+    (([[0, 0], [1, np.nan]],), {}, "points: waypoint 2 of 2 is not finite: (1, nan)"),
     (([[0, 0]],), {}, "a path needs at least two points"),
     ((U,), dict(speed_mps=0.0), "speed must be positive, got 0.0"),
     ((U,), dict(speed_mps=-1.0), "speed must be positive, got -1.0"),

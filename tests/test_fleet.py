@@ -19,6 +19,7 @@ from daif_mav.companion import CompanionConfig, ConfigError, FleetSpec
 from daif_mav.companion.fleet import (RELEASE_AFTER_S, SeparationWatch, close_pairs, fleet_document,
                                       fleet_status_line, home_from_global, ne_of, vehicle_documents)
 from daif_mav.companion.vehicle import Vehicle
+from daif_mav.core.geodesy import WGS84_A
 from daif_mav.link import expand_connection
 from daif_mav.sitl import fault_isolation, fleet_emulators, fly_emulated
 from daif_mav.link import lockstep
@@ -185,7 +186,7 @@ def test_separation_watch_common_frame_warns_and_holds_the_higher_id():
     watch = SeparationWatch(5.0, True, lambda text, *a: said.append(text))
     # 2 and 3: 10 m apart locally, but 3's home is 8 m west of 2's: 2 m apart in the common frame
     h2 = (47.0, 8.0)
-    h3 = (47.0, 8.0 - np.degrees(8.0 / (6_371_000.0 * np.cos(np.radians(47.0)))))
+    h3 = (47.0, 8.0 - np.degrees(8.0 / (WGS84_A * np.cos(np.radians(47.0)))))
     vs = {1: _fake(1, [100, 100, -5]), 2: _fake(2, [0, 0, -5], home=h2), 3: _fake(3, [0, 10, -5], home=h3)}
     watch.check(vs, now_s=0.0)
     assert watch.active == {(2, 3)} and watch.warnings == 1

@@ -28,13 +28,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import os
 import subprocess
 import sys
 import time
 
 from daif_mav.companion import Companion, CompanionConfig
+from daif_mav.core.geodesy import flat_offset
 from daif_mav.link import free_udp_port
 from daif_mav.sitl import fault_isolation
 
@@ -51,8 +51,7 @@ def grid_home(k: int, spacing_m: float = 10.0) -> str:
     """Home of the k-th vehicle: a grid ``spacing_m`` apart (as a fleet emulator lays them)."""
     cols = 10
     n, e = (k // cols) * spacing_m, (k % cols) * spacing_m
-    lat = HOME[0] + math.degrees(n / 6_371_000.0)
-    lon = HOME[1] + math.degrees(e / (6_371_000.0 * math.cos(math.radians(HOME[0]))))
+    lat, lon = flat_offset(HOME[0], HOME[1], n, e)
     return f"{lat:.8f},{lon:.8f},{HOME[2]}"
 
 

@@ -175,12 +175,17 @@ class Companion:
 
     def document(self) -> dict:
         """Without ``--fleet`` the vehicle's metrics document, else :func:`fleet_document`."""
+        ignored = self.counters["ignored_other_address"]  # a flown system's id from another address
         if not self.is_fleet:
             v = self.vehicle
-            return v.document() if v is not None else FlightMetrics(self.cfg.settle).document(self.cfg.controller)
+            doc = v.document() if v is not None else FlightMetrics(self.cfg.settle).document(self.cfg.controller)
+            doc["ignored_other_address"] = ignored
+            return doc
         cpu_s = time.process_time() - self._cpu0 if self._cpu0 is not None else 0.0
         wall_s = timebase.monotonic() - self._wall0 if self._wall0 is not None else 0.0
-        return fleet_document(vehicle_documents(self.vehicles), cpu_s, wall_s, self.separation)
+        doc = fleet_document(vehicle_documents(self.vehicles), cpu_s, wall_s, self.separation)
+        doc["fleet"]["ignored_other_address"] = ignored
+        return doc
 
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from daif_mav.core.geodesy import WGS84_A, flat_ne, flat_offset
 from daif_mav.link import timebase
 
 from .config import CompanionConfig, ConfigError, build_path, parse_offset
@@ -40,7 +41,6 @@ from .flight import DONE, TAKEN_OVER, TRACKING
 VEHICLE_KEYS = ("path", "altitude", "speed", "controller", "setpoint", "autopilot", "duration",
                 "max_speed", "max_accel", "k1", "k2", "model_lag", "model_dead_time",
                 "disturbance_rw", "profile", "settle", "telemetry_timeout", "offset", "home")
-EARTH_RADIUS_M = 6_371_000.0
 
 
 def _right_of_first_leg(cfg: CompanionConfig) -> np.ndarray:
@@ -151,16 +151,13 @@ class FleetSpec:
 def home_from_global(lat_deg: float, lon_deg: float, pos_ned) -> tuple[float, float]:
     """Home (lat, lon) from a GLOBAL_POSITION_INT fix and the local position at that time
     (flat earth: a fleet spans kilometres, not hundreds)."""
-    lat = lat_deg - math.degrees(pos_ned[0] / EARTH_RADIUS_M)
-    lon = lon_deg - math.degrees(pos_ned[1] / (EARTH_RADIUS_M * max(math.cos(math.radians(lat_deg)), 1e-6)))
-    return lat, lon
+    home_lat = lat_deg - math.degrees(pos_ned[0] / WGS84_A)
+    return home_lat, flat_offset(home_lat, lon_deg, 0.0, -pos_ned[1])[1]
 
 
 def ne_of(lat_lon: tuple[float, float], ref: tuple[float, float]) -> tuple[float, float]:
     """(north, east) metres of ``lat_lon`` from ``ref`` (flat earth)."""
-    dn = math.radians(lat_lon[0] - ref[0]) * EARTH_RADIUS_M
-    de = math.radians(lat_lon[1] - ref[1]) * EARTH_RADIUS_M * math.cos(math.radians(ref[0]))
-    return dn, de
+    return flat_ne(lat_lon, ref)
 
 
 def homes_ne(vehicles: dict, fleet: FleetSpec | None = None) -> dict[int, tuple[float, float]]:

@@ -151,15 +151,16 @@ def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: sock
         try:
             await fly(companion)
         except CompanionError as exc:  # e.g. no vehicle of this shard: the others may fly
-            companion.worker_error = str(exc)
-        return companion
+            return companion, str(exc)
+        return companion, None
 
-    companion = asyncio.run(main())
+    companion, error = asyncio.run(main())
     ru = resource.getrusage(resource.RUSAGE_SELF)
     Path(out).write_text(json.dumps({"vehicles": vehicle_documents(companion.vehicles),
                                      "cpu_s": ru.ru_utime + ru.ru_stime,
                                      "hop_ms": hops.values,
-                                     "error": getattr(companion, "worker_error", None)}))
+                                     "ignored_other_address": companion.counters["ignored_other_address"],
+                                     "error": error}))
 
 
 def check(cfg: CompanionConfig) -> None:
@@ -273,7 +274,7 @@ def run_sharded(cfg: CompanionConfig) -> dict:
             os.waitpid(pid, 0)
         for s in socks:
             s.close()
-    docs, cpu_s, errors, hops = [], time.process_time() - cpu0, [], []
+    docs, cpu_s, errors, hops, ignored = [], time.process_time() - cpu0, [], [], 0
     for _, end, out in workers:
         end.close()
         try:
@@ -284,6 +285,7 @@ def run_sharded(cfg: CompanionConfig) -> dict:
         docs += part["vehicles"]
         cpu_s += part["cpu_s"]
         hops += part["hop_ms"]
+        ignored += part["ignored_other_address"]
         if part["error"]:
             errors.append(part["error"])
     if not docs:
@@ -292,6 +294,7 @@ def run_sharded(cfg: CompanionConfig) -> dict:
     if hops:
         counters["hop_ms_p50"], counters["hop_ms_p99"] = (float(v) for v in np.percentile(hops, [50, 99]))
     doc["fleet"]["link"] = counters
+    doc["fleet"]["ignored_other_address"] = ignored
     if cfg.metrics:
         Path(cfg.metrics).write_text(json.dumps(doc, indent=2))
     return doc

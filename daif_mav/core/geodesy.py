@@ -21,6 +21,21 @@ WGS84_B = WGS84_A * (1.0 - WGS84_F)
 WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
 
 
+def flat_offset(lat_deg: float, lon_deg: float, north_m: float, east_m: float) -> tuple[float, float]:
+    """(lat, lon) of the point ``north_m``, ``east_m`` from (lat, lon), flat earth on a sphere of
+    the WGS84 semi-major axis (the emulator's and the fleet's one frame: kilometres, not hundreds)."""
+    lat = lat_deg + math.degrees(north_m / WGS84_A)
+    lon = lon_deg + math.degrees(east_m / (WGS84_A * max(math.cos(math.radians(lat_deg)), 1e-6)))
+    return lat, lon
+
+
+def flat_ne(lat_lon: tuple[float, float], ref: tuple[float, float]) -> tuple[float, float]:
+    """(north, east) metres of ``lat_lon`` from ``ref``: the inverse of :func:`flat_offset`."""
+    dn = math.radians(lat_lon[0] - ref[0]) * WGS84_A
+    de = math.radians(lat_lon[1] - ref[1]) * WGS84_A * max(math.cos(math.radians(ref[0])), 1e-6)
+    return dn, de
+
+
 def geodetic_to_ecef(lat_deg, lon_deg, alt_m):
     """(x, y, z) in m of WGS84 latitude, longitude (degrees) and ellipsoid height (m)."""
     lat, lon = np.radians(lat_deg), np.radians(lon_deg)

@@ -16,8 +16,13 @@ import numpy as np
 
 def _points(name: str, value) -> np.ndarray:
     arr = np.array(value, dtype=float)
-    if arr.ndim != 2 or arr.shape[1] not in (2, 3) or not np.all(np.isfinite(arr)):
+    if arr.ndim != 2 or arr.shape[1] not in (2, 3):
         raise ValueError(f"{name} must be a list of finite 2-D or 3-D points, got shape {arr.shape}")
+    bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+    if bad.size:  # which one, counted from 1 as a file's lines are
+        k = int(bad[0])
+        raise ValueError(f"{name}: waypoint {k + 1} of {len(arr)} is not finite: "
+                         f"({', '.join(f'{v:g}' for v in arr[k])})")
     return arr
 
 
@@ -148,6 +153,8 @@ class WaypointPath:
                 rows.append([float(v) for v in line.replace(";", ",").split(",")])
             except ValueError:
                 raise ValueError(f"{path}:{lineno}: expected 'north,east[,down]' numbers, got {line!r}") from None
+            if not all(math.isfinite(v) for v in rows[-1]):
+                raise ValueError(f"{path}:{lineno}: waypoint {len(rows)} is not finite: {line!r}")
         if len({len(r) for r in rows}) > 1:
             raise ValueError(f"{path}: every point must have the same number of coordinates")
         return cls(rows, speed_mps)

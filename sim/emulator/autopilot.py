@@ -15,6 +15,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS
+from daif_mav.core.geodesy import flat_offset
 from daif_mav.link import mavlink as mav
 from daif_mav.link.fastpack import FramePacker
 from daif_mav.link.mission import plan_items
@@ -28,7 +29,6 @@ FORCE_ARM_MAGIC = 21196
 TIMESYNC_PERIOD_S = 10.0
 DUPLICATE_WINDOW_S = 1.5
 SETPOINT_STREAM_MAX_AGE_S = 0.5  # PX4 wants > 2 Hz before OFFBOARD
-EARTH_RADIUS_M = 6378137.0
 
 # type_mask bits of SET_POSITION_TARGET_LOCAL_NED
 _POS_BITS, _VEL_BITS, _ACC_BITS = (1, 2, 4), (8, 16, 32), (64, 128, 256)
@@ -74,8 +74,7 @@ class Home:
 
     def to_global(self, n: float, e: float, d: float) -> tuple[float, float, float]:
         """Flat-earth NED offset -> (lat, lon, alt AMSL)."""
-        lat = self.lat_deg + math.degrees(n / EARTH_RADIUS_M)
-        lon = self.lon_deg + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
+        lat, lon = flat_offset(self.lat_deg, self.lon_deg, n, e)
         return lat, lon, self.alt_m - d
 
 
