@@ -190,21 +190,36 @@ def _first_order_response(data: VelocityData, dead_time_s: float, lag_s: float, 
     return np.stack([np.interp(data.t_s, t, v[:, j]) for j in range(2)], axis=1)
 
 
+#: what each fitted model is, in the profile and the printed summary
+MODELS = {
+    "first-order": "dead time + first-order lag: the model the companion flies with (the profile's numbers)",
+    "second-order": "dead time + a second order (wn, zeta): its 63 % time as the lag; a check, not flown",
+    "third-order": "dead time + a second order times a first-order lag tau3: a check, not flown",
+}
+
+
 def profile_document(fit, data: VelocityData, setpoint: str = "velocity") -> dict:
-    """The profile TOML's content: what the companion reads, then how it was obtained."""
+    """The profile TOML's content: what the companion reads (the first-order fit: the model it
+    flies with), then how it was obtained and what the other models say (named, not flown)."""
     s = fit.summary()
+    theta, tau = fit.first_order
     doc = {
         "setpoint": setpoint,
         "autopilot": data.autopilot,
-        "dead_time_s": round(fit.dead_time_s, 4),
-        "lag_s": round(fit.lag_s, 4),
+        "dead_time_s": round(theta, 4),
+        "lag_s": round(tau, 4),
         "fit": {
-            "model": fit.model,
+            "model": "first-order",
+            "models": dict(MODELS),
+            "best_by_residuals": fit.model,
+            "best_dead_time_s": round(fit.dead_time_s, 4),
+            "best_lag_s": round(fit.lag_s, 4),
             "source": data.source,
             "dead_time_includes": data.dead_time_includes,
             "link_one_way_s": None if data.link_one_way_s is None else round(data.link_one_way_s, 4),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            **{k: v for k, v in s.items() if k not in ("dead_time_s", "lag_s", "model", "refused", "second_order", "third_order")},
+            **{k: v for k, v in s.items() if k not in ("dead_time_s", "lag_s", "model", "refused", "second_order",
+                                                       "third_order", "first_order_dead_time_s", "first_order_lag_s")},
         },
     }
     for name in ("second_order", "third_order"):
@@ -220,17 +235,17 @@ def human_summary(fit, data: VelocityData) -> str:
     head = f"{data.source}: {fit.n_samples} samples over {fit.span_s:.1f} s, setpoints moving {fit.excitation_m_s:.2f} m/s"
     lines.append(head)
     if not math.isnan(fit.dead_time_s):
-        so = fit.second_order
-        lines.append(f"  dead time {fit.dead_time_s * 1000:.0f} ms +/- {fit.dead_time_ci_s * 1000:.0f} ms: "
-                     f"{data.dead_time_includes}")
-        lines.append(f"  lag (dominant time constant) {fit.lag_s * 1000:.0f} ms +/- "
-                     f"{100 * fit.lag_ci_s / fit.lag_s:.0f} %, {fit.model} model, R^2 {fit.r2:.3f}, "
-                     f"NRMSE {fit.nrmse:.3f}, residual autocorrelation {fit.residual_autocorr:.2f}")
         fo = fit.first_order
-        lines.append(f"  first order: {fo[0] * 1000:.0f} ms + {fo[1] * 1000:.0f} ms lag")
-        for name, h in (("second order", so), ("third order", fit.third_order)):
+        lines.append(f"  dead time {fo[0] * 1000:.0f} ms + lag {fo[1] * 1000:.0f} ms: the first-order fit, "
+                     f"{MODELS['first-order']}; dead time: {data.dead_time_includes}")
+        lines.append(f"  best by residuals: {fit.model}, dead time {fit.dead_time_s * 1000:.0f} ms +/- "
+                     f"{fit.dead_time_ci_s * 1000:.0f} ms, dominant time constant {fit.lag_s * 1000:.0f} ms +/- "
+                     f"{100 * fit.lag_ci_s / fit.lag_s:.0f} %, R^2 {fit.r2:.3f}, NRMSE {fit.nrmse:.3f}, "
+                     f"residual autocorrelation {fit.residual_autocorr:.2f}")
+        for name, h in (("second-order", fit.second_order), ("third-order", fit.third_order)):
             if h is not None:
-                lines.append(f"  {name}: {h.dead_time_s * 1000:.0f} ms + 63 % in {h.dominant_time_constant_s * 1000:.0f} ms "
+                lines.append(f"  {name} ({MODELS[name]}): {h.dead_time_s * 1000:.0f} ms + 63 % in "
+                             f"{h.dominant_time_constant_s * 1000:.0f} ms "
                              f"(wn {h.wn_rad_s:.2f} rad/s, zeta {h.zeta:.2f}"
                              + (f", tau3 {h.tau3_s * 1000:.0f} ms" if h.tau3_s is not None else "")
                              + f"), overshoot {100 * h.overshoot:.0f} %, R^2 {h.r2:.3f}"
