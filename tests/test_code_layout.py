@@ -188,8 +188,12 @@ def test_the_exempt_files_exist():
     assert all((PACKAGE / rel).is_file() for rel in COMPILED_IN_ISSUE_25)
 
 
-def test_every_companion_part_says_what_it_owns():
-    parts = ["commands", "control", "daemon", "offboard", "report", "sequence", "supervisor", "telemetry", "vehicle"]
-    for name in parts:
+def test_every_module_says_what_it_owns():
+    """Each module of the package opens with a docstring (the companion's parts: what they own)."""
+    missing = [rel for rel, path in _package_files() if not ast.get_docstring(ast.parse(path.read_text()))
+               and path.name != "__main__.py"]
+    assert missing == []
+    for name in ("commands", "control", "daemon", "fence_guard", "offboard", "report", "sequence", "supervisor",
+                 "telemetry", "ticker", "vehicle"):
         doc = ast.get_docstring(ast.parse((PACKAGE / "companion" / f"{name}.py").read_text()))
-        assert doc and len(doc) > 80, name
+        assert len(doc) > 150 and "own" in doc, name  # says what it owns

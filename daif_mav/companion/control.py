@@ -1,4 +1,5 @@
 """One vehicle's control step: a fresh sample in, its setpoint out at once, bookkeeping after.
+It owns the delay horizon, the activation time, the step's metrics and dashboard record:
 
 * :class:`DelayHorizon` - how far ahead a sample's command acts: telemetry age + uplink delay
   (from the clock fit), never below the measured round trip; a jump is a dashboard event;

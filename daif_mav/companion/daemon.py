@@ -1,7 +1,8 @@
 """The companion daemon: a :class:`Companion` owns the link, a
 :class:`~daif_mav.companion.vehicle.Vehicle` per autopilot flies behind it (one without
 ``--fleet``: the single-vehicle companion is a fleet of one); :func:`fly` runs it with Ctrl-C
-and SIGTERM as a clean stop.
+and SIGTERM as a clean stop. The companion owns the endpoints, the tlog, the metrics document
+and every vehicle's run:
 
 * reader - every message from the link(s), as the endpoint receives it (its datagram callback:
   no queue between the socket and the controller), handed to the vehicle of its source system

@@ -1,4 +1,5 @@
-"""What the companion says and reports: event lines, the live status line, the tables.
+"""What the companion says and reports (this module owns its wording): event lines, the live
+status line, the tables.
 
 * :func:`say` - an event line ``[tag] text`` on the terminal (clearing the live status line)
   and the same event on the dashboard;
