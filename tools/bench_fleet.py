@@ -28,14 +28,15 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import os
 import subprocess
 import sys
 import time
 
 from daif_mav.companion import Companion, CompanionConfig
+from daif_mav.core.geodesy import flat_offset
 from daif_mav.link import free_udp_port
+from daif_mav.sitl import fault_isolation
 
 SINGLE_VEHICLE_BOUND_M = 0.35
 HOME = (47.397742, 8.545594, 488.0)  # the emulator's default home (PX4 SITL's Zurich)
@@ -50,8 +51,7 @@ def grid_home(k: int, spacing_m: float = 10.0) -> str:
     """Home of the k-th vehicle: a grid ``spacing_m`` apart (as a fleet emulator lays them)."""
     cols = 10
     n, e = (k // cols) * spacing_m, (k % cols) * spacing_m
-    lat = HOME[0] + math.degrees(n / 6_371_000.0)
-    lon = HOME[1] + math.degrees(e / (6_371_000.0 * math.cos(math.radians(HOME[0]))))
+    lat, lon = flat_offset(HOME[0], HOME[1], n, e)
     return f"{lat:.8f},{lon:.8f},{HOME[2]}"
 
 
@@ -231,7 +231,6 @@ def faults_run(args) -> dict:
     from the flight's own clock (daif_mav.sitl.fault_isolation); ``--emulator fleet``: ``daif-mav
     sim --vehicles N --fault ...`` in its own process."""
     if args.emulator != "fleet":
-        from daif_mav.sitl import fault_isolation
         return asyncio.run(fault_isolation(args.vehicles_list[0], duration_s=args.duration,
                                            speedup=args.speedup, latency_s=args.latency, rate_hz=args.rate,
                                            wiring=args.wiring))

@@ -28,20 +28,23 @@ import json
 import math
 import sys
 import time
-import types
 from dataclasses import replace
 
 import numpy as np
 
-from daif_mav.cli import UsageError
 from daif_mav.core.autopilot import MODEL_PARAMS, autopilot_params, predict_velocity
-from daif_mav.core.identify import FitLimits, excitation_at, fit_velocity_loop, step_excitation
+from daif_mav.core.excitation import excitation_at, step_excitation
+from daif_mav.core.identify import fit_velocity_loop, FitLimits
+from daif_mav.errors import CompanionError, UsageError
+from daif_mav.outputs import check_file
 from daif_mav.records import StepRecord
+from daif_mav.sitl import fly_sitl
 
 from .config import ConfigError, add_arguments, from_args
-from .daemon import EXIT_TAKEOVER, Companion, CompanionError, Vehicle
+from .daemon import EXIT_TAKEOVER, Companion, fly
 from .flightlog import LogError, VelocityData, read_log
 from .profile_file import write_profile
+from .vehicle import Vehicle
 
 #: the longest live excitation, s
 MAX_EXCITATION_S = 10.0
@@ -66,18 +69,22 @@ class ExcitationLoop:
         self.profile = replace(profile, dead_time_s=0.0)
         self.dead_time_s, self.lag_s = 0.0, profile.lag_s
         self.schedule = schedule
-        self.target = types.SimpleNamespace(t0_s=0.0)  # the daemon moves it on a reboot
+        self.t0_s = 0.0  # autopilot time of the excitation's start
         self.samples: list = []   # (t_s, vn, ve)
         self.commands: list = []  # (t_act, vn, ve)
 
     def begin(self, t0_s: float) -> None:
-        self.target.t0_s = t0_s
+        self.t0_s = t0_s
+
+    def shift_time(self, jump_s: float) -> None:
+        """The autopilot's clock jumped (a reboot): the excitation carries on where it was."""
+        self.t0_s += jump_s
 
     def reset(self) -> None:
         pass
 
     def command_state(self, t_s: float, y: np.ndarray, t_act: float) -> np.ndarray:
-        v = excitation_at(self.schedule, t_s - self.target.t0_s)
+        v = excitation_at(self.schedule, t_s - self.t0_s)
         self._last = (t_s, y, np.array([v[0], v[1], 0.0]), t_act)
         self.samples.append((t_s, y[3], y[4]))
         self.commands.append((t_act, v[0], v[1]))
@@ -102,7 +109,7 @@ class IdentifyingVehicle(Vehicle):
         self.schedule = schedule
         self.excitation: ExcitationLoop | None = None
 
-    def _make_flight(self, profile) -> ExcitationLoop:
+    def make_flight(self, profile) -> ExcitationLoop:
         self.excitation = ExcitationLoop(profile, self.schedule)
         self.say(f"identification: steps of {np.abs(self.schedule[1]).max():g} m/s on N then E, "
                  f"{self.cfg.duration:g} s, then hold")
@@ -113,8 +120,7 @@ class IdentifyingCompanion(Companion):
     """The companion flying an excitation instead of tracking a path (one vehicle)."""
 
     def __init__(self, config, *args, step_speed_m_s: float = 1.0, duration_s: float = MAX_EXCITATION_S, **kw):
-        config.duration = duration_s
-        config.settle = 0.0
+        config = replace(config, duration=duration_s, settle=0.0)  # the caller's config unchanged
         self.schedule = step_excitation(min(step_speed_m_s, config.max_speed), duration_s)
         super().__init__(config, *args, vehicle_class=functools.partial(IdentifyingVehicle, schedule=self.schedule),
                          **kw)
@@ -128,8 +134,6 @@ class IdentifyingCompanion(Companion):
 async def identify_live(cfg, step_speed_m_s: float, duration_s: float, companion=None):
     """Fly the excitation; returns ``(VelocityData | None, companion)`` (None: no excitation
     flown: the operator took over before, or nothing was recorded)."""
-    from .cli import fly
-
     companion = companion or IdentifyingCompanion(cfg, step_speed_m_s=step_speed_m_s, duration_s=duration_s)
     doc = await fly(companion)
     exc = companion.excitation
@@ -142,8 +146,6 @@ async def identify_sitl(cfg, emulator_config, step_speed_m_s: float = 1.0, durat
                         during=None):
     """Identification against the bundled emulator on loopback (:func:`daif_mav.sitl.fly_sitl`):
     ``(Flight, VelocityData | None)``."""
-    from daif_mav.sitl import fly_sitl
-
     make = functools.partial(IdentifyingCompanion, step_speed_m_s=step_speed_m_s, duration_s=duration_s)
     flight = await fly_sitl(cfg, emulator_config, during=during, companion_class=make)
     c = flight.companion
@@ -188,21 +190,36 @@ def _first_order_response(data: VelocityData, dead_time_s: float, lag_s: float, 
     return np.stack([np.interp(data.t_s, t, v[:, j]) for j in range(2)], axis=1)
 
 
+#: what each fitted model is, in the profile and the printed summary
+MODELS = {
+    "first-order": "dead time + first-order lag: the model the companion flies with (the profile's numbers)",
+    "second-order": "dead time + a second order (wn, zeta): its 63 % time as the lag; a check, not flown",
+    "third-order": "dead time + a second order times a first-order lag tau3: a check, not flown",
+}
+
+
 def profile_document(fit, data: VelocityData, setpoint: str = "velocity") -> dict:
-    """The profile TOML's content: what the companion reads, then how it was obtained."""
+    """The profile TOML's content: what the companion reads (the first-order fit: the model it
+    flies with), then how it was obtained and what the other models say (named, not flown)."""
     s = fit.summary()
+    theta, tau = fit.first_order
     doc = {
         "setpoint": setpoint,
         "autopilot": data.autopilot,
-        "dead_time_s": round(fit.dead_time_s, 4),
-        "lag_s": round(fit.lag_s, 4),
+        "dead_time_s": round(theta, 4),
+        "lag_s": round(tau, 4),
         "fit": {
-            "model": fit.model,
+            "model": "first-order",
+            "models": dict(MODELS),
+            "best_by_residuals": fit.model,
+            "best_dead_time_s": round(fit.dead_time_s, 4),
+            "best_lag_s": round(fit.lag_s, 4),
             "source": data.source,
             "dead_time_includes": data.dead_time_includes,
             "link_one_way_s": None if data.link_one_way_s is None else round(data.link_one_way_s, 4),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            **{k: v for k, v in s.items() if k not in ("dead_time_s", "lag_s", "model", "refused", "second_order", "third_order")},
+            **{k: v for k, v in s.items() if k not in ("dead_time_s", "lag_s", "model", "refused", "second_order",
+                                                       "third_order", "first_order_dead_time_s", "first_order_lag_s")},
         },
     }
     for name in ("second_order", "third_order"):
@@ -218,17 +235,17 @@ def human_summary(fit, data: VelocityData) -> str:
     head = f"{data.source}: {fit.n_samples} samples over {fit.span_s:.1f} s, setpoints moving {fit.excitation_m_s:.2f} m/s"
     lines.append(head)
     if not math.isnan(fit.dead_time_s):
-        so = fit.second_order
-        lines.append(f"  dead time {fit.dead_time_s * 1000:.0f} ms +/- {fit.dead_time_ci_s * 1000:.0f} ms: "
-                     f"{data.dead_time_includes}")
-        lines.append(f"  lag (dominant time constant) {fit.lag_s * 1000:.0f} ms +/- "
-                     f"{100 * fit.lag_ci_s / fit.lag_s:.0f} %, {fit.model} model, R^2 {fit.r2:.3f}, "
-                     f"NRMSE {fit.nrmse:.3f}, residual autocorrelation {fit.residual_autocorr:.2f}")
         fo = fit.first_order
-        lines.append(f"  first order: {fo[0] * 1000:.0f} ms + {fo[1] * 1000:.0f} ms lag")
-        for name, h in (("second order", so), ("third order", fit.third_order)):
+        lines.append(f"  dead time {fo[0] * 1000:.0f} ms + lag {fo[1] * 1000:.0f} ms: the first-order fit, "
+                     f"{MODELS['first-order']}; dead time: {data.dead_time_includes}")
+        lines.append(f"  best by residuals: {fit.model}, dead time {fit.dead_time_s * 1000:.0f} ms +/- "
+                     f"{fit.dead_time_ci_s * 1000:.0f} ms, dominant time constant {fit.lag_s * 1000:.0f} ms +/- "
+                     f"{100 * fit.lag_ci_s / fit.lag_s:.0f} %, R^2 {fit.r2:.3f}, NRMSE {fit.nrmse:.3f}, "
+                     f"residual autocorrelation {fit.residual_autocorr:.2f}")
+        for name, h in (("second-order", fit.second_order), ("third-order", fit.third_order)):
             if h is not None:
-                lines.append(f"  {name}: {h.dead_time_s * 1000:.0f} ms + 63 % in {h.dominant_time_constant_s * 1000:.0f} ms "
+                lines.append(f"  {name} ({MODELS[name]}): {h.dead_time_s * 1000:.0f} ms + 63 % in "
+                             f"{h.dominant_time_constant_s * 1000:.0f} ms "
                              f"(wn {h.wn_rad_s:.2f} rad/s, zeta {h.zeta:.2f}"
                              + (f", tau3 {h.tau3_s * 1000:.0f} ms" if h.tau3_s is not None else "")
                              + f"), overshoot {100 * h.overshoot:.0f} %, R^2 {h.r2:.3f}"
@@ -245,6 +262,7 @@ def human_summary(fit, data: VelocityData) -> str:
 
 
 def run(args) -> int:
+    check_file("--out", args.out)
     if args.duration is not None and not (0 < args.duration <= MAX_EXCITATION_S):
         raise UsageError(f"--duration must be > 0 and at most {MAX_EXCITATION_S:g} s, got {args.duration:g}")
     if not (args.step_speed > 0 and math.isfinite(args.step_speed)):
