@@ -14,6 +14,10 @@ class MissionError(UsageError, ValueError):
     """A plan the companion cannot fly: one line naming the file and the item."""
 
 
+class TraceError(UsageError, ValueError):
+    """A link trace that cannot be replayed: one line naming the file (and line)."""
+
+
 class CompanionError(Exception):
     """The flight cannot go on (no autopilot, arming refused for too long...): one-line reason."""
 

@@ -13,6 +13,7 @@ import sys
 import numpy as np
 import pytest
 
+from daif_mav.errors import UsageError
 from daif_mav.link import lockstep, timebase
 from daif_mav.link.linkmodel import LinkDirection, LinkParams, SimClock
 from daif_mav.link.proxy import add_link_arguments, link_params_from_args
@@ -104,7 +105,7 @@ def test_link_options_build_traces_both_ways_or_per_direction(tmp_path):
     own = _write(tmp_path, "t_s,delay_s\n0,0.3\n1,0.3\n")
     link = link_params_from_args(p.parse_args(["--trace", "starlink-like", "--trace-down", own, "--trace-once"]))
     assert link.trace_down.delay_at(0.5) == pytest.approx(0.3) and not link.trace_down.loop
-    with pytest.raises(ValueError, match="--trace-stretch must be between"):
+    with pytest.raises(UsageError, match="--trace-stretch must be between"):
         link_params_from_args(p.parse_args(["--trace", "starlink-like", "--trace-stretch", "0"]))
 
 

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daif_mav.errors import TraceError
+
 TRACE_DIR = Path(__file__).resolve().parent / "traces"
 _TIME = {"t_s": 1.0, "t_ms": 1e-3}
 _DELAY = {"delay_s": (1.0, 1.0), "delay_ms": (1e-3, 1.0), "rtt_s": (1.0, 0.5), "rtt_ms": (1e-3, 0.5)}
@@ -45,13 +47,13 @@ class DelayTrace:
     def __post_init__(self):
         t, d = np.asarray(self.t_s, dtype=float), np.asarray(self.delay_s, dtype=float)
         if t.ndim != 1 or t.shape != d.shape or len(t) < 2:
-            raise ValueError(f"trace {self.name}: needs at least two samples of time and delay")
+            raise TraceError(f"trace {self.name}: needs at least two samples of time and delay")
         if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
-            raise ValueError(f"trace {self.name}: times must be finite and strictly increasing")
+            raise TraceError(f"trace {self.name}: times must be finite and strictly increasing")
         if not (np.all(np.isfinite(d)) and d.min() >= 0 and d.max() <= MAX_DELAY_S):
-            raise ValueError(f"trace {self.name}: delays must be between 0 and {MAX_DELAY_S:g} s")
+            raise TraceError(f"trace {self.name}: delays must be between 0 and {MAX_DELAY_S:g} s")
         if not (math.isfinite(self.stretch) and 0.01 <= self.stretch <= 100):
-            raise ValueError(f"trace {self.name}: stretch must be between 0.01 and 100, got {self.stretch}")
+            raise TraceError(f"trace {self.name}: stretch must be between 0.01 and 100, got {self.stretch}")
         object.__setattr__(self, "t_s", t - t[0])
         object.__setattr__(self, "delay_s", d)
         if self.lost is not None:
@@ -102,27 +104,27 @@ def _resolve(spec: str) -> Path:
     bundled = TRACE_DIR / f"{spec}.csv"
     if "/" not in spec and bundled.is_file():
         return bundled
-    raise ValueError(f"trace {spec!r}: no such file, and not a bundled trace "
+    raise TraceError(f"trace {spec!r}: no such file, and not a bundled trace "
                      f"({', '.join(bundled_traces()) or 'none'})")
 
 
 def load_trace(spec: str, *, loop: bool = True, stretch: float = 1.0, fifo: bool = True) -> DelayTrace:
     """The trace in file ``spec`` (or the bundled trace of that name); ValueError naming the file
-    and line for anything it cannot read."""
+    and line (:class:`~daif_mav.errors.TraceError`, a usage error) for anything it cannot read."""
     path = _resolve(spec)
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"trace {path}: cannot read it ({exc})") from None
+        raise TraceError(f"trace {path}: cannot read it ({exc})") from None
     rows = [(n, line) for n, line in enumerate(text.splitlines(), 1)
             if line.strip() and not line.lstrip().startswith("#")]
     if not rows:
-        raise ValueError(f"trace {path}: empty")
+        raise TraceError(f"trace {path}: empty")
     header = [h.strip() for h in next(csv.reader([rows[0][1]]))]
     t_col = [h for h in header if h in _TIME]
     d_col = [h for h in header if h in _DELAY]
     if len(t_col) != 1 or len(d_col) != 1:
-        raise ValueError(f"trace {path}:{rows[0][0]}: the header needs one time column ({', '.join(_TIME)}) "
+        raise TraceError(f"trace {path}:{rows[0][0]}: the header needs one time column ({', '.join(_TIME)}) "
                          f"and one delay column ({', '.join(_DELAY)}), got {','.join(header)!r}")
     it, idl = header.index(t_col[0]), header.index(d_col[0])
     il = header.index("lost") if "lost" in header else None
@@ -136,7 +138,7 @@ def load_trace(spec: str, *, loop: bool = True, stretch: float = 1.0, fifo: bool
             if il is not None:
                 lost.append(int(cells[il]) != 0)
         except (ValueError, IndexError):
-            raise ValueError(f"trace {path}:{n}: expected numbers in {','.join(header)}, got {line.strip()!r}") from None
+            raise TraceError(f"trace {path}:{n}: expected numbers in {','.join(header)}, got {line.strip()!r}") from None
     name = path.stem if path.parent == TRACE_DIR else str(path)
     return DelayTrace(name, np.array(t), np.array(d), np.array(lost) if il is not None else None,
                       loop=loop, stretch=stretch, fifo=fifo)
