@@ -29,6 +29,8 @@ AUTOPILOTS = ("auto", "px4", "ardupilot")
 MODELS = ("auto", "autopilot", "lag")
 #: --viewer choices (none: no viewer)
 VIEWERS = ("spawn", "serve")
+#: --fallback choices (daif_mav.companion.fallback.FALLBACKS)
+FALLBACKS = ("onboard", "hold", "off")
 
 
 class ConfigError(UsageError, ValueError):
@@ -82,6 +84,8 @@ class CompanionConfig:
     end_action: str = "plan"
     acceptance: float = 1.0
     fence: str = "auto"
+    fallback: str = "onboard"
+    max_horizon: float = 1.5
     signing_key: str | None = field(default=None, repr=False)  # never shown: key material
     # -- set by validate(), not options (copied by dataclasses.replace) ----------------------
     #: the --profile file's validated numbers
@@ -181,6 +185,10 @@ class CompanionConfig:
                 load_signing_key(self.signing_key)
             except ValueError as exc:
                 raise ConfigError(f"--signing-key: {exc}") from None
+        if self.fallback not in FALLBACKS:
+            raise ConfigError(f"--fallback must be one of {', '.join(FALLBACKS)}, got {self.fallback!r}")
+        if not (isinstance(self.max_horizon, (int, float)) and 0.05 <= self.max_horizon <= 30):
+            raise ConfigError(f"--max-horizon must be between 0.05 and 30 s, got {self.max_horizon!r}")
         if self.model not in MODELS:
             raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
         for name in ("metrics", "tlog", "rrd"):  # written at the end, or all along: checked now
@@ -330,6 +338,8 @@ HELP = {
     "end_action": "at the end of a mission (or of --duration): plan (the mission's last item: RTL, LAND, else hold; default), hold, land or rtl",
     "acceptance": "a mission waypoint's acceptance radius when the plan gives none, m (default 1): corners are turned within half of it",
     "fence": "geofence as a hard limit: auto (the plan's, or with --path autopilot the autopilot's; default), plan, autopilot (download mission type 1) or none",
+    "fallback": "when the link is beyond what the controller can fly (horizon past --max-horizon, jitter past half the law's delay margin, a telemetry gap over 0.5 s, half the telemetry lost): onboard (default: stream the target's position + velocity for the autopilot's own loop), hold (zero velocity) or off (only say so); the controller again after 3 s back inside",
+    "max_horizon": "the longest prediction horizon (telemetry age + uplink + the autopilot's dead time, s) the controller flies with before --fallback (default 1.5)",
     "signing_key": "MAVLink 2 signing: 64 hex digits or a key file with mode 0600; unsigned or replayed telemetry is ignored (counted)",
 }
 
@@ -342,7 +352,7 @@ def option_fields() -> list:
 def choices() -> dict[str, tuple]:
     """The options with a fixed set of values (shown in --help as ``{a,b,c}``)."""
     return {"controller": CONTROLLER_NAMES, "setpoint": SETPOINTS, "autopilot": AUTOPILOTS, "model": MODELS,
-            "viewer": VIEWERS, "end_action": END_ACTIONS, "fence": FENCES}
+            "viewer": VIEWERS, "end_action": END_ACTIONS, "fence": FENCES, "fallback": FALLBACKS}
 
 
 def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:

@@ -5,7 +5,7 @@ It owns the delay horizon, the activation time, the step's metrics and dashboard
   (from the clock fit), never below the measured round trip; a jump is a dashboard event;
 * :class:`ControlStep` - per datagram read, one step on the newest fresh sample while tracking:
   the activation time (horizon + the autopilot's dead time), the separation and fence holds, the
-  setpoint through the vehicle's :class:`~daif_mav.companion.offboard.OffboardSender`, then the
+  link fallback (:mod:`~daif_mav.companion.fallback`), the setpoint through the vehicle's :class:`~daif_mav.companion.offboard.OffboardSender`, then the
   step's record: loop latency, metrics after ``--settle``, the dashboard, the mission's
   progress, the end of ``--duration``; and the stopping point the separation watch reads.
   A failed step ends the vehicle's run with its exception (:meth:`ControlStep.failed`).
@@ -18,8 +18,11 @@ import time
 
 import numpy as np
 
+from daif_mav.core.envelope import Envelope
 from daif_mav.core.fence import stopping_point
 from daif_mav.link import timebase
+
+from .fallback import LinkFallback
 
 #: a change of the predictor horizon by more than this (s, and 25 %) is a dashboard event
 HORIZON_JUMP_S = 0.05
@@ -64,7 +67,21 @@ class ControlStep:
         self.active = True            # steps run (off once shutting down or after a fault)
         self.fault: asyncio.Future | None = None  # a step's exception, for the vehicle's run
         self.virtual_clock = False    # a lockstep loop's clock (host figures: CPU time)
+        self.fallback: LinkFallback | None = None   # the link's envelope watch, once flying
         self._was_held = False
+
+    def _make_fallback(self) -> LinkFallback | None:
+        """The envelope of the flight's law and its fallback (none for ``onboard``: it is one)."""
+        v = self.v
+        fl, cfg = v.flight, v.cfg
+        if fl.ctrl is None:
+            return None
+        kind = "acceleration" if fl.kind == "acceleration" else "velocity"
+        env = Envelope.for_law(fl.config.k2, fl.config.k1, fl.lag_s, kind, max_horizon_s=cfg.max_horizon,
+                               max_gap_s=cfg.telemetry_timeout)
+        self.fallback = LinkFallback(v, env, cfg.fallback)
+        v.metrics.link_envelope = self.fallback
+        return self.fallback
 
     def start(self) -> None:
         """The vehicle's run starts (inside its event loop)."""
@@ -118,8 +135,12 @@ class ControlStep:
             fl.reset()
             return
         fenced = mission.guard is not None and mission.guard.blocks(t_s, y, cmd, t_act - t_s)
+        fb = self.fallback if self.fallback is not None else self._make_fallback()
+        falling_back = fb is not None and fb.update(t_s, age, t_act - t_s)
         if v.held or fenced:  # the separation watch / the fence: stay put until clear again
             v.offboard.stop()
+        elif falling_back:    # the link is beyond the envelope: the autopilot's own loops fly
+            fb.command(t_act)
         else:
             v.offboard.command(cmd)
         m.control_setpoints += 1

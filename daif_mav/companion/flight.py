@@ -186,6 +186,7 @@ class FlightMetrics:
         self.frames_lost = 0         # gaps in the autopilot's MAVLink sequence numbers
         self.window_latency_max_ms = 0.0  # largest loop latency since the status line took it
         self.autopilot_model: dict | None = None  # what the model-based controllers predict with
+        self.link_envelope = None    # the control step's LinkFallback (its document at the end)
 
     def add(self, rec: StepRecord, t_track: float) -> None:
         if self.t_first is None:  # flight time, not the autopilot's clock (which a reboot restarts)
@@ -236,6 +237,7 @@ class FlightMetrics:
                                      if self.tracking_samples else None),
             "frames_lost": self.frames_lost,
             "autopilot_model": self.autopilot_model,
+            "link_envelope": self.link_envelope.document() if self.link_envelope is not None else None,
         }
 
 

@@ -9,7 +9,7 @@ Two limits come from the law and its model, the others from what the prediction 
   phase margin over the crossover frequency. The envelope allows a share of it;
 * the **trusted horizon**: eq. 10's prediction is only as good as the model over the horizon; a
   disturbance the model does not know moves the real vehicle away from it by ~ a h^2 / 2, so the
-  horizon is capped (1 s each way by default: 0.5 m for 1 m/s^2 unexplained);
+  horizon is capped (1.5 s by default: ~1.1 m for 1 m/s^2 unexplained);
 * telemetry **gaps** (an outage) and **loss** beyond which the belief runs on prediction alone.
 """
 
@@ -21,15 +21,19 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def delay_margin_s(k2: float, k1: float = 0.0, lag_s: float = 0.0) -> float:
-    """The largest uncompensated delay (s) the velocity-input PI law (eq. 13: command = -k2 e -
-    k1 int e) tolerates on a vehicle whose velocity follows its command with a first-order lag:
-    phase margin / crossover frequency of L(s) = (k2 + k1 / s) / (s (1 + lag_s s))."""
-    if not (k2 > 0 and k1 >= 0 and lag_s >= 0):
-        raise ValueError(f"delay_margin_s needs k2 > 0, k1 >= 0, lag_s >= 0, got {k2}, {k1}, {lag_s}")
+def delay_margin_s(k2: float, k1: float = 0.0, lag_s: float = 0.0, input_kind: str = "velocity") -> float:
+    """The largest uncompensated delay (s) eq. 13's law tolerates: phase margin / crossover
+    frequency of its loop. Velocity input (command = -k2 e - k1 int e, the velocity following it
+    with a first-order lag): L(s) = (k2 + k1 / s) / (s (1 + lag_s s)); acceleration input (the
+    law differentiated, a PD: -k1 e - k2 e'): L(s) = (k1 + k2 s) / s^2."""
+    if not (k2 > 0 and k1 >= 0 and lag_s >= 0) or input_kind not in ("velocity", "acceleration"):
+        raise ValueError(f"delay_margin_s needs k2 > 0, k1 >= 0, lag_s >= 0 and a velocity or acceleration "
+                         f"input, got {k2}, {k1}, {lag_s}, {input_kind!r}")
 
     def loop(w: float) -> complex:
         s = 1j * w
+        if input_kind == "acceleration":
+            return (k1 + k2 * s) / (s * s)
         return (k2 + k1 / s) / (s * (1.0 + lag_s * s))
 
     lo, hi = 1e-6, 1e6            # |L| falls monotonically in w: bisect on log w for |L| = 1
@@ -55,15 +59,16 @@ class LinkFigures:
 class Envelope:
     """Limits on :class:`LinkFigures` inside which the active controller flies."""
 
-    max_horizon_s: float = 1.0
+    max_horizon_s: float = 1.5
     max_jitter_s: float = 0.2
     max_gap_s: float = 0.5
     max_loss: float = 0.5
 
     @classmethod
-    def for_law(cls, k2: float, k1: float = 0.0, lag_s: float = 0.0, share: float = 0.5, **limits) -> "Envelope":
-        """The envelope of a PI law: jitter up to ``share`` of its delay margin."""
-        return cls(max_jitter_s=share * delay_margin_s(k2, k1, lag_s), **limits)
+    def for_law(cls, k2: float, k1: float = 0.0, lag_s: float = 0.0, input_kind: str = "velocity",
+                share: float = 0.5, **limits) -> "Envelope":
+        """The envelope of eq. 13's law: jitter up to ``share`` of its delay margin."""
+        return cls(max_jitter_s=share * delay_margin_s(k2, k1, lag_s, input_kind), **limits)
 
     def breach(self, f: LinkFigures, scale: float = 1.0) -> str | None:
         """The first figure past ``scale`` x its limit, said in words (None: all inside)."""
