@@ -244,6 +244,8 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=30.0, help="seconds of tracking (default 30)")
     p.add_argument("--latency", type=float, default=0.15, help="proxy latency each way, s (default 0.15)")
     p.add_argument("--jitter", type=float, default=0.0)
+    p.add_argument("--trace", default=None, metavar="FILE|NAME",
+                   help="the proxy replays this recorded delay instead of --latency (daif-mav proxy --trace)")
     p.add_argument("--takeover-after", type=float, default=None,
                    help="the operator switches to RTL this many seconds after tracking starts")
     p.add_argument("--interrupt-after", type=float, default=None, help="Ctrl-C the companion after this many s of tracking")
@@ -295,7 +297,8 @@ def main() -> int:
         port = free_udp_port()
         daif = [sys.executable, "-m", "daif_mav"]
         start("proxy", daif + ["proxy", f"udpout:127.0.0.1:{port}", links["autopilot"],
-                               "--latency", str(args.latency), "--jitter", str(args.jitter)])
+                               "--latency", str(args.latency), "--jitter", str(args.jitter),
+                               *(["--trace", args.trace] if args.trace else [])])
         time.sleep(max(0.0, args.start_delay - (time.time() - t_boot)))
         if args.identify:
             companion_cmd = daif + ["identify", "--connect", f"udpin:127.0.0.1:{port}",
