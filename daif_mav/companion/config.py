@@ -373,6 +373,26 @@ def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = Non
             p.add_argument(flag, type=kind, default=None, metavar=metavar, help=HELP[f.name])
 
 
+#: the service's config file (contrib/daif-mav.service passes it with --config)
+DEFAULT_CONFIG_PATH = "/etc/daif-mav/companion.toml"
+#: options that name files: relative in a config file, they are relative to that file
+PATH_OPTIONS = ("tlog", "metrics", "rrd", "profile", "fleet_file", "path", "signing_key")
+
+
+def resolve_config_path(name: str, value, base: Path):
+    """A config file's ``value`` for option ``name``, a relative file name resolved against the
+    file's folder ``base`` (``path``: only a file, not ``paper``, ``autopilot`` or ``line:...``;
+    ``signing_key``: only a key file, not 64 hex digits)."""
+    if name not in PATH_OPTIONS or not isinstance(value, str) or not value:
+        return value
+    if name == "path" and (value in ("paper", "autopilot") or value.startswith("line:")):
+        return value
+    if name == "signing_key" and len(value) == 64 and all(ch in "0123456789abcdefABCDEF" for ch in value):
+        return value
+    p = Path(value).expanduser()
+    return str(p if p.is_absolute() else base / p)
+
+
 def from_args(args: argparse.Namespace) -> CompanionConfig:
     """Defaults < config file < command line."""
     values = {}
@@ -384,11 +404,12 @@ def from_args(args: argparse.Namespace) -> CompanionConfig:
             raise ConfigError(f"--config {args.config}: {exc.strerror}") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"--config {args.config}: not valid TOML ({exc})") from None
+        base = Path(args.config).resolve().parent
         for key, value in data.items():
             name = key.replace("-", "_")
             if name not in names:
                 raise ConfigError(f"--config {args.config}: unknown key {key!r}")
-            values[name] = value
+            values[name] = resolve_config_path(name, value, base)
     for name in names:
         v = getattr(args, name, None)
         if v is not None:

@@ -35,6 +35,7 @@ from .config import CompanionConfig
 from .fleet import FleetSpec, SeparationWatch, fleet_document, vehicle_documents
 from .flight import WAITING, FlightMetrics
 from .report import say
+from .notify import Notifier
 from .ticker import Ticker
 from .vehicle import Forward, Vehicle, VehicleLink
 
@@ -110,6 +111,7 @@ class Companion:
         self._changed = asyncio.Event()   # a vehicle was added
         self._cpu0 = self._wall0 = None
         self._exit_reason = ""
+        self.notifier = Notifier()   # systemd's NOTIFY_SOCKET, when run as a Type=notify service
 
     # -- the single vehicle (a fleet of one) -------------------------------------------------
     @property
@@ -171,7 +173,9 @@ class Companion:
                 ticker.cancel()
                 await asyncio.gather(ticker, return_exceptions=True)
         finally:
+            self.notifier.stopping()
             await self._shutdown()
+            self.notifier.close()
         return self.document()
 
     def document(self) -> dict:

@@ -1,7 +1,8 @@
 """The companion's ticker: 20 Hz of the autopilots' clock, for every vehicle behind the link.
 
 :class:`Ticker` owns what is periodic rather than driven by a message: each vehicle's health
-check (telemetry freshness, the hold stream), our HEARTBEAT (1 Hz) and TIMESYNC requests
+check (telemetry freshness, the hold stream), the service manager's readiness and watchdog
+(:mod:`~daif_mav.companion.notify`), our HEARTBEAT (1 Hz) and TIMESYNC requests
 (10 Hz) once per peer address (a router's vehicles share one; each request is registered with
 the clock of every vehicle behind it), the separation watch, the fleet map's homes and the live
 status line.
@@ -79,6 +80,7 @@ class Ticker:
             tick += 1
             if c.separation is not None:
                 c.separation.check(c.vehicles, c.fleet)
+            self.notify(c)
             if sys.stderr.isatty() and not cfg.quiet and now_ns - self._status_ns > 250_000_000:
                 self._status_ns = now_ns
                 line = fleet_status_line(c.vehicles) if c.is_fleet else (
@@ -86,6 +88,17 @@ class Ticker:
                 c.out.write(f"\r\033[K{line}")
                 c.out.flush()
             await asyncio.sleep(0.05 / min(rate, 20.0))
+
+    @staticmethod
+    def notify(c) -> None:
+        """The service manager: READY=1 once an autopilot is heard, WATCHDOG=1 while this ticks."""
+        n = c.notifier
+        if not n.enabled:
+            return
+        if not n.ready_sent and c.vehicles:
+            v = next(iter(c.vehicles.values()))
+            n.ready(f"autopilot system {v.target_sysid} heard ({v.flavour})")
+        n.watchdog()
 
     def place_on_map(self) -> None:
         """Each vehicle's local frame on the fleet map, at its home, once known."""
