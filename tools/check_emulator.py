@@ -31,7 +31,7 @@ from daif_mav import real_sitl  # the SITL launch recipe for a binary you built
 
 from pymavlink import mavutil
 
-from daif_mav.link import free_udp_port
+from daif_mav.link import free_udp_port, modes
 
 M = mavutil.mavlink
 VEL_MASK = 0x0DC7
@@ -97,12 +97,10 @@ class Probe:
 
 
 def set_mode(p, name):
-    from daif_mav.link import modes
     return p.command(M.MAV_CMD_DO_SET_MODE, *modes.set_mode_params(p.flavour, name))
 
 
 def mode_name(p, custom):
-    from daif_mav.link import modes
     return modes.mode_name(p.flavour, custom)
 
 

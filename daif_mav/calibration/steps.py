@@ -13,8 +13,9 @@ writes as JSON) the figures of :func:`.analysis.analyse`.
     python -m daif_mav.calibration.steps --target px4 --out sr-px4                 # DAIF_PX4
     python -m daif_mav.calibration.steps --target emulator --airframe arducopter --out sr-emu
 
-``--trace DIR/trace.json`` analyses a recorded trace instead of flying; with ``--fit AIRFRAME``
-it fits that preset's velocity-loop parameters to it (:mod:`.fit`) and prints them.
+``--trace DIR/trace.json`` analyses a recorded trace instead of flying; fitting a preset to it
+is ``python -m daif_mav.calibration.fit AIRFRAME DIR/trace.json`` (the fit builds on the analysis,
+and imports nothing of the flying).
 """
 
 from __future__ import annotations
@@ -37,7 +38,6 @@ from daif_mav.link import free_udp_port
 from daif_mav.sim.airframes import AIRFRAMES
 
 from .analysis import analyse, print_table
-from .fit import fit_report
 
 AXES = {"n": 0, "e": 1, "d": 2}
 
@@ -207,14 +207,10 @@ def main() -> int:
                    help="then a wind step on and off while holding zero velocity, set as the SITLs' "
                         "parameters (ArduCopter SIM_WIND_*, PX4 SIH_WIND_N/E; the emulator takes both)")
     p.add_argument("--out", default=None, help="directory for trace.json, result.json and logs")
-    p.add_argument("--fit", default=None, metavar="AIRFRAME", help="fit this preset to --trace instead of flying")
-    p.add_argument("--trace", default=None, help="a trace.json to analyse (or fit) instead of flying")
+    p.add_argument("--trace", default=None, help="a trace.json to analyse instead of flying")
     args = p.parse_args()
     if args.trace:
         trace = json.loads(Path(args.trace).read_text())
-        if args.fit:
-            print(json.dumps(fit_report(args.fit, trace), indent=1))
-            return 0
         result = analyse(trace)
         print_table(result)
         print(json.dumps(result))

@@ -9,21 +9,31 @@ import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from daif_mav.core import CONTROLLERS, WaypointPath, line_path, paper_line
-from daif_mav.link import parse_connection
+from daif_mav.core import CONTROLLERS, line_path, paper_line, WaypointPath
+from daif_mav.core.mission import load_mission, MissionError
+from daif_mav.errors import UsageError
+from daif_mav.outputs import check_file
+from daif_mav.link import expand_connection, parse_connection
 from daif_mav.link.signing import load_signing_key
 
 from .profile_file import ProfileError, load_profile
 
+#: what --controller flies: every controller of the registry, and ``onboard`` (the autopilot's
+#: own loop tracks the streamed target position + velocity)
+CONTROLLER_NAMES = (*CONTROLLERS, "onboard")
 SETPOINTS = ("velocity", "acceleration")
 AUTOPILOTS = ("auto", "px4", "ardupilot")
 
 
 #: --model choices
 MODELS = ("auto", "autopilot", "lag")
+#: --viewer choices (none: no viewer)
+VIEWERS = ("spawn", "serve")
+#: --fallback choices (daif_mav.companion.fallback.FALLBACKS)
+FALLBACKS = ("onboard", "hold", "off")
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError, ValueError):
     """A user mistake in an option or the config file."""
 
 
@@ -40,6 +50,7 @@ class CompanionConfig:
     duration: float | None = None
     rrd: str | None = None
     viewer: str | None = None
+    serve_host: str = "127.0.0.1"
     tlog: str | None = None
     metrics: str | None = None
     sysid: int = 245
@@ -73,7 +84,14 @@ class CompanionConfig:
     end_action: str = "plan"
     acceptance: float = 1.0
     fence: str = "auto"
+    fallback: str = "onboard"
+    max_horizon: float = 1.5
     signing_key: str | None = field(default=None, repr=False)  # never shown: key material
+    # -- set by validate(), not options (copied by dataclasses.replace) ----------------------
+    #: the --profile file's validated numbers
+    profile_values: dict | None = field(default=None, repr=False, compare=False, metadata={"derived": True})
+    #: the --path plan file's Mission (lat/lon)
+    mission: object = field(default=None, repr=False, compare=False, metadata={"derived": True})
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -106,15 +124,13 @@ class CompanionConfig:
         return tuple(int(x) for x in str(v).split(","))
 
     def validate(self) -> "CompanionConfig":
-        from .fleet import expand_connection
         try:
             for text in expand_connection(self.connect):
                 parse_connection(text)
         except ValueError as exc:
             raise ConfigError(f"--connect: {exc}".replace("--connect: --connect:", "--connect:")) from None
-        names = list(CONTROLLERS) + ["onboard"]
-        if self.controller not in names:
-            raise ConfigError(f"--controller must be one of {', '.join(names)}, got {self.controller!r}")
+        if self.controller not in CONTROLLER_NAMES:
+            raise ConfigError(f"--controller must be one of {', '.join(CONTROLLER_NAMES)}, got {self.controller!r}")
         if self.setpoint not in SETPOINTS:
             raise ConfigError(f"--setpoint must be velocity or acceleration, got {self.setpoint!r}")
         if self.autopilot not in AUTOPILOTS:
@@ -169,11 +185,17 @@ class CompanionConfig:
                 load_signing_key(self.signing_key)
             except ValueError as exc:
                 raise ConfigError(f"--signing-key: {exc}") from None
+        if self.fallback not in FALLBACKS:
+            raise ConfigError(f"--fallback must be one of {', '.join(FALLBACKS)}, got {self.fallback!r}")
+        if not (isinstance(self.max_horizon, (int, float)) and 0.05 <= self.max_horizon <= 30):
+            raise ConfigError(f"--max-horizon must be between 0.05 and 30 s, got {self.max_horizon!r}")
         if self.model not in MODELS:
             raise ConfigError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
-        if self.viewer not in (None, "spawn", "serve"):
+        for name in ("metrics", "tlog", "rrd"):  # written at the end, or all along: checked now
+            check_file(f"--{name}", getattr(self, name))
+        if self.viewer not in (None, *VIEWERS):
             raise ConfigError(f"--viewer must be spawn or serve, got {self.viewer!r}")
-        self.profile_values = None  # the --profile file's validated numbers
+        self.profile_values = None
         if self.profile is not None:
             try:
                 self.profile_values = load_profile(self.profile)
@@ -185,7 +207,7 @@ class CompanionConfig:
             if self.setpoint != self.profile_values["setpoint"]:
                 raise ConfigError(f"--profile {self.profile}: identified with {self.profile_values['setpoint']} "
                                   f"setpoints, but --setpoint is {self.setpoint}")
-        self.mission = None  # the --path plan file's Mission (lat/lon), parsed here
+        self.mission = None
         for name in ("approach_speed", "max_approach", "acceptance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -198,7 +220,6 @@ class CompanionConfig:
             if self.fleet:
                 raise ConfigError("--path: a mission flies one vehicle (no --fleet)")
             if self.path != "autopilot":
-                from daif_mav.core.mission import MissionError, load_mission
                 try:
                     self.mission = load_mission(self.path, Path(self.path).read_text())
                 except OSError as exc:
@@ -273,8 +294,8 @@ def build_path(spec: str, speed_mps: float) -> WaypointPath:
 
 HELP = {
     "connect": "MAVLink connection: udpin://0.0.0.0:14540, udp://:14540, 127.0.0.1:14550 (UDP, listening), udpout:HOST:PORT, tcp:HOST:5760, /dev/ttyACM0, /dev/ttyUSB0,57600, COM3, serial:/dev/ttyUSB0:921600; a fleet: a port range udpin://0.0.0.0:14541-14550 (one port per vehicle) or several separated by spaces",
-    "controller": "daif (default), aifc, pi, smith, or onboard (the autopilot tracks streamed target position+velocity)",
-    "setpoint": "send velocity (default) or acceleration setpoints",
+    "controller": "the controller flown (default daif); onboard: the autopilot's own loop tracks the streamed target position + velocity",
+    "setpoint": "the setpoints sent (default velocity)",
     "path": "'paper' (the paper's line, default), 'line:N0,E0,N1,E1', a waypoint file (lines 'north,east[,down]' in m from home), a mission in lat/lon: a QGroundControl .plan or QGC WPL 110 .waypoints file, or 'autopilot' (the mission uploaded to the autopilot, downloaded at start)",
     "altitude": "flight altitude above home in m (default 5)",
     "speed": "speed of the target point along the path in m/s (default 1)",
@@ -282,13 +303,14 @@ HELP = {
     "arm": "arm, take off and switch to OFFBOARD/GUIDED itself (default: wait for the operator to)",
     "duration": "stop tracking after this many seconds of flight time (default: until Ctrl-C)",
     "rrd": "record the rerun dashboard to this .rrd file",
-    "viewer": "rerun viewer: 'spawn' (native window, where a display exists) or 'serve' (web viewer on localhost)",
+    "viewer": "rerun viewer: 'spawn' (native window, where a display exists) or 'serve' (web viewer on --serve-host)",
+    "serve_host": "address --viewer serve listens on (default 127.0.0.1: this machine only; 0.0.0.0: every interface)",
     "tlog": "write every MAVLink message both ways to this .tlog file",
     "metrics": "write the flight's metrics to this JSON file at the end",
     "sysid": "this companion's MAVLink system id (default 245)",
     "target_sysid": "autopilot system id to fly (default: the first autopilot heard); with --fleet a list, e.g. 1,2,5 (default: every autopilot heard)",
     "target_compid": "autopilot component id (default 1)",
-    "autopilot": "auto (from its HEARTBEAT, default), px4 or ardupilot",
+    "autopilot": "the autopilot's family (default auto: from its HEARTBEAT)",
     "max_speed": "clamp of every velocity command, m/s (default 5)",
     "max_accel": "clamp of every acceleration command, m/s^2 (default 2.5)",
     "rate": "LOCAL_POSITION_NED rate to ask for, Hz (default 50)",
@@ -316,8 +338,21 @@ HELP = {
     "end_action": "at the end of a mission (or of --duration): plan (the mission's last item: RTL, LAND, else hold; default), hold, land or rtl",
     "acceptance": "a mission waypoint's acceptance radius when the plan gives none, m (default 1): corners are turned within half of it",
     "fence": "geofence as a hard limit: auto (the plan's, or with --path autopilot the autopilot's; default), plan, autopilot (download mission type 1) or none",
+    "fallback": "when the link is beyond what the controller can fly (horizon past --max-horizon, jitter past half the law's delay margin, a telemetry gap over 0.5 s, half the telemetry lost): onboard (default: stream the target's position + velocity for the autopilot's own loop), hold (zero velocity) or off (only say so); the controller again after 3 s back inside",
+    "max_horizon": "the longest prediction horizon (telemetry age + uplink + the autopilot's dead time, s) the controller flies with before --fallback (default 1.5)",
     "signing_key": "MAVLink 2 signing: 64 hex digits or a key file with mode 0600; unsigned or replayed telemetry is ignored (counted)",
 }
+
+
+def option_fields() -> list:
+    """The fields of :class:`CompanionConfig` that are options (not what ``validate()`` derives)."""
+    return [f for f in fields(CompanionConfig) if not f.metadata.get("derived")]
+
+
+def choices() -> dict[str, tuple]:
+    """The options with a fixed set of values (shown in --help as ``{a,b,c}``)."""
+    return {"controller": CONTROLLER_NAMES, "setpoint": SETPOINTS, "autopilot": AUTOPILOTS, "model": MODELS,
+            "viewer": VIEWERS, "end_action": END_ACTIONS, "fence": FENCES, "fallback": FALLBACKS}
 
 
 def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
@@ -325,7 +360,7 @@ def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = Non
     None so a config file can fill them."""
     if only is None:
         p.add_argument("--config", help="TOML file whose keys match these options (command line wins)")
-    for f in fields(CompanionConfig):
+    for f in option_fields():
         if only is not None and f.name not in only:
             continue
         flag = "--" + f.name.replace("_", "-")
@@ -333,13 +368,35 @@ def add_arguments(p: argparse.ArgumentParser, only: tuple[str, ...] | None = Non
             p.add_argument(flag, action="store_true", default=None, help=HELP[f.name])
         else:
             kind = {"int": int, "int | None": int, "float": float, "float | None": float}.get(str(f.type), str)
-            p.add_argument(flag, type=kind, default=None, metavar=f.name.upper(), help=HELP[f.name])
+            listed = choices().get(f.name)
+            metavar = "{" + ",".join(listed) + "}" if listed else f.name.upper()
+            p.add_argument(flag, type=kind, default=None, metavar=metavar, help=HELP[f.name])
+
+
+#: the service's config file (contrib/daif-mav.service passes it with --config)
+DEFAULT_CONFIG_PATH = "/etc/daif-mav/companion.toml"
+#: options that name files: relative in a config file, they are relative to that file
+PATH_OPTIONS = ("tlog", "metrics", "rrd", "profile", "fleet_file", "path", "signing_key")
+
+
+def resolve_config_path(name: str, value, base: Path):
+    """A config file's ``value`` for option ``name``, a relative file name resolved against the
+    file's folder ``base`` (``path``: only a file, not ``paper``, ``autopilot`` or ``line:...``;
+    ``signing_key``: only a key file, not 64 hex digits)."""
+    if name not in PATH_OPTIONS or not isinstance(value, str) or not value:
+        return value
+    if name == "path" and (value in ("paper", "autopilot") or value.startswith("line:")):
+        return value
+    if name == "signing_key" and len(value) == 64 and all(ch in "0123456789abcdefABCDEF" for ch in value):
+        return value
+    p = Path(value).expanduser()
+    return str(p if p.is_absolute() else base / p)
 
 
 def from_args(args: argparse.Namespace) -> CompanionConfig:
     """Defaults < config file < command line."""
     values = {}
-    names = {f.name: f for f in fields(CompanionConfig)}
+    names = {f.name: f for f in option_fields()}
     if getattr(args, "config", None):
         try:
             data = tomllib.loads(Path(args.config).read_text())
@@ -347,11 +404,12 @@ def from_args(args: argparse.Namespace) -> CompanionConfig:
             raise ConfigError(f"--config {args.config}: {exc.strerror}") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"--config {args.config}: not valid TOML ({exc})") from None
+        base = Path(args.config).resolve().parent
         for key, value in data.items():
             name = key.replace("-", "_")
             if name not in names:
                 raise ConfigError(f"--config {args.config}: unknown key {key!r}")
-            values[name] = value
+            values[name] = resolve_config_path(name, value, base)
     for name in names:
         v = getattr(args, name, None)
         if v is not None:

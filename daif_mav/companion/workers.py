@@ -38,11 +38,14 @@ from pathlib import Path
 
 import numpy as np
 
-from daif_mav.link import parse_connection, timebase
+from daif_mav.link import expand_connection, parse_connection, timebase
+from daif_mav.errors import CompanionError
 from daif_mav.link.endpoint import MavEndpoint
 
 from .config import CompanionConfig, ConfigError
-from .fleet import expand_connection, fleet_document
+from .daemon import Companion, fly
+from .fleet import fleet_document, vehicle_documents
+from .flight import Reservoir
 
 _HEADER = struct.Struct("<BqH")  # endpoint index, receive time (ns), address length
 PIPE_BUFFER_BYTES = 4 << 20
@@ -87,11 +90,6 @@ class _SocketTransport:
 def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: socket.socket, out: str,
             show: bool) -> None:
     """A worker process: a fleet companion fed by ``pipe``; its document to ``out``."""
-    from .cli import fly
-    from .daemon import Companion, CompanionError
-
-    from .flight import Reservoir
-
     eps: list[MavEndpoint] = []
     hops = Reservoir(seed=k)  # parent's read -> this worker's read, ms
 
@@ -153,16 +151,16 @@ def _worker(k: int, cfg: CompanionConfig, socks: list[socket.socket], pipe: sock
         try:
             await fly(companion)
         except CompanionError as exc:  # e.g. no vehicle of this shard: the others may fly
-            companion.worker_error = str(exc)
-        return companion
+            return companion, str(exc)
+        return companion, None
 
-    companion = asyncio.run(main())
-    from .fleet import vehicle_documents
+    companion, error = asyncio.run(main())
     ru = resource.getrusage(resource.RUSAGE_SELF)
     Path(out).write_text(json.dumps({"vehicles": vehicle_documents(companion.vehicles),
                                      "cpu_s": ru.ru_utime + ru.ru_stime,
                                      "hop_ms": hops.values,
-                                     "error": getattr(companion, "worker_error", None)}))
+                                     "ignored_other_address": companion.counters["ignored_other_address"],
+                                     "error": error}))
 
 
 def check(cfg: CompanionConfig) -> None:
@@ -276,7 +274,7 @@ def run_sharded(cfg: CompanionConfig) -> dict:
             os.waitpid(pid, 0)
         for s in socks:
             s.close()
-    docs, cpu_s, errors, hops = [], time.process_time() - cpu0, [], []
+    docs, cpu_s, errors, hops, ignored = [], time.process_time() - cpu0, [], [], 0
     for _, end, out in workers:
         end.close()
         try:
@@ -287,15 +285,16 @@ def run_sharded(cfg: CompanionConfig) -> dict:
         docs += part["vehicles"]
         cpu_s += part["cpu_s"]
         hops += part["hop_ms"]
+        ignored += part["ignored_other_address"]
         if part["error"]:
             errors.append(part["error"])
     if not docs:
-        from .daemon import CompanionError
         raise CompanionError(errors[0] if errors else "no vehicle flown")
     doc = fleet_document(docs, cpu_s, timebase.monotonic() - t0, workers=cfg.workers)
     if hops:
         counters["hop_ms_p50"], counters["hop_ms_p99"] = (float(v) for v in np.percentile(hops, [50, 99]))
     doc["fleet"]["link"] = counters
+    doc["fleet"]["ignored_other_address"] = ignored
     if cfg.metrics:
         Path(cfg.metrics).write_text(json.dumps(doc, indent=2))
     return doc

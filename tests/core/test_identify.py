@@ -16,10 +16,10 @@ from scipy import signal
 import numpy as np
 import pytest
 
-from daif_mav.core.identify import (ONE_TAU, FitLimits, delayed, excitation_at, first_order_filter,
-                                    fit_velocity_loop, second_order_filter, simulate, step_excitation,
-                                    step_response_t63, _ar1, _Data, _jacobian_cov, _undisturbed, cell_means,
-                                    higher_order_filter, _excitation, _prepare)
+from daif_mav.core.excitation import excitation_at, step_excitation
+from daif_mav.core.identify import FitLimits, _ar1, _excitation, _jacobian_cov, _undisturbed, fit_velocity_loop
+from daif_mav.core.responses import (ONE_TAU, GridData, cell_means, delayed, first_order_filter, grid_data,
+                                     higher_order_filter, second_order_filter, simulate, step_response_t63)
 
 
 def fly(schedule, dead_time_s, filt, dt=0.001, duration_s=10.0, rate_hz=50.0, noise=0.02, seed=0):
@@ -160,7 +160,7 @@ def test_refuses_a_lag_at_its_bound():
 
 @pytest.mark.parametrize("wn,zeta", [(5.0, 0.3), (5.0, 1.0), (5.0, 2.5), (40.0, 0.7)])
 def test_second_order_filter_samples_the_closed_form_step_response(wn, zeta):
-    from daif_mav.core.identify import second_order_step
+    from daif_mav.core.responses import second_order_step
     y = signal.lfilter(*second_order_filter(wn, zeta, 0.005), np.ones(400))
     assert np.abs(y - second_order_step(wn, zeta, 0.005 * np.arange(400))).max() < 1e-9
 
@@ -276,7 +276,7 @@ def test_the_model_is_read_at_the_measurement_times_by_linear_interpolation():
     grid = t0 + dt * np.arange(40)
     v_grid = np.stack([np.sin(3.0 * (grid - t0)) + (grid - t0) ** 2, np.cos(5.0 * (grid - t0))], axis=1)
     t_meas = np.array([t0, t0 + 0.0012, t0 + 0.0049, t0 + 0.0733, t0 + 0.19, grid[-1] - 0.002, grid[-2]])
-    d = _Data(grid, np.zeros((40, 2)), t_meas, np.zeros((len(t_meas), 2)), dt, np.zeros(2))
+    d = GridData(grid, np.zeros((40, 2)), t_meas, np.zeros((len(t_meas), 2)), dt, np.zeros(2))
     got = d.model_at_meas(v_grid)
     for j in range(2):
         np.testing.assert_allclose(got[:, j], np.interp(t_meas, grid, v_grid[:, j]), rtol=1e-12, atol=1e-12)
@@ -522,7 +522,7 @@ def test_the_excitation_is_each_axis_range_of_the_setpoint_over_the_kept_measure
     grid = 50.0 + dt * np.arange(8)
     u = np.array([[0.0, 5.0], [0.3, 5.0], [0.3, 5.1], [1.0, 5.1], [1.0, 5.1], [2.0, 5.1], [0.5, 5.1], [0.5, 5.1]])
     t_meas = grid[:6] + 0.004                                             # each in its own cell
-    d = _Data(grid, u, t_meas, np.zeros((6, 2)), dt, np.zeros(2))
+    d = GridData(grid, u, t_meas, np.zeros((6, 2)), dt, np.zeros(2))
     assert _excitation(d) == pytest.approx(2.0)                           # axis 0, cells 0..5
     d.w = np.array([0.0, 1.0, 1.0, 1.0, 1.0, 0.0])                        # cells 1..4 kept
     assert _excitation(d) == pytest.approx(0.7)
@@ -634,7 +634,7 @@ def test_the_intervals_are_the_least_squares_ones_of_the_model_sensitivities():
     model's sensitivities to (theta, log tau, v0 per axis) at the fit, by differences of the
     simulated response read at the measurement times, and s^2 = SSR / (n k - p) (over the
     effective fraction); the dead time's is at least its own such width."""
-    from daif_mav.core.identify import cell_means, simulate
+    from daif_mav.core.responses import cell_means, simulate
 
     sched = step_excitation(1.0, 10.0)
     t, v = fly(sched, 0.12, first_order_filter(0.3, 0.001), noise=0.02, seed=11)
@@ -785,7 +785,7 @@ def test_rows_at_the_same_instant_keep_their_order_the_last_given_holds():
     times = np.repeat(np.arange(20.0)[::-1], 2)                          # 19, 19, 18, 18, ...
     v_cmd = np.stack([np.where(np.arange(40) % 2 == 0, -9.0, times), np.zeros(40)], axis=1)
     v_meas = np.stack([np.arange(40.0), -np.arange(40.0)], axis=1)
-    d = _prepare(times, v_cmd, v_meas, times, 0.5)
+    d = grid_data(times, v_cmd, v_meas, times, 0.5)
     np.testing.assert_array_equal(d.t_meas, np.repeat(np.arange(20.0), 2))
     np.testing.assert_array_equal(d.v_meas[:, 0], np.arange(40.0).reshape(20, 2)[::-1].ravel())
     np.testing.assert_array_equal(d.u_grid[::2, 0], np.arange(20.0))         # the holding one, each second
@@ -795,7 +795,7 @@ def test_the_second_orders_intervals_are_the_least_squares_ones_of_its_sensitivi
     """White noise on a second-order loop: the second order's dead-time half-width is 1.96 sqrt(s^2
     [(J^T J)^-1]_theta) with J its sensitivities to (theta, log wn, zeta, v0 per axis), and its
     dominant time constant's is 1.96 sqrt(g' C g), g the t63's gradient in (log wn, zeta)."""
-    from daif_mav.core.identify import cell_means, simulate
+    from daif_mav.core.responses import cell_means, simulate
 
     sched = step_excitation(1.0, 10.0)
     t, v = fly(sched, 0.1, higher_order_filter(5.0, 0.5, None, 0.001), noise=0.02, seed=12)
