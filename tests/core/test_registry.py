@@ -22,3 +22,14 @@ def test_each_name_makes_its_class_with_the_given_config(name):
     ctrl = make_controller(name, AxisModel(2, 0.3), ControllerConfig(k1=3.0, k2=4.0))
     assert type(ctrl) is CONTROLLERS[name]
     assert (ctrl.config.k1, ctrl.config.k2) == (3.0, 4.0)
+
+
+def test_daif_plus_on_the_autopilot_model_is_its_class_with_the_given_config():
+    """On the autopilot as the model, ``daif+`` is the autopilot's own class, and the config
+    given (and the batch) reach it too."""
+    from daif_mav.core.autopilot import AutopilotDAIFPlusController, AutopilotModel, autopilot_params
+
+    ctrl = make_controller("daif+", AutopilotModel(autopilot_params("ardupilot"), 2), ControllerConfig(k1=0.0, k2=2.5),
+                           batch=3)
+    assert type(ctrl) is AutopilotDAIFPlusController
+    assert (ctrl.config.k1, ctrl.config.k2) == (0.0, 2.5) and ctrl.B == 3
