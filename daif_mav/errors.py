@@ -4,13 +4,14 @@ that cannot go on (exit 1) and from everything else (a bug: its traceback)."""
 from __future__ import annotations
 
 
-class UsageError(Exception):
+class UsageError(ValueError):
     """A user mistake (an option, a file, a plan): printed as one line naming it, exit status 2.
 
-    Raised where input is validated; ``daif-mav`` maps only this to exit status 2."""
+    Raised where input is validated; ``daif-mav`` maps only this to exit status 2 (a bad value
+    is still a ValueError to a caller; any other ValueError is a bug, shown with its traceback)."""
 
 
-class MissionError(UsageError, ValueError):
+class MissionError(UsageError):
     """A plan the companion cannot fly: one line naming the file and the item."""
 
 

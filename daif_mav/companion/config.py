@@ -31,7 +31,7 @@ MODELS = ("auto", "autopilot", "lag")
 VIEWERS = ("spawn", "serve")
 
 
-class ConfigError(UsageError, ValueError):
+class ConfigError(UsageError):
     """A user mistake in an option or the config file."""
 
 

@@ -19,11 +19,12 @@ from .autopilot import Home
 from .emulator import FAULT_KINDS, REBOOT_DOWN_S, WIRINGS, Emulator, EmulatorConfig, Fault, instance_connection
 from daif_mav.errors import UsageError
 from daif_mav.outputs import check_file
-from daif_mav.link.proxy import add_link_arguments, link_params_from_args
+from daif_mav.link.proxy import add_link_arguments, describe_delay, link_params_from_args
 from .vehicle import PLANT_KINDS
 
 #: the link options that may give one value per vehicle (comma-separated)
-LINK_OPTIONS = ("latency", "latency_up", "latency_down", "jitter", "loss", "loss_up", "loss_down")
+LINK_OPTIONS = ("latency", "latency_up", "latency_down", "jitter", "loss", "loss_up", "loss_down",
+                "trace", "trace_up", "trace_down")
 
 
 def _num(opt: str, value, lo: float | None = None, hi: float | None = None,
@@ -97,7 +98,9 @@ def _per_vehicle_links(args, n: int) -> list:
         lists[name] = parts
     links = []
     for i in range(n):
-        one = argparse.Namespace(**{k: v[i if len(v) > 1 else 0] for k, v in lists.items()})
+        one = argparse.Namespace(**{k: v[i if len(v) > 1 else 0] for k, v in lists.items()},
+                                 trace_stretch=args.trace_stretch, trace_once=args.trace_once,
+                                 trace_reorder=args.trace_reorder)
         try:
             links.append(link_params_from_args(one))
         except ValueError as exc:
@@ -354,7 +357,8 @@ def _start_lines(emu: Emulator) -> list[str]:
         L = cfg.link
         return [f"daif-mav sim: {cfg.autopilot} sysid {cfg.sysid} on {cfg.connect} "
                 f"(bound {emu.local_address[0]}:{emu.local_address[1]}), latency up "
-                f"{L.latency_up_s:g} s down {L.latency_down_s:g} s, jitter {L.jitter_s:g} s, loss "
+                f"{describe_delay(L.latency_up_s, L.trace_up)} down {describe_delay(L.latency_down_s, L.trace_down)}, "
+                f"jitter {L.jitter_s:g} s, loss "
                 f"{L.loss_up:g}/{L.loss_down:g}, {body}speedup {cfg.speedup:g}"
                 f"{', signed' if cfg.signing_key else ''}"]
     lines = [f"daif-mav sim: {len(emu.aircraft)} {cfg.autopilot} vehicles, {cfg.wiring} wiring, "
