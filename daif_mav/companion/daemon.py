@@ -24,7 +24,7 @@ import sys
 import time
 from collections import Counter
 
-from daif_mav.errors import CompanionError
+from daif_mav.errors import CompanionError, UsageError
 from daif_mav.link import TlogWriter, mavlink as mav, open_endpoint
 from daif_mav.link import timebase
 from daif_mav.link.connection import expand_connection
@@ -327,9 +327,13 @@ class Companion:
         if sys.stderr.isatty() and not self.cfg.quiet:
             self.out.write("\n")
         doc = self.document()
+        unwritten = None
         if self.cfg.metrics:
-            with open(self.cfg.metrics, "w") as fh:
-                json.dump(doc, fh, indent=2)
+            try:
+                with open(self.cfg.metrics, "w") as fh:
+                    json.dump(doc, fh, indent=2)
+            except OSError as exc:  # said once everything else is closed
+                unwritten = UsageError(f"--metrics {self.cfg.metrics}: {exc.strerror or exc}")
         if self.sink is not None:
             self.sink.close()
         for ep in self.endpoints:
@@ -337,3 +341,5 @@ class Companion:
                 await ep.close()
         if self.tlog is not None:
             self.tlog.close()
+        if unwritten is not None:
+            raise unwritten
