@@ -110,7 +110,7 @@ async def test_send_packed_and_batch_end_once_per_datagram():
 import collections  # noqa: E402
 
 from daif_mav.link import FrameParser  # noqa: E402
-from daif_mav.link import endpoint as endpoint_module  # noqa: E402
+from daif_mav.link import frames as endpoint_module  # noqa: E402  (the parser's module)
 from daif_mav.link.fastpack import decode_datagram  # noqa: E402
 
 
