@@ -15,7 +15,7 @@ class MissionError(UsageError):
     """A plan the companion cannot fly: one line naming the file and the item."""
 
 
-class TraceError(UsageError, ValueError):
+class TraceError(UsageError):
     """A link trace that cannot be replayed: one line naming the file (and line)."""
 
 

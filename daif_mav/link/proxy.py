@@ -77,11 +77,8 @@ def link_params_from_args(args) -> LinkParams:
     def trace(spec):
         if spec is None:
             return None
-        try:
-            return load_trace(spec, loop=not getattr(args, "trace_once", False), stretch=stretch,
-                              fifo=not getattr(args, "trace_reorder", False))
-        except ValueError as exc:  # the file the user named: a usage error
-            raise UsageError(f"--trace: {exc}") from None
+        return load_trace(spec, loop=not getattr(args, "trace_once", False), stretch=stretch,
+                          fifo=not getattr(args, "trace_reorder", False))
 
     both = getattr(args, "trace", None)
     up_spec, down_spec = getattr(args, "trace_up", None) or both, getattr(args, "trace_down", None) or both
