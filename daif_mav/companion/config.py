@@ -33,7 +33,7 @@ VIEWERS = ("spawn", "serve")
 FALLBACKS = ("onboard", "hold", "off")
 
 
-class ConfigError(UsageError, ValueError):
+class ConfigError(UsageError):
     """A user mistake in an option or the config file."""
 
 
