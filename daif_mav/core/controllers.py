@@ -33,6 +33,8 @@ import numpy as np
 
 from .free_energy import (BeliefFlow, FreeEnergyTerms, Precisions, aifc_free_energy,
                           control_flow_step, daif_free_energy)
+from . import kernels as kn
+from .compiled import daif_step, law_parameters, parameters, record_layout
 from .models import AxisModel
 from .predictor import DelayPredictor
 
@@ -97,20 +99,25 @@ class PILaw:
 
     Each row's command norm is clamped to ``max_command``; its integral is frozen while clamped
     (conditional-integration anti-windup). ``saturations`` counts each row's clamped steps.
+    The arithmetic is the compiled kernel's (:func:`daif_mav.core.kernels.pi_law`), the one the
+    compiled controllers' steps run.
     """
 
     def __init__(self, n_axes: int, input_kind: str, k1: float, k2: float,
                  max_command: float | None = None, feedforward: bool = True, batch: int = 1):
         self.k, self.input_kind = n_axes, input_kind
         self.k1, self.k2 = float(k1), float(k2)
-        self._neg_gains = np.repeat([-self.k1, -self.k2], n_axes)
         self.max_command = max_command
         self.feedforward = feedforward
+        self.P = law_parameters(n_axes, input_kind, self.k1, self.k2, max_command, feedforward)
         self.integral = np.zeros((batch, n_axes))
+        #: per row: a command line's lookup hint (column 0, a compiled step's) and the clamp count
+        self._ri = np.zeros((batch, 2), dtype=np.int64)
+        self.saturations = self._ri[:, 1]
         self._none_saturated = np.zeros(batch, dtype=bool)
         self._none_saturated.flags.writeable = False
+        self._zero_offset = np.zeros((batch, n_axes))
         self.saturated = self._none_saturated
-        self.saturations = np.zeros(batch, dtype=np.int64)
 
     def reset(self) -> None:
         self.integral[:] = 0.0
@@ -121,39 +128,13 @@ class PILaw:
         """The commands (B, k) for errors ``e`` (B, 2k); ``offset`` (a feed-forward, e.g. daif+'s
         disturbance cancellation) is added before the clamp, so a command stays within
         ``max_command``."""
-        k = self.k
-        e_p = e[:, :k]
-        if self.input_kind == "acceleration":
-            # -k1 e_p - k2 e_v as (-k1 e_p) + (-k2 e_v): one product with [-k1, -k2] per axis (a - b
-            # is a + (-b) and -(k2 e_v) is (-k2) e_v exactly: the same bits)
-            weighted = e * self._neg_gains
-            cmd = weighted[:, :k] + weighted[:, k:]
-            integral = None
-        else:
-            integral = self.integral + e_p * _col(dt)
-            cmd = -self.k2 * e_p - self.k1 * integral
-            if self.feedforward:
-                cmd = cmd + target_state[..., k:]
-        if offset is not None:
-            cmd = cmd + offset
-        sat = None
-        if self.max_command is not None:
-            if len(cmd) == 1 and not isinstance(dt, np.ndarray):  # one flight: a float norm is cheaper
-                norm = math.sqrt(float(cmd[0] @ cmd[0]))
-                if norm > self.max_command:
-                    cmd = cmd * (self.max_command / norm)
-                    sat = np.ones(1, dtype=bool)
-            else:
-                norm = np.sqrt(np.sum(cmd * cmd, axis=1))
-                over = norm > self.max_command
-                if over.any():
-                    sat = over
-                    cmd = np.where(sat[:, None], cmd * (self.max_command / np.where(sat, norm, 1.0))[:, None], cmd)
-            if sat is not None:
-                self.saturations += sat
-        self.saturated = sat if sat is not None else self._none_saturated
-        if integral is not None:
-            self.integral = integral if sat is None else np.where(sat[:, None], self.integral, integral)
+        B = len(e)
+        dts = np.broadcast_to(np.asarray(dt, dtype=float), (B,))
+        off = self._zero_offset if offset is None else np.broadcast_to(np.asarray(offset, dtype=float), (B, self.k))
+        tgt = np.broadcast_to(np.asarray(target_state, dtype=float), (B, 2 * self.k))
+        cmd, sat = kn.pi_law_rows(self.P, self.integral, self.saturations, np.ascontiguousarray(e, dtype=float),
+                                  np.ascontiguousarray(tgt), np.ascontiguousarray(dts), np.ascontiguousarray(off))
+        self.saturated = sat if sat.any() else self._none_saturated
         return cmd
 
 
@@ -167,7 +148,8 @@ class Internals:
     def __init__(self):
         for cls in type(self).__mro__:   # a subclass's slots and these (``__slots__`` is the class's own)
             for name in getattr(cls, "__slots__", ()):
-                setattr(self, name, None)
+                if not isinstance(getattr(type(self), name, None), property):  # a record's view
+                    setattr(self, name, None)
 
     @property
     def free_energy(self) -> FreeEnergyTerms | None:
@@ -186,6 +168,91 @@ class Internals:
         fe = self.free_energy
         out["free_energy"] = None if fe is None else fe.total
         return out
+
+
+class RecordInternals(Internals):
+    """Internals of a compiled step: views of its record ``_O`` (fresh every step, so a view
+    kept from one step is not changed by the next), one flight's rows or the batch's."""
+
+    __slots__ = ("_O", "_lay", "_one")
+
+    def _get(self, name: str, width: int):
+        a = self._lay[name]
+        return self._O[0, a:a + width] if self._one else self._O[:, a:a + width]
+
+    @property
+    def free_energy(self) -> FreeEnergyTerms | None:
+        if self._O is None:
+            return None
+        a = self._lay["fe"]
+        if self._one:
+            st, se, co = self._O[0, a:a + 3].tolist()
+            return FreeEnergyTerms(st, se, co)
+        return FreeEnergyTerms(self._O[:, a], self._O[:, a + 1], self._O[:, a + 2])
+
+
+def _view(name: str, width: str):
+    """A RecordInternals field: ``width`` names the model's size it spans (n, k, m, p, 2k)."""
+    def get(self):
+        if self._O is None:
+            return None
+        w = self._lay["_" + width]
+        return self._get(name, w)
+    return property(get)
+
+
+for _name, _width in (("belief", "n"), ("prior", "n"), ("predicted", "n"), ("target", "2k"),
+                      ("error", "2k"), ("a_bar", "m"), ("command", "m"), ("y", "p")):
+    setattr(RecordInternals, _name, _view(_name, _width))
+
+
+def _saturated(self):
+    if self._O is None:
+        return None
+    col = self._O[:, self._lay["saturated"]]
+    return bool(col[0]) if self._one else col != 0.0
+
+
+RecordInternals.saturated = property(_saturated)
+
+
+class RecordState:
+    """A controller attribute kept in its last step record (``belief``, ``u``, ``t_prev``,
+    ``_z_prev``) on the compiled path, a plain attribute on the others; settable either way."""
+
+    def __init__(self, field: str, width: str | None):
+        self.field, self.width = field, width
+
+    def __set_name__(self, owner, name):
+        self.name = "_plain_" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        if obj._P is None:
+            return obj.__dict__.get(self.name)
+        O = obj._O
+        if O is None:
+            return None
+        a = obj._lay[self.field]
+        if self.width is None:
+            return float(O[0, a]) if obj.B == 1 and obj._single else O[:, a]
+        return O[:, a:a + obj._lay["_" + self.width]]
+
+    def __set__(self, obj, value):
+        if obj._P is None:
+            obj.__dict__[self.name] = value
+            return
+        if value is None:
+            obj._O = None
+            return
+        if obj._O is None:
+            obj._O = np.zeros((obj.B, obj._lay["width"]))
+        a = obj._lay[self.field]
+        if self.width is None:
+            obj._O[:, a] = value
+        else:
+            obj._O[:, a:a + obj._lay["_" + self.width]] = value
 
 
 def _row(a):
@@ -306,13 +373,21 @@ class Controller:
 
 
 class DAIFController(Controller):
-    """D-AIF (eq. 10-16)."""
+    """D-AIF (eq. 10-16). On a per-axis model (:class:`AxisModel`) the step is the compiled
+    kernel :func:`daif_mav.core.compiled.daif_step`; an autopilot model steps its own predictor
+    and loops (:meth:`_step_model`)."""
 
     name = "daif"
+    belief = RecordState("belief", "n")
+    u = RecordState("command", "m")
+    t_prev = RecordState("t_s", None)
+    _z_prev = RecordState("z_s", "n")
+    _kernel = staticmethod(daif_step)
 
     def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
                  batch: int = 1):
         self.keep_s = keep_s
+        self._P, self._O = None, None
         super().__init__(model, config, batch)
 
     def _setup(self) -> None:
@@ -324,18 +399,114 @@ class DAIFController(Controller):
         rate = cfg.kappa_a * self.prec.control
         self.control_rate = float(rate[0]) if np.all(rate == rate[0]) else rate
         self.predictor = _predictor(model, self.keep_s, self.B)
+        if isinstance(model, AxisModel):
+            self._compile_setup(np.broadcast_to(rate, (model.m,)))
+
+    def _compile_setup(self, rate: np.ndarray) -> None:
+        """The compiled path's constants, layout and scratch arrays, and the kernel loaded (from
+        numba's disk cache, compiled on the very first run): here, never on a first sample."""
+        model = self.model
+        self._P = self._parameters(rate)
+        lay = record_layout(model.n, model.n_axes, model.m, model.p)
+        lay.update(_n=model.n, _m=model.m, _p=model.p, _k=model.n_axes, **{"_2k": 2 * model.n_axes})
+        self._lay = lay
+        self._tt = np.zeros(2 * self.B)
+        self._meta = np.zeros(8, dtype=np.int64)
+        self.internals = self._new_internals()
+        self.internals._C = model.C
+        self.internals._lay, self.internals._one, self.internals._O = lay, True, None
+        _warm(type(self), model, self.config)
+
+    def _parameters(self, rate: np.ndarray) -> np.ndarray:
+        return parameters(self.model, self.config, self.law, self.prec, self.flow, rate)
+
+    def _new_internals(self) -> Internals:
+        return RecordInternals() if self._P is not None else Internals()
 
     def reset(self) -> None:
         super().reset()
         self.belief = None
         self.u = None
         self.predictor.clear()
+        if self._P is not None:
+            self._O = None
+            self.internals._O = None
 
     def _error(self, psi: np.ndarray, h) -> np.ndarray:
         """The PI law's error: psi(t + tau), or with ``phi_literal`` eq. 12's Phi = e^{-A tau} psi."""
         return self.model.free(psi, -h) if self.config.phi_literal else psi
 
+    def step(self, t_s, y, t_act, target: Target, check: bool = True) -> np.ndarray:
+        if self._P is None:
+            return super().step(t_s, y, t_act, target, check)
+        y = np.asarray(y, dtype=float)
+        one = self._single = y.ndim == 1
+        B = self.B
+        if one:
+            y = y[None]
+        if y.shape != (B, self.model.p):
+            self._check(t_s, y, t_act)      # raises the shape's message
+        if not y.flags.c_contiguous:
+            y = np.ascontiguousarray(y)
+        pred, meta, tt = self.predictor, self._meta, self._tt
+        first = self._O is None
+        if first:
+            if check:
+                self._check(t_s, y, t_act)
+            if pred.start > np.min(t_s):
+                pred.reset(t_s)
+        if pred._n == pred._cap - 1:
+            pred._make_room()
+        if B == 1 and not isinstance(t_s, np.ndarray) and not isinstance(t_act, np.ndarray):
+            tt[0], tt[1] = t_s, t_act
+        else:
+            tt[:B], tt[B:] = t_s, t_act
+        x_tgt = np.ascontiguousarray(target(t_act), dtype=float)
+        if x_tgt.ndim == 1:
+            x_tgt = x_tgt[None]
+        meta[kn.MN], meta[kn.MCHECK], meta[kn.MFIRST] = pred._n, check, first
+        O = self._run(tt, y, x_tgt, first)
+        if meta[kn.MERR]:
+            self._raise(t_s, t_act)
+        pred._n += 1
+        pred._forget = t_s
+        self._O = O
+        it = self.internals
+        it._O, it._one, it.t_s, it.t_act = O, one, t_s, t_act
+        a, m = self._lay["command"], self.model.m
+        return O[0, a:a + m] if one else O[:, a:a + m]
+
+    def _run(self, tt, y, x_tgt, first):
+        """The kernel on this step's inputs: the record."""
+        pred = self.predictor
+        B, width = self.B, self._lay["width"]
+        O = np.zeros((B, width))
+        self._kernel(self._P, self.law.integral, O if first else self._O, O, tt, y, x_tgt, pred._t, pred._u,
+                     pred._z, self.law._ri, self._meta)
+        return O
+
+    def _raise(self, t_s, t_act):
+        """The ValueError of a step the kernel refused (nothing was stepped)."""
+        meta = self._meta
+        code, r = int(meta[kn.MERR]), int(meta[kn.MROW])
+        meta[kn.MERR] = 0
+        if code == kn.E_OLD:
+            pred = self.predictor
+            t = min(float(np.ravel(t_s)[min(r, np.size(t_s) - 1)]), float(np.ravel(t_act)[min(r, np.size(t_act) - 1)]))
+            raise ValueError(f"time {t:.6f} s is older than the command history (starts at {pred.start:.6f} s)")
+        if code == kn.E_NONFINITE:
+            raise ValueError("measurement contains NaN or Inf")
+        if code == kn.E_TIME:
+            raise ValueError(f"t_s must be finite, got {t_s}")
+        if code == kn.E_AHEAD:
+            raise ValueError(f"t_act must be >= t_s (horizon >= 0), got t_s={t_s}, t_act={t_act}")
+        raise ValueError(f"sample time went backwards ({t_s} < {self.t_prev}): reset() first")
+
     def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
+        return self._step_model(t_s, y, t_act, target)
+
+    def _step_model(self, t_s, y, t_act, target: Target) -> np.ndarray:
+        """The step on a model with its own predictor and closed forms (an autopilot model)."""
         pred, model = self.predictor, self.model
         if self.t_prev is None:
             x, dt = self._start(t_s, y), 0.0
@@ -370,6 +541,23 @@ class DAIFController(Controller):
 
     def _free_energy(self, it: Internals) -> FreeEnergyTerms:
         return daif_free_energy(it.belief, it.prior, it.y, self.model.C, it.command, it.a_bar, self.prec)
+
+
+_WARM: set = set()
+
+
+def _warm(cls, model: AxisModel, config: ControllerConfig) -> None:
+    """Run a compiled controller's kernel once per process and signature (loaded from numba's
+    disk cache, or compiled on the very first run), so that no flight pays it on a sample."""
+    if cls in _WARM:
+        return
+    _WARM.add(cls)
+    ctrl = cls(AxisModel(model.n_axes, model.lag_s, model.measure), config)
+    k = model.n_axes
+    tgt = np.zeros(2 * k)
+    for i in range(3):
+        ctrl.step(0.01 * i, np.zeros(ctrl.model.p), 0.01 * i + 0.05, lambda t: tgt)
+    ctrl.law(np.zeros((1, 2 * k)), np.zeros((1, 2 * k)), 0.01)
 
 
 class AIFController(Controller):

@@ -44,6 +44,8 @@ class WaypointPath:
         self._cum = np.concatenate([[0.0], np.cumsum(lengths)])
         self.length_m = float(self._cum[-1])
         self._line = (pts[0], self._tangents[0] * self.speed_mps) if extend and len(pts) == 2 else None
+        if self._line is not None:
+            self._line_floats = tuple(self._line[0].tolist() + self._line[1].tolist())
         # per segment, the norm of its horizontal direction; for an endless line, its start and
         # unit horizontal direction (the constants of along_track and cross_track)
         self._norms2 = [float(np.linalg.norm(d[:2])) for d in self._tangents]
@@ -70,6 +72,10 @@ class WaypointPath:
         s = (t - self.t0_s) * self.speed_mps
         if self._line is not None and s > 0.0:  # endless straight line: the hot path
             start, vel = self._line
+            if len(start) == 2:   # on floats: a fifth of the numpy calls' cost, the same bits
+                a0, a1, v0, v1 = self._line_floats
+                h = t - self.t0_s
+                return np.array((a0 + v0 * h, a1 + v1 * h, v0, v1))
             return np.concatenate((start + vel * (t - self.t0_s), vel))
         k = self.n_axes
         out = np.zeros(2 * k)
