@@ -34,6 +34,7 @@ import numpy as np
 
 from .controllers import ControllerConfig, DAIFController, Target
 from .free_energy import control_flow_step
+from .kernels import expm_small as _expm_small
 from .models import LTIModel, expm
 
 try:   # the shaper's tick loop compiled (cached on disk); plain Python where numba is missing
@@ -489,49 +490,6 @@ class ShapedPredictor:
         x0 = np.atleast_2d(np.asarray(x0, dtype=float))
         out = self.model.shift(x0, self._shadow(t0), self._shadow(t1), _scalar_time(t1) - _scalar_time(t0))
         return out[0] if self.B == 1 and np.ndim(t0) == 0 else out
-
-
-@njit(cache=True)
-def _expm_small(M):   # pragma: no cover (compiled)
-    """e^M of a small matrix by scaling and squaring a Taylor series, in plain loops (no BLAS
-    call: a multithreaded BLAS on a busy machine takes milliseconds for a 6 x 6 product). The
-    series is summed until its terms fall below 1e-17 of the sum: exact to rounding."""
-    n = M.shape[0]
-    norm = 0.0
-    for i in range(n):
-        row = 0.0
-        for j in range(n):
-            row += abs(M[i, j])
-        norm = max(norm, row)
-    s = 0
-    while norm > 0.5:
-        norm *= 0.5
-        s += 1
-    X = M * (0.5 ** s)
-    E = np.eye(n)
-    term = np.eye(n)
-    for k in range(1, 30):
-        term = _matmul(term, X) / k
-        E += term
-        if np.max(np.abs(term)) < 1e-17 * np.max(np.abs(E)):
-            break
-    for _ in range(s):
-        E = _matmul(E, E)
-    return E
-
-
-@njit(cache=True)
-def _matmul(a, b):   # pragma: no cover (compiled)
-    """a @ b in plain loops (see :func:`_expm_small`)."""
-    n, m, p = a.shape[0], a.shape[1], b.shape[1]
-    out = np.zeros((n, p))
-    for i in range(n):
-        for j in range(p):
-            acc = 0.0
-            for r in range(m):
-                acc += a[i, r] * b[r, j]
-            out[i, j] = acc
-    return out
 
 
 @njit(cache=True)

@@ -461,20 +461,29 @@ class DAIFController(Controller):
             tt[0], tt[1] = t_s, t_act
         else:
             tt[:B], tt[B:] = t_s, t_act
-        x_tgt = np.ascontiguousarray(target(t_act), dtype=float)
+        t_tgt = self._pre_step(t_s, y, t_act, first)
+        x_tgt = np.ascontiguousarray(target(t_tgt), dtype=float)
         if x_tgt.ndim == 1:
             x_tgt = x_tgt[None]
         meta[kn.MN], meta[kn.MCHECK], meta[kn.MFIRST] = pred._n, check, first
         O = self._run(tt, y, x_tgt, first)
         if meta[kn.MERR]:
             self._raise(t_s, t_act)
-        pred._n += 1
+        pred._n = int(meta[kn.MN])
         pred._forget = t_s
         self._O = O
+        self._post_step(O)
         it = self.internals
-        it._O, it._one, it.t_s, it.t_act = O, one, t_s, t_act
+        it._O, it._one, it.t_s, it.t_act = O, one, t_s, t_tgt
         a, m = self._lay["command"], self.model.m
         return O[0, a:a + m] if one else O[:, a:a + m]
+
+    def _pre_step(self, t_s, y, t_act, first):
+        """Before the kernel (a subclass's own inputs): the instant the command acts."""
+        return t_act
+
+    def _post_step(self, O) -> None:
+        """After the kernel, with its record."""
 
     def _run(self, tt, y, x_tgt, first):
         """The kernel on this step's inputs: the record."""

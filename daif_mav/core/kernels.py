@@ -267,3 +267,46 @@ def check_rows(meta, Y, tt, t_prev, first):   # pragma: no cover (compiled)
                 meta[MERR], meta[MROW] = code, r
                 return False
     return True
+
+
+@njit(cache=True)
+def expm_small(M):   # pragma: no cover (compiled)
+    """e^M of a small matrix by scaling and squaring a Taylor series, in plain loops (no BLAS
+    call: a multithreaded BLAS on a busy machine takes milliseconds for a 6 x 6 product). The
+    series is summed until its terms fall below 1e-17 of the sum: exact to rounding."""
+    n = M.shape[0]
+    norm = 0.0
+    for i in range(n):
+        row = 0.0
+        for j in range(n):
+            row += abs(M[i, j])
+        norm = max(norm, row)
+    s = 0
+    while norm > 0.5:
+        norm *= 0.5
+        s += 1
+    X = M * (0.5 ** s)
+    E = np.eye(n)
+    term = np.eye(n)
+    for k in range(1, 30):
+        term = matmul(term, X) / k
+        E += term
+        if np.max(np.abs(term)) < 1e-17 * np.max(np.abs(E)):
+            break
+    for _ in range(s):
+        E = matmul(E, E)
+    return E
+
+
+@njit(cache=True)
+def matmul(a, b):   # pragma: no cover (compiled)
+    """a @ b in plain loops (see :func:`expm_small`)."""
+    n, m, p = a.shape[0], a.shape[1], b.shape[1]
+    out = np.zeros((n, p))
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for r in range(m):
+                acc += a[i, r] * b[r, j]
+            out[i, j] = acc
+    return out
