@@ -104,7 +104,6 @@ def trace(case: str, batch: bool) -> dict[str, np.ndarray]:
     model = AxisModel(k, lag, measure)
     t_s, t_act, y = _inputs(case, k, model.p, uniform)
     target = _target(k, bent=case.endswith("lag"))
-    rows: dict[str, list] = {}
     if batch:
         ctrl = make_controller(name, model, config, batch=ROWS)
         steps = [[_record(ctrl.internals, ctrl.step(t_s[i], y[i], t_act[i], target)) for i in range(STEPS)]]

@@ -505,7 +505,7 @@ def test_a_flow_slower_than_the_bound_but_converged_to_rounding_lands_on_the_opt
     for i, y in enumerate(ys):
         for c in (flow, closed):
             c.step(0.01 * i, y, 0.01 * i + 0.1, _target(np.zeros(4)))
-    E = flow._hessian(0.01, flow.prec.state, flow.prec.obs)[3]
+    E = flow._flow_matrix(0.01)
     assert (E is None) == converged
     np.testing.assert_allclose(flow.d, closed.d, rtol=1e-13, atol=1e-14)
     np.testing.assert_allclose(flow.belief, closed.belief, rtol=1e-13, atol=1e-14)

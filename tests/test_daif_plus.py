@@ -94,7 +94,8 @@ def test_exact_flow_step_matches_fine_euler_integration():
     cfg = DAIFPlusConfig(kappa_x=0.05, kappa_d=20.0, disturbance_rw=1.0)
     ctrl = DAIFPlusController(AxisModel(2, 0.0), cfg)
     dt = 1e-3
-    G, H, H_inv, E, pi_d = ctrl._hessian(dt, ctrl.prec.state, ctrl.prec.obs)
+    H, E = ctrl._hessian(dt), ctrl._flow_matrix(dt)
+    H_inv = np.linalg.inv(H)
     assert E is not None
     rng = np.random.default_rng(0)
     r, z0 = rng.normal(size=6), rng.normal(size=6)

@@ -164,7 +164,7 @@ class Internals:
         return None if self.belief is None else self.y - self.belief @ self._C.T
 
     def as_dict(self) -> dict:
-        out = {name: getattr(self, name) for name in self.__slots__ if not name.startswith("_")}
+        out = {name: getattr(self, name) for name in Internals.__slots__ if not name.startswith("_")}
         fe = self.free_energy
         out["free_energy"] = None if fe is None else fe.total
         return out
@@ -220,8 +220,8 @@ class RecordState:
     """A controller attribute kept in its last step record (``belief``, ``u``, ``t_prev``,
     ``_z_prev``) on the compiled path, a plain attribute on the others; settable either way."""
 
-    def __init__(self, field: str, width: str | None):
-        self.field, self.width = field, width
+    def __init__(self, field: str, width: str | None, zero: bool = False):
+        self.field, self.width, self.zero = field, width, zero
 
     def __set_name__(self, owner, name):
         self.name = "_plain_" + name
@@ -233,7 +233,7 @@ class RecordState:
             return obj.__dict__.get(self.name)
         O = obj._O
         if O is None:
-            return None
+            return np.zeros((obj.B, obj._lay["_" + self.width])) if self.zero else None
         a = obj._lay[self.field]
         if self.width is None:
             return float(O[0, a]) if obj.B == 1 and obj._single else O[:, a]

@@ -55,7 +55,7 @@ from . import kernels as kn
 from .controllers import ControllerConfig, DAIFController, Internals, RecordInternals, RecordState, _view
 from .delay_bank import DelayBank
 from .models import AxisModel
-from .plus_kernel import STATE_NAMES, flips_rows, gate_rows, plus_step, state_layout
+from .plus_kernel import STATE_NAMES, flips_rows, flow_matrix, gate_rows, hessian, plus_step, state_layout
 
 
 @dataclass(frozen=True)
@@ -161,12 +161,12 @@ class PlusInternals(RecordInternals):
     @property
     def pi_obs(self):
         v = self._ctrl.pi_obs
-        return v[0].copy() if self._one else v.copy()
+        return None if self._O is None else v[0].copy() if self._one else v.copy()
 
     @property
     def pi_state(self):
         v = self._ctrl.pi_state
-        return v[0].copy() if self._one else v.copy()
+        return None if self._O is None else v[0].copy() if self._one else v.copy()
 
     @property
     def _pi_d(self):
@@ -184,7 +184,7 @@ class DAIFPlusController(DAIFController):
     the compiled :func:`daif_mav.core.plus_kernel.plus_step`."""
 
     name = "daif+"
-    d = RecordState("disturbance", "k")
+    d = RecordState("disturbance", "k", zero=True)
     _kernel = staticmethod(plus_step)
 
     def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
@@ -253,6 +253,19 @@ class DAIFPlusController(DAIFController):
     @property
     def rw_factor(self) -> np.ndarray:
         return self._view("rw_factor")
+
+    def _flow_matrix(self, dt: float, row: int = 0) -> np.ndarray | None:
+        """e^{-K H dt} of the joint flow at the precisions in use (row ``row``), or None when the
+        step lands on the joint optimum (:func:`daif_mav.core.plus_kernel.flow_matrix`)."""
+        E, needed = flow_matrix(self._P, self._G, row, self._pi_d(dt, row), float(dt), self.model.p)
+        return E if needed else None
+
+    def _hessian(self, dt: float, row: int = 0) -> np.ndarray:
+        """H of F(x, d) for a step dt at the precisions in use (row ``row``)."""
+        return hessian(self._P, self._G, row, self._pi_d(dt, row), float(dt), self.model.p)
+
+    def _pi_d(self, dt: float, row: int) -> np.ndarray:
+        return 1.0 / (self.config.disturbance_rw * self.rw_axes[row] * dt)
 
     def reset(self) -> None:
         super().reset()
@@ -339,7 +352,12 @@ class _ExplainedGate(_VarianceGate):
 
     @property
     def horizon_s(self) -> np.ndarray:
+        """The horizon the cap is taken at, per row (each step writes it)."""
         return self.ctrl._view("horizon")
+
+    @horizon_s.setter
+    def horizon_s(self, value) -> None:
+        self.ctrl._view("horizon")[:] = np.ravel(value)
 
     @property
     def flips(self) -> list[list[float]]:

@@ -199,36 +199,55 @@ def joint_optimum(P, G, r, mu0, y, d_prev, pi_d, dt, x, d):   # pragma: no cover
 
 
 @njit(cache=True)
-def flow_step(P, G, r, pi_d, dt, x_prev, d_prev, x, d, p):   # pragma: no cover (compiled)
-    """The exact step of the joint flow z' = -K (H z - r) from [x_prev, d_prev] to the optimum
-    [x, d] (in place): z* + e^{-K H dt} (z - z*), when the exact test says it is slower than
-    the step and e^{-K H dt} is not below 1e-15."""
+def hessian(P, G, r, pi_d, dt, p):   # pragma: no cover (compiled)
+    """H of row r's F(x, d) = 1/2 z^T H z - r^T z (the module docstring of daif_plus)."""
     k, n = int(P[kn.K]), int(P[kn.N])
     gps, gpo = glay(P)[4], glay(P)[5]
     _, g1, g2 = kn.gains(P[kn.LAM], dt)
-    NN = n + k
-    H = np.zeros((NN, NN))
-    Kv = np.empty(NN)
+    H = np.zeros((n + k, n + k))
     for i in range(n):
         H[i, i] = G[r, gps + i] + (G[r, gpo + i] if i < p else 0.0)
         a = i % k
         H[i, n + a] = H[n + a, i] = -(G[r, gps + i] * (g2 if i < k else g1))
-        Kv[i] = P[kn.KAPPA_X]
     for a in range(k):
         H[n + a, n + a] = g2 * g2 * G[r, gps + a] + g1 * g1 * G[r, gps + k + a] + pi_d[a]
-        Kv[n + a] = P[kn.KAPPA_D]
+    return H
+
+
+@njit(cache=True)
+def flow_matrix(P, G, r, pi_d, dt, p):   # pragma: no cover (compiled)
+    """e^{-K H dt} of row r's joint flow (H the Hessian of F(x, d), K = diag(kappa_x, kappa_d)),
+    and whether the step needs it: False when the exact test says the flow lands on the optimum
+    within the step (the smallest eigenvalue of K^1/2 H K^1/2 above 36 / dt) or the matrix is
+    below 1e-15."""
+    k, n = int(P[kn.K]), int(P[kn.N])
+    NN = n + k
+    H = hessian(P, G, r, pi_d, dt, p)
+    Kv = np.empty(NN)
+    for i in range(NN):
+        Kv[i] = P[kn.KAPPA_X] if i < n else P[kn.KAPPA_D]
     Ms = np.empty((NN, NN))
     for i in range(NN):
         for j in range(NN):
             Ms[i, j] = math.sqrt(Kv[i]) * H[i, j] * math.sqrt(Kv[j])
     if np.linalg.eigvalsh(Ms).min() * dt >= 36.0:
-        return
+        return Ms, False
     for i in range(NN):
         for j in range(NN):
             Ms[i, j] = -(Kv[i] * H[i, j]) * dt
     E = kn.expm_small(Ms)
-    if np.abs(E).max() < 1e-15:
+    return E, np.abs(E).max() >= 1e-15
+
+
+@njit(cache=True)
+def flow_step(P, G, r, pi_d, dt, x_prev, d_prev, x, d, p):   # pragma: no cover (compiled)
+    """The exact step of the joint flow z' = -K (H z - r) from [x_prev, d_prev] to the optimum
+    [x, d] (in place): z* + e^{-K H dt} (z - z*), unless :func:`flow_matrix` says it landed."""
+    k, n = int(P[kn.K]), int(P[kn.N])
+    E, needed = flow_matrix(P, G, r, pi_d, dt, p)
+    if not needed:
         return
+    NN = n + k
     zs = np.empty(NN)
     dz = np.empty(NN)
     for i in range(n):
