@@ -6,6 +6,9 @@ import argparse
 import importlib
 import sys
 
+from daif_mav import __version__
+from daif_mav.errors import UsageError
+
 # subcommand name -> module exposing `register(subparsers)`; each registers a parser whose
 # `func(args) -> int` runs the job.
 SUBCOMMANDS = {
@@ -21,14 +24,11 @@ SUBCOMMANDS = {
 }
 
 
-class UsageError(Exception):
-    """A user mistake: printed as one line naming the problem, exit code 2."""
-
-
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``only``, just that subcommand's module is imported (fast start, and a
     job does not depend on the others' imports)."""
     parser = argparse.ArgumentParser(prog="daif-mav", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"daif-mav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in SUBCOMMANDS.items():
         if only is not None and name != only:
@@ -58,6 +58,8 @@ def _broken(sub, name: str, module_name: str, exc: ImportError) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     chosen = argv[0] if argv and argv[0] in SUBCOMMANDS else None
+    if argv[:1] == ["--version"]:
+        chosen = ""  # no subcommand to import for the version
     parser = build_parser(chosen)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -65,10 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except UsageError as exc:
-        print(f"daif-mav {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
+    except UsageError as exc:  # only a user's mistake; any other exception is a bug: its traceback
         print(f"daif-mav {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

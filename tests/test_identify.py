@@ -18,11 +18,13 @@ from scipy import signal
 from daif_mav.cli import main
 from daif_mav.companion import CompanionConfig, Companion
 from daif_mav.companion.config import ConfigError, from_args
-from daif_mav.companion.daemon import Vehicle
+from daif_mav.companion.sequence import profile_for
+from daif_mav.companion.vehicle import Vehicle
 from daif_mav.companion.flightlog import read_tlog
 from daif_mav.companion.identify import identify_sitl
 from daif_mav.companion.profile_file import load_profile
-from daif_mav.core.identify import first_order_filter, fit_velocity_loop
+from daif_mav.core.identify import fit_velocity_loop
+from daif_mav.core.responses import first_order_filter
 from daif_mav.link import TlogWriter, mavlink as mav
 from daif_mav.link import modes, open_endpoint
 from daif_mav.link.linkmodel import LinkParams
@@ -254,13 +256,13 @@ def test_companion_profile_overrides_the_built_in_and_model_options_still_win(tm
     cfg = from_args(_companion_args("--profile", str(path)))
     c = Vehicle(cfg, 1)  # the unit the companion flies per autopilot
     c.flavour = "ardupilot"
-    prof = c._profile()
+    prof = profile_for(c.cfg, c.flavour)
     assert (prof.dead_time_s, prof.lag_s) == (0.2, 0.55)
     assert prof.k1 == 1.0  # the gains stay the built-in profile's
     cfg = from_args(_companion_args("--profile", str(path), "--model-lag", "0.3"))
     c = Vehicle(cfg, 1)
     c.flavour = "ardupilot"
-    assert (c._profile().dead_time_s, c._profile().lag_s) == (0.2, 0.3)
+    assert (profile_for(c.cfg, c.flavour).dead_time_s, profile_for(c.cfg, c.flavour).lag_s) == (0.2, 0.3)
 
 
 @pytest.mark.parametrize("text,needle", [
@@ -322,7 +324,7 @@ def write_ulog(path, topics):
 def test_px4_ulog_setpoint_against_local_position(tmp_path, setpoint_rate_hz):
     pytest.importorskip("pyulog")
     from daif_mav.companion.flightlog import read_log
-    from daif_mav.core.identify import excitation_at, step_excitation
+    from daif_mav.core.excitation import excitation_at, step_excitation
 
     dead, lag, dt = 0.08, 0.3, 0.001
     sched = step_excitation(1.0, 10.0)
