@@ -1,5 +1,5 @@
 """The sweep metrics the compiled core is tested against (``tests/data/sweep_golden.json``,
-written by the numpy core of main 252a447 with ``python tests/golden_sweep.py``): the paper's
+written by the numpy core of main fd6cd38 with ``python tests/golden_sweep.py``): the paper's
 scenario and an airframe one, every controller of the sweeps, two delays, two seeds."""
 
 from __future__ import annotations
