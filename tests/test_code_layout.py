@@ -13,9 +13,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "daif_mav"
 MAX_MODULE_LINES = 500
 MAX_CLASS_LINES = 300
-#: the files the compiled-core engineer owns: being compiled in issue 25; split there
-COMPILED_IN_ISSUE_25 = {"core/autopilot.py", "core/daif_plus.py", "core/controllers.py", "core/predictor.py",
-                        "core/models.py"}
+#: the files the compiled-core engineer owned while issue 25 compiled and split them (none left)
+COMPILED_IN_ISSUE_25: set[str] = set()
 #: a project import inside a function carries this comment on its line (or the line above),
 #: saying why it is there: an optional dependency, or a subcommand's start-up cost
 LAZY_MARKER = "# lazy:"

@@ -8,7 +8,8 @@ import pytest
 from scipy.linalg import expm
 
 from daif_mav.core import ControllerConfig, make_controller
-from daif_mav.core.autopilot import (ARDUCOPTER_PARAMS, IV, AutopilotDAIFPlusController, AutopilotModel,
+from daif_mav.core.autopilot_plus import AutopilotDAIFPlusController
+from daif_mav.core.autopilot import (ARDUCOPTER_PARAMS, IV, AutopilotModel,
                                      AxisLoopParams, _expm_small, autopilot_params)
 
 AP = autopilot_params("ardupilot")
@@ -173,7 +174,7 @@ def test_times_must_be_one_grid_for_every_row():
 
 
 def test_predicted_velocity_of_a_step_is_the_models_step_response():
-    from daif_mav.core.autopilot import predict_velocity
+    from daif_mav.core.autopilot_plus import predict_velocity
     t = np.arange(0.0, 4.0, 0.02)
     v = predict_velocity(AP, np.array([0.5]), np.array([[1.0, 0.0]]), t)
     model = AutopilotModel(AP, 2)
@@ -190,7 +191,7 @@ def test_identify_reports_how_well_the_parameter_model_predicts():
     that is not the model (a plain first-order lag)."""
     from daif_mav.companion.flightlog import VelocityData
     from daif_mav.companion.identify import parameter_model_check
-    from daif_mav.core.autopilot import predict_velocity
+    from daif_mav.core.autopilot_plus import predict_velocity
 
     class Fit:
         first_order = (0.2, 0.4)

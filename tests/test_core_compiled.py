@@ -116,7 +116,8 @@ def test_the_pi_law_kernel_is_the_one_the_steps_run():
 
 FIRST_SAMPLE = r"""
 import json, time, numpy as np
-from daif_mav.companion.flight import PROFILES, FlightLoop
+from daif_mav.companion.flight import FlightLoop
+from daif_mav.core.profiles import PROFILES
 from daif_mav.core import paper_line
 out = {}
 for name in ("daif", "daif+"):

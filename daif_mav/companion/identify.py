@@ -32,7 +32,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from daif_mav.core.autopilot import MODEL_PARAMS, autopilot_params, predict_velocity
+from daif_mav.core.autopilot import MODEL_PARAMS, autopilot_params
+from daif_mav.core.autopilot_plus import predict_velocity
 from daif_mav.core.excitation import excitation_at, step_excitation
 from daif_mav.core.identify import fit_velocity_loop, FitLimits
 from daif_mav.errors import CompanionError, UsageError

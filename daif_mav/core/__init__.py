@@ -1,6 +1,6 @@
 """The pure math of daif-mav: models, the delay predictor, free energy and the controllers.
 
-Plain numpy/scipy: no I/O, no asyncio, no MAVLink. Step a controller in a loop::
+numpy, scipy and numba kernels (cached on disk): no I/O, no asyncio, no MAVLink. Step a controller in a loop::
 
     from daif_mav.core import double_integrator, make_controller, paper_line
     model = double_integrator(2)
@@ -8,8 +8,8 @@ Plain numpy/scipy: no I/O, no asyncio, no MAVLink. Step a controller in a loop::
     u = ctrl.step(t_s, y, t_act, paper_line().state)
 """
 
-from .controllers import (AIFController, Controller, ControllerConfig, DAIFController, Internals,
-                          PIController, PILaw, SmithController)
+from .classical import AIFController, PIController, SmithController
+from .controllers import Controller, ControllerConfig, DAIFController, Internals, PILaw
 from .registry import CONTROLLERS, make_controller
 from .free_energy import (BeliefFlow, FreeEnergyTerms, Precisions, aifc_free_energy,
                           aifc_gradient, control_flow_step, daif_free_energy, daif_gradients,

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from .autopilot_shaper import ShapedPredictor, _run_ticks, _scalar_time  # noqa: F401 (importable here)
+from .autopilot_shaper import ShapedPredictor, _scalar_time
 from .kernels import expm_small as _expm_small
 from .models import LTIModel, expm
 
@@ -332,5 +332,7 @@ class AutopilotModel(LTIModel):
         return ShapedPredictor(self, batch, keep_s)
 
 
-# daif+ on this model and the model's velocity prediction (their own module; importable here)
-from .autopilot_plus import AUTOPILOT_DISTURBANCE_RW, AutopilotDAIFPlusController, predict_velocity  # noqa: E402, F401
+
+#: daif+'s random walk of the disturbance on an autopilot model, (m/s^2)^2/s: a 2 m/s^2 gust
+#: is inferred within ~0.2 s at 50 Hz while 0.02 m/s of telemetry noise moves d by ~0.1 m/s^2
+AUTOPILOT_DISTURBANCE_RW = 20.0

@@ -8,7 +8,9 @@ import math
 
 import numpy as np
 
-from .autopilot import ID, IP, IV, N_STATES, AutopilotModel, AutopilotParams, _scalar_time
+from .autopilot import AUTOPILOT_DISTURBANCE_RW, ID, IP, IV, N_STATES, AutopilotModel, AutopilotParams
+from .autopilot_shaper import _scalar_time
+from .daif_plus import DAIFPlusConfig
 from .controllers import ControllerConfig, DAIFController, Internals, Target
 from .free_energy import control_flow_step
 
@@ -42,7 +44,6 @@ class AutopilotDAIFPlusController(DAIFController):
 
     def __init__(self, model: AutopilotModel, config: ControllerConfig | None = None,
                  keep_s: float = 0.1, batch: int = 1):
-        from .daif_plus import DAIFPlusConfig
         if config is None:
             config = DAIFPlusConfig(disturbance_rw=AUTOPILOT_DISTURBANCE_RW)
         elif not isinstance(config, DAIFPlusConfig):
@@ -149,9 +150,6 @@ class AutopilotDAIFPlusController(DAIFController):
         return u
 
 
-#: daif+'s random walk of the disturbance on an autopilot model, (m/s^2)^2/s: a 2 m/s^2 gust
-#: is inferred within ~0.2 s at 50 Hz while 0.02 m/s of telemetry noise moves d by ~0.1 m/s^2
-AUTOPILOT_DISTURBANCE_RW = 20.0
 
 
 def predict_velocity(params: AutopilotParams, t_cmd_s: np.ndarray, v_cmd: np.ndarray, t_s: np.ndarray,

@@ -7,14 +7,9 @@ from __future__ import annotations
 import bisect
 import math
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from .kernels import njit
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .autopilot import AutopilotModel
 
 
 def _scalar_time(t) -> float:
@@ -42,7 +37,7 @@ class ShapedPredictor:
     once per loop.
     """
 
-    def __init__(self, model: "AutopilotModel", batch: int = 1, keep_s: float = 0.5):
+    def __init__(self, model, batch: int = 1, keep_s: float = 0.5):
         self.model, self.B, self.keep_s = model, int(batch), float(keep_s)
         self.clear()
 

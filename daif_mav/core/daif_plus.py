@@ -52,7 +52,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels as kn
-from .controllers import ControllerConfig, DAIFController, Internals, RecordInternals, RecordState, _view
+from .controllers import ControllerConfig, DAIFController
+from .step_record import Internals, RecordInternals, RecordState, _view
 from .delay_bank import DelayBank
 from .models import AxisModel
 from .plus_kernel import STATE_NAMES, flips_rows, flow_matrix, gate_rows, hessian, plus_step, state_layout

@@ -5,9 +5,10 @@ subclass (daif+ subclasses D-AIF; nothing imports daif+ but this registry)."""
 
 from __future__ import annotations
 
-from .controllers import (AIFController, Controller, ControllerConfig, DAIFController, PIController,
-                          PredictivePDController, SmithController)
-from .autopilot import AutopilotDAIFPlusController, AutopilotModel
+from .classical import AIFController, PIController, PredictivePDController, SmithController
+from .controllers import Controller, ControllerConfig, DAIFController
+from .autopilot import AutopilotModel
+from .autopilot_plus import AutopilotDAIFPlusController
 from .daif_plus import DAIFPlusController
 from .models import AxisModel
 
