@@ -99,6 +99,17 @@ def parameters(model, config, law, prec, flow, rate: np.ndarray) -> np.ndarray:
     return P
 
 
+META = 8
+
+
+@njit(cache=True)
+def io(P, B):   # pragma: no cover (compiled)
+    """The views of P's tail: this step's times [t_s (B), t_act (B)] and its meta (the command
+    line's count, an error code and its row, whether to check, whether it is the first step)."""
+    L = P.shape[0]
+    return P[L - META - 2 * B:L - META], P[L - META:]
+
+
 @njit(cache=True)
 def start_belief(P, y, x):   # pragma: no cover (compiled)
     """x = C^+ y: the measured components, zero for the unmeasured (C selects components)."""
@@ -146,19 +157,20 @@ def record_free_energy(P, rec, ob, opr, oy, ou, oab, ofe, n, p, m):   # pragma: 
 
 
 @njit(cache=True)
-def daif_step(P, S, Op, O, tt, Y, XT, T, U, Z, ri, meta):   # pragma: no cover (compiled)
-    """One D-AIF step of every row (module docstring) into the record O (B, width). tt = [t_s
-    (B), t_act (B)], Y (B, p), XT (B, 2k) the target at t_act, Op the previous record, S the law's
-    integral (B, k), T/U/Z the command line, ri (B, 2) its lookup hints and the law's clamp
-    counts, meta the line's count, the error code and the flags (a record is returned to Python
-    as an argument: boxing a new array costs more than the step)."""
+def daif_step(P, S, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
+    """One D-AIF step of every row (module docstring) into the record O (B, width). Y (B, p), XT
+    (B, 2k) the target at t_act, Op the previous record, S the law's integral (B, k), T/U/Z the
+    command line, ri (B, 2) its lookup hints and the law's clamp counts; P's tail holds this
+    step's times and its meta (:func:`io`). The record is an argument, not a return: boxing a
+    new array costs more than the step, as does each argument (the reason for P's tail)."""
     B, p = Y.shape[0], Y.shape[1]
     k, n, m = int(P[kn.K]), int(P[kn.N]), int(P[kn.M])
+    tt, meta = io(P, B)
     ob, opr, opd, otg, oer, oab, ou, oz, ot, ota, osat, ofe, oy, _, _, _, _, _, _, width, _ = layout(n, k, m, p)
     first = meta[kn.MFIRST] != 0
     if meta[kn.MCHECK] != 0 and not kn.check_rows(meta, Y, tt, Op[:, ot], first):
         return
-    nb = meta[kn.MN]
+    nb = int(meta[kn.MN])
     hint = ri[:, 0]
     o_rate = kn.arrays(P)[3]
     scratch = np.zeros(2 * n + 3 * k)

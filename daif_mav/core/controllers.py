@@ -33,12 +33,13 @@ import numpy as np
 
 from .free_energy import BeliefFlow, FreeEnergyTerms, Precisions, control_flow_step, daif_free_energy
 from . import kernels as kn
-from .compiled import daif_step, law_parameters, parameters, record_layout
+from .compiled import META, daif_step, law_parameters, parameters, record_layout
 from .models import AxisModel
 from .predictor import DelayPredictor
 from .step_record import Internals, RecordInternals, RecordState
 
 Target = Callable[[float], np.ndarray]
+_F64 = np.dtype(np.float64)
 
 
 def _predictor(model, keep_s: float, batch: int):
@@ -265,7 +266,6 @@ class DAIFController(Controller):
     u = RecordState("command", "m")
     t_prev = RecordState("t_s", None)
     _z_prev = RecordState("z_s", "n")
-    _kernel = staticmethod(daif_step)
 
     def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
                  batch: int = 1):
@@ -289,12 +289,16 @@ class DAIFController(Controller):
         """The compiled path's constants, layout and scratch arrays, and the kernel loaded (from
         numba's disk cache, compiled on the very first run): here, never on a first sample."""
         model = self.model
-        self._P = self._parameters(rate)
+        B = self.B
+        self._P = np.concatenate((self._parameters(rate), np.zeros(2 * B + META)))   # + the step's io
+        self._tt, self._meta = self._P[-META - 2 * B:-META], self._P[-META:]
         lay = record_layout(model.n, model.n_axes, model.m, model.p)
         lay.update(_n=model.n, _m=model.m, _p=model.p, _k=model.n_axes, **{"_2k": 2 * model.n_axes})
         self._lay = lay
-        self._tt = np.zeros(2 * self.B)
-        self._meta = np.zeros(8, dtype=np.int64)
+        self._y_shape = (B, model.p)
+        self._u_cols = (lay["command"], lay["command"] + model.m)
+        self._plain = type(self) is DAIFController      # D-AIF itself: its kernel inline, no hooks
+        self._O_shape = (B, lay["width"])
         self.internals = self._new_internals()
         self.internals._C = model.C
         self.internals._lay, self.internals._one, self.internals._O = lay, True, None
@@ -322,12 +326,12 @@ class DAIFController(Controller):
     def step(self, t_s, y, t_act, target: Target, check: bool = True) -> np.ndarray:
         if self._P is None:
             return super().step(t_s, y, t_act, target, check)
-        y = np.asarray(y, dtype=float)
+        if y.__class__ is not np.ndarray or y.dtype is not _F64:
+            y = np.asarray(y, dtype=float)
         one = self._single = y.ndim == 1
-        B = self.B
         if one:
             y = y[None]
-        if y.shape != (B, self.model.p):
+        if y.shape != self._y_shape:
             self._check(t_s, y, t_act)      # raises the shape's message
         if not y.flags.c_contiguous:
             y = np.ascontiguousarray(y)
@@ -338,28 +342,40 @@ class DAIFController(Controller):
                 self._check(t_s, y, t_act)
             if pred.start > np.min(t_s):
                 pred.reset(t_s)
-        if pred._n == pred._cap - 1:
+        n = pred._n
+        if n == pred._cap - 1:
             pred._make_room()
-        if B == 1 and not isinstance(t_s, np.ndarray) and not isinstance(t_act, np.ndarray):
-            tt[0], tt[1] = t_s, t_act
+            n = pred._n
+        if self.B == 1 and one and type(t_s) is float and type(t_act) is float:
+            tt[0] = t_s
+            tt[1] = t_act
         else:
+            B = self.B
             tt[:B], tt[B:] = t_s, t_act
-        t_tgt = self._pre_step(t_s, y, t_act, first)
-        x_tgt = np.ascontiguousarray(target(t_tgt), dtype=float)
+        t_tgt = t_act if self._plain else self._pre_step(t_s, y, t_act, first)
+        x_tgt = target(t_tgt)
         if x_tgt.ndim == 1:
             x_tgt = x_tgt[None]
-        meta[kn.MN], meta[kn.MCHECK], meta[kn.MFIRST] = pred._n, check, first
-        O = self._run(tt, y, x_tgt, first)
-        if meta[kn.MERR]:
+        if not (x_tgt.flags.c_contiguous and x_tgt.dtype == np.float64):
+            x_tgt = np.ascontiguousarray(x_tgt, dtype=float)
+        meta[0], meta[3], meta[4] = n, check, first    # kernels.MN, MCHECK, MFIRST
+        if self._plain:    # D-AIF's kernel, inline (a call less per step)
+            O = np.empty(self._O_shape)   # the kernel writes every column
+            daif_step(self._P, self.law.integral, O if first else self._O, O, y, x_tgt, pred._t, pred._u,
+                      pred._z, self.law._ri)
+        else:
+            O = self._run(tt, y, x_tgt, first)
+        if meta[1]:                                    # kernels.MERR
             self._raise(t_s, t_act)
-        pred._n = int(meta[kn.MN])
+        pred._n = int(meta[0])
         pred._forget = t_s
         self._O = O
-        self._post_step(O)
+        if not self._plain:
+            self._post_step(O)
         it = self.internals
         it._O, it._one, it.t_s, it.t_act = O, one, t_s, t_tgt
-        a, m = self._lay["command"], self.model.m
-        return O[0, a:a + m] if one else O[:, a:a + m]
+        a, b = self._u_cols
+        return O[0, a:b] if one else O[:, a:b]
 
     def _pre_step(self, t_s, y, t_act, first):
         """Before the kernel (a subclass's own inputs): the instant the command acts."""
@@ -371,10 +387,9 @@ class DAIFController(Controller):
     def _run(self, tt, y, x_tgt, first):
         """The kernel on this step's inputs: the record."""
         pred = self.predictor
-        B, width = self.B, self._lay["width"]
-        O = np.zeros((B, width))
-        self._kernel(self._P, self.law.integral, O if first else self._O, O, tt, y, x_tgt, pred._t, pred._u,
-                     pred._z, self.law._ri, self._meta)
+        O = np.empty((self.B, self._lay["width"]))   # the kernel writes every column
+        daif_step(self._P, self.law.integral, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z,
+                  self.law._ri)
         return O
 
     def _raise(self, t_s, t_act):

@@ -186,7 +186,6 @@ class DAIFPlusController(DAIFController):
 
     name = "daif+"
     d = RecordState("disturbance", "k", zero=True)
-    _kernel = staticmethod(plus_step)
 
     def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
                  batch: int = 1):
@@ -297,8 +296,8 @@ class DAIFPlusController(DAIFController):
     def _run(self, tt, y, x_tgt, first):
         pred = self.predictor
         O = np.zeros((self.B, self._lay["width"]))
-        plus_step(self._P, self._G, O if first else self._O, O, tt, y, x_tgt, pred._t, pred._u, pred._z,
-                  self.law._ri, self._meta)
+        plus_step(self._P, self._G, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z,
+                  self.law._ri)
         return O
 
 

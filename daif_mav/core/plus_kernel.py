@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from . import kernels as kn
-from .compiled import layout, start_belief, term
+from .compiled import io, layout, start_belief, term
 from .kernels import njit
 
 
@@ -354,12 +354,13 @@ def plus_free_energy(P, G, r, rec, L, n, k, m, p):   # pragma: no cover (compile
 
 
 @njit(cache=True)
-def plus_step(P, G, Op, O, tt, Y, XT, T, U, Z, ri, meta):   # pragma: no cover (compiled)
+def plus_step(P, G, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
     """One daif+ step of every row (module docstring) into the record O: as
     :func:`daif_mav.core.compiled.daif_step`, G holding the law's integral and the hidden
     cause's state; with P[GIVEN] the shadows and the horizon are G's (the delay bank's)."""
     B, p = Y.shape[0], Y.shape[1]
     k, n, m = int(P[kn.K]), int(P[kn.N]), int(P[kn.M])
+    tt, meta = io(P, B)
     L = layout(n, k, m, p)
     ob, opr, opd, otg, oer, oab, ou, oz, ot, ota, osat, ofe, oy, od, odp, opi, ohas, oh, orw = L[:19]
     GL = glay(P)
@@ -368,7 +369,7 @@ def plus_step(P, G, Op, O, tt, Y, XT, T, U, Z, ri, meta):   # pragma: no cover (
     given = P[kn.GIVEN] != 0.0
     if meta[kn.MCHECK] != 0 and not kn.check_rows(meta, Y, tt, Op[:, ot], first):
         return
-    nb = meta[kn.MN]
+    nb = int(meta[kn.MN])
     hint = ri[:, 0]
     o_rate = kn.arrays(P)[3]
     scratch = np.zeros(2 * n + 3 * k)
