@@ -157,6 +157,33 @@ def record_free_energy(P, rec, ob, opr, oy, ou, oab, ofe, n, p, m):   # pragma: 
 
 
 @njit(cache=True)
+def command(P, S, Op, rec, r, XT, h, dt, off, e, first, ri):   # pragma: no cover (compiled)
+    """The control part of row r's step, shared by the D-AIF and daif+ kernels, from the record's
+    prediction: psi(t + tau) = predicted - target (eq. 10-12; eq. 12's Phi with phi_literal), the
+    PI law's a_bar with ``off`` (eq. 13-14), the control flow's step (eq. 15) and the times.
+    Returns whether the law clamped."""
+    k, n, m, p = int(P[kn.K]), int(P[kn.N]), int(P[kn.M]), int(P[kn.NP])
+    ob, opr, opd, otg, oer, oab, ou = layout(n, k, m, p)[:7]
+    rec[otg:otg + 2 * k] = XT[r]
+    for i in range(2 * k):
+        rec[oer + i] = rec[opd + i] - XT[r, i]                            # psi(t + tau)
+    if P[kn.PHI] != 0.0:
+        kn.free(P, rec[oer:oer + 2 * k], -h, e)                           # eq. 12's Phi
+    else:
+        e[:] = rec[oer:oer + 2 * k]
+    ab = rec[oab:oab + m]
+    sat = kn.pi_law(P, S, r, e, XT[r], dt, off, ab)                       # eq. 13-14
+    if sat:
+        ri[r, 1] += 1
+    u = rec[ou:ou + m]
+    if first:
+        u[:] = ab
+    else:
+        kn.control_flow(P, kn.arrays(P)[3], Op[r, ou:ou + m], ab, dt, u)  # eq. 15
+    return sat
+
+
+@njit(cache=True)
 def daif_step(P, S, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
     """One D-AIF step of every row (module docstring) into the record O (B, width). Y (B, p), XT
     (B, 2k) the target at t_act, Op the previous record, S the law's integral (B, k), T/U/Z the
@@ -172,7 +199,6 @@ def daif_step(P, S, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
         return
     nb = int(meta[kn.MN])
     hint = ri[:, 0]
-    o_rate = kn.arrays(P)[3]
     scratch = np.zeros(2 * n + 3 * k)
     mu, za, e, off = scratch[:n], scratch[n:2 * n], scratch[2 * n:2 * n + 2 * k], scratch[2 * n + 2 * k:]
     for r in range(B):
@@ -196,25 +222,9 @@ def daif_step(P, S, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
             meta[kn.MERR], meta[kn.MROW] = kn.E_OLD, r
             return
         h = t_a - t_s
-        xp = rec[opd:opd + n]
-        kn.shift(P, x, zs, za, h, xp)                                         # eq. 10, the horizon
-        rec[otg:otg + 2 * k] = XT[r]
-        for i in range(2 * k):
-            rec[oer + i] = xp[i] - XT[r, i]                                   # psi(t + tau)
-        if P[kn.PHI] != 0.0:
-            kn.free(P, rec[oer:oer + 2 * k], -h, e)                           # eq. 12's Phi
-        else:
-            e[:] = rec[oer:oer + 2 * k]
-        ab = rec[oab:oab + m]
-        sat = kn.pi_law(P, S, r, e, XT[r], dt, off, ab)                       # eq. 13-14
-        if sat:
-            ri[r, 1] += 1
-        u = rec[ou:ou + m]
-        if first:
-            u[:] = ab
-        else:
-            kn.control_flow(P, o_rate, Op[r, ou:ou + m], ab, dt, u)          # eq. 15
-        kn.push(P, T, U, Z, hint, r, nb, t_a, u, za)
+        kn.shift(P, x, zs, za, h, rec[opd:opd + n])                           # eq. 10, the horizon
+        sat = command(P, S, Op, rec, r, XT, h, dt, off, e, first, ri)         # eq. 12-15
+        kn.push(P, T, U, Z, hint, r, nb, t_a, rec[ou:ou + m], za)
         rec[ot], rec[ota], rec[osat] = t_s, t_a, 1.0 if sat else 0.0
         rec[oy:oy + p] = y
         record_free_energy(P, rec, ob, opr, oy, ou, oab, ofe, n, p, m)

@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from . import kernels as kn
-from .compiled import io, layout, start_belief, term
+from .compiled import command, io, layout, start_belief, term
 from .kernels import njit
 
 
@@ -371,7 +371,6 @@ def plus_step(P, G, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
         return
     nb = int(meta[kn.MN])
     hint = ri[:, 0]
-    o_rate = kn.arrays(P)[3]
     scratch = np.zeros(2 * n + 3 * k)
     mu0, za, e, off = scratch[:n], scratch[n:2 * n], scratch[2 * n:2 * n + 2 * k], scratch[2 * n + 2 * k:]
     stepped = True       # every row's dt > 0 (else no row's belief steps)
@@ -423,24 +422,9 @@ def plus_step(P, G, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
             xp[a] = xp[a] + g2h * d[a]
             xp[k + a] = xp[k + a] + g1h * d[a]
             off[a] = -d[a] / P[kn.BGAIN] if P[kn.D_FF] != 0.0 else 0.0
-        rec[otg:otg + 2 * k] = XT[r]
-        for i in range(2 * k):
-            rec[oer + i] = xp[i] - XT[r, i]                                   # psi(t + tau)
-        if P[kn.PHI] != 0.0:
-            kn.free(P, rec[oer:oer + 2 * k], -h, e)
-        else:
-            e[:] = rec[oer:oer + 2 * k]
-        ab = rec[oab:oab + m]
-        sat = kn.pi_law(P, G, r, e, XT[r], dt, off, ab)                       # eq. 13-14
-        if sat:
-            ri[r, 1] += 1
-        u = rec[ou:ou + m]
-        if first:
-            u[:] = ab
-        else:
-            kn.control_flow(P, o_rate, Op[r, ou:ou + m], ab, dt, u)          # eq. 15
+        sat = command(P, G, Op, rec, r, XT, h, dt, off, e, first, ri)         # eq. 12-15
         if not given:
-            kn.push(P, T, U, Z, hint, r, nb, t_a, u, za)
+            kn.push(P, T, U, Z, hint, r, nb, t_a, rec[ou:ou + m], za)
         rec[ot], rec[ota], rec[osat], rec[oh], rec[orw] = t_s, t_a, 1.0 if sat else 0.0, h, G[r, grwf]
         rec[oy:oy + p] = y
         plus_free_energy(P, G, r, rec, L, n, k, m, p)
