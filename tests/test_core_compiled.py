@@ -21,7 +21,7 @@ GOLDEN = np.load(golden_core.DATA)
 
 
 def _close(got: np.ndarray, want: np.ndarray, what: str) -> None:
-    got = np.broadcast_to(got, want.shape)
+    got = np.broadcast_to(got.reshape(got.shape + (1,) * (want.ndim - got.ndim)), want.shape)  # AIFC's 0.0
     err = np.abs(got - want) / (1.0 + np.abs(want))
     assert np.all(err <= 1e-9), (what, float(np.nanmax(err)))
 
