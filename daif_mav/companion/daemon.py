@@ -24,7 +24,7 @@ import sys
 import time
 from collections import Counter
 
-from daif_mav.errors import CompanionError
+from daif_mav.errors import CompanionError, UsageError
 from daif_mav.link import TlogWriter, mavlink as mav, open_endpoint
 from daif_mav.link import timebase
 from daif_mav.link.connection import expand_connection
@@ -35,6 +35,7 @@ from .config import CompanionConfig
 from .fleet import FleetSpec, SeparationWatch, fleet_document, vehicle_documents
 from .flight import WAITING, FlightMetrics
 from .report import say
+from .notify import Notifier
 from .ticker import Ticker
 from .vehicle import Forward, Vehicle, VehicleLink
 
@@ -110,6 +111,7 @@ class Companion:
         self._changed = asyncio.Event()   # a vehicle was added
         self._cpu0 = self._wall0 = None
         self._exit_reason = ""
+        self.notifier = Notifier()   # systemd's NOTIFY_SOCKET, when run as a Type=notify service
 
     # -- the single vehicle (a fleet of one) -------------------------------------------------
     @property
@@ -171,7 +173,9 @@ class Companion:
                 ticker.cancel()
                 await asyncio.gather(ticker, return_exceptions=True)
         finally:
+            self.notifier.stopping()
             await self._shutdown()
+            self.notifier.close()
         return self.document()
 
     def document(self) -> dict:
@@ -327,9 +331,13 @@ class Companion:
         if sys.stderr.isatty() and not self.cfg.quiet:
             self.out.write("\n")
         doc = self.document()
+        unwritten = None
         if self.cfg.metrics:
-            with open(self.cfg.metrics, "w") as fh:
-                json.dump(doc, fh, indent=2)
+            try:
+                with open(self.cfg.metrics, "w") as fh:
+                    json.dump(doc, fh, indent=2)
+            except OSError as exc:  # said once everything else is closed
+                unwritten = UsageError(f"--metrics {self.cfg.metrics}: {exc.strerror or exc}")
         if self.sink is not None:
             self.sink.close()
         for ep in self.endpoints:
@@ -337,3 +345,5 @@ class Companion:
                 await ep.close()
         if self.tlog is not None:
             self.tlog.close()
+        if unwritten is not None:
+            raise unwritten
