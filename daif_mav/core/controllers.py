@@ -31,12 +31,15 @@ from typing import Callable
 
 import numpy as np
 
-from .free_energy import (BeliefFlow, FreeEnergyTerms, Precisions, aifc_free_energy,
-                          control_flow_step, daif_free_energy)
+from .free_energy import BeliefFlow, FreeEnergyTerms, Precisions, control_flow_step, daif_free_energy
+from . import kernels as kn
+from .compiled import META, daif_step, law_parameters, parameters, record_layout
 from .models import AxisModel
 from .predictor import DelayPredictor
+from .step_record import Internals, RecordInternals, RecordState
 
 Target = Callable[[float], np.ndarray]
+_F64 = np.dtype(np.float64)
 
 
 def _predictor(model, keep_s: float, batch: int):
@@ -97,20 +100,25 @@ class PILaw:
 
     Each row's command norm is clamped to ``max_command``; its integral is frozen while clamped
     (conditional-integration anti-windup). ``saturations`` counts each row's clamped steps.
+    The arithmetic is the compiled kernel's (:func:`daif_mav.core.kernels.pi_law`), the one the
+    compiled controllers' steps run.
     """
 
     def __init__(self, n_axes: int, input_kind: str, k1: float, k2: float,
                  max_command: float | None = None, feedforward: bool = True, batch: int = 1):
         self.k, self.input_kind = n_axes, input_kind
         self.k1, self.k2 = float(k1), float(k2)
-        self._neg_gains = np.repeat([-self.k1, -self.k2], n_axes)
         self.max_command = max_command
         self.feedforward = feedforward
+        self.P = law_parameters(n_axes, input_kind, self.k1, self.k2, max_command, feedforward)
         self.integral = np.zeros((batch, n_axes))
+        #: per row: a command line's lookup hint (column 0, a compiled step's) and the clamp count
+        self._ri = np.zeros((batch, 2), dtype=np.int64)
+        self.saturations = self._ri[:, 1]
         self._none_saturated = np.zeros(batch, dtype=bool)
         self._none_saturated.flags.writeable = False
+        self._zero_offset = np.zeros((batch, n_axes))
         self.saturated = self._none_saturated
-        self.saturations = np.zeros(batch, dtype=np.int64)
 
     def reset(self) -> None:
         self.integral[:] = 0.0
@@ -121,71 +129,14 @@ class PILaw:
         """The commands (B, k) for errors ``e`` (B, 2k); ``offset`` (a feed-forward, e.g. daif+'s
         disturbance cancellation) is added before the clamp, so a command stays within
         ``max_command``."""
-        k = self.k
-        e_p = e[:, :k]
-        if self.input_kind == "acceleration":
-            # -k1 e_p - k2 e_v as (-k1 e_p) + (-k2 e_v): one product with [-k1, -k2] per axis (a - b
-            # is a + (-b) and -(k2 e_v) is (-k2) e_v exactly: the same bits)
-            weighted = e * self._neg_gains
-            cmd = weighted[:, :k] + weighted[:, k:]
-            integral = None
-        else:
-            integral = self.integral + e_p * _col(dt)
-            cmd = -self.k2 * e_p - self.k1 * integral
-            if self.feedforward:
-                cmd = cmd + target_state[..., k:]
-        if offset is not None:
-            cmd = cmd + offset
-        sat = None
-        if self.max_command is not None:
-            if len(cmd) == 1 and not isinstance(dt, np.ndarray):  # one flight: a float norm is cheaper
-                norm = math.sqrt(float(cmd[0] @ cmd[0]))
-                if norm > self.max_command:
-                    cmd = cmd * (self.max_command / norm)
-                    sat = np.ones(1, dtype=bool)
-            else:
-                norm = np.sqrt(np.sum(cmd * cmd, axis=1))
-                over = norm > self.max_command
-                if over.any():
-                    sat = over
-                    cmd = np.where(sat[:, None], cmd * (self.max_command / np.where(sat, norm, 1.0))[:, None], cmd)
-            if sat is not None:
-                self.saturations += sat
-        self.saturated = sat if sat is not None else self._none_saturated
-        if integral is not None:
-            self.integral = integral if sat is None else np.where(sat[:, None], self.integral, integral)
+        B = len(e)
+        dts = np.broadcast_to(np.asarray(dt, dtype=float), (B,))
+        off = self._zero_offset if offset is None else np.broadcast_to(np.asarray(offset, dtype=float), (B, self.k))
+        tgt = np.broadcast_to(np.asarray(target_state, dtype=float), (B, 2 * self.k))
+        cmd, sat = kn.pi_law_rows(self.P, self.integral, self.saturations, np.ascontiguousarray(e, dtype=float),
+                                  np.ascontiguousarray(tgt), np.ascontiguousarray(dts), np.ascontiguousarray(off))
+        self.saturated = sat if sat.any() else self._none_saturated
         return cmd
-
-
-class Internals:
-    """What a controller computed at its last step (read-only for the caller): one flight's
-    vectors, or (B, ...) arrays for a batch."""
-
-    __slots__ = ("t_s", "t_act", "y", "belief", "prior", "predicted", "target", "error",
-                 "a_bar", "command", "saturated", "_fe", "_C")
-
-    def __init__(self):
-        for cls in type(self).__mro__:   # a subclass's slots and these (``__slots__`` is the class's own)
-            for name in getattr(cls, "__slots__", ()):
-                setattr(self, name, None)
-
-    @property
-    def free_energy(self) -> FreeEnergyTerms | None:
-        """The VFE and its terms at the last step (None for the classical controllers): floats
-        for one flight, (B,) arrays for a batch."""
-        fe = self._fe
-        return None if fe is None else fe(self)
-
-    @property
-    def eps_obs(self) -> np.ndarray | None:
-        """Sensory prediction error y - C x."""
-        return None if self.belief is None else self.y - self.belief @ self._C.T
-
-    def as_dict(self) -> dict:
-        out = {name: getattr(self, name) for name in self.__slots__ if not name.startswith("_")}
-        fe = self.free_energy
-        out["free_energy"] = None if fe is None else fe.total
-        return out
 
 
 def _row(a):
@@ -306,13 +257,20 @@ class Controller:
 
 
 class DAIFController(Controller):
-    """D-AIF (eq. 10-16)."""
+    """D-AIF (eq. 10-16). On a per-axis model (:class:`AxisModel`) the step is the compiled
+    kernel :func:`daif_mav.core.compiled.daif_step`; an autopilot model steps its own predictor
+    and loops (:meth:`_step_model`)."""
 
     name = "daif"
+    belief = RecordState("belief", "n")
+    u = RecordState("command", "m")
+    t_prev = RecordState("t_s", None)
+    _z_prev = RecordState("z_s", "n")
 
     def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
                  batch: int = 1):
         self.keep_s = keep_s
+        self._P, self._O = None, None
         super().__init__(model, config, batch)
 
     def _setup(self) -> None:
@@ -324,18 +282,138 @@ class DAIFController(Controller):
         rate = cfg.kappa_a * self.prec.control
         self.control_rate = float(rate[0]) if np.all(rate == rate[0]) else rate
         self.predictor = _predictor(model, self.keep_s, self.B)
+        if isinstance(model, AxisModel):
+            self._compile_setup(np.broadcast_to(rate, (model.m,)))
+
+    def _compile_setup(self, rate: np.ndarray) -> None:
+        """The compiled path's constants, layout and scratch arrays, and the kernel loaded (from
+        numba's disk cache, compiled on the very first run): here, never on a first sample."""
+        model = self.model
+        B = self.B
+        self._P = np.concatenate((self._parameters(rate), np.zeros(2 * B + META)))   # + the step's io
+        self._tt, self._meta = self._P[-META - 2 * B:-META], self._P[-META:]
+        lay = record_layout(model.n, model.n_axes, model.m, model.p)
+        lay.update(_n=model.n, _m=model.m, _p=model.p, _k=model.n_axes, **{"_2k": 2 * model.n_axes})
+        self._lay = lay
+        self._y_shape = (B, model.p)
+        self._u_cols = (lay["command"], lay["command"] + model.m)
+        self._plain = type(self) is DAIFController      # D-AIF itself: its kernel inline, no hooks
+        self._O_shape = (B, lay["width"])
+        self.internals = self._new_internals()
+        self.internals._C = model.C
+        self.internals._lay, self.internals._one, self.internals._O = lay, True, None
+        _warm(type(self), model, self.config)
+
+    def _parameters(self, rate: np.ndarray) -> np.ndarray:
+        return parameters(self.model, self.config, self.law, self.prec, self.flow, rate)
+
+    def _new_internals(self) -> Internals:
+        return RecordInternals() if self._P is not None else Internals()
 
     def reset(self) -> None:
         super().reset()
         self.belief = None
         self.u = None
         self.predictor.clear()
+        if self._P is not None:
+            self._O = None
+            self.internals._O = None
 
     def _error(self, psi: np.ndarray, h) -> np.ndarray:
         """The PI law's error: psi(t + tau), or with ``phi_literal`` eq. 12's Phi = e^{-A tau} psi."""
         return self.model.free(psi, -h) if self.config.phi_literal else psi
 
+    def step(self, t_s, y, t_act, target: Target, check: bool = True) -> np.ndarray:
+        if self._P is None:
+            return super().step(t_s, y, t_act, target, check)
+        if y.__class__ is not np.ndarray or y.dtype is not _F64:
+            y = np.asarray(y, dtype=float)
+        one = self._single = y.ndim == 1
+        if one:
+            y = y[None]
+        if y.shape != self._y_shape:
+            self._check(t_s, y, t_act)      # raises the shape's message
+        if not y.flags.c_contiguous:
+            y = np.ascontiguousarray(y)
+        pred, meta, tt = self.predictor, self._meta, self._tt
+        first = self._O is None
+        if first:
+            if check:
+                self._check(t_s, y, t_act)
+            if pred.start > np.min(t_s):
+                pred.reset(t_s)
+        n = pred._n
+        if n == pred._cap - 1:
+            pred._make_room()
+            n = pred._n
+        if self.B == 1 and one and type(t_s) is float and type(t_act) is float:
+            tt[0] = t_s
+            tt[1] = t_act
+        else:
+            B = self.B
+            tt[:B], tt[B:] = t_s, t_act
+        t_tgt = t_act if self._plain else self._pre_step(t_s, y, t_act, first)
+        x_tgt = target(t_tgt)
+        if x_tgt.ndim == 1:
+            x_tgt = x_tgt[None]
+        if not (x_tgt.flags.c_contiguous and x_tgt.dtype == np.float64):
+            x_tgt = np.ascontiguousarray(x_tgt, dtype=float)
+        meta[0], meta[3], meta[4] = n, check, first    # kernels.MN, MCHECK, MFIRST
+        if self._plain:    # D-AIF's kernel, inline (a call less per step)
+            O = np.empty(self._O_shape)   # the kernel writes every column
+            daif_step(self._P, self.law.integral, O if first else self._O, O, y, x_tgt, pred._t, pred._u,
+                      pred._z, self.law._ri)
+        else:
+            O = self._run(tt, y, x_tgt, first)
+        if meta[1]:                                    # kernels.MERR
+            self._raise(t_s, t_act)
+        pred._n = int(meta[0])
+        pred._forget = t_s
+        self._O = O
+        if not self._plain:
+            self._post_step(O)
+        it = self.internals
+        it._O, it._one, it.t_s, it.t_act = O, one, t_s, t_tgt
+        a, b = self._u_cols
+        return O[0, a:b] if one else O[:, a:b]
+
+    def _pre_step(self, t_s, y, t_act, first):
+        """Before the kernel (a subclass's own inputs): the instant the command acts."""
+        return t_act
+
+    def _post_step(self, O) -> None:
+        """After the kernel, with its record."""
+
+    def _run(self, tt, y, x_tgt, first):
+        """The kernel on this step's inputs: the record."""
+        pred = self.predictor
+        O = np.empty((self.B, self._lay["width"]))   # the kernel writes every column
+        daif_step(self._P, self.law.integral, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z,
+                  self.law._ri)
+        return O
+
+    def _raise(self, t_s, t_act):
+        """The ValueError of a step the kernel refused (nothing was stepped)."""
+        meta = self._meta
+        code, r = int(meta[kn.MERR]), int(meta[kn.MROW])
+        meta[kn.MERR] = 0
+        if code == kn.E_OLD:
+            pred = self.predictor
+            t = min(float(np.ravel(t_s)[min(r, np.size(t_s) - 1)]), float(np.ravel(t_act)[min(r, np.size(t_act) - 1)]))
+            raise ValueError(f"time {t:.6f} s is older than the command history (starts at {pred.start:.6f} s)")
+        if code == kn.E_NONFINITE:
+            raise ValueError("measurement contains NaN or Inf")
+        if code == kn.E_TIME:
+            raise ValueError(f"t_s must be finite, got {t_s}")
+        if code == kn.E_AHEAD:
+            raise ValueError(f"t_act must be >= t_s (horizon >= 0), got t_s={t_s}, t_act={t_act}")
+        raise ValueError(f"sample time went backwards ({t_s} < {self.t_prev}): reset() first")
+
     def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
+        return self._step_model(t_s, y, t_act, target)
+
+    def _step_model(self, t_s, y, t_act, target: Target) -> np.ndarray:
+        """The step on a model with its own predictor and closed forms (an autopilot model)."""
         pred, model = self.predictor, self.model
         if self.t_prev is None:
             x, dt = self._start(t_s, y), 0.0
@@ -372,123 +450,18 @@ class DAIFController(Controller):
         return daif_free_energy(it.belief, it.prior, it.y, self.model.C, it.command, it.a_bar, self.prec)
 
 
-class AIFController(Controller):
-    """The paper's AIFC (eq. 4-7): belief prior = the target (eq. 7), action by eq. 6.
-
-    Eq. 6 is u' = -kappa_p [Pi eps_p + Pi eps_p'] on the sensory errors; we take kappa_p =
-    ``kappa_u`` with the precisions normalised (equal precisions weigh 1), i.e. the PI law with
-    k1 = k2 = kappa_u applied to eps_o = y - C x.
-    """
-
-    name = "aifc"
-
-    def _setup(self) -> None:
-        super()._setup()
-        cfg, model = self.config, self.model
-        self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
-                                              cfg.obs_var, cfg.control_var)
-        self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
-
-    def _k1(self) -> float:
-        return self.config.kappa_u
-
-    def _k2(self) -> float:
-        return self.config.kappa_u
-
-    def reset(self) -> None:
-        super().reset()
-        self.belief = None
-
-    def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
-        x_tgt = target(t_s)
-        if self.t_prev is None:
-            x, dt = y @ self._C_pinv_T, 0.0
-        else:
-            x, dt = self.belief, t_s - self.t_prev
-        if self.config.closed_form or (not isinstance(dt, np.ndarray) and dt == 0.0):
-            x = self.flow.optimum(x_tgt, y)                              # eq. 7
-        else:
-            x = self.flow.step(x, x_tgt, y, dt)                          # eq. 4, exact step
-        eps_o = (y - x @ self.model.C.T) @ self._C_pinv_T
-        cmd = self.law(eps_o, x_tgt, dt)                                 # eq. 6
-        self.belief, self.t_prev = x, t_s
-        self._record(t_s, y, t_act, x, x_tgt, x, x_tgt, eps_o, cmd, self._free_energy)
-        return cmd
-
-    def _free_energy(self, it: Internals) -> FreeEnergyTerms:
-        return aifc_free_energy(it.belief, it.prior, it.y, self.model.C, self.prec)
+_WARM: set = set()
 
 
-class PIController(Controller):
-    """The PI law on the raw measured error y - target(t_s): no prediction at all."""
-
-    name = "pi"
-
-    def _estimate(self, x: np.ndarray, t_s, t_act) -> tuple[np.ndarray, float]:
-        """(the state the error is taken on, the instant of the target it is compared with)."""
-        return x, t_s
-
-    def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
-        x, t_tgt = self._estimate(y @ self._C_pinv_T, t_s, t_act)
-        x_tgt = target(t_tgt)
-        dt = 0.0 if self.t_prev is None else t_s - self.t_prev
-        err = x - x_tgt
-        cmd = self.law(err, x_tgt, dt)
-        self.t_prev = t_s
-        self._record(t_s, y, t_act, None, None, x, x_tgt, err, cmd, None)
-        return cmd
-
-
-class PredictivePDController(PIController):
-    """The anchor a drone developer writes first: the measured state extrapolated at constant
-    velocity over the horizon, p + v (t_act - t_s), compared with the target at t_act, through
-    the PI law without its integral (velocity input: v_target - k2 e_p; acceleration input:
-    -k1 e_p - k2 e_v). No model, no belief: what D-AIF must beat on a real autopilot."""
-
-    name = "ppd"
-
-    def _k1(self) -> float:  # no integral: with a velocity input, k1 is the law's integral gain
-        return 0.0 if self.model.input_kind == "velocity" else self.config.k1
-
-    def _estimate(self, x: np.ndarray, t_s, t_act) -> tuple[np.ndarray, float]:
-        k = self.model.n_axes
-        x_pred = x.copy()
-        x_pred[:, :k] += x[:, k:] * _col(t_act - t_s)
-        return x_pred, t_act
-
-
-class SmithController(Controller):
-    """The PI law on a Smith-predictor error: y + z(t_act) - z(t_s) - target(t_act).
-
-    z is the nominal model driven by the commands alone (the predictor's shadow model): the
-    classic Smith structure adds the model's own motion over the horizon to the measurement.
-    """
-
-    name = "smith"
-
-    def __init__(self, model: AxisModel, config: ControllerConfig | None = None, keep_s: float = 0.1,
-                 batch: int = 1):
-        self.keep_s = keep_s
-        super().__init__(model, config, batch)
-
-    def _setup(self) -> None:
-        super()._setup()
-        self.predictor = _predictor(self.model, self.keep_s, self.B)
-
-    def reset(self) -> None:
-        super().reset()
-        self.predictor.clear()
-
-    def _step(self, t_s, y, t_act, target: Target) -> np.ndarray:
-        pred = self.predictor
-        x = self._start(t_s, y) if self.t_prev is None else y @ self._C_pinv_T
-        dt = 0.0 if self.t_prev is None else t_s - self.t_prev
-        x_pred = self._tracked(x + pred._shadow(t_act) - pred._shadow(t_s))
-        x_tgt = target(t_act)
-        err = x_pred - x_tgt
-        cmd = self.law(err, x_tgt, dt)
-        pred._push(t_act, cmd)
-        pred.forget_before(t_s)
-        self.t_prev = t_s
-        self._record(t_s, y, t_act, None, None, x_pred, x_tgt, err, cmd, None)
-        return cmd
+def _warm(cls, model: AxisModel, config: ControllerConfig) -> None:
+    """Run a compiled controller's kernel once per process and signature (loaded from numba's
+    disk cache, or compiled on the very first run), so that no flight pays it on a sample."""
+    if cls in _WARM:
+        return
+    _WARM.add(cls)
+    ctrl = cls(AxisModel(model.n_axes, model.lag_s, model.measure), config)
+    k = model.n_axes
+    tgt = np.zeros(2 * k)
+    for i in range(3):
+        ctrl.step(0.01 * i, np.zeros(ctrl.model.p), 0.01 * i + 0.05, lambda t: tgt)
+    ctrl.law(np.zeros((1, 2 * k)), np.zeros((1, 2 * k)), 0.01)

@@ -112,7 +112,8 @@ def test_exact_flow_step_matches_fine_euler_integration():
     cfg = DAIFPlusConfig(kappa_x=0.05, kappa_d=20.0, disturbance_rw=1.0)
     ctrl = DAIFPlusController(AxisModel(2, 0.0), cfg)
     dt = 1e-3
-    G, H, H_inv, E, pi_d = ctrl._hessian(dt, ctrl.prec.state, ctrl.prec.obs)
+    H, E = ctrl._hessian(dt), ctrl._flow_matrix(dt)
+    H_inv = np.linalg.inv(H)
     assert E is not None
     rng = np.random.default_rng(0)
     r, z0 = rng.normal(size=6), rng.normal(size=6)
@@ -659,7 +660,7 @@ def test_a_flow_slower_than_the_bound_but_converged_to_rounding_lands_on_the_opt
     for i, y in enumerate(ys):
         for c in (flow, closed):
             c.step(0.01 * i, y, 0.01 * i + 0.1, _target(np.zeros(4)))
-    E = flow._hessian(0.01, flow.prec.state, flow.prec.obs)[3]
+    E = flow._flow_matrix(0.01)
     assert (E is None) == converged
     np.testing.assert_allclose(flow.d, closed.d, rtol=1e-13, atol=1e-14)
     np.testing.assert_allclose(flow.belief, closed.belief, rtol=1e-13, atol=1e-14)
