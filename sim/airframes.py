@@ -1,27 +1,34 @@
-"""Airframe presets: vehicles that are not the companion's model.
+"""Airframe presets: vehicles flown by an autopilot's own loops, defined by its parameters.
 
-The companion models an autopilot's velocity loop as dead time + a first-order lag
-(:data:`daif_mav.companion.flight.PROFILES`). A real one is not that: it shapes the setpoint with
-jerk and acceleration limits, closes a PI velocity loop through an attitude loop with its own lag
-and tilt-rate limit (second order, with overshoot), flies through air with drag (so wind acts
-through the air-relative velocity), and its vertical axis (thrust) differs from the horizontal
-ones (tilt). An :class:`AirframePlant` is that, for one vehicle or a batch of B (the same
-interface as :class:`sim.plants.Plant`: ``command(u, t)``, ``step(dt)``, ``state``); the
+A preset is an autopilot family ("ardupilot" or "px4"), that autopilot's parameters (what the
+emulator answers over the parameter protocol, and what the companion builds its model from:
+:func:`daif_mav.core.autopilot.autopilot_params`) and a :class:`Body`: what no parameter gives
+(dead time, drag, the attitude's dynamics beyond the autopilot's first-order response, the
+tilt-rate limit). An :class:`AirframePlant` flies that structure, for one vehicle or a batch of B
+(the interface of :class:`sim.plants.Plant`: ``command(u, t)``, ``step(dt)``, ``state``); the
 emulator's vehicle and the offline closed loop fly the same presets (:data:`AIRFRAMES`).
 
-Per axis group (horizontal: north, east; vertical: down), every ``h`` (<= 4 ms) of simulated time:
+Per axis group (horizontal: north, east, as a 2-D vector; vertical: down), every ``h`` (<= 4 ms):
 
-1. setpoint shaper: a_ref = clip(v_ref - v_s, +-a_max) / tau_shape; the shaped acceleration a_s
-   moves towards a_ref at most j_max (jerk limit), v_s' = a_s;
-2. velocity loop: a_des = ff a_s + kp (v_s - v) + ki int(v_s - v) (integral bounded by the
-   loop's limit), clipped to it (``max_loop_accel_m_s2``, by default the shaper's a_max;
-   horizontal: in norm, and to the tilt limit);
-3. horizontal: the tilt theta = atan(a_des / g) per axis follows a first-order lag tau_att at most
-   tilt_rate_max fast, thrust gives g tan(theta); vertical: the thrust acceleration follows
-   a_des with the lag tau_att;
+1. setpoint shaper: the core's (:meth:`daif_mav.core.autopilot.AutopilotModel.shape`:
+   ArduCopter's jerk- and acceleration-limited sqrt controller, PSC_JERK_XY / WPNAV_ACCEL;
+   PX4 OFFBOARD passes the setpoint through), giving v_s and a_s;
+2. the autopilot's loops, as the model has them: the position target error e' = v_s - v
+   (PSC_POSXY_P on it; PX4: none), verr = v_s + P_pos e - v, a_des = ff a_s + P verr + I int(verr)
+   + D verr' (PSC_VELXY_P/I/D, MPC_XY_VEL_P/I/D_ACC); the integral bounded by its limit
+   (PSC_VELXY_IMAX; otherwise the loop's), a_des clipped to the lean angle's acceleration
+   (ANGLE_MAX, MPC_TILTMAX_AIR; horizontal in norm) and, vertically, to the shaper's limit;
+3. horizontal: the attitude target theta_t (theta = atan(a_des / g) per axis) follows with the
+   model's lag tau_att (ArduCopter: ATC_INPUT_TC) at most the tilt rate fast, the tilt follows
+   it with the body's ``attitude_lag_s``, thrust gives g tan(theta); vertical: the thrust
+   acceleration likewise, with the model's lag then the body's ``thrust_lag_s``;
 4. body: v' = thrust - (drag_lin + drag_quad |v_air|) v_air + external, v_air = v - wind.
 
-Each preset documents its nominal dead time (:attr:`Airframe.dead_time_s`) and its dominant time
+What the companion's model lacks is what a real vehicle adds: the dead time, quadratic drag,
+the lean-angle, tilt-rate and integrator limits, wind acting through the air-relative velocity,
+and the second stage of the attitude.
+
+Each preset documents its dead time (:attr:`Airframe.dead_time_s`) and its dominant time
 constant (:meth:`Airframe.dominant_time_constant_s`: from the end of the dead time to 63 % of a
 1 m/s step's final value, noise-free, computed from the preset itself).
 """
@@ -30,10 +37,12 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from daif_mav.core.autopilot import (ARDUCOPTER_PARAMS, PX4_PARAMS, AutopilotModel, AutopilotParams,
+                                     autopilot_params)
 from daif_mav.core.models import check_dt, check_finite
 from daif_mav.core.predictor import CommandLine
 
@@ -43,6 +52,11 @@ from .wind import CALM, Wind, WindField
 GRAVITY_M_S2 = 9.80665
 H_MAX_S = 0.004   # integration substep (the emulator's 250 Hz tick)
 
+#: the limits the plant reads beyond the model's parameters, with the family's defaults:
+#: ArduCopter's lean angle (centidegrees) and velocity-integrator limit (cm/s^2), PX4's tilt (deg)
+ARDUPILOT_LIMITS = {"ANGLE_MAX": 3000.0, "PSC_VELXY_IMAX": 1000.0}
+PX4_LIMITS = {"MPC_TILTMAX_AIR": 45.0}
+
 
 def substep_for(step_s: float) -> float:
     """The substep for a caller stepping every ``step_s``: step_s / n, at most :data:`H_MAX_S`."""
@@ -50,43 +64,78 @@ def substep_for(step_s: float) -> float:
 
 
 @dataclass(frozen=True)
-class AxisLoop:
-    """One axis group's velocity loop and body (see the module docstring)."""
+class Body:
+    """What no autopilot parameter gives: the vehicle's dead time (a setpoint's arrival to its
+    first effect), drag, the attitude's (and thrust's) lag behind the autopilot's first-order
+    response, and its tilt-rate limit."""
 
-    kp_1_s: float            # velocity-error gain
-    ki_1_s2: float           # velocity-error integral gain
-    tau_att_s: float         # attitude (horizontal) / thrust (vertical) lag
-    tau_shape_s: float       # setpoint shaper time constant
-    max_accel_m_s2: float
-    max_jerk_m_s3: float
-    drag_lin_1_s: float      # linear drag (rotor drag), 1/s
-    drag_quad_1_m: float = 0.0   # quadratic (body) drag, 1/m
-    ff: float = 1.0          # feed-forward of the shaped acceleration
-    #: the loop output's limit (the shaper's is ``max_accel_m_s2``); None: the same. ArduCopter
-    #: limits only its setpoint shaper to WPNAV_ACCEL and its loop's output to the lean angle
-    #: (AC_PosControl: the shaper's accel_max, then the total limited by angle_max), so in a
-    #: steady wind it keeps authority beyond what the drag takes. The horizontal one is never
-    #: above the tilt limit.
-    max_loop_accel_m_s2: float | None = None
-
-    @property
-    def loop_accel_m_s2(self) -> float:
-        return self.max_accel_m_s2 if self.max_loop_accel_m_s2 is None else self.max_loop_accel_m_s2
+    dead_time_s: float
+    drag_lin_1_s: float               # horizontal linear (rotor) drag, 1/s
+    drag_quad_1_m: float = 0.0        # horizontal quadratic (body) drag, 1/m
+    drag_z_1_s: float = 0.1           # vertical linear drag, 1/s
+    attitude_lag_s: float = 0.0       # the tilt behind the attitude target
+    thrust_lag_s: float = 0.0         # the vertical thrust behind its target
+    max_tilt_rate_rad_s: float = math.radians(120.0)
 
 
 @dataclass(frozen=True)
 class Airframe:
-    """A preset: dead time, horizontal and vertical loops, tilt limits, and which autopilot
-    family flies it (the companion is told that, as a HEARTBEAT would, never the preset)."""
+    """A preset: an autopilot family, its parameters (name, value) and a :class:`Body`; the
+    companion is told the family (as a HEARTBEAT would) and reads the parameters, never the body."""
 
     name: str
     autopilot: str                   # "px4" or "ardupilot"
     description: str
-    dead_time_s: float
-    horizontal: AxisLoop
-    vertical: AxisLoop
-    max_tilt_rad: float = math.radians(35.0)
-    max_tilt_rate_rad_s: float = math.radians(120.0)
+    params: tuple[tuple[str, float], ...]
+    body: Body
+
+    def parameters(self) -> dict[str, float]:
+        """Its autopilot's parameters, as that family names them (what the emulator answers and
+        the companion's autopilot model reads)."""
+        return dict(self.params)
+
+    def with_params(self, **changes) -> "Airframe":
+        """The same preset with some of its parameters changed."""
+        return replace(self, params=_params(self.parameters(), changes))
+
+    @functools.cached_property
+    def loops(self) -> AutopilotParams:
+        """The autopilot's loops as its parameters define them (the model the companion builds)."""
+        return autopilot_params(self.autopilot, self.parameters())
+
+    @property
+    def dead_time_s(self) -> float:
+        return self.body.dead_time_s
+
+    @property
+    def max_tilt_rad(self) -> float:
+        """The lean-angle limit (ANGLE_MAX, MPC_TILTMAX_AIR)."""
+        p = self.parameters()
+        return math.radians(p["ANGLE_MAX"] / 100.0 if self.autopilot == "ardupilot" else p["MPC_TILTMAX_AIR"])
+
+    @property
+    def max_tilt_rate_rad_s(self) -> float:
+        return self.body.max_tilt_rate_rad_s
+
+    @property
+    def integrator_limit_m_s2(self) -> float | None:
+        """What the horizontal velocity integral may contribute (PSC_VELXY_IMAX); None: the loop's limit."""
+        return self.parameters()["PSC_VELXY_IMAX"] / 100.0 if self.autopilot == "ardupilot" else None
+
+    @property
+    def loop_accel_m_s2(self) -> float:
+        """The horizontal loop output's limit: the lean angle's acceleration. ArduCopter limits
+        its setpoint shaper to WPNAV_ACCEL but its loop's output only to the lean angle
+        (AC_PosControl), so in a steady wind it keeps authority beyond what the drag takes."""
+        return GRAVITY_M_S2 * math.tan(self.max_tilt_rad)
+
+    def correction_jerk_m_s3(self) -> float:
+        """The fastest the horizontal acceleration can change in answer to a new command: the
+        shaper's jerk limit, and twice the tilt rate's g theta' / cos^2 theta_max (a change
+        against a tilt already moving at its limit the other way)."""
+        tilt = 2.0 * GRAVITY_M_S2 * self.max_tilt_rate_rad_s / math.cos(self.max_tilt_rad) ** 2
+        h = self.loops.horizontal
+        return min(h.jerk_max_m_s3, tilt) if h.shaped else tilt
 
     def step_response(self, step_m_s: float = 1.0, axis: int = 0, duration_s: float = 8.0,
                       wind: Wind = CALM, h_s: float = H_MAX_S) -> tuple[np.ndarray, np.ndarray]:
@@ -106,17 +155,6 @@ class Airframe:
         """From the end of the dead time to 63 % of a 1 m/s step's final value (noise-free; the
         final value is the setpoint, which the loop's integral reaches)."""
         return _tau63(self, axis)
-
-    def parameters(self) -> dict[str, float]:
-        """The parameters that define its response, as its autopilot family names them (what the
-        emulator answers and the companion's autopilot model reads): the family's defaults, with
-        the setpoint shaper's limits of this preset."""
-        from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS
-        if self.autopilot == "ardupilot":
-            return {**ARDUCOPTER_PARAMS, "PSC_JERK_XY": self.horizontal.max_jerk_m_s3,
-                    "WPNAV_ACCEL": self.horizontal.max_accel_m_s2 * 100.0,
-                    "PSC_JERK_Z": self.vertical.max_jerk_m_s3, "PILOT_ACCEL_Z": self.vertical.max_accel_m_s2 * 100.0}
-        return {**PX4_PARAMS, "MPC_ACC_HOR_MAX": self.horizontal.max_accel_m_s2}
 
     def figures(self, axis: str = "horizontal") -> dict:
         """Dead time, dominant time constant, overshoot and settling of a 1 m/s step."""
@@ -168,20 +206,23 @@ class AirframePlant(StateView):
         self.dead_time_s = airframe.dead_time_s if dead_time_s is None else check_dt("dead_time_s", dead_time_s)
         self.wind = WindField(wind, self.h, self.B, seeds)
         self.air = self.wind.now()
-        lo = [airframe.horizontal] * 2 + [airframe.vertical]
-        col = lambda name: np.array([getattr(a, name) for a in lo[:k]])  # noqa: E731
-        self.kp, self.ki, self.ff = col("kp_1_s"), col("ki_1_s2"), col("ff")
-        self.tau_shape = col("tau_shape_s")
+        loops, body = airframe.loops, airframe.body
+        # the core's shaper, ticking at the substep
+        self._shaper = AutopilotModel(loops.with_(loop_rate_hz=1.0 / self.h), k)
+        lo = self._shaper.loops
+        col = lambda name: np.array([getattr(a, name) for a in lo])  # noqa: E731
+        self.pos_p, self.kp, self.ki, self.kd, self.ff = (col(n) for n in ("pos_p_1_s", "vel_p_1_s", "vel_i_1_s2", "vel_d", "ff"))
         self.att_gain = 1.0 - np.exp(-self.h / col("tau_att_s"))
-        self.jerk_h = col("max_jerk_m_s3") * self.h
-        self.drag_lin, self.drag_quad = col("drag_lin_1_s"), col("drag_quad_1_m")
-        tilt_accel = GRAVITY_M_S2 * math.tan(airframe.max_tilt_rad)
-        self.amax_h = min(airframe.horizontal.max_accel_m_s2, tilt_accel)        # the shapers'
-        self.amax_z = airframe.vertical.max_accel_m_s2
-        self.loop_h = min(airframe.horizontal.loop_accel_m_s2, tilt_accel)       # the loops' outputs
-        self.loop_z = airframe.vertical.loop_accel_m_s2
+        second = np.array([body.attitude_lag_s] * 2 + [body.thrust_lag_s])[:k]
+        self.lag2_gain = np.where(second > 0, 1.0 - np.exp(-self.h / np.maximum(second, 1e-12)), 1.0)
+        self.drag_lin = np.array([body.drag_lin_1_s] * 2 + [body.drag_z_1_s])[:k]
+        self.drag_quad = np.array([body.drag_quad_1_m] * 2 + [0.0])[:k]
+        self.loop_h = airframe.loop_accel_m_s2                       # the loops' outputs
+        self.loop_z = loops.vertical.accel_max_m_s2
         self.tilt_rate_h = airframe.max_tilt_rate_rad_s * self.h
-        self.ilim = np.array([self.loop_h] * 2 + [self.loop_z])[:k] / np.maximum(self.ki, 1e-12)
+        imax = airframe.integrator_limit_m_s2
+        lim = np.array([self.loop_h if imax is None else imax] * 2 + [self.loop_z])[:k]
+        self.ilim = np.where(self.ki > 0, lim / np.maximum(self.ki, 1e-12), 0.0)
         self.max_tilt = airframe.max_tilt_rad
         self.rest()
         self._inputs = CommandLine(k, self.B)
@@ -190,19 +231,22 @@ class AirframePlant(StateView):
         self._last_input = np.zeros((self.B, k))
 
     def rest(self, rows: np.ndarray | None = None) -> None:
-        """Loops at rest (on the ground): shaper, integrator, tilt and thrust zeroed (of the
-        ``rows`` (B,) bool mask only, if given)."""
+        """Loops at rest (on the ground): shaper, position target, integrator, attitude and
+        thrust zeroed (of the ``rows`` (B,) bool mask only, if given)."""
         B, k = self.B, self.n_axes
         if rows is not None:
             self.v_s[rows] = self._x[rows, k:]
-            for a in (self.a_s, self.integ, self.tilt, self.thrust):
+            for a in (self.a_s, self.e, self.integ, self.target, self.tilt, self.thrust, self.acc):
                 a[rows] = 0.0
             return
         self.v_s = self._x[:, k:].copy()
         self.a_s = np.zeros((B, k))
+        self.e = np.zeros((B, k))        # the position target minus the position
         self.integ = np.zeros((B, k))
+        self.target = np.zeros((B, k))   # the attitude target's acceleration (tan) / the thrust target
         self.tilt = np.zeros((B, 2))
         self.thrust = np.zeros((B, k))   # the acceleration the rotors give (vertical: above hover)
+        self.acc = np.zeros((B, k))      # the body's acceleration (the D term's v')
 
     # -- Plant's interface (and StateView's state, position, velocity, last_input) ----------
     def air_velocity(self) -> np.ndarray:
@@ -273,42 +317,48 @@ class AirframePlant(StateView):
         k = self.n_axes
         x = self._x
         p, v = x[:, :k], x[:, k:]
-        # 1. shaper: jerk- and acceleration-limited setpoint
-        a_ref = _clip_h((v_ref - self.v_s) / self.tau_shape, self.amax_h, self.amax_z, k)
-        jerk = self.jerk_h
-        self.a_s = self.a_s + np.minimum(np.maximum(a_ref - self.a_s, -jerk), jerk)
-        self.v_s = self.v_s + self.a_s * h
-        # 2. PI velocity loop with the shaped acceleration as feed-forward
-        e = self.v_s - v
-        self.integ = np.minimum(np.maximum(self.integ + e * h, -self.ilim), self.ilim)
-        a_des = self.ff * self.a_s + self.kp * e + self.ki * self.integ
+        # 1. the autopilot's setpoint shaper
+        self.v_s, self.a_s = self._shaper.shape(np.asarray(v_ref, dtype=float), self.v_s, self.a_s)
+        # 2. its position and velocity loops (the model's, module docstring)
+        self.e = self.e + (self.v_s - v) * h
+        verr = self.v_s + self.pos_p * self.e - v
+        self.integ = np.minimum(np.maximum(self.integ + verr * h, -self.ilim), self.ilim)
+        dverr = self.a_s + self.pos_p * (self.v_s - v) - self.acc
+        a_des = self.ff * self.a_s + self.kp * verr + self.ki * self.integ + self.kd * dverr
         if a_ff is not None:
             a_des = a_des + np.nan_to_num(a_ff)
         if open_loop is not None and open_loop.any():
             a_des = np.where(open_loop, np.nan_to_num(a_ff), a_des)
             self.v_s = np.where(open_loop, v, self.v_s)
-            self.integ = np.where(open_loop, 0.0, self.integ)
+            for a in (self.a_s, self.e, self.integ):
+                a[...] = np.where(open_loop, 0.0, a)
         a_des = _clip_h(a_des, self.loop_h, self.loop_z, k)
-        # 3. attitude (tilt per horizontal axis) and thrust lags
-        tilt_des = np.arctan(a_des[:, :2] * (1.0 / GRAVITY_M_S2))
+        # 3. attitude (tilt per horizontal axis): the target's lag and rate limit, then the tilt's;
+        #    vertical: the thrust's two lags
+        g = self.att_gain
+        tilt_t = np.arctan(self.target[:, :2] * (1.0 / GRAVITY_M_S2))
         rate = self.tilt_rate_h
-        d = np.minimum(np.maximum((tilt_des - self.tilt) * self.att_gain[:2], -rate), rate)
-        self.tilt = np.minimum(np.maximum(self.tilt + d, -self.max_tilt), self.max_tilt)
+        d = np.minimum(np.maximum((np.arctan(a_des[:, :2] * (1.0 / GRAVITY_M_S2)) - tilt_t) * g[:2], -rate), rate)
+        tilt_t = np.minimum(np.maximum(tilt_t + d, -self.max_tilt), self.max_tilt)
+        self.tilt = self.tilt + (tilt_t - self.tilt) * self.lag2_gain[:2]
         thrust = GRAVITY_M_S2 * np.tan(self.tilt)
+        target = GRAVITY_M_S2 * np.tan(tilt_t)
         if k == 3:
-            tz = self.thrust[:, 2:] + (a_des[:, 2:] - self.thrust[:, 2:]) * self.att_gain[2:]
-            thrust = np.concatenate((thrust, tz), axis=1)
-        self.thrust = thrust
+            tz = self.target[:, 2:] + (a_des[:, 2:] - self.target[:, 2:]) * g[2:]
+            target = np.concatenate((target, tz), axis=1)
+            thrust = np.concatenate((thrust, self.thrust[:, 2:] + (tz - self.thrust[:, 2:]) * self.lag2_gain[2:]), axis=1)
+        self.target, self.thrust = target, thrust
         # 4. body in the air
         air = self.air[:, :k]
         v_air = v - air
-        speed = np.sqrt(np.sum(v_air * v_air, axis=1, keepdims=True))
+        speed = np.sqrt(np.sum(v_air[:, :2] * v_air[:, :2], axis=1, keepdims=True))
         acc = thrust - (self.drag_lin + self.drag_quad * speed) * v_air
         ext = self._windows.at(t)
         if ext is not None:
             acc = acc + ext
         x[:, :k] = p + v * h + 0.5 * acc * (h * h)
         x[:, k:] = v + acc * h
+        self.acc = acc
         self.air = self.wind.advance()
 
 
@@ -322,15 +372,6 @@ def _clip_h(a: np.ndarray, amax_h: float, amax_z: float, k: int) -> np.ndarray:
     if k == 3:
         out[:, 2] = np.minimum(np.maximum(out[:, 2], -amax_z), amax_z)
     return out
-
-
-# -- the presets ---------------------------------------------------------------------------------
-# The horizontal drag sets what a wind does: at 1/s... 0.3/s a 6 m/s wind pushes 1.8 ... 0.9 m/s^2,
-# which the velocity loop's integral must take over (ArduCopter SITL's 6 m/s side wind: 0.4-0.5 m
-# off a 1 m/s line).
-
-def _preset(name, autopilot, description, dead_time_s, horizontal, vertical, **kw) -> Airframe:
-    return Airframe(name, autopilot, description, dead_time_s, horizontal, vertical, **kw)
 
 
 AIRFRAMES: dict[str, Airframe] = {}
@@ -349,87 +390,75 @@ def airframe(name: str) -> Airframe:
         raise ValueError(f"unknown airframe {name!r}; choose one of {', '.join(AIRFRAMES)}") from None
 
 
-def _trim_thrust(airframe: Airframe, v_air: np.ndarray, k: int) -> np.ndarray:
-    """The thrust acceleration (B, k) that holds a steady air-relative velocity."""
-    lo = [airframe.horizontal] * 2 + [airframe.vertical]
-    lin = np.array([a.drag_lin_1_s for a in lo[:k]])
-    quad = np.array([a.drag_quad_1_m for a in lo[:k]])
-    speed = np.sqrt(np.sum(v_air * v_air, axis=1, keepdims=True))
-    return (lin + quad * speed) * v_air
-
-
 def trim(plant: AirframePlant, velocity) -> None:
     """Put every row in steady flight at ``velocity`` (k,) or (B, k) in the current wind: the
-    shaper at it, the integrator holding the drag, tilt and thrust to match."""
+    shaper at it, the integral (without one: the position target's error) holding the drag,
+    attitude and thrust to match."""
     k = plant.n_axes
     v = np.broadcast_to(np.asarray(velocity, dtype=float), (plant.B, k)).copy()
     plant._x[:, k:] = v
-    thrust = _trim_thrust(plant.airframe, v - plant.air[:, :k], k)
+    v_air = v - plant.air[:, :k]
+    speed = np.sqrt(np.sum(v_air[:, :2] * v_air[:, :2], axis=1, keepdims=True))
+    thrust = (plant.drag_lin + plant.drag_quad * speed) * v_air
     plant.rest()
     plant.v_s = v.copy()
-    plant.integ = thrust / np.maximum(plant.ki, 1e-12)
+    held = plant.ki > 0
+    plant.integ = np.where(held, thrust / np.maximum(plant.ki, 1e-12), 0.0)
+    plant.e = np.where(held, 0.0, thrust / np.maximum(plant.kp * plant.pos_p, 1e-12))
     plant.tilt = np.arctan(thrust[:, :2] / GRAVITY_M_S2)
-    plant.thrust = thrust
+    plant.target, plant.thrust = thrust.copy(), thrust.copy()
     plant._inputs.reset(plant.t, v)
+
+
+# -- the presets ---------------------------------------------------------------------------------
+
+def ardupilot(**changes) -> tuple[tuple[str, float], ...]:
+    """An ArduCopter parameter set: its defaults (the model's, :data:`ARDUPILOT_LIMITS`) with ``changes``."""
+    return _params({**ARDUCOPTER_PARAMS, **ARDUPILOT_LIMITS}, changes)
+
+
+def px4(**changes) -> tuple[tuple[str, float], ...]:
+    """A PX4 parameter set: its defaults (the model's, :data:`PX4_LIMITS`) with ``changes``."""
+    return _params({**PX4_PARAMS, **PX4_LIMITS}, changes)
+
+
+def _params(base: dict, changes: dict) -> tuple[tuple[str, float], ...]:
+    unknown = set(changes) - set(base)
+    if unknown:
+        raise ValueError(f"not a parameter of this family: {', '.join(sorted(unknown))}")
+    return tuple(sorted({**base, **{n: float(x) for n, x in changes.items()}}.items()))
 
 
 _register(Airframe(
     "arducopter", "ardupilot",
-    "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED, fitted "
-    "(tools/fit_airframe.py --replay) to what tools/step_response.py --wind 6,135 measured on it "
-    "and to six companion flights through its 6 m/s side step at 150 ms each way (ppd, daif+ and "
-    "variants), their setpoints replayed at the autopilot: RMS residual 0.037 m/s on the velocity "
-    "steps (SITL 1 m/s steps: 5 % at 0.22 s, 63 % at 0.72 s, 10-90 % in 0.93 s, no overshoot), "
-    "0.076 m/s on the wind step at zero velocity (SITL: 0.66-0.79 m/s peak ground speed 0.62 s "
-    "after the step) and 0.040 m on the flights' cross-track over the 3 s after the step. A slow "
-    "setpoint shaper (jerk 5 m/s^3, 2.5 m/s^2: PSC_JERK_XY, WPNAV_ACCEL) in front of a lightly "
-    "damped PI loop whose output only the 30 deg lean angle limits (AC_PosControl), so in the "
-    "wind it keeps authority beyond the drag's share: with the shaper's 2.5 m/s^2 as the loop's "
-    "limit too, the flights' replay was off by 0.60 m RMS.",
-    dead_time_s=0.093,
-    horizontal=AxisLoop(kp_1_s=1.1645, ki_1_s2=3.3681, tau_att_s=0.0569, tau_shape_s=0.3618, max_accel_m_s2=2.5,
-                        max_jerk_m_s3=5.0, drag_lin_1_s=0.2117, drag_quad_1_m=0.0216, ff=0.9605,
-                        max_loop_accel_m_s2=GRAVITY_M_S2 * math.tan(math.radians(30.0))),
-    vertical=AxisLoop(kp_1_s=0.809, ki_1_s2=2.516, tau_att_s=0.115, tau_shape_s=0.326, max_accel_m_s2=2.5,
-                      max_jerk_m_s3=5.0, drag_lin_1_s=0.1),
-    max_tilt_rad=math.radians(30.0), max_tilt_rate_rad_s=math.radians(90.0)))
+    "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED: its default parameters "
+    "(FITTED).",
+    ardupilot(),
+    Body(dead_time_s=0.041, drag_lin_1_s=0.384, drag_quad_1_m=0.0, drag_z_1_s=0.1, attitude_lag_s=0.081,
+         thrust_lag_s=0.0, max_tilt_rate_rad_s=math.radians(90.0))))
 
 _register(Airframe(
     "px4-sih", "px4",
-    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD, fitted (tools/fit_airframe.py) to what "
-    "tools/step_response.py --wind 6,135 measured on it: loop gains, attitude lag and drag to its "
-    "response to a 6 m/s wind step at zero velocity (RMS residual 0.054 m/s over the 8 s up to an "
-    "estimate jump; SITL: 2.07 m/s peak ground speed at 0.97 s, still drifting 0.5 m/s after 8 s), "
-    "which land on PX4's default gains (MPC_XY_VEL_P_ACC 1.8, MPC_XY_VEL_I_ACC 0.4) and SIH's drag "
-    "(SIH_KDV 1 on 1 kg); then dead time, shaper and feed-forward to its velocity steps (0.22 "
-    "m/s: SIH's velocity estimate is noisy; SITL 1 m/s steps reach 63 % at ~0.75 s, first settle "
-    "5-15 % short and creep up for seconds); the vertical loop to its down steps (0.061 m/s; 63 % "
-    "at ~0.22-0.26 s). Tilt up to MPC_TILTMAX_AIR 45 deg.",
-    dead_time_s=0.05,
-    horizontal=AxisLoop(kp_1_s=1.717, ki_1_s2=0.409, tau_att_s=0.068, tau_shape_s=0.184, max_accel_m_s2=9.0,
-                        max_jerk_m_s3=8.0, drag_lin_1_s=1.057, drag_quad_1_m=0.0015, ff=0.756),
-    vertical=AxisLoop(kp_1_s=2.57, ki_1_s2=2.82, tau_att_s=0.01, tau_shape_s=0.171, max_accel_m_s2=4.0,
-                      max_jerk_m_s3=60.0, drag_lin_1_s=0.38),
-    max_tilt_rad=math.radians(45.0), max_tilt_rate_rad_s=math.radians(220.0)))
+    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD (FITTED).",
+    px4(),
+    Body(dead_time_s=0.05, drag_lin_1_s=1.057, drag_quad_1_m=0.0015, drag_z_1_s=0.38, attitude_lag_s=0.0,
+         thrust_lag_s=0.0, max_tilt_rate_rad_s=math.radians(220.0))))
 
 _register(Airframe(
     "heavy-lift", "ardupilot",
-    "Synthetic: a sluggish heavy-lift octocopter: long dead time, soft attitude loop, low "
-    "acceleration and jerk limits, large drag area, slow thrust response.",
-    dead_time_s=0.12,
-    horizontal=AxisLoop(kp_1_s=1.0, ki_1_s2=0.3, tau_att_s=0.3, tau_shape_s=0.5, max_accel_m_s2=2.0,
-                        max_jerk_m_s3=2.0, drag_lin_1_s=0.2, drag_quad_1_m=0.015),
-    vertical=AxisLoop(kp_1_s=1.5, ki_1_s2=0.5, tau_att_s=0.4, tau_shape_s=0.6, max_accel_m_s2=1.2,
-                      max_jerk_m_s3=2.0, drag_lin_1_s=0.2),
-    max_tilt_rad=math.radians(20.0), max_tilt_rate_rad_s=math.radians(30.0)))
+    "Synthetic: a sluggish heavy-lift octocopter on ArduCopter: long dead time, soft attitude "
+    "(ATC_INPUT_TC 0.3 s), low acceleration and jerk limits, large drag area, slow thrust response.",
+    ardupilot(PSC_JERK_XY=2.0, WPNAV_ACCEL=200.0, PSC_POSXY_P=0.8, PSC_VELXY_P=1.2, PSC_VELXY_I=0.5,
+              PSC_VELXY_D=0.2, ANGLE_MAX=2000.0, ATC_INPUT_TC=0.3, PSC_POSZ_P=1.0, PSC_VELZ_P=3.0,
+              PSC_JERK_Z=2.0, PILOT_ACCEL_Z=120.0),
+    Body(dead_time_s=0.12, drag_lin_1_s=0.2, drag_quad_1_m=0.015, drag_z_1_s=0.2, attitude_lag_s=0.05,
+         thrust_lag_s=0.25, max_tilt_rate_rad_s=math.radians(45.0))))
 
 _register(Airframe(
     "racer", "px4",
-    "Synthetic: a twitchy 5-inch racer on a stiff, underdamped velocity loop: short dead time, "
-    "~25 % overshoot, high acceleration and jerk limits, fast tilt, little drag.",
-    dead_time_s=0.02,
-    horizontal=AxisLoop(kp_1_s=6.0, ki_1_s2=6.0, tau_att_s=0.08, tau_shape_s=0.03, max_accel_m_s2=12.0,
-                        max_jerk_m_s3=150.0, drag_lin_1_s=0.15, drag_quad_1_m=0.01),
-    vertical=AxisLoop(kp_1_s=8.0, ki_1_s2=4.0, tau_att_s=0.04, tau_shape_s=0.03, max_accel_m_s2=10.0,
-                      max_jerk_m_s3=150.0, drag_lin_1_s=0.05),
-    max_tilt_rad=math.radians(60.0), max_tilt_rate_rad_s=math.radians(600.0)))
+    "Synthetic: a twitchy 5-inch racer on PX4 with a stiff, underdamped velocity loop: short dead "
+    "time, overshoot, high tilt and tilt rate, little drag.",
+    px4(MPC_XY_VEL_P_ACC=6.0, MPC_XY_VEL_I_ACC=6.0, MPC_XY_VEL_D_ACC=0.05, MPC_ACC_HOR_MAX=12.0,
+        MPC_TILTMAX_AIR=60.0, MPC_Z_VEL_P_ACC=8.0, MPC_Z_VEL_I_ACC=4.0, MPC_ACC_UP_MAX=10.0),
+    Body(dead_time_s=0.02, drag_lin_1_s=0.15, drag_quad_1_m=0.01, drag_z_1_s=0.05, attitude_lag_s=0.01,
+         thrust_lag_s=0.0, max_tilt_rate_rad_s=math.radians(600.0))))

@@ -49,12 +49,18 @@ def test_acceleration_jerk_and_tilt_rate_limits_hold_on_a_large_step(name):
         a_s.append(pl.a_s[0].copy())
         thrust.append(pl.thrust[0].copy())
     tilt, a_s, thrust = map(np.array, (tilt, a_s, thrust))
-    # the loop's output within its limit (and the lean angle's), the shaper within its own
-    amax = min(af.horizontal.loop_accel_m_s2, GRAVITY_M_S2 * math.tan(af.max_tilt_rad))
+    # the loop's output within the lean angle's limit, the shaper (ArduCopter's) within its own
+    amax = af.loop_accel_m_s2
+    assert amax == pytest.approx(GRAVITY_M_S2 * math.tan(af.max_tilt_rad))
     assert np.max(np.hypot(thrust[:, 0], thrust[:, 1])) <= amax * (1 + 1e-9)
-    assert np.max(np.abs(thrust[:, 2])) <= af.vertical.loop_accel_m_s2 * (1 + 1e-9)
-    assert np.max(np.hypot(a_s[:, 0], a_s[:, 1])) <= af.horizontal.max_accel_m_s2 * (1 + 1e-9)
-    assert np.max(np.abs(np.diff(a_s[:, :2], axis=0))) / pl.h <= af.horizontal.max_jerk_m_s3 * (1 + 1e-9)
+    assert np.max(np.abs(thrust[:, 2])) <= af.loops.vertical.accel_max_m_s2 * (1 + 1e-9)
+    h = af.loops.horizontal
+    if h.shaped:
+        assert np.max(np.hypot(a_s[:, 0], a_s[:, 1])) <= h.accel_max_m_s2 * (1 + 1e-9)
+        assert np.max(np.abs(np.diff(a_s[:, :2], axis=0))) / pl.h <= h.jerk_max_m_s3 * (1 + 1e-9)
+        assert np.max(np.hypot(a_s[:, 0], a_s[:, 1])) > 0.9 * h.accel_max_m_s2
+    else:   # PX4 OFFBOARD: the setpoint reaches the loop unshaped
+        assert np.all(a_s == 0.0)
     assert np.max(np.abs(np.diff(tilt, axis=0))) / pl.h <= af.max_tilt_rate_rad_s * (1 + 1e-9)
     # the limits bite: the large step reaches them
     assert np.max(np.hypot(thrust[:, 0], thrust[:, 1])) > 0.9 * amax
@@ -62,15 +68,13 @@ def test_acceleration_jerk_and_tilt_rate_limits_hold_on_a_large_step(name):
 
 def test_arducopter_holds_a_wind_whose_drag_is_beyond_its_shapers_limit():
     """ArduCopter limits its setpoint shaper to WPNAV_ACCEL (2.5 m/s^2) but its loop's output only
-    to the lean angle: hovering in a 9 m/s wind (drag ~3.6 m/s^2) it stops, within drag / ki of
-    where it was (the preset's integral is its position error); with the shaper's limit on the
-    loop too (the preset before it was checked against real flights) it is blown away."""
-    from dataclasses import replace
-
+    to the lean angle: hovering in a 9 m/s wind (drag ~3.4 m/s^2) it stops where it was (its
+    position target); with a lean angle whose acceleration is the shaper's limit it is blown away."""
     af = AIRFRAMES["arducopter"]
-    h = af.horizontal
-    assert h.max_accel_m_s2 < h.drag_lin_1_s * 9.0 + h.drag_quad_1_m * 81.0 < h.loop_accel_m_s2
-    capped = replace(af, horizontal=replace(h, max_loop_accel_m_s2=None))
+    b, shaper = af.body, af.loops.horizontal.accel_max_m_s2
+    assert shaper < b.drag_lin_1_s * 9.0 + b.drag_quad_1_m * 81.0 < af.loop_accel_m_s2
+    capped = af.with_params(ANGLE_MAX=100.0 * math.degrees(math.atan(shaper / GRAVITY_M_S2)))
+    assert capped.loop_accel_m_s2 == pytest.approx(shaper)
     drift = {}
     for name, a in (("loop", af), ("capped", capped)):
         pl = AirframePlant(a, 2, wind=Wind(steps=(WindStep(0.5, wind_from(9.0, 90.0)),)))
@@ -78,15 +82,14 @@ def test_arducopter_holds_a_wind_whose_drag_is_beyond_its_shapers_limit():
         for _ in range(int(12.0 / pl.h)):
             pl.step(pl.h)
         drift[name] = (abs(float(pl.position[1])), abs(float(pl.velocity[1])))
-    offset = (h.drag_lin_1_s * 9.0 + h.drag_quad_1_m * 81.0) / h.ki_1_s2
-    assert drift["loop"][0] < 1.1 * offset and drift["loop"][1] < 0.05    # stopped
+    assert drift["loop"][0] < 0.05 and drift["loop"][1] < 0.05    # stopped, back on its target
     assert drift["capped"][0] > 5.0 and drift["capped"][1] > 0.5    # still being blown west
 
 
 def test_wind_acts_through_drag_held_within_authority_terminal_velocity_beyond():
     af = AIRFRAMES["heavy-lift"]
-    lin, quad = af.horizontal.drag_lin_1_s, af.horizontal.drag_quad_1_m
-    amax = af.horizontal.max_accel_m_s2
+    lin, quad = af.body.drag_lin_1_s, af.body.drag_quad_1_m
+    amax = af.loop_accel_m_s2
     # within authority: the integral holds the vehicle still in a 4 m/s wind
     pl = AirframePlant(af, 2, wind=Wind(steady=wind_from(4.0, 180.0)))   # from the south: blows north
     for _ in range(int(40 / pl.h)):

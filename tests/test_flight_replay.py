@@ -6,7 +6,6 @@ the same track, and into another preset a different one."""
 import importlib.util
 import os
 import sys
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -76,7 +75,8 @@ def test_replay_into_the_preset_that_flew_gives_its_track(flight):
 
 def test_replay_into_another_loop_differs(flight):
     af = AIRFRAMES["arducopter"]
-    capped = replace(af, horizontal=replace(af.horizontal, max_loop_accel_m_s2=None))
+    # its loop's output limited to the shaper's acceleration (a 14 deg lean angle)
+    capped = af.with_params(ANGLE_MAX=100.0 * np.degrees(np.arctan(af.loops.horizontal.accel_max_m_s2 / 9.80665)))
     _, real, sim = flight_replay.replay(flight, capped, 6.0, 135.0)
     assert np.sqrt(np.mean((real - sim) ** 2)) > 0.05
 

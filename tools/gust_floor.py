@@ -70,14 +70,16 @@ def shaper_reach(t: np.ndarray, t_first: float, jerk_m_s3: float) -> np.ndarray:
 
 def floors(wind_m_s: float, delays_s: list[float]) -> list[dict]:
     """Per preset and delay: ``floor_m``, the deviation when the first correction can act, and
-    ``shaped_floor_m``, the same bound counting the preset's setpoint shaper (its jerk limit J:
-    max_t deviation(t) - J (t - t_first)^3 / 6, as :func:`shaped_floor` for a real flight)."""
+    ``shaped_floor_m``, the same bound counting how fast the preset can answer (J, its setpoint
+    shaper's jerk limit or, without a shaper (PX4) or if lower, its tilt rate's:
+    :meth:`Airframe.correction_jerk_m_s3`; max_t deviation(t) - J (t - t_first)^3 / 6, as
+    :func:`shaped_floor` for a real flight)."""
     rows = []
     for name, af in AIRFRAMES.items():
         worst = max(delays_s)
         dev = held_setpoint_deviation(name, wind_m_s, 2 * worst + af.dead_time_s + 4.0)
         t = np.arange(len(dev)) * H_MAX_S
-        jerk = af.horizontal.max_jerk_m_s3
+        jerk = af.correction_jerk_m_s3()
         for d in delays_s:
             t_first = 2 * d + af.dead_time_s
             reach = shaper_reach(t, t_first, jerk)

@@ -131,7 +131,7 @@ class AutopilotParams:
 # not parameters: the values the `arducopter` emulator preset was fitted to on real SITL flights.
 ARDUCOPTER_PARAMS = {"PSC_POSXY_P": 1.0, "PSC_VELXY_P": 2.0, "PSC_VELXY_I": 1.0, "PSC_VELXY_D": 0.5,
                      "PSC_JERK_XY": 5.0, "WPNAV_ACCEL": 250.0, "PSC_POSZ_P": 1.0, "PSC_VELZ_P": 5.0,
-                     "PSC_JERK_Z": 5.0, "PILOT_ACCEL_Z": 250.0}
+                     "PSC_JERK_Z": 5.0, "PILOT_ACCEL_Z": 250.0, "ATC_INPUT_TC": 0.15}
 # PX4's defaults (mc_pos_control): MPC_XY_VEL_P_ACC 1.8, I 0.4, D 0.2, MPC_Z_VEL_P_ACC 4, I 2,
 # D 0, MPC_ACC_HOR_MAX 5 m/s^2, MPC_ACC_UP_MAX 4.
 PX4_PARAMS = {"MPC_XY_VEL_P_ACC": 1.8, "MPC_XY_VEL_I_ACC": 0.4, "MPC_XY_VEL_D_ACC": 0.2,
@@ -152,8 +152,10 @@ def autopilot_params(autopilot: str, values: dict | None = None) -> AutopilotPar
         if name in v and value is not None and math.isfinite(float(value)):
             v[name] = float(value)
     if autopilot == "ardupilot":
+        # the attitude's lag: its input shaping's time constant as read, else the built-in 0.12 s
+        tau_att = v["ATC_INPUT_TC"] if _read(values, "ATC_INPUT_TC") and v["ATC_INPUT_TC"] > 0 else 0.12
         h = AxisLoopParams(vel_p_1_s=v["PSC_VELXY_P"], vel_i_1_s2=v["PSC_VELXY_I"], vel_d=v["PSC_VELXY_D"],
-                           pos_p_1_s=v["PSC_POSXY_P"], tau_att_s=0.12, drag_1_s=0.21,
+                           pos_p_1_s=v["PSC_POSXY_P"], tau_att_s=tau_att, drag_1_s=0.21,
                            jerk_max_m_s3=v["PSC_JERK_XY"], accel_max_m_s2=v["WPNAV_ACCEL"] / 100.0)
         z = AxisLoopParams(vel_p_1_s=v["PSC_VELZ_P"], vel_i_1_s2=0.0, pos_p_1_s=v["PSC_POSZ_P"],
                            tau_att_s=0.12, drag_1_s=0.1, jerk_max_m_s3=v["PSC_JERK_Z"],
@@ -168,6 +170,11 @@ def autopilot_params(autopilot: str, values: dict | None = None) -> AutopilotPar
                        accel_max_m_s2=v["MPC_ACC_UP_MAX"])
     return AutopilotParams("px4", h, z, dead_time_s=0.05, loop_rate_hz=250.0,
                            source=tuple(sorted(v.items())))
+
+
+def _read(values: dict | None, name: str) -> bool:
+    value = (values or {}).get(name)
+    return value is not None and math.isfinite(float(value))
 
 
 def _sqrt_controller(err: np.ndarray, p: float, lim: float, h: float) -> np.ndarray:

@@ -320,7 +320,7 @@ class Emulator:
         if config.airframe is not None:  # the preset's dead time and acceleration limit
             af = airframe_by_name(config.airframe)
             params = [dataclasses.replace(p, dead_time_s=af.dead_time_s,
-                                          max_accel_m_s2=af.horizontal.max_accel_m_s2)
+                                          max_accel_m_s2=af.loops.horizontal.accel_max_m_s2)
                       for p in params]
         self.params = params[0]
         self.batch = VehicleBatch(params, config.plant, process_noise=config.process_noise,
