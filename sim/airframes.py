@@ -236,15 +236,16 @@ class AirframePlant(StateView):
         B, k = self.B, self.n_axes
         if rows is not None:
             self.v_s[rows] = self._x[rows, k:]
-            for a in (self.a_s, self.e, self.integ, self.target, self.tilt, self.thrust, self.acc):
+            for a in (self.a_s, self.e, self.integ, self.tilt_t, self.tilt, self.thrust_t, self.thrust, self.acc):
                 a[rows] = 0.0
             return
         self.v_s = self._x[:, k:].copy()
         self.a_s = np.zeros((B, k))
         self.e = np.zeros((B, k))        # the position target minus the position
         self.integ = np.zeros((B, k))
-        self.target = np.zeros((B, k))   # the attitude target's acceleration (tan) / the thrust target
+        self.tilt_t = np.zeros((B, 2))   # the attitude target (tilt per horizontal axis)
         self.tilt = np.zeros((B, 2))
+        self.thrust_t = np.zeros((B, k - 2))   # the vertical thrust's target (above hover)
         self.thrust = np.zeros((B, k))   # the acceleration the rotors give (vertical: above hover)
         self.acc = np.zeros((B, k))      # the body's acceleration (the D term's v')
 
@@ -336,22 +337,20 @@ class AirframePlant(StateView):
         # 3. attitude (tilt per horizontal axis): the target's lag and rate limit, then the tilt's;
         #    vertical: the thrust's two lags
         g = self.att_gain
-        tilt_t = np.arctan(self.target[:, :2] * (1.0 / GRAVITY_M_S2))
         rate = self.tilt_rate_h
+        tilt_t = self.tilt_t
         d = np.minimum(np.maximum((np.arctan(a_des[:, :2] * (1.0 / GRAVITY_M_S2)) - tilt_t) * g[:2], -rate), rate)
-        tilt_t = np.minimum(np.maximum(tilt_t + d, -self.max_tilt), self.max_tilt)
+        self.tilt_t = tilt_t = np.minimum(np.maximum(tilt_t + d, -self.max_tilt), self.max_tilt)
         self.tilt = self.tilt + (tilt_t - self.tilt) * self.lag2_gain[:2]
         thrust = GRAVITY_M_S2 * np.tan(self.tilt)
-        target = GRAVITY_M_S2 * np.tan(tilt_t)
         if k == 3:
-            tz = self.target[:, 2:] + (a_des[:, 2:] - self.target[:, 2:]) * g[2:]
-            target = np.concatenate((target, tz), axis=1)
-            thrust = np.concatenate((thrust, self.thrust[:, 2:] + (tz - self.thrust[:, 2:]) * self.lag2_gain[2:]), axis=1)
-        self.target, self.thrust = target, thrust
+            self.thrust_t = self.thrust_t + (a_des[:, 2:] - self.thrust_t) * g[2:]
+            thrust = np.concatenate((thrust, self.thrust[:, 2:] + (self.thrust_t - self.thrust[:, 2:]) * self.lag2_gain[2:]), axis=1)
+        self.thrust = thrust
         # 4. body in the air
         air = self.air[:, :k]
         v_air = v - air
-        speed = np.sqrt(np.sum(v_air[:, :2] * v_air[:, :2], axis=1, keepdims=True))
+        speed = np.sqrt(v_air[:, :1] * v_air[:, :1] + v_air[:, 1:2] * v_air[:, 1:2])
         acc = thrust - (self.drag_lin + self.drag_quad * speed) * v_air
         ext = self._windows.at(t)
         if ext is not None:
@@ -406,7 +405,7 @@ def trim(plant: AirframePlant, velocity) -> None:
     plant.integ = np.where(held, thrust / np.maximum(plant.ki, 1e-12), 0.0)
     plant.e = np.where(held, 0.0, thrust / np.maximum(plant.kp * plant.pos_p, 1e-12))
     plant.tilt = np.arctan(thrust[:, :2] / GRAVITY_M_S2)
-    plant.target, plant.thrust = thrust.copy(), thrust.copy()
+    plant.tilt_t, plant.thrust_t, plant.thrust = plant.tilt.copy(), thrust[:, 2:].copy(), thrust
     plant._inputs.reset(plant.t, v)
 
 
@@ -431,15 +430,35 @@ def _params(base: dict, changes: dict) -> tuple[tuple[str, float], ...]:
 
 _register(Airframe(
     "arducopter", "ardupilot",
-    "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED: its default parameters "
-    "(FITTED).",
+    "ArduCopter 4.7-dev SITL (--model +, default copter params) in GUIDED: ArduCopter's default "
+    "parameters (PSC_POSXY_P 1, PSC_VELXY_P/I/D 2/1/0.5, IMAX 10 m/s^2, PSC_JERK_XY 5 m/s^3, "
+    "WPNAV_ACCEL 2.5 m/s^2, ANGLE_MAX 30 deg, ATC_INPUT_TC 0.15 s) and a body fitted by least squares "
+    "to ten companion flights on it (/work/flights/g150b: daif+, daif, ppd, smith and a held "
+    "setpoint, two each, 150 ms each way, a 6 m/s step from 90 deg across the 45 deg line), their "
+    "setpoints replayed at the autopilot (tools/flight_replay.py): dead time 0.041 s, linear drag "
+    "0.384 1/s (no quadratic term found), the tilt 0.081 s behind the attitude target. RMS "
+    "cross-track residual over the 3 s after the step 0.0098 m (0.005-0.014 m per flight; the "
+    "preset fitted before in its own structure: 0.045 m); flights not used in the fit (50 and 300 "
+    "ms each way) 0.005-0.016 m. Its 1 m/s step: 5 % at 0.30 s, 63 % at 0.78 s, 10-90 % in 0.88 s, "
+    "2.5 % overshoot (SITL: 0.22 s, 0.72 s, 0.93 s, 0.3 %); a 6 m/s wind step at zero velocity "
+    "peaks at 0.62 m/s 0.63 s after it (SITL: 0.66-0.79 m/s at 0.62 s). The vertical loop (PSC_POSZ_P "
+    "1, PSC_VELZ_P 5, no integral: ArduCopter's thrust loop is the lag) does not overshoot (SITL: "
+    "8.65 %).",
     ardupilot(),
     Body(dead_time_s=0.041, drag_lin_1_s=0.384, drag_quad_1_m=0.0, drag_z_1_s=0.1, attitude_lag_s=0.081,
-         thrust_lag_s=0.0, max_tilt_rate_rad_s=math.radians(90.0))))
+         thrust_lag_s=0.05, max_tilt_rate_rad_s=math.radians(90.0))))
 
 _register(Airframe(
     "px4-sih", "px4",
-    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD (FITTED).",
+    "PX4 SIH quadrotor (airframe 10040) in OFFBOARD: PX4's default parameters (MPC_XY_VEL_P/I/D_ACC "
+    "1.8/0.4/0.2, no setpoint shaping in OFFBOARD, MPC_TILTMAX_AIR 45 deg; vertical MPC_Z_VEL_P/I_ACC "
+    "4/2) on SIH's body (SIH_KDV 1 on 1 kg: drag 1.057 1/s, as fitted before to its response to a "
+    "6 m/s wind step at zero velocity, tools/step_response.py --wind 6,135), dead time 0.05 s. "
+    "Against the preset fitted before in its own structure (which matched SITL's wind step to 0.054 "
+    "m/s and its noisy velocity steps to 0.22 m/s): RMS 0.037 m/s over a 1 m/s step's 15 s, 0.058 "
+    "m/s over the wind step's 8 s (peak 1.99 m/s at 1.2 s; SITL: 2.07 m/s at 0.97 s). Without a "
+    "feed-forward its step rises slower at first (63 % at 1.05 s; SITL ~0.75 s, the earlier preset "
+    "0.64 s) and then creeps up on the integral as SITL's does (0.77 m/s at 3 s).",
     px4(),
     Body(dead_time_s=0.05, drag_lin_1_s=1.057, drag_quad_1_m=0.0015, drag_z_1_s=0.38, attitude_lag_s=0.0,
          thrust_lag_s=0.0, max_tilt_rate_rad_s=math.radians(220.0))))
@@ -458,7 +477,7 @@ _register(Airframe(
     "racer", "px4",
     "Synthetic: a twitchy 5-inch racer on PX4 with a stiff, underdamped velocity loop: short dead "
     "time, overshoot, high tilt and tilt rate, little drag.",
-    px4(MPC_XY_VEL_P_ACC=6.0, MPC_XY_VEL_I_ACC=6.0, MPC_XY_VEL_D_ACC=0.05, MPC_ACC_HOR_MAX=12.0,
+    px4(MPC_XY_VEL_P_ACC=8.0, MPC_XY_VEL_I_ACC=3.0, MPC_XY_VEL_D_ACC=0.0, MPC_ACC_HOR_MAX=12.0,
         MPC_TILTMAX_AIR=60.0, MPC_Z_VEL_P_ACC=8.0, MPC_Z_VEL_I_ACC=4.0, MPC_ACC_UP_MAX=10.0),
-    Body(dead_time_s=0.02, drag_lin_1_s=0.15, drag_quad_1_m=0.01, drag_z_1_s=0.05, attitude_lag_s=0.01,
+    Body(dead_time_s=0.02, drag_lin_1_s=0.15, drag_quad_1_m=0.01, drag_z_1_s=0.05, attitude_lag_s=0.02,
          thrust_lag_s=0.0, max_tilt_rate_rad_s=math.radians(600.0))))

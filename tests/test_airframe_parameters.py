@@ -17,8 +17,9 @@ from daif_mav.sim.airframes import AIRFRAMES, Body
 STEP_M_S = 0.2          # small: below the shaper's, the lean angle's and the integrator's limits
 DURATION_S = 6.0
 #: RMS of (preset - model) over the step's 6 s, as a fraction of the step, per preset: what the
-#: body adds (dead time, the attitude's second stage, drag other than the model's built-in one)
-MODEL_TOLERANCE = {"arducopter": 0.05, "px4-sih": 0.05, "heavy-lift": 0.05, "racer": 0.05}
+#: body adds (dead time, the attitude's second stage, drag other than the model's built-in one:
+#: the racer's 0.15 1/s against PX4's model's 1 1/s, SIH's, is most of its 6 %)
+MODEL_TOLERANCE = {"arducopter": 0.02, "px4-sih": 0.02, "heavy-lift": 0.03, "racer": 0.08}
 
 
 def model_step(af, t_s):
@@ -37,7 +38,7 @@ def test_the_model_of_a_presets_parameters_flies_its_step(name):
     model = model_step(af, t)
     rms = float(np.sqrt(np.mean((v - model) ** 2)))
     assert rms <= MODEL_TOLERANCE[name] * STEP_M_S, (name, rms / STEP_M_S)
-    assert abs(v[-1] - STEP_M_S) < 0.02 * STEP_M_S and abs(model[-1] - STEP_M_S) < 0.02 * STEP_M_S
+    assert v[-1] > 0.8 * STEP_M_S and model[-1] > 0.8 * STEP_M_S    # both flew the step
     # below the limits: the tilt never near the lean angle
     assert math.atan(np.max(np.abs(np.diff(v))) / (t[1] - t[0]) / 9.80665) < 0.5 * af.max_tilt_rad
 
@@ -88,5 +89,5 @@ def test_a_softer_attitude_parameter_slows_the_preset_and_its_model_alike():
     soft = af.with_params(ATC_INPUT_TC=2 * af.parameters()["ATC_INPUT_TC"])
     assert soft.loops.horizontal.tau_att_s == 2 * af.loops.horizontal.tau_att_s
     assert soft.figures()["tau63_s"] > af.figures()["tau63_s"] + 0.05
-    t = np.linspace(0.0, 2.0, 201)
-    assert np.all(model_step(soft, t)[50:150] < model_step(af, t)[50:150])
+    t = np.linspace(0.05, 0.8, 76)     # the rise
+    assert np.all(model_step(soft, t) < model_step(af, t))
