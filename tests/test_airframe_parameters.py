@@ -89,5 +89,6 @@ def test_a_softer_attitude_parameter_slows_the_preset_and_its_model_alike():
     soft = af.with_params(ATC_INPUT_TC=2 * af.parameters()["ATC_INPUT_TC"])
     assert soft.loops.horizontal.tau_att_s == 2 * af.loops.horizontal.tau_att_s
     assert soft.figures()["tau63_s"] > af.figures()["tau63_s"] + 0.05
-    t = np.linspace(0.05, 0.8, 76)     # the rise
-    assert np.all(model_step(soft, t) < model_step(af, t))
+    t = np.linspace(0.0, 0.8, 81)
+    rise = t >= 0.15                    # after the dead time
+    assert np.all(model_step(soft, t)[rise] < model_step(af, t)[rise])
