@@ -23,6 +23,15 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from daif_mav.companion import CompanionConfig
+from daif_mav.companion.config import CONTROLLER_NAMES
+from daif_mav.demo import GUST
+from daif_mav.errors import UsageError
+from daif_mav.link import lockstep
+from daif_mav.link.linkmodel import LinkParams
+from daif_mav.sim.emulator.emulator import EmulatorConfig
+from daif_mav.sitl import fly_sitl
+
 DEFAULT_CONTROLLERS = ("daif", "aifc", "pi", "smith")
 DEFAULT_LATENCIES = (0.05, 0.1, 0.2, 0.3, 0.5)
 DEFAULT_SEEDS = 10
@@ -44,12 +53,6 @@ def fly(run: Run) -> dict:
     """One whole companion flight in lockstep; its row (an error is a row too, never raised)."""
     import asyncio
 
-    from daif_mav.companion import CompanionConfig
-    from daif_mav.demo import GUST
-    from daif_mav.link import lockstep
-    from daif_mav.link.linkmodel import LinkParams
-    from daif_mav.sim.emulator.emulator import EmulatorConfig
-    from daif_mav.sitl import fly_sitl
 
     row = {"controller": run.controller, "latency_s": run.latency_s, "seed": run.seed}
 
@@ -138,14 +141,12 @@ def _seeds(text: str | None) -> tuple:
 
 def grid(args) -> tuple[list[Run], tuple, tuple]:
     """The runs of ``args`` (bad values: ``ValueError``, one line)."""
-    from daif_mav.core import CONTROLLERS
-
     for name in BATCH_ONLY:
         if getattr(args, name, None) not in (None, False):
             raise ValueError(f"--{name.replace('_', '-')} is for the batched sweep, not with --companion")
     if getattr(args, "infer_delay", False):
         raise ValueError("--infer-delay is for the batched sweep, not with --companion")
-    names = list(CONTROLLERS) + ["onboard"]
+    names = CONTROLLER_NAMES
     controllers = (tuple(c.strip() for c in args.controllers.split(",") if c.strip())
                    if args.controllers else DEFAULT_CONTROLLERS)
     bad = [c for c in controllers if c not in names]
@@ -161,8 +162,6 @@ def grid(args) -> tuple[list[Run], tuple, tuple]:
 
 
 def run(args) -> int:
-    from daif_mav.cli import UsageError
-
     try:
         runs, controllers, latencies = grid(args)
         workers = args.workers if args.workers is not None else (os.cpu_count() or 1)

@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 
 from daif_mav.companion import CompanionConfig, ConfigError, FleetSpec
-from daif_mav.companion.fleet import (RELEASE_AFTER_S, SeparationWatch, close_pairs, expand_connection, fleet_document,
+from daif_mav.companion.fleet import (RELEASE_AFTER_S, SeparationWatch, close_pairs, fleet_document,
                                       fleet_status_line, home_from_global, ne_of, vehicle_documents)
-from daif_mav.companion.daemon import Vehicle
+from daif_mav.companion.vehicle import Vehicle
+from daif_mav.core.geodesy import WGS84_A
+from daif_mav.link import expand_connection
 from daif_mav.sitl import fault_isolation, fleet_emulators, fly_emulated
 from daif_mav.link import lockstep
 
@@ -35,7 +37,7 @@ def test_streams_are_set_though_the_autopilots_stream_unasked():
     """PX4 streams position, ATTITUDE (100 Hz) and HEARTBEAT (1 Hz) before anyone asks, so a
     fleet companion often has a position before its sequence starts: it still sets the rates it
     flies on (HEARTBEAT at 10 Hz, ATTITUDE off), read back from each autopilot's stream table."""
-    from daif_mav.companion.daemon import FLEET_HEARTBEAT_HZ
+    from daif_mav.companion.commands import FLEET_HEARTBEAT_HZ
     from daif_mav.link import mavlink as mav
 
     f = _fly(3, "shared", duration_s=2.0)
@@ -184,7 +186,7 @@ def test_separation_watch_common_frame_warns_and_holds_the_higher_id():
     watch = SeparationWatch(5.0, True, lambda text, *a: said.append(text))
     # 2 and 3: 10 m apart locally, but 3's home is 8 m west of 2's: 2 m apart in the common frame
     h2 = (47.0, 8.0)
-    h3 = (47.0, 8.0 - np.degrees(8.0 / (6_371_000.0 * np.cos(np.radians(47.0)))))
+    h3 = (47.0, 8.0 - np.degrees(8.0 / (WGS84_A * np.cos(np.radians(47.0)))))
     vs = {1: _fake(1, [100, 100, -5]), 2: _fake(2, [0, 0, -5], home=h2), 3: _fake(3, [0, 10, -5], home=h3)}
     watch.check(vs, now_s=0.0)
     assert watch.active == {(2, 3)} and watch.warnings == 1
@@ -260,7 +262,7 @@ def test_fleet_status_line_fits_80_columns_and_document_shape():
         v.metrics.cross.append(0.1234)
         v.metrics.received = 123456
         v.metrics.window_latency_max_ms = 123.4
-    vs[7]._failsafe = True
+    vs[7].supervisor.failsafe = True
     vs[9].phase = "done"
     line = fleet_status_line(vs)
     assert len(line) < 80 and "fleet 100:" in line and "1 fs" in line and "1 off" in line, line
@@ -306,9 +308,9 @@ def test_a_vehicle_class_flies_something_else():
     made = []
 
     class Marked(Vehicle):
-        def _make_flight(self, profile):
+        def make_flight(self, profile):
             made.append(self.target_sysid)
-            return super()._make_flight(profile)
+            return super().make_flight(profile)
 
     from daif_mav.companion import Companion
     cfg = CompanionConfig(fleet=True, arm=True, duration=3.0, quiet=True, settle=1.0).validate()

@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from daif_mav.link import parse_connection, timebase
+from daif_mav.core.geodesy import WGS84_A, flat_ne, flat_offset
+from daif_mav.link import timebase
 
 from .config import CompanionConfig, ConfigError, build_path, parse_offset
 from .flight import DONE, TAKEN_OVER, TRACKING
@@ -40,30 +41,6 @@ from .flight import DONE, TAKEN_OVER, TRACKING
 VEHICLE_KEYS = ("path", "altitude", "speed", "controller", "setpoint", "autopilot", "duration",
                 "max_speed", "max_accel", "k1", "k2", "model_lag", "model_dead_time",
                 "disturbance_rw", "profile", "settle", "telemetry_timeout", "offset", "home")
-EARTH_RADIUS_M = 6_371_000.0
-
-
-def expand_connection(text: str) -> list[str]:
-    """``--connect``, one connection string per endpoint: several separated by spaces, and a UDP
-    port range ``udpin://HOST:A-B`` (one port per vehicle, as PX4's multi-instance 14540 + i)
-    is one endpoint per port."""
-    parts = text.split()
-    if len(parts) > 1:
-        return [c for p in parts for c in expand_connection(p)]
-    head, sep, ports = text.rpartition(":")
-    if sep and "-" in ports and not text.startswith(("/", "serial:", "COM")):
-        a, _, b = ports.partition("-")
-        try:
-            lo, hi = int(a), int(b)
-        except ValueError:
-            raise ValueError(f"--connect: bad port range {ports!r} in {text!r}") from None
-        if not 0 < lo <= hi < 65536 or hi - lo >= 1024:
-            raise ValueError(f"--connect: port range {ports!r} must be 1..65535, at most 1024 ports")
-        out = [f"{head}:{p}" for p in range(lo, hi + 1)]
-        if parse_connection(out[0]).kind != "udpin":
-            raise ValueError(f"--connect: a port range is for listening UDP (udpin), got {text!r}")
-        return out
-    return [text]
 
 
 def _right_of_first_leg(cfg: CompanionConfig) -> np.ndarray:
@@ -174,16 +151,13 @@ class FleetSpec:
 def home_from_global(lat_deg: float, lon_deg: float, pos_ned) -> tuple[float, float]:
     """Home (lat, lon) from a GLOBAL_POSITION_INT fix and the local position at that time
     (flat earth: a fleet spans kilometres, not hundreds)."""
-    lat = lat_deg - math.degrees(pos_ned[0] / EARTH_RADIUS_M)
-    lon = lon_deg - math.degrees(pos_ned[1] / (EARTH_RADIUS_M * max(math.cos(math.radians(lat_deg)), 1e-6)))
-    return lat, lon
+    home_lat = lat_deg - math.degrees(pos_ned[0] / WGS84_A)
+    return home_lat, flat_offset(home_lat, lon_deg, 0.0, -pos_ned[1])[1]
 
 
 def ne_of(lat_lon: tuple[float, float], ref: tuple[float, float]) -> tuple[float, float]:
     """(north, east) metres of ``lat_lon`` from ``ref`` (flat earth)."""
-    dn = math.radians(lat_lon[0] - ref[0]) * EARTH_RADIUS_M
-    de = math.radians(lat_lon[1] - ref[1]) * EARTH_RADIUS_M * math.cos(math.radians(ref[0]))
-    return dn, de
+    return flat_ne(lat_lon, ref)
 
 
 def homes_ne(vehicles: dict, fleet: FleetSpec | None = None) -> dict[int, tuple[float, float]]:

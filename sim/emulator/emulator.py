@@ -43,7 +43,8 @@ from functools import partial
 import numpy as np
 
 from daif_mav.link import Received, mavlink, open_endpoint, parse_connection, timebase
-from daif_mav.link.endpoint import UDP_DRAIN_MAX, encode_message
+from daif_mav.link.frames import encode_message
+from daif_mav.link.transports import UDP_DRAIN_MAX
 from daif_mav.link.signing import load_signing_key
 
 from . import flavours as fl
@@ -424,10 +425,11 @@ class Emulator:
         for ac in self.aircraft:
             L = ac.config.link
             ac.uplink = LinkDirection("up", L.latency_up_s, L.jitter_s, L.loss_up, ac.rng_up,
-                                      self.clock, ac.autopilot.handle, ac.counters, queue)
+                                      self.clock, ac.autopilot.handle, ac.counters, queue,
+                                      trace=L.trace_up)
             ac.downlink = LinkDirection("down", L.latency_down_s, L.jitter_s, L.loss_down,
                                         ac.rng_down, self.clock, partial(_transmit, ac),
-                                        ac.counters, queue)
+                                        ac.counters, queue, trace=L.trace_down)
             for f in ac.config.faults:
                 if f.kind == "link-down":
                     for link in (ac.uplink, ac.downlink):
@@ -628,6 +630,7 @@ class Emulator:
                         "home_offset_ned_m": [n_off, e_off, 0.0],
                         "latency_up_s": L.latency_up_s, "latency_down_s": L.latency_down_s,
                         "jitter_s": L.jitter_s, "loss_up": L.loss_up, "loss_down": L.loss_down,
+                        "trace_up": L.trace_up and L.trace_up.name, "trace_down": L.trace_down and L.trace_down.name,
                         "faults": [dataclasses.asdict(f) for f in c.faults]})
         return out
 
