@@ -465,8 +465,11 @@ _register(Airframe(
 
 _register(Airframe(
     "heavy-lift", "ardupilot",
-    "Synthetic: a sluggish heavy-lift octocopter on ArduCopter: long dead time, soft attitude "
-    "(ATC_INPUT_TC 0.3 s), low acceleration and jerk limits, large drag area, slow thrust response.",
+    "Synthetic: a sluggish heavy-lift octocopter on ArduCopter: long dead time (0.12 s), soft "
+    "attitude (ATC_INPUT_TC 0.3 s, the tilt 0.05 s behind it, 45 deg/s), softer loops (PSC_VELXY_P/I/D "
+    "1.2/0.5/0.2, PSC_POSXY_P 0.8), low jerk and acceleration limits (2 m/s^3, 2 m/s^2), a 20 deg lean "
+    "angle, large drag area, slow thrust response: 63 % of a 1 m/s step 1.29 s after the dead time, "
+    "2 % overshoot.",
     ardupilot(PSC_JERK_XY=2.0, WPNAV_ACCEL=200.0, PSC_POSXY_P=0.8, PSC_VELXY_P=1.2, PSC_VELXY_I=0.5,
               PSC_VELXY_D=0.2, ANGLE_MAX=2000.0, ATC_INPUT_TC=0.3, PSC_POSZ_P=1.0, PSC_VELZ_P=3.0,
               PSC_JERK_Z=2.0, PILOT_ACCEL_Z=120.0),
@@ -475,8 +478,9 @@ _register(Airframe(
 
 _register(Airframe(
     "racer", "px4",
-    "Synthetic: a twitchy 5-inch racer on PX4 with a stiff, underdamped velocity loop: short dead "
-    "time, overshoot, high tilt and tilt rate, little drag.",
+    "Synthetic: a twitchy 5-inch racer on PX4 with a stiff, underdamped velocity loop "
+    "(MPC_XY_VEL_P/I/D_ACC 8/3/0): short dead time (0.02 s), a 60 deg tilt at 600 deg/s, little drag: "
+    "63 % of a 1 m/s step 0.18 s after the dead time, 14 % overshoot, within 5 % from 0.61 s.",
     px4(MPC_XY_VEL_P_ACC=8.0, MPC_XY_VEL_I_ACC=3.0, MPC_XY_VEL_D_ACC=0.0, MPC_ACC_HOR_MAX=12.0,
         MPC_TILTMAX_AIR=60.0, MPC_Z_VEL_P_ACC=8.0, MPC_Z_VEL_I_ACC=4.0, MPC_ACC_UP_MAX=10.0),
     Body(dead_time_s=0.02, drag_lin_1_s=0.15, drag_quad_1_m=0.01, drag_z_1_s=0.05, attitude_lag_s=0.02,
