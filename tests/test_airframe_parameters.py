@@ -92,3 +92,12 @@ def test_a_softer_attitude_parameter_slows_the_preset_and_its_model_alike():
     t = np.linspace(0.0, 0.8, 81)
     rise = t >= 0.15                    # after the dead time
     assert np.all(model_step(soft, t)[rise] < model_step(af, t)[rise])
+
+
+def test_the_attitude_lag_is_read_from_atc_input_tc_else_the_built_in_one():
+    from daif_mav.core.autopilot import autopilot_params
+    assert autopilot_params("ardupilot").horizontal.tau_att_s == 0.12          # not read: as before
+    assert autopilot_params("ardupilot", {"ATC_INPUT_TC": float("nan")}).horizontal.tau_att_s == 0.12
+    read = autopilot_params("ardupilot", {"ATC_INPUT_TC": 0.2})
+    assert read.horizontal.tau_att_s == 0.2 and read.vertical.tau_att_s == 0.12   # the thrust's lag is not it
+    assert "ATC_INPUT_TC" in MODEL_PARAMS["ardupilot"]
