@@ -14,7 +14,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS
+from daif_mav.core.autopilot import ARDUCOPTER_PARAMS, PX4_PARAMS, autopilot_params
 from daif_mav.core.geodesy import flat_offset
 from daif_mav.link import mavlink as mav
 from daif_mav.link.fastpack import FramePacker
@@ -677,7 +677,10 @@ class Autopilot:
         af = self.vehicle.airframe
         if af is not None and af.autopilot == self.flavour.name:
             return af.parameters()
-        return dict(ARDUCOPTER_PARAMS if self.flavour.name == "ardupilot" else PX4_PARAMS)
+        if self.flavour.name == "px4":
+            return dict(PX4_PARAMS)
+        # no ArduCopter behind it: the attitude lag of the model the companion flew before it read one
+        return {**ARDUCOPTER_PARAMS, "ATC_INPUT_TC": autopilot_params("ardupilot").horizontal.tau_att_s}
 
     def _param_value(self, i: int):
         name, get, _, ptype = self._params[i]
