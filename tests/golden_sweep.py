@@ -1,6 +1,8 @@
 """The sweep metrics the compiled core is tested against (``tests/data/sweep_golden.json``,
 written by the numpy core of main fd6cd38 with ``python tests/golden_sweep.py``): the paper's
-scenario and an airframe one, every controller of the sweeps, two delays, two seeds."""
+scenario and an airframe one, every controller of the sweeps, two delays, two seeds. The
+airframe rows were written again when the presets became their autopilots' parameters (the
+plant changed, not the controllers: their kernels are held to the numpy core by core_golden)."""
 
 from __future__ import annotations
 

@@ -23,6 +23,7 @@ from daif_mav.core.fence import stopping_point
 from daif_mav.link import timebase
 
 from .fallback import LinkFallback
+from .flight import FlightLoop
 
 #: a change of the predictor horizon by more than this (s, and 25 %) is a dashboard event
 HORIZON_JUMP_S = 0.05
@@ -68,13 +69,16 @@ class ControlStep:
         self.fault: asyncio.Future | None = None  # a step's exception, for the vehicle's run
         self.virtual_clock = False    # a lockstep loop's clock (host figures: CPU time)
         self.fallback: LinkFallback | None = None   # the link's envelope watch, once flying
+        self._fallback_made = False
         self._was_held = False
 
     def _make_fallback(self) -> LinkFallback | None:
-        """The envelope of the flight's law and its fallback (none for ``onboard``: it is one)."""
+        """The envelope of the flight's law and its fallback (none for ``onboard``: it is one;
+        none for a flight that is not a controller's, as identify's excitation)."""
         v = self.v
         fl, cfg = v.flight, v.cfg
-        if fl.ctrl is None:
+        self._fallback_made = True
+        if not isinstance(fl, FlightLoop) or fl.ctrl is None:   # identify's excitation, onboard
             return None
         kind = "acceleration" if fl.kind == "acceleration" else "velocity"
         env = Envelope.for_law(fl.config.k2, fl.config.k1, fl.lag_s, kind, max_horizon_s=cfg.max_horizon,
@@ -135,7 +139,7 @@ class ControlStep:
             fl.reset()
             return
         fenced = mission.guard is not None and mission.guard.blocks(t_s, y, cmd, t_act - t_s)
-        fb = self.fallback if self.fallback is not None else self._make_fallback()
+        fb = self.fallback if self._fallback_made else self._make_fallback()
         falling_back = fb is not None and fb.update(t_s, age, t_act - t_s)
         if v.held or fenced:  # the separation watch / the fence: stay put until clear again
             v.offboard.stop()

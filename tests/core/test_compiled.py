@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-import golden_core
-import golden_sweep
+from tests import golden_core
+from tests import golden_sweep
 from daif_mav.core import AxisModel, make_controller, paper_line
 from daif_mav.core import kernels as kn
 

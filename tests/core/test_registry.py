@@ -27,7 +27,8 @@ def test_each_name_makes_its_class_with_the_given_config(name):
 def test_daif_plus_on_the_autopilot_model_is_its_class_with_the_given_config():
     """On the autopilot as the model, ``daif+`` is the autopilot's own class, and the config
     given (and the batch) reach it too."""
-    from daif_mav.core.autopilot import AutopilotDAIFPlusController, AutopilotModel, autopilot_params
+    from daif_mav.core.autopilot import AutopilotModel, autopilot_params
+    from daif_mav.core.autopilot_plus import AutopilotDAIFPlusController
 
     ctrl = make_controller("daif+", AutopilotModel(autopilot_params("ardupilot"), 2), ControllerConfig(k1=0.0, k2=2.5),
                            batch=3)

@@ -11,7 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from daif_mav.core.autopilot import MODEL_PARAMS, predict_velocity
+from daif_mav.core.autopilot import MODEL_PARAMS
+from daif_mav.core.autopilot_plus import predict_velocity
 from daif_mav.sim.airframes import AIRFRAMES, Body
 
 STEP_M_S = 0.2          # small: below the shaper's, the lean angle's and the integrator's limits
