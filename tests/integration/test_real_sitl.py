@@ -132,8 +132,9 @@ def test_identify_real_arducopter_live_and_from_its_own_log(tmp_path):
     assert ident["autopilot_log"]["log"].lower().endswith(".bin")
     assert ident["live"]["profile"]["fit"]["link_one_way_s"] == pytest.approx(0.15, abs=0.03)
     # the link's 150 ms each way is not in the dead time: live and the autopilot's own log agree
-    assert abs(ident["live"]["profile"]["fit"]["first_order_dead_time_s"]
-               - ident["autopilot_log"]["profile"]["fit"]["first_order_dead_time_s"]) < 0.03
+    # (the profile's headline is the first-order fit: its dead time is the profile's)
+    assert ident["live"]["profile"]["fit"]["model"] == ident["autopilot_log"]["profile"]["fit"]["model"] == "first-order"
+    assert abs(ident["live"]["profile"]["dead_time_s"] - ident["autopilot_log"]["profile"]["dead_time_s"]) < 0.03
 
 
 def _gust_figures(r: dict) -> dict:
