@@ -61,6 +61,8 @@ DEFAULT_DESELECT = (
     # `daif-mav paper` in a subprocess: it reaches no function in mutmut's process (so it would
     # never run against a mutant) and, importing the trampolined copy outside mutmut, fails there
     "tests/sim/test_closed_loop.py::test_paper_command",
+    # the first tracked sample's latency, in a fresh process (the same reason)
+    "tests/core/test_compiled.py::test_the_first_tracked_sample_is_not_an_outlier",
     # the slowest, and redundant for the core: 8 full paper runs through the batch simulator
     # (8 s of the suite's 27; daif/daif+ closed loops are flown by the tests left in) ...
     "tests/core/test_daif_plus.py::test_issue_targets_in_the_paper_scenario",

@@ -199,7 +199,9 @@ def tabs(*parts, name=None):
 
 
 def blueprint(root):
-    return rrb.Blueprint(root, collapse_panels=False)
+    """The recording's layout; its time cursor follows the latest data (live: now; a recording
+    opened afterwards: its end, the whole flight drawn)."""
+    return rrb.Blueprint(root, rrb.TimePanel(play_state="following"), collapse_panels=False)
 
 
 # --- reading back ----------------------------------------------------------------------------
