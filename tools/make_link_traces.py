@@ -12,8 +12,9 @@ from a measurement):
 * ``lte-handover-like``: round-trip time over 120 s of an LTE link from a flying drone: ~60 ms
   with jitter, handovers every 20-40 s adding 100-275 ms for up to a second (LTE drone
   measurements report handovers adding up to 275 ms), one with a loss burst.
-* ``beyond-envelope``: one-way delay over 60 s: 150 ms, then 1.5 s each way for 10 s from 20 s
-  on, then 150 ms again (the link worse than a controller can fly, then back).
+* ``beyond-envelope``: one-way delay over 60 s: 150 ms, then for 10 s from 20 s on a congested
+  queue, 1.5 s +- 1 s each way swinging at 0.25 Hz (0.5-2.5 s), then 150 ms again (the link
+  worse than a controller can fly, then back).
 
     python tools/make_link_traces.py            # rewrites the three files and prints their figures
     python tools/make_link_traces.py --check    # exits 1 if a bundled file differs from what it makes
@@ -66,8 +67,9 @@ def lte_handover_like(rng: np.random.Generator) -> tuple[str, np.ndarray, np.nda
 
 
 def beyond_envelope(rng: np.random.Generator) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
-    t = np.array([0.0, 19.99, 20.0, 29.99, 30.0, 60.0])
-    d = np.array([0.15, 0.15, 1.5, 1.5, 0.15, 0.15])
+    slow = np.arange(0.0, 10.0, 1.0 / RATE_HZ)
+    t = np.concatenate(([0.0, 19.99], 20.0 + slow, [30.0, 60.0]))
+    d = np.concatenate(([0.15, 0.15], 1.5 + 1.0 * np.sin(2 * np.pi * 0.25 * slow), [0.15, 0.15]))
     return "delay_s", t, d, np.zeros(t.size, dtype=int)
 
 
