@@ -14,6 +14,7 @@ import numpy as np
 from daif_mav.core import ControllerConfig, WaypointPath, make_controller
 from daif_mav.core.autopilot import AutopilotModel
 from daif_mav.core.profiles import Profile, profile_config
+from daif_mav.core.registry import warm_up
 from daif_mav.records import StepRecord
 
 
@@ -257,13 +258,13 @@ class FlightLoop:
         self.config = profile_config(controller, profile, limit, config)
         ap = profile.autopilot if profile.flies_autopilot(controller) else None
         self.model = profile.model() if ap is None else AutopilotModel(ap, 3)
-        if ap is not None:
-            self.model.warm_up()    # the compiled kernels now, not on the first sample in flight
         #: what the horizon adds beyond the link (the autopilot's own latency), and the lag the
         #: separation watch brakes with
         self.dead_time_s = profile.dead_time_s if ap is None else ap.dead_time_s
         self.lag_s = profile.lag_s
         self.ctrl = None if controller == "onboard" else make_controller(controller, self.model, self.config)
+        if self.ctrl is not None:
+            warm_up(controller, self.model, self.config)   # its kernels now, not on a sample in flight
         self.target = Target3D(path, altitude_m)
         self.path = path
         self.max_speed_m_s = max_speed_m_s

@@ -321,14 +321,6 @@ class AutopilotModel(LTIModel):
                 X[:, II, j] = loop.drag_1_s * v[:, j] / loop.vel_i_1_s2
         return x, v
 
-    def warm_up(self) -> None:
-        """Run the compiled kernels once (loaded from numba's disk cache, or compiled on the very
-        first run): before a flight, never on its first telemetry sample."""
-        _expm_small(np.eye(2))
-        pred = self.predictor(1)
-        pred.reset(0.0)
-        pred._shadow(2 * self.h_s)
-
     def command_gain(self) -> np.ndarray:
         """(k,) acceleration per m/s of velocity-setpoint offset as the loop first answers it
         (the shaper's gain through the feed-forward plus the velocity P): the feed-forward of a

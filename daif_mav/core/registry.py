@@ -5,6 +5,8 @@ subclass (daif+ subclasses D-AIF; nothing imports daif+ but this registry)."""
 
 from __future__ import annotations
 
+import numpy as np
+
 from .classical import AIFController, PIController, PredictivePDController, SmithController
 from .controllers import Controller, ControllerConfig, DAIFController
 from .autopilot import AutopilotModel
@@ -33,3 +35,22 @@ def make_controller(name: str, model: AxisModel | AutopilotModel, config: Contro
     except KeyError:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}") from None
     return cls(model, config, batch=batch)
+
+
+#: the samples a warm-up flies: past daif+'s delay warm-up and its gates' first flips
+WARM_UP_STEPS = 12
+
+
+def warm_up(name: str, model: AxisModel | AutopilotModel, config: ControllerConfig | None = None) -> None:
+    """Fly a throwaway controller ``name`` on ``model`` for a few samples and read its free
+    energy, so that every compiled kernel its flight calls is loaded now (from numba's disk
+    cache, or compiled on the very first run), never on a sample in flight (issue 25)."""
+    ctrl = make_controller(name, model, config)
+    target = np.zeros(2 * model.n_axes)
+    y = np.zeros(model.p)
+    for i in range(WARM_UP_STEPS):
+        t = 0.02 * i
+        ctrl.step(t, y, t + 0.35, lambda _t: target)
+        it = ctrl.internals
+        if it.free_energy is not None:
+            it.free_energy.total, it.eps_obs

@@ -115,13 +115,18 @@ def test_the_pi_law_kernel_is_the_one_the_steps_run():
 
 
 FIRST_SAMPLE = r"""
-import json, time, numpy as np
+import dataclasses, json, sys, time, numpy as np
 from daif_mav.companion.flight import FlightLoop
+from daif_mav.core.autopilot import autopilot_params
 from daif_mav.core.profiles import PROFILES
 from daif_mav.core import paper_line
+family, model, names = sys.argv[1], sys.argv[2], sys.argv[3].split(",")
+profile = PROFILES[(family, "velocity")]
+if model == "autopilot":
+    profile = dataclasses.replace(profile, autopilot=autopilot_params(family))
 out = {}
-for name in ("daif", "daif+"):
-    loop = FlightLoop(name, PROFILES[("px4", "velocity")], paper_line(1.0), 10.0, 5.0, 3.0)
+for name in names:
+    loop = FlightLoop(name, profile, paper_line(1.0), 10.0, 5.0, 3.0)
     loop.begin(0.0)
     times = []
     for i in range(60):
@@ -137,10 +142,17 @@ print(json.dumps(out))
 
 
 @pytest.mark.timing
-def test_the_first_tracked_sample_is_not_an_outlier():
+@pytest.mark.parametrize("family, model, names", [
+    ("px4", "lag", "daif,daif+"),
+    # on the autopilot's own model each controller in a fresh process: the first one built in a
+    # process must not leave a kernel (the PI law's, say) to load on its first sample
+    *((f, "autopilot", n) for f in ("ardupilot", "px4") for n in ("daif", "daif+", "smith", "ppd")),
+])
+def test_the_first_tracked_sample_is_not_an_outlier(family, model, names):
     """In a fresh process (the kernels on disk, not yet in it) the flight loop's first sample
     costs no more than a few of its later ones: the kernels load when the loop is built."""
-    run = subprocess.run([sys.executable, "-c", FIRST_SAMPLE], capture_output=True, text=True, timeout=300)
+    run = subprocess.run([sys.executable, "-c", FIRST_SAMPLE, family, model, names], capture_output=True,
+                         text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     for name, times in json.loads(run.stdout).items():
         rest = float(np.median(times[10:]))
