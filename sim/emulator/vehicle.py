@@ -29,11 +29,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from daif_mav.sim.airframes import AirframePlant, airframe as airframe_by_name, substep_for
+from daif_mav.sim.airframes import GRAVITY_M_S2, AirframePlant, airframe as airframe_by_name, substep_for
 from daif_mav.sim.plants import Disturbance, make_plant
 from daif_mav.sim.wind import CALM, Wind
 
-GRAVITY_M_S2 = 9.80665
+from . import loops
+
 
 
 @dataclass
@@ -113,17 +114,6 @@ class Target:
 
 
 PLANT_KINDS = ("double-integrator", "paper-uav", "velocity-loop")
-_TWO_PI = 2.0 * math.pi
-
-
-_nz = np.count_nonzero  # a faster any() for the small arrays of a step
-
-
-def _wrap(x: np.ndarray) -> np.ndarray:
-    """Angles into [-pi, pi) (math.remainder(x, 2 pi) elementwise but at +pi)."""
-    return np.mod(x + math.pi, _TWO_PI) - math.pi
-
-
 class VehicleBatch:
     """N aircraft stepped together: one :class:`sim.plants.Plant` with a batch row per aircraft
     and the loops of the module docstring vectorised over the rows (the fleet axis). Each row is
@@ -189,21 +179,26 @@ class VehicleBatch:
         self.accel_cmd = np.zeros((n, 3))
         self.on_ground = np.ones(n, dtype=bool)
         self.touchdown_t = np.full(n, np.nan)
-        # per row, from its target (set_target): the loop terms that stay until it changes
+        # per row, from its target (set_target): the loop terms that stay until it changes, and
+        # the loop parameters (params_changed): views of one array (loops.ROW_COLUMNS)
         self.targets: list = [None] * n
-        self._kp = np.zeros((n, 3))           # position gain on axes with a position target
-        self._p_ref = np.zeros((n, 3))        # the position target (0 where none)
-        self._v_ff = np.zeros((n, 3))         # velocity target / feed-forward (0 where none)
-        self._a_ff = np.zeros((n, 3))         # acceleration feed-forward (0 where none)
-        self._closed = np.ones((n, 3))        # 0 on open-loop (acceleration-only) axes
-        self._up, self._down = np.zeros(n), np.zeros(n)  # vertical speed limits
-        self._yaw_t = np.zeros(n)             # yaw target (rad), where _has_yaw
-        self._has_yaw = np.zeros(n, dtype=bool)
-        self._rate_t = np.zeros(n)            # yaw-rate target where no yaw target (else 0)
-        self._open_rows = 0                   # rows with an open-loop axis
+        self._rows = R = np.zeros((n, loops.WIDTH))
+        self._kp = R[:, loops.KP:loops.KP + 3]           # position gain on axes with a position target
+        self._p_ref = R[:, loops.P_REF:loops.P_REF + 3]  # the position target (0 where none)
+        self._v_ff = R[:, loops.V_FF:loops.V_FF + 3]     # velocity target / feed-forward (0 where none)
+        self._a_ff = R[:, loops.A_FF:loops.A_FF + 3]     # acceleration feed-forward (0 where none)
+        self._closed = R[:, loops.CLOSED:loops.CLOSED + 3]  # 0 on open-loop (acceleration-only) axes
+        self._closed[:] = 1.0
+        self._up, self._down = R[:, loops.UP], R[:, loops.DOWN]  # vertical speed limits
+        self._yaw_t = R[:, loops.YAW_T]       # yaw target (rad), where _has_yaw
+        self._has_yaw = R[:, loops.HAS_YAW]   # 1.0 where a yaw target
+        self._rate_t = R[:, loops.RATE_T]     # yaw-rate target where no yaw target (else 0)
         self._open = [False] * n              # per row: has an open-loop axis
         self._attitude_t = None               # time of the (roll, pitch) arrays below
         self._roll = self._pitch = np.zeros(n)
+        self._v_ref, self._u = np.zeros((n, 3)), np.zeros((n, 3))   # the step's scratch
+        self._falling = np.zeros(n, dtype=bool)
+        loops.warm()
         self.params_changed()
         self.vehicles = [Vehicle._view(self, i) for i in range(n)]
         for v in self.vehicles:
@@ -214,12 +209,14 @@ class VehicleBatch:
         def col(name):
             return np.array([getattr(p, name) for p in self.params], dtype=float)
 
-        self._gain = col("pos_gain_1_s")
-        self._lag = col("vel_lag_s")[:, None]
-        self._vmax_xy, self._vup, self._vdown = (col("max_speed_xy_m_s"), col("max_speed_up_m_s"),
-                                                 col("max_speed_down_m_s"))
-        self._amax = col("max_accel_m_s2")
-        self._yaw_rate_max = col("max_yaw_rate_rad_s")
+        R = self._rows
+        self._gain = R[:, loops.GAIN]
+        self._gain[:] = col("pos_gain_1_s")
+        R[:, loops.LAG] = col("vel_lag_s")
+        self._lag = R[:, loops.LAG:loops.LAG + 1]
+        R[:, loops.VMAX_XY] = col("max_speed_xy_m_s")
+        R[:, loops.AMAX] = col("max_accel_m_s2")
+        R[:, loops.YAW_RATE_MAX] = col("max_yaw_rate_rad_s")
         for i, tg in enumerate(self.targets):
             if tg is not None:
                 self.set_target(i, tg)
@@ -239,7 +236,6 @@ class VehicleBatch:
         self._open[i] = not all(closed)
         if self._open[i] or was_open:
             self._closed[i] = closed
-            self._open_rows += int(self._open[i]) - int(was_open)
         climb = tg.climb_limit_m_s
         self._up[i] = self.params[i].max_speed_up_m_s if climb is None else climb
         self._down[i] = self.params[i].max_speed_down_m_s if climb is None else climb
@@ -248,76 +244,32 @@ class VehicleBatch:
         self._rate_t[i] = tg.yaw_rate if tg.yaw is None and tg.yaw_rate is not None else 0.0
 
     # -- the loops -------------------------------------------------------------------------
-    def _references(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(v_ref, a_cmd) (N, 3) for the current targets:
-        v_ref = v_ff + kp (p* - p), clipped to the speed limits; a = (v_ref - v) / lag + a_ff,
-        a = a_ff on open-loop axes (where v_ref is meaningless)."""
-        v_ref = self._v_ff + self._kp * (self._p_ref - x[:, :3])
-        h = np.hypot(v_ref[:, 0], v_ref[:, 1])  # speed limits
-        over = h > self._vmax_xy
-        if _nz(over):
-            v_ref[over, :2] *= (self._vmax_xy[over] / h[over])[:, None]
-        v_ref[:, 2] = np.minimum(np.maximum(v_ref[:, 2], -self._up), self._down)
-        a = (v_ref - x[:, 3:]) / self._lag
-        if self._open_rows:
-            a *= self._closed
-        a += self._a_ff
-        return v_ref, a
-
-    def _clip_accel(self, a: np.ndarray) -> np.ndarray:
-        amax = self._amax
-        h = np.hypot(a[:, 0], a[:, 1])
-        over = h > amax
-        if _nz(over):
-            a[over, :2] *= (amax[over] / h[over])[:, None]
-        a[:, 2] = np.minimum(np.maximum(a[:, 2], -amax), amax)
-        return a
-
     def step(self, t: float, armed) -> None:
         """Advance every aircraft to time t (ZOH of the loop output over the step); ``armed``
-        one bool per aircraft."""
+        one bool per aircraft. The loops are :func:`sim.emulator.loops.loops` (compiled)."""
         dt = t - self.t
         if dt <= 0:
             return
         armed = np.array(armed, dtype=bool)
         x = self.plant.states
-        v_ref, a = self._references(x)
-        a = self._clip_accel(a)
-        on_ground = self.on_ground
-        falling = ~(armed | on_ground)  # disarmed in the air: it falls
-        resting = on_ground & ~(armed & (a[:, 2] < 0.0))  # on the ground unless asked to climb
-        if _nz(falling):
-            a[falling] = (0.0, 0.0, GRAVITY_M_S2)
-        if _nz(resting):
-            a[resting] = 0.0
-            x[resting, 3:] = 0.0
-        self.on_ground = resting
+        v_ref, a, u, falling = self._v_ref, np.empty((self.n, 3)), self._u, self._falling
+        velocity_input = self.plant_kind == "velocity-loop"  # fed v_ref (open-loop axes: v + a lag)
+        n_falling = loops.loops(self._rows, x, armed, self.on_ground, self.yaw, self.yaw_rate, dt,
+                                velocity_input, v_ref, a, u, falling)
         self.accel_cmd = a
         if self.airframe is not None:  # the preset's loops on v_ref and a_ff; falling: no thrust
             open_loop = self._closed == 0
             a_ff = self._a_ff
-            if _nz(falling):
-                v_ref = np.where(falling[:, None], 0.0, v_ref)
+            v = v_ref
+            if n_falling:
+                v = np.where(falling[:, None], 0.0, v_ref)
                 a_ff = np.where(falling[:, None], a, a_ff)
                 open_loop = open_loop | falling[:, None]
-            self.plant.advance(dt, v_ref, a_ff, open_loop, resting=resting)
+            self.plant.advance(dt, v, a_ff, open_loop, resting=self.on_ground.copy())
             self.accel_cmd = self.plant.thrust.copy()
         else:
-            if self.plant_kind == "velocity-loop":  # fed v_ref (open-loop axes: v + a lag)
-                u = np.where((self._closed > 0) & armed[:, None], v_ref, x[:, 3:] + a * self._lag)
-                u[resting] = 0.0
-            else:
-                u = a
             self.plant.step(dt, u[0] if self.n == 1 else u)
-        self._yaw_step(dt)
-        x = self.plant.states
-        down = x[:, 2] >= 0.0
-        if _nz(down):
-            touch = down & ~self.on_ground  # touchdown
-            self.on_ground = self.on_ground | touch
-            self.touchdown_t[touch] = t
-        if _nz(self.on_ground):
-            x[self.on_ground, 2:] = 0.0
+        loops.touchdown(self.plant.states, self.on_ground, self.touchdown_t, t)
         self.t = t
 
     def attitude(self) -> tuple[np.ndarray, np.ndarray]:
@@ -330,20 +282,6 @@ class VehicleBatch:
             self._pitch = -np.arctan2(c * an + s * ae, GRAVITY_M_S2)
             self._attitude_t = self.t
         return self._roll, self._pitch
-
-    def _yaw_step(self, dt: float) -> None:
-        """Yaw slews to its target (or turns at the target rate) at most max_yaw_rate."""
-        r = self._yaw_rate_max
-        if _nz(self._has_yaw):
-            want = np.where(self._has_yaw, _wrap(self._yaw_t - self.yaw) / max(dt, 1e-9),
-                            self._rate_t)
-        else:
-            want = self._rate_t
-        rate = np.minimum(np.maximum(want, -r), r)
-        rate[self.on_ground] = 0.0
-        self.yaw_rate = rate
-        if _nz(rate):
-            self.yaw = _wrap(self.yaw + rate * dt)
 
 
 class Vehicle:
