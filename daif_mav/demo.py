@@ -33,6 +33,7 @@ from daif_mav.link import free_udp_port, lockstep
 from daif_mav.link.linkmodel import LinkParams
 from daif_mav.sim.airframes import AIRFRAMES
 from daif_mav.sim.emulator.cli import add_wind_arguments, wind_argv, wind_from_args
+from daif_mav.sim.emulator import loops
 from daif_mav.sim.emulator.emulator import EmulatorConfig
 from daif_mav.sim.plants import Disturbance
 from daif_mav.sitl import fly_emulated, fly_sitl
@@ -105,6 +106,7 @@ async def fly_one(controller: str, args, out: Path, tag: str) -> tuple[dict, Tra
                              sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
                              disturbances=[GUST] if args.gust else [], airframe=args.airframe,
                              wind=args.wind_field)
+    loops.warm()  # numba's start-up (the compiled kernels from its disk cache): the process's, not the flight's
     t0, cpu0 = time.perf_counter(), time.process_time()
     flight = await fly_sitl(cfg, emu_cfg, sink)
     doc = flight.metrics

@@ -138,9 +138,15 @@ def touchdown(x, on_ground, touchdown_t, t):   # pragma: no cover (compiled)
                 x[r, i] = 0.0
 
 
+_WARM: list = []
+
+
 def warm() -> None:
-    """Run the kernels once (loaded from numba's disk cache, compiled on the very first run):
-    before a flight, never on its first tick."""
+    """Run the kernels once per process (loaded from numba's disk cache, compiled on the very
+    first run): before a flight, never on its first tick."""
+    if _WARM:
+        return
+    _WARM.append(True)
     R = np.zeros((1, WIDTH))
     R[:, LAG] = R[:, AMAX] = 1.0
     x, s3 = np.zeros((1, 6)), np.zeros((1, 3))
