@@ -4,7 +4,7 @@ cached on disk): one source over the fleet axis, a lone vehicle being a fleet of
 Per row, every tick (the vehicle module's docstring has the loops): the velocity reference from
 the position and velocity targets, clipped to the speed limits; the velocity loop's acceleration,
 clipped to the acceleration limits; the ground (resting, falling); the yaw slew. After the
-plant's step: touchdown. The row's loop terms live in one array (:data:`ROW_COLUMNS`), set when
+plant's step: touchdown. When telemetry asks: the attitude. The row's loop terms live in one array (:data:`ROW_COLUMNS`), set when
 its target changes. The arithmetic is numpy's, operation for operation (the same bits as the
 vectorised loops these replaced): ``np.minimum`` / ``np.maximum`` with their NaN propagation,
 ``np.mod``'s floor remainder for angles.
@@ -138,6 +138,17 @@ def touchdown(x, on_ground, touchdown_t, t):   # pragma: no cover (compiled)
                 x[r, i] = 0.0
 
 
+@njit(cache=True)
+def attitude(yaw, accel, roll, pitch):   # pragma: no cover (compiled)
+    """(roll, pitch) per row, rad, that would produce the commanded horizontal acceleration
+    (``math``'s cos, sin and atan2: libm's, as numpy's ufuncs on hosts without SVML)."""
+    for r in range(yaw.shape[0]):
+        c, s = math.cos(yaw[r]), math.sin(yaw[r])
+        an, ae = accel[r, 0], accel[r, 1]
+        roll[r] = math.atan2(-s * an + c * ae, GRAVITY_M_S2)
+        pitch[r] = -math.atan2(c * an + s * ae, GRAVITY_M_S2)
+
+
 _WARM: list = []
 
 
@@ -154,3 +165,4 @@ def warm() -> None:
     for vel in (False, True):
         loops(R, x, b, b.copy(), f.copy(), f.copy(), 0.004, vel, s3.copy(), s3.copy(), s3.copy(), b.copy())
     touchdown(x, b, f, 0.0)
+    attitude(f, s3, f.copy(), f.copy())

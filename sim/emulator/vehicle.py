@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from daif_mav.sim.airframes import GRAVITY_M_S2, AirframePlant, airframe as airframe_by_name, substep_for
+from daif_mav.sim.airframes import AirframePlant, airframe as airframe_by_name, substep_for
 from daif_mav.sim.plants import Disturbance, make_plant
 from daif_mav.sim.wind import CALM, Wind
 
@@ -276,10 +276,8 @@ class VehicleBatch:
         """(roll, pitch) per row, rad, that would produce the commanded horizontal acceleration
         (computed for all rows at once, when first asked after a step)."""
         if self._attitude_t != self.t:
-            c, s = np.cos(self.yaw), np.sin(self.yaw)
-            an, ae = self.accel_cmd[:, 0], self.accel_cmd[:, 1]
-            self._roll = np.arctan2(-s * an + c * ae, GRAVITY_M_S2)
-            self._pitch = -np.arctan2(c * an + s * ae, GRAVITY_M_S2)
+            self._roll, self._pitch = np.empty(self.n), np.empty(self.n)
+            loops.attitude(self.yaw, self.accel_cmd, self._roll, self._pitch)
             self._attitude_t = self.t
         return self._roll, self._pitch
 
