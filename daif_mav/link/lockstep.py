@@ -35,17 +35,28 @@ FIRST_FREE_PORT = 40000
 _ANY = ("0.0.0.0", "::", "")
 
 
+#: the real file descriptors are polled on one loop iteration in this many (a power of two)
+POLL_EVERY = 16
+
+
 class _IdleSkippingSelector(selectors.DefaultSelector):
-    """The loop's selector: real file descriptors (the loop's self-pipe, a signal's wake-up) are
-    polled without blocking; when none is ready and the loop would sleep until its next timer,
-    the virtual clock jumps to that timer instead."""
+    """The loop's selector: real file descriptors (the loop's self-pipe, a signal's wake-up)
+    are polled without blocking, on one iteration in :data:`POLL_EVERY` (a system call each time;
+    a flight's datagrams are in-process: nothing of the flight comes that way); when none is
+    ready and the loop would sleep until its next timer, the virtual clock jumps to that timer
+    instead."""
 
     loop: "LockstepLoop | None" = None
+    _calls = 0
 
     def select(self, timeout=None):
-        events = super().select(0)
-        if events or timeout == 0:
-            return events
+        self._calls += 1
+        if timeout is None or not self._calls & (POLL_EVERY - 1):
+            events = super().select(0)
+            if events:
+                return events
+        if timeout == 0:
+            return []
         loop = self.loop
         if timeout is None or loop is None:  # nothing scheduled: only the outside can wake us
             return super().select(timeout)
