@@ -312,5 +312,6 @@ class FlightLoop:
         if fe is not None:
             rec.free_energy = fe.total
             rec.free_energy_state, rec.free_energy_sensory, rec.free_energy_control = fe.state, fe.sensory, fe.control
-            rec.spe = float(np.linalg.norm(it.eps_obs))
+            e = np.asarray(it.eps_obs, dtype=float).ravel(order="K")  # np.linalg.norm's sum, without its dispatch
+            rec.spe = math.sqrt(e.dot(e))
         return rec
