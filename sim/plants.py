@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from daif_mav.core import kernels
 from daif_mav.core.models import AxisModel, any_true, check_dt, check_finite
 from daif_mav.core.predictor import CommandLine
 
@@ -143,6 +144,12 @@ class Plant(StateView):
         self._noise_block = np.zeros((0, B, k))
         self._noise_i = 0
         self._last_input = np.zeros((B, k))
+        # one row over a float piece: the core's compiled closed form (kernels.propagate, the
+        # bits of model.propagate) on this header
+        self._kP = None
+        if B == 1 and isinstance(model, AxisModel):
+            self._kP = np.zeros(kernels.HDR)
+            self._kP[kernels.K], self._kP[kernels.LAM], self._kP[kernels.BGAIN] = k, model.lam, model.b
 
     @property
     def disturbances(self):
@@ -228,7 +235,12 @@ class Plant(StateView):
                 acc = noise if acc is None else acc + noise
             # an acceleration d on v' = -lam v + b u is the input u + d / b
             w = u_act if acc is None else u_act + (acc if model.b == 1.0 else acc / model.b)
-            self._x = model.propagate(self._x, w, piece)
+            if self._kP is not None and type(piece) is float:
+                out = np.empty((1, 2 * self.n_axes))
+                kernels.propagate(self._kP, self._x[0], np.ascontiguousarray(w[0]), piece, out[0])
+                self._x = out
+            else:
+                self._x = model.propagate(self._x, w, piece)
             self._last_input = u_act
         self.t = t1
         return self.state

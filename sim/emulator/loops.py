@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from daif_mav.core import kernels
 from daif_mav.core.kernels import njit
 from daif_mav.sim.airframes import GRAVITY_M_S2
 
@@ -154,7 +155,8 @@ _WARM: list = []
 
 def warm() -> None:
     """Run the kernels once per process (loaded from numba's disk cache, compiled on the very
-    first run): before a flight, never on its first tick."""
+    first run), and the core's closed form a one-vehicle plant steps with: before a flight,
+    never on its first tick."""
     if _WARM:
         return
     _WARM.append(True)
@@ -166,3 +168,4 @@ def warm() -> None:
         loops(R, x, b, b.copy(), f.copy(), f.copy(), 0.004, vel, s3.copy(), s3.copy(), s3.copy(), b.copy())
     touchdown(x, b, f, 0.0)
     attitude(f, s3, f.copy(), f.copy())
+    kernels.propagate(np.zeros(kernels.HDR), x[0], s3[0], 0.0, x[0].copy())  # the plant's (sim.plants.Plant)
