@@ -12,6 +12,7 @@ vectorised loops these replaced): ``np.minimum`` / ``np.maximum`` with their NaN
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -29,9 +30,7 @@ _TWO_PI = 2.0 * math.pi
 ROW_COLUMNS = ("kp", 3), ("p_ref", 3), ("v_ff", 3), ("a_ff", 3), ("closed", 3), ("up", 1), ("down", 1), \
     ("yaw_t", 1), ("has_yaw", 1), ("rate_t", 1), ("gain", 1), ("lag", 1), ("vmax_xy", 1), ("amax", 1), \
     ("yaw_rate_max", 1)
-_OFF = {}
-for _name, _w in ROW_COLUMNS:
-    _OFF[_name] = sum(w for _, w in ROW_COLUMNS[:len(_OFF)])
+_OFF = dict(zip((name for name, _ in ROW_COLUMNS), itertools.accumulate((w for _, w in ROW_COLUMNS), initial=0)))
 KP, P_REF, V_FF, A_FF, CLOSED, UP, DOWN, YAW_T, HAS_YAW, RATE_T, GAIN, LAG, VMAX_XY, AMAX, YAW_RATE_MAX = \
     (_OFF[n] for n, _ in ROW_COLUMNS)
 WIDTH = sum(w for _, w in ROW_COLUMNS)
