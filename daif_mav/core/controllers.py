@@ -89,6 +89,9 @@ def _col(t):
     return t[:, None] if isinstance(t, np.ndarray) else t
 
 
+_WARM_LAW: list = []
+
+
 class PILaw:
     """The delay-feedback PI law (eq. 13-14) on error states e = [e_p, e_v], one row per flight.
 
@@ -118,24 +121,44 @@ class PILaw:
         self._none_saturated = np.zeros(batch, dtype=bool)
         self._none_saturated.flags.writeable = False
         self._zero_offset = np.zeros((batch, n_axes))
+        self._dt = np.zeros(batch)                 # this call's steps, per row
+        self._sat = np.zeros(batch, dtype=bool)    # which rows clamped (the kernel's output)
         self.saturated = self._none_saturated
+        if not _WARM_LAW:     # the kernel loaded here (numba's disk cache), never on a first sample
+            _WARM_LAW.append(True)
+            PILaw(n_axes, input_kind, k1, k2)(np.zeros((1, 2 * n_axes)), np.zeros(2 * n_axes), 0.01)
 
     def reset(self) -> None:
         self.integral[:] = 0.0
         self.saturated = self._none_saturated
+
+    def _rows(self, a, B: int, width: int) -> np.ndarray:
+        """``a`` as C-contiguous float rows (B, width): one flight's vector, a shared one or
+        per-row ones."""
+        if a.__class__ is not np.ndarray:
+            a = np.asarray(a, dtype=float)
+        if a.ndim == 1:
+            a = a[None] if B == 1 else np.broadcast_to(a, (B, width))
+        if a.dtype is not _F64 or not a.flags.c_contiguous:
+            a = np.ascontiguousarray(a, dtype=float)
+        return a
 
     def __call__(self, e: np.ndarray, target_state: np.ndarray, dt,
                  offset: np.ndarray | None = None) -> np.ndarray:
         """The commands (B, k) for errors ``e`` (B, 2k); ``offset`` (a feed-forward, e.g. daif+'s
         disturbance cancellation) is added before the clamp, so a command stays within
         ``max_command``."""
-        B = len(e)
-        dts = np.broadcast_to(np.asarray(dt, dtype=float), (B,))
-        off = self._zero_offset if offset is None else np.broadcast_to(np.asarray(offset, dtype=float), (B, self.k))
-        tgt = np.broadcast_to(np.asarray(target_state, dtype=float), (B, 2 * self.k))
-        cmd, sat = kn.pi_law_rows(self.P, self.integral, self.saturations, np.ascontiguousarray(e, dtype=float),
-                                  np.ascontiguousarray(tgt), np.ascontiguousarray(dts), np.ascontiguousarray(off))
-        self.saturated = sat if sat.any() else self._none_saturated
+        B, k = len(e), self.k
+        rows = self._rows
+        dts = self._dt if B == len(self._dt) else np.zeros(B)
+        dts[:] = dt
+        off = self._zero_offset if offset is None else rows(offset, B, k)
+        cmd = np.empty((B, k))
+        if kn.pi_law_rows(self.P, self.integral, self.saturations, rows(e, B, 2 * k),
+                          rows(target_state, B, 2 * k), dts, off, cmd, self._sat):
+            self.saturated = self._sat.copy()
+        else:
+            self.saturated = self._none_saturated
         return cmd
 
 

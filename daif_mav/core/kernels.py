@@ -209,16 +209,18 @@ def pi_law(P, integral, r, e, tgt, dt, offset, cmd):   # pragma: no cover (compi
 
 
 @njit(cache=True)
-def pi_law_rows(P, integral, saturations, e, tgt, dt, offset):   # pragma: no cover (compiled)
-    """:func:`pi_law` over every row (dt (B,)): the commands (B, k) and which rows clamped."""
-    B, k = e.shape[0], int(P[K])
-    cmd = np.empty((B, k))
-    sat = np.zeros(B, dtype=np.bool_)
-    for r in range(B):
-        sat[r] = pi_law(P, integral, r, e[r], tgt[r], dt[r], offset[r], cmd[r])
-        if sat[r]:
+def pi_law_rows(P, integral, saturations, e, tgt, dt, offset, cmd, sat):   # pragma: no cover (compiled)
+    """:func:`pi_law` over every row (dt (B,)) into the commands ``cmd`` (B, k) and which rows
+    clamped ``sat`` (B,); returns whether any did. The outputs are arguments, not returns:
+    boxing new arrays costs more than the law."""
+    any_sat = False
+    for r in range(e.shape[0]):
+        s = pi_law(P, integral, r, e[r], tgt[r], dt[r], offset[r], cmd[r])
+        sat[r] = s
+        if s:
             saturations[r] += 1
-    return cmd, sat
+            any_sat = True
+    return any_sat
 
 
 @njit(cache=True)

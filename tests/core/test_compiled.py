@@ -109,9 +109,11 @@ def test_the_pi_law_kernel_is_the_one_the_steps_run():
     P = ctrl._P
     off = np.zeros((2, 2))
     before = integral - it.error[:, :2] * 0.02        # the integral before the last step
-    cmd, sat = kn.pi_law_rows(P, before, np.zeros(2, dtype=np.int64), it.error, it.target, np.full(2, 0.02), off)
+    cmd, sat = np.empty((2, 2)), np.zeros(2, dtype=bool)
+    clamped = kn.pi_law_rows(P, before, np.zeros(2, dtype=np.int64), np.ascontiguousarray(it.error),
+                             np.ascontiguousarray(it.target), np.full(2, 0.02), off, cmd, sat)
     np.testing.assert_allclose(cmd, it.a_bar, rtol=1e-12, atol=1e-12)
-    assert not sat.any()
+    assert not clamped and not sat.any()
 
 
 FIRST_SAMPLE = r"""
