@@ -184,19 +184,22 @@ def command(P, S, Op, rec, r, XT, h, dt, off, e, first, ri):   # pragma: no cove
 
 
 @njit(cache=True)
-def daif_step(P, S, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
-    """One D-AIF step of every row (module docstring) into the record O (B, width). Y (B, p), XT
-    (B, 2k) the target at t_act, Op the previous record, S the law's integral (B, k), T/U/Z the
-    command line, ri (B, 2) its lookup hints and the law's clamp counts; P's tail holds this
-    step's times and its meta (:func:`io`). The record is an argument, not a return: boxing a
-    new array costs more than the step, as does each argument (the reason for P's tail)."""
-    B, p = Y.shape[0], Y.shape[1]
-    k, n, m = int(P[kn.K]), int(P[kn.N]), int(P[kn.M])
+def daif_step(P, S, Op, O, Y_in, XT_in, T, U, Z, ri):   # pragma: no cover (compiled)
+    """One D-AIF step of every row (module docstring) into the record O (B, width). Y_in (B, p),
+    XT_in (B, 2k) the target at t_act (one flight's: (p,) and (2k,)), Op the previous record, S
+    the law's integral (B, k), T/U/Z the command line, ri (B, 2) its lookup hints and the law's
+    clamp counts; P's tail holds this step's times and its meta (:func:`io`). Returns the
+    command line's new count, or -1 when the inputs are refused (meta's error code and row say
+    why; nothing was stepped). The record is an argument, not a return: boxing a new array
+    costs more than the step, as does each argument (the reason for P's tail)."""
+    B = ri.shape[0]
+    k, n, m, p = int(P[kn.K]), int(P[kn.N]), int(P[kn.M]), int(P[kn.NP])
+    Y, XT = Y_in.reshape((B, p)), XT_in.reshape((B, 2 * k))
     tt, meta = io(P, B)
     ob, opr, opd, otg, oer, oab, ou, oz, ot, ota, osat, ofe, oy, _, _, _, _, _, _, width, _ = layout(n, k, m, p)
     first = meta[kn.MFIRST] != 0
     if meta[kn.MCHECK] != 0 and not kn.check_rows(meta, Y, tt, Op[:, ot], first):
-        return
+        return -1
     nb = int(meta[kn.MN])
     hint = ri[:, 0]
     scratch = np.zeros(2 * n + 3 * k)
@@ -207,7 +210,7 @@ def daif_step(P, S, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
         zs = rec[oz:oz + n]
         if not kn.shadow(P, T, U, Z, hint, r, nb, t_s, zs):
             meta[kn.MERR], meta[kn.MROW] = kn.E_OLD, r
-            return
+            return -1
         x = rec[ob:ob + n]
         if first:
             dt = 0.0
@@ -220,7 +223,7 @@ def daif_step(P, S, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
         rec[opr:opr + n] = mu
         if not kn.shadow(P, T, U, Z, hint, r, nb, t_a, za):
             meta[kn.MERR], meta[kn.MROW] = kn.E_OLD, r
-            return
+            return -1
         h = t_a - t_s
         kn.shift(P, x, zs, za, h, rec[opd:opd + n])                           # eq. 10, the horizon
         sat = command(P, S, Op, rec, r, XT, h, dt, off, e, first, ri)         # eq. 12-15
@@ -229,3 +232,5 @@ def daif_step(P, S, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
         rec[oy:oy + p] = y
         record_free_energy(P, rec, ob, opr, oy, ou, oab, ofe, n, p, m)
     meta[kn.MN] = nb + 1
+    meta[kn.MFIRST] = 0.0
+    return nb + 1

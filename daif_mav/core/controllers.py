@@ -319,9 +319,13 @@ class DAIFController(Controller):
         lay.update(_n=model.n, _m=model.m, _p=model.p, _k=model.n_axes, **{"_2k": 2 * model.n_axes})
         self._lay = lay
         self._y_shape = (B, model.p)
+        self._y_one = (model.p,) if B == 1 else None     # one flight's measurement
         self._u_cols = (lay["command"], lay["command"] + model.m)
-        self._plain = type(self) is DAIFController      # D-AIF itself: its kernel inline, no hooks
+        self._plain = type(self) is DAIFController      # D-AIF itself: no hooks around its kernel
         self._O_shape = (B, lay["width"])
+        self._kernel, self._blank, self._S = daif_step, np.empty, self.law.integral  # the kernel writes every column
+        self._ri = self.law._ri
+        self._checking = None        # what the kernel's MCHECK holds
         self.internals = self._new_internals()
         self.internals._C = model.C
         self.internals._lay, self.internals._one, self.internals._O = lay, True, None
@@ -347,50 +351,45 @@ class DAIFController(Controller):
         return self.model.free(psi, -h) if self.config.phi_literal else psi
 
     def step(self, t_s, y, t_act, target: Target, check: bool = True) -> np.ndarray:
-        if self._P is None:
+        P = self._P
+        if P is None:
             return super().step(t_s, y, t_act, target, check)
-        if y.__class__ is not np.ndarray or y.dtype is not _F64:
-            y = np.asarray(y, dtype=float)
+        if y.__class__ is not np.ndarray or y.dtype is not _F64 or not y.flags.c_contiguous:
+            y = np.array(y, dtype=float, order="C")       # the kernel's one layout (and writable)
         one = self._single = y.ndim == 1
-        if one:
-            y = y[None]
-        if y.shape != self._y_shape:
-            self._check(t_s, y, t_act)      # raises the shape's message
-        if not y.flags.c_contiguous:
-            y = np.ascontiguousarray(y)
+        if y.shape != (self._y_one if one else self._y_shape):
+            self._check(t_s, y if not one else y[None], t_act)      # raises the shape's message
         pred, meta, tt = self.predictor, self._meta, self._tt
         first = self._O is None
         if first:
             if check:
-                self._check(t_s, y, t_act)
+                self._check(t_s, y[None] if one else y, t_act)
             if pred.start > np.min(t_s):
                 pred.reset(t_s)
+            meta[kn.MFIRST] = 1.0
+        if check != self._checking:
+            meta[kn.MCHECK] = self._checking = check
         n = pred._n
         if n == pred._cap - 1:
             pred._make_room()
             n = pred._n
-        if self.B == 1 and one and type(t_s) is float and type(t_act) is float:
+        if one and t_s.__class__ is float and t_act.__class__ is float:
             tt[0] = t_s
             tt[1] = t_act
         else:
             B = self.B
             tt[:B], tt[B:] = t_s, t_act
-        t_tgt = t_act if self._plain else self._pre_step(t_s, y, t_act, first)
+        t_tgt = t_act if self._plain else self._pre_step(t_s, y[None] if one else y, t_act, first)
         x_tgt = target(t_tgt)
-        if x_tgt.ndim == 1:
-            x_tgt = x_tgt[None]
-        if not (x_tgt.flags.c_contiguous and x_tgt.dtype == np.float64):
-            x_tgt = np.ascontiguousarray(x_tgt, dtype=float)
-        meta[0], meta[3], meta[4] = n, check, first    # kernels.MN, MCHECK, MFIRST
-        if self._plain:    # D-AIF's kernel, inline (a call less per step)
-            O = np.empty(self._O_shape)   # the kernel writes every column
-            daif_step(self._P, self.law.integral, O if first else self._O, O, y, x_tgt, pred._t, pred._u,
-                      pred._z, self.law._ri)
-        else:
-            O = self._run(tt, y, x_tgt, first)
-        if meta[1]:                                    # kernels.MERR
+        if (x_tgt.__class__ is not np.ndarray or x_tgt.ndim != y.ndim or x_tgt.dtype is not _F64
+                or not x_tgt.flags.c_contiguous):
+            x_tgt = self._target_rows(x_tgt, one)
+        meta[0] = n                                   # kernels.MN
+        O = self._blank(self._O_shape)
+        n = self._kernel(P, self._S, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z, self._ri)
+        if n < 0:
             self._raise(t_s, t_act)
-        pred._n = int(meta[0])
+        pred._n = n
         pred._forget = t_s
         self._O = O
         if not self._plain:
@@ -400,6 +399,13 @@ class DAIFController(Controller):
         a, b = self._u_cols
         return O[0, a:b] if one else O[:, a:b]
 
+    def _target_rows(self, x_tgt, one: bool) -> np.ndarray:
+        """The target in the kernel's layout: one flight's (2k,), or (B, 2k) rows."""
+        x_tgt = np.asarray(x_tgt, dtype=float)
+        if one:
+            return np.array(x_tgt.reshape(-1), dtype=float, order="C")
+        return np.array(np.broadcast_to(x_tgt, (self.B, self._pv_width)), dtype=float, order="C")
+
     def _pre_step(self, t_s, y, t_act, first):
         """Before the kernel (a subclass's own inputs): the instant the command acts."""
         return t_act
@@ -407,19 +413,12 @@ class DAIFController(Controller):
     def _post_step(self, O) -> None:
         """After the kernel, with its record."""
 
-    def _run(self, tt, y, x_tgt, first):
-        """The kernel on this step's inputs: the record."""
-        pred = self.predictor
-        O = np.empty((self.B, self._lay["width"]))   # the kernel writes every column
-        daif_step(self._P, self.law.integral, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z,
-                  self.law._ri)
-        return O
-
     def _raise(self, t_s, t_act):
         """The ValueError of a step the kernel refused (nothing was stepped)."""
         meta = self._meta
         code, r = int(meta[kn.MERR]), int(meta[kn.MROW])
         meta[kn.MERR] = 0
+        meta[kn.MFIRST] = 1.0 if self._O is None else 0.0
         if code == kn.E_OLD:
             pred = self.predictor
             t = min(float(np.ravel(t_s)[min(r, np.size(t_s) - 1)]), float(np.ravel(t_act)[min(r, np.size(t_act) - 1)]))
@@ -485,6 +484,9 @@ def _warm(cls, model: AxisModel, config: ControllerConfig) -> None:
     ctrl = cls(AxisModel(model.n_axes, model.lag_s, model.measure), config)
     k = model.n_axes
     tgt = np.zeros(2 * k)
-    for i in range(3):
+    rows = cls(AxisModel(model.n_axes, model.lag_s, model.measure), config, batch=2)
+    for i in range(3):   # one flight's vectors and a batch's rows: the kernel's two signatures
         ctrl.step(0.01 * i, np.zeros(ctrl.model.p), 0.01 * i + 0.05, lambda t: tgt)
+        t = np.full(2, 0.01 * i)
+        rows.step(t, np.zeros((2, ctrl.model.p)), t + 0.05, lambda t: np.zeros((2, 2 * k)))
     ctrl.law(np.zeros((1, 2 * k)), np.zeros((1, 2 * k)), 0.01)

@@ -214,6 +214,8 @@ class DAIFPlusController(DAIFController):
         self._G = np.zeros((self.B, self._glay["width"]))
         self.law.integral = self._view("integral", k)
         self._lay["width"] = self._lay["width_plus"]
+        self._O_shape = (self.B, self._lay["width"])
+        self._kernel, self._blank, self._S = plus_step, np.zeros, self._G
 
     def _parameters(self, rate: np.ndarray) -> np.ndarray:
         P = super()._parameters(rate)
@@ -292,13 +294,6 @@ class DAIFPlusController(DAIFController):
     def _post_step(self, O) -> None:
         if self._delays is not None:
             self._delays.after(O)
-
-    def _run(self, tt, y, x_tgt, first):
-        pred = self.predictor
-        O = np.zeros((self.B, self._lay["width"]))
-        plus_step(self._P, self._G, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z,
-                  self.law._ri)
-        return O
 
 
 class _VarianceGate:

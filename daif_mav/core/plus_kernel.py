@@ -354,12 +354,14 @@ def plus_free_energy(P, G, r, rec, L, n, k, m, p):   # pragma: no cover (compile
 
 
 @njit(cache=True)
-def plus_step(P, G, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
+def plus_step(P, G, Op, O, Y_in, XT_in, T, U, Z, ri):   # pragma: no cover (compiled)
     """One daif+ step of every row (module docstring) into the record O: as
-    :func:`daif_mav.core.compiled.daif_step`, G holding the law's integral and the hidden
-    cause's state; with P[GIVEN] the shadows and the horizon are G's (the delay bank's)."""
-    B, p = Y.shape[0], Y.shape[1]
-    k, n, m = int(P[kn.K]), int(P[kn.N]), int(P[kn.M])
+    :func:`daif_mav.core.compiled.daif_step` (its inputs, its return), G holding the law's
+    integral and the hidden cause's state; with P[GIVEN] the shadows and the horizon are G's
+    (the delay bank's)."""
+    B = ri.shape[0]
+    k, n, m, p = int(P[kn.K]), int(P[kn.N]), int(P[kn.M]), int(P[kn.NP])
+    Y, XT = Y_in.reshape((B, p)), XT_in.reshape((B, 2 * k))
     tt, meta = io(P, B)
     L = layout(n, k, m, p)
     ob, opr, opd, otg, oer, oab, ou, oz, ot, ota, osat, ofe, oy, od, odp, opi, ohas, oh, orw = L[:19]
@@ -368,7 +370,7 @@ def plus_step(P, G, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
     first = meta[kn.MFIRST] != 0
     given = P[kn.GIVEN] != 0.0
     if meta[kn.MCHECK] != 0 and not kn.check_rows(meta, Y, tt, Op[:, ot], first):
-        return
+        return -1
     nb = int(meta[kn.MN])
     hint = ri[:, 0]
     scratch = np.zeros(2 * n + 3 * k)
@@ -388,7 +390,7 @@ def plus_step(P, G, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
             zs[:] = G[r, gzs:gzs + n]
         elif not kn.shadow(P, T, U, Z, hint, r, nb, t_s, zs):
             meta[kn.MERR], meta[kn.MROW] = kn.E_OLD, r
-            return
+            return -1
         x, d, mu = rec[ob:ob + n], rec[od:od + k], rec[opr:opr + n]
         d_prev = rec[odp:odp + k]
         if first:
@@ -414,7 +416,7 @@ def plus_step(P, G, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
             za[:] = G[r, gza:gza + n]
         elif not kn.shadow(P, T, U, Z, hint, r, nb, t_a, za):
             meta[kn.MERR], meta[kn.MROW] = kn.E_OLD, r
-            return
+            return -1
         xp = rec[opd:opd + n]
         kn.shift(P, x, zs, za, h, xp)                                         # eq. 10 + hidden cause
         _, g1h, g2h = kn.gains(P[kn.LAM], h)
@@ -429,4 +431,7 @@ def plus_step(P, G, Op, O, Y, XT, T, U, Z, ri):   # pragma: no cover (compiled)
         rec[oy:oy + p] = y
         plus_free_energy(P, G, r, rec, L, n, k, m, p)
     if not given:
-        meta[kn.MN] = nb + 1
+        nb += 1
+        meta[kn.MN] = nb
+    meta[kn.MFIRST] = 0.0
+    return nb
