@@ -184,23 +184,26 @@ def command(P, S, Op, rec, r, XT, h, dt, off, e, first, ri):   # pragma: no cove
 
 
 @njit(cache=True)
-def daif_step(P, S, Op, O, Y_in, XT_in, T, U, Z, ri):   # pragma: no cover (compiled)
+def daif_step(P, S, Op, O, Y_in, XT_in, T, U, Z, ri, nb, t_s_in, t_act_in):   # pragma: no cover (compiled)
     """One D-AIF step of every row (module docstring) into the record O (B, width). Y_in (B, p),
     XT_in (B, 2k) the target at t_act (one flight's: (p,) and (2k,)), Op the previous record, S
     the law's integral (B, k), T/U/Z the command line, ri (B, 2) its lookup hints and the law's
-    clamp counts; P's tail holds this step's times and its meta (:func:`io`). Returns the
-    command line's new count, or -1 when the inputs are refused (meta's error code and row say
-    why; nothing was stepped). The record is an argument, not a return: boxing a new array
-    costs more than the step, as does each argument (the reason for P's tail)."""
+    clamp counts, nb its count; t_s_in and t_act_in this step's times (floats, or (B,) per row:
+    written to P's tail with the meta, :func:`io`). Returns the command line's new count, or -1
+    when the inputs are refused (meta's error code and row say why; nothing was stepped). The
+    record is an argument, not a return: boxing a new array costs more than the step, as does
+    each argument (the reason for P's tail)."""
     B = ri.shape[0]
     k, n, m, p = int(P[kn.K]), int(P[kn.N]), int(P[kn.M]), int(P[kn.NP])
     Y, XT = Y_in.reshape((B, p)), XT_in.reshape((B, 2 * k))
     tt, meta = io(P, B)
+    tt[:B] = t_s_in          # every row's time (a float) or each row's (B,)
+    tt[B:] = t_act_in
+    meta[kn.MN] = nb
     ob, opr, opd, otg, oer, oab, ou, oz, ot, ota, osat, ofe, oy, _, _, _, _, _, _, width, _ = layout(n, k, m, p)
     first = meta[kn.MFIRST] != 0
     if meta[kn.MCHECK] != 0 and not kn.check_rows(meta, Y, tt, Op[:, ot], first):
         return -1
-    nb = int(meta[kn.MN])
     hint = ri[:, 0]
     scratch = np.zeros(2 * n + 3 * k)
     mu, za, e, off = scratch[:n], scratch[n:2 * n], scratch[2 * n:2 * n + 2 * k], scratch[2 * n + 2 * k:]

@@ -149,13 +149,20 @@ class PILaw:
         disturbance cancellation) is added before the clamp, so a command stays within
         ``max_command``."""
         B, k = len(e), self.k
-        rows = self._rows
-        dts = self._dt if B == len(self._dt) else np.zeros(B)
-        dts[:] = dt
-        off = self._zero_offset if offset is None else rows(offset, B, k)
+        dts = self._dt
+        if dt.__class__ is float and B == 1:
+            dts[0] = dt
+        else:
+            dts = dts if B == len(dts) else np.zeros(B)
+            dts[:] = dt
+        off = self._zero_offset if offset is None else self._rows(offset, B, k)
+        if e.__class__ is not np.ndarray or e.ndim != 2 or e.dtype is not _F64 or not e.flags.c_contiguous:
+            e = self._rows(e, B, 2 * k)
+        if (target_state.__class__ is not np.ndarray or target_state.ndim != 2 or target_state.dtype is not _F64
+                or not target_state.flags.c_contiguous):
+            target_state = self._rows(target_state, B, 2 * k)
         cmd = np.empty((B, k))
-        if kn.pi_law_rows(self.P, self.integral, self.saturations, rows(e, B, 2 * k),
-                          rows(target_state, B, 2 * k), dts, off, cmd, self._sat):
+        if kn.pi_law_rows(self.P, self.integral, self.saturations, e, target_state, dts, off, cmd, self._sat):
             self.saturated = self._sat.copy()
         else:
             self.saturated = self._none_saturated
@@ -359,7 +366,7 @@ class DAIFController(Controller):
         one = self._single = y.ndim == 1
         if y.shape != (self._y_one if one else self._y_shape):
             self._check(t_s, y if not one else y[None], t_act)      # raises the shape's message
-        pred, meta, tt = self.predictor, self._meta, self._tt
+        pred, meta = self.predictor, self._meta
         first = self._O is None
         if first:
             if check:
@@ -373,20 +380,17 @@ class DAIFController(Controller):
         if n == pred._cap - 1:
             pred._make_room()
             n = pred._n
-        if one and t_s.__class__ is float and t_act.__class__ is float:
-            tt[0] = t_s
-            tt[1] = t_act
-        else:
-            B = self.B
-            tt[:B], tt[B:] = t_s, t_act
+        ts, ta = t_s, t_act              # the kernel's: floats for one flight, else (B,) rows
+        if not (one and ts.__class__ is float and ta.__class__ is float):
+            ts, ta = self._times(t_s, one), self._times(t_act, one)
         t_tgt = t_act if self._plain else self._pre_step(t_s, y[None] if one else y, t_act, first)
         x_tgt = target(t_tgt)
         if (x_tgt.__class__ is not np.ndarray or x_tgt.ndim != y.ndim or x_tgt.dtype is not _F64
                 or not x_tgt.flags.c_contiguous):
             x_tgt = self._target_rows(x_tgt, one)
-        meta[0] = n                                   # kernels.MN
         O = self._blank(self._O_shape)
-        n = self._kernel(P, self._S, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z, self._ri)
+        n = self._kernel(P, self._S, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z, self._ri,
+                         n, ts, ta)
         if n < 0:
             self._raise(t_s, t_act)
         pred._n = n
@@ -398,6 +402,12 @@ class DAIFController(Controller):
         it._O, it._one, it.t_s, it.t_act = O, one, t_s, t_tgt
         a, b = self._u_cols
         return O[0, a:b] if one else O[:, a:b]
+
+    def _times(self, t, one: bool):
+        """A step's time as the kernel takes it: a float for one flight, (B,) rows for a batch."""
+        if one:
+            return float(np.reshape(t, -1)[0])
+        return np.array(np.broadcast_to(np.asarray(t, dtype=float), (self.B,)), order="C")
 
     def _target_rows(self, x_tgt, one: bool) -> np.ndarray:
         """The target in the kernel's layout: one flight's (2k,), or (B, 2k) rows."""

@@ -354,7 +354,7 @@ def plus_free_energy(P, G, r, rec, L, n, k, m, p):   # pragma: no cover (compile
 
 
 @njit(cache=True)
-def plus_step(P, G, Op, O, Y_in, XT_in, T, U, Z, ri):   # pragma: no cover (compiled)
+def plus_step(P, G, Op, O, Y_in, XT_in, T, U, Z, ri, nb, t_s_in, t_act_in):   # pragma: no cover (compiled)
     """One daif+ step of every row (module docstring) into the record O: as
     :func:`daif_mav.core.compiled.daif_step` (its inputs, its return), G holding the law's
     integral and the hidden cause's state; with P[GIVEN] the shadows and the horizon are G's
@@ -363,6 +363,9 @@ def plus_step(P, G, Op, O, Y_in, XT_in, T, U, Z, ri):   # pragma: no cover (comp
     k, n, m, p = int(P[kn.K]), int(P[kn.N]), int(P[kn.M]), int(P[kn.NP])
     Y, XT = Y_in.reshape((B, p)), XT_in.reshape((B, 2 * k))
     tt, meta = io(P, B)
+    tt[:B] = t_s_in          # every row's time (a float) or each row's (B,)
+    tt[B:] = t_act_in
+    meta[kn.MN] = nb
     L = layout(n, k, m, p)
     ob, opr, opd, otg, oer, oab, ou, oz, ot, ota, osat, ofe, oy, od, odp, opi, ohas, oh, orw = L[:19]
     GL = glay(P)
@@ -371,7 +374,6 @@ def plus_step(P, G, Op, O, Y_in, XT_in, T, U, Z, ri):   # pragma: no cover (comp
     given = P[kn.GIVEN] != 0.0
     if meta[kn.MCHECK] != 0 and not kn.check_rows(meta, Y, tt, Op[:, ot], first):
         return -1
-    nb = int(meta[kn.MN])
     hint = ri[:, 0]
     scratch = np.zeros(2 * n + 3 * k)
     mu0, za, e, off = scratch[:n], scratch[n:2 * n], scratch[2 * n:2 * n + 2 * k], scratch[2 * n + 2 * k:]
