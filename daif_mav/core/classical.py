@@ -124,11 +124,12 @@ class SmithController(Controller):
         pred = self.predictor
         x = self._start(t_s, y) if self.t_prev is None else y @ self._C_pinv_T
         dt = 0.0 if self.t_prev is None else t_s - self.t_prev
-        x_pred = self._tracked(x + pred._shadow(t_act) - pred._shadow(t_s))
+        z_act = pred._shadow(t_act)
+        x_pred = self._tracked(x + z_act - pred._shadow(t_s))
         x_tgt = target(t_act)
         err = x_pred - x_tgt
         cmd = self.law(err, x_tgt, dt)
-        pred._push(t_act, cmd)
+        pred._push(t_act, cmd, z_act)     # the shadow at t_act is the new command's start
         pred.forget_before(t_s)
         self.t_prev = t_s
         self._record(t_s, y, t_act, None, None, x_pred, x_tgt, err, cmd, None)

@@ -193,6 +193,7 @@ class Controller:
         self.internals = self._new_internals()
         self.internals._C = model.C
         self._C_pinv_T = np.linalg.pinv(model.C).T
+        self._y_shape = (self.B, model.p)
         self._pv_width = 2 * model.n_axes
         self._pv = model.n == self._pv_width   # the state is [p, v] alone
         self._single = True
@@ -218,7 +219,7 @@ class Controller:
         self.law.reset()
 
     def _check(self, t_s, y: np.ndarray, t_act) -> None:
-        if y.shape != (self.B, self.model.p):
+        if y.shape != self._y_shape:
             want = self.model.p if self._single else (self.B, self.model.p)
             got = y.shape[1:] if self._single else y.shape
             raise ValueError(f"measurement must have {want} entries, got shape {got}")
@@ -241,14 +242,15 @@ class Controller:
         """The command(s) for measurement(s) y sampled at t_s, acting from t_act (module
         docstring). ``check=False`` skips validating the inputs (a simulator's own, which are
         NaN once a run has diverged)."""
-        y = np.asarray(y, dtype=float)
-        self._single = y.ndim == 1
-        if self._single:
+        if y.__class__ is not np.ndarray or y.dtype is not _F64:
+            y = np.asarray(y, dtype=float)
+        one = self._single = y.ndim == 1
+        if one:
             y = y[None]
         if check:
             self._check(t_s, y, t_act)
         u = self._step(t_s, y, t_act, target)
-        return u[0] if self._single else u
+        return u[0] if one else u
 
     def _step(self, t_s, y: np.ndarray, t_act, target: Target) -> np.ndarray:
         raise NotImplementedError
@@ -277,9 +279,12 @@ class Controller:
     def _record(self, t_s, y, t_act, belief, prior, predicted, target, error, cmd, fe) -> None:
         it = self.internals
         sat = self.law.saturated
-        if self._single:
-            y, belief, prior, predicted = y[0], _row(belief), _row(prior), _row(predicted)
-            target, error, cmd, sat = _row(target), error[0], cmd[0], bool(sat[0])
+        if self._single:   # one flight's rows (a 1-D target is one already)
+            y, error, cmd, sat = y[0], error[0], cmd[0], bool(sat[0])
+            belief = None if belief is None else belief[0]
+            prior = None if prior is None else _row(prior)
+            predicted = predicted[0]
+            target = _row(target)
         it.t_s, it.t_act, it.y, it.belief, it.prior = t_s, t_act, y, belief, prior
         it.predicted, it.target, it.error, it.command = predicted, target, error, cmd
         it.saturated = sat
