@@ -132,41 +132,33 @@ class PILaw:
         self.integral[:] = 0.0
         self.saturated = self._none_saturated
 
-    def _rows(self, a, B: int, width: int) -> np.ndarray:
-        """``a`` as C-contiguous float rows (B, width): one flight's vector, a shared one or
-        per-row ones."""
-        if a.__class__ is not np.ndarray:
-            a = np.asarray(a, dtype=float)
-        if a.ndim == 1:
-            a = a[None] if B == 1 else np.broadcast_to(a, (B, width))
-        if a.dtype is not _F64 or not a.flags.c_contiguous:
-            a = np.ascontiguousarray(a, dtype=float)
-        return a
-
     def __call__(self, e: np.ndarray, target_state: np.ndarray, dt,
                  offset: np.ndarray | None = None) -> np.ndarray:
         """The commands (B, k) for errors ``e`` (B, 2k); ``offset`` (a feed-forward, e.g. daif+'s
         disturbance cancellation) is added before the clamp, so a command stays within
         ``max_command``."""
         B, k = len(e), self.k
-        dts = self._dt
-        if dt.__class__ is float and B == 1:
-            dts[0] = dt
-        else:
-            dts = dts if B == len(dts) else np.zeros(B)
-            dts[:] = dt
-        off = self._zero_offset if offset is None else self._rows(offset, B, k)
-        if e.__class__ is not np.ndarray or e.ndim != 2 or e.dtype is not _F64 or not e.flags.c_contiguous:
-            e = self._rows(e, B, 2 * k)
-        if (target_state.__class__ is not np.ndarray or target_state.ndim != 2 or target_state.dtype is not _F64
-                or not target_state.flags.c_contiguous):
-            target_state = self._rows(target_state, B, 2 * k)
+        dts = self._dt if B == len(self._dt) else np.zeros(B)
+        dts[:] = dt
+        off = self._zero_offset if offset is None else _rows(offset, B, k)
         cmd = np.empty((B, k))
-        if kn.pi_law_rows(self.P, self.integral, self.saturations, e, target_state, dts, off, cmd, self._sat):
+        if kn.pi_law_rows(self.P, self.integral, self.saturations, _rows(e, B, 2 * k),
+                          _rows(target_state, B, 2 * k), dts, off, cmd, self._sat):
             self.saturated = self._sat.copy()
         else:
             self.saturated = self._none_saturated
         return cmd
+
+
+def _rows(a, B: int, width: int) -> np.ndarray:
+    """``a`` as a kernel's C-contiguous float rows (B, width) from one flight's vector, a shared
+    one or per-row ones (as it is when it is that already)."""
+    if a.__class__ is np.ndarray and a.ndim == 2 and a.dtype is _F64 and a.flags.c_contiguous:
+        return a
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1:
+        a = a[None] if B == 1 else np.broadcast_to(a, (B, width))
+    return np.array(a, order="C")
 
 
 def _row(a):
@@ -392,7 +384,7 @@ class DAIFController(Controller):
         x_tgt = target(t_tgt)
         if (x_tgt.__class__ is not np.ndarray or x_tgt.ndim != y.ndim or x_tgt.dtype is not _F64
                 or not x_tgt.flags.c_contiguous):
-            x_tgt = self._target_rows(x_tgt, one)
+            x_tgt = np.array(np.reshape(x_tgt, -1), dtype=float) if one else _rows(x_tgt, self.B, self._pv_width)
         O = self._blank(self._O_shape)
         n = self._kernel(P, self._S, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z, self._ri,
                          n, ts, ta)
@@ -410,16 +402,7 @@ class DAIFController(Controller):
 
     def _times(self, t, one: bool):
         """A step's time as the kernel takes it: a float for one flight, (B,) rows for a batch."""
-        if one:
-            return float(np.reshape(t, -1)[0])
-        return np.array(np.broadcast_to(np.asarray(t, dtype=float), (self.B,)), order="C")
-
-    def _target_rows(self, x_tgt, one: bool) -> np.ndarray:
-        """The target in the kernel's layout: one flight's (2k,), or (B, 2k) rows."""
-        x_tgt = np.asarray(x_tgt, dtype=float)
-        if one:
-            return np.array(x_tgt.reshape(-1), dtype=float, order="C")
-        return np.array(np.broadcast_to(x_tgt, (self.B, self._pv_width)), dtype=float, order="C")
+        return float(np.reshape(t, -1)[0]) if one else np.array(np.broadcast_to(t, (self.B,)), dtype=float)
 
     def _pre_step(self, t_s, y, t_act, first):
         """Before the kernel (a subclass's own inputs): the instant the command acts."""
