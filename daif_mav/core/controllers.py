@@ -89,6 +89,9 @@ def _col(t):
     return t[:, None] if isinstance(t, np.ndarray) else t
 
 
+_WARM_LAW: list = []
+
+
 class PILaw:
     """The delay-feedback PI law (eq. 13-14) on error states e = [e_p, e_v], one row per flight.
 
@@ -118,7 +121,12 @@ class PILaw:
         self._none_saturated = np.zeros(batch, dtype=bool)
         self._none_saturated.flags.writeable = False
         self._zero_offset = np.zeros((batch, n_axes))
+        self._dt = np.zeros(batch)                 # this call's steps, per row
+        self._sat = np.zeros(batch, dtype=bool)    # which rows clamped (the kernel's output)
         self.saturated = self._none_saturated
+        if not _WARM_LAW:     # the kernel loaded here (numba's disk cache), never on a first sample
+            _WARM_LAW.append(True)
+            PILaw(n_axes, input_kind, k1, k2)(np.zeros((1, 2 * n_axes)), np.zeros(2 * n_axes), 0.01)
 
     def reset(self) -> None:
         self.integral[:] = 0.0
@@ -129,14 +137,28 @@ class PILaw:
         """The commands (B, k) for errors ``e`` (B, 2k); ``offset`` (a feed-forward, e.g. daif+'s
         disturbance cancellation) is added before the clamp, so a command stays within
         ``max_command``."""
-        B = len(e)
-        dts = np.broadcast_to(np.asarray(dt, dtype=float), (B,))
-        off = self._zero_offset if offset is None else np.broadcast_to(np.asarray(offset, dtype=float), (B, self.k))
-        tgt = np.broadcast_to(np.asarray(target_state, dtype=float), (B, 2 * self.k))
-        cmd, sat = kn.pi_law_rows(self.P, self.integral, self.saturations, np.ascontiguousarray(e, dtype=float),
-                                  np.ascontiguousarray(tgt), np.ascontiguousarray(dts), np.ascontiguousarray(off))
-        self.saturated = sat if sat.any() else self._none_saturated
+        B, k = len(e), self.k
+        dts = self._dt if B == len(self._dt) else np.zeros(B)
+        dts[:] = dt
+        off = self._zero_offset if offset is None else _rows(offset, B, k)
+        cmd = np.empty((B, k))
+        if kn.pi_law_rows(self.P, self.integral, self.saturations, _rows(e, B, 2 * k),
+                          _rows(target_state, B, 2 * k), dts, off, cmd, self._sat):
+            self.saturated = self._sat.copy()
+        else:
+            self.saturated = self._none_saturated
         return cmd
+
+
+def _rows(a, B: int, width: int) -> np.ndarray:
+    """``a`` as a kernel's C-contiguous float rows (B, width) from one flight's vector, a shared
+    one or per-row ones (as it is when it is that already)."""
+    if a.__class__ is np.ndarray and a.ndim == 2 and a.dtype is _F64 and a.flags.c_contiguous:
+        return a
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1:
+        a = a[None] if B == 1 else np.broadcast_to(a, (B, width))
+    return np.array(a, order="C")
 
 
 def _row(a):
@@ -163,6 +185,7 @@ class Controller:
         self.internals = self._new_internals()
         self.internals._C = model.C
         self._C_pinv_T = np.linalg.pinv(model.C).T
+        self._y_shape = (self.B, model.p)
         self._pv_width = 2 * model.n_axes
         self._pv = model.n == self._pv_width   # the state is [p, v] alone
         self._single = True
@@ -188,7 +211,7 @@ class Controller:
         self.law.reset()
 
     def _check(self, t_s, y: np.ndarray, t_act) -> None:
-        if y.shape != (self.B, self.model.p):
+        if y.shape != self._y_shape:
             want = self.model.p if self._single else (self.B, self.model.p)
             got = y.shape[1:] if self._single else y.shape
             raise ValueError(f"measurement must have {want} entries, got shape {got}")
@@ -211,14 +234,15 @@ class Controller:
         """The command(s) for measurement(s) y sampled at t_s, acting from t_act (module
         docstring). ``check=False`` skips validating the inputs (a simulator's own, which are
         NaN once a run has diverged)."""
-        y = np.asarray(y, dtype=float)
-        self._single = y.ndim == 1
-        if self._single:
+        if y.__class__ is not np.ndarray or y.dtype is not _F64:
+            y = np.asarray(y, dtype=float)
+        one = self._single = y.ndim == 1
+        if one:
             y = y[None]
         if check:
             self._check(t_s, y, t_act)
         u = self._step(t_s, y, t_act, target)
-        return u[0] if self._single else u
+        return u[0] if one else u
 
     def _step(self, t_s, y: np.ndarray, t_act, target: Target) -> np.ndarray:
         raise NotImplementedError
@@ -247,9 +271,12 @@ class Controller:
     def _record(self, t_s, y, t_act, belief, prior, predicted, target, error, cmd, fe) -> None:
         it = self.internals
         sat = self.law.saturated
-        if self._single:
-            y, belief, prior, predicted = y[0], _row(belief), _row(prior), _row(predicted)
-            target, error, cmd, sat = _row(target), error[0], cmd[0], bool(sat[0])
+        if self._single:   # one flight's rows (a 1-D target is one already)
+            y, error, cmd, sat = y[0], error[0], cmd[0], bool(sat[0])
+            belief = None if belief is None else belief[0]
+            prior = None if prior is None else _row(prior)
+            predicted = predicted[0]
+            target = _row(target)
         it.t_s, it.t_act, it.y, it.belief, it.prior = t_s, t_act, y, belief, prior
         it.predicted, it.target, it.error, it.command = predicted, target, error, cmd
         it.saturated = sat
@@ -296,9 +323,13 @@ class DAIFController(Controller):
         lay.update(_n=model.n, _m=model.m, _p=model.p, _k=model.n_axes, **{"_2k": 2 * model.n_axes})
         self._lay = lay
         self._y_shape = (B, model.p)
+        self._y_one = (model.p,) if B == 1 else None     # one flight's measurement
         self._u_cols = (lay["command"], lay["command"] + model.m)
-        self._plain = type(self) is DAIFController      # D-AIF itself: its kernel inline, no hooks
+        self._plain = type(self) is DAIFController      # D-AIF itself: no hooks around its kernel
         self._O_shape = (B, lay["width"])
+        self._kernel, self._blank, self._S = daif_step, np.empty, self.law.integral  # the kernel writes every column
+        self._ri = self.law._ri
+        self._checking = None        # what the kernel's MCHECK holds
         self.internals = self._new_internals()
         self.internals._C = model.C
         self.internals._lay, self.internals._one, self.internals._O = lay, True, None
@@ -324,50 +355,42 @@ class DAIFController(Controller):
         return self.model.free(psi, -h) if self.config.phi_literal else psi
 
     def step(self, t_s, y, t_act, target: Target, check: bool = True) -> np.ndarray:
-        if self._P is None:
+        P = self._P
+        if P is None:
             return super().step(t_s, y, t_act, target, check)
-        if y.__class__ is not np.ndarray or y.dtype is not _F64:
-            y = np.asarray(y, dtype=float)
+        if y.__class__ is not np.ndarray or y.dtype is not _F64 or not y.flags.c_contiguous:
+            y = np.array(y, dtype=float, order="C")       # the kernel's one layout (and writable)
         one = self._single = y.ndim == 1
-        if one:
-            y = y[None]
-        if y.shape != self._y_shape:
-            self._check(t_s, y, t_act)      # raises the shape's message
-        if not y.flags.c_contiguous:
-            y = np.ascontiguousarray(y)
-        pred, meta, tt = self.predictor, self._meta, self._tt
+        if y.shape != (self._y_one if one else self._y_shape):
+            self._check(t_s, y if not one else y[None], t_act)      # raises the shape's message
+        pred, meta = self.predictor, self._meta
         first = self._O is None
         if first:
             if check:
-                self._check(t_s, y, t_act)
+                self._check(t_s, y[None] if one else y, t_act)
             if pred.start > np.min(t_s):
                 pred.reset(t_s)
+            meta[kn.MFIRST] = 1.0
+        if check != self._checking:
+            meta[kn.MCHECK] = self._checking = check
         n = pred._n
         if n == pred._cap - 1:
             pred._make_room()
             n = pred._n
-        if self.B == 1 and one and type(t_s) is float and type(t_act) is float:
-            tt[0] = t_s
-            tt[1] = t_act
-        else:
-            B = self.B
-            tt[:B], tt[B:] = t_s, t_act
-        t_tgt = t_act if self._plain else self._pre_step(t_s, y, t_act, first)
+        ts, ta = t_s, t_act              # the kernel's: floats for one flight, else (B,) rows
+        if not (one and ts.__class__ is float and ta.__class__ is float):
+            ts, ta = self._times(t_s, one), self._times(t_act, one)
+        t_tgt = t_act if self._plain else self._pre_step(t_s, y[None] if one else y, t_act, first)
         x_tgt = target(t_tgt)
-        if x_tgt.ndim == 1:
-            x_tgt = x_tgt[None]
-        if not (x_tgt.flags.c_contiguous and x_tgt.dtype == np.float64):
-            x_tgt = np.ascontiguousarray(x_tgt, dtype=float)
-        meta[0], meta[3], meta[4] = n, check, first    # kernels.MN, MCHECK, MFIRST
-        if self._plain:    # D-AIF's kernel, inline (a call less per step)
-            O = np.empty(self._O_shape)   # the kernel writes every column
-            daif_step(self._P, self.law.integral, O if first else self._O, O, y, x_tgt, pred._t, pred._u,
-                      pred._z, self.law._ri)
-        else:
-            O = self._run(tt, y, x_tgt, first)
-        if meta[1]:                                    # kernels.MERR
+        if (x_tgt.__class__ is not np.ndarray or x_tgt.ndim != y.ndim or x_tgt.dtype is not _F64
+                or not x_tgt.flags.c_contiguous):
+            x_tgt = np.array(np.reshape(x_tgt, -1), dtype=float) if one else _rows(x_tgt, self.B, self._pv_width)
+        O = self._blank(self._O_shape)
+        n = self._kernel(P, self._S, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z, self._ri,
+                         n, ts, ta)
+        if n < 0:
             self._raise(t_s, t_act)
-        pred._n = int(meta[0])
+        pred._n = n
         pred._forget = t_s
         self._O = O
         if not self._plain:
@@ -377,6 +400,10 @@ class DAIFController(Controller):
         a, b = self._u_cols
         return O[0, a:b] if one else O[:, a:b]
 
+    def _times(self, t, one: bool):
+        """A step's time as the kernel takes it: a float for one flight, (B,) rows for a batch."""
+        return float(np.reshape(t, -1)[0]) if one else np.array(np.broadcast_to(t, (self.B,)), dtype=float)
+
     def _pre_step(self, t_s, y, t_act, first):
         """Before the kernel (a subclass's own inputs): the instant the command acts."""
         return t_act
@@ -384,19 +411,12 @@ class DAIFController(Controller):
     def _post_step(self, O) -> None:
         """After the kernel, with its record."""
 
-    def _run(self, tt, y, x_tgt, first):
-        """The kernel on this step's inputs: the record."""
-        pred = self.predictor
-        O = np.empty((self.B, self._lay["width"]))   # the kernel writes every column
-        daif_step(self._P, self.law.integral, O if first else self._O, O, y, x_tgt, pred._t, pred._u, pred._z,
-                  self.law._ri)
-        return O
-
     def _raise(self, t_s, t_act):
         """The ValueError of a step the kernel refused (nothing was stepped)."""
         meta = self._meta
         code, r = int(meta[kn.MERR]), int(meta[kn.MROW])
         meta[kn.MERR] = 0
+        meta[kn.MFIRST] = 1.0 if self._O is None else 0.0
         if code == kn.E_OLD:
             pred = self.predictor
             t = min(float(np.ravel(t_s)[min(r, np.size(t_s) - 1)]), float(np.ravel(t_act)[min(r, np.size(t_act) - 1)]))
@@ -462,6 +482,9 @@ def _warm(cls, model: AxisModel, config: ControllerConfig) -> None:
     ctrl = cls(AxisModel(model.n_axes, model.lag_s, model.measure), config)
     k = model.n_axes
     tgt = np.zeros(2 * k)
-    for i in range(3):
+    rows = cls(AxisModel(model.n_axes, model.lag_s, model.measure), config, batch=2)
+    for i in range(3):   # one flight's vectors and a batch's rows: the kernel's two signatures
         ctrl.step(0.01 * i, np.zeros(ctrl.model.p), 0.01 * i + 0.05, lambda t: tgt)
+        t = np.full(2, 0.01 * i)
+        rows.step(t, np.zeros((2, ctrl.model.p)), t + 0.05, lambda t: np.zeros((2, 2 * k)))
     ctrl.law(np.zeros((1, 2 * k)), np.zeros((1, 2 * k)), 0.01)
