@@ -4,7 +4,8 @@ Exit status: 0 flew to the end (--duration, Ctrl-C, SIGTERM); 1 the flight could
 autopilot, not ready in time, refused); 2 a usage error (a bad option or plan, a path starting
 farther than --max-approach); 3 the operator took over (mode change,
 disarm, landing): the companion stopped streaming and sent nothing more. With --fleet: 1 if any
-vehicle's flight could not go on, else 3 if an operator took any over, else 0.
+vehicle's flight could not go on, else 3 if an operator took any over, else 0. With --serve a
+takeover ends a segment, not the run: 0 once stopped (Ctrl-C, SIGTERM).
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ def run(args) -> int:
         print(f"stopped: {companion.exit_reason}", file=sys.stderr)
     if not cfg.fleet:
         print(summary_table([doc]))
-        return EXIT_TAKEOVER if doc["operator_takeover"] else 0
+        return EXIT_TAKEOVER if doc["operator_takeover"] and not cfg.serve else 0
     print(fleet_table(doc))
     if doc["fleet"]["errors"]:
         return 1

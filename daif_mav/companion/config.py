@@ -47,6 +47,7 @@ class CompanionConfig:
     speed: float = 1.0
     delay: str = "auto"
     arm: bool = False
+    serve: bool = False
     duration: float | None = None
     rrd: str | None = None
     viewer: str | None = None
@@ -176,6 +177,8 @@ class CompanionConfig:
             raise ConfigError(f"--workers must be between 1 and 64, got {self.workers!r}")
         if self.workers > 1 and not self.fleet:
             raise ConfigError("--workers shards a fleet: add --fleet")
+        if self.serve and self.fleet:
+            raise ConfigError("--serve flies one vehicle, segment after segment: no --fleet")
         if self.separation_hold and not self.min_separation:
             raise ConfigError("--separation-hold needs --min-separation M")
         if (self.fleet_file or self.min_separation) and not self.fleet:
@@ -217,6 +220,9 @@ class CompanionConfig:
         if self.fence not in FENCES:
             raise ConfigError(f"--fence must be one of {', '.join(FENCES)}, got {self.fence!r}")
         if self.is_mission:
+            if self.serve:
+                raise ConfigError(f"--serve re-flies a plain path in each segment; --path {self.path} is a mission, "
+                                  "flown once: no --serve")
             if self.fleet:
                 raise ConfigError("--path: a mission flies one vehicle (no --fleet)")
             if self.path != "autopilot":
@@ -301,6 +307,7 @@ HELP = {
     "speed": "speed of the target point along the path in m/s (default 1)",
     "delay": "predictor horizon: 'auto' (measured with TIMESYNC + telemetry timestamps, default) or a fixed total delay in s",
     "arm": "arm, take off and switch to OFFBOARD/GUIDED itself (default: wait for the operator to)",
+    "serve": "stay up across flights (a service): after an operator's takeover wait for the hand-back (the setpoint mode again), after a link outage or an autopilot restart wait for it, then fly a new segment of the metrics; arms on its own only with --arm, at the start and after an autopilot restart; runs until Ctrl-C / SIGTERM (--connect-timeout and --ready-timeout then only retry)",
     "duration": "stop tracking after this many seconds of flight time (default: until Ctrl-C)",
     "rrd": "record the rerun dashboard to this .rrd file",
     "viewer": "rerun viewer: 'spawn' (native window, where a display exists) or 'serve' (web viewer on --serve-host)",

@@ -92,9 +92,17 @@ class ControlStep:
         self.fault = asyncio.get_running_loop().create_future()
         self.virtual_clock = timebase.is_virtual()
 
+    def new_segment(self) -> None:
+        """``--serve``: steps run again, with a new envelope watch (the next segment's metrics)."""
+        self.active = True
+        self.fallback = None
+        self._fallback_made = False
+        self._was_held = False
+
     async def failed(self) -> None:
-        """Returns, raising it, only when a step failed (the steps run in the reader)."""
-        await self.fault
+        """Returns, raising it, only when a step failed (the steps run in the reader). The
+        fault itself outlives a cancelled wait (``--serve``: the next segment waits on it)."""
+        await asyncio.shield(self.fault)
 
     def on_batch_end(self) -> None:
         """After each datagram (stream chunk) is read: one step for a fresh sample, at once.

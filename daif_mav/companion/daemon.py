@@ -11,7 +11,9 @@ and every vehicle's run:
 * ticker - 20 Hz: every vehicle's health check; our HEARTBEAT at 1 Hz and TIMESYNC requests at
   10 Hz once per peer address; the separation watch; the live status line;
 * the flight - wait for the autopilot(s), run every vehicle until done or stopped, then write
-  the metrics document and close the link on every exit path.
+  the metrics document and close the link on every exit path. With ``--serve`` the vehicle's
+  run goes on across flights (:mod:`~daif_mav.companion.serve`) and the first HEARTBEAT is
+  waited for as long as it takes: only ``stop()`` ends it.
 """
 
 from __future__ import annotations
@@ -192,6 +194,15 @@ class Companion:
         doc["fleet"]["ignored_other_address"] = ignored
         return doc
 
+    def status(self) -> str:
+        """What the companion does or waits for, in one line (the service manager's STATUS=)."""
+        v = self.vehicle
+        if v is None:
+            return f"waiting for {'autopilots' if self.is_fleet else 'an autopilot'} on {self.cfg.connect}"
+        if self.is_fleet:
+            return f"{len(self.vehicles)} vehicles"
+        return v.serve.status if v.serve is not None else v.phase
+
     # -- logging ---------------------------------------------------------------------------
     def say(self, text: str, kind: str = "info", level: str = "INFO") -> None:
         say(self.out, self.cfg, self.sink, "companion", text, kind, level, 0.0)
@@ -271,9 +282,10 @@ class Companion:
         who = "autopilots" if self.is_fleet else "an autopilot"
         self.say(f"waiting for {who} on {cfg.connect}"
                  + (f" (systems {', '.join(map(str, wanted))})" if wanted and self.is_fleet else ""))
+        connect_timeout = None if cfg.serve else cfg.connect_timeout   # a service waits as long as it runs
         deadline = timebase.monotonic() + cfg.connect_timeout
         self._changed.clear()
-        if not self.vehicles and not await self._until(self._changed, cfg.connect_timeout):
+        if not self.vehicles and not await self._until(self._changed, connect_timeout):
             if self._stop.is_set():
                 return
             refused = sum(ep.counters[k] for ep in self.endpoints if ep is not None
@@ -304,7 +316,7 @@ class Companion:
             if self._stop.is_set():
                 break
         for v in self.vehicles.values():
-            v.stop(self._exit_reason or "companion stopping")
+            v.shut_down(self._exit_reason or "companion stopping")
         results = await asyncio.gather(*self._runs.values(), return_exceptions=True)
         if not self.is_fleet:
             for r in results:

@@ -17,9 +17,10 @@ from daif_mav.core.profiles import Profile, profile_config
 from daif_mav.records import StepRecord
 
 
-#: the phases of a vehicle's flight sequence (daemon.Vehicle)
-WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, TAKEN_OVER, DONE = (
-    "waiting", "preparing", "taking off", "tracking", "holding", "taken over", "done")
+#: the phases of a vehicle's flight sequence (daemon.Vehicle); STANDBY: ``--serve`` between two
+#: segments (waiting for the operator's hand-back, the link or the autopilot)
+WAITING, PREPARING, TAKING_OFF, TRACKING, HOLDING, TAKEN_OVER, DONE, STANDBY = (
+    "waiting", "preparing", "taking off", "tracking", "holding", "taken over", "done", "standby")
 
 # SET_POSITION_TARGET_LOCAL_NED type masks (bits set = ignored)
 MASK_VELOCITY = 0x0DC7      # vx, vy, vz
@@ -136,6 +137,16 @@ class RunningStats:
             raise IndexError("RunningStats keeps only the last value")
         return self.last
 
+    def merge(self, other: "RunningStats") -> None:
+        """Pool ``other``'s series into this one (exact: counts, sums, max |x|; its last value)."""
+        if not other.n:
+            return
+        self.n += other.n
+        self._sum += other._sum
+        self._sumsq += other._sumsq
+        self.max_abs = max(self.max_abs, other.max_abs)
+        self.last = other.last
+
     @property
     def mean(self) -> float | None:
         return self._sum / self.n if self.n else None
@@ -187,6 +198,31 @@ class FlightMetrics:
         self.window_latency_max_ms = 0.0  # largest loop latency since the status line took it
         self.autopilot_model: dict | None = None  # what the model-based controllers predict with
         self.link_envelope = None    # the control step's LinkFallback (its document at the end)
+        self.pooled_s = 0.0          # flight time of the segments absorbed (--serve's whole run)
+
+    #: the counts a segment adds to a whole run (:meth:`absorb`)
+    COUNTS = ("received", "rejected", "setpoints", "saturations", "setpoints_clamped", "setpoints_nonfinite",
+              "tracking_samples", "control_setpoints", "frames_lost")
+
+    @property
+    def flown_s(self) -> float:
+        return self.pooled_s + ((self.t_last - self.t_first) if self.t_first is not None else 0.0)
+
+    def absorb(self, seg: "FlightMetrics") -> None:
+        """Pool a segment's figures into these (``--serve``: the whole run's document): the
+        running statistics exactly, the counts and flight time summed, the reservoirs' values
+        appended (exact while fewer than their size), the last takeover and the model kept."""
+        for mine, theirs in ((self.cross, seg.cross), (self.along, seg.along), (self.spe, seg.spe), (self.fe, seg.fe)):
+            mine.merge(theirs)
+        for mine, theirs in ((self.latency_ms, seg.latency_ms), (self.delay_s, seg.delay_s)):
+            for x in theirs.values:
+                mine.append(x)
+        for name in self.COUNTS:
+            setattr(self, name, getattr(self, name) + getattr(seg, name))
+        self.pooled_s += seg.flown_s
+        self.last_delay_s = seg.last_delay_s if seg.last_delay_s is not None else self.last_delay_s
+        self.operator_takeover = seg.operator_takeover or self.operator_takeover
+        self.autopilot_model = seg.autopilot_model or self.autopilot_model
 
     def add(self, rec: StepRecord, t_track: float) -> None:
         if self.t_first is None:  # flight time, not the autopilot's clock (which a reboot restarts)
@@ -217,7 +253,7 @@ class FlightMetrics:
         lat = np.array(self.latency_ms.values) if self.latency_ms else None
         return {
             "controller": controller,
-            "duration_s": (self.t_last - self.t_first) if self.t_first is not None else 0.0,
+            "duration_s": self.flown_s,
             "delay_estimate_s": self.delay_estimate_s,  # median horizon of the flight
             "rms_cross_track_m": rms(self.cross),
             "max_cross_track_m": self.cross.max_abs if self.cross else None,

@@ -3,7 +3,8 @@
 Under a unit with ``Type=notify`` systemd sets ``NOTIFY_SOCKET`` (a datagram socket, ``@name``
 for the abstract namespace) and, with ``WatchdogSec=``, ``WATCHDOG_USEC``. The companion says
 ``READY=1`` once it hears the autopilot, ``WATCHDOG=1`` from its ticker (so a stalled event loop
-is restarted), ``STATUS=`` its phase, and ``STOPPING=1`` on the way out. Without the variable
+is restarted; it ticks while ``--serve`` waits too), ``STATUS=`` its phase or what it waits for
+(on each change), and ``STOPPING=1`` on the way out. Without the variable
 every call is a no-op; a send that fails is counted, never raised (the flight goes on).
 """
 
@@ -31,6 +32,7 @@ class Notifier:
         self._sock: socket.socket | None = None
         self._last_watchdog_s = -1e18
         self.ready_sent = False
+        self._status: str | None = None
 
     @property
     def enabled(self) -> bool:
@@ -54,6 +56,12 @@ class Notifier:
         """READY=1 (once) with a status line."""
         if not self.ready_sent:
             self.ready_sent = self.send("READY=1", f"STATUS={status}")
+            self._status = status
+
+    def status(self, status: str) -> None:
+        """STATUS= (what ``systemctl status`` shows), sent only when it changed."""
+        if status != self._status and self.send(f"STATUS={status}"):
+            self._status = status
 
     def watchdog(self) -> None:
         """WATCHDOG=1 at half the watchdog period at most (call it as often as you like)."""

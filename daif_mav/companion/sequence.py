@@ -64,9 +64,14 @@ class FlightSequence:
         self.v = vehicle
         self.ready_by = math.inf      # monotonic s: --ready-timeout from the first HEARTBEAT
         self.profile: Profile | None = None
+        #: get_airborne arms and takes off itself (--arm; ``--serve`` clears it for a hand-back)
+        self.may_arm = vehicle.cfg.arm
 
-    async def run(self) -> None:
+    async def run(self, steps: tuple[str, ...] | None = None) -> None:
+        """The phases in order (``steps``: only those methods; default every one)."""
         for phase, _what, step in self.PHASES:
+            if steps is not None and step not in steps:
+                continue
             if self.v.stopping:
                 return
             self.v.phase = phase
@@ -103,12 +108,15 @@ class FlightSequence:
     async def get_airborne(self) -> None:
         v = self.v
         want = modes.SETPOINT_MODE[v.flavour]
-        if v.cfg.arm:
+        if self.may_arm:
             await self.arm_and_take_off(want)
         else:
-            v.say(f"waiting for the operator: arm, take off, switch to {want}")
-            await self.wait(lambda: v.armed and v.mode == want and v.telemetry.airborne(), 24 * 3600.0,
-                            f"{want}, armed and airborne")
+            def handed_over() -> bool:
+                return v.armed and v.mode == want and v.telemetry.airborne()
+
+            if not handed_over():   # (--serve's hand-back: it already is)
+                v.say(f"waiting for the operator: arm, take off, switch to {want}")
+                await self.wait(handed_over, 24 * 3600.0, f"{want}, armed and airborne")
             v.supervisor.in_command = True  # from here on, a disarm or a mode we did not ask for is a takeover
         v.supervisor.expected_modes = {want}
 

@@ -8,7 +8,9 @@ the companion itself asked for, and the telemetry failsafe. It decides; the vehi
 * a mode the companion did not ask for, a disarm, or (while tracking) a landing is a takeover
   (:meth:`Supervisor.on_mode`, :meth:`~Supervisor.on_armed`, :meth:`~Supervisor.on_landed`
   return its reason); after :meth:`~Supervisor.take_over` nothing more is sent;
-* :meth:`Supervisor.health` maps telemetry freshness to one :class:`Health` action.
+* :meth:`Supervisor.health` maps telemetry freshness to one :class:`Health` action (in
+  ``--serve``'s standby, PX4 gets the zero-velocity stream it needs before an operator can
+  switch it to OFFBOARD again; outside OFFBOARD it ignores it).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from enum import Enum
 
 from daif_mav.link import mavlink as mav
 
-from .flight import DONE, HOLDING, PREPARING, TAKEN_OVER, TRACKING, WAITING
+from .flight import DONE, HOLDING, PREPARING, STANDBY, TAKEN_OVER, TRACKING, WAITING
 
 
 class Health(Enum):
@@ -26,7 +28,7 @@ class Health(Enum):
     FAILSAFE = "failsafe"   # telemetry stopped while tracking: say so, stop motion
     STOP = "stop"           # still in failsafe: zero velocity again
     RESUME = "resume"       # telemetry back: restart the controller, say so
-    STREAM = "stream"       # PX4 preparing / holding: stream zero velocity (OFFBOARD needs it)
+    STREAM = "stream"       # PX4 preparing / holding / standby: stream zero velocity (OFFBOARD needs it)
 
 
 class Supervisor:
@@ -79,6 +81,14 @@ class Supervisor:
         self.in_command = False
         return True
 
+    def new_segment(self) -> None:
+        """``--serve``: between two segments, nobody's command is watched for and the failsafe
+        is over (the next segment takes command again, as the first did)."""
+        self.phase = STANDBY
+        self.in_command = False
+        self.expected_modes = set()
+        self.failsafe = False
+
     def health(self, stale: bool, streams_to_prepare: bool) -> Health | None:
         """This tick's action for telemetry freshness ``stale``; ``streams_to_prepare``: the
         autopilot needs setpoints streaming before (and while) holding OFFBOARD (PX4)."""
@@ -90,6 +100,6 @@ class Supervisor:
                 self.failsafe = False
                 return Health.RESUME
             return Health.STOP if self.failsafe else None
-        if self.phase in (PREPARING, HOLDING) and streams_to_prepare:
+        if self.phase in (PREPARING, HOLDING, STANDBY) and streams_to_prepare:
             return Health.STREAM
         return None

@@ -91,7 +91,8 @@ class Ticker:
 
     @staticmethod
     def notify(c) -> None:
-        """The service manager: READY=1 once an autopilot is heard, WATCHDOG=1 while this ticks."""
+        """The service manager: READY=1 once an autopilot is heard, WATCHDOG=1 while this ticks,
+        STATUS= what the companion does or waits for, whenever that changes."""
         n = c.notifier
         if not n.enabled:
             return
@@ -99,6 +100,8 @@ class Ticker:
             v = next(iter(c.vehicles.values()))
             n.ready(f"autopilot system {v.target_sysid} heard ({v.flavour})")
         n.watchdog()
+        if n.ready_sent:
+            n.status(c.status())
 
     def place_on_map(self) -> None:
         """Each vehicle's local frame on the fleet map, at its home, once known."""

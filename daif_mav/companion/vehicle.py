@@ -11,7 +11,9 @@ ties them together; the parts own the rest:
 * :class:`~daif_mav.companion.offboard.OffboardSender` - every setpoint, bounded;
 * :class:`~daif_mav.companion.sequence.FlightSequence` - the phases, the final hold;
 * :class:`~daif_mav.companion.control.ControlStep` - the step per fresh sample;
-* :class:`~daif_mav.companion.mission.MissionFlight` - plans, fences, approach, end action.
+* :class:`~daif_mav.companion.mission.MissionFlight` - plans, fences, approach, end action;
+* :class:`~daif_mav.companion.serve.ServeLoop` - with ``--serve``: one flight segment after
+  another (takeover and hand-back, outages, autopilot restarts), until shut down.
 
 The operator is in command: once the companion flies a vehicle, a mode it did not ask for, a
 disarm or a landing is a takeover (:meth:`Vehicle.take_over`): setpoints stop at once, the
@@ -40,6 +42,7 @@ from .offboard import OffboardSender
 from .parameters import ParameterReader
 from .report import say, status_line
 from .sequence import FlightSequence
+from .serve import ServeLoop
 from .supervisor import Health, Supervisor
 from .telemetry import Telemetry
 
@@ -142,11 +145,13 @@ class Vehicle:
         self.held = False              # the separation watch holds this vehicle (zero velocity)
         self.on_map = False            # placed at its home on a fleet's dashboard map
         self.exit_reason = ""
+        self.shutting_down = False     # the companion stops (not just this flight / segment)
         self.error: str | None = None  # why the flight could not go on (a fleet carries on)
         #: the mission side of the flight (--path plan / autopilot, --fence, approach, end action)
         self.mission = MissionFlight(self)
         self.sequence = FlightSequence(self)
         self.control = ControlStep(self)
+        self.serve = ServeLoop(self) if config.serve else None
 
     # -- public ----------------------------------------------------------------------------
     @property
@@ -163,6 +168,11 @@ class Vehicle:
             self.exit_reason = reason
             self.stopped.set()
 
+    def shut_down(self, reason: str = "stop requested") -> None:
+        """The companion stops: this flight ends (with ``--serve``, the last segment)."""
+        self.shutting_down = True
+        self.stop(reason)
+
     @property
     def stopping(self) -> bool:
         return self.stopped.is_set()
@@ -175,9 +185,17 @@ class Vehicle:
     async def run(self) -> dict:
         """Fly this vehicle until stopped (``--duration``, takeover, ``stop()``), then hold;
         returns its metrics document. A :class:`CompanionError` (not ready, refused) is raised
-        after the hold."""
+        after the hold. With ``--serve``: segment after segment until :meth:`shut_down`."""
         self.control.start()
-        tasks = [asyncio.create_task(self.sequence.run(), name=f"{self.tag} sequence"),
+        if self.serve is not None:
+            return await self.serve.run()
+        await self.fly()
+        return self.document()
+
+    async def fly(self, steps: tuple[str, ...] | None = None) -> None:
+        """One flight (``--serve``: one segment): the sequence's ``steps`` (default all) until
+        stopped, then the hold (:meth:`FlightSequence.finish`)."""
+        tasks = [asyncio.create_task(self.sequence.run(steps), name=f"{self.tag} sequence"),
                  asyncio.create_task(self.control.failed(), name=f"{self.tag} controller"),
                  asyncio.create_task(self.stopped.wait())]
         try:
@@ -193,13 +211,21 @@ class Vehicle:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
             await self.sequence.finish()
-        return self.document()
 
     def document(self) -> dict:
-        """The metrics document of this vehicle (``--metrics``; one entry of a fleet's)."""
+        """The metrics document of this vehicle (``--metrics``; one entry of a fleet's; with
+        ``--serve`` the whole run's and its segments, :meth:`ServeLoop.document`)."""
+        return self.serve.document() if self.serve is not None else self.flight_document()
+
+    def flight_document(self) -> dict:
+        """The metrics of this flight (with ``--serve``: of the current segment)."""
         doc = self.metrics.document(self.flight.name if self.flight is not None else self.cfg.controller)
         doc.update(self.mission.document())
         return doc
+
+    def use_metrics(self, metrics: FlightMetrics) -> None:
+        """Count into ``metrics`` from now on (``--serve``: a new segment's)."""
+        self.metrics = self.telemetry.metrics = self.offboard.metrics = metrics
 
     def make_flight(self, profile) -> FlightLoop:
         """What flies once tracking starts (a subclass may fly something else, e.g. an excitation)."""
@@ -328,8 +354,8 @@ class Vehicle:
         motion when it stops, resume when it comes back) and hold streaming."""
         cfg, last = self.cfg, self.telemetry.last_rx_ns
         # --telemetry-timeout is autopilot time (an emulator may run faster than wall time)
-        stale = last == 0 or (now_ns - last) / 1e9 * self.clock.rate > cfg.telemetry_timeout
-        action = self.supervisor.health(stale, self.flavour == "px4")
+        stale_s = (now_ns - last) / 1e9 * self.clock.rate if last else float("inf")
+        action = self.supervisor.health(stale_s > cfg.telemetry_timeout, self.flavour == "px4")
         if action is Health.FAILSAFE:
             self.say(f"no telemetry for {cfg.telemetry_timeout:g} s: stopping motion (zero velocity)",
                      "failsafe", "WARN")
@@ -338,3 +364,5 @@ class Vehicle:
             self.say("telemetry back: resuming tracking", "failsafe")
         if action in (Health.FAILSAFE, Health.STOP, Health.STREAM):
             self.offboard.stop()  # PX4 enters (and stays in) OFFBOARD only while setpoints stream
+        if self.serve is not None:
+            self.serve.health(stale_s)  # an outage that lasts ends the segment
