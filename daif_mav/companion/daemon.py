@@ -197,10 +197,8 @@ class Companion:
     def status(self) -> str:
         """What the companion does or waits for, in one line (the service manager's STATUS=)."""
         v = self.vehicle
-        if v is None:
-            return f"waiting for {'autopilots' if self.is_fleet else 'an autopilot'} on {self.cfg.connect}"
-        if self.is_fleet:
-            return f"{len(self.vehicles)} vehicles"
+        if v is None or self.is_fleet:
+            return f"{len(self.vehicles)} vehicles" if v else f"waiting for an autopilot on {self.cfg.connect}"
         return v.serve.status if v.serve is not None else v.phase
 
     # -- logging ---------------------------------------------------------------------------

@@ -64,11 +64,6 @@ class MissionFlight:
         self.lag_s = 0.0
         self.skip_until_t_s = -math.inf  # autopilot time: approaching (no path metrics) until then
 
-    def new_segment(self) -> None:
-        """``--serve``: the next segment starts afresh (no approach yet, no end action wanted)."""
-        self.approach_s, self.approach, self.end, self._end_wanted = 0.0, None, None, None
-        self.skip_until_t_s = -math.inf
-
     # -- messages ----------------------------------------------------------------------------
     def on_message(self, msg) -> bool:
         """The vehicle's messages of the mission protocol and the origin; True if taken."""

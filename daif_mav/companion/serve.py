@@ -39,6 +39,7 @@ from daif_mav.errors import CompanionError, UsageError
 from daif_mav.link import modes, timebase
 
 from .flight import TRACKING, FlightMetrics
+from .mission import MissionFlight
 from .sequence import SILENT_AUTOPILOT_S
 
 #: what standby decides: wait; resume (the operator's vehicle, airborne in the setpoint mode);
@@ -173,7 +174,7 @@ class ServeLoop:
         v.exit_reason = ""
         v.t_track0 = None
         v.control.new_segment()
-        v.mission.new_segment()
+        v.mission = MissionFlight(v)   # a plain path's (no approach yet, no end action wanted)
         if v.flight is not None:   # (an approach or a rejoin wrapped it)
             path = v.flight.path
             while isinstance(path, ApproachedPath):
