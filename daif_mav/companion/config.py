@@ -308,7 +308,7 @@ HELP = {
     "delay": "predictor horizon: 'auto' (measured with TIMESYNC + telemetry timestamps, default) or a fixed total delay in s",
     "arm": "arm, take off and switch to OFFBOARD/GUIDED itself (default: wait for the operator to)",
     "serve": "stay up across flights (a service): after an operator's takeover wait for the hand-back (the setpoint mode again), after a link outage or an autopilot restart wait for it, then fly a new segment of the metrics; arms on its own only with --arm, at the start and after an autopilot restart; runs until Ctrl-C / SIGTERM (--connect-timeout and --ready-timeout then only retry)",
-    "duration": "stop tracking after this many seconds of flight time (default: until Ctrl-C)",
+    "duration": "stop tracking after this many seconds of flight time (default: until Ctrl-C; with --serve: each segment's)",
     "rrd": "record the rerun dashboard to this .rrd file",
     "viewer": "rerun viewer: 'spawn' (native window, where a display exists) or 'serve' (web viewer on --serve-host)",
     "serve_host": "address --viewer serve listens on (default 127.0.0.1: this machine only; 0.0.0.0: every interface)",

@@ -92,7 +92,7 @@ def test_the_unit_file_verifies(tmp_path):
     out = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     text = UNIT.read_text()
-    for line in ("Type=notify", "Restart=always", "WatchdogSec=", "--config /etc/daif-mav/companion.toml"):
+    for line in ("Type=notify", "Restart=always", "WatchdogSec=", "--config /etc/daif-mav/companion.toml", "companion --serve"):
         assert line in text
 
 
