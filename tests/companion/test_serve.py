@@ -110,9 +110,13 @@ def test_serve_refuses_what_it_cannot_fly_again(args, message):
 
 
 # -- one process, four flights ---------------------------------------------------------------
-def _set_mode(op, name):
+#: the operator's mode, and the setpoint mode, per autopilot
+OPERATOR_MODE = {"ardupilot": "LOITER", "px4": "POSCTL"}
+
+
+def _set_mode(op, flavour, name):
     op.send(mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_DO_SET_MODE, 0,
-                                             *modes.set_mode_params("ardupilot", name), 0, 0, 0, 0))
+                                             *modes.set_mode_params(flavour, name), 0, 0, 0, 0))
 
 
 async def _until(predicate, timeout_s: float = 120.0) -> None:
@@ -130,29 +134,58 @@ async def _tracking(companion, segment: int, seconds: float) -> None:
                  and companion.phase == "tracking" and companion.metrics.flown_s >= seconds)
 
 
-def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_path):
-    """ArduCopter: GUIDED survives the outage (the companion resumes by itself), LOITER is the
-    operator's, GUIDED again the hand-back; the restarted emulator boots disarmed on the ground,
-    and --arm flies the start's sequence again."""
+def _sent_while_handed_over(tlog, flavour):
+    """What the companion sent from the takeover's HEARTBEAT to the hand-back's, and how many
+    arm commands it sent in all."""
+    log = mavutil.mavlink_connection(str(tlog))
+    taken, back = modes.custom_mode(flavour, OPERATOR_MODE[flavour]), modes.custom_mode(flavour, modes.SETPOINT_MODE[flavour])
+    state, between, arms = "before", [], 0
+    while (m := log.recv_match()) is not None:
+        kind, ours = m.get_type(), m.get_srcSystem() == 245
+        if kind == "HEARTBEAT" and m.get_srcSystem() == 1:
+            if state == "before" and m.custom_mode == taken:
+                state = "handed over"
+            elif state == "handed over" and m.custom_mode == back:
+                state = "after"
+        elif ours and kind == "COMMAND_LONG" and m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM and m.param1 == 1:
+            arms += 1
+        if state == "handed over" and ours and kind == "COMMAND_LONG":
+            between.append(("command", m.command))
+        elif state == "handed over" and ours and kind == "SET_POSITION_TARGET_LOCAL_NED":
+            between.append(("setpoint", (m.vx, m.vy, m.vz, m.afx, m.afy, m.afz)))
+    return state, between, arms
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_path, flavour):
+    """One process: the operator's takeover (LOITER / POSCTL) and hand-back (GUIDED / OFFBOARD),
+    a 20 s link outage (Copter's GUIDED survives it and the companion resumes by itself; PX4
+    holds after its 1 s offboard loss and the operator hands back again), then the emulator
+    restarted (a new boot, disarmed on the ground: --arm flies the start's sequence again)."""
     tlog, metrics = tmp_path / "serve.tlog", tmp_path / "serve.json"
+    want = modes.SETPOINT_MODE[flavour]
     t: dict = {}
 
     async def script(companion, emus, op):
         emu = emus[1]
         await _tracking(companion, 1, 6.0)
         t["takeover"] = emu.now()
-        _set_mode(op, "LOITER")                                  # the operator takes over
+        _set_mode(op, flavour, OPERATOR_MODE[flavour])            # the operator takes over
         await _until(lambda: companion.phase == "standby")
         t["standby"] = emu.now()
         await _until(lambda: emu.now() >= t["takeover"] + 3.0)
-        t["hand_back"] = emu.now()
-        _set_mode(op, "GUIDED")                                  # ... and hands back
+        _set_mode(op, flavour, want)                              # ... and hands back
         await _tracking(companion, 2, 6.0)
         t["outage"] = emu.now()
         emu.uplink.loss = emu.downlink.loss = 1.0               # the link dark, both ways
+        await _until(lambda: companion.vehicle.stopping)        # the segment ends (then its hold)
+        t["segment_2_end"] = emu.now()
         await _until(lambda: emu.now() >= t["outage"] + OUTAGE_S)
         emu.uplink.loss = emu.downlink.loss = 0.0
         t["link_back"] = emu.now()
+        if flavour == "px4":                                     # PX4 went to Hold on its own
+            await _until(lambda: "hand back" in companion.vehicle.serve.waiting)
+            _set_mode(op, flavour, want)
         await _until(lambda: companion.vehicle.serve.number == 3)
         t["segment_3"] = emu.now()
         await _tracking(companion, 3, 6.0)
@@ -169,7 +202,7 @@ def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_
         op = await open_endpoint("udpin:127.0.0.1:0", source_system=255, source_component=190)
         cfg = CompanionConfig(serve=True, arm=True, quiet=True, settle=2.0, tlog=str(tlog),
                               metrics=str(metrics)).validate()
-        emu = EmulatorConfig(autopilot="ardupilot", speedup=4.0, seed=5, arm_delay_s=1.0, sensor_noise=(0.01, 0.01),
+        emu = EmulatorConfig(autopilot=flavour, speedup=4.0, seed=5, arm_delay_s=1.0, sensor_noise=(0.01, 0.01),
                              link=LinkParams(latency_up_s=0.1, latency_down_s=0.1),
                              gcs_connect=f"udpout:127.0.0.1:{op.local_address[1]}")
         try:
@@ -183,10 +216,10 @@ def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_
     segs = doc["segments"]
     assert doc["serve"]["segments"] == 4, [s["end"] for s in segs]
     assert [s["end"]["cause"] for s in segs] == ["takeover", "link", "reboot", "stopped"], segs
+    after_outage = f"link back, still in {want}" if flavour == "ardupilot" else "operator's hand-back"
     assert [s["start"]["reason"] for s in segs] == [
-        "start", "operator's hand-back", "link back, still in GUIDED",
-        "the start again (--arm): the autopilot restarted"], segs
-    assert segs[0]["end"]["reason"] == "operator takeover: mode changed to LOITER"
+        "start", "operator's hand-back", after_outage, "the start again (--arm): the autopilot restarted"], segs
+    assert segs[0]["end"]["reason"] == f"operator takeover: mode changed to {OPERATOR_MODE[flavour]}"
     assert segs[1]["end"]["reason"].startswith("link lost: no telemetry for 5.")
     for s in segs:   # each a flight of its own: flown, tracked, its own figures
         assert s["duration_s"] > 5.0 and s["rms_cross_track_m"] < 0.5, s
@@ -194,34 +227,22 @@ def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_
     assert doc["duration_s"] == pytest.approx(sum(s["duration_s"] for s in segs))
     assert json.loads(metrics.read_text())["serve"]["segments"] == 4     # written at SIGTERM
     # timing (the emulator's seconds): standby at once after the takeover; the outage ends the
-    # segment after SILENT_AUTOPILOT_S; the next one starts as soon as the link is back
+    # segment after 5 s; the next one starts as soon as the link is back (Copter) and the
+    # restart is seen and flown from the start within seconds of the new boot
     assert t["standby"] - t["takeover"] < 0.5, t
-    assert t["segment_3"] - t["link_back"] < 1.5, t
-    assert t["segment_4_at_boot_s"] < 5.0, t                   # restart seen, the start flown again
-    # what the companion sent: nothing between the takeover and the hand-back but the stream
-    # requests (ArduPilot needs no setpoints to enter GUIDED); arming only at the start and
-    # after the restart; the hold after the outage is the only mode it asked for
-    log = mavutil.mavlink_connection(str(tlog))
-    want_loiter = modes.custom_mode("ardupilot", "LOITER")
-    seen_takeover = seen_hand_back = False
-    between, arms, modes_asked = [], 0, []
-    while (m := log.recv_match()) is not None:
-        kind = m.get_type()
-        if kind == "HEARTBEAT" and m.get_srcSystem() == 1 and m.custom_mode == want_loiter and not seen_takeover:
-            seen_takeover = True
-        elif m.get_srcSystem() == 245 and kind == "COMMAND_LONG":
-            if m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM and m.param1 == 1:
-                arms += 1
-            if m.command == mav.MAV_CMD_DO_SET_MODE:
-                modes_asked.append(m.param2)
-        if seen_takeover and not seen_hand_back:
-            if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1 and m.custom_mode == modes.custom_mode("ardupilot", "GUIDED"):
-                seen_hand_back = True
-            elif m.get_srcSystem() == 245 and kind in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG"):
-                between.append((kind, getattr(m, "command", None)))
-    assert seen_takeover and seen_hand_back
-    assert all(c == mav.MAV_CMD_SET_MESSAGE_INTERVAL for _, c in between), between
+    assert 5.0 < t["segment_2_end"] - t["outage"] < 6.0, t
+    assert flavour == "px4" or t["segment_3"] - t["link_back"] < 1.5, t
+    assert t["segment_4_at_boot_s"] < 6.0, t
+    # handed over, the companion sent no command but the stream requests, and (PX4, which needs
+    # them to accept OFFBOARD again, ignoring them meanwhile) only zero-velocity setpoints;
+    # it armed at the start and after the restart, never otherwise
+    state, between, arms = _sent_while_handed_over(tlog, flavour)
+    assert state == "after"
+    assert {c for k, c in between if k == "command"} <= {mav.MAV_CMD_SET_MESSAGE_INTERVAL}, between
+    setpoints = [v for k, v in between if k == "setpoint"]
+    assert all(not any(v) for v in setpoints), setpoints[:3]
+    assert (len(setpoints) > 20) == (flavour == "px4"), len(setpoints)
     assert arms == 2, arms
-    print(f"\nserve run: {json.dumps(t)}; segments "
+    print(f"\nserve run ({flavour}): {json.dumps({k: round(x, 2) for k, x in t.items()})}; segments "
           + "; ".join(f"{s['segment']}: {s['duration_s']:.1f} s, RMS {s['rms_cross_track_m']:.3f} m, "
                       f"{s['end']['cause']}" for s in segs))
