@@ -13,6 +13,7 @@ import argparse
 import asyncio
 import json
 import math
+import socket
 
 import pytest
 from pymavlink import mavutil
@@ -157,17 +158,36 @@ def _sent_while_handed_over(tlog, flavour):
 
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
-def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_path, flavour):
+def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_path, monkeypatch, flavour):
     """One process: the operator's takeover (LOITER / POSCTL) and hand-back (GUIDED / OFFBOARD),
     a 20 s link outage (Copter's GUIDED survives it and the companion resumes by itself; PX4
     holds after its 1 s offboard loss and the operator hands back again), then the emulator
-    restarted (a new boot, disarmed on the ground: --arm flies the start's sequence again)."""
+    restarted (a new boot, disarmed on the ground: --arm flies the start's sequence again).
+    The service manager (a local NOTIFY_SOCKET) is told READY once, fed WATCHDOG while the
+    companion waits, and told in STATUS= what it waits for."""
     tlog, metrics = tmp_path / "serve.tlog", tmp_path / "serve.json"
     want = modes.SETPOINT_MODE[flavour]
     t: dict = {}
+    sock_path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(sock_path)
+    sock.setblocking(False)
+    monkeypatch.setenv("NOTIFY_SOCKET", sock_path)
+    monkeypatch.setenv("WATCHDOG_USEC", "1000000")
+    told: list = []   # (emulator time, notification)
+
+    async def drain(emu):   # as systemd does: read as it comes
+        while True:
+            while True:
+                try:
+                    told.append((emu.now(), sock.recv(4096).decode()))
+                except BlockingIOError:
+                    break
+            await asyncio.sleep(0.05)
 
     async def script(companion, emus, op):
         emu = emus[1]
+        reader = asyncio.ensure_future(drain(emu))
         await _tracking(companion, 1, 6.0)
         t["takeover"] = emu.now()
         _set_mode(op, flavour, OPERATOR_MODE[flavour])            # the operator takes over
@@ -190,6 +210,7 @@ def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_
         t["segment_3"] = emu.now()
         await _tracking(companion, 3, 6.0)
         t["restart"] = emu.now()
+        reader.cancel()
         await emu.stop()                                         # the emulator restarts: a new boot
         emus[1] = emu = Emulator(emu.config)
         await emu.start()
@@ -212,6 +233,7 @@ def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_
             await op.close()
 
     flight = lockstep.run(main())
+    sock.close()
     doc = flight.metrics
     segs = doc["segments"]
     assert doc["serve"]["segments"] == 4, [s["end"] for s in segs]
@@ -243,6 +265,15 @@ def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_
     assert all(not any(v) for v in setpoints), setpoints[:3]
     assert (len(setpoints) > 20) == (flavour == "px4"), len(setpoints)
     assert arms == 2, arms
+    # the service manager: ready once; fed through the outage (WATCHDOG every 0.5 s of the host's
+    # clock: the emulator runs 4x); told what the companion waits for
+    assert sum(m.startswith("READY=1") for _, m in told) == 1, told[:3]
+    dogs = [x for x, m in told if m == "WATCHDOG=1" and t["outage"] < x < t["link_back"]]
+    assert len(dogs) >= 0.8 * OUTAGE_S / 4.0 / 0.5, len(dogs)
+    status = [m for _, m in told if m.startswith("STATUS=")]
+    assert f"STATUS=standby after segment 1: waiting for the operator to hand back ({want})" in status, status
+    assert "STATUS=standby after segment 2: waiting for the link and the autopilot (no HEARTBEAT)" in status, status
+    assert "STATUS=tracking (segment 3)" in status, status
     print(f"\nserve run ({flavour}): {json.dumps({k: round(x, 2) for k, x in t.items()})}; segments "
           + "; ".join(f"{s['segment']}: {s['duration_s']:.1f} s, RMS {s['rms_cross_track_m']:.3f} m, "
                       f"{s['end']['cause']}" for s in segs))
