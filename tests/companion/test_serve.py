@@ -20,7 +20,8 @@ from pymavlink import mavutil
 
 from daif_mav.companion import CompanionConfig
 from daif_mav.companion.config import add_arguments, from_args
-from daif_mav.companion.flight import FlightMetrics
+from daif_mav.companion.flight import STANDBY, FlightMetrics
+from daif_mav.companion.supervisor import Health, Supervisor
 from daif_mav.companion.serve import RESUME, START, WAIT, Observation, Standby
 from daif_mav.errors import UsageError
 from daif_mav.link import lockstep
@@ -49,6 +50,11 @@ def test_after_a_takeover_only_a_switch_back_into_the_setpoint_mode_resumes():
     assert s.update(_obs(mode="LOITER"))[0] == WAIT
     assert s.update(_obs(mode="GUIDED"))[0] == RESUME
     assert s.start_reason(RESUME) == "operator's hand-back"
+    # --duration's hold: the vehicle stays in the setpoint mode if the hold was refused; only the
+    # operator's switch out and back hands it over again
+    held = Standby("GUIDED", arm=False, cause="duration", reboots=0)
+    assert held.update(_obs())[0] == WAIT and held.update(_obs(mode="LOITER"))[0] == WAIT
+    assert held.update(_obs())[0] == RESUME
     # --arm never arms again after a takeover, on the ground or not
     s = Standby("OFFBOARD", arm=True, cause="takeover", reboots=0)
     assert s.update(_obs(mode="LAND", armed=False, airborne=False))[0] == WAIT
@@ -77,6 +83,17 @@ def test_after_a_restart_arm_flies_the_start_again_without_arm_the_operator_does
     # a start that could not go on (arming refused until --ready-timeout) is tried again with --arm
     s = Standby("GUIDED", arm=True, cause="error", reboots=0, start_again=True)
     assert s.update(_obs(mode="STABILIZE", armed=False, airborne=False))[0] == START
+
+
+def test_standby_streams_zero_velocity_to_px4_only_and_watches_nothing():
+    sup = Supervisor()
+    sup.phase, sup.in_command, sup.expected_modes, sup.failsafe = "tracking", True, {"OFFBOARD"}, True
+    sup.new_segment()
+    assert sup.phase == STANDBY and not sup.in_command and not sup.failsafe
+    assert sup.on_mode("POSCTL") is None and sup.on_armed(False) is None     # nobody's command watched
+    assert sup.health(stale=False, streams_to_prepare=True) is Health.STREAM  # PX4: OFFBOARD needs it
+    assert sup.health(stale=False, streams_to_prepare=False) is None          # ArduPilot: nothing
+    assert sup.may_stream and sup.may_command
 
 
 def test_a_run_pools_its_segments_exactly():
