@@ -20,7 +20,8 @@ manager restarts the process into a fresh cold-boot wait. With it, :class:`Serve
   It arms on its own at no other time. PX4 in standby gets the zero-velocity stream it needs
   before it accepts OFFBOARD (outside OFFBOARD it ignores it); ArduPilot gets nothing. If
   positions do not come while the autopilot talks (a rebooted ArduPilot streams nothing
-  unasked), the streams are asked for again every :data:`STREAM_REQUEST_S`;
+  unasked), the streams are asked for again every :data:`STREAM_REQUEST_S`; after a segment
+  that could not go on the next waits :data:`RETRY_S` at least;
 * each segment flies the path from its start again (an approach first when the vehicle is away
   from it) with a fresh controller (belief, integral) from the current state, and counts into
   its own metrics: the document is the whole run's pooled figures plus ``segments``, each with
@@ -50,6 +51,9 @@ SEGMENT_STEPS = ("get_ready", "build_flight", "get_airborne", "track")
 #: standby's poll period (s) and how often it asks again for the streams while positions lack
 POLL_S = 0.05
 STREAM_REQUEST_S = 5.0
+#: after a segment that could not go on, the next does not begin for this long (s): no tight
+#: loop of refused attempts
+RETRY_S = 5.0
 #: segments kept in the document (the oldest are dropped first, and counted)
 MAX_SEGMENTS = 1000
 
@@ -227,6 +231,7 @@ class ServeLoop:
         v.supervisor.new_segment()   # phase standby: nothing watched, PX4's zero-velocity stream
         state = Standby(modes.SETPOINT_MODE[v.flavour], v.cfg.arm, cause, self._reboots0, start_again)
         said, restarted, next_request = None, False, -math.inf
+        not_before = timebase.monotonic() + (RETRY_S if cause == "error" else 0.0)
         while not v.shutting_down:
             o = self.observe()
             decision, self.waiting = state.update(o)
@@ -234,12 +239,12 @@ class ServeLoop:
                 restarted = True
                 self.segments[-1]["end"]["cause"] = "reboot"
                 v.say("the autopilot restarted (its clock began again)", "mode", "WARN")
-            if decision != WAIT:
+            now = timebase.monotonic()
+            if decision != WAIT and now >= not_before:
                 return decision, state.start_reason(decision)
             if self.waiting != said:
                 said = self.waiting
                 v.say(f"standby: waiting for {said}", "mode")
-            now = timebase.monotonic()
             if o.heartbeat_age_s <= SILENT_AUTOPILOT_S and not o.position_fresh and now >= next_request:
                 v.commands.request_streams()   # a rebooted autopilot forgot them (ArduPilot: streams nothing)
                 next_request = now + STREAM_REQUEST_S

@@ -294,3 +294,27 @@ def test_serve_flies_a_new_segment_after_a_takeover_an_outage_and_a_restart(tmp_
     print(f"\nserve run ({flavour}): {json.dumps({k: round(x, 2) for k, x in t.items()})}; segments "
           + "; ".join(f"{s['segment']}: {s['duration_s']:.1f} s, RMS {s['rms_cross_track_m']:.3f} m, "
                       f"{s['end']['cause']}" for s in segs))
+
+
+def test_a_start_that_could_not_go_on_is_tried_again_once_the_autopilot_is_ready():
+    """A cold-booted Copter sends no position until its EKF origin (here 30 s): past
+    --ready-timeout the first segment ends as an error, not the process; the start is flown again
+    once positions come (no sooner than RETRY_S after the failure)."""
+    async def script(companion, emus):
+        await _tracking(companion, 2, 3.0)
+        companion.stop("SIGTERM")
+
+    async def main():
+        cfg = CompanionConfig(serve=True, arm=True, quiet=True, settle=1.0, ready_timeout=3.0).validate()
+        emu = EmulatorConfig(autopilot="ardupilot", speedup=4.0, seed=6, arm_delay_s=1.0, ekf_origin_s=30.0,
+                             link=LinkParams(latency_up_s=0.05, latency_down_s=0.05))
+        return await asyncio.wait_for(fly_emulated(cfg, [emu], during=script), 300)
+
+    flight = lockstep.run(main())
+    segs = flight.metrics["segments"]
+    assert [s["end"]["cause"] for s in segs] == ["error", "stopped"], [s["end"] for s in segs]
+    assert segs[0]["end"]["reason"].startswith("autopilot not ready after --ready-timeout 3 s"), segs[0]["end"]
+    assert segs[0]["duration_s"] == 0.0 and segs[0]["setpoints_sent"] == 0
+    assert segs[1]["start"]["reason"] == "the start again (--arm)"
+    assert segs[1]["duration_s"] > 2.5 and segs[1]["rms_cross_track_m"] < 0.5, segs[1]
+    assert flight.emulator.truth().armed
