@@ -13,6 +13,7 @@ import numpy as np
 
 from daif_mav.core import ControllerConfig, WaypointPath, make_controller
 from daif_mav.core.autopilot import AutopilotModel
+from daif_mav.core.feedforward import PathFeedforward
 from daif_mav.core.profiles import Profile, profile_config
 from daif_mav.records import StepRecord
 
@@ -83,14 +84,22 @@ def bound_values(mask: int, values: list, max_speed_m_s: float,
 class Target3D:
     """The target state [n, e, d, vn, ve, vd] from a horizontal path flown at an altitude."""
 
-    def __init__(self, path: WaypointPath, altitude_m: float, t0_s: float = 0.0):
+    def __init__(self, path: WaypointPath, altitude_m: float, t0_s: float = 0.0,
+                 feedforward: PathFeedforward | None = None):
         self.path = path
         self.altitude_m = altitude_m
         self.t0_s = t0_s
+        #: the velocity part is the command that flies the model along the path, where it has one
+        self.feedforward = feedforward
 
     def __call__(self, t: float) -> np.ndarray:
         s = self.path.state(t - self.t0_s)
         k = self.path.n_axes
+        if self.feedforward is not None:
+            u = self.feedforward.command(self.path, t - self.t0_s)
+            if u is not None:
+                s = s.copy()
+                s[k:] = u
         if k == 3:
             return s
         return np.array([s[0], s[1], -self.altitude_m, s[2], s[3], 0.0])
@@ -264,7 +273,11 @@ class FlightLoop:
         self.dead_time_s = profile.dead_time_s if ap is None else ap.dead_time_s
         self.lag_s = profile.lag_s
         self.ctrl = None if controller == "onboard" else make_controller(controller, self.model, self.config)
-        self.target = Target3D(path, altitude_m)
+        ff = None
+        if self.ctrl is not None and self.kind == "velocity":
+            ff = PathFeedforward(self.model, 3)
+            ff = ff if ff.active else None
+        self.target = Target3D(path, altitude_m, feedforward=ff)
         self.path = path
         self.max_speed_m_s = max_speed_m_s
 

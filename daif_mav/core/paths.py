@@ -445,14 +445,19 @@ class ApproachedPath:
         self.speed_mps, self.t0_s = path.speed_mps, 0.0
         self.length_m = path.length_m
 
+    def part(self, t: float):
+        """(the path flown at time t: ``path`` or the approach, the time to ask its ``state``)."""
+        if t < self.at_s:
+            return self.path, self.path.t0_s + t
+        if t < self.at_s + self.approach_s:
+            return self.approach, t - self.at_s
+        return self.path, self.path.t0_s + t - self.approach_s - self.at_s + self.join_s
+
     def state(self, t) -> np.ndarray:
         if isinstance(t, np.ndarray):
             return np.stack([self.state(float(ti)) for ti in t])
-        if t < self.at_s:
-            return self.path.state(self.path.t0_s + t)
-        if t < self.at_s + self.approach_s:
-            return self.approach.state(t - self.at_s)
-        return self.path.state(self.path.t0_s + t - self.approach_s - self.at_s + self.join_s)
+        path, tp = self.part(t)
+        return path.state(tp)
 
     def __call__(self, t: float) -> np.ndarray:
         return self.state(t)

@@ -1,0 +1,179 @@
+"""The command that flies a model along a path: the feed-forward of a velocity-input model.
+
+D-AIF's PI law on a velocity-input model commands ``v_ff - k2 e_p - k1 int e_p`` with ``v_ff`` the
+target's velocity. That is the right feed-forward only if the vehicle's velocity followed its
+command at once. It does not: a first-order loop lags a target that speeds up by ``lag * a``, and
+PX4's velocity PID against SIH's drag (MPC_XY_VEL_I_ACC 0.4 on 1 1/s of drag) follows a ramp
+``drag / I = 2.6 s`` late, its integral still pushing along the old direction for seconds after a
+corner. The error then builds up until the feedback takes it out, after the turn.
+
+A mission's path is known in advance and its speed changes and turns are bounded in
+acceleration, so the command that flies the model along it can be computed before it is flown:
+per axis, the model's velocity response ``G(s)`` (command to velocity; an autopilot model's
+setpoint shaper taken in its linear range, a first-order lag of ``1 / kpa``), inverted and rolled
+off above ``1 / ROLL_OFF_S`` to be proper, ``F(s) = 1 / (G(s) (ROLL_OFF_S s + 1)^r)`` with ``r``
+the relative degree, run over the target's velocity from the path's start (:class:`PathFeedforward`).
+The law then commands ``F v_target`` in place of ``v_target``: for a first-order lag that is
+``v + lag a`` (rolled off); at constant velocity it is the velocity itself (``G(0) = 1``).
+A model whose response has a zero in the right half-plane (no stable inverse) keeps the
+target's velocity. Pure: numpy and scipy.signal, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import linalg, signal
+
+from .autopilot import IV, AutopilotModel
+from .paths import SmoothPath
+
+#: the roll-off of the inverse (s): its high-frequency gain is bounded by it
+ROLL_OFF_S = 0.1
+#: the grid (s) the feed-forward is computed on and interpolated from
+GRID_S = 0.01
+#: after the path ends, how long (s) the command goes on settling the model at rest
+TAIL_S = 10.0
+
+
+def velocity_response(model, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, b, c) of one axis's velocity response: command in, velocity out (single input)."""
+    if isinstance(model, AutopilotModel):
+        loop = model.loops[axis]
+        Aj, Bj = loop.matrices()
+        n = Aj.shape[0]
+        if not loop.shaped:      # the command is the loops' velocity setpoint (PX4 OFFBOARD)
+            return Aj, Bj[:, 0].copy(), np.eye(n)[IV]
+        # the shaper in its linear range: v_s' = a_s = kpa (u - v_s), ahead of the linear part
+        kpa = loop.kpa_1_s
+        A = np.zeros((n + 1, n + 1))
+        A[0, 0] = -kpa
+        A[1:, 1:] = Aj
+        A[1:, 0] = Bj[:, 0] - kpa * Bj[:, 1]
+        b = np.zeros(n + 1)
+        b[0] = kpa
+        b[1:] = kpa * Bj[:, 1]
+        return A, b, np.eye(n + 1)[1 + IV]
+    lam = float(getattr(model, "lam", 0.0))
+    if getattr(model, "input_kind", "velocity") != "velocity" or not lam > 0:
+        raise ValueError("a feed-forward needs a velocity-input model")
+    return np.array([[-lam]]), np.array([float(model.b)]), np.array([1.0])
+
+
+def _krylov(A: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """An orthonormal basis (n, r) of span{b, A b, A^2 b, ...} (Arnoldi: robust where the
+    powers of A are far apart in size)."""
+    basis = []
+    w = np.asarray(b, dtype=float)
+    scale = np.linalg.norm(w)
+    for _ in range(len(A)):
+        for q in basis:
+            w = w - (q @ w) * q
+        for q in basis:       # twice: orthogonal to working precision
+            w = w - (q @ w) * q
+        nw = np.linalg.norm(w)
+        if not nw > tol * max(scale, 1e-300):
+            break
+        q = w / nw
+        basis.append(q)
+        w = A @ q
+        scale = np.linalg.norm(w)
+    return np.array(basis).T
+
+
+def minimal(A, b, c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The part of (A, b, c) that the input reaches and the output sees (a minimal realization)."""
+    A, b, c = (np.asarray(x, dtype=float) for x in (A, b, c))
+    T = _krylov(A, b)                        # the reachable subspace
+    A1, b1, c1 = T.T @ A @ T, T.T @ b, c @ T
+    S = _krylov(A1.T, c1)                    # within it, what the output sees
+    return S.T @ A1 @ S, S.T @ b1, c1 @ S
+
+
+def inverse_filter(A, b, c, h_s: float = GRID_S, roll_off_s: float = ROLL_OFF_S):
+    """The discrete inverse of the velocity response (Ad, Bd, Cd, Dd at ``h_s``, first-order
+    hold), rolled off; None when the response has no stable inverse."""
+    A, b, c = minimal(A, b, c)
+    n = len(A)
+    # zeros: the finite eigenvalues of the system's pencil [[A, b], [c, 0]] - s [[I, 0], [0, 0]]
+    M = np.block([[A, b[:, None]], [c[None, :], np.zeros((1, 1))]])
+    N = np.zeros((n + 1, n + 1))
+    N[:n, :n] = np.eye(n)
+    lam = linalg.eigvals(M, N)
+    z = lam[np.isfinite(lam) & (np.abs(lam) < 1e6)]
+    p = np.linalg.eigvals(A)
+    k = float(c @ np.linalg.matrix_power(A, n - len(z) - 1) @ b)    # the high-frequency gain
+    if not (math.isfinite(k) and k != 0.0) or np.any(z.real >= -1e-9) or np.any(p.real > 1e-9):
+        return None
+    r = len(p) - len(z)
+    roll = np.full(r, -1.0 / roll_off_s)
+    # F = prod(s - p) / (k prod(s - z)) / (roll_off s + 1)^r, gain so that F(0) = 1 / G(0)
+    gain = (1.0 / k) * (1.0 / roll_off_s) ** r
+    Ac, Bc, Cc, Dc = signal.zpk2ss(p, np.concatenate((z, roll)), gain)
+    return signal.cont2discrete((Ac, Bc, Cc, Dc), h_s, method="foh")[:4]
+
+
+class PathFeedforward:
+    """The feed-forward commands of one model (:func:`inverse_filter` per axis group), along
+    the paths it is asked about: each path's table is computed once, over its whole duration
+    (from rest at its start), and interpolated."""
+
+    def __init__(self, model, n_axes: int = 3):
+        self.n_axes = n_axes
+        self.filters = []
+        for j in range(n_axes):
+            self.filters.append(inverse_filter(*velocity_response(model, j)))
+        self._tables: dict = {}
+
+    @property
+    def active(self) -> bool:
+        return any(f is not None for f in self.filters)
+
+    def table(self, path) -> tuple[np.ndarray, np.ndarray]:
+        """(t (N,), command velocity (N, k)) of ``path`` (a SmoothPath: its own time from 0)."""
+        key = id(path)
+        got = self._tables.get(key)
+        if got is not None and got[0] is path:
+            return got[1], got[2]
+        t = np.arange(0.0, path.duration_s + TAIL_S, GRID_S)
+        k = path.n_axes
+        v = np.array([path.state(path.t0_s + ti)[k:] for ti in t])
+        u = v.copy()
+        for j in range(min(k, self.n_axes)):
+            f = self.filters[j]
+            if f is None:
+                continue
+            Ad, Bd, Cd, Dd = f
+            x = np.zeros(Ad.shape[0])
+            col = v[:, j]
+            out = np.empty(len(t))
+            for i, vi in enumerate(col):
+                out[i] = float(Cd[0] @ x) + float(Dd[0, 0]) * vi
+                x = Ad @ x + Bd[:, 0] * vi
+            u[:, j] = out
+        if len(self._tables) > 16:
+            self._tables.pop(next(iter(self._tables)))
+        self._tables[key] = (path, t, u)
+        return t, u
+
+    def velocity(self, path, t: float) -> np.ndarray | None:
+        """The command velocity (k,) at path time ``t`` (None: not a path with a table)."""
+        tab_t, tab_u = self.table(path)
+        if t <= 0.0:
+            return tab_u[0].copy()
+        i = min(int(t / GRID_S), len(tab_t) - 2)
+        w = min(max((t - tab_t[i]) / GRID_S, 0.0), 1.0)
+        return tab_u[i] * (1.0 - w) + tab_u[i + 1] * w
+
+    def command(self, path, t: float) -> np.ndarray | None:
+        """The command velocity of ``path`` (a SmoothPath, or an ApproachedPath of them) at the
+        time ``t`` its ``state`` is asked for; None for a path without bounded accelerations
+        (a polyline at constant speed, an endless line): the target's velocity stands."""
+        part = getattr(path, "part", None)
+        if part is not None:
+            sub, ts = part(t)
+            return self.command(sub, ts)
+        if isinstance(path, SmoothPath):
+            return self.velocity(path, t - path.t0_s)
+        return None
