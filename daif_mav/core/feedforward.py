@@ -12,9 +12,10 @@ acceleration, so the command that flies the model along it can be computed befor
 per axis, the model's velocity response ``G(s)`` (command to velocity; an autopilot model's
 setpoint shaper taken in its linear range, a first-order lag of ``1 / kpa``), inverted and rolled
 off above ``1 / ROLL_OFF_S`` to be proper, ``F(s) = 1 / (G(s) (ROLL_OFF_S s + 1)^r)`` with ``r``
-the relative degree, run over the target's velocity from the path's start (:class:`PathFeedforward`).
+the relative degree, run over the target's velocity from the path's start and read ``r x
+ROLL_OFF_S`` ahead, the roll-off's delay on a ramp (:class:`PathFeedforward`).
 The law then commands ``F v_target`` in place of ``v_target``: for a first-order lag that is
-``v + lag a`` (rolled off); at constant velocity it is the velocity itself (``G(0) = 1``).
+``v + lag a`` once a speed change is under way; at constant velocity it is the velocity itself (``G(0) = 1``).
 A model whose response has a zero in the right half-plane (no stable inverse) keeps the
 target's velocity. Pure: numpy and scipy.signal, no I/O.
 """
@@ -93,7 +94,8 @@ def minimal(A, b, c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def inverse_filter(A, b, c, h_s: float = GRID_S, roll_off_s: float = ROLL_OFF_S):
     """The discrete inverse of the velocity response (Ad, Bd, Cd, Dd at ``h_s``, first-order
-    hold), rolled off; None when the response has no stable inverse."""
+    hold), rolled off, and the roll-off's delay on a ramp (r x roll_off_s: the path being known
+    ahead, its table is read that much earlier); None when the response has no stable inverse."""
     A, b, c = minimal(A, b, c)
     n = len(A)
     # zeros: the finite eigenvalues of the system's pencil [[A, b], [c, 0]] - s [[I, 0], [0, 0]]
@@ -111,7 +113,7 @@ def inverse_filter(A, b, c, h_s: float = GRID_S, roll_off_s: float = ROLL_OFF_S)
     # F = prod(s - p) / (k prod(s - z)) / (roll_off s + 1)^r, gain so that F(0) = 1 / G(0)
     gain = (1.0 / k) * (1.0 / roll_off_s) ** r
     Ac, Bc, Cc, Dc = signal.zpk2ss(p, np.concatenate((z, roll)), gain)
-    return signal.cont2discrete((Ac, Bc, Cc, Dc), h_s, method="foh")[:4]
+    return signal.cont2discrete((Ac, Bc, Cc, Dc), h_s, method="foh")[:4] + (r * roll_off_s,)
 
 
 class PathFeedforward:
@@ -144,14 +146,16 @@ class PathFeedforward:
             f = self.filters[j]
             if f is None:
                 continue
-            Ad, Bd, Cd, Dd = f
+            Ad, Bd, Cd, Dd, lead_s = f
             x = np.zeros(Ad.shape[0])
             col = v[:, j]
             out = np.empty(len(t))
             for i, vi in enumerate(col):
                 out[i] = float(Cd[0] @ x) + float(Dd[0, 0]) * vi
                 x = Ad @ x + Bd[:, 0] * vi
-            u[:, j] = out
+            lead = int(round(lead_s / GRID_S))   # the roll-off's delay taken out: read ahead
+            u[:len(t) - lead, j] = out[lead:]
+            u[len(t) - lead:, j] = out[-1]
         if len(self._tables) > 16:
             self._tables.pop(next(iter(self._tables)))
         self._tables[key] = (path, t, u)
