@@ -324,7 +324,7 @@ HELP = {
     "model_lag": "override the modelled velocity-loop lag, s",
     "model_dead_time": "override the modelled autopilot dead time, s",
     "disturbance_rw": "daif+: random-walk density of the inferred disturbance, (m/s^2)^2/s (base, default 1e-4; it speeds up only while the model cannot explain the innovations)",
-    "model": "what daif, daif+ and smith predict with: autopilot (its shaper and loops, read from its parameters at start), lag (dead time + first-order lag), or auto (default: autopilot for ArduPilot velocity setpoints, lag otherwise, and with --profile, --model-lag or --model-dead-time)",
+    "model": "what daif, daif+ and smith predict with: autopilot (its shaper and loops, read from its parameters at start), lag (dead time + first-order lag), or auto (default: autopilot for ArduPilot velocity setpoints and for missions, lag otherwise, and with --profile, --model-lag or --model-dead-time)",
     "quiet": "no live status line",
     "path_offset": "move the path by N,E metres (the vehicle's own local frame)",
     "fleet": "fly every autopilot heard (or those of --target-sysid), each with its own controller, clock, sequence and failsafe",

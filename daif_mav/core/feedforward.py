@@ -112,7 +112,8 @@ def inverse_filter(A, b, c, h_s: float = GRID_S, roll_off_s: float = ROLL_OFF_S)
     roll = np.full(r, -1.0 / roll_off_s)
     # F = prod(s - p) / (k prod(s - z)) / (roll_off s + 1)^r, gain so that F(0) = 1 / G(0)
     gain = (1.0 / k) * (1.0 / roll_off_s) ** r
-    Ac, Bc, Cc, Dc = signal.zpk2ss(p, np.concatenate((z, roll)), gain)
+    # (the roots come in conjugate pairs: the realization is real up to rounding)
+    Ac, Bc, Cc, Dc = (np.real(x) for x in signal.zpk2ss(p, np.concatenate((z, roll)), gain))
     return signal.cont2discrete((Ac, Bc, Cc, Dc), h_s, method="foh")[:4] + (r * roll_off_s,)
 
 

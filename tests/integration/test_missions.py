@@ -163,17 +163,22 @@ async def test_upload_and_download_over_a_lossy_link(autopilot):
 
 
 # -- flights (at 2x: a loaded host's stalls are simulated time) -----------------------------------
-def fly(path, autopilot="px4", during=None, speedup=2.0, **kw):
+def fly(path, autopilot="px4", during=None, speedup=2.0, airframe=None, in_lockstep=False, **kw):
     from daif_mav.companion import CompanionConfig
+    from daif_mav.link import lockstep
     from daif_mav.link.linkmodel import LinkParams
     from daif_mav.sim.emulator.emulator import EmulatorConfig
     from daif_mav.sitl import fly_sitl
     cfg = CompanionConfig(path=str(path), arm=True, duration=300, quiet=True, **kw).validate()
     truth = f"/tmp/daif-mission-truth-{id(cfg)}.csv"
-    emu = EmulatorConfig(autopilot=autopilot, speedup=speedup, seed=1, sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
+    emu = EmulatorConfig(autopilot=autopilot, speedup=1.0 if in_lockstep else speedup, seed=1,
+                         sensor_noise=(0.02, 0.02), arm_delay_s=1.0, airframe=airframe,
                          link=LinkParams(latency_up_s=0.15, latency_down_s=0.15), truth_path=truth,
                          truth_rate_hz=50)
-    f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=during), 120))
+    if in_lockstep:
+        f = lockstep.run(fly_sitl(cfg, emu, during=during))
+    else:
+        f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=during), 120))
     rows = list(csv.DictReader(open(truth)))
     Path(truth).unlink()
     track = np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
@@ -209,6 +214,19 @@ def test_plan_and_autopilot_mission_fly_the_same_track():
     planned = mission_path(mission.to_local(HOME), accel_m_s2=1.0)
     rms, covered = track_difference_m(planned, track1[::2], track2[::2])
     assert covered > 0.9 and rms < 0.05
+
+
+@pytest.mark.parametrize("autopilot, airframe", [("px4", "px4-sih"), ("ardupilot", "arducopter")])
+def test_plan_on_the_presets_fitted_to_the_real_autopilots(autopilot, airframe):
+    # PX4 SIH's velocity integral against SIH's drag follows a speed change seconds late, and
+    # after a corner still pushes along the old leg: with the lag model and the target's velocity
+    # as the feed-forward this preset (as real SIH) flew legs of 0.3-0.4 m and overshot corners
+    # by 0.8-1.0 m. The autopilot's model and its inverse along the path take that out.
+    f, _ = fly(EXAMPLES / "mission.plan", autopilot=autopilot, airframe=airframe, in_lockstep=True)
+    check_mission(f.metrics)
+    assert f.metrics["autopilot_model"]["model"] == "autopilot"
+    assert max(w["corner_overshoot_m"] for w in f.metrics["mission"]["waypoints"]) < 0.3
+    assert f.metrics["saturations"] == 0 and f.metrics["setpoints_clamped"] == 0
 
 
 @pytest.mark.timing  # flights: run on their own (README's test command), as the other timing checks
