@@ -86,11 +86,23 @@ class Target3D:
 
     def __init__(self, path: WaypointPath, altitude_m: float, t0_s: float = 0.0,
                  feedforward: PathFeedforward | None = None):
+        #: the velocity part is the command that flies the model along the path, where it has one
+        self.feedforward = feedforward
         self.path = path
         self.altitude_m = altitude_m
         self.t0_s = t0_s
-        #: the velocity part is the command that flies the model along the path, where it has one
-        self.feedforward = feedforward
+
+    @property
+    def path(self) -> WaypointPath:
+        return self._path
+
+    @path.setter
+    def path(self, path) -> None:
+        """A new path (the flight's, an approach, a rejoin): its feed-forward computed now, not
+        in the control step that first asks for it."""
+        self._path = path
+        if self.feedforward is not None:
+            self.feedforward.prepare(path)
 
     def __call__(self, t: float) -> np.ndarray:
         s = self.path.state(t - self.t0_s)

@@ -33,9 +33,9 @@ from .paths import SmoothPath
 #: the roll-off of the inverse (s): its high-frequency gain is bounded by it
 ROLL_OFF_S = 0.1
 #: the grid (s) the feed-forward is computed on and interpolated from
-GRID_S = 0.01
+GRID_S = 0.02
 #: after the path ends, how long (s) the command goes on settling the model at rest
-TAIL_S = 10.0
+TAIL_S = 6.0
 
 
 def velocity_response(model, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -93,8 +93,8 @@ def minimal(A, b, c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def inverse_filter(A, b, c, h_s: float = GRID_S, roll_off_s: float = ROLL_OFF_S):
-    """The discrete inverse of the velocity response (Ad, Bd, Cd, Dd at ``h_s``, first-order
-    hold), rolled off, and the roll-off's delay on a ramp (r x roll_off_s: the path being known
+    """The discrete inverse of the velocity response (its transfer function's numerator and
+    denominator at ``h_s``, first-order hold), rolled off, and the roll-off's delay on a ramp (r x roll_off_s: the path being known
     ahead, its table is read that much earlier); None when the response has no stable inverse."""
     A, b, c = minimal(A, b, c)
     n = len(A)
@@ -114,7 +114,9 @@ def inverse_filter(A, b, c, h_s: float = GRID_S, roll_off_s: float = ROLL_OFF_S)
     gain = (1.0 / k) * (1.0 / roll_off_s) ** r
     # (the roots come in conjugate pairs: the realization is real up to rounding)
     Ac, Bc, Cc, Dc = (np.real(x) for x in signal.zpk2ss(p, np.concatenate((z, roll)), gain))
-    return signal.cont2discrete((Ac, Bc, Cc, Dc), h_s, method="foh")[:4] + (r * roll_off_s,)
+    Ad, Bd, Cd, Dd = signal.cont2discrete((Ac, Bc, Cc, Dc), h_s, method="foh")[:4]
+    num, den = signal.ss2tf(Ad, Bd, Cd, Dd)
+    return np.ravel(num), np.ravel(den), r * roll_off_s
 
 
 class PathFeedforward:
@@ -141,19 +143,14 @@ class PathFeedforward:
             return got[1], got[2]
         t = np.arange(0.0, path.duration_s + TAIL_S, GRID_S)
         k = path.n_axes
-        v = np.array([path.state(path.t0_s + ti)[k:] for ti in t])
+        v = path.velocities(t)
         u = v.copy()
         for j in range(min(k, self.n_axes)):
             f = self.filters[j]
             if f is None:
                 continue
-            Ad, Bd, Cd, Dd, lead_s = f
-            x = np.zeros(Ad.shape[0])
-            col = v[:, j]
-            out = np.empty(len(t))
-            for i, vi in enumerate(col):
-                out[i] = float(Cd[0] @ x) + float(Dd[0, 0]) * vi
-                x = Ad @ x + Bd[:, 0] * vi
+            num, den, lead_s = f
+            out = signal.lfilter(num, den, v[:, j])
             lead = int(round(lead_s / GRID_S))   # the roll-off's delay taken out: read ahead
             u[:len(t) - lead, j] = out[lead:]
             u[len(t) - lead:, j] = out[-1]
@@ -161,6 +158,14 @@ class PathFeedforward:
             self._tables.pop(next(iter(self._tables)))
         self._tables[key] = (path, t, u)
         return t, u
+
+    def prepare(self, path) -> None:
+        """Compute the tables of ``path`` and of its parts now (when it is set, not in a step)."""
+        if isinstance(path, SmoothPath):
+            self.table(path)
+        for part in (getattr(path, "path", None), getattr(path, "approach", None)):
+            if part is not None:
+                self.prepare(part)
 
     def velocity(self, path, t: float) -> np.ndarray | None:
         """The command velocity (k,) at path time ``t`` (None: not a path with a table)."""

@@ -348,6 +348,24 @@ class SmoothPath:
         acc = (v1 - v0) / dt
         return float(self._s[k] + v0 * tau + 0.5 * acc * tau * tau), float(v0 + acc * tau)
 
+    def velocities(self, t: np.ndarray) -> np.ndarray:
+        """The target's velocity (N, k) at path times t (N,) (0 = the start), vectorized: the
+        speed as :meth:`s_at`'s, the direction the dense polyline's (within its 5 cm chords)."""
+        t = np.asarray(t, dtype=float)
+        T, S, V = self._t, self._s, self._v
+        k = np.clip(np.searchsorted(T, t, side="right") - 1, 0, len(T) - 2)
+        dt = T[k + 1] - T[k]
+        moving = (dt > 0) & (S[k + 1] != S[k]) & (t > 0.0) & (t < T[-1])
+        tau = t - T[k]
+        acc = np.where(moving, (V[k + 1] - V[k]) / np.where(dt > 0, dt, 1.0), 0.0)
+        speed = np.where(moving, V[k] + acc * tau, 0.0)
+        s = np.where(moving, S[k] + V[k] * tau + 0.5 * acc * tau * tau, np.where(t >= T[-1], self.length_m, 0.0))
+        gs, gp = self._grid_s, self._grid_p
+        j = np.clip(np.searchsorted(gs, s, side="right") - 1, 0, len(gs) - 2)
+        d = gp[j + 1] - gp[j]
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        return d * speed[:, None]
+
     def state(self, t) -> np.ndarray:
         """Target [position, velocity] at time t: (2k,) for a float, (B, 2k) for times (B,)."""
         if isinstance(t, np.ndarray):
