@@ -1,23 +1,22 @@
-"""The command that flies a model along a path: the feed-forward of a velocity-input model.
+"""The command that flies a model along a path: the feed-forward of an autopilot's velocity loop.
 
 D-AIF's PI law on a velocity-input model commands ``v_ff - k2 e_p - k1 int e_p`` with ``v_ff`` the
 target's velocity. That is the right feed-forward only if the vehicle's velocity followed its
-command at once. It does not: a first-order loop lags a target that speeds up by ``lag * a``, and
-PX4's velocity PID against SIH's drag (MPC_XY_VEL_I_ACC 0.4 on 1 1/s of drag) follows a ramp
-``drag / I = 2.6 s`` late, its integral still pushing along the old direction for seconds after a
-corner. The error then builds up until the feedback takes it out, after the turn.
+command at once. PX4's does not: OFFBOARD velocity setpoints go straight to its velocity PID, and
+against SIH's drag (MPC_XY_VEL_I_ACC 0.4 on 1 1/s of drag) it follows a ramp ``drag / I = 2.6 s``
+late, its integral still pushing along the old direction for seconds after a corner. The error
+then builds up until the feedback takes it out, after the turn.
 
 A mission's path is known in advance and its speed changes and turns are bounded in
 acceleration, so the command that flies the model along it can be computed before it is flown:
-per axis, the model's velocity response ``G(s)`` (command to velocity; an autopilot model's
-setpoint shaper taken in its linear range, a first-order lag of ``1 / kpa``), inverted and rolled
-off above ``1 / ROLL_OFF_S`` to be proper, ``F(s) = 1 / (G(s) (ROLL_OFF_S s + 1)^r)`` with ``r``
-the relative degree, run over the target's velocity from the path's start and read ``r x
-ROLL_OFF_S`` ahead, the roll-off's delay on a ramp (:class:`PathFeedforward`).
-The law then commands ``F v_target`` in place of ``v_target``: for a first-order lag that is
-``v + lag a`` once a speed change is under way; at constant velocity it is the velocity itself (``G(0) = 1``).
-A model whose response has a zero in the right half-plane (no stable inverse) keeps the
-target's velocity. Pure: numpy and scipy.signal, no I/O.
+per axis, the model's velocity response ``G(s)`` (command to velocity), inverted and rolled off
+above ``1 / ROLL_OFF_S`` to be proper, ``F(s) = 1 / (G(s) (ROLL_OFF_S s + 1)^r)`` with ``r`` the
+relative degree, run over the target's velocity from the path's start and read ``r x
+ROLL_OFF_S`` ahead, the roll-off's delay on a ramp (:class:`PathFeedforward`). The law then
+commands ``F v_target`` in place of ``v_target``; at constant velocity that is the velocity
+itself (``G(0) = 1``). Only where the autopilot does not lead its setpoint itself
+(:func:`velocity_response`); a response with a zero in the right half-plane (no stable inverse)
+keeps the target's velocity. Pure: numpy and scipy.signal, no I/O.
 """
 
 from __future__ import annotations
@@ -34,32 +33,25 @@ from .paths import SmoothPath
 ROLL_OFF_S = 0.1
 #: the grid (s) the feed-forward is computed on and interpolated from
 GRID_S = 0.02
-#: after the path ends, how long (s) the command goes on settling the model at rest
-TAIL_S = 6.0
+#: after the path ends, how long (s) the command goes on settling the model at rest (PX4's
+#: integral unwinds with the inverse's slowest pole, I / P = 0.22 1/s: 15 s is 3.3 time constants);
+#: after that the target's velocity (rest)
+TAIL_S = 15.0
 
 
-def velocity_response(model, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(A, b, c) of one axis's velocity response: command in, velocity out (single input)."""
-    if isinstance(model, AutopilotModel):
-        loop = model.loops[axis]
-        Aj, Bj = loop.matrices()
-        n = Aj.shape[0]
-        if not loop.shaped:      # the command is the loops' velocity setpoint (PX4 OFFBOARD)
-            return Aj, Bj[:, 0].copy(), np.eye(n)[IV]
-        # the shaper in its linear range: v_s' = a_s = kpa (u - v_s), ahead of the linear part
-        kpa = loop.kpa_1_s
-        A = np.zeros((n + 1, n + 1))
-        A[0, 0] = -kpa
-        A[1:, 1:] = Aj
-        A[1:, 0] = Bj[:, 0] - kpa * Bj[:, 1]
-        b = np.zeros(n + 1)
-        b[0] = kpa
-        b[1:] = kpa * Bj[:, 1]
-        return A, b, np.eye(n + 1)[1 + IV]
-    lam = float(getattr(model, "lam", 0.0))
-    if getattr(model, "input_kind", "velocity") != "velocity" or not lam > 0:
-        raise ValueError("a feed-forward needs a velocity-input model")
-    return np.array([[-lam]]), np.array([float(model.b)]), np.array([1.0])
+def velocity_response(model, axis: int):
+    """(A, b, c) of one axis's velocity response, command in, velocity out, where the autopilot
+    passes the command straight to its loops (an autopilot model without a setpoint shaper: PX4
+    OFFBOARD); None elsewhere: ArduCopter's GUIDED shaper and position loop lead their setpoint
+    themselves (the inverse of its model on top flew real ArduCopter SITL's mission legs at
+    0.03-0.14 m RMS, against 0.01-0.06 m without), and a dead time + lag model is no autopilot's."""
+    if not isinstance(model, AutopilotModel):
+        return None
+    loop = model.loops[axis]
+    if loop.shaped:
+        return None
+    Aj, Bj = loop.matrices()
+    return Aj, Bj[:, 0].copy(), np.eye(Aj.shape[0])[IV]
 
 
 def _krylov(A: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> np.ndarray:
@@ -128,7 +120,8 @@ class PathFeedforward:
         self.n_axes = n_axes
         self.filters = []
         for j in range(n_axes):
-            self.filters.append(inverse_filter(*velocity_response(model, j)))
+            response = velocity_response(model, j)
+            self.filters.append(None if response is None else inverse_filter(*response))
         self._tables: dict = {}
 
     @property
@@ -172,6 +165,8 @@ class PathFeedforward:
         tab_t, tab_u = self.table(path)
         if t <= 0.0:
             return tab_u[0].copy()
+        if t >= tab_t[-1]:
+            return None
         i = min(int(t / GRID_S), len(tab_t) - 2)
         w = min(max((t - tab_t[i]) / GRID_S, 0.0), 1.0)
         return tab_u[i] * (1.0 - w) + tab_u[i + 1] * w
