@@ -314,13 +314,14 @@ def main() -> int:
                                     "--controller", args.controller, "--duration", str(args.duration),
                                     "--metrics", str(out / "metrics.json"), "--tlog", str(out / "flight.tlog"),
                                     "--quiet", *args.companion_args]
-        result["companion_started_s"] = round(time.time() - t_boot, 2)
-        companion = start("companion", companion_cmd)
-        if args.upload:  # SITL runs once the proxy connects for the companion; the companion asks
-            # for the mission only once the autopilot has a position estimate, long after this
+        if args.upload:  # SITL runs once the proxy connects to it; uploaded before the companion
+            # starts: PX4 SIH has a position estimate at once, and the companion asks for the
+            # mission as soon as it has one (started beside the upload it found none)
             up = subprocess.run(daif + ["mission", "upload", args.upload, "--connect", links["upload"],
                                         "--timeout", "90"], capture_output=True, text=True, timeout=180)
             result["upload"] = {"exit_status": up.returncode, "output": (up.stdout + up.stderr).strip()}
+        result["companion_started_s"] = round(time.time() - t_boot, 2)
+        companion = start("companion", companion_cmd)
         operator = Operator(links["operator"])
         if args.operator_flies:
             result["operator"] = operator.fly(args.autopilot, out / "companion.log")
