@@ -43,8 +43,10 @@ def velocity_response(model, axis: int):
     """(A, b, c) of one axis's velocity response, command in, velocity out, where the autopilot
     passes the command straight to its loops (an autopilot model without a setpoint shaper: PX4
     OFFBOARD); None elsewhere: ArduCopter's GUIDED shaper and position loop lead their setpoint
-    themselves (the inverse of its model on top flew real ArduCopter SITL's mission legs at
-    0.03-0.14 m RMS, against 0.01-0.06 m without), and a dead time + lag model is no autopilot's."""
+    themselves (its model's inverse, its shaper taken in its linear range, flown on top: the sample
+    mission's legs on the `arducopter` preset 0.04-0.06 m RMS against 0.07-0.08 m without, on real
+    ArduCopter SITL one flight each 0.03-0.14 m against 0.03-0.15 m: no clear gain there, so not
+    flown), and a dead time + lag model is no autopilot's."""
     if not isinstance(model, AutopilotModel):
         return None
     loop = model.loops[axis]

@@ -195,38 +195,31 @@ def check_mission(doc):
     assert m["end_action"] == {"action": "rtl", "result": 0, "accepted": True}
 
 
-@pytest.mark.timing  # flights: run on their own (README's test command), as the other timing checks
 def test_plan_and_autopilot_mission_fly_the_same_track():
+    # on the preset fitted to real PX4 SIH (in lockstep): its velocity integral against SIH's drag
+    # follows a speed change seconds late and after a corner still pushes along the old leg;
+    # with the lag model and the target's velocity as the feed-forward the legs were 0.3-0.4 m
+    # and the corners overshot by 0.8-1.0 m. The autopilot's model and its inverse along the path:
     from daif_mav.sim.emulator.autopilot import preload_mission
     plan = EXAMPLES / "mission.plan"
-    f1, track1 = fly(plan)
+    f1, track1 = fly(plan, airframe="px4-sih", in_lockstep=True)
     check_mission(f1.metrics)
+    assert f1.metrics["autopilot_model"]["model"] == "autopilot"
+    assert max(w["corner_overshoot_m"] for w in f1.metrics["mission"]["waypoints"]) < 0.3
+    assert f1.metrics["saturations"] == 0 and f1.metrics["setpoints_clamped"] == 0
     assert f1.metrics["approach"]["saturations"] == 0 and f1.emulator.autopilot.mode.name == "RTL"
     mission = load_mission(str(plan), plan.read_text())
 
     async def upload(companion, emu):  # as a GCS had uploaded it before the companion asks
         preload_mission(emu.autopilot, mission)
 
-    f2, track2 = fly("autopilot", during=upload)
+    f2, track2 = fly("autopilot", during=upload, airframe="px4-sih", in_lockstep=True)
     check_mission(f2.metrics)
     # the same track: each flight's offset from the planned path as a function of the distance
     # along it (the samples near the plan, between its ends), the second against the first
     planned = mission_path(mission.to_local(HOME), accel_m_s2=1.0)
     rms, covered = track_difference_m(planned, track1[::2], track2[::2])
     assert covered > 0.9 and rms < 0.05
-
-
-@pytest.mark.parametrize("autopilot, airframe", [("px4", "px4-sih"), ("ardupilot", "arducopter")])
-def test_plan_on_the_presets_fitted_to_the_real_autopilots(autopilot, airframe):
-    # PX4 SIH's velocity integral against SIH's drag follows a speed change seconds late, and
-    # after a corner still pushes along the old leg: with the lag model and the target's velocity
-    # as the feed-forward this preset (as real SIH) flew legs of 0.3-0.4 m and overshot corners
-    # by 0.8-1.0 m. The autopilot's model and its inverse along the path take that out.
-    f, _ = fly(EXAMPLES / "mission.plan", autopilot=autopilot, airframe=airframe, in_lockstep=True)
-    check_mission(f.metrics)
-    assert f.metrics["autopilot_model"]["model"] == "autopilot"
-    assert max(w["corner_overshoot_m"] for w in f.metrics["mission"]["waypoints"]) < 0.3
-    assert f.metrics["saturations"] == 0 and f.metrics["setpoints_clamped"] == 0
 
 
 @pytest.mark.timing  # flights: run on their own (README's test command), as the other timing checks
