@@ -105,10 +105,11 @@ class Target3D:
             self.feedforward.prepare(path)
 
     def __call__(self, t: float) -> np.ndarray:
-        s = self.path.state(t - self.t0_s)
-        k = self.path.n_axes
+        path = self._path
+        s = path.state(t - self.t0_s)
+        k = path.n_axes
         if self.feedforward is not None:
-            u = self.feedforward.command(self.path, t - self.t0_s)
+            u = self.feedforward.command(path, t - self.t0_s)
             if u is not None:
                 s = s.copy()
                 s[k:] = u
