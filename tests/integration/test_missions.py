@@ -195,7 +195,7 @@ def check_mission(doc):
     assert m["end_action"] == {"action": "rtl", "result": 0, "accepted": True}
 
 
-@pytest.mark.timing  # flights: run on their own (README's test command), as the other timing checks
+@pytest.mark.timeout(600)  # two lockstep flights of a minute each: CPU time, slow on a busy host
 def test_plan_and_autopilot_mission_fly_the_same_track():
     # on the preset fitted to real PX4 SIH (in lockstep): its velocity integral against SIH's drag
     # follows a speed change seconds late and after a corner still pushes along the old leg;
@@ -214,9 +214,7 @@ def test_plan_and_autopilot_mission_fly_the_same_track():
     async def upload(companion, emu):  # as a GCS had uploaded it before the companion asks
         preload_mission(emu.autopilot, mission)
 
-    # (on the wall clock: in lockstep this flight stalled mid-mission, simulated time standing
-    # still while the loop ran; not resolved)
-    f2, track2 = fly("autopilot", during=upload, airframe="px4-sih", speedup=1.0)
+    f2, track2 = fly("autopilot", during=upload, airframe="px4-sih", in_lockstep=True)
     check_mission(f2.metrics)
     # the same track: each flight's offset from the planned path as a function of the distance
     # along it (the samples near the plan, between its ends), the second against the first
