@@ -163,17 +163,22 @@ async def test_upload_and_download_over_a_lossy_link(autopilot):
 
 
 # -- flights (at 2x: a loaded host's stalls are simulated time) -----------------------------------
-def fly(path, autopilot="px4", during=None, speedup=2.0, **kw):
+def fly(path, autopilot="px4", during=None, speedup=2.0, airframe=None, in_lockstep=False, **kw):
     from daif_mav.companion import CompanionConfig
+    from daif_mav.link import lockstep
     from daif_mav.link.linkmodel import LinkParams
     from daif_mav.sim.emulator.emulator import EmulatorConfig
     from daif_mav.sitl import fly_sitl
     cfg = CompanionConfig(path=str(path), arm=True, duration=300, quiet=True, **kw).validate()
     truth = f"/tmp/daif-mission-truth-{id(cfg)}.csv"
-    emu = EmulatorConfig(autopilot=autopilot, speedup=speedup, seed=1, sensor_noise=(0.02, 0.02), arm_delay_s=1.0,
+    emu = EmulatorConfig(autopilot=autopilot, speedup=1.0 if in_lockstep else speedup, seed=1,
+                         sensor_noise=(0.02, 0.02), arm_delay_s=1.0, airframe=airframe,
                          link=LinkParams(latency_up_s=0.15, latency_down_s=0.15), truth_path=truth,
                          truth_rate_hz=50)
-    f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=during), 120))
+    if in_lockstep:
+        f = lockstep.run(fly_sitl(cfg, emu, during=during))
+    else:
+        f = asyncio.run(asyncio.wait_for(fly_sitl(cfg, emu, during=during), 240 / speedup))
     rows = list(csv.DictReader(open(truth)))
     Path(truth).unlink()
     track = np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
@@ -190,19 +195,26 @@ def check_mission(doc):
     assert m["end_action"] == {"action": "rtl", "result": 0, "accepted": True}
 
 
-@pytest.mark.timing  # flights: run on their own (README's test command), as the other timing checks
+@pytest.mark.timeout(600)  # two lockstep flights of a minute each: CPU time, slow on a busy host
 def test_plan_and_autopilot_mission_fly_the_same_track():
+    # on the preset fitted to real PX4 SIH (in lockstep): its velocity integral against SIH's drag
+    # follows a speed change seconds late and after a corner still pushes along the old leg;
+    # with the lag model and the target's velocity as the feed-forward the legs were 0.3-0.4 m
+    # and the corners overshot by 0.8-1.0 m. The autopilot's model and its inverse along the path:
     from daif_mav.sim.emulator.autopilot import preload_mission
     plan = EXAMPLES / "mission.plan"
-    f1, track1 = fly(plan)
+    f1, track1 = fly(plan, airframe="px4-sih", in_lockstep=True)
     check_mission(f1.metrics)
+    assert f1.metrics["autopilot_model"]["model"] == "autopilot"
+    assert max(w["corner_overshoot_m"] for w in f1.metrics["mission"]["waypoints"]) < 0.3
+    assert f1.metrics["saturations"] == 0 and f1.metrics["setpoints_clamped"] == 0
     assert f1.metrics["approach"]["saturations"] == 0 and f1.emulator.autopilot.mode.name == "RTL"
     mission = load_mission(str(plan), plan.read_text())
 
     async def upload(companion, emu):  # as a GCS had uploaded it before the companion asks
         preload_mission(emu.autopilot, mission)
 
-    f2, track2 = fly("autopilot", during=upload)
+    f2, track2 = fly("autopilot", during=upload, airframe="px4-sih", in_lockstep=True)
     check_mission(f2.metrics)
     # the same track: each flight's offset from the planned path as a function of the distance
     # along it (the samples near the plan, between its ends), the second against the first
