@@ -13,8 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daif_mav.core.models import AxisModel, any_true, check_dt, check_finite
+from daif_mav.core.models import AxisModel, check_dt, check_finite
 from daif_mav.core.predictor import CommandLine
+
+from . import plant_kernel
+from .plant_kernel import windows_rows
 
 
 @dataclass
@@ -47,18 +50,16 @@ class DisturbanceWindows:
                 if len(d.accel) != k:
                     raise ValueError(f"disturbance accel must have {k} entries, got {d.accel}")
                 self.start[r, w], self.end[r, w], self.acc[r, w] = d.start_s, d.end_s, d.accel
-        # [first start, last end] over all windows: a step outside it needs no window test
-        self.span = (float(self.start.min()), float(self.end.max())) if W else (np.inf, -np.inf)
-        self.bound = float(np.abs(self.acc).sum(axis=1).max()) if W else 0.0   # of |sum of windows|
         self.disturbances = value
 
     def at(self, t) -> np.ndarray | None:
         """(B, k) acceleration at time t (a float or (B,)); None when no window is on."""
         if not self.start.shape[1]:
             return None
-        tc = t[:, None] if isinstance(t, np.ndarray) else t
-        on = (self.start <= tc) & (tc < self.end)
-        return np.sum(on[:, :, None] * self.acc, axis=1) if any_true(on) else None
+        B, k = self.acc.shape[0], self.acc.shape[2]
+        out = np.empty((B, k))
+        on = windows_rows(np.broadcast_to(np.asarray(t, dtype=float), (B,)), self.start, self.end, self.acc, out)
+        return out if on else None
 
 
 class StateView:
@@ -89,9 +90,6 @@ class StateView:
     @property
     def last_input(self) -> np.ndarray:
         return self._last_input[0] if self.B == 1 else self._last_input
-
-
-_TURN = np.array([-1.0, 1.0])   # phi_dot * (-v_y, v_x): eq. 18's turn terms, applied to (v_y, v_x)
 
 
 class Plant(StateView):
@@ -138,9 +136,10 @@ class Plant(StateView):
             raise ValueError(f"rngs must hold one generator per row ({B}), got {len(rngs)}")
         self.rngs = list(rngs)
         self._inputs = CommandLine(k, B)
-        self._float_times = B == 1   # one vehicle given float times: float durations (fast path)
         self._inputs.reset(self.t)
+        self._P = plant_kernel.model_parameters(model)
         self._noise_block = np.zeros((0, B, k))
+        self._no_noise = np.zeros((B, k))
         self._noise_i = 0
         self._last_input = np.zeros((B, k))
 
@@ -152,60 +151,29 @@ class Plant(StateView):
     def disturbances(self, value) -> None:
         self._windows = DisturbanceWindows(value, self.B, self.n_axes)
 
-    def _external(self, t, x: np.ndarray, windows: bool = True) -> np.ndarray | None:
-        """(B, k) acceleration at time t (a float or (B,)) from the disturbances and the yaw
-        coupling; None when there is none. ``windows=False``: t lies outside every disturbance
-        window (the caller knows it from the windows' ``span``)."""
-        acc = self._windows.at(t) if windows else None
-        if self.yaw_accel and self.n_axes >= 2:
-            k = self.n_axes
-            rate = self.yaw_accel * (t[:, None] if isinstance(t, np.ndarray) else t)
-            coup = (rate * _TURN) * x[:, k + 1:k - 1:-1] if k == 2 else \
-                np.concatenate(((rate * _TURN) * x[:, k + 1:k - 1:-1], np.zeros((self.B, k - 2))), axis=1)
-            acc = coup if acc is None else acc + coup
-        return acc
-
     def external_accel(self, t: float) -> np.ndarray:
         """Disturbances and the paper's yaw-rate coupling at time t (process noise excluded)."""
-        acc = self._external(t, self._x)
-        acc = np.zeros((self.B, self.n_axes)) if acc is None else acc
+        w, acc = self._windows, np.empty((self.B, self.n_axes))
+        plant_kernel.external_rows(float(t), self._x, w.start, w.end, w.acc, self.yaw_accel, acc)
         return acc[0] if self.B == 1 else acc
 
     def command(self, u: np.ndarray, t=None) -> None:
         """Accept an input (k,) or (B, k) at time t (default now); it acts after the dead time."""
         t = self.t if t is None else t
-        self._float_times = self._float_times and not isinstance(t, np.ndarray)
         self._inputs._push(t + self.dead_time_s, np.asarray(u, dtype=float))
         self._inputs.forget_before(self.t)
 
-    def _noise(self, dt: float) -> np.ndarray | None:
-        """A zero-order-hold sample (B, k) of the white acceleration noise for a step of dt."""
+    def _noise(self, dt: float) -> tuple[np.ndarray, float]:
+        """The standard normal sample (B, k) of this step's white acceleration noise and its
+        zero-order-hold scale sqrt(q / dt) (zero without noise)."""
         if self.process_noise <= 0.0:
-            return None
+            return self._no_noise, 0.0
         if self._noise_i >= len(self._noise_block):  # draw in blocks: one generator call per 1024 steps
             self._noise_block = np.stack([g.standard_normal((1024, self.n_axes)) for g in self.rngs], axis=1)
-            self._noise_block_max = float(np.abs(self._noise_block).max())
             self._noise_i = 0
         w = self._noise_block[self._noise_i]
         self._noise_i += 1
-        scale = math.sqrt(self.process_noise / dt)
-        self._noise_max = self._noise_block_max * scale
-        return w * scale
-
-    def _inert(self, piece, u_act: np.ndarray, t_max: float, noise_max: float) -> bool:
-        """Whether stepping this piece would give the state its own bits back, so it can be
-        skipped. A piece of zero length in every row has e = 1 and g1 = g2 = 0: p + 0 v + 0 w = p
-        and v + 0 w = v exactly, unless an entry of the state is zero (-0 + 0 = +0) or the input
-        w (the command plus the external acceleration / b) is not finite. So: skipped when no state
-        entry is zero, every state and command entry is below 1e100, and the external
-        acceleration's bound keeps w far from overflow; otherwise stepped like any other piece.
-        (A lockstep loop has one such piece most steps: an activation within 1e-12 s of a step's
-        start or end.)"""
-        if (piece != 0.0) if isinstance(piece, float) else any_true(piece):
-            return False
-        x, b = self._x, self.model.b
-        return (np.count_nonzero(x) == x.size and np.abs(x).max() < 1e100 and np.abs(u_act).max() < 1e100
-                and self._windows.bound + noise_max < 1e300 * b and abs(self.yaw_accel) * t_max < 1e200 * b)
+        return w, math.sqrt(self.process_noise / dt)
 
     def step(self, dt: float, u: np.ndarray | None = None) -> np.ndarray:
         """Advance dt seconds. ``u`` (if given) is accepted now, as ``command(u)`` would."""
@@ -214,23 +182,15 @@ class Plant(StateView):
             self.command(u)
         if dt == 0.0:
             return self.state
-        model = self.model
-        noise = self._noise(dt)
+        noise, scale = self._noise(dt)
+        line, win = self._inputs, self._windows
+        x, last = self._x.copy(), np.empty((self.B, self.n_axes))
         t0, t1 = self.t, self.t + dt
-        windows = self._windows.span[0] <= t1 and t0 < self._windows.span[1]   # a window may be on in [t0, t1]
-        noise_max, t_max = (0.0 if noise is None else self._noise_max), max(abs(t0), abs(t1))
-        for start, piece, u_act in self._inputs.pieces(t0, t1, self._float_times):
-            if self._inert(piece, u_act, t_max, noise_max):
-                self._last_input = u_act
-                continue
-            acc = self._external(start, self._x, windows)
-            if noise is not None:
-                acc = noise if acc is None else acc + noise
-            # an acceleration d on v' = -lam v + b u is the input u + d / b
-            w = u_act if acc is None else u_act + (acc if model.b == 1.0 else acc / model.b)
-            self._x = model.propagate(self._x, w, piece)
-            self._last_input = u_act
-        self.t = t1
+        bad = plant_kernel.step(self._P, x, line._t, line._u, line._hint, line._n, t0, t1, win.start, win.end,
+                                win.acc, self.yaw_accel, noise * scale, scale > 0.0, last)
+        if bad >= 0:
+            line._too_old(t0)
+        self._x, self._last_input, self.t = x, last, t1
         return self.state
 
 
