@@ -18,10 +18,11 @@ import numpy as np
 
 from daif_mav.core import AIFController, ControllerConfig, DAIFController, WaypointPath, make_controller, paper_line
 from daif_mav.core.autopilot import AutopilotModel, autopilot_params
-from daif_mav.core.models import AxisModel, any_true, check_dt
+from daif_mav.core.models import AxisModel, check_dt
 from daif_mav.core.profiles import PROFILES, flies_autopilot_model, profile_config
 
 from .airframes import AirframePlant, airframe, substep_for
+from . import loop_kernel as lk
 from .plants import Disturbance, make_plant
 from .wind import CALM, Wind
 
@@ -186,50 +187,45 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                       math.sqrt(sc0.obs_noise_var), chunk_steps)
     every = max(1, int(sc0.record_every))
     target, C, it = path.state, model.C[:, :2 * k], ctrl.internals   # the plant holds [p, v]
-    CT = C.T
+    CT = np.ascontiguousarray(C.T)
     has_belief = isinstance(ctrl, (DAIFController, AIFController))  # the active-inference controllers
 
     # disturbance windows per run: [first onset, last end + 5 s] (wind: its event window)
     win0 = np.array([min([d.start_s for d in sc.disturbances] + [_wind_window(sc)[0]]) for sc in scs])
     win1 = np.array([max([d.end_s + 5.0 for d in sc.disturbances] + [_wind_window(sc)[1]]) for sc in scs])
-    acc = {name: np.zeros(B) for name in ("d2", "a2", "spe2", "fe", "e")}
-    acc["max"], acc["peak"] = np.full(B, -np.inf), np.full(B, -np.inf)
-    acc["win"] = np.zeros(B, dtype=bool)
-    acc["n"] = np.zeros(B, dtype=np.int64)
+    acc = np.zeros((lk.FIELDS, B))            # each row's sums (sim.loop_kernel's FIELDS)
+    acc[lk.MAX], acc[lk.PEAK] = -np.inf, -np.inf
+    frozen, sat_frozen = acc.copy(), np.zeros(B, dtype=np.int64)
     alive = np.ones(B, dtype=bool)
     diverged_at = np.full(B, np.nan)
-    frozen = {name: a.copy() for name, a in acc.items()}
-    frozen["sat"] = np.zeros(B, dtype=np.int64)
     series = {name: [] for name in ("t", "x", "y", "u", "b", "pred", "spe", "fe", "D", "along")} if record else None
     n_rec_of = np.zeros(B, dtype=np.int64)
+    compiled = not isinstance(plant, AirframePlant)
+    line = path._line is not None
+    frame = tuple(float(v) for v in path._frame) if line else (0.0, 0.0, 0.0, 0.0)
+    zeros_b = np.zeros(B)
+    D_buf, along_buf = np.zeros(B), np.zeros(B)
+    obs_zero = np.zeros((B, model.p))
+    y = plant._x @ CT + noise.at(0)
     with np.errstate(all="ignore"):
         for i in range(n_steps):
             t = i * dt
-            x_true = plant._x
-            y = x_true @ CT + noise.at(i)
-            u = ctrl.step(np.full(B, t), y, t + assumed, target, check=False)
+            t_s = np.full(B, t)
+            u = ctrl.step(t_s, y, t_s + assumed, target, check=False)
             if i % every == 0:   # metrics of the record at t (the state before the step)
                 settled = t >= sc0.settle_s
-                inwin = (t >= win0) & (t <= win1)
-                D = path.cross_track(x_true[:, :k])
-                if settled or record:
-                    along = path.along_track(x_true[:, :k], t)
+                x_true = plant._x
+                D, along = (np.zeros(B), np.zeros(B)) if record else (D_buf, along_buf)
+                if not line:
+                    D[:] = path.cross_track(x_true[:, :k])
+                spe = fe = zeros_b
                 if has_belief and (settled or record):
                     spe = np.sqrt(np.add.reduce(it.eps_obs ** 2, axis=1))
                     fe = it.free_energy.total
-                if settled:
-                    acc["d2"] += D * D
-                    acc["a2"] += along * along
-                    acc["n"] += 1
-                    np.maximum(acc["max"], np.abs(D), out=acc["max"])
-                    if has_belief:
-                        acc["spe2"] += spe * spe
-                        acc["fe"] += fe
-                        if spe_series is not None:
-                            spe_series.append((t, spe))
-                if any_true(inwin):
-                    acc["peak"] = np.where(inwin, np.maximum(acc["peak"], np.abs(D)), acc["peak"])
-                    acc["win"] |= inwin
+                    if settled and spe_series is not None:
+                        spe_series.append((t, spe))
+                lk.metrics(x_true, k, t, settled, win0, win1, line, D, frame, path.along_frame(t), spe, fe,
+                           has_belief, along, acc)
                 if record:
                     for name, value in (("t", t), ("x", x_true.copy()), ("y", y), ("u", u), ("D", D),
                                         ("along", along), ("pred", it.predicted),
@@ -237,32 +233,29 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                                         ("spe", spe if has_belief else None), ("fe", fe if has_belief else None)):
                         series[name].append(value)
                     n_rec_of += alive
-            plant.command(u, t + delay)
-            plant.step(dt)
-            acc["e"] += np.add.reduce(u * u, axis=1) * dt   # np.sum's reduction, without its wrapper
-            if i % 50 == 0:
-                s = plant._x
-                lim = sc0.diverge_m + path.speed_mps * t
-                ok = (np.all(np.isfinite(s), axis=1) & (np.max(np.abs(s), axis=1) < lim)
-                      & np.all(np.isfinite(u), axis=1))
-                newly = alive & ~ok
-                if newly.any():   # a diverged run's figures stop here
-                    diverged_at[newly] = t
-                    alive &= ok
-                    for name, a in acc.items():
-                        frozen[name][newly] = a[newly]
-                    frozen["sat"][newly] = ctrl.law.saturations[newly]
-                    if not alive.any():
-                        break
-    for name, a in acc.items():
-        a[~alive] = frozen[name][~alive]
-    saturations = np.where(alive, ctrl.law.saturations, frozen["sat"])
+            check = i % 50 == 0
+            lim = sc0.diverge_m + path.speed_mps * t
+            if compiled:
+                y = _advance(plant, t, dt, (t + delay) + plant.dead_time_s, u, check, lim, alive, diverged_at, acc,
+                             frozen, ctrl.law.saturations, sat_frozen, CT,
+                             noise.at(i + 1) if i + 1 < n_steps else obs_zero)
+            else:
+                plant.command(u, t + delay)
+                plant.step(dt)
+                lk.account(plant._x, t, dt, u, check, lim, alive, diverged_at, acc, frozen, ctrl.law.saturations,
+                           sat_frozen)
+                if i + 1 < n_steps:
+                    y = plant._x @ CT + noise.at(i + 1)
+            if check and not alive.any():
+                break
+    acc[:, ~alive] = frozen[:, ~alive]
+    saturations = np.where(alive, ctrl.law.saturations, sat_frozen)
     out = []
     for r, sc in enumerate(scs):
-        cnt = int(acc["n"][r])
+        cnt = int(acc[lk.N, r])
         div = bool(np.isfinite(diverged_at[r]))
-        rms = math.sqrt(acc["d2"][r] / cnt) if cnt else float("nan")
-        mx = float(acc["max"][r]) if cnt else float("nan")
+        rms = math.sqrt(acc[lk.D2, r] / cnt) if cnt else float("nan")
+        mx = float(acc[lk.MAX, r]) if cnt else float("nan")
         m = {
             "controller": sc.controller,
             "delay_s": sc.delay_s,
@@ -271,12 +264,12 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
             "seed": sc.seed,
             "rms_cross_track_m": _nan_to_none(rms) if div else rms,
             "max_cross_track_m": _nan_to_none(mx) if div else mx,
-            "rms_along_track_m": math.sqrt(acc["a2"][r] / cnt) if cnt else float("nan"),
-            "rms_spe": (_nan_to_none(math.sqrt(acc["spe2"][r] / cnt)) if cnt else None) if has_belief else None,
-            "mean_free_energy": _nan_to_none(acc["fe"][r] / cnt) if has_belief and cnt else None,
-            "control_energy": float(acc["e"][r]),
+            "rms_along_track_m": math.sqrt(acc[lk.A2, r] / cnt) if cnt else float("nan"),
+            "rms_spe": (_nan_to_none(math.sqrt(acc[lk.SPE2, r] / cnt)) if cnt else None) if has_belief else None,
+            "mean_free_energy": _nan_to_none(acc[lk.FE, r] / cnt) if has_belief and cnt else None,
+            "control_energy": float(acc[lk.E, r]),
             "saturations": int(saturations[r]),
-            "disturbance_peak_m": ((float(acc["peak"][r]) if acc["win"][r] else None)
+            "disturbance_peak_m": ((float(acc[lk.PEAK, r]) if acc[lk.WIN, r] else None)
                                    if sc.disturbances or sc.wind.event_window() else None),
             "diverged": div,
             "diverged_at_s": float(diverged_at[r]) if div else None,
@@ -286,6 +279,27 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
         return out
     return [_run_result(sc, m, series, r, int(n_rec_of[r]), k, model.p, has_belief)
             for r, (sc, m) in enumerate(zip(scs, out))]
+
+
+def _advance(plant, t, dt, t_act, u, check, lim, alive, diverged_at, acc, frozen, sat, sat_frozen, CT, obs_noise):
+    """The compiled plant's part of a step (:func:`sim.loop_kernel.advance`): returns the next
+    measurement."""
+    line, win = plant._inputs, plant._windows
+    if line._n == line._cap - 1:   # one spare slot: the inf that ends every row
+        line._make_room()
+    noise, scale = plant._noise(dt)
+    if u.dtype != np.float64 or not u.flags.c_contiguous:
+        u = np.ascontiguousarray(u, dtype=float)
+    Y = np.empty(obs_noise.shape)
+    bad = lk.advance(plant._P, plant._x, line._t, line._u, line._z, line._hint, line._n, plant.t, dt, t_act, u,
+                     win.start, win.end, win.acc, plant.yaw_accel, noise * scale, scale > 0.0, plant._last_input,
+                     t, check, lim, alive, diverged_at, acc, frozen, sat, sat_frozen, CT, obs_noise, Y)
+    line._n += 1
+    if bad >= 0:
+        line._too_old(plant.t)
+    line._forget = plant.t
+    plant.t = plant.t + dt
+    return Y
 
 
 def _wind_window(sc: Scenario) -> tuple[float, float]:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .path_kernel import along, alongs, line_offset, line_offsets
 
 def _points(name: str, value) -> np.ndarray:
     arr = np.array(value, dtype=float)
@@ -106,11 +107,13 @@ class WaypointPath:
         """
         P = np.asarray(p, dtype=float)
         single = P.ndim == 1
-        P = np.atleast_2d(P)[:, :2]
         if self._line is not None:  # endless straight line: D = d x (p - a), the paper's formula
-            a0, a1, d0, d1 = self._frame
-            D = d0 * (P[:, 1] - a1) - d1 * (P[:, 0] - a0)
-            return float(D[0]) if single else D
+            if single:
+                return line_offset(*self._frame, float(P[0]), float(P[1]))
+            D = np.empty(len(P))
+            line_offsets(*self._frame, P, D)
+            return D
+        P = np.atleast_2d(P)[:, :2]
         best = np.full(len(P), np.inf)
         last = len(self._tangents) - 1
         for i in range(len(self._tangents)):
@@ -132,18 +135,26 @@ class WaypointPath:
         best[~np.isfinite(best)] = 0.0
         return float(best[0]) if single else best
 
+    def along_frame(self, t: float) -> tuple[float, float, float, float, float]:
+        """What the along-track distance at time t is measured from: the target point's
+        horizontal position, the horizontal direction of its segment and that direction's norm
+        (the arguments of :func:`daif_mav.core.path_kernel.along` before the point)."""
+        s = (t - self.t0_s) * self.speed_mps
+        i = self._segment(min(max(s, 0.0), self.length_m))
+        target = self.state(t)
+        d2 = self._tangents[i]
+        return float(target[0]), float(target[1]), float(d2[0]), float(d2[1]), self._norms2[i]
+
     def along_track(self, p, t: float):
         """Signed distance of p ahead (+) or behind (-) the moving target point, along the path:
         a float for one point (k,), an (N,) array for points (N, k)."""
-        s = (t - self.t0_s) * self.speed_mps
-        i = self._segment(min(max(s, 0.0), self.length_m))
-        target = self.state(t)[: self.n_axes]
         P = np.asarray(p, dtype=float)
-        rel = P[..., :2] - target[:2]
-        d2 = self._tangents[i][:2]
-        n = self._norms2[i]
-        out = (rel[..., 0] * d2[0] + rel[..., 1] * d2[1]) / n if n > 0 else np.zeros(rel.shape[:-1])
-        return float(out) if P.ndim == 1 else out
+        frame = self.along_frame(t)
+        if P.ndim == 1:
+            return along(*frame, float(P[0]), float(P[1]))
+        out = np.empty(P.shape[0])
+        alongs(*frame, np.ascontiguousarray(P), out)
+        return out
 
     @classmethod
     def from_file(cls, path: str | Path, speed_mps: float = 1.0) -> "WaypointPath":
