@@ -36,3 +36,14 @@ def alongs(tx, ty, d0, d1, norm, P, out):   # pragma: no cover (compiled)
     """:func:`along` of every row of P (N, >= 2) into out (N,)."""
     for i in range(P.shape[0]):
         out[i] = along(tx, ty, d0, d1, norm, P[i, 0], P[i, 1])
+
+
+@njit(cache=True)
+def line_states(a, vel, t0, t, out):   # pragma: no cover (compiled)
+    """out (N, 2k) = the target state [a + vel (t - t0), vel] on an endless line at each time t (N,)."""
+    k = a.shape[0]
+    for i in range(t.shape[0]):
+        h = t[i] - t0
+        for j in range(k):
+            out[i, j] = a[j] + vel[j] * h
+            out[i, k + j] = vel[j]

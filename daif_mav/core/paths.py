@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .path_kernel import along, alongs, line_offset, line_offsets
+from .path_kernel import along, alongs, line_offset, line_offsets, line_states
 
 def _points(name: str, value) -> np.ndarray:
     arr = np.array(value, dtype=float)
@@ -68,11 +68,8 @@ class WaypointPath:
         """Target [position, velocity] at time t: (2k,) for a float, (B, 2k) for times (B,)."""
         if isinstance(t, np.ndarray):
             if self._line is not None and np.count_nonzero(t > self.t0_s) == t.size:
-                start, vel = self._line
-                k = self.n_axes
-                out = np.empty((len(t), 2 * k))
-                out[:, :k] = start + vel * (t - self.t0_s)[:, None]
-                out[:, k:] = vel
+                out = np.empty((len(t), 2 * self.n_axes))
+                line_states(*self._line, self.t0_s, t, out)
                 return out
             return np.stack([self.state(float(ti)) for ti in t])
         s = (t - self.t0_s) * self.speed_mps
