@@ -188,6 +188,7 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
     every = max(1, int(sc0.record_every))
     target, C, it = path.state, model.C[:, :2 * k], ctrl.internals   # the plant holds [p, v]
     CT = np.ascontiguousarray(C.T)
+    C_full = np.ascontiguousarray(model.C)   # y - C x of the controller's belief (its own state)
     has_belief = isinstance(ctrl, (DAIFController, AIFController))  # the active-inference controllers
 
     # disturbance windows per run: [first onset, last end + 5 s] (wind: its event window)
@@ -219,13 +220,13 @@ def simulate_batch(scenarios: Sequence[Scenario], chunk_steps: int = 1000, spe_s
                 if not line:
                     D[:] = path.cross_track(x_true[:, :k])
                 spe = fe = zeros_b
-                if has_belief and (settled or record):
-                    spe = np.sqrt(np.add.reduce(it.eps_obs ** 2, axis=1))
-                    fe = it.free_energy.total
-                    if settled and spe_series is not None:
-                        spe_series.append((t, spe))
-                lk.metrics(x_true, k, t, settled, win0, win1, line, D, frame, path.along_frame(t), spe, fe,
-                           has_belief, along, acc)
+                sensed = has_belief and (settled or record)
+                if sensed:
+                    spe, fe, y_rec, bel = np.empty(B), it.free_energy.total, it.y, it.belief
+                lk.metrics(x_true, k, t, settled, win0, win1, line, D, frame, path.along_frame(t),
+                           y_rec if sensed else y, bel if sensed else x_true, C_full, spe, fe, sensed, along, acc)
+                if sensed and settled and spe_series is not None:
+                    spe_series.append((t, spe))
                 if record:
                     for name, value in (("t", t), ("x", x_true.copy()), ("y", y), ("u", u), ("D", D),
                                         ("along", along), ("pred", it.predicted),

@@ -34,12 +34,30 @@ def _nan_max(a, b):   # pragma: no cover (compiled)
 
 
 @njit(cache=True)
-def metrics(X, k, t, settled, win0, win1, line, D, frame, tgt, spe, fe, has_belief, Al, A):   # pragma: no cover
+def sensory_error(Y, Bel, C, r):   # pragma: no cover (compiled)
+    """|y - C x| of row r's measurement Y[r] and belief Bel[r] (the SPE)."""
+    s = 0.0
+    for i in range(Y.shape[1]):
+        cx = 0.0
+        for j in range(Bel.shape[1]):
+            cx += Bel[r, j] * C[i, j]
+        e = Y[r, i] - cx
+        s = e * e if i == 0 else s + e * e
+    return math.sqrt(s)
+
+
+@njit(cache=True)
+def metrics(X, k, t, settled, win0, win1, line, D, frame, tgt, Y, Bel, C, spe, fe, has_belief, Al,
+            A):   # pragma: no cover (compiled)
     """The record at t of every row (state X before the step): D (B,) its cross-track error
     (computed here from the line ``frame`` (a0, a1, d0, d1) when ``line``, else given), Al (B,)
-    its along-track error from ``tgt`` (:meth:`WaypointPath.along_frame`), and the sums."""
+    its along-track error from ``tgt`` (:meth:`WaypointPath.along_frame`), with ``has_belief``
+    spe (B,) its SPE from the controller's y, belief and C, and the sums (fe (B,): its free
+    energy)."""
     for r in range(X.shape[0]):
         x = X[r]
+        if has_belief:
+            spe[r] = sensory_error(Y, Bel, C, r)
         if line:
             D[r] = line_offset(frame[0], frame[1], frame[2], frame[3], x[0], x[1])
         d = D[r]

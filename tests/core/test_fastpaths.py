@@ -42,53 +42,71 @@ def _plant(lag, x0, **kw):
                  disturbances=(Disturbance(0.02, 0.05, (-40.0, -50.0)),), rngs=None, seed=4, **kw)
 
 
+def _pieces(acts, t0, t1):
+    """(start, duration, command) of one row's commands [(t_act, u), ...] over [t0, t1]: the
+    delay line's pieces (an overtaken command never acts; slivers under 1e-12 s are zero)."""
+    out, cur = [], t0
+    live = [a for i, a in enumerate(acts) if all(a[0] < b[0] for b in acts[i + 1:])]
+    for j, (ta, u) in enumerate(live):
+        tb = live[j + 1][0] if j + 1 < len(live) else np.inf
+        if tb <= t0 or ta > t1:
+            continue
+        end = min(tb, t1)
+        d = end - cur
+        out.append((cur, d if d > 1e-12 else 0.0, u))
+        cur = max(cur, end)
+    return out
+
+
 @pytest.mark.parametrize("lag", [0.0, 0.4])
-@pytest.mark.parametrize("x0, skips", [
-    ([-3.0, -3.0, 0.0, 0.0], True),                                     # zeros until noise moves them
-    ([[1.0, 2.0, 0.5, -0.5], [1.0, -0.0, 2.0, 3.0], [2.0, 1.0, -1.0, 1.0]], True),  # a signed zero
-    ([[1.0, 2.0, 0.5, -0.5], [1e200, 1.0, 1.0, 1.0], [2.0, 1.0, -1.0, 1.0]], False)])  # huge: stepped
-def test_plant_skips_only_pieces_that_change_no_bit(lag, x0, skips, monkeypatch):
-    """Zero-length pieces (an activation within 1e-12 s of a step boundary) are skipped only when
-    stepping them would give the same bits: the same trajectory as stepping every piece."""
-    fast, slow = _plant(lag, x0), _plant(lag, x0)
-    monkeypatch.setattr(slow, "_inert", lambda *a: False)
-    rng = np.random.default_rng(5)
+@pytest.mark.parametrize("x0", [
+    [-3.0, -3.0, 0.0, 0.0],                                                   # zeros until noise moves them
+    [[1.0, 2.0, 0.5, -0.5], [1.0, -0.0, 2.0, 3.0], [2.0, 1.0, -1.0, 1.0]],    # a signed zero
+    [[1.0, 2.0, 0.5, -0.5], [1e200, 1.0, 1.0, 1.0], [2.0, 1.0, -1.0, 1.0]]])  # huge
+def test_plant_step_is_the_piecewise_closed_form_term_by_term(lag, x0):
+    """The compiled plant's step: per row, each piece between activations (zero-length ones
+    from activations within 1e-12 s of a step boundary included) propagated by the model's
+    closed form under its command + (windows + yaw coupling + noise) / b at the piece's start."""
+    plant, model = _plant(lag, x0), AxisModel(2, lag)
+    rng, noise_rng = np.random.default_rng(5), [np.random.default_rng([4, r]) for r in range(3)]
+    noise = np.stack([g.standard_normal((1024, 2)) for g in noise_rng], axis=1)
     delay = np.array([0.01, 0.02, 0.03])   # activations within 1e-12 s of step boundaries
-    skipped = 0
-    real_inert = fast._inert
-
-    def counting(*a):
-        nonlocal skipped
-        hit = real_inert(*a)
-        skipped += hit
-        return hit
-
-    monkeypatch.setattr(fast, "_inert", counting)
+    x = np.array(plant.states)
+    acts = [[(0.0, np.zeros(2))] for _ in range(3)]
+    dt = 1e-3
     for i in range(200):
-        t = i * 1e-3
+        t = plant.t
         u = rng.normal(0, 2, (3, 2))
         if i == 150:
-            u[1, 0] = np.inf                 # a non-finite command: stepped, never skipped
-        for p in (fast, slow):
-            p.command(u, t + delay)
-            with np.errstate(all="ignore"):
-                p.step(1e-3)
-        assert _bits(fast.state) == _bits(slow.state), i
-        assert _bits(fast.last_input) == _bits(slow.last_input), i
-    assert (skipped > 0) == skips
+            u[1, 0] = np.inf                 # a non-finite command rides along
+        for r in range(3):
+            acts[r].append((i * 1e-3 + delay[r], u[r]))
+        plant.command(u, i * 1e-3 + delay)
+        with np.errstate(all="ignore"):
+            plant.step(dt)
+            last = []
+            for r in range(3):
+                for start, d, ur in _pieces(acts[r], t, t + dt):
+                    rate = 0.005 * start
+                    acc = np.array([rate * -1.0 * x[r, 3], rate * 1.0 * x[r, 2]])
+                    if 0.02 <= start < 0.05:
+                        acc = np.array([-40.0, -50.0]) + acc
+                    acc = acc + noise[i, r] * np.sqrt(1e-3 / dt)
+                    w = ur + (acc if model.b == 1.0 else acc / model.b)
+                    x[r] = model.propagate(x[r:r + 1], w[None], np.array([d]))[0]
+                last.append(ur)
+        assert _bits(plant.states) == _bits(x), i
+        assert _bits(plant.last_input) == _bits(last), i
 
 
 @pytest.mark.parametrize("batch", [1, 2])
-def test_plant_steps_a_zero_length_piece_that_would_flip_a_signed_zero(batch, monkeypatch):
-    """-0 + 0 = +0: a zero-length last piece over a state of signed zeros is stepped, not skipped."""
-    fast, slow = (Plant(AxisModel(2, 0.0), [-0.0] * 4, batch=batch) for _ in range(2))
-    monkeypatch.setattr(slow, "_inert", lambda *a: False)
-    for p in (fast, slow):
-        p.command(np.full((batch, 2), -0.0) if batch > 1 else np.full(2, -0.0), 0.0)
-        p.command(np.zeros((batch, 2)) if batch > 1 else np.zeros(2), 1e-3 - 1e-13)
-        p.step(1e-3)
-    assert np.all(np.signbit(slow.state) == np.signbit(fast.state))
-    assert not np.any(np.signbit(slow.state))
+def test_plant_steps_a_zero_length_piece_that_flips_a_signed_zero(batch):
+    """-0 + 0 = +0: a zero-length last piece over a state of signed zeros is stepped like any other."""
+    p = Plant(AxisModel(2, 0.0), [-0.0] * 4, batch=batch)
+    p.command(np.full((batch, 2), -0.0) if batch > 1 else np.full(2, -0.0), 0.0)
+    p.command(np.zeros((batch, 2)) if batch > 1 else np.zeros(2), 1e-3 - 1e-13)
+    p.step(1e-3)
+    assert not np.any(np.signbit(p.state))
 
 
 def test_gains_without_lag_are_the_series_at_zero():
