@@ -293,7 +293,7 @@ def _advance(plant, t, dt, t_act, u, check, lim, alive, diverged_at, acc, frozen
         u = np.ascontiguousarray(u, dtype=float)
     Y = np.empty(obs_noise.shape)
     bad = lk.advance(plant._P, plant._x, line._t, line._u, line._z, line._hint, line._n, plant.t, dt, t_act, u,
-                     win.start, win.end, win.acc, plant.yaw_accel, noise * scale, scale > 0.0, plant._last_input,
+                     win.start, win.end, win.acc, plant.yaw_accel, noise, scale, plant._last_input,
                      t, check, lim, alive, diverged_at, acc, frozen, sat, sat_frozen, CT, obs_noise, Y)
     line._n += 1
     if bad >= 0:

@@ -105,7 +105,7 @@ def account(X, t, dt, u, check, lim, alive, diverged_at, A, F, sat, sat_frozen):
 
 
 @njit(cache=True)
-def advance(Pm, X, T, U, Z, hint, n, t_plant, dt, t_act, u, start, end, acc, yaw, noise, noisy, last, t,
+def advance(Pm, X, T, U, Z, hint, n, t_plant, dt, t_act, u, start, end, acc, yaw, noise, scale, last, t,
             check, lim, alive, diverged_at, A, F, sat, sat_frozen, CT, obs_noise, Y):   # pragma: no cover
     """After the controller's step at t: push each row's command u (B, k) to act from t_act
     (B,), step the plant (X, its delay line T/U/Z/hint with n commands) from its time t_plant
@@ -118,7 +118,7 @@ def advance(Pm, X, T, U, Z, hint, n, t_plant, dt, t_act, u, start, end, acc, yaw
     for r in range(B):
         kn.push(no_axes, T, U, Z, hint, r, n, t_act[r], u[r], Z[r, n])
     bad = plant_kernel.step(Pm, X, T, U, hint, n + 1, t_plant, t_plant + dt, start, end, acc, yaw, noise,
-                            noisy, last)
+                            scale, last)
     if bad >= 0:
         return bad
     account(X, t, dt, u, check, lim, alive, diverged_at, A, F, sat, sat_frozen)

@@ -83,11 +83,13 @@ def external_rows(t, X, start, end, acc, yaw, out):   # pragma: no cover (compil
 
 
 @njit(cache=True)
-def step(P, X, T, U, hint, n, t0, t1, start, end, acc, yaw, noise, noisy, last):   # pragma: no cover
+def step(P, X, T, U, hint, n, t0, t1, start, end, acc, yaw, noise, scale, last):   # pragma: no cover
     """Advance every row of X (B, 2k) in place from t0 to t1 (module docstring); ``noise``
-    (B, k) the step's zero-order-hold noise acceleration (added when ``noisy``); ``last`` gets
-    the command acting at t1. Returns -1, or the first row whose history starts after t0."""
+    (B, k) times ``scale`` is the step's zero-order-hold noise acceleration (none when scale is
+    0); ``last`` gets the command acting at t1. Returns -1, or the first row whose history
+    starts after t0."""
     k, b = int(P[kn.K]), P[kn.BGAIN]
+    noisy = scale > 0.0
     a_ext = np.empty(k)
     w = np.empty(k)
     for r in range(X.shape[0]):
@@ -105,7 +107,7 @@ def step(P, X, T, U, hint, n, t0, t1, start, end, acc, yaw, noise, noisy, last):
             have = external(r, cur, x, start, end, acc, yaw, a_ext)
             if noisy:
                 for a in range(k):
-                    a_ext[a] = a_ext[a] + noise[r, a] if have else noise[r, a]
+                    a_ext[a] = a_ext[a] + noise[r, a] * scale if have else noise[r, a] * scale
                 have = True
             if have:
                 for a in range(k):

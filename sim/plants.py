@@ -187,7 +187,7 @@ class Plant(StateView):
         x, last = self._x.copy(), np.empty((self.B, self.n_axes))
         t0, t1 = self.t, self.t + dt
         bad = plant_kernel.step(self._P, x, line._t, line._u, line._hint, line._n, t0, t1, win.start, win.end,
-                                win.acc, self.yaw_accel, noise * scale, scale > 0.0, last)
+                                win.acc, self.yaw_accel, noise, scale, last)
         if bad >= 0:
             line._too_old(t0)
         self._x, self._last_input, self.t = x, last, t1

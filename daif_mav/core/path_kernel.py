@@ -40,10 +40,15 @@ def alongs(tx, ty, d0, d1, norm, P, out):   # pragma: no cover (compiled)
 
 @njit(cache=True)
 def line_states(a, vel, t0, t, out):   # pragma: no cover (compiled)
-    """out (N, 2k) = the target state [a + vel (t - t0), vel] on an endless line at each time t (N,)."""
+    """out (N, 2k) = the target state [a + vel (t - t0), vel] on an endless line at each time t (N,),
+    when every t is after t0 (returns whether; out untouched otherwise)."""
     k = a.shape[0]
+    for i in range(t.shape[0]):
+        if not t[i] > t0:
+            return False
     for i in range(t.shape[0]):
         h = t[i] - t0
         for j in range(k):
             out[i, j] = a[j] + vel[j] * h
             out[i, k + j] = vel[j]
+    return True

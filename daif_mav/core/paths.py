@@ -67,10 +67,10 @@ class WaypointPath:
     def state(self, t) -> np.ndarray:
         """Target [position, velocity] at time t: (2k,) for a float, (B, 2k) for times (B,)."""
         if isinstance(t, np.ndarray):
-            if self._line is not None and np.count_nonzero(t > self.t0_s) == t.size:
+            if self._line is not None:   # every t after t0: the endless line's hot path
                 out = np.empty((len(t), 2 * self.n_axes))
-                line_states(*self._line, self.t0_s, t, out)
-                return out
+                if line_states(*self._line, self.t0_s, t, out):
+                    return out
             return np.stack([self.state(float(ti)) for ti in t])
         s = (t - self.t0_s) * self.speed_mps
         if self._line is not None and s > 0.0:  # endless straight line: the hot path
