@@ -27,6 +27,16 @@ def _points(name: str, value) -> np.ndarray:
     return arr
 
 
+_LOADED = []
+
+
+def _load_kernels() -> None:
+    """Load the errors' compiled functions once per process (from numba's disk cache), when the
+    first line is built: before tracking, never on a flight's first sample."""
+    if not _LOADED:
+        _LOADED.append(line_offset(0.0, 0.0, 1.0, 0.0, 0.0, 0.0) + along(0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0))
+
+
 class WaypointPath:
     """A target moving at constant ``speed_mps`` along the polyline through ``points``.
 
@@ -58,6 +68,7 @@ class WaypointPath:
         if self._line is not None:
             (a0, a1), (d0, d1) = self.points[0, :2], self._tangents[0, :2] / np.hypot(*self._tangents[0, :2])
             self._frame = (a0, a1, d0, d1)
+            _load_kernels()
 
     def _segment(self, s: float) -> int:
         if len(self._tangents) == 1:
