@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .path_kernel import along, alongs, line_offset, line_offsets, line_states
 
 def _points(name: str, value) -> np.ndarray:
     arr = np.array(value, dtype=float)
@@ -24,6 +25,16 @@ def _points(name: str, value) -> np.ndarray:
         raise ValueError(f"{name}: waypoint {k + 1} of {len(arr)} is not finite: "
                          f"({', '.join(f'{v:g}' for v in arr[k])})")
     return arr
+
+
+_LOADED = []
+
+
+def _load_kernels() -> None:
+    """Load the errors' compiled functions once per process (from numba's disk cache), when the
+    first line is built: before tracking, never on a flight's first sample."""
+    if not _LOADED:
+        _LOADED.append(line_offset(0.0, 0.0, 1.0, 0.0, 0.0, 0.0) + along(0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0))
 
 
 class WaypointPath:
@@ -57,6 +68,7 @@ class WaypointPath:
         if self._line is not None:
             (a0, a1), (d0, d1) = self.points[0, :2], self._tangents[0, :2] / np.hypot(*self._tangents[0, :2])
             self._frame = (a0, a1, d0, d1)
+            _load_kernels()
 
     def _segment(self, s: float) -> int:
         if len(self._tangents) == 1:
@@ -66,13 +78,10 @@ class WaypointPath:
     def state(self, t) -> np.ndarray:
         """Target [position, velocity] at time t: (2k,) for a float, (B, 2k) for times (B,)."""
         if isinstance(t, np.ndarray):
-            if self._line is not None and np.count_nonzero(t > self.t0_s) == t.size:
-                start, vel = self._line
-                k = self.n_axes
-                out = np.empty((len(t), 2 * k))
-                out[:, :k] = start + vel * (t - self.t0_s)[:, None]
-                out[:, k:] = vel
-                return out
+            if self._line is not None:   # every t after t0: the endless line's hot path
+                out = np.empty((len(t), 2 * self.n_axes))
+                if line_states(*self._line, self.t0_s, t, out):
+                    return out
             return np.stack([self.state(float(ti)) for ti in t])
         s = (t - self.t0_s) * self.speed_mps
         if self._line is not None and s > 0.0:  # endless straight line: the hot path
@@ -106,11 +115,13 @@ class WaypointPath:
         """
         P = np.asarray(p, dtype=float)
         single = P.ndim == 1
-        P = np.atleast_2d(P)[:, :2]
         if self._line is not None:  # endless straight line: D = d x (p - a), the paper's formula
-            a0, a1, d0, d1 = self._frame
-            D = d0 * (P[:, 1] - a1) - d1 * (P[:, 0] - a0)
-            return float(D[0]) if single else D
+            if single:
+                return line_offset(*self._frame, float(P[0]), float(P[1]))
+            D = np.empty(len(P))
+            line_offsets(*self._frame, P, D)
+            return D
+        P = np.atleast_2d(P)[:, :2]
         best = np.full(len(P), np.inf)
         last = len(self._tangents) - 1
         for i in range(len(self._tangents)):
@@ -132,18 +143,26 @@ class WaypointPath:
         best[~np.isfinite(best)] = 0.0
         return float(best[0]) if single else best
 
+    def along_frame(self, t: float) -> tuple[float, float, float, float, float]:
+        """What the along-track distance at time t is measured from: the target point's
+        horizontal position, the horizontal direction of its segment and that direction's norm
+        (the arguments of :func:`daif_mav.core.path_kernel.along` before the point)."""
+        s = (t - self.t0_s) * self.speed_mps
+        i = self._segment(min(max(s, 0.0), self.length_m))
+        target = self.state(t)
+        d2 = self._tangents[i]
+        return float(target[0]), float(target[1]), float(d2[0]), float(d2[1]), self._norms2[i]
+
     def along_track(self, p, t: float):
         """Signed distance of p ahead (+) or behind (-) the moving target point, along the path:
         a float for one point (k,), an (N,) array for points (N, k)."""
-        s = (t - self.t0_s) * self.speed_mps
-        i = self._segment(min(max(s, 0.0), self.length_m))
-        target = self.state(t)[: self.n_axes]
         P = np.asarray(p, dtype=float)
-        rel = P[..., :2] - target[:2]
-        d2 = self._tangents[i][:2]
-        n = self._norms2[i]
-        out = (rel[..., 0] * d2[0] + rel[..., 1] * d2[1]) / n if n > 0 else np.zeros(rel.shape[:-1])
-        return float(out) if P.ndim == 1 else out
+        frame = self.along_frame(t)
+        if P.ndim == 1:
+            return along(*frame, float(P[0]), float(P[1]))
+        out = np.empty(P.shape[0])
+        alongs(*frame, np.ascontiguousarray(P), out)
+        return out
 
     @classmethod
     def from_file(cls, path: str | Path, speed_mps: float = 1.0) -> "WaypointPath":
