@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from daif_mav.core.paths import ApproachedPath
+from daif_mav.core.mission_paths import ApproachedPath
 from daif_mav.link import timebase
 
 #: a path starting farther than this from the vehicle (m) is approached first

@@ -3,10 +3,10 @@
 * **prepare** (before the flight is built): the local frame's origin (GPS_GLOBAL_ORIGIN, else
   HOME_POSITION), the mission (the ``--path`` plan, or ``--path autopilot``: downloaded with the
   mission protocol) and the fence (the plan's, or the autopilot's mission type 1), in the local
-  NED frame; the path through the waypoints (:class:`~daif_mav.core.paths.SmoothPath`);
+  NED frame; the path through the waypoints (:class:`~daif_mav.core.mission_paths.SmoothPath`);
 * **check_start**: a path starting farther than ``--max-approach`` is refused (exit 2);
 * **begin** (tracking starts): a start more than :data:`APPROACH_MIN_M` away is approached
-  first (:class:`~daif_mav.core.paths.ApproachedPath`, at ``--approach-speed``);
+  first (:class:`~daif_mav.core.mission_paths.ApproachedPath`, at ``--approach-speed``);
 * **guard** (every control step, before the setpoint leaves; :mod:`.fence_guard`): the
   predicted stopping point of the command (the vehicle's shared prediction,
   ``Vehicle.predicted_stop``) must stay inside the fence, else the vehicle holds at the
@@ -27,7 +27,7 @@ from daif_mav.core.fence import Fence
 from daif_mav.core.mission import (MissionError, MissionItem, from_items, fence_from_items,
                                    mission_path)
 from daif_mav.core.mission_progress import MissionProgress
-from daif_mav.core.paths import ApproachedPath
+from daif_mav.core.mission_paths import ApproachedPath
 from daif_mav.errors import CompanionError, PathRefused
 from daif_mav.link import mavlink as mav, timebase
 from daif_mav.link.mission import FENCE, MISSION, MissionClient, MissionTransferError, is_mission_message

@@ -35,7 +35,7 @@ import math
 from collections import Counter
 from typing import NamedTuple
 
-from daif_mav.core.paths import ApproachedPath
+from daif_mav.core.mission_paths import ApproachedPath
 from daif_mav.errors import CompanionError, UsageError
 from daif_mav.link import modes, timebase
 

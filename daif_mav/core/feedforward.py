@@ -27,7 +27,7 @@ import numpy as np
 from scipy import linalg, signal
 
 from .autopilot import IV, AutopilotModel
-from .paths import SmoothPath
+from .mission_paths import SmoothPath
 
 #: the roll-off of the inverse (s): its high-frequency gain is bounded by it
 ROLL_OFF_S = 0.1

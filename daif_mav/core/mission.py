@@ -33,7 +33,7 @@ from daif_mav.errors import MissionError
 
 from .fence import Circle, Fence, Polygon
 from .geodesy import geodetic_to_ned
-from .paths import SmoothPath
+from .mission_paths import SmoothPath
 
 NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TURNS, NAV_LOITER_TIME = 16, 17, 18, 19
 NAV_RETURN_TO_LAUNCH, NAV_LAND, NAV_TAKEOFF, DO_CHANGE_SPEED = 20, 21, 22, 178
@@ -402,7 +402,7 @@ def load_mission(path: str, text: str) -> Mission:
 
 # -- flying it ---------------------------------------------------------------------------------
 def mission_path(mission: LocalMission, start=None, accel_m_s2: float = 1.0):
-    """The :class:`~daif_mav.core.paths.SmoothPath` through a local mission's waypoints (3-D),
+    """The :class:`~daif_mav.core.mission_paths.SmoothPath` through a local mission's waypoints (3-D),
     each leg at its plan speed. ``start`` (NED): where the vehicle is, the first point when the
     mission's first waypoint is a loiter or land in place (None: not needed)."""
     wps = mission.waypoints

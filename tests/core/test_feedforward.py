@@ -8,7 +8,8 @@ from scipy.signal import lfilter
 from daif_mav.core.autopilot import AutopilotModel, autopilot_params
 from daif_mav.core.feedforward import GRID_S, PathFeedforward, inverse_filter
 from daif_mav.core.models import AxisModel
-from daif_mav.core.paths import ApproachedPath, SmoothPath, WaypointPath
+from daif_mav.core.mission_paths import ApproachedPath, SmoothPath
+from daif_mav.core.paths import WaypointPath
 
 PTS = [[0, 0, -10], [20, 0, -10], [20, 20, -12], [0, 25, -12]]
 

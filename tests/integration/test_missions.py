@@ -18,7 +18,7 @@ from daif_mav.core.fence import Circle, Fence, Polygon, stopping_point
 from daif_mav.core.geodesy import geodetic_to_ned, ned_to_geodetic
 from daif_mav.core.mission import MissionError, load_mission, mission_path, parse_plan, parse_wpl
 from daif_mav.core.mission_progress import track_difference_m
-from daif_mav.core.paths import SmoothPath
+from daif_mav.core.mission_paths import SmoothPath
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 HOME = (47.397742, 8.545594, 488.0)
