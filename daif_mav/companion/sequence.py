@@ -139,12 +139,7 @@ class FlightSequence:
         if model == "auto" and (cfg.profile_values is not None or cfg.model_lag is not None
                                 or cfg.model_dead_time is not None):
             model = "lag"   # an identified or given lag and dead time: the user's model
-        elif model == "auto" and cfg.is_mission:
-            # a mission's speed changes and turns need the autopilot's own loops in the model (and
-            # in its feed-forward): on PX4 SIH the lag model's 0.25 s misses the velocity integral's
-            # slow creep against the drag, a ramp followed drag / I = 2.6 s late (docs/missions.md)
-            model = "autopilot"
-        if not flies_autopilot_model(model, v.flavour, cfg.setpoint):
+        if not flies_autopilot_model(model, v.flavour, cfg.setpoint, mission=cfg.is_mission):
             v.metrics.autopilot_model = {"model": "lag", "lag_s": profile.lag_s, "dead_time_s": profile.dead_time_s}
             return profile
         names = MODEL_PARAMS[v.flavour]

@@ -58,11 +58,18 @@ class Profile:
 AUTOPILOT_MODEL_CONTROLLERS = ("daif", "daif+", "smith")
 
 
-def flies_autopilot_model(model: str, autopilot: str, setpoint: str) -> bool:
-    """``--model``: ``autopilot``, ``lag``, or ``auto`` = the autopilot's model where it was
-    validated on the real autopilot (ArduPilot, velocity setpoints), dead time + lag elsewhere."""
+def flies_autopilot_model(model: str, autopilot: str, setpoint: str, mission: bool = False) -> bool:
+    """``--model``: ``autopilot``, ``lag``, or ``auto`` = the model measured better on the real
+    autopilot (velocity setpoints), dead time + lag elsewhere (docs/missions.md):
+
+    * ArduPilot, a line: the autopilot's model (the gust flights: daif+ lowest with it);
+    * ArduPilot, a mission: the lag (its 3 m/s legs 0.013-0.058 m RMS on real SITL, 0.09-0.15 m
+      with the autopilot's model, which sits to one side on the straight legs);
+    * PX4, a mission: the autopilot's model (its speed changes need the velocity integral's slow
+      creep against the drag: legs 0.02-0.07 m against 0.12-0.33 m with the lag);
+    * PX4, a line: the lag."""
     if model == "auto":
-        model = "autopilot" if autopilot == "ardupilot" else "lag"
+        model = "autopilot" if (autopilot == "ardupilot") != mission else "lag"
     return model == "autopilot" and setpoint == "velocity"
 
 
