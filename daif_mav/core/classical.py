@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .controllers import Controller, ControllerConfig, Target, _col, _predictor
-from .free_energy import BeliefFlow, FreeEnergyTerms, Precisions, aifc_free_energy
+from .free_energy import FreeEnergyTerms, aifc_free_energy
 from .models import AxisModel
 from .step_record import Internals
 
@@ -25,10 +25,7 @@ class AIFController(Controller):
 
     def _setup(self) -> None:
         super()._setup()
-        cfg, model = self.config, self.model
-        self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
-                                              cfg.obs_var, cfg.control_var)
-        self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
+        self._belief_setup()
 
     def _k1(self) -> float:
         return self.config.kappa_u

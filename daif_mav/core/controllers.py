@@ -199,6 +199,13 @@ class Controller:
         """Build what a subclass needs (after the base's state, before the first reset());
         overrides call ``super()._setup()`` first."""
 
+    def _belief_setup(self) -> None:
+        """An active-inference controller's precisions and belief flow (eq. 4-5, 15)."""
+        cfg, model = self.config, self.model
+        self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
+                                              cfg.obs_var, cfg.control_var)
+        self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
+
     def _k1(self) -> float:
         return self.config.k1
 
@@ -302,10 +309,8 @@ class DAIFController(Controller):
 
     def _setup(self) -> None:
         super()._setup()
+        self._belief_setup()
         cfg, model = self.config, self.model
-        self.prec = Precisions.from_variances(model.n, model.p, model.m, cfg.state_var,
-                                              cfg.obs_var, cfg.control_var)
-        self.flow = BeliefFlow(model.C, self.prec.state, self.prec.obs, cfg.kappa_x)
         rate = cfg.kappa_a * self.prec.control
         self.control_rate = float(rate[0]) if np.all(rate == rate[0]) else rate
         self.predictor = _predictor(model, self.keep_s, self.B)
