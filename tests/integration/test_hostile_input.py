@@ -27,6 +27,23 @@ def _malformed(c):
     return sum(v for k, v in c.items() if k.startswith("malformed."))
 
 
+def _kernel_drops(port: int) -> int:
+    """Datagrams the kernel dropped for the UDP socket bound to ``port`` (its receive buffer
+    full: /proc/net/udp's last column), 0 where the table is not there."""
+    drops = 0
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table) as fh:
+                rows = fh.read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            fields = row.split()
+            if int(fields[1].rsplit(":", 1)[1], 16) == port:
+                drops += int(fields[-1])
+    return drops
+
+
 @settings(max_examples=400, deadline=None, derandomize=True)
 @given(st.lists(datagram(), min_size=1, max_size=8), st.booleans())
 def test_parser_decodes_or_counts_every_datagram(datagrams, signed):
@@ -61,7 +78,15 @@ def test_flooded_flight_keeps_tracking(to_companion, to_emulator):
                   Flood(to_emulator, emu.local_address[1], 300.0, speedup)]
         state["floods"] = floods
         state["t0"] = emu.now()
-        await asyncio.gather(*(f.run() for f in floods))
+        ports = (companion.ep.local_address[1], emu.local_address[1])
+        state["drops"] = [0, 0]
+
+        async def count_drops():   # while the sockets are open (the flight's end cancels this)
+            while True:
+                state["drops"] = [_kernel_drops(p) for p in ports]
+                await asyncio.sleep(0.1)
+
+        await asyncio.gather(count_drops(), *(f.run() for f in floods))
 
     cfg = CompanionConfig(arm=True, duration=12.0, quiet=True).validate()
     emu = EmulatorConfig(autopilot="px4", speedup=speedup, seed=5, arm_delay_s=1.0,
@@ -83,10 +108,12 @@ def test_flooded_flight_keeps_tracking(to_companion, to_emulator):
     tr = f.emulator.truth()
     assert tr.armed and tr.mode in ("OFFBOARD", "HOLD") and -tr.position[2] > 4.0, tr
     # what was dropped is counted: each end's malformed counter grows by the corpus's share of
-    # undecodable datagrams (half of it at least: the kernel may drop some of a flood)
-    for corpus, n, counters in ((to_companion, sent[0], cc), (to_emulator, sent[1], ec)):
+    # the undecodable datagrams the kernel delivered (half of it at least; a busy host's full
+    # receive buffer drops part of a flood, and that the kernel counts itself)
+    for corpus, n, drops, counters in ((to_companion, sent[0], state["drops"][0], cc),
+                                       (to_emulator, sent[1], state["drops"][1], ec)):
         bad, foreign = _expected(corpus, own_sysid=1 if corpus is to_companion else 245)
-        assert _malformed(counters) >= 0.5 * n * bad / len(corpus), (bad, counters)
+        assert _malformed(counters) >= 0.5 * max(n - drops, 0) * bad / len(corpus), (bad, drops, counters)
     bad, foreign = _expected(to_companion, own_sysid=1)
     if foreign:
         assert f.companion.counters["ignored_other_system"] > 0, f.companion.counters
