@@ -41,10 +41,18 @@ def make_controller(name: str, model: AxisModel | AutopilotModel, config: Contro
 WARM_UP_STEPS = 12
 
 
+_WARMED: set = set()
+
+
 def warm_up(name: str, model: AxisModel | AutopilotModel, config: ControllerConfig | None = None) -> None:
     """Fly a throwaway controller ``name`` on ``model`` for a few samples and read its free
     energy, so that every compiled kernel its flight calls is loaded now (from numba's disk
-    cache, or compiled on the very first run), never on a sample in flight (issue 25)."""
+    cache, or compiled on the very first run), never on a sample in flight (issue 25). Once per
+    process for each controller and kind of model: the kernels stay loaded."""
+    key = (name, type(model), model.n_axes, getattr(getattr(model, "params", None), "autopilot", None))
+    if key in _WARMED:
+        return
+    _WARMED.add(key)
     ctrl = make_controller(name, model, config)
     target = np.zeros(2 * model.n_axes)
     y = np.zeros(model.p)
@@ -52,5 +60,5 @@ def warm_up(name: str, model: AxisModel | AutopilotModel, config: ControllerConf
         t = 0.02 * i
         ctrl.step(t, y, t + 0.35, lambda _t: target)
         it = ctrl.internals
-        if it.free_energy is not None:
-            it.free_energy.total, it.eps_obs
+        if it.free_energy is not None:   # computed on reading: the record's kernels
+            _ = it.free_energy.total, it.eps_obs
